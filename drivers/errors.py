@@ -1,0 +1,69 @@
+"""The project's one error tree.
+
+Every exception raised on purpose by ``drivers``, ``firmware_sim`` or ``hil`` derives
+from :class:`HilError` and also from the built-in it behaves like, so callers can catch
+either (``except TimeoutError`` works for :class:`DriveTimeout`). The root lives here,
+in the lowest package, because ``drivers`` may import only python-can and the standard
+library; :mod:`hil.errors` re-exports it and adds the controller-side classes.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BusError",
+    "DriveError",
+    "DriveFault",
+    "DriveRefused",
+    "DriveTimeout",
+    "FrameError",
+    "HilError",
+    "ProtocolError",
+]
+
+
+class HilError(Exception):
+    """Root of every error this project raises on purpose."""
+
+
+class ProtocolError(HilError):
+    """Something on the wire does not follow the drive protocol."""
+
+
+class FrameError(ProtocolError, ValueError):
+    """A frame that cannot be decoded: wrong length, unknown id, bad CRC or sequence."""
+
+
+class BusError(HilError, OSError):
+    """The CAN bus could not be opened, was lost or refused a frame."""
+
+
+class DriveError(HilError):
+    """The drive did not do what the host asked."""
+
+
+class DriveTimeout(DriveError, TimeoutError):
+    """No answer (heartbeat, status or feedback) from the drive within the timeout."""
+
+
+class DriveRefused(DriveError):
+    """The drive refused a command (wrong state or bad argument); carries its reply."""
+
+    def __init__(self, message: str, *, result_code: int = 0) -> None:
+        super().__init__(message)
+        self.result_code = result_code
+
+
+class DriveFault(DriveError):
+    """The drive reported a fault; torque is off until a fault reset.
+
+    Parameters
+    ----------
+    message : str
+        Human-readable description.
+    fault_code : int
+        The drive's fault code (see ``drivers.protocol.FaultCode``).
+    """
+
+    def __init__(self, message: str, *, fault_code: int) -> None:
+        super().__init__(message)
+        self.fault_code = fault_code

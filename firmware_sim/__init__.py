@@ -1,0 +1,1 @@
+"""firmware_sim: the drive side. Motor physics, encoder, firmware state machine, fault injection, pacing."""

@@ -1,0 +1,1 @@
+"""Estimators and control laws as clock-free objects."""

@@ -1,0 +1,75 @@
+"""The ``hil`` command line.
+
+Each subcommand lives in its own module ``hil.cli.<name>`` exposing
+``register(subparsers) -> None``; the parser calls ``args.func(args) -> int``.
+
+Exit codes (shared by every subcommand):
+
+- ``0`` success
+- ``1`` a fault or runtime failure (drive fault, lost bus, divergence)
+- ``2`` bad input: usage, configuration or design inputs
+- ``130`` interrupted by Ctrl-C (after torque-off and flushing data)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+from drivers.errors import HilError
+
+__all__ = ["EXIT_CONFIG", "EXIT_FAULT", "EXIT_INTERRUPTED", "EXIT_OK", "main"]
+
+EXIT_OK = 0
+EXIT_FAULT = 1
+EXIT_CONFIG = 2
+EXIT_INTERRUPTED = 130
+
+#: Subcommand name -> module. Modules are imported only when present.
+_COMMANDS = {
+    "design": "hil.cli.design",
+    "sim": "hil.cli.sim",
+    "emulate": "hil.cli.emulate",
+    "run": "hil.cli.run",
+    "demo": "hil.cli.demo",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line and exit with :data:`EXIT_CONFIG`."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the top-level parser with every installed subcommand."""
+    parser = _Parser(prog="hil", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name, module_name in _COMMANDS.items():
+        if importlib.util.find_spec(module_name) is None:
+            continue
+        module = importlib.import_module(module_name)
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``hil`` command line; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except HilError as err:
+        # Every deliberate error is one line, never a traceback.
+        print(f"hil {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG if isinstance(err, ValueError) else EXIT_FAULT
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

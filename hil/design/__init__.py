@@ -1,0 +1,1 @@
+"""Pure control-design math (numpy/scipy only)."""
