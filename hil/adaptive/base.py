@@ -1,0 +1,79 @@
+"""The interface every control law implements.
+
+A law is a clock-free object: the period and the number of sub-period inputs are fixed
+at construction, and one call to :meth:`ControlLaw.step` is one control period. Timing,
+I/O and unit conversion live in the loop (:mod:`hil.controller`, :mod:`hil.loop`).
+
+Units: a law works in the plant's *output units* and *input units* as given to it (for the
+DD motor presets: position in rad, torque in N·m). Conversions to encoder counts and mN·m
+happen at the wire, in ``drivers``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["ControlLaw", "FloatArray", "TelemetryValue"]
+
+FloatArray = NDArray[np.float64]
+TelemetryValue = float | FloatArray
+
+
+@runtime_checkable
+class ControlLaw(Protocol):
+    """One control period in, n sub-period inputs out.
+
+    Attributes
+    ----------
+    n : int
+        Number of sub-period inputs u_1..u_n per period (1 for single-rate laws).
+    delay_periods : int
+        The plant delay d (in periods of T) the law is designed for; the loop passes the
+        reference ``d`` periods ahead, y_m(i + d).
+    """
+
+    n: int
+    delay_periods: int
+
+    def step(self, y: float, y_m_ahead: float) -> FloatArray:
+        """Run one period.
+
+        Parameters
+        ----------
+        y : float
+            Measured output y(i), output units.
+        y_m_ahead : float
+            Desired output y_m(i + d), output units.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            u_1(i)..u_n(i), input units, already limited to the law's torque limit. The law
+            assumes these are applied unless :meth:`record_applied` says otherwise.
+        """
+        ...
+
+    def record_applied(self, u_applied: Sequence[float]) -> None:
+        """Tell the law what the plant really got for the inputs last returned by :meth:`step`.
+
+        Called by the loop when the drive clamped the torque or missed the setpoint (it then
+        holds the last sub-period value). The regressor must use the applied input so a miss
+        or a clamp never corrupts the estimates.
+        """
+        ...
+
+    def reset(self) -> None:
+        """Return to the initial estimates and clear all signal history."""
+        ...
+
+    def telemetry(self) -> Mapping[str, TelemetryValue]:
+        """Internal signals for logging: estimates, trace P, v, model-reference error, ...
+
+        Keys are stable names (``"theta"``, ``"trace_p"``, ``"v"``, ``"u"``, ``"mr_error"``);
+        values are floats or 1-D float arrays. Must be cheap (no copies beyond small arrays).
+        """
+        ...
