@@ -1,1 +1,4 @@
-"""drivers: the wire. Protocol (DBC + codec), opening a python-can bus, the host-side drive client."""
+"""drivers: the wire.
+
+The protocol (DBC and codec), opening a python-can bus, and the host-side drive client.
+"""

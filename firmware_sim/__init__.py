@@ -1,1 +1,4 @@
-"""firmware_sim: the drive side. Motor physics, encoder, firmware state machine, fault injection, pacing."""
+"""firmware_sim: the drive side.
+
+Motor physics, encoder, firmware state machine, fault injection and pacing.
+"""

@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="hil", description=__doc__.splitlines()[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for name, module_name in _COMMANDS.items():
+    for module_name in _COMMANDS.values():
         if importlib.util.find_spec(module_name) is None:
             continue
         module = importlib.import_module(module_name)
