@@ -1,0 +1,162 @@
+"""Real-time process helpers: CPU pinning, garbage-collector freeze, deadline waits, stop signals.
+
+These are the knobs researchers know from real-time targets. None of them is required for
+correctness; all of them are reported in the run's timing data so their effect is visible.
+
+Notes (measured on the 2-core VMs, see ``DESIGN.md`` section 3): ``time.sleep`` to a deadline is
+late by ~140 µs median and 1–5 ms at p99.9; sleeping to shortly before the deadline and then
+spinning brings the median to ~0.2 µs. Spinning under a real-time scheduling class is throttled
+by the kernel (stalls of ~50 ms), so :func:`wait_until` refuses to spin when the process runs
+under ``SCHED_FIFO``/``SCHED_RR``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import signal
+import time
+from collections.abc import Callable, Iterator
+from types import FrameType
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "StopFlag",
+    "gc_frozen",
+    "percentiles_us",
+    "pin_to_cpu",
+    "realtime_priority_active",
+    "wait_until",
+]
+
+
+def pin_to_cpu(cpu: int) -> None:
+    """Pin the calling process to one CPU.
+
+    Raises
+    ------
+    ValueError
+        If ``cpu`` is not one of the CPUs this process may run on.
+    """
+    allowed = os.sched_getaffinity(0)
+    if cpu not in allowed:
+        raise ValueError(f"cpu {cpu} is not available (allowed: {sorted(allowed)})")
+    os.sched_setaffinity(0, {cpu})
+
+
+def realtime_priority_active() -> bool:
+    """Whether this process runs under a real-time scheduling class (FIFO or RR)."""
+    try:
+        policy = os.sched_getscheduler(0)
+    except OSError:  # pragma: no cover - platform without the call
+        return False
+    return policy in (os.SCHED_FIFO, os.SCHED_RR)
+
+
+@contextlib.contextmanager
+def gc_frozen(enabled: bool = True) -> Iterator[None]:
+    """Disable the cyclic garbage collector for the duration of a run.
+
+    Everything allocated before the run is moved to the permanent generation (``gc.freeze``)
+    so a collection after the run does not walk it either. The previous state is restored on
+    exit, whatever the exit path.
+    """
+    if not enabled:
+        yield
+        return
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
+
+
+def wait_until(
+    deadline_s: float,
+    *,
+    spin_s: float = 0.0,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+) -> float:
+    """Wait until ``clock() >= deadline_s``; return the lateness in seconds.
+
+    Parameters
+    ----------
+    deadline_s : float
+        Absolute deadline on ``clock``.
+    spin_s : float
+        Sleep until ``deadline_s - spin_s``, then busy-wait the rest. Ignored (no spin) under a
+        real-time scheduling class, where spinning starves the kernel.
+    clock, sleep : callable
+        Injectable for tests.
+    """
+    if spin_s > 0.0 and realtime_priority_active():
+        spin_s = 0.0
+    remaining = deadline_s - spin_s - clock()
+    if remaining > 0.0:
+        sleep(remaining)
+    if spin_s > 0.0:
+        while clock() < deadline_s:
+            pass
+    return clock() - deadline_s
+
+
+class StopFlag:
+    """A stop request set by SIGINT/SIGTERM handlers and checked once per period.
+
+    Use as a context manager in the main thread: the previous handlers are restored on exit.
+    The flag records which signal asked to stop, so exit codes can tell Ctrl-C from SIGTERM.
+    """
+
+    def __init__(self) -> None:
+        self.signal_number: int | None = None
+        self._previous: dict[int, object] = {}
+
+    @property
+    def is_set(self) -> bool:
+        """Whether a stop was requested."""
+        return self.signal_number is not None
+
+    def request(self, signal_number: int = signal.SIGINT) -> None:
+        """Ask the loop to stop at the next period (what the signal handlers call)."""
+        if self.signal_number is None:
+            self.signal_number = signal_number
+
+    def _handler(self, signum: int, _frame: FrameType | None) -> None:
+        self.request(signum)
+
+    def __enter__(self) -> StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+        self._previous.clear()
+
+
+def percentiles_us(samples_s: NDArray[np.float64]) -> dict[str, float]:
+    """Median, p99, p99.9 and max of a sample of durations, in microseconds.
+
+    NaN entries (periods where the figure does not exist) are ignored.
+    """
+    finite = samples_s[np.isfinite(samples_s)]
+    if finite.size == 0:
+        return {"median_us": float("nan"), "p99_us": float("nan"),
+                "p999_us": float("nan"), "max_us": float("nan")}
+    us = finite * 1e6
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99.0)),
+        "p999_us": float(np.percentile(us, 99.9)),
+        "max_us": float(np.max(us)),
+    }
