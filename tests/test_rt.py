@@ -1,0 +1,79 @@
+"""Real-time helpers: deadline waits with an injected clock, stop flag, gc freeze, percentiles."""
+
+from __future__ import annotations
+
+import gc
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from hil import rt
+
+
+class FakeClock:
+    """A clock that advances only when slept on or read (each read costs 1 µs of spinning)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds
+
+
+def test_wait_until_sleeps_then_spins_to_the_deadline() -> None:
+    clock = FakeClock()
+    late = rt.wait_until(0.010, spin_s=0.001, clock=clock, sleep=clock.sleep)
+    # One sleep to 1 ms before the deadline, then spinning in 1 µs steps.
+    assert len(clock.sleeps) == 1
+    assert clock.sleeps[0] == pytest.approx(0.009, abs=2e-6)
+    assert 0.0 <= late <= 2e-6
+
+
+def test_wait_until_past_deadline_returns_lateness_without_sleeping() -> None:
+    clock = FakeClock()
+    clock.now = 0.5
+    late = rt.wait_until(0.2, clock=clock, sleep=clock.sleep)
+    assert clock.sleeps == []
+    assert late == pytest.approx(0.3, abs=1e-5)
+
+
+def test_stop_flag_catches_sigterm_and_restores_handlers() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with rt.StopFlag() as flag:
+        assert not flag.is_set
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert flag.is_set
+        assert flag.signal_number == signal.SIGTERM
+        flag.request(signal.SIGINT)  # the first request wins
+        assert flag.signal_number == signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_gc_frozen_restores_state_on_exception() -> None:
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError), rt.gc_frozen():
+        assert not gc.isenabled()
+        raise RuntimeError("boom")
+    assert gc.isenabled()
+    assert gc.get_freeze_count() == 0
+
+
+def test_percentiles_ignore_nan_and_convert_to_microseconds() -> None:
+    samples = np.array([1e-6, 2e-6, 3e-6, np.nan])
+    stats = rt.percentiles_us(samples)
+    assert stats["median_us"] == pytest.approx(2.0)
+    assert stats["max_us"] == pytest.approx(3.0)
+    assert np.isnan(rt.percentiles_us(np.array([np.nan]))["median_us"])
+
+
+def test_pin_to_unavailable_cpu_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="not available"):
+        rt.pin_to_cpu(10_000)
