@@ -1,0 +1,327 @@
+"""Recursive least squares with dead zone and real-loop safeguards (Mizuno eqs. 38-41).
+
+The estimator identifies :math:`\\theta` in the linear regression
+
+.. math::
+
+    y(i) = \\theta^T \\xi(i-1)                                   \\quad (35)
+
+    \\hat y(i) = \\hat\\theta^T(i-1)\\,\\xi(i-1)                  \\quad (38)
+
+    \\varepsilon(i) = y(i) - \\hat y(i)                            \\quad (40)
+
+    \\hat\\theta(i) = \\hat\\theta(i-1)
+        + \\frac{P(i-1)\\xi(i-1)}{1 + \\xi^T(i-1)P(i-1)\\xi(i-1)}\\varepsilon(i)   \\quad (39)
+
+    P(i) = \\frac{1}{\\lambda_1}\\Bigl(P(i-1) - \\frac{\\lambda_2 P(i-1)\\xi\\xi^T P(i-1)}
+        {\\lambda_1 + \\lambda_2\\,\\xi^T P(i-1)\\xi}\\Bigr)        \\quad (41)
+
+with :math:`0 < \\lambda_1 \\le 1`, :math:`0 \\le \\lambda_2 < 2` and the dead zone
+:math:`|\\varepsilon| \\le \\delta \\Rightarrow \\varepsilon \\leftarrow 0`.
+
+Units: ``dead_zone`` is in the units of the regressed output ``y`` (for the DD motor laws:
+rad); ``p0`` is in (parameter units)^2. The hot path uses plain Python floats and lists (about
+twice as fast as numpy for the 4-6 parameters of our laws).
+
+Safeguards
+----------
+* **Covariance band**: after each update, if trace P leaves ``[trace_min, trace_max]`` the
+  covariance is either rescaled onto the nearest band edge (``band_policy="clamp"``) or reset
+  to P(0) (``band_policy="reset"``). Each event is counted in ``band_events``.
+* **Non-finite values**: a non-finite measurement, regressor, estimate or covariance never
+  reaches the stored state: the update is discarded, the estimator *freezes* (no further
+  adaptation until :meth:`Rls.reset`) and ``frozen`` / ``nonfinite_events`` say so. With
+  ``on_nonfinite="raise"`` it additionally raises :class:`hil.errors.EstimatorError`, so the
+  loop can turn the torque off; with ``"freeze"`` (default) the law keeps running on the last
+  good estimate and the loop decides from telemetry (``frozen``).
+* **Projection**: optional per-parameter bounds ``theta_min`` / ``theta_max`` (e.g. keep a
+  high-frequency gain b_0 >= b_min > 0 so a law never divides by ~0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Literal
+
+import numpy as np
+
+from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.errors import ConfigError, EstimatorError
+
+__all__ = ["BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
+
+BandPolicy = Literal["clamp", "reset"]
+NonFinitePolicy = Literal["freeze", "raise"]
+
+
+P0Like = float | Sequence[float] | Sequence[Sequence[float]] | FloatArray
+
+
+def _as_matrix(p0: P0Like, size: int) -> list[list[float]]:
+    """Build P(0) from a scalar (times identity), a diagonal or a full symmetric matrix."""
+    arr = np.asarray(p0, dtype=float)
+    if arr.ndim == 0:
+        mat = float(arr) * np.eye(size)
+    elif arr.ndim == 1:
+        if arr.shape[0] != size:
+            raise ConfigError(f"p0: diagonal has {arr.shape[0]} entries, need {size}")
+        mat = np.diag(arr)
+    elif arr.ndim == 2:
+        if arr.shape != (size, size):
+            raise ConfigError(f"p0: matrix shape {arr.shape}, need ({size}, {size})")
+        if not np.allclose(arr, arr.T):
+            raise ConfigError("p0: must be symmetric")
+        mat = arr
+    else:
+        raise ConfigError("p0: scalar, diagonal or matrix expected")
+    if not np.all(np.isfinite(mat)):
+        raise ConfigError("p0: must be finite")
+    if np.any(np.linalg.eigvalsh(mat) <= 0.0):
+        raise ConfigError("p0: must be positive definite")
+    return [[float(x) for x in row] for row in mat]
+
+
+class Rls:
+    """RLS identifier of eqs. (38)-(41) with dead zone, covariance band, projection and freeze.
+
+    Parameters
+    ----------
+    theta0 : sequence of float
+        Initial estimate :math:`\\hat\\theta(0)`.
+    p0 : float, sequence of float or 2-D sequence
+        P(0): a scalar (times identity), a diagonal, or a symmetric positive-definite matrix.
+    lambda1, lambda2 : float
+        Forgetting weights of eq. (41): 0 < lambda1 <= 1, 0 <= lambda2 < 2. ``lambda2 = 0``
+        keeps P constant (normalized gradient); ``lambda1 = lambda2 = 1`` is ordinary RLS.
+    dead_zone : float
+        δ >= 0 in output units: ``|ε| <= δ`` sets ε to 0 (no parameter update).
+    dead_zone_freezes_covariance : bool
+        If True, P is not updated either while inside the dead zone (avoids covariance
+        wind-up with lambda1 < 1). The paper updates P regardless (default False).
+    trace_min, trace_max : float
+        Covariance band on trace P (0 and +inf disable the respective edge).
+    band_policy : {"clamp", "reset"}
+        What to do when trace P leaves the band: rescale P onto the band edge, or reset to P(0).
+    theta_min, theta_max : sequence of float, optional
+        Per-parameter projection bounds (use ``-inf``/``inf`` for unbounded entries).
+    on_nonfinite : {"freeze", "raise"}
+        Policy on non-finite data (see module docstring).
+
+    Attributes
+    ----------
+    theta : list of float
+        Current estimate :math:`\\hat\\theta(i)` (do not mutate).
+    epsilon : float
+        Last prediction error ε(i) before the dead zone.
+    frozen : bool
+        True after a non-finite event until :meth:`reset`.
+    """
+
+    def __init__(
+        self,
+        theta0: Sequence[float] | FloatArray,
+        p0: P0Like,
+        *,
+        lambda1: float = 1.0,
+        lambda2: float = 1.0,
+        dead_zone: float = 0.0,
+        dead_zone_freezes_covariance: bool = False,
+        trace_min: float = 0.0,
+        trace_max: float = math.inf,
+        band_policy: BandPolicy = "clamp",
+        theta_min: Sequence[float] | FloatArray | None = None,
+        theta_max: Sequence[float] | FloatArray | None = None,
+        on_nonfinite: NonFinitePolicy = "freeze",
+    ) -> None:
+        size = len(theta0)
+        if size < 1:
+            raise ConfigError("theta0: at least one parameter needed")
+        if not all(math.isfinite(float(t)) for t in theta0):
+            raise ConfigError("theta0: must be finite")
+        if not 0.0 < lambda1 <= 1.0:
+            raise ConfigError(f"lambda1: must be in (0, 1], got {lambda1}")
+        if not 0.0 <= lambda2 < 2.0:
+            raise ConfigError(f"lambda2: must be in [0, 2), got {lambda2}")
+        if not (dead_zone >= 0.0 and math.isfinite(dead_zone)):
+            raise ConfigError(f"dead_zone: must be finite and >= 0, got {dead_zone}")
+        if not (0.0 <= trace_min < trace_max):
+            raise ConfigError(
+                f"trace band: need 0 <= trace_min < trace_max, got {trace_min}, {trace_max}"
+            )
+        if band_policy not in ("clamp", "reset"):
+            raise ConfigError(f"band_policy: 'clamp' or 'reset', got {band_policy!r}")
+        if on_nonfinite not in ("freeze", "raise"):
+            raise ConfigError(f"on_nonfinite: 'freeze' or 'raise', got {on_nonfinite!r}")
+        self.size = size
+        self._theta0 = [float(t) for t in theta0]
+        self._p0 = _as_matrix(p0, size)
+        self.lambda1 = float(lambda1)
+        self.lambda2 = float(lambda2)
+        self.dead_zone = float(dead_zone)
+        self.dead_zone_freezes_covariance = bool(dead_zone_freezes_covariance)
+        self.trace_min = float(trace_min)
+        self.trace_max = float(trace_max)
+        self.band_policy: BandPolicy = band_policy
+        self.on_nonfinite: NonFinitePolicy = on_nonfinite
+        lo = [-math.inf] * size if theta_min is None else [float(x) for x in theta_min]
+        hi = [math.inf] * size if theta_max is None else [float(x) for x in theta_max]
+        if len(lo) != size or len(hi) != size:
+            raise ConfigError(f"theta_min/theta_max: need {size} entries")
+        if any(a > b for a, b in zip(lo, hi, strict=True)):
+            raise ConfigError("theta_min/theta_max: min > max")
+        self._lo = lo
+        self._hi = hi
+        self._project = any(math.isfinite(x) for x in lo + hi)
+        trace0 = sum(self._p0[k][k] for k in range(size))
+        if not self.trace_min <= trace0 <= self.trace_max:
+            raise ConfigError(f"p0: trace {trace0} outside the band [{trace_min}, {trace_max}]")
+        self.theta: list[float] = []
+        self.p: list[list[float]] = []
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to θ(0), P(0); clear the counters and the frozen flag."""
+        self.theta = self._project_theta(list(self._theta0))
+        self.p = [list(row) for row in self._p0]
+        self.trace_p = sum(self.p[k][k] for k in range(self.size))
+        self.epsilon = 0.0
+        self.frozen = False
+        self.updates = 0
+        self.dead_zone_hits = 0
+        self.band_events = 0
+        self.nonfinite_events = 0
+        self.projection_events = 0
+
+    def _project_theta(self, theta: list[float]) -> list[float]:
+        lo = self._lo
+        hi = self._hi
+        for k in range(self.size):
+            if theta[k] < lo[k]:
+                theta[k] = lo[k]
+            elif theta[k] > hi[k]:
+                theta[k] = hi[k]
+        return theta
+
+    def predict(self, xi: Sequence[float]) -> float:
+        """ŷ = θ̂ᵀ ξ (eq. 38)."""
+        th = self.theta
+        return sum(th[k] * xi[k] for k in range(self.size))
+
+    # ------------------------------------------------------------------ update
+    def update(self, y: float, xi: Sequence[float]) -> float:
+        """One step of eqs. (38)-(41) with the measurement y(i) and the regressor ξ(i-1).
+
+        Parameters
+        ----------
+        y : float
+            Output y(i), output units.
+        xi : sequence of float
+            Regressor ξ(i-1), length ``size``.
+
+        Returns
+        -------
+        float
+            The prediction error ε(i) (before the dead zone; NaN if the data were non-finite).
+
+        Raises
+        ------
+        EstimatorError
+            Only with ``on_nonfinite="raise"``, on non-finite data or results.
+        """
+        size = self.size
+        theta = self.theta
+        eps = y - sum(theta[k] * xi[k] for k in range(size))
+        if self.frozen:
+            self.epsilon = eps
+            return eps
+        if not math.isfinite(eps):
+            self.epsilon = eps
+            self._nonfinite("non-finite measurement or regressor")
+            return eps
+        self.epsilon = eps
+        p = self.p
+        pxi = [sum(row[k] * xi[k] for k in range(size)) for row in p]
+        xpx = sum(xi[k] * pxi[k] for k in range(size))
+        if not math.isfinite(xpx):
+            self._nonfinite("regressor too large: xi^T P xi overflows")
+            return eps
+        in_dead_zone = abs(eps) <= self.dead_zone
+        new_theta = theta
+        if in_dead_zone:
+            self.dead_zone_hits += 1
+        else:
+            gain = eps / (1.0 + xpx)
+            new_theta = [theta[k] + pxi[k] * gain for k in range(size)]
+        lam1 = self.lambda1
+        lam2 = self.lambda2
+        update_p = lam2 != 0.0 or lam1 != 1.0
+        if in_dead_zone and self.dead_zone_freezes_covariance:
+            update_p = False
+        if update_p:
+            c = lam2 / (lam1 + lam2 * xpx)
+            inv1 = 1.0 / lam1
+            new_p = [
+                [(p[r][s] - c * pxi[r] * pxi[s]) * inv1 for s in range(size)] for r in range(size)
+            ]
+            trace = sum(new_p[k][k] for k in range(size))
+        else:
+            new_p = p
+            trace = self.trace_p
+        if new_theta is not theta and not all(math.isfinite(t) for t in new_theta):
+            self._nonfinite("non-finite parameter estimate")
+            return eps
+        if not math.isfinite(trace):
+            self._nonfinite("non-finite covariance")
+            return eps
+        if trace > self.trace_max or trace < self.trace_min:
+            self.band_events += 1
+            if self.band_policy == "reset":
+                new_p = [list(row) for row in self._p0]
+                trace = sum(new_p[k][k] for k in range(size))
+            elif trace > 0.0:
+                edge = self.trace_max if trace > self.trace_max else self.trace_min
+                scale = edge / trace
+                new_p = [[x * scale for x in row] for row in new_p]
+                trace = edge
+            else:  # a non-positive trace cannot be rescaled: start again from P(0)
+                new_p = [list(row) for row in self._p0]
+                trace = sum(new_p[k][k] for k in range(size))
+        if self._project and new_theta is not theta:
+            before = list(new_theta)
+            new_theta = self._project_theta(new_theta)
+            if new_theta != before:
+                self.projection_events += 1
+        self.theta = new_theta
+        self.p = new_p
+        self.trace_p = trace
+        self.updates += 1
+        return eps
+
+    def _nonfinite(self, why: str) -> None:
+        self.frozen = True
+        self.nonfinite_events += 1
+        if self.on_nonfinite == "raise":
+            raise EstimatorError(f"RLS: {why}; estimator frozen at the last good estimate")
+
+    # ------------------------------------------------------------------ observation
+    def theta_array(self) -> FloatArray:
+        """θ̂ as a float array (a copy)."""
+        return np.array(self.theta, dtype=float)
+
+    def p_array(self) -> FloatArray:
+        """P as a float array (a copy)."""
+        return np.array(self.p, dtype=float)
+
+    def telemetry(self) -> Mapping[str, TelemetryValue]:
+        """``theta``, ``trace_p``, ``prediction_error``, ``frozen`` (0/1) and event counters."""
+        return {
+            "theta": self.theta_array(),
+            "trace_p": float(self.trace_p),
+            "prediction_error": float(self.epsilon),
+            "frozen": 1.0 if self.frozen else 0.0,
+            "dead_zone_hits": float(self.dead_zone_hits),
+            "band_events": float(self.band_events),
+            "nonfinite_events": float(self.nonfinite_events),
+        }
