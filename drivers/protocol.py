@@ -1,0 +1,662 @@
+"""The drive protocol codec: frames <-> typed messages, pure (no I/O).
+
+The byte layout is defined by ``drivers/hil_drive.dbc`` (explained in ``drivers/PROTOCOL.md``);
+this module is the hand-written, ``struct``-based hot path that ``tests/test_protocol_dbc.py``
+proves byte-identical to cantools' reading of the DBC. Host and emulator share it, so they
+cannot disagree about a byte.
+
+Identifiers are 11-bit, ``id = function << 4 | node_id`` (see :class:`Function`). The periodic
+frames (Setpoint, SetpointFD, Feedback) carry end-to-end protection: byte 0 is a sequence
+counter and byte 1 a CRC-8/SAE-J1850 (:mod:`drivers.crc`) computed over the two bytes of the
+arbitration id (little-endian, the "data id") followed by every payload byte except byte 1.
+
+Decoded enum-valued fields come back as the IntEnum member when the value is known and as
+the plain ``int`` otherwise (a drive must be able to answer an unknown opcode, so the codec
+does not refuse it). Encoding checks every field against its *wire* range only (u8, i16, ...);
+whether a value makes sense (n ≤ 14, a positive period) is for the drive to judge.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+from typing import Any, TypeAlias
+
+import can
+
+from drivers.crc import CRC8_INIT, CRC8_TABLE, crc8_register
+from drivers.errors import FrameError, ProtocolError
+
+__all__ = [
+    "FEEDBACK_LENGTH",
+    "MAX_N",
+    "MAX_NODE_ID",
+    "SETPOINT_CLASSIC_SLOTS",
+    "SETPOINT_FD_LENGTH",
+    "SETPOINT_FD_SLOTS",
+    "Command",
+    "CrcError",
+    "DriveState",
+    "FaultCode",
+    "Feedback",
+    "FeedbackFlags",
+    "FieldRangeError",
+    "FrameLengths",
+    "Function",
+    "HeartbeatDrive",
+    "HeartbeatHost",
+    "Message",
+    "Opcode",
+    "Result",
+    "Setpoint",
+    "Status",
+    "decode",
+    "e2e_crc",
+    "encode",
+    "encode_setpoint",
+    "frame_id",
+    "split_id",
+]
+
+MAX_NODE_ID = 15
+SETPOINT_CLASSIC_SLOTS = 3
+SETPOINT_FD_SLOTS = 14
+MAX_N = SETPOINT_FD_SLOTS
+FEEDBACK_LENGTH = 8
+SETPOINT_FD_LENGTH = 32
+
+
+class FieldRangeError(ProtocolError, ValueError):
+    """A message field outside the range its wire encoding can carry.
+
+    Parameters
+    ----------
+    field : str
+        The offending field, e.g. ``"Setpoint.torques_mnm[2]"``.
+    message : str
+        What is wrong with it.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class CrcError(FrameError):
+    """A periodic frame whose end-to-end CRC-8 does not match (dropped, counted, never applied)."""
+
+
+class Function(IntEnum):
+    """The frame type, bits 10..4 of the 11-bit identifier (``id = function << 4 | node_id``)."""
+
+    COMMAND = 0x1
+    SETPOINT = 0x2
+    FEEDBACK = 0x3
+    STATUS = 0x4
+    SETPOINT_FD = 0x5
+    HEARTBEAT_HOST = 0x6
+    HEARTBEAT_DRIVE = 0x7
+
+
+class Opcode(IntEnum):
+    """Command opcodes (Command byte 0; echoed as Status.reply_opcode)."""
+
+    ENABLE = 1
+    TORQUE_OFF = 2
+    FAULT_RESET = 3
+    CONFIGURE = 4
+
+
+class DriveState(IntEnum):
+    """Drive state machine: boot → disabled → enabled → fault (latched until reset)."""
+
+    BOOT = 0
+    DISABLED = 1
+    ENABLED = 2
+    FAULT = 3
+
+
+class Result(IntEnum):
+    """Outcome of a command, in its Status reply."""
+
+    OK = 0
+    WRONG_STATE = 1
+    BAD_ARGUMENT = 2
+
+
+class FaultCode(IntEnum):
+    """Why the drive faulted (Status.fault_code)."""
+
+    NONE = 0
+    WATCHDOG = 1
+    HOST_HEARTBEAT_LOST = 2
+    OVERSPEED = 3
+    ENCODER = 4
+    BUS_OFF = 5
+    INJECTED = 6
+    OVERCURRENT = 7
+    INTERNAL = 8
+
+
+class FeedbackFlags(IntFlag):
+    """Feedback status bits (low nibble of Feedback byte 7), about the period that just ended."""
+
+    ENABLED = 1
+    TORQUE_CLAMPED = 2
+    FAULT = 4
+    MISSED = 8
+
+
+@dataclass(frozen=True, slots=True)
+class Feedback:
+    """Drive → host every period: the encoder latched at the period boundary.
+
+    Attributes
+    ----------
+    seq : int
+        Period index mod 256 (u8).
+    position_counts : int
+        Encoder count, int32, wraps modulo 2^32 (use :class:`drivers.units.Unwrapper`).
+    applied_seq : int
+        Seq of the setpoint played out in the period that just ended (u8).
+    flags : FeedbackFlags
+        Status bits, 0..15.
+    consecutive_misses : int
+        Consecutive periods without a valid setpoint, saturating at 15 (u4).
+    """
+
+    seq: int
+    position_counts: int
+    applied_seq: int
+    flags: FeedbackFlags
+    consecutive_misses: int
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """Host → drive every period: the n sub-period torques u_1..u_n for period seq+1.
+
+    Attributes
+    ----------
+    seq : int
+        Seq of the Feedback this answers (u8).
+    torques_mnm : tuple[int, ...]
+        int16 torques in mN·m. Up to 3 travel in a classic 8-byte frame (function 0x2),
+        4..14 in a 32-byte CAN FD frame (function 0x5); unused slots are sent as 0.
+        :func:`decode` returns every slot of the frame (3 or 14); the drive uses the first n.
+    """
+
+    seq: int
+    torques_mnm: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """Host → drive on demand; answered by a Status with ``reply_opcode``/``token`` echoed.
+
+    Attributes
+    ----------
+    opcode : int
+        An :class:`Opcode` (u8).
+    token : int
+        Echoed in the Status reply to match it (u8).
+    period_us, n, watchdog_periods, torque_limit_mnm : int
+        CONFIGURE arguments (u16, u8, u8, u16); 0 for the other opcodes.
+    """
+
+    opcode: int
+    token: int = 0
+    period_us: int = 0
+    n: int = 0
+    watchdog_periods: int = 0
+    torque_limit_mnm: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    """Drive → host on every state change and as the reply to every Command.
+
+    Attributes
+    ----------
+    state : int
+        A :class:`DriveState` (u8).
+    fault_code : int
+        A :class:`FaultCode` (u8), NONE unless faulted.
+    reply_opcode : int
+        Opcode of the Command this answers, 0 when unsolicited (u8).
+    token : int
+        Token of the Command this answers (u8).
+    result : int
+        A :class:`Result` (u8).
+    total_misses : int
+        Missed setpoints since boot, saturating (u16).
+    """
+
+    state: int
+    fault_code: int
+    reply_opcode: int
+    token: int
+    result: int
+    total_misses: int
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatHost:
+    """Host → drive at 10 Hz; its loss faults the drive (HOST_HEARTBEAT_LOST)."""
+
+    counter: int
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatDrive:
+    """Drive → host at 10 Hz and on boot: liveness plus the active configuration."""
+
+    counter: int
+    state: int
+    period_us: int
+    n: int
+    watchdog_periods: int
+    torque_limit_mnm: int
+
+
+Message: TypeAlias = Feedback | Setpoint | Command | Status | HeartbeatHost | HeartbeatDrive
+"""Any decoded protocol message."""
+
+
+class FrameLengths:
+    """Data length in bytes of each frame type."""
+
+    COMMAND = 8
+    SETPOINT = 8
+    FEEDBACK = FEEDBACK_LENGTH
+    STATUS = 8
+    SETPOINT_FD = SETPOINT_FD_LENGTH
+    HEARTBEAT_HOST = 2
+    HEARTBEAT_DRIVE = 8
+
+
+def frame_id(function: int, node_id: int) -> int:
+    """Arbitration id of a frame type for a node: ``function << 4 | node_id``."""
+    if not 0 <= node_id <= MAX_NODE_ID:
+        raise FieldRangeError("node_id", f"{node_id!r} not in 0..{MAX_NODE_ID}")
+    return (int(function) << 4) | node_id
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """Split an arbitration id into ``(function, node_id)`` (no check that the function exists)."""
+    return arbitration_id >> 4, arbitration_id & 0xF
+
+
+# ---------------------------------------------------------------------------------------------
+# CRC: the register after the two data-id bytes is a constant per arbitration id; cache it.
+_ID_REGISTER: tuple[int, ...] = tuple(
+    crc8_register(bytes((i & 0xFF, i >> 8)), CRC8_INIT) for i in range(0x800)
+)
+
+
+def e2e_crc(arbitration_id: int, data: bytes | bytearray | memoryview) -> int:
+    """End-to-end CRC-8 of a periodic frame.
+
+    CRC-8/SAE-J1850 over ``arbitration_id`` as two little-endian bytes, then ``data[0]``,
+    then ``data[2:]`` (everything but the CRC byte itself, which is ``data[1]``).
+
+    Parameters
+    ----------
+    arbitration_id : int
+        11-bit identifier of the frame.
+    data : bytes-like
+        The whole payload (its byte 1 is skipped).
+
+    Returns
+    -------
+    int
+        The CRC, 0..255.
+    """
+    table = CRC8_TABLE
+    reg = table[_ID_REGISTER[arbitration_id] ^ data[0]]
+    for byte in data[2:]:
+        reg = table[reg ^ byte]
+    return reg ^ 0xFF
+
+
+# ---------------------------------------------------------------------------------------------
+# struct layouts (little-endian), mirroring hil_drive.dbc
+_SETPOINT = struct.Struct("<BBhhh")
+_SETPOINT_FD = struct.Struct("<BB14hH")
+_FEEDBACK = struct.Struct("<BBiBB")
+_COMMAND = struct.Struct("<BBHBBH")
+_STATUS = struct.Struct("<BBBBBBH")
+_HB_HOST = struct.Struct("<BB")
+_HB_DRIVE = struct.Struct("<BBHBBH")
+
+_ZEROS_FD = (0,) * SETPOINT_FD_SLOTS
+_FLAGS = tuple(FeedbackFlags(i) for i in range(16))
+_OPCODES: dict[int, int] = {int(v): v for v in Opcode}
+_STATES: dict[int, int] = {int(v): v for v in DriveState}
+_RESULTS: dict[int, int] = {int(v): v for v in Result}
+_FAULTS: dict[int, int] = {int(v): v for v in FaultCode}
+
+_U8 = (0, 0xFF)
+_U16 = (0, 0xFFFF)
+_I16 = (-0x8000, 0x7FFF)
+_I32 = (-0x8000_0000, 0x7FFF_FFFF)
+_U4 = (0, 0xF)
+_RANGES: dict[type, tuple[tuple[str, tuple[int, int]], ...]] = {
+    Feedback: (
+        ("seq", _U8),
+        ("position_counts", _I32),
+        ("applied_seq", _U8),
+        ("flags", _U4),
+        ("consecutive_misses", _U4),
+    ),
+    Setpoint: (("seq", _U8),),
+    Command: (
+        ("opcode", _U8),
+        ("token", _U8),
+        ("period_us", _U16),
+        ("n", _U8),
+        ("watchdog_periods", _U8),
+        ("torque_limit_mnm", _U16),
+    ),
+    Status: (
+        ("state", _U8),
+        ("fault_code", _U8),
+        ("reply_opcode", _U8),
+        ("token", _U8),
+        ("result", _U8),
+        ("total_misses", _U16),
+    ),
+    HeartbeatHost: (("counter", _U8),),
+    HeartbeatDrive: (
+        ("counter", _U8),
+        ("state", _U8),
+        ("period_us", _U16),
+        ("n", _U8),
+        ("watchdog_periods", _U8),
+        ("torque_limit_mnm", _U16),
+    ),
+}
+
+
+def _check_int(field: str, value: object, bounds: tuple[int, int]) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        try:
+            value = value.__index__()  # type: ignore[attr-defined]
+        except AttributeError:
+            raise FieldRangeError(field, f"{value!r} is not an integer") from None
+    lo, hi = bounds
+    if not lo <= value <= hi:  # type: ignore[operator]
+        raise FieldRangeError(field, f"{value!r} not in {lo}..{hi}")
+
+
+def _validate(msg: Message) -> None:
+    """Raise FieldRangeError naming the first field outside its wire range."""
+    name = type(msg).__name__
+    for field, bounds in _RANGES[type(msg)]:
+        _check_int(f"{name}.{field}", getattr(msg, field), bounds)
+    if isinstance(msg, Setpoint):
+        torques = msg.torques_mnm
+        if not 1 <= len(torques) <= SETPOINT_FD_SLOTS:
+            raise FieldRangeError(
+                "Setpoint.torques_mnm", f"{len(torques)} values, need 1..{SETPOINT_FD_SLOTS}"
+            )
+        for j, value in enumerate(torques):
+            _check_int(f"Setpoint.torques_mnm[{j}]", value, _I16)
+
+
+def _check_node(node_id: int) -> None:
+    if not 0 <= node_id <= MAX_NODE_ID:
+        raise FieldRangeError("node_id", f"{node_id!r} not in 0..{MAX_NODE_ID}")
+
+
+# ---------------------------------------------------------------------------------------------
+# encoders
+
+
+def encode_setpoint(node_id: int, seq: int, torques_mnm: Sequence[int]) -> can.Message:
+    """Encode a Setpoint without building the dataclass (the per-period host path).
+
+    Parameters
+    ----------
+    node_id : int
+        Target drive, 0..15.
+    seq : int
+        u8 sequence number (the seq of the Feedback being answered).
+    torques_mnm : sequence of int
+        1..14 int16 torques in mN·m; ≤ 3 give a classic 8-byte frame, 4..14 a 32-byte CAN FD
+        frame (``is_fd=True``).
+
+    Returns
+    -------
+    can.Message
+        The frame, CRC filled in.
+
+    Raises
+    ------
+    FieldRangeError
+        A field does not fit its wire range (the field is named).
+    """
+    n = len(torques_mnm)
+    try:
+        if not 0 <= node_id <= MAX_NODE_ID:
+            raise TypeError
+        if 1 <= n <= SETPOINT_CLASSIC_SLOTS:
+            arb = 0x20 | node_id
+            buf = bytearray(8)
+            if n == 3:
+                _SETPOINT.pack_into(buf, 0, seq, 0, *torques_mnm)
+            else:
+                _SETPOINT.pack_into(buf, 0, seq, 0, *torques_mnm, *_ZEROS_FD[: 3 - n])
+            fd = False
+        elif SETPOINT_CLASSIC_SLOTS < n <= SETPOINT_FD_SLOTS:
+            arb = 0x50 | node_id
+            buf = bytearray(SETPOINT_FD_LENGTH)
+            _SETPOINT_FD.pack_into(buf, 0, seq, 0, *torques_mnm, *_ZEROS_FD[n:], 0)
+            fd = True
+        else:
+            raise TypeError
+    except (struct.error, TypeError):
+        _check_node(node_id)
+        _validate(Setpoint(seq, tuple(torques_mnm)))
+        raise  # pragma: no cover - _validate always raises for what struct refuses
+    buf[1] = e2e_crc(arb, buf)
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=buf, is_fd=fd)
+
+
+def _enc_setpoint(msg: Setpoint, node_id: int) -> can.Message:
+    return encode_setpoint(node_id, msg.seq, msg.torques_mnm)
+
+
+def _enc_feedback(msg: Feedback, node_id: int) -> can.Message:
+    flags = msg.flags
+    misses = msg.consecutive_misses
+    if not (0 <= flags <= 15 and 0 <= misses <= 15 and 0 <= node_id <= MAX_NODE_ID):
+        _check_node(node_id)
+        _validate(msg)
+    arb = 0x30 | node_id
+    buf = bytearray(8)
+    try:
+        _FEEDBACK.pack_into(
+            buf, 0, msg.seq, 0, msg.position_counts, msg.applied_seq, flags | (misses << 4)
+        )
+    except (struct.error, TypeError):
+        _validate(msg)
+        raise  # pragma: no cover
+    buf[1] = e2e_crc(arb, buf)
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=buf)
+
+
+def _enc_plain(
+    layout: struct.Struct, function: int, values: Callable[[Any], tuple[int, ...]]
+) -> Callable[[Any, int], can.Message]:
+    def enc(msg: Any, node_id: int) -> can.Message:
+        _check_node(node_id)
+        try:
+            data = bytearray(layout.pack(*values(msg)))
+        except (struct.error, TypeError):
+            _validate(msg)
+            raise  # pragma: no cover
+        return can.Message(
+            arbitration_id=(function << 4) | node_id, is_extended_id=False, data=data
+        )
+
+    return enc
+
+
+_ENCODERS: dict[type, Callable[[Any, int], can.Message]] = {
+    Setpoint: _enc_setpoint,
+    Feedback: _enc_feedback,
+    Command: _enc_plain(
+        _COMMAND,
+        Function.COMMAND,
+        lambda m: (m.opcode, m.token, m.period_us, m.n, m.watchdog_periods, m.torque_limit_mnm),
+    ),
+    Status: _enc_plain(
+        _STATUS,
+        Function.STATUS,
+        lambda m: (m.state, m.fault_code, m.reply_opcode, m.token, m.result, 0, m.total_misses),
+    ),
+    HeartbeatHost: _enc_plain(_HB_HOST, Function.HEARTBEAT_HOST, lambda m: (m.counter, 0)),
+    HeartbeatDrive: _enc_plain(
+        _HB_DRIVE,
+        Function.HEARTBEAT_DRIVE,
+        lambda m: (m.counter, m.state, m.period_us, m.n, m.watchdog_periods, m.torque_limit_mnm),
+    ),
+}
+
+
+def encode(msg: Message, node_id: int) -> can.Message:
+    """Encode a protocol message for a node as a python-can frame.
+
+    Parameters
+    ----------
+    msg : Message
+        Any of Feedback, Setpoint, Command, Status, HeartbeatHost, HeartbeatDrive.
+    node_id : int
+        Drive node, 0..15; the identifier is ``function << 4 | node_id``.
+
+    Returns
+    -------
+    can.Message
+        Standard-id frame; for Setpoint with 4..14 torques a 32-byte CAN FD frame
+        (``is_fd=True``). Periodic frames carry their CRC-8.
+
+    Raises
+    ------
+    FieldRangeError
+        A field does not fit its wire range (the field is named), or ``node_id`` is out of range.
+    TypeError
+        ``msg`` is not a protocol message.
+    """
+    try:
+        encoder = _ENCODERS[type(msg)]
+    except KeyError:
+        raise TypeError(f"not a protocol message: {type(msg).__name__}") from None
+    return encoder(msg, node_id)
+
+
+# ---------------------------------------------------------------------------------------------
+# decoders: each takes (arbitration_id, data) with the length already checked
+
+
+def _check_crc(arb: int, data: bytearray) -> None:
+    table = CRC8_TABLE
+    reg = table[_ID_REGISTER[arb] ^ data[0]]
+    for byte in data[2:]:
+        reg = table[reg ^ byte]
+    if reg ^ 0xFF != data[1]:
+        raise CrcError(
+            f"CRC mismatch on id 0x{arb:03X}: got 0x{data[1]:02X}, expected 0x{reg ^ 0xFF:02X}"
+        )
+
+
+def _dec_setpoint(arb: int, data: bytearray) -> Message:
+    _check_crc(arb, data)
+    seq, _, u1, u2, u3 = _SETPOINT.unpack(data)
+    return Setpoint(seq, (u1, u2, u3))
+
+
+def _dec_setpoint_fd(arb: int, data: bytearray) -> Message:
+    _check_crc(arb, data)
+    fields = _SETPOINT_FD.unpack(data)
+    return Setpoint(fields[0], fields[2:16])
+
+
+def _dec_feedback(arb: int, data: bytearray) -> Message:
+    _check_crc(arb, data)
+    seq, _, position, applied, packed = _FEEDBACK.unpack(data)
+    return Feedback(seq, position, applied, _FLAGS[packed & 0xF], packed >> 4)
+
+
+def _dec_command(arb: int, data: bytearray) -> Message:
+    op, token, period_us, n, wd, limit = _COMMAND.unpack(data)
+    return Command(_OPCODES.get(op, op), token, period_us, n, wd, limit)
+
+
+def _dec_status(arb: int, data: bytearray) -> Message:
+    state, fault, reply, token, result, _, misses = _STATUS.unpack(data)
+    return Status(
+        _STATES.get(state, state),
+        _FAULTS.get(fault, fault),
+        _OPCODES.get(reply, reply),
+        token,
+        _RESULTS.get(result, result),
+        misses,
+    )
+
+
+def _dec_hb_host(arb: int, data: bytearray) -> Message:
+    return HeartbeatHost(data[0])
+
+
+def _dec_hb_drive(arb: int, data: bytearray) -> Message:
+    counter, state, period_us, n, wd, limit = _HB_DRIVE.unpack(data)
+    return HeartbeatDrive(counter, _STATES.get(state, state), period_us, n, wd, limit)
+
+
+_DecodeFn = Callable[[int, bytearray], Message]
+_DECODERS: dict[int, tuple[int, _DecodeFn]] = {
+    Function.COMMAND: (FrameLengths.COMMAND, _dec_command),
+    Function.SETPOINT: (FrameLengths.SETPOINT, _dec_setpoint),
+    Function.FEEDBACK: (FrameLengths.FEEDBACK, _dec_feedback),
+    Function.STATUS: (FrameLengths.STATUS, _dec_status),
+    Function.SETPOINT_FD: (FrameLengths.SETPOINT_FD, _dec_setpoint_fd),
+    Function.HEARTBEAT_HOST: (FrameLengths.HEARTBEAT_HOST, _dec_hb_host),
+    Function.HEARTBEAT_DRIVE: (FrameLengths.HEARTBEAT_DRIVE, _dec_hb_drive),
+}
+
+
+def decode(frame: can.Message) -> tuple[int, Message]:
+    """Decode a python-can frame into ``(node_id, message)``.
+
+    Parameters
+    ----------
+    frame : can.Message
+        A received frame.
+
+    Returns
+    -------
+    tuple[int, Message]
+        The node id (low 4 bits of the identifier) and the typed message. A Setpoint comes
+        back with every slot of its frame (3 for classic, 14 for CAN FD).
+
+    Raises
+    ------
+    CrcError
+        A periodic frame whose CRC-8 does not match (a :class:`FrameError`).
+    FrameError
+        Extended, remote or error frame; unknown function; wrong data length.
+    """
+    arb = frame.arbitration_id
+    if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
+        raise FrameError(f"not a protocol frame (extended, remote or error): id 0x{arb:X}")
+    entry = _DECODERS.get(arb >> 4)
+    if entry is None or arb > 0x7FF:
+        raise FrameError(f"unknown identifier 0x{arb:03X}")
+    length, decoder = entry
+    data = frame.data
+    if len(data) != length:
+        raise FrameError(f"id 0x{arb:03X}: {len(data)} data bytes, expected {length}")
+    return arb & 0xF, decoder(arb, data)
