@@ -1,0 +1,236 @@
+"""Tests for firmware_sim.plant: exact n-delay simulation of LTI plants.
+
+References: Mizuno 2007 eq. (3) (u_j held on the j-th T/n of each period), eq. (49) (the
+fourth-order plant of section 6), Sogo section 5 (K/(s(Ts+1)), T 0.123 -> 1.23 s at 10 s).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.signal as sg
+from numpy.typing import NDArray
+
+from firmware_sim.plant import LtiPlant, PlantError, discretize, observability_realization
+
+PLANT49_NUM = [1.0, 5.0]
+PLANT49_DEN = np.poly([-1.0, -2.0, -3.0, -4.0])  # (s+1)(s+2)(s+3)(s+4)
+
+
+def _reference_ndelay(
+    num: object, den: object, period_s: float, n: int, u: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """y at each period end from an independent realization (scipy tf2ss, controllable form)
+    discretized by cont2discrete at T/n and iterated over the n sub-steps."""
+    a, b, c, d = sg.tf2ss(num, den)
+    ad, bd, cd, _, _ = sg.cont2discrete((a, b, c, d), period_s / n, method="zoh")
+    x = np.zeros(a.shape[0])
+    out = np.empty(u.shape[0])
+    for i, row in enumerate(u):
+        for uj in row:
+            x = ad @ x + bd[:, 0] * uj
+        out[i] = (cd @ x)[0]
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_equals_exact_ndelay_difference_equation(n: int) -> None:
+    # Mizuno eq. (49), T = 0.03 (section 6); relative tolerance 1e-12 of max |y|.
+    period_s = 0.03
+    rng = np.random.default_rng(49)
+    u = rng.standard_normal((400, n))
+    plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n)
+    y = np.array([plant.advance(list(row)) for row in u])
+    ref = _reference_ndelay(PLANT49_NUM, PLANT49_DEN, period_s, n, u)
+    assert np.max(np.abs(y - ref)) <= 1e-12 * np.max(np.abs(ref))
+    assert plant.time_s == pytest.approx(400 * period_s, rel=1e-15)
+    assert plant.output() == y[-1]
+
+
+def test_matches_lsim_on_fine_grid() -> None:
+    # Independent integrator: scipy.signal.lsim on a grid 40x finer than T/n with the same
+    # piecewise-constant input (interp=False). Tolerance 1e-9 of max |y| (lsim's own rounding).
+    period_s, n, fine = 0.03, 3, 40
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-1.0, 1.0, (100, n))
+    plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n)
+    y = np.array([plant.advance(list(row)) for row in u])
+    u_fine = np.repeat(u.reshape(-1), fine)
+    t_fine = np.arange(u_fine.size + 1) * (period_s / n / fine)
+    _, y_fine, _ = sg.lsim((PLANT49_NUM, PLANT49_DEN), np.append(u_fine, 0.0), t_fine, interp=False)
+    y_ref = y_fine[n * fine :: n * fine]
+    assert y_ref.size == y.size
+    assert np.max(np.abs(y - y_ref)) <= 1e-9 * np.max(np.abs(y_ref))
+
+
+def test_equal_subinputs_are_zoh_at_period() -> None:
+    # With u_1 = ... = u_n the n-delay input is the single-rate ZOH at T (tolerance 1e-12 rel).
+    period_s, n = 0.03, 3
+    rng = np.random.default_rng(7)
+    v = rng.standard_normal(300)
+    plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n)
+    y = np.array([plant.advance([vi] * n) for vi in v])
+    ref = _reference_ndelay(PLANT49_NUM, PLANT49_DEN, period_s, 1, v.reshape(-1, 1))
+    assert np.max(np.abs(y - ref)) <= 1e-12 * np.max(np.abs(ref))
+
+
+def test_double_integrator_closed_form() -> None:
+    # 1/(J s^2) under constant torque: y = tau t^2 / (2 J) exactly (to rounding).
+    j = 0.023
+    plant = LtiPlant([1.0 / j], [1.0, 0.0, 0.0], period_s=0.002, n=2)
+    for _ in range(500):
+        y = plant.advance([3.0, 3.0])
+    t = 500 * 0.002
+    assert y == pytest.approx(3.0 * t * t / (2 * j), rel=1e-12)
+    assert plant.state[1] == pytest.approx(3.0 * t / j, rel=1e-12)  # x_2 = y'
+
+
+@pytest.mark.parametrize("k_sub", [1, 2, 5])
+def test_dead_time_multiple_of_subinterval(k_sub: int) -> None:
+    # Dead time k*T/n shifts the sub-input sequence by k (zeros before t = 0).
+    period_s, n = 0.03, 2
+    rng = np.random.default_rng(k_sub)
+    u = rng.standard_normal((200, n))
+    plant = LtiPlant(
+        PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n, dead_time_s=k_sub * period_s / n
+    )
+    y = np.array([plant.advance(list(row)) for row in u])
+    shifted = np.concatenate([np.zeros(k_sub), u.reshape(-1)])[: u.size].reshape(u.shape)
+    ref = _reference_ndelay(PLANT49_NUM, PLANT49_DEN, period_s, n, shifted)
+    assert np.max(np.abs(y - ref)) <= 1e-12 * np.max(np.abs(ref))
+
+
+def test_fractional_dead_time_exact() -> None:
+    # Dead time 1.3 T/n: reference on a 10x finer exact grid where the delay is 13 fine
+    # steps (input repeated 10x then shifted by 13). Tolerance 1e-11 rel.
+    period_s, n, fine = 0.03, 2, 10
+    rng = np.random.default_rng(13)
+    u = rng.standard_normal((150, n))
+    plant = LtiPlant(
+        PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n, dead_time_s=1.3 * period_s / n
+    )
+    y = np.array([plant.advance(list(row)) for row in u])
+    u_fine = np.concatenate([np.zeros(13), np.repeat(u.reshape(-1), fine)])[: u.size * fine]
+    ref = _reference_ndelay(
+        PLANT49_NUM, PLANT49_DEN, period_s, n * fine, u_fine.reshape(u.shape[0], n * fine)
+    )
+    assert np.max(np.abs(y - ref)) <= 1e-11 * np.max(np.abs(ref))
+
+
+def test_time_varying_switch_is_state_continuous() -> None:
+    # Sogo section 5: G = 65.3/(s(Ts+1)), T = 0.123 s -> 1.23 s at t = 10 s. The state is
+    # (y, y') and is carried over; after the switch the output equals an independent
+    # simulation of the new G started from the same (y, y'). Tolerance 1e-10 rel.
+    k_gain, period_s, n = 65.3, 0.01, 2
+    plant = LtiPlant([k_gain], [0.123, 1.0, 0.0], period_s=period_s, n=n)
+    u = np.sin(0.7 * np.arange(2000 * n) * period_s / n).reshape(-1, n)
+    for row in u[:1000]:
+        plant.advance(list(row))
+    before = plant.state
+    plant.set_transfer_function([k_gain], [1.23, 1.0, 0.0])
+    np.testing.assert_array_equal(plant.state, before)  # nothing jumps at the switch
+    y_after = np.array([plant.advance(list(row)) for row in u[1000:]])
+    # independent: tf2ss controllable form of K/(T s^2 + s): y = (K/T) x2, y' = (K/T) x1
+    t_c = 1.23
+    a, b, c, d = sg.tf2ss([k_gain], [t_c, 1.0, 0.0])
+    ad, bd, cd, _, _ = sg.cont2discrete((a, b, c, d), period_s / n, method="zoh")
+    scale = c[0, 1]
+    assert scale == pytest.approx(k_gain / t_c)
+    x = np.array([before[1] / scale, before[0] / scale])
+    ref = []
+    for row in u[1000:]:
+        for uj in row:
+            x = ad @ x + bd[:, 0] * uj
+        ref.append((cd @ x)[0])
+    assert np.max(np.abs(y_after - ref)) <= 1e-10 * np.max(np.abs(ref))
+    # and the first step after the switch is small (continuity of y, y')
+    assert abs(y_after[0] - before[0]) < abs(before[1]) * period_s + 1.0 * period_s**2 * k_gain
+
+
+def test_set_transfer_function_rejects_order_change() -> None:
+    plant = LtiPlant([1.0], [1.0, 1.0, 0.0], period_s=0.01, n=2)
+    with pytest.raises(PlantError, match="order"):
+        plant.set_transfer_function([1.0], [1.0, 1.0, 1.0, 0.0])
+
+
+def test_reset_restores_initial_plant() -> None:
+    plant = LtiPlant([1.0], [1.0, 1.0, 0.0], period_s=0.01, n=2)
+    y1 = [plant.advance([1.0, -0.5]) for _ in range(50)]
+    plant.set_transfer_function([2.0], [1.0, 3.0, 0.0])
+    plant.advance([1.0, 1.0])
+    plant.reset()
+    assert plant.time_s == 0.0 and plant.output() == 0.0
+    y2 = [plant.advance([1.0, -0.5]) for _ in range(50)]
+    assert y1 == y2
+
+
+def test_identity_hook_matches_period_map_and_clip_hook_saturates() -> None:
+    # The per-sub-interval path (hook) and the whole-period product agree to 1e-12 rel;
+    # a clipping hook equals feeding clipped inputs.
+    period_s, n = 0.03, 3
+    rng = np.random.default_rng(11)
+    u = 3.0 * rng.standard_normal((200, n))
+    calls: list[float] = []
+
+    def ident(x: NDArray[np.float64], t: float, v: float) -> float:
+        calls.append(t)
+        return v
+
+    fast = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n, dead_time_s=0.004)
+    hooked = LtiPlant(
+        PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n, dead_time_s=0.004, input_hook=ident
+    )
+    y_fast = np.array([fast.advance(list(r)) for r in u])
+    y_hook = np.array([hooked.advance(list(r)) for r in u])
+    assert np.max(np.abs(y_fast - y_hook)) <= 1e-12 * np.max(np.abs(y_fast))
+    assert len(calls) == 2 * u.size  # fractional dead time: two pieces per sub-interval
+
+    clipped = LtiPlant(
+        PLANT49_NUM,
+        PLANT49_DEN,
+        period_s=period_s,
+        n=n,
+        input_hook=lambda x, t, v: min(1.0, max(-1.0, v)),
+    )
+    ref = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=period_s, n=n)
+    for r in u:
+        a = clipped.advance(list(r))
+        b = ref.advance(list(np.clip(r, -1.0, 1.0)))
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-15)
+
+
+def test_observability_realization_markov_parameters() -> None:
+    # C A^(k-1) B = h_k reproduce G(s): compare frequency responses at a few points.
+    a, b, c = observability_realization(PLANT49_NUM, PLANT49_DEN)
+    for s in (0.3j, 1.0 + 2.0j, 7.0j):
+        g_ss = c @ np.linalg.solve(s * np.eye(4) - a, b)
+        g_tf = np.polyval(PLANT49_NUM, s) / np.polyval(PLANT49_DEN, s)
+        assert g_ss == pytest.approx(g_tf, rel=1e-12)
+    assert b[:2].tolist() == [0.0, 0.0]  # relative degree 3: first states are y, y', y''
+    phi, gam = discretize(a, b, 0.0)
+    np.testing.assert_array_equal(phi, np.eye(4))
+    np.testing.assert_array_equal(gam, np.zeros(4))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num": [1.0, 0.0], "den": [1.0, 1.0]}, "strictly proper"),
+        ({"num": [1.0], "den": [0.0, 0.0]}, "den"),
+        ({"num": [1.0], "den": [1.0, np.nan]}, "finite"),
+        ({"num": [1.0], "den": [1.0, 1.0], "period_s": 0.0}, "period_s"),
+        ({"num": [1.0], "den": [1.0, 1.0], "n": 0}, "n:"),
+        ({"num": [1.0], "den": [1.0, 1.0], "dead_time_s": -1.0}, "dead_time_s"),
+    ],
+)
+def test_bad_arguments_raise_plant_error(kwargs: dict[str, object], match: str) -> None:
+    full: dict[str, object] = {"period_s": 0.01, "n": 2, **kwargs}
+    with pytest.raises(PlantError, match=match):
+        LtiPlant(**full)  # type: ignore[arg-type]
+
+
+def test_wrong_input_length() -> None:
+    plant = LtiPlant([1.0], [1.0, 1.0], period_s=0.01, n=2)
+    with pytest.raises(PlantError, match="2 sub-period inputs"):
+        plant.advance([1.0])
+    assert isinstance(PlantError("x"), ValueError)
