@@ -1,0 +1,386 @@
+"""Baselines a user would otherwise pick, for side-by-side comparison with the papers' laws.
+
+:class:`PidPositionLaw`
+    A fixed-gain PD/PID position loop with velocity feedforward and anti-windup, tuned by
+    bandwidth-based pole placement on the rigid-body model J θ̈ = τ.
+:class:`NaiveMrac`
+    The single-rate MRAC that cancels *all* sampled zeros of the ZOH model. For a plant of
+    relative degree r ≥ 2 the fast-sampled ZOH model has zeros on or outside the unit circle
+    (Åström et al. 1984; Mizuno section 1; Sogo eq. 2), so cancelling them makes the input
+    grow without bound (or ring at the Nyquist frequency) while the *sampled* error stays small.
+    That failure is the reason the n-delay limiting-zero MRACS and the zero-relocation filter exist.
+
+Both implement :class:`hil.adaptive.base.ControlLaw` in plain Python floats (cheap per step).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.errors import DesignError
+
+__all__ = ["NaiveMrac", "PidPositionLaw", "pid_gains"]
+
+_ANTI_WINDUP = ("clamp", "back_calculation", "none")
+
+
+def pid_gains(
+    inertia_kg_m2: float, bandwidth_hz: float, zeta: float = 1.0, ki_ratio: float = 0.0
+) -> tuple[float, float, float]:
+    r"""Bandwidth-based pole placement for J θ̈ = τ under PD(+I) control.
+
+    With τ = K_p e + K_d ė the closed loop is J s² + K_d s + K_p, placed at
+    s² + 2ζω s + ω² (ω = 2π ``bandwidth_hz``):
+
+    .. math:: K_p = J ω^2, \quad K_d = 2 ζ J ω, \quad K_i = \text{ki\_ratio}\, K_p\, ω
+
+    Rule of thumb for choosing ω: keep the phase lost to the loop delay, ω_gc·(d + ½)T with
+    the gain crossover ω_gc ≈ 2.06 ω for ζ = 1, below about 30°. For the DD motor (T = 2 ms,
+    d = 2) that is ω ≲ 2π·10 Hz, the default used in the examples.
+
+    Returns
+    -------
+    (kp, kd, ki) : tuple of float
+        N·m/rad, N·m·s/rad, N·m/(rad·s).
+    """
+    if not (inertia_kg_m2 > 0 and bandwidth_hz > 0 and zeta > 0 and ki_ratio >= 0):
+        raise DesignError("pid_gains: inertia, bandwidth and zeta must be > 0, ki_ratio >= 0")
+    w = 2.0 * math.pi * bandwidth_hz
+    kp = inertia_kg_m2 * w * w
+    kd = 2.0 * zeta * inertia_kg_m2 * w
+    return kp, kd, ki_ratio * kp * w
+
+
+class PidPositionLaw:
+    """Fixed-gain PD/PID position loop, n identical sub-period outputs.
+
+    .. math::
+
+        τ(i) = K_p e(i) + K_d \\hat{\\dot e}(i) + K_i x_I(i),
+        \\qquad e(i) = y_m(i + d) − y(i)
+
+    The derivative term acts on the error, i.e. it contains the velocity feedforward
+    K_d ẏ_m (switch it off with ``velocity_feedforward=False``: then only −K_d ẏ). Velocities
+    are backward differences over one period. The reference is taken ``d`` periods ahead, as
+    the loop passes it, which leads the loop delay.
+
+    Anti-windup: ``"clamp"`` stops integrating while the output is saturated in the direction
+    of the error (conditional integration); ``"back_calculation"`` feeds
+    (u_applied − u_unsat)/T_t back into the integrator with T_t = 1/ω. Bumpless start: the
+    first step takes its velocity references from the first sample (zero derivative kick) and
+    the integrator starts at zero.
+
+    Parameters
+    ----------
+    period_s : float
+        T, s.
+    n : int
+        Sub-period outputs per period (all equal).
+    kp, kd, ki : float
+        Gains (see :func:`pid_gains`), in input units per output unit (N·m/rad ...).
+    torque_limit_nm : float or None
+        Output saturation (input units).
+    delay_periods : int
+        d, used only by the loop to pick y_m(i + d).
+    velocity_feedforward : bool
+        Differentiate the error (True) or only the measurement (False).
+    anti_windup : str
+        ``"clamp"``, ``"back_calculation"`` or ``"none"``.
+    tracking_time_s : float or None
+        T_t for back-calculation (default 1/ω estimated as kd/(2 kp)·2).
+    """
+
+    def __init__(
+        self,
+        *,
+        period_s: float,
+        n: int,
+        kp: float,
+        kd: float,
+        ki: float = 0.0,
+        torque_limit_nm: float | None = None,
+        delay_periods: int = 1,
+        velocity_feedforward: bool = True,
+        anti_windup: str = "clamp",
+        tracking_time_s: float | None = None,
+    ) -> None:
+        if not period_s > 0:
+            raise DesignError("PidPositionLaw: period_s must be > 0")
+        if n < 1:
+            raise DesignError("PidPositionLaw: n must be >= 1")
+        if anti_windup not in _ANTI_WINDUP:
+            raise DesignError(f"PidPositionLaw: anti_windup must be one of {_ANTI_WINDUP}")
+        if kp < 0 or kd < 0 or ki < 0:
+            raise DesignError("PidPositionLaw: gains must be >= 0")
+        self.n = n
+        self.delay_periods = delay_periods
+        self.period_s = period_s
+        self.kp = kp
+        self.kd = kd
+        self.ki = ki
+        self.torque_limit_nm = torque_limit_nm
+        self.velocity_feedforward = velocity_feedforward
+        self.anti_windup = anti_windup
+        if tracking_time_s is None:
+            # ω = kp / (kd / (2ζ)) with ζ = 1 gives 1/ω = kd / (2 kp).
+            tracking_time_s = kd / (2.0 * kp) if kp > 0 else period_s
+        self.tracking_time_s = max(tracking_time_s, period_s)
+        self._out = np.zeros(n)
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear the integrator and the signal history (the next step is a bumpless start)."""
+        self._started = False
+        self._y_prev = 0.0
+        self._r_prev = 0.0
+        self._integral = 0.0
+        self._u_unsat = 0.0
+        self._u = 0.0
+        self._e = 0.0
+        self._out[:] = 0.0
+
+    def step(self, y: float, y_m_ahead: float) -> FloatArray:
+        """One period: returns n equal torques (see the class docstring)."""
+        t = self.period_s
+        if not self._started:
+            self._y_prev = y
+            self._r_prev = y_m_ahead
+            self._started = True
+        e = y_m_ahead - y
+        dy = (y - self._y_prev) / t
+        dr = (y_m_ahead - self._r_prev) / t if self.velocity_feedforward else 0.0
+        self._y_prev = y
+        self._r_prev = y_m_ahead
+        u_unsat = self.kp * e + self.kd * (dr - dy) + self.ki * self._integral
+        u = u_unsat
+        lim = self.torque_limit_nm
+        saturated = False
+        if lim is not None:
+            if u > lim:
+                u, saturated = lim, True
+            elif u < -lim:
+                u, saturated = -lim, True
+        if self.ki > 0.0:
+            if self.anti_windup == "clamp":
+                if not (saturated and e * u_unsat > 0.0):
+                    self._integral += e * t
+            elif self.anti_windup == "back_calculation":
+                self._integral += t * (e + (u - u_unsat) / (self.ki * self.tracking_time_s))
+            else:
+                self._integral += e * t
+        self._u_unsat = u_unsat
+        self._u = u
+        self._e = e
+        self._out.fill(u)
+        return self._out.copy()
+
+    def record_applied(self, u_applied: Sequence[float]) -> None:
+        """Use the torque the plant really got for back-calculation anti-windup."""
+        if not len(u_applied):
+            return
+        applied = float(u_applied[-1])
+        if self.anti_windup == "back_calculation" and self.ki > 0.0:
+            self._integral += self.period_s * (applied - self._u) / (self.ki * self.tracking_time_s)
+        self._u = applied
+
+    def telemetry(self) -> Mapping[str, TelemetryValue]:
+        """Error, integrator state, unsaturated and applied output."""
+        return {
+            "error": self._e,
+            "integral": self._integral,
+            "u_unsat": self._u_unsat,
+            "u": self._u,
+        }
+
+
+def _poly_div_first(a_star: Sequence[float], a: Sequence[float], d: int) -> tuple[list[float],
+                                                                                   list[float]]:
+    """Solve A L + z^-d D = A* (Mizuno eq. 25) by long division: L = first d terms of A*/A.
+
+    Polynomials ascending in z^-1; ``a`` monic. Returns (L, D), deg L = d − 1.
+    """
+    na = max(len(a), len(a_star))
+    aa = list(a) + [0.0] * (na + d - len(a))
+    rem = list(a_star) + [0.0] * (na + d - len(a_star))
+    ell: list[float] = []
+    for k in range(d):
+        c = rem[k]
+        ell.append(c)
+        for j in range(len(aa)):
+            if k + j < len(rem):
+                rem[k + j] -= c * aa[j]
+    dpoly = rem[d:]
+    while len(dpoly) > 1 and dpoly[-1] == 0.0:
+        dpoly.pop()
+    return ell, dpoly
+
+
+class NaiveMrac:
+    """Single-rate MRAC that cancels all sampled zeros (the scheme the papers replace).
+
+    ZOH model (Mizuno eq. 6 with n = 1): A(z^-1) y(i) = z^-d B(z^-1) u(i), with B the *full*
+    sampled numerator (all its zeros, stable or not). The model-reference law (eq. 22 with
+    B* = B, i.e. every zero cancelled) is
+
+    .. math:: L(z^{-1}) B(z^{-1}) u(i) = A^*(z^{-1}) y_m(i+d) − D(z^{-1}) y(i)
+
+    with A L + z^-d D = A* (eq. 25). The sampled output then follows A* exactly, but u has
+    the zeros of B as poles: for relative degree r ≥ 2 the input grows without bound (zero
+    outside the unit circle) or rings undamped at the Nyquist frequency (zero at −1).
+
+    With ``adaptive=True`` the parameters θ = (a_1..a_na, b_0..b_nb) are estimated by RLS
+    (eqs. 38–41, regressor with −y as in the errata) and L, D re-solved every period.
+
+    Parameters
+    ----------
+    a, b : sequence of float
+        Initial/true A(z^-1) (monic) and B(z^-1), ascending powers of z^-1.
+    delay_periods : int
+        d ≥ 1.
+    a_star : sequence of float
+        A*(z^-1), monic.
+    adaptive : bool
+        Estimate θ online (True) or keep it fixed.
+    p0, lambda1, lambda2, dead_zone : float
+        RLS settings (P(0) = p0·I, dead zone δ in output units).
+    torque_limit_nm : float or None
+        Output saturation (input units); None lets the input grow (the point of the baseline).
+    """
+
+    def __init__(
+        self,
+        a: Sequence[float],
+        b: Sequence[float],
+        *,
+        delay_periods: int = 1,
+        a_star: Sequence[float] = (1.0,),
+        adaptive: bool = False,
+        p0: float = 100.0,
+        lambda1: float = 1.0,
+        lambda2: float = 1.0,
+        dead_zone: float = 0.0,
+        torque_limit_nm: float | None = None,
+    ) -> None:
+        a = [float(x) for x in a]
+        b = [float(x) for x in b]
+        a_star = [float(x) for x in a_star]
+        if delay_periods < 1:
+            raise DesignError("NaiveMrac: delay_periods must be >= 1")
+        if not a or a[0] != 1.0:
+            raise DesignError("NaiveMrac: A(z^-1) must be monic")
+        if not b or b[0] == 0.0:
+            raise DesignError("NaiveMrac: b_0 must be non-zero (no extra delay in B)")
+        if not a_star or a_star[0] != 1.0:
+            raise DesignError("NaiveMrac: A*(z^-1) must be monic")
+        self.n = 1
+        self.delay_periods = delay_periods
+        self.na = len(a) - 1
+        self.nb = len(b)
+        self._theta0 = [float(x) for x in a[1:]] + [float(x) for x in b]
+        self.a_star = [float(x) for x in a_star]
+        self.adaptive = adaptive
+        self.p0 = p0
+        self.lambda1 = lambda1
+        self.lambda2 = lambda2
+        self.dead_zone = dead_zone
+        self.torque_limit_nm = torque_limit_nm
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the initial θ and P(0); clear the signal history."""
+        d = self.delay_periods
+        self.theta = list(self._theta0)
+        m = len(self.theta)
+        self.p = [[self.p0 if i == j else 0.0 for j in range(m)] for i in range(m)]
+        self._y_hist = [0.0] * max(self.na, 1)  # y(i-1), y(i-2), ...
+        self._u_hist = [0.0] * (self.nb + d + 8)  # u(i-1), u(i-2), ...
+        self._ym_hist = [0.0] * (len(self.a_star) + d + 2)  # y_m(i+d), y_m(i+d-1), ...
+        self._y_now_hist = [0.0] * (self.na + 8)  # y(i), y(i-1), ...
+        self._started = False
+        self._u = 0.0
+        self._mr_error = 0.0
+        self._eps = 0.0
+        self._solve()
+
+    def _solve(self) -> None:
+        a = [1.0, *self.theta[: self.na]]
+        self._b = self.theta[self.na :]
+        self._l, self._d = _poly_div_first(self.a_star, a, self.delay_periods)
+        # L·B, used on u(i), u(i-1), ...
+        lb = [0.0] * (len(self._l) + len(self._b) - 1)
+        for i, li in enumerate(self._l):
+            for j, bj in enumerate(self._b):
+                lb[i + j] += li * bj
+        self._lb = lb
+
+    def _rls(self, y: float) -> None:
+        """One RLS update (eqs. 38–41) with ξ(i−1) = (−y(i−1).., u(i−d)..)."""
+        d = self.delay_periods
+        xi = [-v for v in self._y_hist[: self.na]] + self._u_hist[d - 1 : d - 1 + self.nb]
+        th = self.theta
+        m = len(th)
+        eps = y - sum(t * x for t, x in zip(th, xi, strict=True))
+        self._eps = eps
+        if abs(eps) <= self.dead_zone:
+            return
+        p = self.p
+        px = [sum(p[i][j] * xi[j] for j in range(m)) for i in range(m)]
+        xpx = sum(xi[i] * px[i] for i in range(m))
+        l1, l2 = self.lambda1, self.lambda2
+        gain = 1.0 / (1.0 + xpx)
+        for i in range(m):
+            th[i] += px[i] * gain * eps
+        den = l1 + l2 * xpx
+        for i in range(m):
+            for j in range(m):
+                p[i][j] = (p[i][j] - l2 * px[i] * px[j] / den) / l1
+        self._solve()
+
+    def step(self, y: float, y_m_ahead: float) -> FloatArray:
+        """One period: u(i) from the law above (one value, n = 1)."""
+        if self.adaptive and self._started:
+            self._rls(y)
+        self._started = True
+        self._y_now_hist.insert(0, y)
+        self._y_now_hist.pop()
+        self._ym_hist.insert(0, y_m_ahead)
+        self._ym_hist.pop()
+        rhs = sum(c * v for c, v in zip(self.a_star, self._ym_hist, strict=False))
+        rhs -= sum(c * v for c, v in zip(self._d, self._y_now_hist, strict=False))
+        lb = self._lb
+        acc = rhs
+        for k in range(1, len(lb)):
+            acc -= lb[k] * self._u_hist[k - 1]
+        u = acc / lb[0] if lb[0] != 0.0 else self._u
+        lim = self.torque_limit_nm
+        if lim is not None:
+            u = min(max(u, -lim), lim)
+        # Model-reference error e(i) = y(i) - y_m(i) (y_m(i) is d entries back).
+        d = self.delay_periods
+        self._mr_error = y - self._ym_hist[d] if len(self._ym_hist) > d else 0.0
+        self._u = u
+        self._u_hist.insert(0, u)
+        self._u_hist.pop()
+        self._y_hist.insert(0, y)
+        self._y_hist.pop()
+        return np.array([u])
+
+    def record_applied(self, u_applied: Sequence[float]) -> None:
+        """Replace the last input in the regressor by the one the plant really got."""
+        if len(u_applied):
+            self._u = float(u_applied[-1])
+            self._u_hist[0] = self._u
+
+    def telemetry(self) -> Mapping[str, TelemetryValue]:
+        """θ̂, trace P, u, the model-reference and prediction errors."""
+        return {
+            "theta": np.array(self.theta),
+            "trace_p": float(sum(self.p[i][i] for i in range(len(self.theta)))),
+            "u": self._u,
+            "mr_error": self._mr_error,
+            "eps": self._eps,
+        }

@@ -1,0 +1,226 @@
+"""The per-period controller wrapper shared by the offline simulator and the real-time loop.
+
+:class:`Controller` turns a clock-free :class:`~hil.adaptive.base.ControlLaw` and a
+precomputed reference array into "measurement in, torques out" for period i:
+
+1. look up y_m(i + d) (d = the law's ``delay_periods``; the reference holds its last value
+   past its end) and call ``law.step(y, y_m(i + d))``;
+2. clamp to ``torque_limit_nm`` and, with ``quantize_mnm=True``, round to the wire's int16
+   mN·m grid (exactly what :func:`drivers.units.torque_nm_to_mnm` sends), so the law's
+   regressor sees the input the drive will really apply (``record_applied``);
+3. update cheap running metrics of the tracking error e(i) = y(i) − y_m(i) and the inputs.
+
+No I/O, no clocks, no allocation beyond the law's own output array.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.adaptive.base import ControlLaw, FloatArray
+from hil.errors import ConfigError
+
+__all__ = ["Controller", "ControllerMetrics"]
+
+_INT16_MIN = -32768
+_INT16_MAX = 32767
+
+
+def _round_mnm(torque_nm: float) -> float:
+    """Round N·m to a whole mN·m like ``drivers.units.torque_nm_to_mnm`` (half away from 0).
+
+    Returns the value back in N·m (k · 0.001), saturated to the int16 range.
+    """
+    x = torque_nm * 1000.0
+    if x >= 0.0:
+        k = _INT16_MAX if x >= 32767.5 else int(x + 0.5)
+    else:
+        k = _INT16_MIN if x <= -32768.5 else -int(-x + 0.5)
+    return k * 0.001
+
+
+@dataclass(frozen=True)
+class ControllerMetrics:
+    """Summary of a run over the metric window.
+
+    Attributes
+    ----------
+    rms_error, max_abs_error : float
+        RMS and max of e(i) = y(i) − y_m(i) over the window, output units.
+    max_abs_u : float
+        Peak |u_j(i)| over the window, input units.
+    du_rms : float
+        RMS of the sub-period input differences u_j(i) − u_{j+1}(i), j = 1..n−1 (Mizuno
+        section 4, eq. 28), over the window; 0 for n = 1.
+    periods : int
+        Number of periods in the window.
+    clamped_periods : int
+        Periods in which the output was clamped to the torque limit (whole run).
+    """
+
+    rms_error: float
+    max_abs_error: float
+    max_abs_u: float
+    du_rms: float
+    periods: int
+    clamped_periods: int
+
+
+class Controller:
+    """Per-period wrapper around a control law.
+
+    Parameters
+    ----------
+    law : ControlLaw
+        The law (its ``n`` and ``delay_periods`` are used).
+    reference : array_like, shape (N,)
+        y_m(0..N−1), output units. Past the end the last value is held.
+    torque_limit_nm : float or None
+        Symmetric clamp on every sub-period input (input units; N·m for the motor).
+    quantize_mnm : bool
+        Round the outputs to whole mN·m (the int16 wire unit) and tell the law.
+    metric_start : int
+        First period of the metric window.
+    metric_end : int or None
+        One past the last period of the window (None: open-ended).
+    """
+
+    def __init__(
+        self,
+        law: ControlLaw,
+        reference: Sequence[float] | FloatArray,
+        *,
+        torque_limit_nm: float | None = None,
+        quantize_mnm: bool = False,
+        metric_start: int = 0,
+        metric_end: int | None = None,
+    ) -> None:
+        ref = np.asarray(reference, dtype=float).ravel()
+        if ref.size == 0:
+            raise ConfigError("reference: must have at least one sample")
+        if torque_limit_nm is not None and not torque_limit_nm > 0:
+            raise ConfigError("torque_limit_nm: must be > 0")
+        self.law = law
+        self.n = int(law.n)
+        self.delay_periods = int(law.delay_periods)
+        self._ref = ref
+        self._ref_list: list[float] = ref.tolist()
+        self._last = len(self._ref_list) - 1
+        self.torque_limit_nm = torque_limit_nm
+        self.quantize_mnm = quantize_mnm
+        self.metric_start = metric_start
+        self.metric_end = metric_end
+        self._offset = 0.0
+        self._sum_e2 = 0.0
+        self._max_e = 0.0
+        self._max_u = 0.0
+        self._sum_du2 = 0.0
+        self._count = 0
+        self.clamped_periods = 0
+        self.last_u: FloatArray = np.zeros(self.n)
+
+    # ---------------------------------------------------------------- reference
+    @property
+    def reference(self) -> FloatArray:
+        """The reference as used (after :meth:`rebase`), output units."""
+        return self._ref + self._offset
+
+    def rebase(self, y0: float) -> None:
+        """Shift the reference so it starts at the measured ``y0`` (bumpless start)."""
+        self._offset = y0 - self._ref_list[0]
+
+    def y_m(self, i: int) -> float:
+        """y_m(i) (held at the last sample past the end; y_m(i < 0) = y_m(0))."""
+        if i > self._last:
+            i = self._last
+        elif i < 0:
+            i = 0
+        return self._ref_list[i] + self._offset
+
+    # ---------------------------------------------------------------- the step
+    def step(self, i: int, y: float) -> FloatArray:
+        """Run period ``i`` on the measured output ``y`` (output units).
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The n sub-period inputs to send (input units), clamped and, with
+            ``quantize_mnm``, on the mN·m grid.
+        """
+        u = self.law.step(y, self.y_m(i + self.delay_periods))
+        lim = self.torque_limit_nm
+        changed = False
+        clamped = False
+        n = self.n
+        if lim is not None or self.quantize_mnm:
+            for j in range(n):
+                v = float(u[j])
+                w = v
+                if lim is not None:
+                    if w > lim:
+                        w, clamped = lim, True
+                    elif w < -lim:
+                        w, clamped = -lim, True
+                if self.quantize_mnm and math.isfinite(w):
+                    w = _round_mnm(w)
+                if w != v:
+                    if not changed:
+                        u = np.array(u, dtype=float)
+                        changed = True
+                    u[j] = w
+            if changed:
+                self.law.record_applied(u.tolist())
+        if clamped:
+            self.clamped_periods += 1
+        self.last_u = u
+        # ------------------------------------------------------------ metrics
+        if i >= self.metric_start and (self.metric_end is None or i < self.metric_end):
+            e = y - self.y_m(i)
+            self._sum_e2 += e * e
+            if abs(e) > self._max_e:
+                self._max_e = abs(e)
+            self._count += 1
+            prev = float(u[0])
+            a = abs(prev)
+            mu = self._max_u if self._max_u > a else a
+            for j in range(1, n):
+                cur = float(u[j])
+                du = prev - cur
+                self._sum_du2 += du * du
+                a = abs(cur)
+                if a > mu:
+                    mu = a
+                prev = cur
+            self._max_u = mu
+        return u
+
+    def record_applied(self, u_applied: Sequence[float]) -> None:
+        """Tell the law the plant got ``u_applied`` instead of the last output (miss or clamp)."""
+        self.law.record_applied(u_applied)
+
+    # ---------------------------------------------------------------- metrics
+    def reset_metrics(self) -> None:
+        """Zero the running metrics."""
+        self._sum_e2 = 0.0
+        self._max_e = 0.0
+        self._max_u = 0.0
+        self._sum_du2 = 0.0
+        self._count = 0
+        self.clamped_periods = 0
+
+    def metrics(self) -> ControllerMetrics:
+        """The metrics accumulated so far (see :class:`ControllerMetrics`)."""
+        c = self._count
+        ndu = c * (self.n - 1)
+        return ControllerMetrics(
+            rms_error=math.sqrt(self._sum_e2 / c) if c else 0.0,
+            max_abs_error=self._max_e,
+            max_abs_u=self._max_u,
+            du_rms=math.sqrt(self._sum_du2 / ndu) if ndu else 0.0,
+            periods=c,
+            clamped_periods=self.clamped_periods,
+        )
