@@ -1,0 +1,26 @@
+"""Emulated CAN adapters for machines without kernel CAN.
+
+- :class:`SlcanPtyEndpoint`: an slcan (Lawicel) USB-CAN adapter on a pseudo-terminal; the
+  controller opens it with python-can's ``slcan`` interface, the emulator uses it as its bus.
+- :class:`SocketcandHub`: a socketcand-compatible TCP server on 127.0.0.1 that joins any
+  number of python-can ``socketcand`` clients and in-process participants into one bus.
+
+Only python-can, pyserial and the standard library are used.
+"""
+
+from drivers.transports.errors import (
+    TransportClosed,
+    TransportConfigError,
+    TransportError,
+    TransportTimeout,
+)
+from drivers.transports.slcan_pty import SlcanCounters, SlcanPtyEndpoint
+
+__all__ = [
+    "SlcanCounters",
+    "SlcanPtyEndpoint",
+    "TransportClosed",
+    "TransportConfigError",
+    "TransportError",
+    "TransportTimeout",
+]
