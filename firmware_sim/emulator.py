@@ -1,0 +1,449 @@
+"""Pacing for the drive firmware on a python-can bus: lockstep or real time.
+
+The :class:`Emulator` moves frames between any :class:`can.BusABC` (``virtual``,
+``SlcanPtyEndpoint``, ``SocketcandHub.local_bus()``, a real interface) and a pure
+:class:`~firmware_sim.firmware.DriveFirmware`, through an optional
+:class:`~firmware_sim.faults.FaultInjector`, and decides when period boundaries happen.
+
+Emulator time is the drive's control time (s). Every frame carries an arrival time on it:
+under lockstep, a host frame is sent at the time the host last heard from the drive (its
+computation takes no simulated time) plus any injected latency; under real-time pacing, at the
+wall-clock instant it was read plus any injected latency.
+
+Lockstep, single thread (in-process ``virtual`` bus, deterministic)::
+
+    from firmware_sim.emulator import Emulator, LockstepHostBus
+    emu = Emulator.on_virtual("drive0", firmware)        # emulator side of channel "drive0"
+    host = can.Bus(interface="virtual", channel="drive0")  # the host's side
+    emu.service()                                          # boot: Feedback 0 (+ Status, heartbeat)
+    fb = host.recv(0)                                      # Feedback i
+    host.send(encode_setpoint(1, seq_of_fb, torques))      # Setpoint i
+    emu.service()                                          # reads it, ends the period: Feedback i+1
+    fb = host.recv(0)                                      # ...
+
+``service()`` reads every frame waiting on its bus, answers commands, buffers the setpoint,
+then ends the period (the host calling it means it has sent all it will send: the simulated
+deadline has passed). ``poll()`` does the first part only. A host that blocks on replies
+(``DriveClient.configure`` waiting for its Status) runs on :class:`LockstepHostBus`, a bus
+whose ``recv`` pumps the emulator while the host waits: ``poll()`` first (commands answered
+at no time cost), then, if still nothing for the host, ``service()``. ``DriveClient`` on a
+``LockstepHostBus`` is therefore the whole protocol in one thread, deterministic.
+
+Lockstep, threaded (:meth:`Emulator.run`, or :meth:`Emulator.start` for a thread; the
+``python -m firmware_sim --pace lockstep`` process): a period ends as soon as its expected
+setpoint is buffered, or when ``lockstep_timeout_s`` of wall-clock time passed without it (a
+miss, counted in :attr:`EmulatorCounters.lockstep_timeouts`). While no setpoint is expected
+(disabled, faulted) periods advance every ``idle_period_s`` of wall clock.
+
+Real time (:meth:`Emulator.run` with ``pace="realtime"``): boundaries at ``t0 + iT`` on
+``time.perf_counter``, reached by sleeping to ``spin_s`` before the boundary and then
+spinning; physics is exact at the nominal instants regardless of wake-up lateness. The
+setpoint window closes ``guard_s`` before the boundary: a setpoint after it is late (a miss).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import can
+
+from drivers.protocol import DriveState, Status, encode
+from firmware_sim.faults import FaultInjector
+from firmware_sim.firmware import DriveFirmware
+
+__all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace"]
+
+Pace = Literal["lockstep", "realtime"]
+
+_Entry = tuple[float, int, can.Message]
+
+
+@dataclass
+class EmulatorCounters:
+    """What the pacing layer counted (the firmware's own counters are on the firmware)."""
+
+    rx_frames: int = 0
+    """Frames read from the bus."""
+    tx_frames: int = 0
+    """Frames written to the bus."""
+    tx_errors: int = 0
+    """Frames the bus refused (buffer full, transport gone)."""
+    lockstep_timeouts: int = 0
+    """Threaded lockstep: periods ended by the wall-clock deadline with a setpoint expected."""
+    late_wakeups: int = 0
+    """Real time: boundaries processed more than one period after their nominal instant."""
+    max_lateness_s: float = 0.0
+    """Real time: worst boundary lateness, s."""
+
+    def as_dict(self) -> dict[str, float]:
+        """All counters by name."""
+        return asdict(self)
+
+
+class Emulator:
+    """A drive on a bus: firmware + fault injection + pacing (see the module docstring).
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The drive's side of the bus.
+    firmware : DriveFirmware
+        The firmware; its ``faults`` injector (if any) also filters frames here.
+    pace : {"lockstep", "realtime"}
+        Pacing used by :meth:`run`. ``service``/``poll`` are lockstep whatever this says.
+    guard_s : float or None
+        Real time: the setpoint window closes this long before the boundary
+        (default T/10).
+    lockstep_timeout_s : float
+        Threaded lockstep: wall-clock wait for an expected setpoint before the period ends
+        as a miss.
+    idle_period_s : float or None
+        Threaded lockstep: wall-clock length of a period in which no setpoint is expected
+        (default: the control period).
+    spin_s : float
+        Real time: busy-wait this long before each boundary (after sleeping).
+    clock : callable
+        Wall clock, s (injectable).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        firmware: DriveFirmware,
+        *,
+        pace: Pace = "lockstep",
+        guard_s: float | None = None,
+        lockstep_timeout_s: float = 1.0,
+        idle_period_s: float | None = None,
+        spin_s: float = 200e-6,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if pace not in ("lockstep", "realtime"):
+            raise ValueError(f"pace must be 'lockstep' or 'realtime', got {pace!r}")
+        self.bus = bus
+        self.firmware = firmware
+        self.pace: Pace = pace
+        self.faults: FaultInjector | None = (
+            firmware.faults if isinstance(firmware.faults, FaultInjector) else None
+        )
+        self.guard_s = guard_s
+        self.lockstep_timeout_s = float(lockstep_timeout_s)
+        self.idle_period_s = idle_period_s
+        self.spin_s = float(spin_s)
+        self.clock = clock
+        self.counters = EmulatorCounters()
+        self._rx: list[_Entry] = []  # host → drive, by arrival time
+        self._tx: list[_Entry] = []  # drive → host, by release time
+        self._tie = itertools.count()
+        self._period_start_s = -firmware.period_s  # the boot boundary is at t = 0
+        self._host_now_s = self._period_start_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def on_virtual(cls, channel: str, firmware: DriveFirmware, **kwargs: object) -> Emulator:
+        """An emulator on python-can's in-process ``virtual`` bus ``channel``.
+
+        Extra keyword arguments go to :class:`Emulator`.
+        """
+        bus = can.Bus(interface="virtual", channel=channel)
+        return cls(bus, firmware, **kwargs)  # type: ignore[arg-type]
+
+    def host_bus(self, channel: str) -> LockstepHostBus:
+        """A host-side :class:`LockstepHostBus` on the same ``virtual`` channel."""
+        return LockstepHostBus(can.Bus(interface="virtual", channel=channel), self)
+
+    # ------------------------------------------------------------------ time
+    @property
+    def time_s(self) -> float:
+        """Control time of the last boundary, s."""
+        return self.firmware.time_s
+
+    @property
+    def next_boundary_s(self) -> float:
+        """Control time of the next boundary, s."""
+        return self._period_start_s + self.firmware.period_s
+
+    # ------------------------------------------------------------------ frame plumbing
+    def _ingest(self, frame: can.Message, now_s: float) -> None:
+        self.counters.rx_frames += 1
+        faults = self.faults
+        if faults is None:
+            heapq.heappush(self._rx, (now_s, next(self._tie), frame))
+            return
+        for t, f in faults.filter_rx(frame, now_s):
+            heapq.heappush(self._rx, (t, next(self._tie), f))
+
+    def _emit(self, frame: can.Message, now_s: float) -> None:
+        faults = self.faults
+        if faults is None:
+            heapq.heappush(self._tx, (now_s, next(self._tie), frame))
+            return
+        for t, f in faults.filter_tx(frame, now_s):
+            heapq.heappush(self._tx, (t, next(self._tie), f))
+
+    def _deliver(self, until_s: float) -> int:
+        """Hand the firmware every received frame arriving before ``until_s``."""
+        rx, fw = self._rx, self.firmware
+        delivered = 0
+        while rx and rx[0][0] < until_s:
+            t, _, frame = heapq.heappop(rx)
+            offset = t - self._period_start_s
+            for reply in fw.on_frame(frame, offset if offset > 0.0 else 0.0):
+                self._emit(reply, t)
+            delivered += 1
+        return delivered
+
+    def _flush(self, until_s: float, *, inclusive: bool = False) -> None:
+        """Write every frame released before ``until_s`` to the bus."""
+        tx = self._tx
+        while tx and (tx[0][0] < until_s or (inclusive and tx[0][0] <= until_s)):
+            t, _, frame = heapq.heappop(tx)
+            self._send(frame)
+            if t > self._host_now_s:
+                self._host_now_s = t
+
+    def _send(self, frame: can.Message) -> None:
+        try:
+            self.bus.send(frame)
+        except (can.CanError, OSError):
+            self.counters.tx_errors += 1
+            return
+        self.counters.tx_frames += 1
+
+    def _read_all(self, now_s: float) -> int:
+        bus = self.bus
+        count = 0
+        while True:
+            frame = bus.recv(0.0)
+            if frame is None:
+                return count
+            self._ingest(frame, now_s)
+            count += 1
+
+    def _boundary(self) -> None:
+        """Process the next boundary and queue its frames."""
+        fw = self.firmware
+        self._deliver(self.next_boundary_s)
+        frames = fw.on_period_boundary()
+        self._period_start_s = t = fw.time_s
+        if self._host_now_s < t:
+            self._host_now_s = t
+        for frame in frames:
+            self._emit(frame, t)
+
+    # ------------------------------------------------------------------ lockstep API
+    def poll(self) -> int:
+        """Read every frame waiting on the bus, answer commands, buffer setpoints.
+
+        Simulated time does not advance. Returns the number of frames read from the bus.
+        """
+        count = self._read_all(self._host_now_s)
+        nb = self.next_boundary_s
+        self._deliver(nb)
+        self._flush(nb)
+        return count
+
+    def service(self) -> None:
+        """Lockstep: :meth:`poll`, then end the period (one boundary) and send its frames.
+
+        The first call is the boot boundary (t = 0). Frames released before the next
+        boundary (Feedback, Status, heartbeat, less any injected loss) are on the bus when it
+        returns.
+        """
+        self.poll()
+        self._boundary()
+        self._flush(self.next_boundary_s)
+
+    # ------------------------------------------------------------------ threaded runners
+    def run(self, *, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
+        """Run in the configured pacing until ``stop`` is set or ``duration_s`` of control time.
+
+        Always ends with :meth:`torque_off`.
+        """
+        stop_event = stop if stop is not None else self._stop
+        try:
+            if self.pace == "realtime":
+                self._run_realtime(duration_s, stop_event)
+            else:
+                self._run_lockstep(duration_s, stop_event)
+        finally:
+            self.torque_off()
+
+    def start(self, *, duration_s: float | None = None) -> None:
+        """Run :meth:`run` in a daemon thread; :meth:`stop` ends it."""
+        if self._thread is not None:
+            raise RuntimeError("emulator already started")
+        self._stop.clear()
+        self._thread = threading.Thread(
+            target=self.run, kwargs={"duration_s": duration_s}, name="drive-emulator", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the thread started by :meth:`start` (torque off) and wait for it."""
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout_s)
+
+    def _done(self, duration_s: float | None, stop: threading.Event) -> bool:
+        if stop.is_set():
+            return True
+        return duration_s is not None and self.next_boundary_s > duration_s + 1e-12
+
+    def _run_lockstep(self, duration_s: float | None, stop: threading.Event) -> None:
+        fw, bus, clock = self.firmware, self.bus, self.clock
+        while not self._done(duration_s, stop):
+            expected = fw.setpoint_expected
+            wait_s = self.lockstep_timeout_s if expected else self._idle_s()
+            deadline = clock() + wait_s
+            self.poll()
+            while not fw.setpoint_ready and not stop.is_set():
+                remaining = deadline - clock()
+                if remaining <= 0.0:
+                    if fw.setpoint_expected:
+                        self.counters.lockstep_timeouts += 1
+                    break
+                frame = bus.recv(min(remaining, 0.05))
+                if frame is not None:
+                    self._ingest(frame, self._host_now_s)
+                    self.poll()
+                    if not expected and fw.setpoint_expected:
+                        # Enabled during an idle period: wait for the setpoint in full.
+                        expected = True
+                        deadline = clock() + self.lockstep_timeout_s
+            self._boundary()
+            self._flush(self.next_boundary_s)
+
+    def _idle_s(self) -> float:
+        return self.idle_period_s if self.idle_period_s is not None else self.firmware.period_s
+
+    def _run_realtime(self, duration_s: float | None, stop: threading.Event) -> None:
+        fw, bus, clock = self.firmware, self.bus, self.clock
+        wall0 = clock()
+        sim0 = self.next_boundary_s  # control time at wall0
+        c = self.counters
+        spin = self.spin_s
+        while not self._done(duration_s, stop):
+            nb_sim = self.next_boundary_s
+            nb_wall = wall0 + (nb_sim - sim0)
+            guard = self.guard_s if self.guard_s is not None else 0.1 * fw.period_s
+            deadline_sim = nb_sim - guard
+            deadline_wall = nb_wall - guard
+            window_closed = False
+            while True:
+                now = clock()
+                now_sim = sim0 + (now - wall0)
+                if not window_closed:
+                    if now >= deadline_wall:
+                        self._deliver(deadline_sim)
+                        fw.close_window()
+                        window_closed = True
+                    else:
+                        self._deliver(now_sim + 1e-12)
+                if window_closed:
+                    self._deliver(min(now_sim + 1e-12, nb_sim))
+                self._flush(now_sim, inclusive=True)
+                if now >= nb_wall:
+                    break
+                target = nb_wall if window_closed else deadline_wall
+                if self._rx:
+                    target = min(target, wall0 + (self._rx[0][0] - sim0))
+                if self._tx:
+                    target = min(target, wall0 + (self._tx[0][0] - sim0))
+                timeout = target - now - (spin if target == nb_wall else 0.0)
+                frame = bus.recv(timeout if timeout > 0.0 else 0.0)
+                if frame is not None:
+                    self._ingest(frame, sim0 + (clock() - wall0))
+            lateness = clock() - nb_wall
+            if lateness > c.max_lateness_s:
+                c.max_lateness_s = lateness
+            if lateness > fw.period_s:
+                c.late_wakeups += 1
+            self._boundary()
+            self._flush(sim0 + (clock() - wall0), inclusive=True)
+
+    # ------------------------------------------------------------------ shutdown
+    def torque_off(self) -> None:
+        """Remove torque (DISABLED unless faulted) and tell the host with a Status frame."""
+        fw = self.firmware
+        if fw.state == DriveState.ENABLED:
+            fw.power_down()
+        status = Status(
+            state=fw.state,
+            fault_code=fw.fault_code,
+            reply_opcode=0,
+            token=0,
+            result=0,
+            total_misses=min(fw.counters.misses, 0xFFFF),
+        )
+        self._send(encode(status, fw.node_id))
+
+    def close(self) -> None:
+        """Stop any thread, remove torque and shut the bus down."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is not None:
+            self.stop()
+        else:
+            self.torque_off()
+        self.bus.shutdown()
+
+
+class LockstepHostBus(can.BusABC):
+    """The host's side of an in-process lockstep emulator: ``recv`` pumps the emulator.
+
+    ``send`` goes straight to the wrapped bus (python-can's ``virtual`` delivers
+    synchronously into the emulator's queue). When the host waits in ``recv`` and no frame is
+    queued, the bus first lets the emulator :meth:`~Emulator.poll` (commands are answered at
+    no cost in simulated time), then :meth:`~Emulator.service` (the period ends, since a
+    waiting host sends nothing more). A blocking :class:`drivers.client.DriveClient` thus
+    runs the full protocol against the emulator in one thread, deterministically.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The host's bus on the emulator's ``virtual`` channel.
+    emulator : Emulator
+        The emulator to pump (not started: nothing else may call it).
+    """
+
+    def __init__(self, bus: can.BusABC, emulator: Emulator) -> None:
+        self._inner = bus
+        self.emulator = emulator
+        self.channel_info = f"lockstep host on {bus.channel_info}"
+        super().__init__(channel="lockstep")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send to the emulator (delivered synchronously on ``virtual``)."""
+        self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        inner = self._inner
+        frame = inner.recv(0.0)
+        if frame is not None:
+            return frame, False
+        emu = self.emulator
+        if emu._closed:
+            return inner.recv(timeout), False
+        emu.poll()
+        frame = inner.recv(0.0)
+        if frame is not None:
+            return frame, False
+        emu.service()
+        return inner.recv(0.0), False
+
+    def shutdown(self) -> None:
+        """Shut the wrapped bus down (the emulator is closed separately)."""
+        super().shutdown()
+        self._inner.shutdown()
