@@ -1,0 +1,167 @@
+"""Opening a CAN bus the way python-can tools do.
+
+``open_bus`` resolves its configuration exactly like ``can.Bus``: explicit arguments win, then
+``can.rc``, then the ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG``
+environment variables, then the config files (``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
+``~/.canrc``) — all through :func:`can.util.load_config`. Any python-can interface works by
+name (socketcan, slcan, virtual, socketcand, pcan, kvaser, ...); two defaults are adjusted
+for the transports used here:
+
+- ``slcan`` on a pseudo-terminal (``/dev/pts/*``): ``sleep_after_open=0`` unless given
+  (python-can otherwise sleeps 2 s after opening, for real USB adapters that reset);
+- ``socketcand``: ``tcp_tune=True`` unless given, and the TCP endpoint is probed first with a
+  short timeout, because python-can's client otherwise retries a refused connection for 10 s.
+
+Every failure is a :class:`drivers.errors.BusError` naming the interface and channel.
+"""
+
+from __future__ import annotations
+
+import socket
+from typing import Any
+
+import can
+import can.util
+
+from drivers.errors import BusError
+
+__all__ = ["SOCKETCAND_PROBE_TIMEOUT_S", "open_bus", "resolve_bus_config"]
+
+SOCKETCAND_PROBE_TIMEOUT_S = 2.0
+"""How long ``open_bus`` waits for a socketcand server's TCP port before giving up."""
+
+
+def resolve_bus_config(
+    interface: str | None = None,
+    channel: Any = None,
+    bitrate: int | None = None,
+    *,
+    fd: bool = False,
+    config_file: str | None = None,
+    context: str | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """Resolve a bus configuration with python-can's precedence, without opening anything.
+
+    Parameters
+    ----------
+    interface, channel, bitrate : optional
+        Explicit values; ``None`` means "take it from python-can's configuration sources".
+    fd : bool
+        Request CAN FD (``fd=True`` passed to the backend). ``False`` leaves whatever the
+        configuration sources say.
+    config_file : str or None
+        A python-can config file to read instead of the default ones.
+    context : str or None
+        python-can config context (section name; env var suffix ``_<context>``).
+    **kwargs
+        Backend-specific arguments, passed through (explicit, so they win).
+
+    Returns
+    -------
+    dict
+        The configuration ``can.Bus(**config)`` accepts, with ``interface`` and ``channel`` keys.
+
+    Raises
+    ------
+    BusError
+        No interface configured anywhere, or an unknown interface name, or an invalid value.
+    """
+    explicit: dict[str, Any] = dict(kwargs)
+    if interface is not None:
+        explicit["interface"] = interface
+    if channel is not None:
+        explicit["channel"] = channel
+    if bitrate is not None:
+        explicit["bitrate"] = bitrate
+    if fd:
+        explicit["fd"] = True
+    try:
+        config = dict(can.util.load_config(path=config_file, config=explicit, context=context))
+    except (can.CanError, ValueError, TypeError, OSError) as err:
+        raise BusError(
+            f"cannot configure CAN bus (interface={interface!r}, channel={channel!r}): {err}"
+            + (
+                "; give an interface or set CAN_INTERFACE / ~/.canrc"
+                if explicit.get("interface") is None
+                else ""
+            )
+        ) from err
+    if config.get("interface") is None:  # pragma: no cover - load_config raises first
+        raise BusError("no CAN interface given (argument, CAN_INTERFACE or ~/.canrc)")
+    name = config["interface"]
+    chan = config.get("channel")
+    if name == "slcan" and isinstance(chan, str) and chan.startswith("/dev/pts/"):
+        config.setdefault("sleep_after_open", 0)
+    if name == "socketcand":
+        config.setdefault("tcp_tune", True)
+    return config
+
+
+def _probe_tcp(host: Any, port: Any, timeout_s: float) -> None:
+    with socket.create_connection((str(host), int(port)), timeout=timeout_s):
+        pass
+
+
+def open_bus(
+    interface: str | None = None,
+    channel: Any = None,
+    bitrate: int | None = None,
+    *,
+    fd: bool = False,
+    config_file: str | None = None,
+    context: str | None = None,
+    **kwargs: Any,
+) -> can.BusABC:
+    """Open a python-can bus, configured the way python-can tools are.
+
+    Parameters
+    ----------
+    interface : str or None
+        python-can interface name (``"socketcan"``, ``"slcan"``, ``"virtual"``,
+        ``"socketcand"``, or any other installed backend). ``None``: from ``can.rc``,
+        ``CAN_INTERFACE`` or the config files.
+    channel : optional
+        Channel (``"can0"``, ``"vcan0"``, ``"/dev/ttyACM0"``, ``"/dev/pts/5"``, a virtual
+        channel name, the socketcand bus name...). ``None``: from the configuration sources.
+    bitrate : int or None
+        Nominal bitrate in bit/s; ``None``: from the configuration sources or the backend default.
+    fd : bool
+        Open the bus for CAN FD frames (needed for SetpointFD, n > 3).
+    config_file, context : str or None
+        See :func:`resolve_bus_config`.
+    **kwargs
+        Backend-specific arguments (``host``/``port`` for socketcand, ``sleep_after_open``
+        for slcan, ``receive_own_messages`` ...).
+
+    Returns
+    -------
+    can.BusABC
+        The open bus; the caller shuts it down (it is a context manager).
+
+    Raises
+    ------
+    BusError
+        The bus could not be configured or opened; the message names interface and channel,
+        and the original exception is chained.
+    """
+    config = resolve_bus_config(
+        interface, channel, bitrate, fd=fd, config_file=config_file, context=context, **kwargs
+    )
+    name = config["interface"]
+    chan = config.get("channel")
+    where = f"interface={name!r}, channel={chan!r}"
+    if name == "socketcand":
+        host, port = config.get("host"), config.get("port")
+        if host is None or port is None:
+            raise BusError(f"cannot open CAN bus ({where}): socketcand needs host= and port=")
+        try:
+            _probe_tcp(host, port, SOCKETCAND_PROBE_TIMEOUT_S)
+        except OSError as err:
+            raise BusError(
+                f"cannot open CAN bus ({where}): socketcand server {host}:{port} unreachable: {err}"
+            ) from err
+    try:
+        return can.Bus(ignore_config=True, **config)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as err:
+        raise BusError(f"cannot open CAN bus ({where}): {err}") from err
