@@ -1,0 +1,15 @@
+"""The telemetry error, on the project's one error tree."""
+
+from __future__ import annotations
+
+from drivers.errors import HilError
+
+__all__ = ["TelemetryError"]
+
+
+class TelemetryError(HilError, RuntimeError):
+    """A telemetry sink could not be opened (no display, viewer did not start...) or was misused.
+
+    Raised at construction time, never from the per-period hot path
+    (:meth:`hil.telemetry.Telemetry.record` only counts problems).
+    """

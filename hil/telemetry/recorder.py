@@ -1,0 +1,550 @@
+"""Per-run telemetry recorder: an O(1) append on the control thread, Rerun off it.
+
+The control loop calls :meth:`Telemetry.record` once per period. That call only writes
+the period's values into preallocated numpy column buffers (one column per entity path);
+when a buffer is full (``batch_size`` rows) or ``flush_interval_s`` of control time has
+passed, it is handed to a background thread through a ``deque`` and a spare buffer takes
+its place. The background thread sends each column with ``RecordingStream.send_columns``
+on two timelines, control time in seconds (``time``, a duration) and the period index
+(``period``, a sequence), then recycles the buffer. Rerun is never called on the control
+thread: ``rr.log`` of one scalar costs ~34 µs median with ms outliers, ``send_columns``
+~0.3 µs per sample in batches of 500 (DESIGN.md section 6).
+
+Nothing is dropped: if the background thread falls behind and no spare buffer is left,
+a new one is allocated (counted in :attr:`TelemetryStats.buffers_allocated`);
+:attr:`TelemetryStats.rows_written` equals :attr:`TelemetryStats.rows_recorded` after
+:meth:`Telemetry.close`.
+
+Threading contract: one producer thread calls :meth:`record`, :meth:`record_row` and
+:meth:`log_event`; :meth:`close` may be called from that thread, a ``finally``, an
+``atexit`` hook or a signal handler, any number of times.
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import math
+import threading
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import rerun as rr
+
+from hil.telemetry import paths
+from hil.telemetry.blueprint import servo_blueprint
+from hil.telemetry.config_text import to_toml
+from hil.telemetry.errors import TelemetryError
+from hil.telemetry.sinks import TelemetrySink
+
+__all__ = ["EVENT_LEVELS", "Telemetry", "TelemetryStats"]
+
+#: Levels accepted by :meth:`Telemetry.log_event` (Rerun ``TextLogLevel`` names).
+EVENT_LEVELS = ("CRITICAL", "ERROR", "WARN", "INFO", "DEBUG", "TRACE")
+
+_SPARE_BUFFERS = 3
+_IDLE_WAKE_S = 0.1
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryStats:
+    """Counters of one recorder (a snapshot; see :meth:`Telemetry.stats`).
+
+    Attributes
+    ----------
+    columns : int
+        Number of scalar entity paths per period.
+    rows_recorded, rows_written : int
+        Periods accepted by ``record``/``record_row`` and periods sent to Rerun.
+    samples_recorded, samples_written : int
+        The same in scalar samples (rows x columns).
+    batches_sent : int
+        Buffers sent by the background thread.
+    buffers_allocated : int
+        Buffers allocated beyond the initial pool because the background thread was behind.
+    max_pending_batches : int
+        Largest number of full buffers waiting for the background thread.
+    events_recorded, events_written : int
+        Events accepted by ``log_event`` and sent to Rerun.
+    unknown_keys : int
+        Values ignored because their key was not a column (columns are fixed).
+    rows_after_close : int
+        ``record`` calls after ``close`` (ignored).
+    send_errors : int
+        Rerun calls that raised in the background thread (their rows are not written).
+    last_error : str
+        Message of the last such error, or ``""``.
+    """
+
+    columns: int
+    rows_recorded: int
+    rows_written: int
+    samples_recorded: int
+    samples_written: int
+    batches_sent: int
+    buffers_allocated: int
+    max_pending_batches: int
+    events_recorded: int
+    events_written: int
+    unknown_keys: int
+    rows_after_close: int
+    send_errors: int
+    last_error: str
+
+
+class _Batch:
+    """Column buffers for up to ``capacity`` periods (``values[j]`` is column ``j``)."""
+
+    __slots__ = ("by_key", "capacity", "period", "rows", "t0_s", "time_s", "values")
+
+    def __init__(self, columns: Sequence[str], capacity: int) -> None:
+        self.capacity = capacity
+        self.rows = 0
+        self.t0_s = 0.0
+        self.period: npt.NDArray[np.int64] = np.zeros(capacity, dtype=np.int64)
+        self.time_s: npt.NDArray[np.float64] = np.zeros(capacity, dtype=np.float64)
+        self.values: npt.NDArray[np.float64] = np.full((len(columns), capacity), np.nan)
+        self.by_key: dict[str, npt.NDArray[np.float64]] = {
+            key: self.values[j] for j, key in enumerate(columns)
+        }
+
+    def reset(self) -> None:
+        self.values[:, : self.rows] = np.nan  # a key missing in a period is NaN, not stale
+        self.rows = 0
+
+
+class Telemetry:
+    """Recorder of one run's telemetry into a Rerun recording (one ``RecordingStream``).
+
+    Parameters
+    ----------
+    sink : TelemetrySink
+        Where the recording goes (:class:`~hil.telemetry.sinks.RrdSink`,
+        :class:`~hil.telemetry.sinks.WebViewerSink`, ...). Opened here.
+    recording_name : str
+        Name shown in the viewer's recording list.
+    n : int
+        Sub-period inputs per period (stored as a recording property).
+    period_s : float
+        Control period T in seconds (stored as a recording property).
+    application_id : str
+        Rerun application id (the viewer keeps one blueprint per application id).
+    batch_size : int
+        Rows per buffer handed to the background thread (500 = 1 s at T = 2 ms).
+    config : Mapping or str or None
+        The resolved run configuration, stored as a static TOML ``TextDocument`` at
+        ``config`` (a mapping is rendered with :func:`~hil.telemetry.config_text.to_toml`).
+    columns : sequence of str or None
+        The scalar entity paths, in order. ``None``: the keys of the first
+        :meth:`record` call. Fixed afterwards.
+    flush_interval_s : float or None
+        Also hand a partly filled buffer over once this much control time has passed
+        since its first row, so a live viewer lags by at most about this much.
+    recording_id : str or None
+        Rerun recording id; a fresh UUID by default (so runs never merge).
+    blueprint : bool
+        Send :func:`~hil.telemetry.blueprint.servo_blueprint` with the recording.
+
+    Raises
+    ------
+    TelemetryError
+        If the sink cannot be opened or an argument is invalid.
+    """
+
+    def __init__(
+        self,
+        sink: TelemetrySink,
+        *,
+        recording_name: str,
+        n: int,
+        period_s: float,
+        application_id: str = "hil",
+        batch_size: int = 500,
+        config: Mapping[str, Any] | str | None = None,
+        columns: Sequence[str] | None = None,
+        flush_interval_s: float | None = 1.0,
+        recording_id: str | None = None,
+        blueprint: bool = True,
+    ) -> None:
+        if batch_size < 1:
+            raise TelemetryError(f"batch_size must be >= 1, got {batch_size}")
+        if n < 1:
+            raise TelemetryError(f"n must be >= 1, got {n}")
+        if not period_s > 0.0:
+            raise TelemetryError(f"period_s must be > 0, got {period_s}")
+        self.sink = sink
+        self.recording_name = recording_name
+        self.n = n
+        self.period_s = float(period_s)
+        self.batch_size = batch_size
+        self.flush_interval_s = math.inf if flush_interval_s is None else float(flush_interval_s)
+
+        # Producer-side state (control thread).
+        self._closed = False
+        self._columns: tuple[str, ...] | None = None
+        self._batch: _Batch | None = None
+        self._rows_recorded = 0
+        self._events_recorded = 0
+        self._unknown_keys = 0
+        self._unknown_seen: set[str] = set()
+        self._rows_after_close = 0
+        self._buffers_allocated = 0
+
+        # Hand-over (deque append/popleft are atomic).
+        self._full: collections.deque[_Batch] = collections.deque()
+        self._free: collections.deque[_Batch] = collections.deque()
+        self._events: collections.deque[tuple[int, float, str, str]] = collections.deque()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+
+        # Consumer-side counters (background thread only).
+        self._rows_written = 0
+        self._samples_written = 0
+        self._batches_sent = 0
+        self._events_written = 0
+        self._send_errors = 0
+        self._last_error = ""
+        self._max_pending = 0
+        self._styled: set[str] = set()
+
+        self._rec = rr.RecordingStream(
+            application_id, recording_id=recording_id or uuid.uuid4().hex
+        )
+        try:
+            rerun_sinks = sink.open()
+            self._rec.set_sinks(*rerun_sinks)
+            if blueprint:
+                self._rec.send_blueprint(servo_blueprint(), make_active=True, make_default=True)
+            self._rec.send_recording_name(recording_name)
+            self._rec.send_property(
+                "hil", rr.AnyValues(n=n, period_s=self.period_s, batch_size=batch_size)
+            )
+            if config is not None:
+                text = config if isinstance(config, str) else to_toml(config)
+                self._rec.log(
+                    paths.CONFIG,
+                    rr.TextDocument(text, media_type=rr.MediaType.TEXT),
+                    static=True,
+                )
+        except TelemetryError:
+            self._rec.disconnect()
+            raise
+        except Exception as err:
+            self._rec.disconnect()
+            raise TelemetryError(f"could not open telemetry sink {sink!r}: {err}") from err
+        if columns is not None:
+            self._fix_columns(columns)
+
+        self._thread = threading.Thread(
+            target=self._run, name=f"telemetry-{recording_name}", daemon=True
+        )
+        self._thread.start()
+        atexit.register(self.close)
+
+    # ------------------------------------------------------------------ hot path
+
+    def record(self, period: int, time_s: float, values: Mapping[str, float]) -> None:
+        """Record one period's values (the per-period hot-path call; never calls Rerun).
+
+        Parameters
+        ----------
+        period : int
+            Period index i (the ``period`` timeline).
+        time_s : float
+            Control time of the period in seconds (the ``time`` timeline), normally ``i T``.
+        values : Mapping[str, float]
+            Entity path -> value. Columns missing in this period are NaN (a gap in the
+            plot); keys that are not columns are ignored and counted.
+        """
+        if self._closed:
+            self._rows_after_close += 1
+            return
+        batch = self._batch
+        if batch is None:
+            self._fix_columns(tuple(values))
+            batch = self._batch
+            assert batch is not None
+        r = batch.rows
+        if r == 0:
+            batch.t0_s = time_s
+        batch.period[r] = period
+        batch.time_s[r] = time_s
+        by_key = batch.by_key
+        try:
+            for key, value in values.items():
+                by_key[key][r] = value
+        except KeyError:
+            self._record_slow(batch, r, values)
+        batch.rows = r + 1
+        self._rows_recorded += 1
+        if r + 1 == batch.capacity or time_s - batch.t0_s >= self.flush_interval_s:
+            self._hand_off(batch)
+
+    def record_row(self, period: int, time_s: float, row: Sequence[float]) -> None:
+        """Record one period's values given in :attr:`columns` order (a faster :meth:`record`).
+
+        Raises
+        ------
+        TelemetryError
+            If the columns are not known yet (give ``columns=`` or call :meth:`record` first)
+            or ``row`` does not have one value per column.
+        """
+        if self._closed:
+            self._rows_after_close += 1
+            return
+        batch = self._batch
+        if batch is None:
+            raise TelemetryError("record_row needs the columns: pass columns= or call record()")
+        r = batch.rows
+        if r == 0:
+            batch.t0_s = time_s
+        batch.period[r] = period
+        batch.time_s[r] = time_s
+        try:
+            batch.values[:, r] = row
+        except ValueError as err:
+            raise TelemetryError(
+                f"record_row: expected {batch.values.shape[0]} values, got {len(row)}"
+            ) from err
+        batch.rows = r + 1
+        self._rows_recorded += 1
+        if r + 1 == batch.capacity or time_s - batch.t0_s >= self.flush_interval_s:
+            self._hand_off(batch)
+
+    def log_event(self, period: int, time_s: float, text: str, level: str = "WARN") -> None:
+        """Record a fault, warning or note (a ``TextLog`` at ``events``); never calls Rerun.
+
+        Parameters
+        ----------
+        period, time_s : int, float
+            When it happened (both timelines).
+        text : str
+            The message.
+        level : str
+            One of :data:`EVENT_LEVELS` (case-insensitive; ``WARNING`` means ``WARN``).
+        """
+        if self._closed:
+            return
+        lvl = level.upper()
+        if lvl == "WARNING":
+            lvl = "WARN"
+        if lvl not in EVENT_LEVELS:
+            lvl = "INFO"
+        self._events.append((int(period), float(time_s), str(text), lvl))
+        self._events_recorded += 1
+        self._wake.set()
+
+    def _record_slow(self, batch: _Batch, r: int, values: Mapping[str, float]) -> None:
+        by_key = batch.by_key
+        for key, value in values.items():
+            column = by_key.get(key)
+            if column is None:
+                self._unknown_keys += 1
+                if key not in self._unknown_seen:
+                    self._unknown_seen.add(key)
+                    self.log_event(
+                        int(batch.period[r]),
+                        float(batch.time_s[r]),
+                        f"telemetry: key {key!r} is not a column; ignored",
+                        "WARN",
+                    )
+            else:
+                column[r] = value
+
+    def _fix_columns(self, columns: Sequence[str]) -> None:
+        cols = tuple(str(c) for c in columns)
+        if not cols:
+            raise TelemetryError("telemetry needs at least one column")
+        if len(set(cols)) != len(cols):
+            raise TelemetryError(f"duplicate telemetry columns in {cols}")
+        reserved = {paths.EVENTS, paths.CONFIG}
+        if reserved & set(cols):
+            raise TelemetryError(f"columns may not use the reserved paths {sorted(reserved)}")
+        self._columns = cols
+        self._batch = _Batch(cols, self.batch_size)
+        for _ in range(_SPARE_BUFFERS):
+            self._free.append(_Batch(cols, self.batch_size))
+
+    def _hand_off(self, batch: _Batch) -> None:
+        if batch.rows == 0:
+            return
+        self._full.append(batch)
+        try:
+            self._batch = self._free.popleft()
+        except IndexError:  # background thread behind: grow, never drop
+            assert self._columns is not None
+            self._batch = _Batch(self._columns, self.batch_size)
+            self._buffers_allocated += 1
+        self._wake.set()
+
+    # ------------------------------------------------------------ background
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait(_IDLE_WAKE_S)
+            self._wake.clear()
+            # Read after the wake-up: close() appends the last batch before setting it.
+            stopping = self._stopping.is_set()
+            self._drain()
+            if stopping:
+                return
+
+    def _drain(self) -> None:
+        self._max_pending = max(self._max_pending, len(self._full))
+        while True:
+            try:
+                batch = self._full.popleft()
+            except IndexError:
+                break
+            self._send_batch(batch)
+            batch.reset()
+            self._free.append(batch)
+        if self._events:
+            self._send_events()
+
+    def _send_batch(self, batch: _Batch) -> None:
+        rows = batch.rows
+        assert self._columns is not None
+        try:
+            indexes = [
+                rr.TimeColumn(paths.TIME_TIMELINE, duration=batch.time_s[:rows]),
+                rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=batch.period[:rows]),
+            ]
+        except Exception as err:  # counted, the run goes on
+            self._send_errors += 1
+            self._last_error = repr(err)
+            return
+        written = 0
+        for j, path in enumerate(self._columns):
+            try:
+                if path not in self._styled:
+                    self._styled.add(path)
+                    self._rec.log(
+                        path, rr.SeriesLines(names=path.rsplit("/", 1)[-1]), static=True
+                    )
+                self._rec.send_columns(
+                    path,
+                    indexes=indexes,
+                    columns=rr.Scalars.columns(scalars=batch.values[j, :rows]),
+                    strict=True,
+                )
+                written += 1
+            except Exception as err:  # counted, the run goes on
+                self._send_errors += 1
+                self._last_error = repr(err)
+            time.sleep(0)  # let the control thread take the GIL between entities
+        if written == len(self._columns):
+            self._rows_written += rows
+        self._samples_written += written * rows
+        self._batches_sent += 1
+
+    def _send_events(self) -> None:
+        events: list[tuple[int, float, str, str]] = []
+        while True:
+            try:
+                events.append(self._events.popleft())
+            except IndexError:
+                break
+        try:
+            self._rec.send_columns(
+                paths.EVENTS,
+                indexes=[
+                    rr.TimeColumn(paths.TIME_TIMELINE, duration=[e[1] for e in events]),
+                    rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=[e[0] for e in events]),
+                ],
+                columns=rr.TextLog.columns(
+                    text=[e[2] for e in events], level=[e[3] for e in events]
+                ),
+                strict=True,
+            )
+            self._events_written += len(events)
+        except Exception as err:  # counted, the run goes on
+            self._send_errors += 1
+            self._last_error = repr(err)
+
+    # ----------------------------------------------------------------- public
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The scalar entity paths, in ``record_row`` order (empty until fixed)."""
+        return self._columns or ()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def description(self) -> str:
+        """Where the data went (for the run summary)."""
+        return self.sink.description
+
+    @property
+    def recording(self) -> rr.RecordingStream:
+        """The underlying stream (for tests and one-off static logging; not thread-confined)."""
+        return self._rec
+
+    def stats(self) -> TelemetryStats:
+        """A snapshot of the counters (final after :meth:`close`)."""
+        ncols = len(self._columns or ())
+        return TelemetryStats(
+            columns=ncols,
+            rows_recorded=self._rows_recorded,
+            rows_written=self._rows_written,
+            samples_recorded=self._rows_recorded * ncols,
+            samples_written=self._samples_written,
+            batches_sent=self._batches_sent,
+            buffers_allocated=self._buffers_allocated,
+            max_pending_batches=self._max_pending,
+            events_recorded=self._events_recorded,
+            events_written=self._events_written,
+            unknown_keys=self._unknown_keys,
+            rows_after_close=self._rows_after_close,
+            send_errors=self._send_errors,
+            last_error=self._last_error,
+        )
+
+    def close(self, timeout_s: float = 30.0) -> TelemetryStats:
+        """Flush everything and finalise the sink (the ``.rrd`` is complete on return).
+
+        Idempotent and safe from ``finally``, ``atexit`` and signal handlers: a second or
+        re-entrant call returns at once. Every wait is bounded by ``timeout_s``.
+
+        Returns
+        -------
+        TelemetryStats
+            The final counters; ``rows_written == rows_recorded`` unless ``send_errors``.
+        """
+        if self._closed:
+            return self.stats()
+        self._closed = True
+        if self._batch is not None:
+            self._hand_off(self._batch)
+        self._stopping.set()
+        self._wake.set()
+        deadline = time.monotonic() + timeout_s
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            self._send_errors += 1
+            self._last_error = f"background flush did not finish within {timeout_s:g} s"
+        try:
+            self._rec.flush(timeout_sec=max(0.0, deadline - time.monotonic()))
+        except Exception as err:  # still disconnect, still report
+            self._send_errors += 1
+            self._last_error = repr(err)
+        try:
+            self._rec.disconnect()  # finalises file sinks: footer written, file closed
+        finally:
+            self.sink.close()
+            atexit.unregister(self.close)
+        return self.stats()
+
+    def __enter__(self) -> Telemetry:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

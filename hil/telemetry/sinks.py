@@ -1,0 +1,413 @@
+"""Where a run's telemetry goes: an ``.rrd`` file, a spawned native viewer, a web viewer.
+
+Every server is bound to 127.0.0.1 (COMMON.md safety rule). The SDK's own ``rr.spawn()``
+and ``rr.serve_web_viewer()`` listen on 0.0.0.0 and cannot be told otherwise, so the
+viewer and web-viewer sinks start the ``rerun`` CLI themselves with ``--bind 127.0.0.1``
+and stream to it with a gRPC client sink (DESIGN.md section 6).
+
+A sink is opened once by :class:`hil.telemetry.Telemetry`, which attaches the Rerun sinks
+it returns to its own :class:`rerun.RecordingStream`; after the last data has been
+flushed, ``close()`` finalises it (the ``.rrd`` footer is written by the recording's
+disconnect). Combine sinks with :class:`MultiSink`; :func:`make_sink` builds one from
+the CLI options ``--rrd FILE | --spawn | --serve-web``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import sysconfig
+import time
+import urllib.parse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Protocol, TypeAlias, runtime_checkable
+
+import rerun as rr
+
+from hil.telemetry.errors import TelemetryError
+
+__all__ = [
+    "LOCALHOST",
+    "MultiSink",
+    "RerunSink",
+    "RrdSink",
+    "SpawnViewerSink",
+    "TelemetrySink",
+    "WebViewerSink",
+    "display_available",
+    "free_local_port",
+    "make_sink",
+    "rerun_executable",
+]
+
+#: The only address any telemetry server listens on.
+LOCALHOST = "127.0.0.1"
+
+#: A Rerun SDK sink object accepted by ``RecordingStream.set_sinks``.
+RerunSink: TypeAlias = rr.FileSink | rr.GrpcSink | rr.GrpcServerSink
+
+
+@runtime_checkable
+class TelemetrySink(Protocol):
+    """What :class:`hil.telemetry.Telemetry` needs from a sink."""
+
+    @property
+    def description(self) -> str:
+        """Where the data goes, for the run summary (a path or a URL)."""
+        ...
+
+    def open(self) -> list[RerunSink]:
+        """Start whatever the sink needs (a viewer process) and return the Rerun sinks."""
+        ...
+
+    def close(self) -> None:
+        """Called once after the recording has been flushed and disconnected. Idempotent."""
+        ...
+
+
+def rerun_executable() -> str:
+    """Path of the ``rerun`` CLI that ships with the installed rerun-sdk.
+
+    Looks next to the running interpreter first (the venv's ``bin/``), then on ``PATH``.
+
+    Raises
+    ------
+    TelemetryError
+        If no ``rerun`` executable is found.
+    """
+    candidates = [
+        Path(sys.executable).parent / "rerun",
+        Path(sysconfig.get_path("scripts")) / "rerun",
+    ]
+    for candidate in candidates:
+        if candidate.is_file() and os.access(candidate, os.X_OK):
+            return str(candidate)
+    found = shutil.which("rerun")
+    if found is None:
+        raise TelemetryError("the `rerun` CLI (from rerun-sdk) is not installed next to Python")
+    return found
+
+
+def display_available(environ: dict[str, str] | None = None) -> bool:
+    """Whether a native viewer window can open (X11 ``DISPLAY`` or ``WAYLAND_DISPLAY`` set).
+
+    macOS and Windows always have a display; on Linux and other Unixes without either
+    variable a spawned viewer cannot open a window (the SDK's ``rr.spawn`` then blocks
+    about 11 s and the data is lost; DESIGN.md section 6).
+    """
+    env = os.environ if environ is None else environ
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+
+
+def free_local_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS's pick for port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((LOCALHOST, 0))
+        port: int = probe.getsockname()[1]
+        return port
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(0.2)
+        return probe.connect_ex((LOCALHOST, port)) == 0
+
+
+def _with_parent_death_signal(argv: list[str]) -> list[str]:
+    """Prefix ``argv`` so Linux SIGTERMs the child when the controller dies (even by SIGKILL).
+
+    Uses util-linux ``setpriv --pdeathsig`` when present (a ``preexec_fn`` is not safe in a
+    process that runs Rerun's threads). The signal follows the *thread* that started the
+    child: open the sink from the main thread.
+    """
+    setpriv = shutil.which("setpriv")
+    if sys.platform.startswith("linux") and setpriv is not None:
+        return [setpriv, "--pdeathsig", "TERM", "--", *argv]
+    return argv
+
+
+class _RerunProcess:
+    """A ``rerun`` CLI child process whose listening ports are awaited with a bound."""
+
+    def __init__(
+        self,
+        args: Sequence[str],
+        ports: Sequence[int],
+        start_timeout_s: float,
+        *,
+        die_with_parent: bool,
+    ) -> None:
+        env = dict(os.environ)
+        argv = [rerun_executable(), *args]
+        if die_with_parent:
+            argv = _with_parent_death_signal(argv)
+        env["RERUN_APP_ONLY"] = "true"  # as rr.spawn does: no analytics opt-in prompt
+        try:
+            self.process = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+        except OSError as err:
+            raise TelemetryError(f"could not start the rerun viewer: {err}") from err
+        deadline = time.monotonic() + start_timeout_s
+        pending = list(ports)
+        while pending:
+            if self.process.poll() is not None:
+                self.stop()
+                raise TelemetryError(
+                    f"the rerun viewer exited with code {self.process.returncode} while starting"
+                    f" (args: {' '.join(args)})"
+                )
+            if _port_open(pending[0]):
+                pending.pop(0)
+                continue
+            if time.monotonic() > deadline:
+                self.stop()
+                raise TelemetryError(
+                    f"the rerun viewer did not listen on 127.0.0.1:{pending[0]} within "
+                    f"{start_timeout_s:g} s"
+                )
+            time.sleep(0.05)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout=timeout_s)
+
+
+class RrdSink:
+    """Write the recording to an ``.rrd`` file (complete, with footer, after ``close``).
+
+    Parameters
+    ----------
+    path : str or Path
+        File to write; parent directories are created; an existing file is replaced.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    @property
+    def description(self) -> str:
+        return str(self.path)
+
+    def open(self) -> list[RerunSink]:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        return [rr.FileSink(self.path)]
+
+    def close(self) -> None:
+        """Nothing to do: the recording's disconnect writes the footer and closes the file."""
+
+
+class SpawnViewerSink:
+    """Start a native Rerun viewer on 127.0.0.1 and stream to it.
+
+    Parameters
+    ----------
+    port : int or None
+        gRPC port of the viewer; ``None`` picks a free one.
+    memory_limit : str
+        Viewer memory limit (oldest data dropped beyond it), e.g. ``"75%"`` or ``"4GB"``.
+    start_timeout_s : float
+        Bound on waiting for the viewer to listen.
+
+    Raises
+    ------
+    TelemetryError
+        At construction if there is no display to open a window on (instead of the
+        SDK's ~11 s block that loses the data): use an ``.rrd`` file or ``--serve-web``.
+    """
+
+    def __init__(
+        self,
+        port: int | None = None,
+        *,
+        memory_limit: str = "75%",
+        start_timeout_s: float = 20.0,
+    ) -> None:
+        if not display_available():
+            raise TelemetryError(
+                "cannot spawn a native Rerun viewer: no display (DISPLAY/WAYLAND_DISPLAY unset);"
+                " save to a file with --rrd FILE or use --serve-web and open the URL in a browser"
+            )
+        self.port = free_local_port() if port is None else port
+        self.memory_limit = memory_limit
+        self.start_timeout_s = start_timeout_s
+        self._process: _RerunProcess | None = None
+
+    @property
+    def grpc_url(self) -> str:
+        return f"rerun+http://{LOCALHOST}:{self.port}/proxy"
+
+    @property
+    def description(self) -> str:
+        return f"native viewer ({self.grpc_url})"
+
+    def open(self) -> list[RerunSink]:
+        if self._process is None:
+            self._process = _RerunProcess(
+                [
+                    "--bind",
+                    LOCALHOST,
+                    "--port",
+                    str(self.port),
+                    "--memory-limit",
+                    self.memory_limit,
+                    "--expect-data-soon",
+                ],
+                [self.port],
+                self.start_timeout_s,
+                die_with_parent=False,
+            )
+        return [rr.GrpcSink(self.grpc_url)]
+
+    def close(self) -> None:
+        """Leave the viewer window open for the user: it is theirs to close."""
+
+
+class WebViewerSink:
+    """Serve a web viewer on 127.0.0.1 and stream the recording to it.
+
+    Starts ``rerun --serve-web --bind 127.0.0.1`` (a gRPC proxy that buffers the data for
+    late viewers plus the HTTP server of the web viewer) and streams to the proxy. Open
+    :attr:`url` in a browser. The server outlives :meth:`close` so the finished run can
+    still be viewed; :meth:`shutdown` stops it (also done at interpreter exit, and Linux
+    stops it if the controller process dies).
+
+    Parameters
+    ----------
+    grpc_port, web_port : int or None
+        Ports on 127.0.0.1; ``None`` picks free ones.
+    server_memory_limit : str
+        How much data the proxy buffers for late viewers.
+    start_timeout_s : float
+        Bound on waiting for both ports to listen.
+    """
+
+    def __init__(
+        self,
+        grpc_port: int | None = None,
+        web_port: int | None = None,
+        *,
+        server_memory_limit: str = "1GiB",
+        start_timeout_s: float = 20.0,
+    ) -> None:
+        self.grpc_port = free_local_port() if grpc_port is None else grpc_port
+        self.web_port = free_local_port() if web_port is None else web_port
+        if self.web_port == self.grpc_port:
+            self.web_port = free_local_port()
+        self.server_memory_limit = server_memory_limit
+        self.start_timeout_s = start_timeout_s
+        self._process: _RerunProcess | None = None
+
+    @property
+    def grpc_url(self) -> str:
+        return f"rerun+http://{LOCALHOST}:{self.grpc_port}/proxy"
+
+    @property
+    def url(self) -> str:
+        """The web viewer's address, already pointed at this run's data."""
+        query = urllib.parse.urlencode({"url": self.grpc_url})
+        return f"http://{LOCALHOST}:{self.web_port}/?{query}"
+
+    @property
+    def description(self) -> str:
+        return self.url
+
+    @property
+    def running(self) -> bool:
+        return self._process is not None and self._process.process.poll() is None
+
+    def open(self) -> list[RerunSink]:
+        if self._process is None:
+            import atexit
+
+            self._process = _RerunProcess(
+                [
+                    "--serve-web",
+                    "--bind",
+                    LOCALHOST,
+                    "--port",
+                    str(self.grpc_port),
+                    "--web-viewer-port",
+                    str(self.web_port),
+                    "--server-memory-limit",
+                    self.server_memory_limit,
+                ],
+                [self.grpc_port, self.web_port],
+                self.start_timeout_s,
+                die_with_parent=True,
+            )
+            atexit.register(self.shutdown)
+        return [rr.GrpcSink(self.grpc_url)]
+
+    def close(self) -> None:
+        """Keep serving: the finished run stays viewable until :meth:`shutdown`."""
+
+    def shutdown(self) -> None:
+        """Stop the web viewer and its proxy. Idempotent."""
+        if self._process is not None:
+            self._process.stop()
+
+
+class MultiSink:
+    """Send the same recording to several sinks (e.g. an ``.rrd`` file and a web viewer)."""
+
+    def __init__(self, *sinks: TelemetrySink) -> None:
+        if not sinks:
+            raise TelemetryError("MultiSink needs at least one sink")
+        self.sinks: tuple[TelemetrySink, ...] = sinks
+
+    @property
+    def description(self) -> str:
+        return ", ".join(sink.description for sink in self.sinks)
+
+    def open(self) -> list[RerunSink]:
+        opened: list[RerunSink] = []
+        for sink in self.sinks:
+            opened.extend(sink.open())
+        return opened
+
+    def close(self) -> None:
+        for sink in self.sinks:
+            sink.close()
+
+
+def make_sink(
+    rrd: str | os.PathLike[str] | None = None,
+    *,
+    spawn: bool = False,
+    serve_web: bool = False,
+) -> TelemetrySink | None:
+    """Build the sink for the CLI options ``--rrd FILE``, ``--spawn``, ``--serve-web``.
+
+    Any combination is allowed; returns ``None`` when nothing was asked for.
+
+    Raises
+    ------
+    TelemetryError
+        ``spawn`` without a display.
+    """
+    sinks: list[TelemetrySink] = []
+    if rrd is not None:
+        sinks.append(RrdSink(rrd))
+    if spawn:
+        sinks.append(SpawnViewerSink())
+    if serve_web:
+        sinks.append(WebViewerSink())
+    if not sinks:
+        return None
+    return sinks[0] if len(sinks) == 1 else MultiSink(*sinks)

@@ -1,0 +1,306 @@
+"""Telemetry recorder: what goes in comes back out of the .rrd, nothing dropped, safe close.
+
+Every test writes a real recording with the installed rerun-sdk and reads it back with
+``rerun.chunk.RrdReader`` (through :func:`hil.telemetry.readback.read_rrd`).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.errors import HilError
+from hil.telemetry import (
+    VIEW_NAMES,
+    MultiSink,
+    RrdSink,
+    SpawnViewerSink,
+    Telemetry,
+    TelemetryError,
+    make_sink,
+    paths,
+    to_toml,
+)
+from hil.telemetry.readback import read_rrd
+
+PERIOD_S = 0.002
+N_SUB = 3
+
+
+def _value(i: int, j: int) -> float:
+    """A distinct, exactly representable value for period i, column j."""
+    return i * 0.5 + j * 1000.0
+
+
+def _run(
+    tel: Telemetry, num_periods: int, columns: tuple[str, ...], start: int = 0
+) -> None:
+    for i in range(start, start + num_periods):
+        tel.record(i, i * PERIOD_S, {c: _value(i, j) for j, c in enumerate(columns)})
+
+
+def _check_series(rrd: Path, columns: tuple[str, ...], num_periods: int) -> None:
+    back = read_rrd(rrd)
+    assert back.num_recordings == 1
+    assert set(back.row_counts()) == set(columns)
+    for j, path in enumerate(columns):
+        period, time_ns, value = back.series(path)
+        assert len(period) == num_periods, path
+        np.testing.assert_array_equal(period, np.arange(num_periods))
+        # time timeline is a duration in ns: i*T, to the ns rounding of the SDK
+        np.testing.assert_allclose(time_ns, np.arange(num_periods) * PERIOD_S * 1e9, atol=1.0)
+        np.testing.assert_array_equal(value, [_value(i, j) for i in range(num_periods)])
+
+
+def test_record_then_read_back_every_path_and_sample(tmp_path: Path) -> None:
+    # 1234 periods: two full batches of 500 and a partial one flushed by close()
+    num_periods = 1234
+    columns = (*paths.standard_paths(N_SUB, num_theta=4), "servo/velocity")
+    config = {
+        "plant": {"period_s": PERIOD_S, "n": N_SUB, "num": [1.0], "den": [1.0, 2.0, 0.0]},
+        "control": {"law": "ndelay_mracs", "gain": math.inf},
+        "name": 'demo "run" ü',
+    }
+    rrd = tmp_path / "run.rrd"
+    tel = Telemetry(
+        RrdSink(rrd), recording_name="roundtrip", n=N_SUB, period_s=PERIOD_S, config=config
+    )
+    _run(tel, num_periods, columns)
+    tel.log_event(17, 17 * PERIOD_S, "drive fault: WATCHDOG", "error")
+    tel.log_event(900, 900 * PERIOD_S, "deadline miss", "WARNING")
+    stats = tel.close()
+
+    assert stats.rows_recorded == stats.rows_written == num_periods
+    assert stats.samples_written == num_periods * len(columns)
+    assert stats.send_errors == 0 and stats.unknown_keys == 0
+    assert stats.batches_sent == 3
+    _check_series(rrd, columns, num_periods)
+
+    back = read_rrd(rrd)
+    assert sorted(back.events) == [
+        (17, round(17 * PERIOD_S * 1e9), "ERROR", "drive fault: WATCHDOG"),
+        (900, round(900 * PERIOD_S * 1e9), "WARN", "deadline miss"),
+    ]
+    assert tomllib.loads(back.documents[paths.CONFIG]) == config
+    # the blueprint travels with the recording, with every view of the layout
+    assert set(VIEW_NAMES) <= back.blueprint_strings
+
+
+def test_record_row_matches_record(tmp_path: Path) -> None:
+    columns = paths.standard_paths(2)
+    rrd = tmp_path / "rows.rrd"
+    tel = Telemetry(
+        RrdSink(rrd), recording_name="rows", n=2, period_s=PERIOD_S, columns=columns,
+        batch_size=64,
+    )
+    for i in range(300):
+        tel.record_row(i, i * PERIOD_S, [_value(i, j) for j in range(len(columns))])
+    with pytest.raises(TelemetryError, match="expected"):
+        tel.record_row(300, 300 * PERIOD_S, [1.0, 2.0])
+    tel.close()
+    _check_series(rrd, columns, 300)
+
+
+def test_missing_key_is_nan_and_unknown_key_is_counted_not_fatal(tmp_path: Path) -> None:
+    rrd = tmp_path / "keys.rrd"
+    tel = Telemetry(RrdSink(rrd), recording_name="keys", n=1, period_s=PERIOD_S)
+    tel.record(0, 0.0, {"servo/position": 1.0, "servo/error": 2.0})  # fixes the columns
+    tel.record(1, PERIOD_S, {"servo/position": 3.0})
+    tel.record(2, 2 * PERIOD_S, {"servo/position": 4.0, "servo/bogus": 9.0, "servo/error": 5.0})
+    stats = tel.close()
+    assert stats.columns == 2 and stats.unknown_keys == 1 and stats.rows_written == 3
+    back = read_rrd(rrd)
+    assert set(back.row_counts()) == {"servo/position", "servo/error"}
+    np.testing.assert_array_equal(back.series("servo/position")[2], [1.0, 3.0, 4.0])
+    error = back.series("servo/error")[2]
+    assert error[0] == 2.0 and math.isnan(error[1]) and error[2] == 5.0
+    assert [e[3] for e in back.events] == ["telemetry: key 'servo/bogus' is not a column; ignored"]
+
+
+def test_background_stall_grows_buffers_and_drops_nothing(tmp_path: Path) -> None:
+    rrd = tmp_path / "stall.rrd"
+    columns = ("servo/position", "timing/reply_latency_us")
+    tel = Telemetry(
+        RrdSink(rrd), recording_name="stall", n=1, period_s=PERIOD_S, batch_size=50,
+        columns=columns,
+    )
+    # Block the background thread inside its first send until 20 batches are queued.
+    entered, release = threading.Event(), threading.Event()
+    real_send = tel.recording.send_columns
+
+    def stalled_send(*args: Any, **kwargs: Any) -> None:
+        entered.set()
+        assert release.wait(10.0), "test never released the flusher"
+        real_send(*args, **kwargs)
+
+    tel.recording.send_columns = stalled_send  # type: ignore[method-assign]
+    _run(tel, 50, columns)
+    assert entered.wait(10.0)
+    _run(tel, 950, columns, start=50)  # control thread keeps going while the flusher is stuck
+    grown = tel.stats().buffers_allocated
+    release.set()
+    stats = tel.close()
+    # 20 batches, pool of 1 + 3 spares, the first one in flight: the rest had to be grown
+    assert grown >= 20 - 4
+    assert stats.rows_recorded == stats.rows_written == 1000
+    _check_series(rrd, columns, 1000)
+
+
+def test_close_is_idempotent_and_record_after_close_is_ignored(tmp_path: Path) -> None:
+    rrd = tmp_path / "idem.rrd"
+    columns = ("servo/position",)
+    tel = Telemetry(RrdSink(rrd), recording_name="idem", n=1, period_s=PERIOD_S)
+    _run(tel, 10, columns)
+    first = tel.close()
+    size = rrd.stat().st_size
+    second = tel.close()
+    tel.record(10, 10 * PERIOD_S, {"servo/position": 1.0})
+    tel.log_event(10, 10 * PERIOD_S, "late", "INFO")
+    assert first == second and tel.closed
+    assert tel.stats().rows_after_close == 1
+    assert rrd.stat().st_size == size
+    _check_series(rrd, columns, 10)
+
+
+def test_exception_in_the_loop_still_leaves_a_complete_file(tmp_path: Path) -> None:
+    rrd = tmp_path / "exc.rrd"
+    columns = ("servo/position", "servo/error")
+    with pytest.raises(ZeroDivisionError):
+        with Telemetry(RrdSink(rrd), recording_name="exc", n=1, period_s=PERIOD_S) as tel:
+            for i in range(10_000):
+                tel.record(i, i * PERIOD_S, {c: _value(i, j) for j, c in enumerate(columns)})
+                if i == 700:
+                    _ = 1 / 0
+    _check_series(rrd, columns, 701)
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, os
+    from hil.telemetry import RrdSink, Telemetry
+    mode, rrd = sys.argv[1], sys.argv[2]
+    tel = Telemetry(RrdSink(rrd), recording_name=mode, n=1, period_s=0.002)
+    try:
+        for i in range(2000):
+            tel.record(i, i * 0.002, {"servo/position": i * 0.5, "servo/error": i * 0.5 + 1000.0})
+            if i == 1499:
+                if mode == "sigint":
+                    print("ready", flush=True)
+                    sys.stdin.readline()  # the parent sends SIGINT while we wait here
+                elif mode == "atexit":
+                    raise SystemExit(3)  # no close(): the atexit hook must finalise the file
+    finally:
+        if mode == "sigint":
+            tel.close()
+    """
+)
+
+
+@pytest.mark.parametrize("mode", ["sigint", "atexit"])
+def test_process_exit_paths_leave_a_complete_file(tmp_path: Path, mode: str) -> None:
+    rrd = tmp_path / f"{mode}.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, mode, str(rrd)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        if mode == "sigint":
+            assert proc.stdout is not None
+            assert proc.stdout.readline().strip() == "ready"
+            proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    # SystemExit(3); an uncaught KeyboardInterrupt makes Python exit by SIGINT itself
+    expected_rc = 3 if mode == "atexit" else -signal.SIGINT
+    assert proc.returncode == expected_rc, err
+    # periods 0..1499 were recorded before the interruption
+    _check_series(rrd, ("servo/position", "servo/error"), 1500)
+
+
+def test_spawn_without_display_fails_fast_with_a_clear_reason(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    if sys.platform in ("darwin", "win32"):
+        pytest.skip("these platforms always have a display")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    start = time.monotonic()
+    with pytest.raises(TelemetryError, match="no display") as info:
+        SpawnViewerSink()
+    assert time.monotonic() - start < 1.0
+    assert isinstance(info.value, HilError) and isinstance(info.value, RuntimeError)
+    with pytest.raises(TelemetryError, match="--serve-web"):
+        make_sink(spawn=True)
+
+
+def test_make_sink_combinations(tmp_path: Path) -> None:
+    assert make_sink() is None
+    single = make_sink(tmp_path / "a.rrd")
+    assert isinstance(single, RrdSink) and single.description == str(tmp_path / "a.rrd")
+    assert single.path == tmp_path / "a.rrd"
+    both = MultiSink(RrdSink(tmp_path / "b.rrd"), RrdSink(tmp_path / "c.rrd"))
+    tel = Telemetry(both, recording_name="tee", n=1, period_s=PERIOD_S)
+    _run(tel, 20, ("servo/position",))
+    tel.close()
+    for name in ("b.rrd", "c.rrd"):
+        _check_series(tmp_path / name, ("servo/position",), 20)
+
+
+def test_invalid_arguments_are_rejected(tmp_path: Path) -> None:
+    with pytest.raises(TelemetryError, match="batch_size"):
+        Telemetry(RrdSink(tmp_path / "x.rrd"), recording_name="x", n=1, period_s=PERIOD_S,
+                  batch_size=0)
+    with pytest.raises(TelemetryError, match="duplicate"):
+        Telemetry(RrdSink(tmp_path / "y.rrd"), recording_name="y", n=1, period_s=PERIOD_S,
+                  columns=["servo/error", "servo/error"])
+    with pytest.raises(TelemetryError, match="reserved"):
+        Telemetry(RrdSink(tmp_path / "z.rrd"), recording_name="z", n=1, period_s=PERIOD_S,
+                  columns=[paths.EVENTS])
+
+
+def test_to_toml_round_trips_through_tomllib() -> None:
+    config: dict[str, Any] = {
+        "title": "line1\nline2 \"quoted\" \\ tab\t ü θ̂",
+        "flag": True,
+        "count": -3,
+        "gain": 1e-05,
+        "limits": [-math.inf, math.inf],
+        "nested": {"deeper": {"x": 1.5, "names": ["a", "b"]}, "y": 2},
+        "empty": {},
+        "weird key.with dots": 1,
+        "np": {"scalar": np.float64(0.25), "vector": np.array([1.0, 2.0])},
+    }
+    parsed = tomllib.loads(to_toml({**config, "omitted": None}))
+    expected = {**config, "np": {"scalar": 0.25, "vector": [1.0, 2.0]}}
+    assert parsed == expected
+    assert math.isnan(tomllib.loads(to_toml({"v": float("nan")}))["v"])
+
+
+def test_torque_and_theta_paths() -> None:
+    assert paths.torque_path(1) == "servo/torque/u1"
+    assert paths.theta_path(0) == "adaptive/theta/0"
+    with pytest.raises(ValueError):
+        paths.torque_path(0)
+    std = paths.standard_paths(4, num_theta=2)
+    assert len(std) == len(set(std))
+    assert [p for p in std if p.startswith("servo/torque/")] == [
+        f"servo/torque/u{j}" for j in range(1, 5)
+    ]
+    assert all(p.startswith("servo/") for p in std[:3])
