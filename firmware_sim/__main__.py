@@ -1,0 +1,289 @@
+"""``python -m firmware_sim``: the drive emulator as its own process on a chosen bus.
+
+Examples::
+
+    python -m firmware_sim --transport pty --pace realtime          # an slcan adapter on a pty
+    python -m firmware_sim --transport socketcand --pace realtime   # socketcand on 127.0.0.1
+    python -m firmware_sim --transport socketcan -c vcan0           # any python-can interface
+
+The first line on stdout names the endpoint to connect to, machine-readable, then flushed::
+
+    ENDPOINT slcan /dev/pts/7
+    ENDPOINT socketcand 127.0.0.1 40123 vcan0
+    ENDPOINT socketcan vcan0
+
+(``ENDPOINT <python-can interface> <channel...>``). SIGINT/SIGTERM (or ``--duration`` of control
+time) stop it: torque off, a final Status frame, then one line ``COUNTERS {json}`` with the
+firmware, emulator and fault-injection counters, and exit code 0. Exit code 2: bad options.
+``hil emulate`` is the same command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+from typing import Any
+
+import can
+
+from drivers.errors import HilError
+from firmware_sim.emulator import Emulator
+from firmware_sim.faults import FaultConfig, FaultInjector
+from firmware_sim.firmware import DriveFirmware, EncoderPlant, OutputEncoder, PlantFactory
+
+__all__ = ["add_arguments", "main", "make_plant_factory", "run"]
+
+EXIT_OK = 0
+EXIT_FAULT = 1
+EXIT_CONFIG = 2
+
+PRESETS = ("DMB1045",)
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from err
+
+
+def _interval(text: str) -> tuple[float, float]:
+    try:
+        start, end = (float(v) for v in text.split(":"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected START_S:END_S, got {text!r}") from err
+    if not end > start:
+        raise argparse.ArgumentTypeError(f"empty interval {text!r}")
+    return start, end
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the emulator's options to ``parser`` (shared by ``hil emulate``)."""
+    bus = parser.add_argument_group("bus")
+    bus.add_argument("--transport", "-i", default="pty",
+                     help="pty (slcan adapter on a pseudo-terminal), socketcand (TCP hub on "
+                          "127.0.0.1), virtual, or any python-can interface name (default: pty)")
+    bus.add_argument("--channel", "-c", default=None,
+                     help="channel for virtual / python-can interfaces; socketcand bus name "
+                          "(default vcan0)")
+    bus.add_argument("--bitrate", "-b", type=int, default=None, help="bit rate, bit/s")
+    bus.add_argument("--port", type=int, default=0,
+                     help="socketcand TCP port on 127.0.0.1 (default: any free port)")
+    bus.add_argument("--node", type=int, default=1, help="drive node id 0..15 (default 1)")
+
+    drive = parser.add_argument_group("drive")
+    drive.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime")
+    drive.add_argument("--period-s", type=float, default=0.002, help="control period T, s")
+    drive.add_argument("--n", type=int, default=3, help="sub-period setpoints per period")
+    drive.add_argument("--torque-limit-nm", type=float, default=30.0)
+    drive.add_argument("--watchdog-periods", type=int, default=5)
+    drive.add_argument("--duration", type=float, default=None,
+                       help="stop after this much control time, s (default: until a signal)")
+    drive.add_argument("--lockstep-timeout-s", type=float, default=1.0,
+                       help="lockstep: wall-clock wait for an expected setpoint (then a miss)")
+    drive.add_argument("--idle-period-s", type=float, default=None,
+                       help="lockstep: wall-clock period while no setpoint is expected")
+    drive.add_argument("--guard-s", type=float, default=None,
+                       help="realtime: the setpoint window closes this long before the boundary")
+
+    plant = parser.add_argument_group("plant")
+    plant.add_argument("--preset", choices=PRESETS, default="DMB1045")
+    plant.add_argument("--no-friction", action="store_true")
+    plant.add_argument("--no-current-lag", action="store_true")
+    plant.add_argument("--tf-num", type=_floats, default=None,
+                       help="instead of the motor: LTI plant G(s) numerator (descending powers, "
+                            "output in rad), e.g. 43.48")
+    plant.add_argument("--tf-den", type=_floats, default=None, help="G(s) denominator, e.g. 1,0,0")
+
+    faults = parser.add_argument_group("fault injection")
+    faults.add_argument("--seed", type=int, default=0)
+    faults.add_argument("--drop-rate", type=float, default=0.0, help="both directions")
+    faults.add_argument("--drop-rx", type=float, default=None, help="host -> drive")
+    faults.add_argument("--drop-tx", type=float, default=None, help="drive -> host")
+    faults.add_argument("--latency-s", type=float, default=0.0)
+    faults.add_argument("--jitter-s", type=float, default=0.0)
+    faults.add_argument("--duplicate-rate", type=float, default=0.0)
+    faults.add_argument("--corrupt-rate", type=float, default=0.0)
+    faults.add_argument("--glitch-rate", type=float, default=0.0)
+    faults.add_argument("--glitch-counts", type=int, default=1000)
+    faults.add_argument("--bus-off", type=_interval, action="append", default=[],
+                        metavar="START_S:END_S")
+    faults.add_argument("--fault-at-s", type=float, default=None)
+
+
+def make_plant_factory(
+    *,
+    preset: str = "DMB1045",
+    friction: bool = True,
+    current_lag: bool = True,
+    tf_num: Sequence[float] | None = None,
+    tf_den: Sequence[float] | None = None,
+    seed: int = 0,
+) -> PlantFactory:
+    """A :data:`PlantFactory` for a motor preset or, with ``tf_num``/``tf_den``, an LTI plant.
+
+    The LTI plant's output is read as an angle in rad by a 655,360 counts/rev encoder
+    (:class:`~firmware_sim.firmware.OutputEncoder`).
+    """
+    if (tf_num is None) != (tf_den is None):
+        raise ValueError("give both tf_num and tf_den, or neither")
+    if tf_num is not None and tf_den is not None:
+        from firmware_sim.plant import LtiPlant
+
+        num, den = list(tf_num), list(tf_den)
+
+        def lti(period_s: float, n: int) -> EncoderPlant:
+            return OutputEncoder(LtiPlant(num, den, period_s=period_s, n=n))
+
+        return lti
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    from firmware_sim.motor import DMB1045, MotorPlant
+
+    def motor(period_s: float, n: int) -> EncoderPlant:
+        return MotorPlant(DMB1045, period_s=period_s, n=n, seed=seed, friction=friction,
+                          current_lag=current_lag)
+
+    return motor
+
+
+def _fault_config(args: argparse.Namespace) -> FaultConfig:
+    drop_rx = args.drop_rx if args.drop_rx is not None else args.drop_rate
+    drop_tx = args.drop_tx if args.drop_tx is not None else args.drop_rate
+    return FaultConfig(
+        seed=args.seed, drop_rx=drop_rx, drop_tx=drop_tx, latency_s=args.latency_s,
+        jitter_s=args.jitter_s, duplicate_rate=args.duplicate_rate,
+        corrupt_rate=args.corrupt_rate, glitch_rate=args.glitch_rate,
+        glitch_counts=args.glitch_counts, bus_off=tuple(args.bus_off),
+        fault_at_s=args.fault_at_s,
+    )
+
+
+def _open_transport(args: argparse.Namespace) -> tuple[can.BusABC, str, list[Any]]:
+    """Open the drive's bus; return it, the ENDPOINT text and objects to close after it."""
+    transport = args.transport
+    if transport == "pty":
+        from drivers.transports import SlcanPtyEndpoint
+
+        kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
+        endpoint = SlcanPtyEndpoint(**kwargs)
+        return endpoint, f"slcan {endpoint.channel}", []
+    if transport == "socketcand":
+        from drivers.transports.socketcand_hub import SocketcandHub
+
+        channel = args.channel or "vcan0"
+        hub = SocketcandHub(host="127.0.0.1", port=args.port, channel=channel)
+        port = hub.address[1]
+        return hub.local_bus(), f"socketcand 127.0.0.1 {port} {channel}", [hub]
+    if transport == "virtual":
+        channel = args.channel or "drive"
+        return can.Bus(interface="virtual", channel=channel), f"virtual {channel}", []
+    from drivers.bus import open_bus
+
+    bus = open_bus(transport, args.channel, args.bitrate)
+    return bus, f"{transport} {bus.channel_info if args.channel is None else args.channel}", []
+
+
+def _validate(args: argparse.Namespace) -> str | None:
+    if not 0 <= args.node <= 15:
+        return f"--node must be 0..15, got {args.node}"
+    if not (math.isfinite(args.period_s) and args.period_s > 0.0):
+        return f"--period-s must be > 0, got {args.period_s}"
+    if not 1 <= args.n <= 14:
+        return f"--n must be 1..14, got {args.n}"
+    if args.watchdog_periods < 1:
+        return f"--watchdog-periods must be >= 1, got {args.watchdog_periods}"
+    if not args.torque_limit_nm > 0.0:
+        return f"--torque-limit-nm must be > 0, got {args.torque_limit_nm}"
+    if args.duration is not None and not args.duration > 0.0:
+        return f"--duration must be > 0, got {args.duration}"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the emulator from parsed options; returns the exit code."""
+    problem = _validate(args)
+    if problem is not None:
+        print(f"firmware_sim: error: {problem}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        faults = FaultInjector(_fault_config(args))
+        factory = make_plant_factory(
+            preset=args.preset, friction=not args.no_friction,
+            current_lag=not args.no_current_lag, tf_num=args.tf_num, tf_den=args.tf_den,
+            seed=args.seed,
+        )
+        plant = factory(args.period_s, args.n)
+    except (ValueError, HilError) as err:
+        print(f"firmware_sim: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    firmware = DriveFirmware(
+        args.node, plant, period_s=args.period_s, n=args.n,
+        torque_limit_nm=args.torque_limit_nm, watchdog_periods=args.watchdog_periods,
+        faults=faults, plant_factory=factory,
+    )
+    try:
+        bus, endpoint, extra = _open_transport(args)
+    except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
+        print(f"firmware_sim: error: cannot open transport {args.transport!r}: {err}",
+              file=sys.stderr)
+        return EXIT_FAULT
+    emulator = Emulator(
+        bus, firmware, pace=args.pace, guard_s=args.guard_s,
+        lockstep_timeout_s=args.lockstep_timeout_s, idle_period_s=args.idle_period_s,
+    )
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    print(f"ENDPOINT {endpoint}", flush=True)
+    code = EXIT_OK
+    try:
+        emulator.run(duration_s=args.duration, stop=stop)
+    except (OSError, can.CanError, HilError) as err:
+        print(f"firmware_sim: error: {err}", file=sys.stderr)
+        code = EXIT_FAULT
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        report = {
+            "firmware": firmware.counters.as_dict(),
+            "emulator": emulator.counters.as_dict(),
+            "faults": faults.counters.as_dict(),
+            "state": int(firmware.state),
+            "fault_code": int(firmware.fault_code),
+            "periods": firmware.period_index + 1,
+            "encoder_counts": int(firmware.plant.encoder_counts()),
+        }
+        try:
+            bus.shutdown()
+        finally:
+            for obj in extra:
+                obj.close()
+        print(f"COUNTERS {json.dumps(report, sort_keys=True)}", flush=True)
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run; returns the exit code."""
+    parser = argparse.ArgumentParser(
+        prog="python -m firmware_sim", description=(__doc__ or "").splitlines()[0]
+    )
+    add_arguments(parser)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: usage errors exit 2
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_CONFIG
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+"""``hil emulate``: run the drive-firmware emulator as its own process on a chosen bus.
+
+The same command as ``python -m firmware_sim`` (same options, same ``ENDPOINT`` line on
+stdout, same exit codes); see :mod:`firmware_sim.__main__`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from firmware_sim.__main__ import add_arguments, run
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``emulate`` subcommand to the ``hil`` parser."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "emulate",
+        help="run the drive emulator (firmware + motor) on a pty, socketcand or CAN interface",
+        description="Run the drive-firmware emulator as its own process. Prints "
+        "'ENDPOINT <interface> <channel...>' on the first stdout line.",
+    )
+    add_arguments(parser)
+    parser.set_defaults(func=run)
