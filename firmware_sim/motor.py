@@ -386,6 +386,9 @@ class MotorPlant:
         """
         if len(torques_nm) != self._n:
             raise PlantError(f"torques_nm: need {self._n} values, got {len(torques_nm)}")
+        if type(torques_nm) is np.ndarray:
+            torques_nm = torques_nm.tolist()  # python floats are ~3x faster below
+        start_index = self._sub_index
         limit = self._limit
         lag = self._lag
         friction = self._friction
@@ -405,6 +408,7 @@ class MotorPlant:
                 u = -limit
                 clamped = True
             elif u != u:
+                self._sub_index = start_index
                 raise PlantError("torques_nm: NaN torque")
             if not friction:
                 f = load

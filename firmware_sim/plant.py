@@ -361,7 +361,7 @@ class LtiPlant:
         if len(u) != n:
             raise PlantError(f"u: need {n} sub-period inputs, got {len(u)}")
         hist = self._hist
-        hist.extend(u)
+        hist.extend(u.tolist() if type(u) is np.ndarray else u)
         window = hist[: n + 1]
         del hist[:n]
         if self.input_hook is None:

@@ -137,8 +137,19 @@ def test_torque_clamp_and_flag() -> None:
     assert not m.clamped
     m.advance([0.0, -1e9])
     assert m.clamped
+    t_before, th_before = m.time_s, m.position_rad
     with pytest.raises(PlantError, match="NaN"):
-        m.advance([math.nan, 0.0])
+        m.advance([0.0, math.nan])
+    assert (m.time_s, m.position_rad) == (t_before, th_before)  # nothing applied
+
+
+def test_ndarray_input_same_as_list() -> None:
+    a = MotorPlant(DMB1045, period_s=T_S, n=2)
+    b = MotorPlant(DMB1045, period_s=T_S, n=2)
+    rng = np.random.default_rng(5)
+    for row in rng.uniform(-2.0, 2.0, (200, 2)):
+        assert a.advance(row) == b.advance(row.tolist())
+    assert type(a.position_rad) is float
 
 
 def test_load_inertia_step_changes_acceleration_5x() -> None:
