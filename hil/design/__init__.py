@@ -30,20 +30,37 @@ from hil.design.poly import (
     ptrim,
     pzeros,
 )
+from hil.design.relocation import (
+    PulseTransferFunction,
+    filter_tf,
+    filtered_pulse_tf,
+    numerator_series_31,
+    relocation_filter,
+    relocation_filter_for_plant,
+    sample_zero_series,
+    zoh_pulse_tf,
+)
+from hil.design.zero_assignment import feedforward_compensators, input_difference_compensators
 
 __all__ = [
     "ComplexArray",
     "FloatArray",
     "LimitingZeroModel",
     "NDelayModel",
+    "PulseTransferFunction",
     "as_poly",
     "continuous_tf",
     "convolution_matrix",
+    "feedforward_compensators",
+    "filter_tf",
+    "filtered_pulse_tf",
+    "input_difference_compensators",
     "limiting_zero_coefficients",
     "limiting_zero_model",
     "limiting_zero_polys",
     "limiting_zero_scale",
     "ndelay_model",
+    "numerator_series_31",
     "padd",
     "pdeg",
     "pdivmod",
@@ -56,6 +73,10 @@ __all__ = [
     "psub",
     "ptrim",
     "pzeros",
+    "relocation_filter",
+    "relocation_filter_for_plant",
+    "sample_zero_series",
     "solve_bezout",
     "solve_diophantine",
+    "zoh_pulse_tf",
 ]

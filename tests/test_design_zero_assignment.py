@@ -1,0 +1,131 @@
+"""Zero assignment (Mizuno 2007 eqs. 20-21) and the input-difference compensators (eqs. 29-34)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from hil.design.limiting_zeros import limiting_zero_model, limiting_zero_polys
+from hil.design.ndelay import ndelay_model
+from hil.design.poly import FloatArray, padd, pdivmod, pequal, pmul, psub
+from hil.design.zero_assignment import feedforward_compensators, input_difference_compensators
+from hil.errors import DesignError
+
+NUM49 = [1.0, 5.0]
+DEN49 = [1.0, 10.0, 35.0, 50.0, 24.0]
+
+
+def _sum_gb(gs: list[FloatArray], bs: list[FloatArray]) -> FloatArray:
+    total = np.zeros(1)
+    for g, b in zip(gs, bs, strict=True):
+        total = padd(total, pmul(g, b))
+    return total
+
+
+def _divisible(x: FloatArray, omega: FloatArray, size: float) -> bool:
+    _, rem = pdivmod(x, omega)
+    return float(np.max(np.abs(rem))) <= 1e-9 * size
+
+
+def _sinusoid_model(omega_rad_s: float, period_s: float) -> FloatArray:
+    return np.array([1.0, -2.0 * np.cos(omega_rad_s * period_s), 1.0])
+
+
+def test_dd_motor_gains_have_opposite_signs_and_the_fix_equalizes_them() -> None:
+    # n = r = 2, B* = 1, c = T^2/8 (eq. 51): eq. (21) gives g_1 = 3/(8c), g_2 = -1/(8c).
+    # Eqs. (29)-(34) with Omega = 1 - z^-1: G_1 = (5 - 3 z^-1)/(16c), G_2 = (1 + z^-1)/(16c)
+    # (worked by hand: T_1 = -T_2 = -1/(16 c^2)); both equal 1/(8c) at z = 1.
+    t = 0.002
+    c = t**2 / 8
+    b_l = limiting_zero_polys(2, 2, t)
+    g1, g2 = feedforward_compensators(b_l, [1.0])
+    np.testing.assert_allclose([g1[0] * c, g2[0] * c], [3 / 8, -1 / 8], rtol=1e-12)
+    h1, h2 = input_difference_compensators(b_l, [1.0])
+    np.testing.assert_allclose(h1 * 16 * c, [5.0, -3.0], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(h2 * 16 * c, [1.0, 1.0], rtol=1e-10, atol=1e-10)
+    assert pequal(_sum_gb([h1, h2], b_l), [1.0], rtol=1e-10)
+
+
+@pytest.mark.parametrize(("r", "n"), [(1, 1), (2, 2), (2, 3), (3, 3), (3, 4), (4, 2), (4, 4)])
+def test_feedforward_identity(r: int, n: int) -> None:
+    b_l = limiting_zero_polys(r, n, 0.03)
+    b_star = [1.0, -0.4][:r]  # deg B* <= r - 1
+    gs = feedforward_compensators(b_l, b_star)
+    assert pequal(_sum_gb(gs, b_l), b_star, rtol=1e-10)
+    assert all(g.size == 1 for g in gs) == (n >= r)  # errata: scalar gains iff n >= r
+
+
+@pytest.mark.parametrize(("r", "n"), [(2, 2), (2, 3), (3, 3), (3, 2), (4, 4)])
+@pytest.mark.parametrize("omega_kind", ["step", "sine"])
+def test_identity_kept_and_differences_divisible_by_omega(r: int, n: int, omega_kind: str) -> None:
+    t = 0.03
+    omega = np.array([1.0, -1.0]) if omega_kind == "step" else _sinusoid_model(2.0, t)
+    b_l = limiting_zero_polys(r, n, t)
+    b_star = [1.0]
+    gs = input_difference_compensators(b_l, b_star, omega=omega)
+    # eq. (30): the assigned zeros are unchanged
+    assert pequal(_sum_gb(gs, b_l), b_star, rtol=1e-9)
+    size = max(float(np.max(np.abs(g))) for g in gs)
+    for j in range(1, n):
+        # eq. (33) with equal B_jN: G_{j-1} - G_j has Omega as a factor
+        assert _divisible(psub(gs[j - 1], gs[j]), omega, size)
+    if n >= 2:
+        g0 = feedforward_compensators(b_l, b_star)
+        # without the fix the differences are not divisible (the problem section 4 solves)
+        assert not all(
+            _divisible(psub(g0[j - 1], g0[j]), omega, max(float(np.max(np.abs(g))) for g in g0))
+            for j in range(1, n)
+        )
+
+
+def test_with_fitted_b_n_the_inputs_settle_to_equal_values() -> None:
+    # plant (49), n = 3, r = 3, T = 0.03: B_jN differ per channel; step v(i) = 1.
+    t = 0.03
+    lz = limiting_zero_model(ndelay_model(NUM49, DEN49, t, 3), 3)
+    b_l, b_n = list(lz.b_l), list(lz.b_n)
+    gs = input_difference_compensators(b_l, [1.0], b_n=b_n)
+    assert pequal(_sum_gb(gs, b_l), [1.0], rtol=1e-9)
+    size = max(float(np.max(np.abs(pmul(g, b)))) for g in gs for b in b_n)
+    for j in range(1, 3):
+        cross = psub(pmul(gs[j - 1], b_n[j]), pmul(gs[j], b_n[j - 1]))
+        assert _divisible(cross, np.array([1.0, -1.0]), size)
+    v = np.ones(400)
+    u = np.array([lfilter(g, bn, v) for g, bn in zip(gs, b_n, strict=True)])  # eq. (20)
+    spread = np.ptp(u[:, -1]) / np.max(np.abs(u[:, -1]))
+    assert spread < 1e-9
+    g0 = feedforward_compensators(b_l, [1.0])
+    u0 = np.array([lfilter(g, bn, v) for g, bn in zip(g0, b_n, strict=True)])
+    assert np.ptp(u0[:, -1]) / np.max(np.abs(u0[:, -1])) > 0.1  # the unfixed inputs alternate
+
+
+def test_sine_reference_differences_vanish() -> None:
+    # Omega = 1 - 2 cos(wT) z^-1 + z^-2: for v a sinusoid of w, u_j - u_{j+1} -> 0
+    t, w = 0.03, 2.0
+    omega = _sinusoid_model(w, t)
+    b_l = limiting_zero_polys(3, 3, t)
+    gs = input_difference_compensators(b_l, [1.0], omega=omega)
+    v = np.sin(w * t * np.arange(300))
+    u = np.array([lfilter(g, [1.0], v) for g in gs])
+    diff = np.abs(u[0, 50:] - u[1, 50:]) + np.abs(u[1, 50:] - u[2, 50:])
+    assert np.max(diff) <= 1e-8 * np.max(np.abs(u))
+
+
+def test_omega_sharing_a_limiting_zero_is_rejected() -> None:
+    # n = 3, r = 2: Omega = B_1L / c has the zero of B_1L, where P_2 and P_3 vanish.
+    b_l = limiting_zero_polys(2, 3, 0.01)
+    omega = b_l[0] / b_l[0][0]
+    with pytest.raises(DesignError):
+        input_difference_compensators(b_l, [1.0], omega=omega)
+
+
+def test_single_channel_and_constant_omega_return_the_plain_solution() -> None:
+    b_l = limiting_zero_polys(1, 1, 0.01)
+    (g,) = input_difference_compensators(b_l, [1.0])
+    np.testing.assert_allclose(g, [1.0 / 0.01], rtol=1e-12)
+    b_l2 = limiting_zero_polys(2, 2, 0.01)
+    same = input_difference_compensators(b_l2, [1.0], omega=[1.0])
+    for g1, g2 in zip(same, feedforward_compensators(b_l2, [1.0]), strict=True):
+        assert pequal(g1, g2)
+    with pytest.raises(DesignError):
+        input_difference_compensators(b_l2, [1.0], b_n=[[1.0]])
