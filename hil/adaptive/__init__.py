@@ -1,1 +1,20 @@
-"""Estimators and control laws as clock-free objects."""
+"""Estimators and control laws as clock-free objects.
+
+Public API: :class:`ControlLaw` (the protocol every law implements), :class:`Rls`
+(Mizuno eqs. 38-41 with safeguards), :class:`NDelayMracs` (Mizuno sections 3-5) and
+:class:`RelocatedZeroAmf` (Sogo section 4).
+"""
+
+from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
+from hil.adaptive.mracs import NDelayMracs, limiting_zero_design, theta_from_polynomials
+from hil.adaptive.rls import Rls
+
+__all__ = [
+    "ControlLaw",
+    "FloatArray",
+    "NDelayMracs",
+    "Rls",
+    "TelemetryValue",
+    "limiting_zero_design",
+    "theta_from_polynomials",
+]
