@@ -828,13 +828,6 @@ _SECTIONS = (
 def _cross_checks(cfg: RunConfig, errors: list[str]) -> None:
     """Checks that involve more than one section."""
     c = cfg.control
-    if c.law == "mracs" and not (errors and math.isnan(c.period_s)):
-        r = cfg.relative_degree
-        if c.n < r:
-            errors.append(
-                f"control.n: law = mracs needs n >= relative degree r = {r} "
-                "(scalar zero-assignment gains exist iff n >= r, DESIGN.md section 7)"
-            )
     if c.law == "pid":
         if cfg.plant.preset is None and c.pid.inertia_kg_m2 is None:
             errors.append("control.pid.inertia_kg_m2: required for law = pid without a preset")

@@ -122,6 +122,8 @@ class Controller:
         self._count = 0
         self.clamped_periods = 0
         self.last_u: FloatArray = np.zeros(self.n)
+        #: The last output as a list of floats (what the loop sends; no numpy conversion).
+        self.last_u_list: list[float] = [0.0] * self.n
 
     # ---------------------------------------------------------------- reference
     @property
@@ -151,44 +153,47 @@ class Controller:
             The n sub-period inputs to send (input units), clamped and, with
             ``quantize_mnm``, on the mN·m grid.
         """
-        u = self.law.step(y, self.y_m(i + self.delay_periods))
+        k = i + self.delay_periods
+        ref = self._ref_list
+        u = self.law.step(y, (ref[k] if k <= self._last else ref[-1]) + self._offset)
+        ul: list[float] = u.tolist()
         lim = self.torque_limit_nm
-        changed = False
-        clamped = False
-        n = self.n
         if lim is not None or self.quantize_mnm:
-            for j in range(n):
-                v = float(u[j])
+            changed = False
+            clamped = False
+            quant = self.quantize_mnm
+            for j, v in enumerate(ul):
                 w = v
                 if lim is not None:
                     if w > lim:
                         w, clamped = lim, True
                     elif w < -lim:
                         w, clamped = -lim, True
-                if self.quantize_mnm and math.isfinite(w):
+                if quant and w - w == 0.0:  # finite
                     w = _round_mnm(w)
                 if w != v:
-                    if not changed:
-                        u = np.array(u, dtype=float)
-                        changed = True
-                    u[j] = w
+                    ul[j] = w
+                    changed = True
             if changed:
-                self.law.record_applied(u.tolist())
-        if clamped:
-            self.clamped_periods += 1
+                u = np.array(ul)
+                self.law.record_applied(ul)
+            if clamped:
+                self.clamped_periods += 1
         self.last_u = u
+        self.last_u_list = ul
         # ------------------------------------------------------------ metrics
         if i >= self.metric_start and (self.metric_end is None or i < self.metric_end):
-            e = y - self.y_m(i)
+            e = y - ((ref[i] if i <= self._last else ref[-1]) + self._offset)
             self._sum_e2 += e * e
             if abs(e) > self._max_e:
                 self._max_e = abs(e)
             self._count += 1
-            prev = float(u[0])
+            prev = ul[0]
+            mu = self._max_u
             a = abs(prev)
-            mu = self._max_u if self._max_u > a else a
-            for j in range(1, n):
-                cur = float(u[j])
+            if a > mu:
+                mu = a
+            for cur in ul[1:]:
                 du = prev - cur
                 self._sum_du2 += du * du
                 a = abs(cur)

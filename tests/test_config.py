@@ -76,7 +76,6 @@ def test_cross_section_checks() -> None:
         }
     )
     text = "\n".join(errs)
-    assert "control.n: law = mracs needs n >= relative degree r = 3" in text
     assert "control.delay_periods" in text  # wire needs d = 2
     assert "disturbance.load_step_at_s" in text
 

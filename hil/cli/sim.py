@@ -1,0 +1,129 @@
+"""``hil sim CONFIG.toml [--json] [--rrd FILE] [--duration S]``: offline closed-loop simulation.
+
+Prints a summary of the run (tracking error in the reference's units over the stated metric
+window, peak input, RMS of the sub-period input differences, divergence, final estimates);
+``--json`` prints the same as one JSON object. ``--rrd FILE`` also writes the trajectories to
+a Rerun recording (with the resolved configuration). Exit codes: 0 ok, 1 the run diverged,
+2 bad configuration (every bad field named).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+from hil.config import RunConfig, load_config
+from hil.sim import SimResult, simulate
+
+__all__ = ["register", "run", "write_rrd"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``sim`` subcommand to the ``hil`` parser."""
+    p = subparsers.add_parser(
+        "sim",
+        help="simulate a configuration offline (no bus)",
+        description=__doc__.splitlines()[0] if __doc__ else None,
+    )
+    p.add_argument("config", metavar="CONFIG.toml", help="run configuration (TOML)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--rrd", metavar="FILE", help="also write the run to a Rerun .rrd file")
+    p.add_argument(
+        "--duration", metavar="S", type=float, help="override sim.duration_s (seconds)"
+    )
+    p.set_defaults(func=run)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) or hasattr(value, "dtype"):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value
+
+
+def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
+    """Log a simulated run to a Rerun ``.rrd`` file through :mod:`hil.telemetry`.
+
+    Returns where the data went. Raises :class:`ImportError` if hil.telemetry is missing.
+    """
+    from hil.telemetry import RrdSink, Telemetry, paths
+
+    n = result.n
+    p = result.theta.shape[1] if result.theta.size else 0
+    columns = [
+        paths.SERVO_REFERENCE,
+        paths.SERVO_POSITION,
+        paths.SERVO_ERROR,
+        *(paths.torque_path(j) for j in range(1, n + 1)),
+        *(paths.theta_path(k) for k in range(p)),
+        paths.ADAPTIVE_TRACE_P,
+    ]
+    tel = Telemetry(
+        RrdSink(path),
+        recording_name=f"hil sim {cfg.source}",
+        n=n,
+        period_s=cfg.control.period_s,
+        config=cfg.to_dict(),
+        columns=columns,
+    )
+    try:
+        for i in range(result.periods):
+            row = [float(result.y_m[i]), float(result.y[i]), float(result.error[i])]
+            row.extend(float(v) for v in result.u[i])
+            if p:
+                row.extend(float(v) for v in result.theta[i])
+            row.append(float(result.trace_p[i]) if result.trace_p.size else math.nan)
+            tel.record_row(i, float(result.t[i]), row)
+    finally:
+        tel.close()
+    return tel.description
+
+
+def _text(result: SimResult, cfg: RunConfig) -> str:
+    w0, w1 = result.window_s
+    lines = [
+        f"hil sim {cfg.source}: law {result.law}, n = {result.n}, d = {result.delay_periods}"
+        f"{', wire model' if result.wire else ''}, {result.periods} periods of "
+        f"{cfg.control.period_s * 1e3:g} ms ({result.periods * cfg.control.period_s:g} s)",
+        f"  tracking error e = y - y_m over [{w0:g}, {w1:g}) s ({result.error_units}): "
+        f"rms {result.rms_error:.4g}, max {result.max_abs_error:.4g}",
+        f"  input ({result.input_units}): max |u| {result.max_abs_u:.4g}, "
+        f"rms sub-period difference {result.du_rms:.4g}, clamped periods "
+        f"{result.clamped_periods}",
+    ]
+    if result.theta_final:
+        lines.append("  theta_final: " + ", ".join(f"{v:.6g}" for v in result.theta_final))
+    lines.append(
+        "  DIVERGED: " + result.divergence if result.diverged else "  bounded (no divergence)"
+    )
+    lines.append(f"  simulated {result.realtime_factor:.0f}x real time")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``hil sim``; returns the exit code."""
+    cfg = load_config(args.config)
+    result = simulate(cfg, duration_s=args.duration)
+    summary = result.summary()
+    rrd_note = None
+    if args.rrd:
+        try:
+            rrd_note = write_rrd(result, cfg, args.rrd)
+        except ImportError as err:
+            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
+            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
+        summary["rrd"] = rrd_note
+    if args.json:
+        print(json.dumps(_jsonable(summary), indent=2))
+    else:
+        print(_text(result, cfg))
+        if rrd_note is not None:
+            print(f"  recording: {rrd_note}")
+    return 1 if result.diverged else 0

@@ -1,0 +1,311 @@
+"""Offline closed-loop simulation of a run configuration (``hil sim``).
+
+Timing models
+-------------
+Direct (``sim.wire = false``)
+    y(i) is the exact plant output at t = iT; u(i) = law(y(i), y_m(i + d)) is applied on
+    [iT, (i+1)T) (u_j on its T/n sub-interval): zero computation delay, d = 1, as in the
+    papers' simulations. If ``control.delay_periods`` exceeds 1 + (plant dead time in whole
+    periods), the extra periods are modelled as a transport delay of the input.
+Wire (``sim.wire = true``, d = 2)
+    The drive's double buffer exactly as the emulator plays it (DESIGN.md section 3): at
+    t_i = iT the drive latches the encoder, floor(θ·655,360/2π) counts (plus the plant's
+    encoder noise), which the controller converts to rad; the setpoint answering period i is
+    rounded to int16 mN·m (:func:`drivers.units.torque_nm_to_mnm` semantics), clamped to the
+    drive's torque limit, and played out over [(i+1)T, (i+2)T); during [0, T) the drive holds
+    zero torque. A lockstep run of the same configuration over the full protocol must give the
+    same trajectory to rounding.
+
+Metrics
+-------
+The tracking error is e(i) = y(i) − y_m(i) in output units (rad for the DD motor), evaluated
+over the window [``sim.metric_start_s``, ``sim.metric_end_s``) of the run.
+
+Divergence: a non-finite or too large output (|y| > ``sim.max_abs_y``) or input
+(|u| > ``sim.max_abs_u``) stops the run; the result is truncated there and flagged.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.motor import MotorPlant
+from hil.adaptive.base import ControlLaw, FloatArray
+from hil.config import RunConfig
+from hil.controller import Controller
+from hil.factory import build_law, build_plant, build_reference, effective_torque_limit, plant_tf
+
+__all__ = ["SimResult", "simulate"]
+
+_COUNTS_PER_REV = 655_360
+_RAD_PER_COUNT = 2.0 * math.pi / _COUNTS_PER_REV
+
+
+@dataclass
+class SimResult:
+    """Trajectories and summary of one simulated run.
+
+    Attributes
+    ----------
+    t : ndarray (N,)
+        Sample instants iT, s.
+    y, y_m, error : ndarray (N,)
+        Measured output, reference y_m(i), e(i) = y(i) − y_m(i); output units.
+    u : ndarray (N, n)
+        Sub-period inputs as computed (after clamp/quantisation), input units.
+    theta : ndarray (N, p)
+        Parameter estimates after each period (p = 0 if the law has none).
+    trace_p : ndarray (N,)
+        trace P after each period (NaN if the law has none).
+    rms_error, max_abs_error, max_abs_u, du_rms : float
+        Over the metric window (see :class:`hil.controller.ControllerMetrics`).
+    diverged : bool
+        The run was stopped by the divergence check (``divergence`` says why).
+    """
+
+    t: FloatArray
+    y: FloatArray
+    y_m: FloatArray
+    error: FloatArray
+    u: FloatArray
+    theta: FloatArray
+    trace_p: FloatArray
+    rms_error: float
+    max_abs_error: float
+    max_abs_u: float
+    du_rms: float
+    diverged: bool
+    divergence: str
+    theta_final: list[float]
+    error_units: str
+    input_units: str
+    window_s: tuple[float, float]
+    periods: int
+    clamped_periods: int
+    law: str
+    n: int
+    delay_periods: int
+    wire: bool
+    wall_time_s: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        """Simulated time / wall-clock time."""
+        sim_s = self.periods * (self.t[1] - self.t[0] if len(self.t) > 1 else 0.0)
+        return sim_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (the ``hil sim --json`` document)."""
+        return {
+            "rms_error": self.rms_error,
+            "max_abs_error": self.max_abs_error,
+            "max_abs_u": self.max_abs_u,
+            "du_rms": self.du_rms,
+            "diverged": self.diverged,
+            "divergence": self.divergence,
+            "theta_final": self.theta_final,
+            "error_units": self.error_units,
+            "input_units": self.input_units,
+            "window_s": list(self.window_s),
+            "periods": self.periods,
+            "clamped_periods": self.clamped_periods,
+            "law": self.law,
+            "n": self.n,
+            "delay_periods": self.delay_periods,
+            "wire": self.wire,
+            "realtime_factor": self.realtime_factor,
+            **self.extra,
+        }
+
+
+def _estimates(law: ControlLaw) -> tuple[list[float], float]:
+    tel = law.telemetry()
+    th = tel.get("theta")
+    tp = tel.get("trace_p")
+    theta = [] if th is None else [float(x) for x in np.atleast_1d(th)]
+    return theta, (math.nan if tp is None else float(np.asarray(tp)))
+
+
+def simulate(
+    cfg: RunConfig,
+    *,
+    duration_s: float | None = None,
+    law: ControlLaw | None = None,
+    record_estimates: bool = True,
+) -> SimResult:
+    """Simulate the closed loop described by ``cfg``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        Validated configuration.
+    duration_s : float, optional
+        Override ``sim.duration_s``.
+    law : ControlLaw, optional
+        Use this law instead of building one from the configuration.
+    record_estimates : bool
+        Record θ̂ and trace P every period (costs a ``telemetry()`` call per period).
+
+    Returns
+    -------
+    SimResult
+    """
+    if duration_s is not None:
+        cfg = cfg.with_duration(duration_s)
+    c = cfg.control
+    period_s = c.period_s
+    n = c.n
+    num_periods = cfg.num_periods
+    law = build_law(cfg) if law is None else law
+    d = law.delay_periods
+    ref = build_reference(cfg, num_periods + d + 1)
+    start_i = math.ceil(cfg.sim.metric_start_s / period_s - 1e-9)
+    end_s = cfg.sim.metric_end_s if cfg.sim.metric_end_s is not None else cfg.sim.duration_s
+    end_i = math.ceil(end_s / period_s - 1e-9)
+    wire = cfg.sim.wire
+    ctrl = Controller(
+        law,
+        ref,
+        torque_limit_nm=effective_torque_limit(cfg),
+        quantize_mnm=wire,
+        metric_start=start_i,
+        metric_end=end_i,
+    )
+    plant = build_plant(cfg)
+    is_motor = isinstance(plant, MotorPlant)
+
+    # Transport delay (periods) between the controller and the plant input.
+    dead_periods = math.floor(cfg.plant.dead_time_s / period_s + 1e-9)
+    transport = 1 if wire else max(0, c.delay_periods - 1 - dead_periods)
+    pending: list[list[float]] = [[0.0] * n for _ in range(transport)]
+    drive_limit = cfg.drive.torque_limit_nm if wire else math.inf
+
+    # Disturbances and plant change, as period indices.
+    dist = cfg.disturbance
+    torque_i = math.ceil(dist.torque_at_s / period_s - 1e-9) if dist.torque_nm else -1
+    change = cfg.plant.change
+    change_i = math.ceil(change.at_s / period_s - 1e-9) if change is not None else -1
+    rng = np.random.default_rng(cfg.sim.seed)
+    noise_std = dist.output_noise_std
+    noise = (
+        rng.standard_normal(num_periods) * noise_std
+        if noise_std > 0 and not (is_motor and wire)
+        else None
+    )
+
+    ys: list[float] = []
+    us: list[list[float]] = []
+    ths: list[list[float]] = []
+    tps: list[float] = []
+    theta0, _ = _estimates(law)
+    p = len(theta0)
+    rec = record_estimates and p > 0
+    telemetry = law.telemetry
+    max_y = cfg.sim.max_abs_y
+    max_u = cfg.sim.max_abs_u
+    diverged = ""
+    torque_dist = 0.0
+    step = ctrl.step
+    advance = plant.advance
+    encoder = plant.encoder_counts if isinstance(plant, MotorPlant) else None
+    output = plant.output
+    noise_list = noise.tolist() if noise is not None else None
+    t0 = time.perf_counter()
+    for i in range(num_periods):
+        # ---- measurement y(i)
+        if wire:
+            if encoder is not None:
+                counts = encoder()
+            else:
+                counts = math.floor(output() / _RAD_PER_COUNT)
+            y = counts * _RAD_PER_COUNT
+        else:
+            y = output()
+            if noise_list is not None:
+                y += noise_list[i]
+        if not (-max_y <= y <= max_y):
+            diverged = (
+                f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} at t = {i * period_s:g} s"
+            )
+            break
+        ys.append(y)
+        # ---- control
+        step(i, y)
+        u_list = ctrl.last_u_list
+        us.append(u_list)
+        if rec:
+            tel = telemetry()
+            ths.append(np.asarray(tel["theta"], dtype=float).tolist())
+            tp = tel.get("trace_p")
+            tps.append(math.nan if tp is None else float(np.asarray(tp)))
+        big = sum(map(abs, u_list))
+        if not big <= max_u:
+            big = max(abs(v) if v == v else math.inf for v in u_list)
+            if not big <= max_u:
+                diverged = (
+                    f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} at t = {i * period_s:g} s"
+                )
+                break
+        # ---- plant over [iT, (i+1)T)
+        if i == change_i and change is not None:
+            tf = plant_tf(cfg, changed=True)
+            plant.set_transfer_function(tf.num, tf.den)  # type: ignore[union-attr]
+        if i == torque_i:
+            torque_dist = dist.torque_nm
+            if is_motor:
+                plant.set_load_torque(torque_dist)  # type: ignore[union-attr]
+        if transport:
+            pending.append(u_list)
+            applied = pending.pop(0)
+        else:
+            applied = u_list
+        if wire:
+            applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
+        if torque_dist and not is_motor:
+            applied = [v + torque_dist for v in applied]
+        advance(applied)
+    wall = time.perf_counter() - t0
+
+    periods = len(us)
+    y_arr = np.asarray(ys[:periods], dtype=float)
+    u_arr = np.asarray(us, dtype=float).reshape(periods, n)
+    ym = ref[:periods].copy()
+    t = np.arange(periods, dtype=np.float64) * period_s
+    th_arr = np.asarray(ths, dtype=float).reshape(len(ths), p)
+    tp_arr = np.asarray(tps, dtype=float)
+    m = ctrl.metrics()
+    theta_final, _ = _estimates(law)
+    motor = cfg.plant.preset is not None
+    units = cfg.reference.units
+    return SimResult(
+        t=t,
+        y=y_arr,
+        y_m=ym,
+        error=y_arr - ym,
+        u=u_arr,
+        theta=th_arr,
+        trace_p=tp_arr,
+        rms_error=m.rms_error,
+        max_abs_error=m.max_abs_error,
+        max_abs_u=m.max_abs_u,
+        du_rms=m.du_rms,
+        diverged=bool(diverged),
+        divergence=diverged,
+        theta_final=theta_final,
+        error_units=units,
+        input_units="N·m" if motor else "plant input units",
+        window_s=(start_i * period_s, min(end_i, periods) * period_s),
+        periods=periods,
+        clamped_periods=m.clamped_periods,
+        law=c.law,
+        n=n,
+        delay_periods=d,
+        wire=wire,
+        wall_time_s=wall,
+    )
