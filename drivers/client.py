@@ -1,0 +1,617 @@
+"""Host-side drive client: connect, configure, enable, stream setpoints/feedback, torque-off.
+
+:class:`DriveClient` wraps an open python-can bus (see :func:`drivers.bus.open_bus`) and one
+drive node. Every wait is bounded by a timeout on ``bus.recv``; nothing sleeps. Frames that
+fail the CRC are dropped and counted (never returned); frames of other nodes and non-protocol
+traffic are skipped and counted; drive faults become :class:`~drivers.errors.DriveFault`
+carrying the fault code.
+
+Per period the loop calls :meth:`DriveClient.recv_feedback` then
+:meth:`DriveClient.send_setpoint`; both are kept lean (no logging, no allocation beyond the
+frame and the decoded message).
+
+Feedback sequence check: a Feedback whose seq equals or is behind (mod 256) the last accepted
+one is a duplicate/stale frame, dropped and counted; a jump forward counts the skipped frames
+as lost. After 3 consecutive stale frames the client resynchronises on the new sequence (the
+drive restarted its counter). Sequence tracking restarts on enable() and reset_fault().
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+
+import can
+
+from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout, FrameError
+from drivers.protocol import (
+    MAX_N,
+    Command,
+    CrcError,
+    DriveState,
+    FaultCode,
+    Feedback,
+    FeedbackFlags,
+    FieldRangeError,
+    Function,
+    HeartbeatDrive,
+    HeartbeatHost,
+    Message,
+    Opcode,
+    Result,
+    Status,
+    decode,
+    encode,
+    encode_setpoint,
+)
+from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm_sat
+
+__all__ = ["ClientCounters", "DriveClient"]
+
+_RESYNC_AFTER_STALE = 3
+_MAX_FRAMES_PAST_DEADLINE = 64
+_FAULT_FLAG = int(FeedbackFlags.FAULT)
+_KNOWN_FUNCTIONS = frozenset(int(f) for f in Function)
+
+
+@dataclass(slots=True)
+class ClientCounters:
+    """What the client saw and sent since construction (or :meth:`DriveClient.reset_counters`).
+
+    Attributes
+    ----------
+    tx : int
+        Frames sent.
+    tx_errors : int
+        Sends the bus refused.
+    rx : int
+        Frames of this node decoded successfully (any type).
+    feedback : int
+        Feedback frames accepted (returned by recv_feedback).
+    status : int
+        Status frames received.
+    heartbeats : int
+        HeartbeatDrive frames received.
+    crc_errors : int
+        Periodic frames of this node with a bad CRC-8 (dropped).
+    bad_frames : int
+        Frames of this node with a wrong length (dropped).
+    foreign_node_frames : int
+        Protocol frames addressed to/from other node ids (skipped).
+    other_frames : int
+        Non-protocol traffic: extended ids, unknown functions, remote and error frames.
+    ignored_frames : int
+        Host→drive frames of this node seen on the bus (another host, or an echo).
+    stale_feedback : int
+        Feedback with a duplicate or older seq (dropped).
+    lost_feedback : int
+        Feedback seqs skipped over (never received).
+    feedback_resyncs : int
+        Times the sequence tracking restarted after repeated stale frames.
+    skipped_feedback : int
+        Feedback consumed while waiting for a command reply or heartbeat.
+    torque_saturations : int
+        Setpoints in which at least one torque saturated the int16 mN·m range.
+    """
+
+    tx: int = 0
+    tx_errors: int = 0
+    rx: int = 0
+    feedback: int = 0
+    status: int = 0
+    heartbeats: int = 0
+    crc_errors: int = 0
+    bad_frames: int = 0
+    foreign_node_frames: int = 0
+    other_frames: int = 0
+    ignored_frames: int = 0
+    stale_feedback: int = 0
+    lost_feedback: int = 0
+    feedback_resyncs: int = 0
+    skipped_feedback: int = 0
+    torque_saturations: int = 0
+
+
+class DriveClient:
+    """Talk to one drive node over a python-can bus.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        An open bus (the client does not own it and never shuts it down).
+    node_id : int
+        Drive node id, 0..15 (default 1).
+
+    Notes
+    -----
+    Used as a context manager, the client sends torque-off on exit, whatever the exit path.
+    """
+
+    def __init__(self, bus: can.BusABC, node_id: int = 1) -> None:
+        if not 0 <= node_id <= 15:
+            raise FieldRangeError("node_id", f"{node_id!r} not in 0..15")
+        self._bus = bus
+        self._node = node_id
+        self._feedback_id = (Function.FEEDBACK << 4) | node_id
+        self.counters = ClientCounters()
+        self._token = 0
+        self._hb_counter = 0
+        self._last_fb_seq: int | None = None
+        self._stale_run = 0
+        self._unwrapper = Unwrapper()
+        self.last_status: Status | None = None
+        """The latest Status frame received (any reply or unsolicited)."""
+        self.last_heartbeat: HeartbeatDrive | None = None
+        """The latest HeartbeatDrive received."""
+        self.last_feedback: Feedback | None = None
+        """The latest Feedback accepted."""
+        self._period_s: float | None = None
+        self._n: int | None = None
+        self._torque_limit_nm: float | None = None
+        self._watchdog_periods: int | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def bus(self) -> can.BusABC:
+        """The bus the client talks on."""
+        return self._bus
+
+    @property
+    def node_id(self) -> int:
+        """The drive's node id."""
+        return self._node
+
+    @property
+    def n(self) -> int | None:
+        """Setpoints per period as configured by :meth:`configure` (None before)."""
+        return self._n
+
+    @property
+    def period_s(self) -> float | None:
+        """Period as configured (s), None before :meth:`configure`."""
+        return self._period_s
+
+    @property
+    def torque_limit_nm(self) -> float | None:
+        """Torque limit as configured (N·m), None before :meth:`configure`."""
+        return self._torque_limit_nm
+
+    @property
+    def watchdog_periods(self) -> int | None:
+        """Watchdog as configured (periods), None before :meth:`configure`."""
+        return self._watchdog_periods
+
+    @property
+    def state(self) -> int | None:
+        """Last drive state seen in a Status or heartbeat (a DriveState), None if none yet."""
+        status, hb = self.last_status, self.last_heartbeat
+        if status is None:
+            return None if hb is None else hb.state
+        return status.state
+
+    @property
+    def position_counts(self) -> int | None:
+        """Multi-turn encoder position of the last accepted Feedback (counts), None before."""
+        return self._unwrapper.counts if self._unwrapper.started else None
+
+    @property
+    def position_rad(self) -> float | None:
+        """Multi-turn position of the last accepted Feedback in rad, None before."""
+        return self._unwrapper.counts * RAD_PER_COUNT if self._unwrapper.started else None
+
+    def reset_counters(self) -> None:
+        """Zero every counter."""
+        self.counters = ClientCounters()
+
+    def reset_position(self, start_counts: int | None = None) -> None:
+        """Restart multi-turn tracking (next Feedback is taken near ``start_counts``)."""
+        self._unwrapper.reset(start_counts)
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> DriveClient:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.torque_off()
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, frame: can.Message) -> None:
+        try:
+            self._bus.send(frame)
+        except (can.CanError, OSError) as err:
+            self.counters.tx_errors += 1
+            raise BusError(
+                f"node {self._node}: bus refused frame id 0x{frame.arbitration_id:03X}: {err}"
+            ) from err
+        self.counters.tx += 1
+
+    def send_setpoint(self, seq: int, torques_nm: Sequence[float]) -> tuple[int, ...]:
+        """Send the n sub-period torques answering Feedback ``seq``.
+
+        Parameters
+        ----------
+        seq : int
+            Seq of the Feedback being answered (any int; sent mod 256).
+        torques_nm : sequence of float
+            u_1..u_n in N·m; ``n`` must match :meth:`configure` when it was called. Each is
+            rounded half away from zero to int16 mN·m and saturated (counted in
+            ``counters.torque_saturations``). n ≤ 3 goes in a classic frame, 4..14 in CAN FD.
+
+        Returns
+        -------
+        tuple[int, ...]
+            The mN·m values sent (what the drive plays out, before its own torque clamp).
+
+        Raises
+        ------
+        FieldRangeError
+            Wrong number of torques, or a NaN torque.
+        BusError
+            The bus refused the frame.
+        """
+        n = self._n
+        if n is not None and len(torques_nm) != n:
+            raise FieldRangeError("torques_nm", f"{len(torques_nm)} values, configured n = {n}")
+        saturated = False
+        values = []
+        for torque in torques_nm:
+            mnm, sat = torque_nm_to_mnm_sat(torque)
+            values.append(mnm)
+            saturated |= sat
+        if saturated:
+            self.counters.torque_saturations += 1
+        sent = tuple(values)
+        self._send(encode_setpoint(self._node, seq & 0xFF, sent))
+        return sent
+
+    def send_heartbeat(self) -> None:
+        """Send one HeartbeatHost (the drive faults if they stop; send at ~10 Hz).
+
+        Raises
+        ------
+        BusError
+            The bus refused the frame.
+        """
+        counter = self._hb_counter
+        self._hb_counter = (counter + 1) & 0xFF
+        self._send(encode(HeartbeatHost(counter), self._node))
+
+    # ------------------------------------------------------------------ receiving
+    def _classify(self, frame: can.Message) -> Message | None:
+        """Count a frame; return its message if it is a drive→host frame of this node."""
+        counters = self.counters
+        arb = frame.arbitration_id
+        if (
+            frame.is_extended_id
+            or frame.is_error_frame
+            or frame.is_remote_frame
+            or arb > 0x7FF
+            or (arb >> 4) not in _KNOWN_FUNCTIONS
+        ):
+            counters.other_frames += 1
+            return None
+        if arb & 0xF != self._node:
+            counters.foreign_node_frames += 1
+            return None
+        try:
+            msg = decode(frame)[1]
+        except CrcError:
+            counters.crc_errors += 1
+            return None
+        except FrameError:
+            counters.bad_frames += 1
+            return None
+        counters.rx += 1
+        if isinstance(msg, Status):
+            counters.status += 1
+            self.last_status = msg
+        elif isinstance(msg, HeartbeatDrive):
+            counters.heartbeats += 1
+            self.last_heartbeat = msg
+        elif not isinstance(msg, Feedback):
+            counters.ignored_frames += 1
+            return None
+        return msg
+
+    def _recv(self, deadline: float, past_deadline: list[int]) -> can.Message | None:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            # deadline passed: drain what is already queued, without waiting, a bounded number
+            past_deadline[0] += 1
+            if past_deadline[0] > _MAX_FRAMES_PAST_DEADLINE:
+                return None
+            remaining = 0.0
+        try:
+            return self._bus.recv(remaining)
+        except (can.CanError, OSError) as err:
+            raise BusError(f"node {self._node}: receive failed: {err}") from err
+
+    def _accept_feedback(self, fb: Feedback) -> bool:
+        """Sequence check; True if the Feedback is new and accepted."""
+        last = self._last_fb_seq
+        if last is not None:
+            step = (fb.seq - last) & 0xFF
+            if step == 0 or step >= 128:
+                self._stale_run += 1
+                if self._stale_run < _RESYNC_AFTER_STALE:
+                    self.counters.stale_feedback += 1
+                    return False
+                self.counters.feedback_resyncs += 1
+            elif step > 1:
+                self.counters.lost_feedback += step - 1
+        self._stale_run = 0
+        self._last_fb_seq = fb.seq
+        return True
+
+    def _fault_code(self) -> int:
+        status = self.last_status
+        if status is not None and status.state == DriveState.FAULT:
+            return status.fault_code
+        return FaultCode.NONE
+
+    def recv_feedback(self, timeout_s: float) -> Feedback:
+        """Wait for this node's next Feedback.
+
+        Interleaved Status and heartbeat frames are recorded (``last_status``,
+        ``last_heartbeat``); frames failing the CRC, of other nodes, or with a stale seq are
+        dropped and counted. The multi-turn position is updated (:attr:`position_counts`).
+
+        Parameters
+        ----------
+        timeout_s : float
+            Longest wait (s). With 0, frames already queued are still processed.
+
+        Returns
+        -------
+        Feedback
+            The decoded frame (``position_counts`` is the raw int32 wire value).
+
+        Raises
+        ------
+        DriveFault
+            A Status reports state FAULT, or the Feedback carries the FAULT flag (then
+            ``fault_code`` is the last Status' code, or NONE if no Status told it yet).
+        DriveTimeout
+            No Feedback within ``timeout_s``.
+        BusError
+            The bus failed.
+        """
+        deadline = time.monotonic() + timeout_s
+        past = [0]
+        feedback_id = self._feedback_id
+        while True:
+            frame = self._recv(deadline, past)
+            if frame is None:
+                raise DriveTimeout(f"node {self._node}: no Feedback within {timeout_s} s")
+            if frame.arbitration_id == feedback_id and not frame.is_extended_id:
+                try:
+                    fb = decode(frame)[1]
+                except CrcError:
+                    self.counters.crc_errors += 1
+                    continue
+                except FrameError:
+                    self.counters.bad_frames += 1
+                    continue
+                assert isinstance(fb, Feedback)
+                self.counters.rx += 1
+                if not self._accept_feedback(fb):
+                    continue
+                self.counters.feedback += 1
+                self.last_feedback = fb
+                self._unwrapper.update(fb.position_counts)
+                if fb.flags & _FAULT_FLAG:
+                    code = self._fault_code()
+                    raise DriveFault(
+                        f"node {self._node}: Feedback {fb.seq} flags FAULT ({_fault_name(code)})",
+                        fault_code=code,
+                    )
+                return fb
+            msg = self._classify(frame)
+            if isinstance(msg, Status) and msg.state == DriveState.FAULT:
+                raise DriveFault(
+                    f"node {self._node}: drive FAULT {_fault_name(msg.fault_code)}",
+                    fault_code=msg.fault_code,
+                )
+
+    def wait_heartbeat(self, timeout_s: float) -> HeartbeatDrive:
+        """Wait for the drive's next heartbeat (the way to find out a drive is there).
+
+        Feedback frames received meanwhile are counted in ``skipped_feedback``; Status
+        frames are recorded. A faulted drive still answers (reset it with :meth:`reset_fault`).
+
+        Raises
+        ------
+        DriveTimeout
+            No heartbeat within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        past = [0]
+        while True:
+            frame = self._recv(deadline, past)
+            if frame is None:
+                raise DriveTimeout(f"node {self._node}: no heartbeat within {timeout_s} s")
+            msg = self._classify(frame)
+            if isinstance(msg, HeartbeatDrive):
+                return msg
+            if isinstance(msg, Feedback):
+                self.counters.skipped_feedback += 1
+
+    # ------------------------------------------------------------------ commands
+    def _next_token(self) -> int:
+        self._token = self._token % 255 + 1  # 1..255; 0 never used
+        return self._token
+
+    def _command(self, command: Command, timeout_s: float, *, raise_on_fault: bool) -> Status:
+        """Send a Command and wait for the Status echoing its opcode and token."""
+        self._send(encode(command, self._node))
+        deadline = time.monotonic() + timeout_s
+        past = [0]
+        opcode, token = command.opcode, command.token
+        while True:
+            frame = self._recv(deadline, past)
+            if frame is None:
+                raise DriveTimeout(
+                    f"node {self._node}: no reply to {Opcode(opcode).name} (token {token})"
+                    f" within {timeout_s} s"
+                )
+            msg = self._classify(frame)
+            if isinstance(msg, Status):
+                if msg.reply_opcode == opcode and msg.token == token:
+                    return msg
+                if raise_on_fault and msg.state == DriveState.FAULT:
+                    raise DriveFault(
+                        f"node {self._node}: drive FAULT {_fault_name(msg.fault_code)}"
+                        f" while waiting for the {Opcode(opcode).name} reply",
+                        fault_code=msg.fault_code,
+                    )
+            elif isinstance(msg, Feedback):
+                self.counters.skipped_feedback += 1
+
+    def _checked(self, opcode: Opcode, status: Status) -> Status:
+        if status.result != Result.OK:
+            name = Result(status.result).name if status.result in _RESULT_NAMES else status.result
+            raise DriveRefused(
+                f"node {self._node}: {opcode.name} refused: {name}"
+                f" (drive state {_state_name(status.state)})",
+                result_code=status.result,
+            )
+        return status
+
+    def configure(
+        self,
+        period_s: float,
+        n: int,
+        torque_limit_nm: float,
+        watchdog_periods: int,
+        timeout_s: float = 0.5,
+    ) -> Status:
+        """Configure period, sub-period count, torque limit and watchdog (drive DISABLED).
+
+        Parameters
+        ----------
+        period_s : float
+            Control period T (s); sent as whole µs, 1..65535.
+        n : int
+            Setpoints per period, 1..14.
+        torque_limit_nm : float
+            Drive-side clamp (N·m); sent as mN·m, 1..32767.
+        watchdog_periods : int
+            Consecutive misses that fault the drive, 1..255.
+        timeout_s : float
+            Longest wait for the Status reply.
+
+        Returns
+        -------
+        Status
+            The drive's reply.
+
+        Raises
+        ------
+        FieldRangeError
+            An argument outside the range above (nothing is sent).
+        DriveRefused
+            The drive refused (``result_code`` WRONG_STATE or BAD_ARGUMENT).
+        DriveFault
+            The drive reported a fault meanwhile.
+        DriveTimeout
+            No reply within ``timeout_s``.
+        """
+        period_us = round(period_s * 1e6)
+        if not 1 <= period_us <= 0xFFFF:
+            raise FieldRangeError("period_s", f"{period_s!r} s not in 1 µs .. 65.535 ms")
+        if not 1 <= n <= MAX_N:
+            raise FieldRangeError("n", f"{n!r} not in 1..{MAX_N}")
+        limit_mnm, saturated = torque_nm_to_mnm_sat(torque_limit_nm)
+        if saturated or limit_mnm < 1:
+            raise FieldRangeError(
+                "torque_limit_nm", f"{torque_limit_nm!r} N·m not in 0.001..32.767"
+            )
+        if not 1 <= watchdog_periods <= 0xFF:
+            raise FieldRangeError("watchdog_periods", f"{watchdog_periods!r} not in 1..255")
+        command = Command(
+            Opcode.CONFIGURE, self._next_token(), period_us, n, watchdog_periods, limit_mnm
+        )
+        status = self._checked(
+            Opcode.CONFIGURE, self._command(command, timeout_s, raise_on_fault=True)
+        )
+        self._period_s = period_us * 1e-6
+        self._n = n
+        self._torque_limit_nm = limit_mnm * 1e-3
+        self._watchdog_periods = watchdog_periods
+        return status
+
+    def enable(self, timeout_s: float = 0.5) -> Status:
+        """Enable torque (DISABLED → ENABLED); feedback sequence tracking restarts.
+
+        Raises
+        ------
+        DriveRefused, DriveFault, DriveTimeout
+            As for :meth:`configure`.
+        """
+        command = Command(Opcode.ENABLE, self._next_token())
+        status = self._checked(
+            Opcode.ENABLE, self._command(command, timeout_s, raise_on_fault=True)
+        )
+        self._last_fb_seq = None
+        self._stale_run = 0
+        return status
+
+    def reset_fault(self, timeout_s: float = 0.5) -> Status:
+        """Clear a latched fault (FAULT → DISABLED); feedback sequence tracking restarts.
+
+        Raises
+        ------
+        DriveRefused
+            The drive refused (e.g. the fault condition persists).
+        DriveTimeout
+            No reply within ``timeout_s``.
+        """
+        command = Command(Opcode.FAULT_RESET, self._next_token())
+        status = self._checked(
+            Opcode.FAULT_RESET, self._command(command, timeout_s, raise_on_fault=False)
+        )
+        self._last_fb_seq = None
+        self._stale_run = 0
+        return status
+
+    def torque_off(self, timeout_s: float = 0.05, attempts: int = 2) -> bool:
+        """Remove torque, best effort: never raises, even on a dead bus.
+
+        Sends TORQUE_OFF up to ``attempts`` times, each waiting ``timeout_s`` for the reply.
+
+        Returns
+        -------
+        bool
+            True if the drive acknowledged and reports a state without torque
+            (DISABLED, FAULT or BOOT); False otherwise.
+        """
+        for _ in range(max(1, attempts)):
+            try:
+                status = self._command(
+                    Command(Opcode.TORQUE_OFF, self._next_token()), timeout_s, raise_on_fault=False
+                )
+            except Exception:  # best effort on every exit path: never raise from here
+                continue
+            if status.state != DriveState.ENABLED:
+                return True
+        return False
+
+
+_FAULT_NAMES = frozenset(int(v) for v in FaultCode)
+_RESULT_NAMES = frozenset(int(v) for v in Result)
+_STATE_NAMES = frozenset(int(v) for v in DriveState)
+
+
+def _fault_name(code: int) -> str:
+    return FaultCode(code).name if code in _FAULT_NAMES else f"code {code}"
+
+
+def _state_name(state: int) -> str:
+    return DriveState(state).name if state in _STATE_NAMES else f"{state}"
