@@ -47,6 +47,7 @@ __all__ = [
     "LtiPlant",
     "PlantError",
     "discretize",
+    "filter_realization",
     "observability_realization",
 ]
 
@@ -75,6 +76,19 @@ def _as_coeffs(values: ArrayLike, name: str) -> FloatArray:
     if nz.size == 0:
         raise PlantError(f"{name}: all coefficients are zero")
     return np.array(arr[nz[0] :], dtype=float)
+
+
+def _markov_companion(b: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Companion A and Markov parameters for monic D (coefficients a_1..a_N) and a
+    numerator b_1..b_N of degree < N (may be all zero)."""
+    order = a.size
+    h = np.zeros(order)
+    for k in range(order):
+        h[k] = b[k] - sum(a[i] * h[k - 1 - i] for i in range(k))
+    a_mat = np.zeros((order, order))
+    a_mat[np.arange(order - 1), np.arange(1, order)] = 1.0
+    a_mat[order - 1, :] = -a[::-1]
+    return a_mat, h
 
 
 def observability_realization(
@@ -110,18 +124,47 @@ def observability_realization(
         raise PlantError(
             f"G(s) must be strictly proper: deg num = {n_arr.size - 1}, deg den = {order}"
         )
-    a = d_arr[1:] / d_arr[0]
     b = np.zeros(order)
     b[order - n_arr.size :] = n_arr / d_arr[0]
-    h = np.zeros(order)
-    for k in range(order):
-        h[k] = b[k] - sum(a[i] * h[k - 1 - i] for i in range(k))
-    a_mat = np.zeros((order, order))
-    a_mat[np.arange(order - 1), np.arange(1, order)] = 1.0
-    a_mat[order - 1, :] = -a[::-1]
+    a_mat, h = _markov_companion(b, d_arr[1:] / d_arr[0])
     c = np.zeros(order)
     c[0] = 1.0
     return a_mat, h, c
+
+
+def filter_realization(
+    num: ArrayLike, den: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """Realization (A, B, C, D) of a proper filter C(s) = num/den (deg num <= deg den).
+
+    Used for an input filter in series between the hold and the plant, e.g. Sogo's
+    zero-relocation post-filter (s - q)/(s - p) (Sogo eqs. (21)-(22)).
+
+    Returns
+    -------
+    A : ndarray, shape (M, M)
+    B : ndarray, shape (M,)
+    C : ndarray, shape (M,)
+    D : float
+        Direct feedthrough num/den at s -> infinity.
+    """
+    n_arr = _as_coeffs(num, "input_filter num")
+    d_arr = _as_coeffs(den, "input_filter den")
+    order = d_arr.size - 1
+    if n_arr.size - 1 > order:
+        raise PlantError(
+            f"input_filter must be proper: deg num = {n_arr.size - 1}, deg den = {order}"
+        )
+    padded = np.zeros(order + 1)
+    padded[order + 1 - n_arr.size :] = n_arr
+    d_ff = float(padded[0] / d_arr[0])
+    if order == 0:
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), d_ff
+    rem = (padded - d_ff * d_arr)[1:] / d_arr[0]
+    a_mat, h = _markov_companion(rem, d_arr[1:] / d_arr[0])
+    c = np.zeros(order)
+    c[0] = 1.0
+    return a_mat, h, c, d_ff
 
 
 def discretize(a_mat: FloatArray, b_mat: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -177,6 +220,12 @@ class LtiPlant:
     input_hook : InputHook, optional
         Per-sub-interval input map (see :data:`InputHook`); when set, the plant is stepped
         one sub-interval at a time instead of one whole period.
+    input_filter : (num, den), optional
+        A proper filter C(s) in series between the hold (after the dead time and hook) and
+        G(s), with its own state (e.g. Sogo's relocation post-filter (s - q)/(s - p)).
+        :meth:`set_transfer_function` changes G only, so the filter state and G's
+        (y, y', ...) are all continuous across a plant change. The state vector is
+        [G's observability-form state, filter state].
 
     Notes
     -----
@@ -196,6 +245,7 @@ class LtiPlant:
         n: int,
         dead_time_s: float = 0.0,
         input_hook: InputHook | None = None,
+        input_filter: tuple[ArrayLike, ArrayLike] | None = None,
     ) -> None:
         self._period_s = _check_positive(period_s, "period_s")
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
@@ -213,9 +263,18 @@ class LtiPlant:
         self._dead_sub = k
         self._dead_frac_s = frac
         self.input_hook = input_hook
+        if input_filter is None:
+            self._filt = filter_realization([1.0], [1.0])
+        else:
+            try:
+                fnum, fden = input_filter
+            except (TypeError, ValueError) as err:
+                raise PlantError("input_filter: must be a (num, den) pair") from err
+            self._filt = filter_realization(fnum, fden)
         self._num0 = np.array(_as_coeffs(num, "num"))
         self._den0 = np.array(_as_coeffs(den, "den"))
         self._order = 0
+        self._plant_order = 0
         self._configure(self._num0, self._den0)
         self._cur_num, self._cur_den = self._num0, self._den0
         # z = [x, delayed inputs]; x is a view so the period map is one product.
@@ -226,29 +285,40 @@ class LtiPlant:
 
     # ------------------------------------------------------------------ setup
     def _configure(self, num: FloatArray, den: FloatArray) -> None:
-        a_mat, b_vec, c_vec = observability_realization(num, den)
-        order = a_mat.shape[0]
-        if self._order and order != self._order:
+        a_p, b_p, _ = observability_realization(num, den)
+        n_p = a_p.shape[0]
+        if self._plant_order and n_p != self._plant_order:
             raise PlantError(
-                f"set_transfer_function: order changes from {self._order} to {order}; "
+                f"set_transfer_function: order changes from {self._plant_order} to {n_p}; "
                 "the state cannot be carried over"
             )
+        a_f, b_f, c_f, d_f = self._filt
+        n_f = a_f.shape[0]
+        order = n_p + n_f
+        # series connection: v = C_f x_f + D_f u drives G
+        a_mat = np.zeros((order, order))
+        a_mat[:n_p, :n_p] = a_p
+        a_mat[:n_p, n_p:] = np.outer(b_p, c_f)
+        a_mat[n_p:, n_p:] = a_f
+        b_vec = np.concatenate([b_p * d_f, b_f])
+        self._plant_order = n_p
         self._order = order
-        self._a, self._b, self._c = a_mat, b_vec, c_vec
+        self._a, self._b = a_mat, b_vec
         h, delta, n = self._sub_s, self._dead_frac_s, self._n
         phi, gam = discretize(a_mat, b_vec, h)
         # Sub-interval with the delayed input switching at delta into the interval:
         # first delta holds w[m-k-1] (Gamma_1), the rest holds w[m-k] (Gamma_2).
         phi_rest, gam2 = discretize(a_mat, b_vec, h - delta)
         if delta > 0.0:
-            _, gam_delta = discretize(a_mat, b_vec, delta)
-            gam1 = phi_rest @ gam_delta
+            gam1 = phi_rest @ discretize(a_mat, b_vec, delta)[1]
         else:
             gam1 = np.zeros(order)
             gam2 = gam
         self._phi, self._gam1, self._gam2 = phi, gam1, gam2
-        self._phi_delta = discretize(a_mat, b_vec, delta)[0] if delta > 0.0 else np.eye(order)
-        self._gam_delta = discretize(a_mat, b_vec, delta)[1] if delta > 0.0 else np.zeros(order)
+        if delta > 0.0:
+            self._phi_delta, self._gam_delta = discretize(a_mat, b_vec, delta)
+        else:
+            self._phi_delta, self._gam_delta = np.eye(order), np.zeros(order)
         self._phi_rest = phi_rest
         # Whole-period map: x_end = Phi^n x + M w, w = n+1 delayed sub-inputs.
         big = np.zeros((order, order + n + 1))
@@ -268,7 +338,8 @@ class LtiPlant:
         Parameters
         ----------
         num, den : array_like
-            New coefficients (descending powers of s); the order must not change.
+            New coefficients of G(s) (descending powers of s); the order must not change.
+            An ``input_filter`` is kept as it is.
 
         Notes
         -----
@@ -303,8 +374,13 @@ class LtiPlant:
 
     @property
     def order(self) -> int:
-        """State dimension (degree of D(s))."""
+        """State dimension: degree of D(s) plus the input filter's order."""
         return self._order
+
+    @property
+    def plant_order(self) -> int:
+        """Degree of D(s)."""
+        return self._plant_order
 
     @property
     def dead_time_s(self) -> float:
@@ -323,7 +399,7 @@ class LtiPlant:
 
     @property
     def state(self) -> FloatArray:
-        """Copy of the observability-form state (x[0] = y)."""
+        """Copy of the state: G's observability form (x[0] = y), then the filter's."""
         return np.array(self._x)
 
     def set_state(self, x: ArrayLike) -> None:

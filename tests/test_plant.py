@@ -234,3 +234,96 @@ def test_wrong_input_length() -> None:
     with pytest.raises(PlantError, match="2 sub-period inputs"):
         plant.advance([1.0])
     assert isinstance(PlantError("x"), ValueError)
+
+
+# ----------------------------------------------------------------- input filter (Sogo)
+SOGO_K = 65.3
+SOGO_TAU_S = 0.01  # Sogo's sample period
+SOGO_Q = -1.0 / SOGO_TAU_S  # eq. (22): q = -1/tau
+SOGO_P = -4.0 / SOGO_TAU_S + 1.0 / 0.123  # eq. (22): p = -4/tau - (p1 + p2) = -391.8699
+
+
+def _pulse_response(plant: LtiPlant, length: int) -> NDArray[np.float64]:
+    y = [plant.advance([1.0])]
+    y += [plant.advance([0.0]) for _ in range(length - 1)]
+    return np.array(y)
+
+
+@pytest.mark.parametrize(
+    ("t_c", "gain", "zeros", "poles"),
+    [
+        # Sogo eq. (24): T = 0.123
+        (0.123, 0.013913, (-0.4505, 0.3681), (1.0, 0.9219, 0.01987)),
+        # Sogo eq. (25): T = 1.23 with the same filter (23)
+        (1.23, 0.0014297, (-0.464, 0.3682), (1.0, 0.9919, 0.01987)),
+    ],
+)
+def test_input_filter_reproduces_sogo_pulse_transfer_function(
+    t_c: float, gain: float, zeros: tuple[float, ...], poles: tuple[float, ...]
+) -> None:
+    # The ZOH pulse response of C(s) G(s) with C = (s + 100)/(s + 391.87) (eq. (23)) equals
+    # that of the printed H(z); tolerance 1e-3 of max (the paper prints 4-5 digits).
+    plant = LtiPlant(
+        [SOGO_K], [0.123, 1.0, 0.0], period_s=SOGO_TAU_S, n=1,
+        input_filter=([1.0, -SOGO_Q], [1.0, -SOGO_P]),
+    )
+    if t_c != 0.123:
+        plant.set_transfer_function([SOGO_K], [t_c, 1.0, 0.0])
+    y = _pulse_response(plant, 60)
+    num = gain * np.poly(zeros)
+    den = np.poly(poles)
+    impulse = np.zeros(60)
+    impulse[0] = 1.0
+    # H(z) has relative degree 1: y(k+1) responds to u(k); plant.advance returns y(k+1)
+    y_ref = sg.lfilter(np.concatenate([[0.0], num]), den, impulse)[1:]
+    np.testing.assert_allclose(y[:59], y_ref, rtol=0, atol=1e-3 * np.max(np.abs(y_ref)))
+
+
+def test_input_filter_equals_product_before_and_physical_model_across_switch() -> None:
+    # Before the switch: identical to G*C as one transfer function (1e-12 rel). Across the
+    # Sogo switch (T: 0.123 -> 1.23 s at 10 s): equal to an independent physical model with
+    # state (theta, omega, filter state w) kept continuous (1e-10 rel):
+    #   theta' = omega, omega' = (K v - omega)/T, w' = p w + u, v = u + (p - q) w.
+    period_s, n = SOGO_TAU_S, 2
+    filt = ([1.0, -SOGO_Q], [1.0, -SOGO_P])
+    plant = LtiPlant([SOGO_K], [0.123, 1.0, 0.0], period_s=period_s, n=n, input_filter=filt)
+    prod = LtiPlant(
+        [SOGO_K * c for c in filt[0]], np.polymul([0.123, 1.0, 0.0], filt[1]),
+        period_s=period_s, n=n,
+    )
+    rng = np.random.default_rng(23)
+    u = rng.uniform(-1.0, 1.0, (2000, n))
+    y = np.array([plant.advance(list(r)) for r in u[:1000]])
+    y_prod = np.array([prod.advance(list(r)) for r in u[:1000]])
+    assert np.max(np.abs(y - y_prod)) <= 1e-12 * np.max(np.abs(y_prod))
+    plant.set_transfer_function([SOGO_K], [1.23, 1.0, 0.0])
+    y = np.concatenate([y, [plant.advance(list(r)) for r in u[1000:]]])
+
+    def phys(t_c: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        a = np.array(
+            [[0.0, 1.0, 0.0], [0.0, -1.0 / t_c, SOGO_K * (SOGO_P - SOGO_Q) / t_c],
+             [0.0, 0.0, SOGO_P]]
+        )
+        b = np.array([[0.0], [SOGO_K / t_c], [1.0]])
+        ad, bd, *_ = sg.cont2discrete((a, b, np.eye(3), np.zeros((3, 1))), period_s / n)
+        return ad, bd[:, 0]
+
+    x = np.zeros(3)
+    ref = []
+    for i, r in enumerate(u):
+        ad, bd = phys(0.123 if i < 1000 else 1.23)
+        for uj in r:
+            x = ad @ x + bd * uj
+        ref.append(x[0])
+    assert np.max(np.abs(y - ref)) <= 1e-10 * np.max(np.abs(ref))
+
+
+def test_input_filter_errors_and_gain() -> None:
+    with pytest.raises(PlantError, match="proper"):
+        LtiPlant([1.0], [1.0, 0.0], period_s=0.01, n=1, input_filter=([1.0, 0.0], [1.0]))
+    # a constant filter is a gain
+    a = LtiPlant([1.0], [1.0, 1.0], period_s=0.01, n=2, input_filter=([3.0], [1.5]))
+    b = LtiPlant([2.0], [1.0, 1.0], period_s=0.01, n=2)
+    assert a.order == 1
+    for _ in range(20):
+        assert a.advance([1.0, 0.5]) == pytest.approx(b.advance([1.0, 0.5]), rel=1e-14)
