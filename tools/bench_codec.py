@@ -1,0 +1,184 @@
+"""Benchmark the protocol codec: encode + decode time per frame, hand codec vs cantools.
+
+For each frame type, times ``decode(encode(msg, node))`` of the hand-written codec (which
+builds a python-can ``can.Message``) against cantools' ``encode_message`` + ``decode_message``
+of the DBC (plus our CRC patch/check for the E2E frames, so both do the same work), one
+frame per sample, and prints median / p99 in µs.
+
+Usage::
+
+    .venv/bin/python tools/bench_codec.py [--samples 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import random
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+
+import drivers
+from drivers.protocol import (
+    Command,
+    Feedback,
+    FeedbackFlags,
+    HeartbeatDrive,
+    HeartbeatHost,
+    Message,
+    Opcode,
+    Setpoint,
+    Status,
+    decode,
+    e2e_crc,
+    encode,
+)
+
+NODE = 1
+
+
+def _signals(msg: Message) -> dict[str, int]:
+    if isinstance(msg, Setpoint):
+        slots = 3 if len(msg.torques_mnm) <= 3 else 14
+        t = msg.torques_mnm + (0,) * (slots - len(msg.torques_mnm))
+        out = {"Seq": msg.seq, "Crc": 0, **{f"U{j + 1}": v for j, v in enumerate(t)}}
+        if slots == 14:
+            out["Pad"] = 0
+        return out
+    if isinstance(msg, Feedback):
+        f = int(msg.flags)
+        return {
+            "Seq": msg.seq,
+            "Crc": 0,
+            "Position": msg.position_counts,
+            "AppliedSeq": msg.applied_seq,
+            "Enabled": f & 1,
+            "TorqueClamped": (f >> 1) & 1,
+            "Fault": (f >> 2) & 1,
+            "Missed": (f >> 3) & 1,
+            "ConsecutiveMisses": msg.consecutive_misses,
+        }
+    if isinstance(msg, Command):
+        return {
+            "Opcode": msg.opcode,
+            "Token": msg.token,
+            "PeriodUs": msg.period_us,
+            "N": msg.n,
+            "WatchdogPeriods": msg.watchdog_periods,
+            "TorqueLimit": msg.torque_limit_mnm,
+        }
+    if isinstance(msg, Status):
+        return {
+            "State": msg.state,
+            "FaultCode": msg.fault_code,
+            "ReplyOpcode": msg.reply_opcode,
+            "Token": msg.token,
+            "Result": msg.result,
+            "Reserved": 0,
+            "TotalMisses": msg.total_misses,
+        }
+    if isinstance(msg, HeartbeatHost):
+        return {"Counter": msg.counter, "Reserved": 0}
+    assert isinstance(msg, HeartbeatDrive)
+    return {
+        "Counter": msg.counter,
+        "State": msg.state,
+        "PeriodUs": msg.period_us,
+        "N": msg.n,
+        "WatchdogPeriods": msg.watchdog_periods,
+        "TorqueLimit": msg.torque_limit_mnm,
+    }
+
+
+def _time(fn: Callable[[], object], samples: int) -> list[float]:
+    out = []
+    clock = time.perf_counter_ns
+    for _ in range(samples):
+        t0 = clock()
+        fn()
+        out.append((clock() - t0) * 1e-3)
+    return out
+
+
+def _stats(xs: list[float]) -> tuple[float, float]:
+    xs = sorted(xs)
+    return statistics.median(xs), xs[min(len(xs) - 1, int(0.99 * len(xs)))]
+
+
+def _hand_encode(msg: Message) -> Callable[[], object]:
+    return lambda: encode(msg, NODE)
+
+
+def _hand_decode(frame: can.Message) -> Callable[[], object]:
+    return lambda: decode(frame)
+
+
+def _hand(msg: Message) -> Callable[[], object]:
+    return lambda: decode(encode(msg, NODE))
+
+
+def _cantools(dbc: Any, signals: dict[str, int], arb: int) -> Callable[[], object]:
+    e2e = "Crc" in signals
+
+    def run() -> object:
+        data = bytearray(dbc.encode(signals, scaling=False))
+        if e2e:
+            data[1] = e2e_crc(arb, data)
+        decoded = dbc.decode(bytes(data), scaling=False, decode_choices=False)
+        if e2e and e2e_crc(arb, data) != decoded["Crc"]:
+            raise AssertionError("crc")
+        return decoded
+
+    return run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=20000)
+    args = parser.parse_args()
+    db: Any = cantools.database.load_file(str(Path(drivers.__file__).with_name("hil_drive.dbc")))
+    rng = random.Random(1)
+    cases: list[tuple[str, Message]] = [
+        ("Setpoint n=3", Setpoint(17, (1200, -3400, 5600))),
+        ("SetpointFD n=8", Setpoint(17, tuple(rng.randrange(-30000, 30000) for _ in range(8)))),
+        ("Feedback", Feedback(200, -123456789, 199, FeedbackFlags.ENABLED, 0)),
+        ("Command", Command(Opcode.CONFIGURE, 7, 2000, 3, 5, 30000)),
+        ("Status", Status(2, 0, 1, 7, 0, 12)),
+        ("HeartbeatHost", HeartbeatHost(9)),
+        ("HeartbeatDrive", HeartbeatDrive(1, 1, 2000, 3, 5, 30000)),
+    ]
+    gc.collect()
+    gc.freeze()
+    print(f"encode+decode per frame, {args.samples} samples, µs (median / p99)")
+    print(
+        f"{'frame':<16} {'enc':>6} {'dec':>6} {'hand enc+dec':>16} {'cantools enc+dec':>16}"
+        f" {'speed-up':>9}"
+    )
+    for label, msg in cases:
+        frame = encode(msg, NODE)
+        dbc = db.get_message_by_frame_id((frame.arbitration_id & ~0xF) | 1)
+        signals = _signals(msg)
+        e2e = "Crc" in signals
+        expected = dbc.encode({**signals, "Crc": frame.data[1]} if e2e else signals, scaling=False)
+        assert bytes(frame.data) == expected, label  # same bytes before timing anything
+        e_med, _ = _stats(_time(_hand_encode(msg), args.samples))
+        d_med, _ = _stats(_time(_hand_decode(frame), args.samples))
+        h_med, h_p99 = _stats(_time(_hand(msg), args.samples))
+        c_med, c_p99 = _stats(
+            _time(_cantools(dbc, signals, frame.arbitration_id), max(1000, args.samples // 4))
+        )
+        print(
+            f"{label:<16} {e_med:6.2f} {d_med:6.2f} {h_med:7.2f} / {h_p99:6.2f}"
+            f" {c_med:7.2f} / {c_p99:6.2f} {c_med / h_med:8.1f}x"
+        )
+    gc.unfreeze()
+
+
+if __name__ == "__main__":
+    main()
