@@ -423,7 +423,7 @@ def min_jerk_move(
     period_s: float,
     num_periods: int,
     start_s: float = 0.0,
-    dwell_s: float = 0.0,
+    dwell_s: float | None = None,
     offset: float = 0.0,
 ) -> FloatArray:
     """Minimum-jerk point-to-point move :math:`\\Delta (10 s^3 - 15 s^4 + 6 s^5)`, s = (t-t_0)/t_m.
@@ -439,9 +439,9 @@ def min_jerk_move(
         t_m, s (> 0).
     start_s : float, optional
         t_0, s.
-    dwell_s : float, optional
-        0 (default): one move, then hold. > 0: back and forth forever: move out, dwell,
-        move back, dwell, ...
+    dwell_s : float or None, optional
+        None (default): one move, then hold. A number >= 0: back and forth forever: move
+        out, rest ``dwell_s``, move back, rest, ... (as ``hil.config``'s ``move`` kind).
     offset : float, optional
         Starting position, output units.
     """
@@ -449,7 +449,7 @@ def min_jerk_move(
     a = _finite("amplitude", amplitude)
     tm = _positive("move_time_s", move_time_s)
     t0 = _nonneg("start_s", start_s)
-    dw = _nonneg("dwell_s", dwell_s)
+    dw = None if dwell_s is None else _nonneg("dwell_s", dwell_s)
     off = _finite("offset", offset)
 
     def shape(tau: FloatArray) -> FloatArray:
@@ -457,7 +457,7 @@ def min_jerk_move(
         return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
 
     rel = np.maximum(t - t0, 0.0)
-    if dw == 0.0:
+    if dw is None:
         return off + a * shape(rel)
     cycle = 2.0 * (tm + dw)
     phase = np.mod(rel, cycle)

@@ -148,6 +148,11 @@ def test_min_jerk_back_and_forth() -> None:
     assert y[125] == pytest.approx(4.0) and y[275] == pytest.approx(3.0)
     assert y[300 + 125] == pytest.approx(4.0)
     assert np.max(np.abs(np.diff(y))) < 1.875 / 0.2 * T_S * 1.01  # no jumps at the turns
+    # dwell 0: straight back after each move (period 0.4 s)
+    z = ref.min_jerk_move(
+        amplitude=1.0, move_time_s=0.2, dwell_s=0.0, period_s=T_S, num_periods=400
+    )
+    np.testing.assert_allclose(z[[50, 100, 150, 200, 300]], [0.5, 1.0, 0.5, 0.0, 1.0], atol=1e-9)
 
 
 def test_build_reference_dispatch_and_errors(tmp_path: Path) -> None:
