@@ -271,6 +271,20 @@ class DriveClient:
         self._send(encode_setpoint(self._node, seq & 0xFF, sent))
         return sent
 
+    @staticmethod
+    def quantize_torques(torques_nm: Sequence[float]) -> tuple[float, ...]:
+        """The torques as the drive will receive them, in N·m (no I/O).
+
+        Each value is rounded half away from zero to whole mN·m and saturated to int16,
+        exactly as :meth:`send_setpoint` sends it (before the drive's own torque clamp).
+
+        Raises
+        ------
+        FieldRangeError
+            A torque is NaN.
+        """
+        return tuple(torque_nm_to_mnm_sat(t)[0] * 0.001 for t in torques_nm)
+
     def send_heartbeat(self) -> None:
         """Send one HeartbeatHost (the drive faults if they stop; send at ~10 Hz).
 

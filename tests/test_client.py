@@ -271,6 +271,16 @@ def test_periodic_exchange_classic_and_multiturn(rig: tuple[DriveClient, FakeDri
     assert c.tx == 2 + 300  # configure, enable, 300 setpoints
 
 
+def test_quantize_torques_matches_what_is_sent(rig: tuple[DriveClient, FakeDrive]) -> None:
+    client, drive = _configured(rig)
+    torques = (0.0015, -0.0025, 40.0)
+    q = client.quantize_torques(torques)
+    assert q == pytest.approx((0.002, -0.003, 32.767), abs=1e-12)
+    sent = client.send_setpoint(0, torques)
+    assert tuple(v * 0.001 for v in sent) == q
+    assert drive.setpoints[-1][1].torques_mnm == (2, -3, 32767)
+
+
 def test_fd_setpoints_for_n_above_3(rig: tuple[DriveClient, FakeDrive]) -> None:
     client, drive = _configured(rig, n=6)
     sent = client.send_setpoint(258, (-1.0, -0.5, 0.0, 0.5, 1.0, 33.0))
