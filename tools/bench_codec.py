@@ -138,6 +138,42 @@ def _cantools(dbc: Any, signals: dict[str, int], arb: int) -> Callable[[], objec
     return run
 
 
+class _NullBus(can.BusABC):
+    """A bus whose recv returns the next of some prepared frames; sent frames are dropped."""
+
+    def __init__(self, frames: list[can.Message]) -> None:
+        self._frames = frames
+        self._i = 0
+        self.channel_info = "null"
+        super().__init__(channel="null")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self._i += 1
+        return self._frames[self._i % len(self._frames)], False
+
+
+def _bench_client(samples: int) -> None:
+    """The per-period client path (recv_feedback + send_setpoint), bus cost excluded."""
+    from drivers.client import DriveClient
+
+    frames = [encode(Feedback(s, 1000 * s, s, FeedbackFlags.ENABLED, 0), NODE) for s in range(256)]
+    bus = _NullBus(frames)
+    client = DriveClient(bus, NODE)
+    torques = (0.1, -0.2, 0.3)
+
+    def period() -> object:
+        fb = client.recv_feedback(1.0)
+        return client.send_setpoint(fb.seq, torques)
+
+    med, p99 = _stats(_time(period, samples))
+    bus.shutdown()
+    assert client.counters.stale_feedback == 0 and client.counters.lost_feedback == 0
+    print(f"DriveClient recv_feedback + send_setpoint (n=3, null bus): {med:.2f} / {p99:.2f} µs")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=20000)
@@ -177,6 +213,7 @@ def main() -> None:
             f"{label:<16} {e_med:6.2f} {d_med:6.2f} {h_med:7.2f} / {h_p99:6.2f}"
             f" {c_med:7.2f} / {c_p99:6.2f} {c_med / h_med:8.1f}x"
         )
+    _bench_client(args.samples)
     gc.unfreeze()
 
 
