@@ -26,7 +26,7 @@ from typing import Any, TypeAlias
 
 import can
 
-from drivers.crc import CRC8_INIT, CRC8_TABLE, crc8_register
+from drivers.crc import CRC8_INIT, CRC8_TABLE, crc8, crc8_register
 from drivers.errors import FrameError, ProtocolError
 
 __all__ = [
@@ -52,6 +52,7 @@ __all__ = [
     "Result",
     "Setpoint",
     "Status",
+    "crc8",
     "decode",
     "e2e_crc",
     "encode",
