@@ -16,12 +16,15 @@ advanced across each sub-interval by its exact matrix exponential (see
 motor is exactly :class:`firmware_sim.plant.LtiPlant` of 1/(J s²).
 
 Coulomb friction approximation: f is held constant over a sub-interval, computed from the
-state at its start (f = −τ_c sign ω). If ω crosses zero inside the sub-interval and the
-driving torque is within the stiction level τ_s, the motor sticks: ω is set to 0 and the
-angle is taken at the crossing, found by linear interpolation of ω (exact when the net torque
-is constant over the piece, i.e. without lag and viscous friction; otherwise the angle error
-is O(h²·b/J)). At rest (ω = 0) it stays stuck while |τ_drive| <= τ_s and breaks away with
-f = −τ_c sign τ_drive otherwise. The motor torque τ_m keeps following its lag while stuck.
+state at its start (f = −τ_c sign ω). If ω crosses zero inside the sub-interval, the crossing
+time t_c is found by linear interpolation of ω; then either the driving torque is within the
+stiction level τ_s and the motor sticks (ω = 0, angle taken at t_c), or it reverses and the
+friction impulse after t_c is corrected to the flipped sign (Δω = ±2τ_c(h−t_c)/J,
+Δθ = ±τ_c(h−t_c)²/J). Both are exact when the net torque is constant over the sub-interval
+(no lag, no viscous friction); otherwise the error is of order h²·(b/J + 1/T_c)·τ_c/J per
+event. At rest (ω = 0) the motor stays stuck while |τ_drive| <= τ_s (τ_drive from the state at
+the start of the sub-interval) and breaks away with f = −τ_c sign τ_drive otherwise. The
+motor torque τ_m keeps following its lag while stuck.
 
 Load-inertia steps (``load_steps``) change J at the first sub-interval boundary at or after
 the given time, keeping ω continuous (a parameter change, not a collision: momentum is not
@@ -276,6 +279,7 @@ class MotorPlant:
         if not math.isfinite(f) or f <= 0.0:
             raise PlantError(f"factor: must be finite and > 0, got {factor!r}")
         self._factor = f
+        self._inv_j = 1.0 / (self._params.inertia_kgm2 * f)
         self._c = self._coeffs(f)
 
     def set_load_torque(self, torque_nm: float) -> None:
@@ -432,11 +436,20 @@ class MotorPlant:
             om1 = c[2] * om + c[3] * tm + c[6] * u + c[9] * f
             tm = c[4] * tm + c[7] * u if lag else u
             if friction and (om1 <= 0.0 < om or om1 >= 0.0 > om):
+                # omega crossed zero at t_cross (linear interpolation of omega)
+                t_cross = self._sub_s * om / (om - om1)
                 drive_end = (tm if lag else u) + load
                 if -stiction <= drive_end <= stiction:
-                    # stick at the zero crossing of omega (linear interpolation)
-                    th1 = th + 0.5 * om * (self._sub_s * om / (om - om1))
+                    th1 = th + 0.5 * om * t_cross  # stick at the crossing
                     om1 = 0.0
+                else:
+                    # reversal: friction flips sign at t_cross, not at the next sub-interval
+                    rest = self._sub_s - t_cross
+                    sgn = 1.0 if om > 0.0 else -1.0
+                    om1 += sgn * 2.0 * coulomb * rest * self._inv_j
+                    th1 += sgn * coulomb * rest * rest * self._inv_j
+                    if sgn * om1 > 0.0:
+                        om1 = 0.0
             th, om = th1, om1
             self._sub_index += 1
         self._theta, self._omega, self._tau_m = th, om, tm

@@ -111,6 +111,25 @@ def test_coulomb_friction_stops_preset_motor_and_holds() -> None:
     assert m.position_rad == held and m.velocity_rad_s == 0.0
 
 
+def test_reversal_flips_friction_at_the_crossing() -> None:
+    # w0 = +1 rad/s, u = -1 N·m (> stiction): decelerate at (u - tau_c)/J until
+    # t_1 = J w0 / (tau_c - u), then accelerate at (u + tau_c)/J. Closed form, 1e-9 rel
+    # (no lag, no viscous friction: the crossing correction is exact).
+    prm = dataclasses.replace(DMB1045, viscous_nm_s_per_rad=0.0)
+    m = MotorPlant(prm, period_s=T_S, n=2, current_lag=False)
+    w0, u, tc = 1.0, -1.0, prm.coulomb_nm
+    m.set_state(velocity_rad_s=w0)
+    for _ in range(50):
+        m.advance([u, u])
+    t = 50 * T_S
+    a1, a2 = (u - tc) / J, (u + tc) / J
+    t1 = -w0 / a1
+    assert 0.0 < t1 < t and (t1 / (T_S / 2)) % 1.0 > 0.1  # crossing inside a sub-interval
+    theta = w0 * t1 + 0.5 * a1 * t1 * t1 + 0.5 * a2 * (t - t1) ** 2
+    assert m.velocity_rad_s == pytest.approx(a2 * (t - t1), rel=1e-9)
+    assert m.position_rad == pytest.approx(theta, rel=1e-9)
+
+
 def test_stiction_and_breakaway() -> None:
     # |u| <= tau_s from rest: no motion at all. u > tau_s: theta = (u - tau_c) t^2 / (2J).
     prm = dataclasses.replace(DMB1045, viscous_nm_s_per_rad=0.0)
