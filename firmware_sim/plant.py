@@ -28,6 +28,12 @@ parameter change of a motor (position and velocity continuous) does.
 Dead time. A dead time :math:`\\tau = k h + \\delta` (0 <= δ < h) is exact: on sub-interval m
 the delayed input is w[m-k-1] for the first δ and w[m-k] for the rest (w: the sequence of
 sub-interval inputs), and both pieces use their own exact exponentials.
+
+Input filter. An optional proper filter C(s) between the hold and G(s) (Sogo's zero-relocation
+post-filter, eqs. (21)-(23)) has its own state, appended after G's; a change of G keeps it,
+so across Sogo's time-constant change the filter state and the motor's (y, y') are all
+continuous (multiplying C into G instead would keep (y, y', y'' - h_2 u) and make the
+filter's physical state jump).
 """
 
 from __future__ import annotations
