@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -71,9 +71,20 @@ def endpoint() -> Iterator[SlcanPtyEndpoint]:
 
 
 def _open_host(ep: SlcanPtyEndpoint, **kwargs: Any) -> can.BusABC:
+    """python-can's slcan client on the endpoint, once the endpoint has seen its ``O``."""
     kwargs.setdefault("bitrate", 1_000_000)
     host = can.Bus(interface="slcan", channel=ep.channel, sleep_after_open=0, **kwargs)
+    # pty input reaches the master through the kernel's flip buffer a little later
+    assert ep.wait_open(RECV_S)
     return host
+
+
+def _service_until(ep: SlcanPtyEndpoint, done: Callable[[], bool]) -> None:
+    """Let the endpoint answer host input until ``done()`` (bounded by RECV_S)."""
+    deadline = time.monotonic() + RECV_S
+    while not done() and time.monotonic() < deadline:
+        assert ep.recv(0.01) is None
+    assert done()
 
 
 @pytest.fixture
@@ -160,6 +171,7 @@ def test_closed_channel_passes_nothing(endpoint: SlcanPtyEndpoint) -> None:
     finally:
         host.shutdown()
     # python-can sent "C" on shutdown: later frames are dropped again
+    _service_until(endpoint, lambda: not endpoint.is_open)
     endpoint.send(_std(0x031, b"late"))
     assert not endpoint.is_open and endpoint.counters.tx_dropped_closed == 2
 
@@ -186,15 +198,14 @@ def test_version_status_and_commands(endpoint: SlcanPtyEndpoint, host: can.BusAB
         os.write(fd, b"Q\r")
     finally:
         os.close(fd)
-    assert endpoint.recv(0.05) is None
-    assert endpoint.counters.rx_errors == 1
+    _service_until(endpoint, lambda: endpoint.counters.rx_errors == 1)
 
 
 def test_bitrate_mismatch_blocks_frames(endpoint: SlcanPtyEndpoint) -> None:
     host = _open_host(endpoint, bitrate=500_000)
     try:
         host.send(_std(0x21, b"\x01"))
-        assert endpoint.recv(0.05) is None
+        _service_until(endpoint, lambda: endpoint.counters.bitrate_drops == 1)
         assert endpoint.host_bitrate == 500_000
         endpoint.send(_std(0x31, b"\x02"))
         assert endpoint.counters.bitrate_drops == 2
@@ -239,7 +250,7 @@ def test_2000_frames_each_way_no_loss(endpoint: SlcanPtyEndpoint, host: can.BusA
 def test_full_pty_times_out_without_cutting_a_frame(endpoint: SlcanPtyEndpoint) -> None:
     host = _open_host(endpoint)
     try:
-        endpoint.send(_std(0x1, b""))  # processes the host's "O"
+        endpoint.send(_std(0x1, b""))
         sent = 1
         with pytest.raises(TransportTimeout):
             for i in range(100_000):  # the pty holds a few kB: this ends long before

@@ -15,10 +15,14 @@ from drivers.transports.errors import (
     TransportTimeout,
 )
 from drivers.transports.slcan_pty import SlcanCounters, SlcanPtyEndpoint
+from drivers.transports.socketcand_hub import HubBus, HubCounters, SocketcandHub
 
 __all__ = [
+    "HubBus",
+    "HubCounters",
     "SlcanCounters",
     "SlcanPtyEndpoint",
+    "SocketcandHub",
     "TransportClosed",
     "TransportConfigError",
     "TransportError",

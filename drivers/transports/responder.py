@@ -101,6 +101,18 @@ def serve(transport: str, responder: Responder, *, stop: threading.Event) -> Non
             responder(endpoint, stop)
         finally:
             endpoint.shutdown()
+    elif transport == "socketcand":
+        from drivers.transports.socketcand_hub import SocketcandHub
+
+        with SocketcandHub() as hub:
+            host, port = hub.address
+            info = {"transport": "socketcand", "host": host, "port": port, "channel": hub.channel}
+            bus = hub.local_bus()
+            try:
+                print(json.dumps(info), flush=True)
+                responder(bus, stop)
+            finally:
+                bus.shutdown()
     else:
         raise TransportConfigError(f"unknown transport {transport!r}")
 
@@ -108,7 +120,7 @@ def serve(transport: str, responder: Responder, *, stop: threading.Event) -> Non
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry: serve until standard input closes. Returns the exit code."""
     parser = argparse.ArgumentParser(prog="python -m drivers.transports.responder")
-    parser.add_argument("--transport", choices=("slcan",), required=True)
+    parser.add_argument("--transport", choices=("slcan", "socketcand"), required=True)
     parser.add_argument(
         "--responder",
         default="drivers.transports.responder:echo_responder",

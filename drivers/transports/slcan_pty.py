@@ -27,6 +27,7 @@ import termios
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -335,27 +336,25 @@ class SlcanPtyEndpoint(can.BusABC):
             finally:
                 self._rx_lock.release()
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._rx_frames:
-            return self._rx_frames.popleft(), False
-        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+    def _pump(self, deadline: float | None, done: Callable[[], bool]) -> bool:
+        """Service host input until ``done()`` or the ``time.monotonic()`` deadline.
+
+        Returns the final ``done()``. Raises :class:`TransportClosed` after shutdown.
+        """
         with self._rx_lock:
             while True:
                 if self._closed:
                     raise TransportClosed("slcan endpoint is shut down")
                 self._flush_backlog()
-                if self._rx_frames:
-                    return self._rx_frames.popleft(), False
+                if done():
+                    return True
                 if deadline is None:
                     wait_ms = -1
                 else:
                     left = deadline - time.monotonic()
                     if left <= 0:
-                        # one last non-blocking look
-                        self._drain_input()
-                        if self._rx_frames:
-                            return self._rx_frames.popleft(), False
-                        return None, False
+                        self._drain_input()  # one last non-blocking look
+                        return done()
                     wait_ms = max(1, int(left * 1000.0 + 0.999))
                 poller = self._poller
                 if self._tx_backlog:
@@ -373,6 +372,34 @@ class SlcanPtyEndpoint(can.BusABC):
                 if any(fd == self._master and ev & select.POLLIN for fd, ev in events):
                     if not self._drain_input():
                         raise TransportError(f"pty {self.channel} failed")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        frames = self._rx_frames
+        if not frames:
+            deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+            if not self._pump(deadline, lambda: bool(frames)):
+                return None, False
+        try:
+            return frames.popleft(), False
+        except IndexError:  # another receiver thread took it
+            return None, False
+
+    def wait_open(self, timeout_s: float) -> bool:
+        """Service host input until the host has opened the channel (``O``/``L``).
+
+        Host frames arriving meanwhile are queued for :meth:`recv`, not lost.
+
+        Parameters
+        ----------
+        timeout_s : float
+            Upper bound on the wait, seconds.
+
+        Returns
+        -------
+        bool
+            Whether the channel is open.
+        """
+        return self._pump(time.monotonic() + max(timeout_s, 0.0), lambda: self._open)
 
     # ------------------------------------------------------------------ emulator -> host
     def _write(self, data: bytes, *, deadline: float | None) -> bool:

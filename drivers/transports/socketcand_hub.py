@@ -1,0 +1,539 @@
+"""A socketcand-compatible TCP server that makes its clients one CAN bus.
+
+python-can's ``socketcand`` interface (and so ``python -m can.logger -i socketcand``,
+``python -m can.viewer``) connects to it unchanged::
+
+    can.Bus(interface="socketcand", host=host, port=port, channel="vcan0", tcp_tune=True)
+
+Every frame one participant sends reaches every other participant (not the sender), like a
+bus: TCP clients and in-process participants from :meth:`SocketcandHub.local_bus`, which the
+drive emulator uses as its :class:`can.BusABC`.
+
+One selector thread accepts clients, runs their handshakes and reads their frames. Frames
+from an in-process participant are written to the client sockets directly from the sending
+thread (no hand-off), so a local ``send`` costs one non-blocking ``send()`` per client. A
+client that does not keep up gets its frames buffered up to a bound, then dropped and
+counted: a slow listener never stalls the bus.
+
+Handshake detail: python-can's client checks each handshake reply with one ``recv`` and an
+exact comparison, so ``< ok >`` must arrive alone. After a client enters raw mode the hub
+therefore holds frames for it for ``handshake_grace_s`` (or until the client sends its first
+element, which proves it read the ``< ok >``), then flushes them in order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import logging
+import queue
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from drivers.errors import FrameError
+from drivers.transports.errors import TransportClosed, TransportConfigError, TransportError
+from drivers.transports.socketcand_codec import (
+    FD_LENGTHS,
+    format_frame,
+    parse_send,
+    split_elements,
+)
+
+__all__ = ["HubBus", "HubCounters", "SocketcandHub"]
+
+_LOG = logging.getLogger(__name__)
+_HI = b"< hi >"
+_OK = b"< ok >"
+_RECV_CHUNK = 65536
+_STATE_GREETED, _STATE_OPEN, _STATE_RAW = 0, 1, 2
+
+
+@dataclass
+class HubCounters:
+    """Live counters of one :class:`SocketcandHub` (monotonic, never reset)."""
+
+    #: TCP connections accepted
+    clients_accepted: int = 0
+    #: frames received from TCP clients and from local participants
+    frames_in: int = 0
+    #: frame deliveries to participants (one frame to k others counts k)
+    deliveries: int = 0
+    #: malformed elements, unknown commands and garbage from clients
+    client_errors: int = 0
+    #: deliveries dropped because a client's output buffer was full
+    dropped_slow_client: int = 0
+    #: deliveries dropped because a local participant's queue was full
+    dropped_local_overrun: int = 0
+
+
+def _check_host(host: str, allow_non_loopback: bool) -> str:
+    """Resolve ``host`` to an IPv4 address and refuse non-loopback unless allowed."""
+    try:
+        infos = socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise TransportConfigError(f"cannot resolve {host!r} to an IPv4 address") from err
+    addrs = {str(info[4][0]) for info in infos}
+    if not allow_non_loopback and not all(ipaddress.ip_address(a).is_loopback for a in addrs):
+        raise TransportConfigError(
+            f"refusing to serve the bus on {host!r} ({', '.join(sorted(addrs))}): "
+            "only loopback addresses unless allow_non_loopback=True"
+        )
+    return sorted(addrs)[0]
+
+
+class _Client:
+    """One TCP client: handshake state, input buffer, bounded output buffer."""
+
+    def __init__(self, sock: socket.socket, peer: tuple[str, int]) -> None:
+        self.sock = sock
+        self.peer = peer
+        self.state = _STATE_GREETED
+        self.inbuf = bytearray()
+        self.lock = threading.Lock()  # out, pending, live, dead
+        self.out = bytearray()  # bytes accepted but not yet taken by the socket
+        self.pending = bytearray()  # frames held during the handshake grace period
+        self.live = False  # in raw mode and past the grace period
+        self.grace_until = 0.0
+        self.dead = False
+
+
+class HubBus(can.BusABC):
+    """An in-process participant of a :class:`SocketcandHub` (the emulator's bus).
+
+    Created by :meth:`SocketcandHub.local_bus`; ``send`` reaches every other participant,
+    ``recv`` returns frames from all of them.
+    """
+
+    def __init__(
+        self,
+        hub: SocketcandHub,
+        *,
+        queue_frames: int,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self._hub = hub
+        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        self._queue_frames = queue_frames
+        self.channel = hub.channel
+        self.channel_info = f"socketcand hub {hub.address[0]}:{hub.address[1]} {hub.channel}"
+        super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
+
+    def _deliver(self, msg: can.Message) -> bool:
+        if self._is_shutdown:
+            return True
+        if self._queue.qsize() >= self._queue_frames:
+            return False
+        self._queue.put(msg)
+        return True
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._is_shutdown:
+            raise TransportClosed("hub participant is shut down")
+        try:
+            msg = self._queue.get(timeout=timeout) if timeout is None or timeout > 0 else (
+                self._queue.get_nowait()
+            )
+        except queue.Empty:
+            return None, False
+        if msg is None:  # shutdown sentinel
+            raise TransportClosed("hub participant is shut down")
+        return msg, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put a frame on the hub's bus (every other participant receives it).
+
+        Parameters
+        ----------
+        msg : can.Message
+            A data frame; payload of a classic (0..8) or CAN FD length.
+        timeout : float or None
+            Ignored: the hub never blocks a sender (slow listeners drop instead).
+
+        Raises
+        ------
+        TransportError
+            For remote or error frames (socketcand rawmode has no flag for them), a payload
+            length CAN FD does not have, or a shut-down participant / hub.
+        """
+        if self._is_shutdown:
+            raise TransportClosed("hub participant is shut down")
+        if msg.is_remote_frame or msg.is_error_frame:
+            raise TransportError("socketcand rawmode cannot carry remote or error frames")
+        if len(msg.data) not in FD_LENGTHS:
+            raise TransportError(f"{len(msg.data)}-byte payload is not a CAN (FD) length")
+        self._hub._broadcast(self, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+    def shutdown(self) -> None:
+        """Leave the hub; a receiver blocked in ``recv`` gets :class:`TransportClosed`."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._hub._detach_local(self)
+        self._queue.put(None)
+
+
+class SocketcandHub:
+    """A socketcand server on loopback joining all its participants into one bus.
+
+    Parameters
+    ----------
+    host : str
+        Address to bind; must be loopback (default 127.0.0.1) unless ``allow_non_loopback``.
+    port : int
+        TCP port; 0 picks a free one (see :attr:`address`).
+    channel : str
+        The bus name clients must ``open`` (python-can's ``channel``).
+    allow_non_loopback : bool
+        Permit binding a non-loopback address. The bus then accepts frames from the network.
+    client_buffer_bytes : int
+        Per-client output bound; deliveries beyond it are dropped and counted.
+    local_queue_frames : int
+        Per-local-participant receive queue bound.
+    handshake_grace_s : float
+        How long frames for a client that just entered raw mode are held back (see module
+        docstring).
+
+    Raises
+    ------
+    TransportConfigError
+        Non-loopback address without ``allow_non_loopback``, or an address that does not resolve.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        channel: str = "vcan0",
+        *,
+        allow_non_loopback: bool = False,
+        client_buffer_bytes: int = 1 << 20,
+        local_queue_frames: int = 65536,
+        handshake_grace_s: float = 0.1,
+    ) -> None:
+        if not channel or any(c.isspace() or c in "<>" for c in channel):
+            raise TransportConfigError(f"bad channel name {channel!r}")
+        bind_ip = _check_host(host, allow_non_loopback)
+        self.channel = channel
+        self.counters = HubCounters()
+        self._client_buffer_bytes = client_buffer_bytes
+        self._local_queue_frames = local_queue_frames
+        self._grace_s = handshake_grace_s
+        self._lock = threading.Lock()  # the participant tuples below
+        self._clients: tuple[_Client, ...] = ()  # clients in raw mode
+        self._locals: tuple[HubBus, ...] = ()
+        self._closed = False
+
+        self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._listener.bind((bind_ip, port))
+            self._listener.listen(16)
+            self._listener.setblocking(False)
+        except OSError as err:
+            self._listener.close()
+            raise TransportError(f"cannot listen on {bind_ip}:{port}: {err}") from err
+        addr = self._listener.getsockname()
+        self._address: tuple[str, int] = (str(addr[0]), int(addr[1]))
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._selector = selectors.DefaultSelector()
+        self._selector.register(self._listener, selectors.EVENT_READ, None)
+        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._all_clients: dict[int, _Client] = {}  # selector thread only
+        self._thread = threading.Thread(
+            target=self._serve, name=f"socketcand-hub-{self._address[1]}", daemon=True
+        )
+        self._thread.start()
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def address(self) -> tuple[str, int]:
+        """``(host, port)`` the hub listens on."""
+        return self._address
+
+    @property
+    def client_count(self) -> int:
+        """TCP clients currently in raw mode (attached to the bus)."""
+        return len(self._clients)
+
+    def local_bus(self, **kwargs: Any) -> HubBus:
+        """A new in-process participant (a :class:`can.BusABC`) on this hub's bus.
+
+        Parameters
+        ----------
+        **kwargs : Any
+            Passed to :class:`can.BusABC` (e.g. ``can_filters``).
+        """
+        if self._closed:
+            raise TransportClosed("socketcand hub is shut down")
+        bus = HubBus(self, queue_frames=self._local_queue_frames, **kwargs)
+        with self._lock:
+            self._locals = (*self._locals, bus)
+        return bus
+
+    def close(self) -> None:
+        """Disconnect every client, shut local participants down, stop the thread."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")
+        self._thread.join(5.0)
+        for bus in self._locals:
+            bus.shutdown()
+        for client in list(self._all_clients.values()):
+            self._drop_client(client)
+        self._selector.close()
+        for sock in (self._listener, self._wake_r, self._wake_w):
+            sock.close()
+
+    def __enter__(self) -> SocketcandHub:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the bus
+    def _detach_local(self, bus: HubBus) -> None:
+        with self._lock:
+            self._locals = tuple(b for b in self._locals if b is not bus)
+
+    def _broadcast(
+        self, origin: object, can_id: int, ext: bool, data: bytes
+    ) -> None:
+        """Deliver one frame to every participant except ``origin``."""
+        if self._closed:
+            raise TransportClosed("socketcand hub is shut down")
+        now = time.time()
+        counters = self.counters
+        counters.frames_in += 1
+        clients = self._clients
+        if len(clients) > (1 if origin in clients else 0):
+            line = format_frame(can_id, ext, now, data)
+            for client in clients:
+                if client is not origin:
+                    self._client_write(client, line)
+        for bus in self._locals:
+            if bus is origin:
+                continue
+            msg = can.Message(
+                timestamp=now,
+                arbitration_id=can_id,
+                is_extended_id=ext,
+                data=data,
+                dlc=len(data),
+                is_fd=len(data) > 8,
+                is_rx=True,
+                channel=self.channel,
+                check=False,
+            )
+            if bus._deliver(msg):
+                counters.deliveries += 1
+            else:
+                counters.dropped_local_overrun += 1
+
+    def _client_write(self, client: _Client, line: bytes) -> None:
+        """Queue or send one frame element to a client; never blocks."""
+        wake = False
+        with client.lock:
+            if client.dead:
+                return
+            if not client.live:
+                if len(client.pending) + len(line) > self._client_buffer_bytes:
+                    self.counters.dropped_slow_client += 1
+                else:
+                    client.pending += line
+                    self.counters.deliveries += 1
+                return
+            if client.out:
+                if len(client.out) + len(line) > self._client_buffer_bytes:
+                    self.counters.dropped_slow_client += 1
+                    return
+                client.out += line
+                self.counters.deliveries += 1
+                return
+            try:
+                sent = client.sock.send(line)
+            except BlockingIOError:
+                sent = 0
+            except OSError:
+                client.dead = True
+                wake = True
+                sent = len(line)
+            else:
+                self.counters.deliveries += 1
+            if sent < len(line):
+                client.out += line[sent:]
+                wake = True  # the selector thread must watch for writability
+        if wake:
+            with contextlib.suppress(OSError):
+                self._wake_w.send(b"w")
+
+    # ------------------------------------------------------------------ selector thread
+    def _serve(self) -> None:
+        sel = self._selector
+        while not self._closed:
+            timeout = self._grace_timeout()
+            for key, events in sel.select(timeout):
+                obj = key.fileobj
+                if obj is self._listener:
+                    self._accept()
+                elif obj is self._wake_r:
+                    with contextlib.suppress(OSError):
+                        self._wake_r.recv(4096)
+                else:
+                    client = key.data
+                    try:
+                        if events & selectors.EVENT_WRITE:
+                            self._flush(client)
+                        if events & selectors.EVENT_READ and not client.dead:
+                            self._read(client)
+                    except Exception:  # one bad client must not stop the bus
+                        _LOG.exception("socketcand hub: dropping client %s", client.peer)
+                        client.dead = True
+            self._end_graces()
+            self._update_interest()
+
+    def _grace_timeout(self) -> float | None:
+        now = time.monotonic()
+        waits = [
+            c.grace_until - now
+            for c in self._all_clients.values()
+            if c.state == _STATE_RAW and not c.live
+        ]
+        return max(0.0, min(waits)) if waits else None
+
+    def _end_graces(self) -> None:
+        now = time.monotonic()
+        for client in self._all_clients.values():
+            if client.state == _STATE_RAW and not client.live and now >= client.grace_until:
+                self._go_live(client)
+
+    def _go_live(self, client: _Client) -> None:
+        with client.lock:
+            client.live = True
+            client.out += client.pending
+            client.pending.clear()
+        self._flush(client)
+
+    def _update_interest(self) -> None:
+        for client in list(self._all_clients.values()):
+            if client.dead:
+                self._drop_client(client)
+                continue
+            want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
+            key = self._selector.get_key(client.sock)
+            if key.events != want:
+                self._selector.modify(client.sock, want, client)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, peer = self._listener.accept()
+            except BlockingIOError:
+                return
+            except OSError:
+                return
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            client = _Client(sock, (str(peer[0]), int(peer[1])))
+            self.counters.clients_accepted += 1
+            self._all_clients[sock.fileno()] = client
+            self._selector.register(sock, selectors.EVENT_READ, client)
+            self._reply(client, _HI)
+
+    def _reply(self, client: _Client, element: bytes) -> None:
+        """A handshake reply: its own write, so the client reads it alone."""
+        with client.lock:
+            client.out += element
+        self._flush(client)
+
+    def _flush(self, client: _Client) -> None:
+        with client.lock:
+            while client.out and not client.dead:
+                try:
+                    sent = client.sock.send(client.out)
+                except BlockingIOError:
+                    return
+                except OSError:
+                    client.dead = True
+                    return
+                del client.out[:sent]
+
+    def _read(self, client: _Client) -> None:
+        try:
+            chunk = client.sock.recv(_RECV_CHUNK)
+        except BlockingIOError:
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            client.dead = True
+            return
+        client.inbuf += chunk
+        elements, garbage = split_elements(client.inbuf)
+        if garbage:
+            self.counters.client_errors += 1
+        for element in elements:
+            self._handle(client, element.split())
+            if client.dead:
+                return
+
+    def _handle(self, client: _Client, tokens: list[bytes]) -> None:
+        cmd = tokens[0] if tokens else b""
+        if client.state == _STATE_RAW:
+            if not client.live:  # it sent something, so it has read the "< ok >"
+                self._go_live(client)
+            if cmd == b"send":
+                try:
+                    can_id, ext, data = parse_send(tokens)
+                except FrameError:
+                    self.counters.client_errors += 1  # no "< error >": python-can chokes on it
+                    return
+                self._broadcast(client, can_id, ext, data)
+            elif cmd == b"echo":
+                self._client_write(client, b"< echo >")
+            else:
+                self.counters.client_errors += 1
+        elif cmd == b"open" and client.state == _STATE_GREETED:
+            if len(tokens) == 2 and tokens[1].decode("ascii", "replace") == self.channel:
+                client.state = _STATE_OPEN
+                self._reply(client, _OK)
+            else:
+                self.counters.client_errors += 1
+                self._reply(client, b"< error could not open bus >")
+        elif cmd == b"rawmode" and client.state == _STATE_OPEN:
+            client.state = _STATE_RAW
+            client.grace_until = time.monotonic() + self._grace_s
+            with self._lock:
+                self._clients = (*self._clients, client)
+            self._reply(client, _OK)
+        elif cmd == b"echo":
+            self._reply(client, b"< echo >")
+        else:
+            self.counters.client_errors += 1
+            self._reply(client, b"< error unknown command >")
+
+    def _drop_client(self, client: _Client) -> None:
+        with client.lock:
+            client.dead = True
+        with self._lock:
+            self._clients = tuple(c for c in self._clients if c is not client)
+        fd = client.sock.fileno()
+        if fd >= 0:
+            self._all_clients.pop(fd, None)
+            with contextlib.suppress(KeyError, ValueError):
+                self._selector.unregister(client.sock)
+        else:
+            for key, value in list(self._all_clients.items()):
+                if value is client:
+                    del self._all_clients[key]
+        client.sock.close()

@@ -1,0 +1,351 @@
+"""socketcand on loopback: python-can's real ``socketcand`` client against SocketcandHub.
+
+Golden elements follow socketcand's protocol text and python-can 4.6's
+``can/interfaces/socketcand/socketcand.py`` (client writes ``< send ID LEN b0 b1 >`` with
+unpadded lowercase hex bytes, reads ``< frame ID SECS.USECS HEXDATA >``). Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.errors import FrameError
+from drivers.transports import (
+    SocketcandHub,
+    TransportClosed,
+    TransportConfigError,
+    TransportError,
+)
+from drivers.transports.socketcand_codec import format_frame, parse_send, split_elements
+
+REPO = Path(__file__).resolve().parents[1]
+RECV_S = 2.0
+
+
+def _client(hub: SocketcandHub, channel: str = "vcan0") -> can.BusABC:
+    host, port = hub.address
+    return can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=True)
+
+
+def _std(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def _ext(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
+
+
+def _zoo() -> list[can.Message]:
+    frames = [_std(0x7FF if k % 2 else 0x000, bytes(range(0xF0, 0xF0 + k))) for k in range(9)]
+    frames += [_ext(0x1FFFFFFF if k % 2 else 0x0, bytes(range(k))) for k in range(9)]
+    return frames
+
+
+def _same(a: can.Message | None, b: can.Message) -> bool:
+    assert a is not None, "no frame within the timeout"
+    return (
+        a.arbitration_id == b.arbitration_id
+        and a.is_extended_id == b.is_extended_id
+        and bytes(a.data) == bytes(b.data)
+    )
+
+
+@pytest.fixture
+def hub() -> Iterator[SocketcandHub]:
+    with SocketcandHub() as h:
+        yield h
+
+
+# ---------------------------------------------------------------- codec (golden bytes)
+def test_codec_golden_elements() -> None:
+    assert format_frame(0x123, False, 1.5, b"\xab\xcd") == b"< frame 123 1.500000 ABCD >"
+    assert format_frame(0x1, True, 1700000000.000001, b"") == (
+        b"< frame 00000001 1700000000.000001  >"
+    )
+    # exactly what python-can's convert_can_message_to_ascii_message writes for these frames
+    assert parse_send(b"send 123 3 1 a ff".split()) == (0x123, False, b"\x01\x0a\xff")
+    assert parse_send(b"send 1FFFFFFF 0".split()) == (0x1FFFFFFF, True, b"")
+    assert parse_send(b"send 051 20".split() + [b"0"] * 32) == (0x51, False, bytes(32))
+    for bad in (b"send 12 1 0", b"send 800 0", b"send 123 2 1", b"send 123 1 100",
+                b"send 123 9 " + b"0 " * 9, b"send 3FFFFFFF 0", b"send xyz 0"):
+        with pytest.raises(FrameError):
+            parse_send(bad.split())
+    buf = bytearray(b"< hi >< open vcan0 >< raw")
+    assert split_elements(buf) == ([b" hi ", b" open vcan0 "], False)
+    assert buf == b"< raw"
+
+
+# ---------------------------------------------------------------- python-can client
+def test_client_and_local_bus_exchange_all_kinds(hub: SocketcandHub) -> None:
+    local = hub.local_bus()
+    client = _client(hub)
+    try:
+        assert hub.client_count == 1
+        for msg in _zoo():
+            client.send(msg)
+            got = local.recv(RECV_S)
+            assert _same(got, msg) and got is not None and not got.is_fd
+            local.send(msg)
+            assert _same(client.recv(RECV_S), msg)
+        assert client.recv(0.0) is None and local.recv(0.0) is None  # nothing echoed back
+        assert hub.counters.client_errors == 0
+    finally:
+        client.shutdown()
+        local.shutdown()
+
+
+def test_two_clients_are_one_bus(hub: SocketcandHub) -> None:
+    a, b = _client(hub), _client(hub)
+    local = hub.local_bus()
+    try:
+        a.send(_std(0x21, b"from a"))
+        assert _same(b.recv(RECV_S), _std(0x21, b"from a"))
+        assert _same(local.recv(RECV_S), _std(0x21, b"from a"))
+        b.send(_ext(0x1234567, b"from b"))
+        assert _same(a.recv(RECV_S), _ext(0x1234567, b"from b"))
+        assert _same(local.recv(RECV_S), _ext(0x1234567, b"from b"))
+        local.send(_std(0x31, b"drive"))
+        assert _same(a.recv(RECV_S), _std(0x31, b"drive"))
+        assert _same(b.recv(RECV_S), _std(0x31, b"drive"))
+        assert a.recv(0.05) is None and b.recv(0.0) is None and local.recv(0.0) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+        local.shutdown()
+
+
+def test_local_participants_see_each_other_and_refuse_unrepresentable(
+    hub: SocketcandHub,
+) -> None:
+    emulator, monitor = hub.local_bus(), hub.local_bus()
+    try:
+        emulator.send(_std(0x71, b"\x01"))
+        assert _same(monitor.recv(RECV_S), _std(0x71, b"\x01"))
+        assert emulator.recv(0.0) is None
+        with pytest.raises(TransportError):
+            emulator.send(can.Message(arbitration_id=1, is_remote_frame=True, dlc=2))
+        with pytest.raises(TransportError):
+            emulator.send(can.Message(arbitration_id=1, data=bytes(9), check=False))
+    finally:
+        emulator.shutdown()
+        monitor.shutdown()
+
+
+def test_32_byte_frames_pass_as_an_extension(hub: SocketcandHub) -> None:
+    """python-can's client writes/reads any payload length; the hub carries FD lengths."""
+    local = hub.local_bus()
+    client = _client(hub)
+    try:
+        fd = can.Message(arbitration_id=0x51, data=bytes(range(32)), is_fd=True,
+                         is_extended_id=False)
+        client.send(fd)
+        got = local.recv(RECV_S)
+        assert _same(got, fd) and got is not None and got.is_fd
+        local.send(fd)
+        back = client.recv(RECV_S)
+        assert _same(back, fd) and back is not None and not back.is_fd  # client has no FD flag
+    finally:
+        client.shutdown()
+        local.shutdown()
+
+
+def test_wrong_channel_is_refused(hub: SocketcandHub) -> None:
+    with pytest.raises(can.CanError, match="could not open bus"):
+        _client(hub, channel="can7")
+    assert hub.client_count == 0
+
+
+def test_bind_refuses_non_loopback_by_default() -> None:
+    for host in ("0.0.0.0", "192.0.2.1"):
+        with pytest.raises(TransportConfigError, match="loopback"):
+            SocketcandHub(host=host)
+    with SocketcandHub(host="localhost") as h:
+        assert h.address[0].startswith("127.")
+
+
+def test_2000_frames_each_way_no_loss(hub: SocketcandHub) -> None:
+    count = 2000
+    local = hub.local_bus()
+    client = _client(hub)
+    try:
+        for i in range(count):
+            client.send(_std(0x21, i.to_bytes(2, "little") + b"\x77" * (i % 7)))
+        got = [local.recv(RECV_S) for _ in range(count)]
+        assert [int.from_bytes(m.data[:2], "little") for m in got if m] == list(range(count))
+        assert all(bytes(m.data[2:]) == b"\x77" * (i % 7) for i, m in enumerate(got) if m)
+        for i in range(count):
+            local.send(_ext(0x1000 + i % 3, i.to_bytes(4, "little")))
+        back = [client.recv(RECV_S) for _ in range(count)]
+        assert [int.from_bytes(m.data, "little") for m in back if m] == list(range(count))
+        assert [m.arbitration_id for m in back if m] == [0x1000 + i % 3 for i in range(count)]
+        assert hub.counters.dropped_slow_client == 0 and hub.counters.dropped_local_overrun == 0
+    finally:
+        client.shutdown()
+        local.shutdown()
+
+
+def _raw_handshake(hub: SocketcandHub, rcvbuf: int | None = None) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    if rcvbuf is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.settimeout(RECV_S)
+    sock.connect(hub.address)
+    assert sock.recv(64) == b"< hi >"
+    sock.sendall(b"< open vcan0 >")
+    assert sock.recv(64) == b"< ok >"
+    sock.sendall(b"< bogus >")  # unknown command in the handshake: an error reply
+    assert sock.recv(64).startswith(b"< error")
+    sock.sendall(b"< rawmode >")
+    assert sock.recv(64) == b"< ok >"
+    return sock
+
+
+def test_slow_client_is_dropped_from_not_waited_for() -> None:
+    with SocketcandHub(client_buffer_bytes=4096, handshake_grace_s=0.0) as hub:
+        sock = _raw_handshake(hub, rcvbuf=4096)
+        local = hub.local_bus()
+        try:
+            sock.sendall(b"< echo >")  # ends the grace period; then it stops reading
+            for i in range(200_000):
+                local.send(_std(0x31, i.to_bytes(4, "little") + bytes(4)))
+                if hub.counters.dropped_slow_client:
+                    break
+            assert hub.counters.dropped_slow_client >= 1  # the sender was never blocked
+        finally:
+            sock.close()
+            local.shutdown()
+
+
+def test_handshake_reply_is_never_glued_to_traffic() -> None:
+    """A client slow to read its ``< ok >`` must still read it alone (python-can compares it).
+
+    Frames are put on the bus after the ``< ok >`` reached the client's socket but before the
+    client reads it; without the hub's hold-back they would share that read.
+    """
+    with SocketcandHub(handshake_grace_s=30.0) as hub:
+        local = hub.local_bus()
+        sock = socket.create_connection(hub.address, timeout=RECV_S)
+        try:
+            assert sock.recv(64) == b"< hi >"
+            sock.sendall(b"< open vcan0 >")
+            assert sock.recv(64) == b"< ok >"
+            sock.sendall(b"< rawmode >")
+            ready, _, _ = select.select([sock], [], [], RECV_S)
+            assert ready
+            for i in range(20):  # traffic while the client has not read yet
+                local.send(_std(0x31, bytes([i])))
+            assert sock.recv(256) == b"< ok >"
+            sock.sendall(b"< echo >")  # proves it read the ok: held frames follow in order
+            got = bytearray()
+            while got.count(b">") < 21:
+                chunk = sock.recv(4096)
+                assert chunk
+                got += chunk
+            elements, _ = split_elements(got)
+            frames = [e for e in elements if e.startswith(b" frame")]
+            assert [e.split()[1] for e in frames] == [b"031"] * 20
+            assert [bytes.fromhex(e.split()[3].decode())[0] for e in frames] == list(range(20))
+            assert [e for e in elements if not e.startswith(b" frame")] == [b" echo "]
+        finally:
+            sock.close()
+            local.shutdown()
+
+
+def test_python_can_clients_attach_during_traffic(hub: SocketcandHub) -> None:
+    """Frames flowing while clients attach must not be glued to the handshake's ``< ok >``."""
+    stop = threading.Event()
+    local = hub.local_bus()
+
+    def chatter() -> None:
+        i = 0
+        while not stop.is_set():
+            local.send(_std(0x31, i.to_bytes(4, "little")))
+            i += 1
+            stop.wait(0.0002)
+
+    talker = threading.Thread(target=chatter)
+    talker.start()
+    try:
+        for _ in range(5):
+            client = _client(hub)  # raises on a corrupted handshake
+            try:
+                first = client.recv(RECV_S)
+                assert first is not None and first.arbitration_id == 0x31
+            finally:
+                client.shutdown()
+    finally:
+        stop.set()
+        talker.join(RECV_S)
+        local.shutdown()
+
+
+def test_close_is_clean_and_idempotent() -> None:
+    hub = SocketcandHub()
+    local = hub.local_bus()
+    client = _client(hub)
+    outcome: list[BaseException] = []
+
+    def blocked() -> None:
+        try:
+            local.recv(30.0)
+        except BaseException as err:
+            outcome.append(err)
+
+    waiter = threading.Thread(target=blocked)
+    waiter.start()
+    address = hub.address
+    hub.close()
+    waiter.join(RECV_S)
+    assert not waiter.is_alive() and len(outcome) == 1
+    assert isinstance(outcome[0], TransportClosed)
+    assert not hub._thread.is_alive()
+    with pytest.raises(TransportClosed):
+        local.send(_std(0x1, b""))
+    with pytest.raises(TransportClosed):
+        hub.local_bus()
+    hub.close()
+    client.shutdown()
+    with pytest.raises(ConnectionRefusedError), socket.create_connection(address, timeout=RECV_S):
+        pass
+
+
+# ---------------------------------------------------------------- cross-process
+def test_cross_process_echo_over_socketcand() -> None:
+    child = subprocess.Popen(
+        [sys.executable, "-m", "drivers.transports.responder", "--transport", "socketcand"],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert child.stdout is not None and child.stdin is not None
+        ready, _, _ = select.select([child.stdout.fileno()], [], [], 15.0)
+        assert ready, "child printed nothing in time"
+        info = json.loads(child.stdout.readline())
+        assert info["host"] == "127.0.0.1"
+        client = can.Bus(interface="socketcand", host=info["host"], port=info["port"],
+                         channel=info["channel"], tcp_tune=True)
+        try:
+            for i, msg in enumerate([*_zoo(), *(_std(0x21, j.to_bytes(4, "little"))
+                                               for j in range(200))]):
+                client.send(msg)
+                assert _same(client.recv(RECV_S), msg), i
+        finally:
+            client.shutdown()
+        child.stdin.close()
+        assert child.wait(timeout=10) == 0
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=5)
