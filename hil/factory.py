@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045, MotorParams, MotorPlant
 from firmware_sim.plant import LtiPlant
 from hil.adaptive.base import ControlLaw, FloatArray
@@ -35,7 +36,6 @@ __all__ = [
 ]
 
 _PRESETS: dict[str, MotorParams] = {"DMB1045": DMB1045}
-_RAD_PER_COUNT = 2.0 * math.pi / 655_360
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ def build_plant(cfg: RunConfig) -> LtiPlant | MotorPlant:
             friction=cfg.plant.friction,
             current_lag=cfg.plant.current_lag,
             load_steps=steps,
-            noise_counts_std=d.output_noise_std / _RAD_PER_COUNT,
+            noise_counts_std=d.output_noise_std / RAD_PER_COUNT,
         )
     tf = plant_tf(cfg)
     return LtiPlant(tf.num, tf.den, period_s=c.period_s, n=c.n, dead_time_s=tf.dead_time_s)

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.units import COUNTS_PER_REV, RAD_PER_COUNT
 from firmware_sim.motor import MotorPlant
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.config import RunConfig
@@ -42,8 +43,9 @@ from hil.factory import build_law, build_plant, build_reference, effective_torqu
 
 __all__ = ["SimResult", "simulate"]
 
-_COUNTS_PER_REV = 655_360
-_RAD_PER_COUNT = 2.0 * math.pi / _COUNTS_PER_REV
+#: Same expressions as the emulator's encoder (firmware_sim.firmware.OutputEncoder / MotorPlant)
+#: and the host's conversion (drivers.units.counts_to_rad), so the wire model matches bit for bit.
+_COUNTS_PER_RAD = COUNTS_PER_REV / (2.0 * math.pi)
 
 
 @dataclass
@@ -223,8 +225,8 @@ def simulate(
             if encoder is not None:
                 counts = encoder()
             else:
-                counts = math.floor(output() / _RAD_PER_COUNT)
-            y = counts * _RAD_PER_COUNT
+                counts = math.floor(output() * _COUNTS_PER_RAD)
+            y = counts * RAD_PER_COUNT
         else:
             y = output()
             if noise_list is not None:

@@ -1,0 +1,106 @@
+"""The simulator's wire model (sim.wire = true, d = 2) against the drive firmware itself.
+
+DESIGN.md section 3: the setpoint answering Feedback i is applied over [(i+1)T, (i+2)T),
+torques are int16 mN·m clamped to the drive limit, position is floor(θ·655,360/2π) counts.
+Here the real :class:`firmware_sim.firmware.DriveFirmware` (the emulator's state machine and
+playout) is driven frame by frame through the real codec with the same law and reference;
+the measured positions must equal ``hil.sim.simulate`` exactly (tolerance: 0 counts), which
+is what the lead's lockstep end-to-end test relies on ("matches hil sim to rounding").
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.protocol import Command, Feedback, Opcode, decode, encode, encode_setpoint
+from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm
+from firmware_sim.firmware import DriveFirmware, OutputEncoder
+from firmware_sim.plant import LtiPlant
+from hil.config import RunConfig, load_config, parse_config
+from hil.controller import Controller
+from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
+from hil.sim import simulate
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _lockstep(cfg: RunConfig, periods: int) -> tuple[list[float], list[list[float]]]:
+    plant = build_plant(cfg)
+    if isinstance(plant, LtiPlant):
+        plant = OutputEncoder(plant)  # type: ignore[assignment]
+    fw = DriveFirmware(
+        1,
+        plant,  # type: ignore[arg-type]
+        period_s=cfg.control.period_s,
+        n=cfg.control.n,
+        torque_limit_nm=cfg.drive.torque_limit_nm,
+        watchdog_periods=cfg.drive.watchdog_periods,
+    )
+    law = build_law(cfg)
+    ctrl = Controller(
+        law,
+        build_reference(cfg, periods + 4),
+        torque_limit_nm=effective_torque_limit(cfg),
+        quantize_mnm=True,
+    )
+    fw.on_period_boundary()  # boot -> disabled, plant at rest
+    fw.on_frame(encode(Command(opcode=Opcode.ENABLE, token=1), 1))
+    unwrap = Unwrapper()
+    ys: list[float] = []
+    us: list[list[float]] = []
+    for i in range(periods):
+        fb = None
+        for frame in fw.on_period_boundary():
+            _, msg = decode(frame)
+            if isinstance(msg, Feedback):
+                fb = msg
+        assert fb is not None
+        y = unwrap.update(fb.position_counts) * RAD_PER_COUNT
+        ys.append(y)
+        u = ctrl.step(i, y)
+        us.append([float(v) for v in u])
+        fw.on_frame(encode_setpoint(1, fb.seq, [torque_nm_to_mnm(float(v)) for v in u]))
+    assert fw.counters.misses == 0
+    return ys, us
+
+
+@pytest.mark.parametrize("name", ["dd_motor_wire.toml", "dd_motor_robust_pid.toml"])
+def test_wire_sim_equals_drive_firmware_playout(name: str) -> None:
+    """DD motor with friction and lag, 1.5 s: identical positions and torques (exact)."""
+    cfg = load_config(EXAMPLES / name)
+    cfg = cfg.with_duration(1.5)
+    res = simulate(cfg)
+    ys, us = _lockstep(cfg, res.periods)
+    assert np.array_equal(res.y, np.asarray(ys))
+    assert np.array_equal(res.u, np.asarray(us))
+    assert np.max(np.abs(res.y)) > 0.1  # it really moved
+
+
+def test_wire_sim_lti_plant_equals_firmware() -> None:
+    """A coefficient plant behind the emulator's OutputEncoder: identical to the wire model."""
+    cfg = parse_config(
+        {
+            "plant": {"num": [43.478], "den": [1.0, 0.5, 0.0]},
+            "control": {"period_s": 0.002, "n": 2, "delay_periods": 2, "law": "pid",
+                        "pid": {"inertia_kg_m2": 0.023, "bandwidth_hz": 8.0}},
+            "reference": {"kind": "sine", "amplitude": 0.3, "frequency_hz": 1.0},
+            "sim": {"duration_s": 1.0, "wire": True},
+        }
+    )
+    res = simulate(cfg)
+    ys, us = _lockstep(cfg, res.periods)
+    assert np.array_equal(res.y, np.asarray(ys))
+    assert np.array_equal(res.u, np.asarray(us))
+
+
+def test_wire_torques_are_whole_mnm_and_first_period_is_zero() -> None:
+    """Sent torques lie on the 1 mN·m grid; y(0) = y(1) = 0 (nothing applied before T)."""
+    cfg = load_config(EXAMPLES / "dd_motor_wire.toml").with_duration(0.5)
+    res = simulate(cfg)
+    k = res.u * 1000.0
+    assert np.max(np.abs(k - np.round(k))) < 1e-9
+    assert res.y[0] == 0.0 and res.y[1] == 0.0
+    assert np.any(res.y[2:] != 0.0)
