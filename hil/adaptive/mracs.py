@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from operator import mul
 from typing import Literal
 
 import numpy as np
@@ -366,6 +367,11 @@ class NDelayMracs:
         self._len_u = max(r, m, 1)
         self._len_w = self.delay_periods + m
         self._len_ym = max(len(a_st), self.delay_periods + 1)
+        self._a_star_pad = a_st + [0.0] * (self.delay_periods + self._len_d - len(a_st))
+        self._zeros_d = [0.0] * self._len_d
+        self._lb = _poly_mul([1.0] + [0.0] * (self.delay_periods - 1), b_st)
+        self._lb_tail = self._lb[1:]
+        self._from_est = [1.0 / c for c in self._to_est]
         self.reset()
 
     # ------------------------------------------------------------------ factories
@@ -569,11 +575,24 @@ class NDelayMracs:
                         qjk[i + t] += pc * bc
                 qj.append(qjk)
             self._q_basis.append(qj)
+        # Real zeros of Ω (steps, ramps of distinct poles...): a float-only fast path with
+        # the constant parts precomputed: num_k = sum_j G_j0(x_k)/P_j(x_k), 1/P_j(x_k), G_j0 padded.
+        self._real_omega = all(abs(x.imag) <= 1e-12 * max(1.0, abs(x)) for x in xs)
+        if self._real_omega:
+            self._rx = [x.real for x in xs]
+            self._rinvp = [[1.0 / self._p_at[j][k].real for j in range(n)] for k in range(q)]
+            self._rg0 = [[self._g0_at[j][k].real for j in range(n)] for k in range(q)]
+            self._rnum = [
+                sum(self._rg0[k][j] * self._rinvp[k][j] for j in range(n)) for k in range(q)
+            ]
+            self._rq = [[[c.real for c in self._q_basis[j][k]] for k in range(q)] for j in range(n)]
 
     def _compensators(self, b_n: list[list[float]]) -> list[list[float]]:
         """G_1..G_n for the current B̂_jN: eq. (21) alone, or with the Ω design (eq. 33)."""
         if not self._omega_roots:
             return self._g0
+        if self._real_omega:
+            return self._compensators_real(b_n)
         n = self.n
         xs = self._omega_x
         out: list[list[float]] = []
@@ -602,6 +621,34 @@ class NDelayMracs:
                 for i, qc in enumerate(self._q_basis[j][k]):
                     g[i] += (tau * qc).real
             out.append(g)
+        return out
+
+    def _compensators_real(self, b_n: list[list[float]]) -> list[list[float]]:
+        """Float-only :meth:`_compensators` for an Ω with real, simple zeros."""
+        n = self.n
+        len_g = self._len_g
+        out = [(g + [0.0] * (len_g - len(g))) for g in self._g0]
+        for k, x in enumerate(self._rx):
+            if x == 1.0:
+                bn_at = [sum(b) for b in b_n]
+            else:
+                bn_at = []
+                for b in b_n:
+                    acc = 0.0
+                    for coef in reversed(b):
+                        acc = acc * x + coef
+                    bn_at.append(acc)
+            invp = self._rinvp[k]
+            den = sum(map(mul, bn_at, invp))
+            if den == 0.0 or not math.isfinite(den):
+                return self._g0
+            c = self._rnum[k] / den
+            g0k = self._rg0[k]
+            for j in range(n):
+                tau = (c * bn_at[j] - g0k[j]) * invp[j]
+                g = out[j]
+                for i, qc in enumerate(self._rq[j][k]):
+                    g[i] += tau * qc
         return out
 
     # ------------------------------------------------------------------ state
@@ -636,22 +683,26 @@ class NDelayMracs:
         a = theta[:nd]
         b_n = [theta[nd + j * m1 : nd + (j + 1) * m1] for j in range(self.n)]
         d = self.delay_periods
-        a_st = self.a_star
-        len_d = self._len_d
-        # power-series division A*/Â: l_0 = 1, l_k = a*_k - sum a_j l_{k-j}
-        size = d + len_d
-        rem = [a_st[k] if k < len(a_st) else 0.0 for k in range(size)]
-        ell = [0.0] * d
-        for k in range(d):
-            lk = rem[k]
-            ell[k] = lk
-            if lk != 0.0:
-                for j in range(nd):
-                    if k + 1 + j < size:
+        a_st = self._a_star_pad
+        if d == 1:  # L = 1, D = z (A* - Â): d_k = a*_{k+1} - â_{k+1}
+            ell = [1.0]
+            dd = [x - y for x, y in zip(a_st[1:], a + self._zeros_d, strict=False)]
+        else:
+            # power-series division A*/Â: l_0 = 1, l_k = a*_k - sum_j â_j l_{k-j}
+            size = d + self._len_d
+            rem = list(a_st)
+            ell = [0.0] * d
+            for k in range(d):
+                lk = rem[k]
+                ell[k] = lk
+                if lk != 0.0:
+                    for j in range(min(nd, size - k - 1)):
                         rem[k + 1 + j] -= lk * a[j]
+            dd = rem[d:size]
+            self._lb = _poly_mul(ell, self.b_star)
+            self._lb_tail = self._lb[1:]
         self._L = ell
-        self._D = rem[d:size]
-        self._lb = _poly_mul(ell, self.b_star)
+        self._D = dd
         self._bn = b_n
         self._g = self._compensators(b_n)
 
@@ -694,31 +745,23 @@ class NDelayMracs:
                 uh = self._u[j]
                 uh.insert(0, pend[j])
                 uh.pop()
-                bl = self._bl_norm[j]
-                wj = 0.0
-                for k in range(self.r):
-                    wj += bl[k] * uh[k]
                 wh = self._w[j]
-                wh.insert(0, wj)
+                wh.insert(0, sum(map(mul, self._bl_norm[j], uh)))
                 wh.pop()
         # 2. regressor ξ(i-1) (eq. 37 with -y) and prediction error
         yh = self._y
-        xi = [-yh[k] for k in range(nd)]
-        for j in range(n):
-            xi.extend(self._w[j][d - 1 : d - 1 + m1])
+        xi = [-x for x in yh[:nd]]
+        for wh in self._w:
+            xi += wh[d - 1 : d - 1 + m1]
         rls = self.rls
         if rls is not None:
             if self._started:
                 self.prediction_error = rls.update(y, xi)
-            th_est = rls.theta
-            to_est = self._to_est
-            theta = [th_est[k] / to_est[k] for k in range(len(th_est))]
+            theta = [t * c for t, c in zip(rls.theta, self._from_est, strict=True)]
         else:
             theta = self._theta0
-            to_est = self._to_est
-            self.prediction_error = y - sum(
-                theta[k] * to_est[k] * xi[k] for k in range(len(theta))
-            )
+            xi_raw = [x * c for x, c in zip(xi, self._to_est, strict=True)]
+            self.prediction_error = y - sum(map(mul, theta, xi_raw))
         self._started = True
         yh.insert(0, y)
         yh.pop()
@@ -742,18 +785,11 @@ class NDelayMracs:
                 self._ctrl_theta = theta_c
                 self._update_controller(theta_c)
         # 4. model reference law (43): L B* v(i) = A* y_m(i+d) - D̂ y(i)
-        a_st = self.a_star
-        acc = 0.0
-        for k in range(len(a_st)):
-            acc += a_st[k] * ymh[k]
-        dd = self._D
-        for t in range(len(dd)):
-            acc -= dd[t] * yh[t]
-        lb = self._lb
         vh = self._v
-        for k in range(1, len(lb)):
-            acc -= lb[k] * vh[k - 1]
-        v = acc / lb[0]
+        acc = sum(map(mul, self.a_star, ymh)) - sum(map(mul, self._D, yh))
+        if self._lb_tail:
+            acc -= sum(map(mul, self._lb_tail, vh))
+        v = acc / self._lb[0]
         vh.insert(0, v)
         vh.pop()
         self.v = v
@@ -762,14 +798,10 @@ class NDelayMracs:
         u = [0.0] * n
         sat = False
         for j in range(n):
-            g = self._g[j]
-            s = 0.0
-            for k in range(len(g)):
-                s += g[k] * vh[k]
+            s = sum(map(mul, self._g[j], vh))
             bn = self._bn[j]
-            uh = self._u[j]
-            for k in range(1, m1):
-                s -= bn[k] * uh[k - 1]
+            if m1 > 1:
+                s -= sum(map(mul, bn[1:], self._u[j]))
             uj = s / bn[0]
             if uj > lim:
                 uj = lim

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from operator import mul
 from typing import Literal
 
 import numpy as np
@@ -172,7 +173,9 @@ class Rls:
             raise ConfigError("theta_min/theta_max: min > max")
         self._lo = lo
         self._hi = hi
-        self._project = any(math.isfinite(x) for x in lo + hi)
+        self._bounded = [k for k in range(size) if math.isfinite(lo[k]) or math.isfinite(hi[k])]
+        self._project = bool(self._bounded)
+        self._p_moves = self.lambda2 != 0.0 or self.lambda1 != 1.0
         trace0 = sum(self._p0[k][k] for k in range(size))
         if not self.trace_min <= trace0 <= self.trace_max:
             raise ConfigError(f"p0: trace {trace0} outside the band [{trace_min}, {trace_max}]")
@@ -232,18 +235,16 @@ class Rls:
         """
         size = self.size
         theta = self.theta
-        eps = y - sum(theta[k] * xi[k] for k in range(size))
+        eps = y - sum(map(mul, theta, xi))
+        self.epsilon = eps
         if self.frozen:
-            self.epsilon = eps
             return eps
         if not math.isfinite(eps):
-            self.epsilon = eps
             self._nonfinite("non-finite measurement or regressor")
             return eps
-        self.epsilon = eps
         p = self.p
-        pxi = [sum(row[k] * xi[k] for k in range(size)) for row in p]
-        xpx = sum(xi[k] * pxi[k] for k in range(size))
+        pxi = [sum(map(mul, row, xi)) for row in p]
+        xpx = sum(map(mul, xi, pxi))
         if not math.isfinite(xpx):
             self._nonfinite("regressor too large: xi^T P xi overflows")
             return eps
@@ -253,51 +254,65 @@ class Rls:
             self.dead_zone_hits += 1
         else:
             gain = eps / (1.0 + xpx)
-            new_theta = [theta[k] + pxi[k] * gain for k in range(size)]
+            new_theta = [t + q * gain for t, q in zip(theta, pxi, strict=True)]
+            # a sum is non-finite iff an entry is (or the estimate overflows): one cheap test
+            if not math.isfinite(sum(new_theta)):
+                self._nonfinite("non-finite parameter estimate")
+                return eps
         lam1 = self.lambda1
         lam2 = self.lambda2
-        update_p = lam2 != 0.0 or lam1 != 1.0
-        if in_dead_zone and self.dead_zone_freezes_covariance:
-            update_p = False
+        update_p = self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance)
         if update_p:
             c = lam2 / (lam1 + lam2 * xpx)
-            inv1 = 1.0 / lam1
-            new_p = [
-                [(p[r][s] - c * pxi[r] * pxi[s]) * inv1 for s in range(size)] for r in range(size)
-            ]
-            trace = sum(new_p[k][k] for k in range(size))
+            if lam1 == 1.0:
+                new_p = [
+                    [x - cq * q for x, q in zip(row, pxi, strict=True)]
+                    for row, cq in zip(p, [c * q for q in pxi], strict=True)
+                ]
+            else:
+                inv1 = 1.0 / lam1
+                new_p = [
+                    [(x - cq * q) * inv1 for x, q in zip(row, pxi, strict=True)]
+                    for row, cq in zip(p, [c * q for q in pxi], strict=True)
+                ]
+            trace = 0.0
+            for k in range(size):
+                trace += new_p[k][k]
+            if not math.isfinite(trace):
+                self._nonfinite("non-finite covariance")
+                return eps
+            if trace > self.trace_max or trace < self.trace_min:
+                new_p, trace = self._band(new_p, trace)
         else:
             new_p = p
             trace = self.trace_p
-        if new_theta is not theta and not all(math.isfinite(t) for t in new_theta):
-            self._nonfinite("non-finite parameter estimate")
-            return eps
-        if not math.isfinite(trace):
-            self._nonfinite("non-finite covariance")
-            return eps
-        if trace > self.trace_max or trace < self.trace_min:
-            self.band_events += 1
-            if self.band_policy == "reset":
-                new_p = [list(row) for row in self._p0]
-                trace = sum(new_p[k][k] for k in range(size))
-            elif trace > 0.0:
-                edge = self.trace_max if trace > self.trace_max else self.trace_min
-                scale = edge / trace
-                new_p = [[x * scale for x in row] for row in new_p]
-                trace = edge
-            else:  # a non-positive trace cannot be rescaled: start again from P(0)
-                new_p = [list(row) for row in self._p0]
-                trace = sum(new_p[k][k] for k in range(size))
         if self._project and new_theta is not theta:
-            before = list(new_theta)
-            new_theta = self._project_theta(new_theta)
-            if new_theta != before:
-                self.projection_events += 1
+            lo = self._lo
+            hi = self._hi
+            for k in self._bounded:
+                t = new_theta[k]
+                if t < lo[k]:
+                    new_theta[k] = lo[k]
+                    self.projection_events += 1
+                elif t > hi[k]:
+                    new_theta[k] = hi[k]
+                    self.projection_events += 1
         self.theta = new_theta
         self.p = new_p
         self.trace_p = trace
         self.updates += 1
         return eps
+
+    def _band(self, new_p: list[list[float]], trace: float) -> tuple[list[list[float]], float]:
+        """Bring trace P back into [trace_min, trace_max] (clamp by scaling, or reset)."""
+        self.band_events += 1
+        if self.band_policy == "reset" or trace <= 0.0:
+            # a non-positive trace cannot be rescaled: start again from P(0) as well
+            p0 = [list(row) for row in self._p0]
+            return p0, sum(p0[k][k] for k in range(self.size))
+        edge = self.trace_max if trace > self.trace_max else self.trace_min
+        scale = edge / trace
+        return [[x * scale for x in row] for row in new_p], edge
 
     def _nonfinite(self, why: str) -> None:
         self.frozen = True
