@@ -327,3 +327,32 @@ def test_input_filter_errors_and_gain() -> None:
     assert a.order == 1
     for _ in range(20):
         assert a.advance([1.0, 0.5]) == pytest.approx(b.advance([1.0, 0.5]), rel=1e-14)
+
+
+@pytest.mark.parametrize(
+    ("r", "n", "expected"),
+    [
+        # Mizuno eq. (51), section 7 (DD motor model): (T^2/8)(3 + z^-1), (T^2/8)(1 + 3 z^-1)
+        (2, 2, [[3.0, 1.0], [1.0, 3.0]]),
+        # Mizuno eq. (51), section 6: (T^3/162)(19 + 34 z^-1 + z^-2), (7 + 40 z^-1 + 7 z^-2),
+        # (1 + 34 z^-1 + 19 z^-2)
+        (3, 3, [[19.0, 34.0, 1.0], [7.0, 40.0, 7.0], [1.0, 34.0, 19.0]]),
+    ],
+)
+def test_integrator_chain_reproduces_mizuno_limiting_zero_polynomials(
+    r: int, n: int, expected: list[list[float]]
+) -> None:
+    # For G = 1/s^r the n-delay model is exact with A = (1 - z^-1)^r and B_j = B_jL:
+    # A(z^-1) applied to the pulse response of input j gives z^-1 B_jL. Tolerance 1e-9 rel
+    # (the pulse response of a chain of integrators grows like i^(r-1)).
+    period_s = 0.03
+    scale = period_s**r / {2: 8.0, 3: 162.0}[r]
+    a_poly = np.poly(np.ones(r))  # (1 - z^-1)^r in ascending powers of z^-1
+    for j in range(n):
+        plant = LtiPlant([1.0], [1.0] + [0.0] * r, period_s=period_s, n=n)
+        pulse = [0.0] * n
+        pulse[j] = 1.0
+        y = np.array([0.0, plant.advance(pulse)] + [plant.advance([0.0] * n) for _ in range(8)])
+        b = np.convolve(a_poly, y)[: y.size]
+        np.testing.assert_allclose(b[1 : 1 + r], scale * np.array(expected[j]), rtol=1e-9)
+        assert np.max(np.abs(b[1 + r :])) <= 1e-9 * scale
