@@ -441,7 +441,7 @@ class DriveFirmware:
 
     # ------------------------------------------------------------------ boundary
     def on_period_boundary(self) -> list[can.Message]:
-        """Process the boundary ``t_i = iT``; return Feedback (+ Status on change, heartbeat).
+        """Process the boundary ``t_i = iT``; return [Status on change], Feedback, [heartbeat].
 
         See the module docstring for the order of events.
         """
@@ -529,10 +529,12 @@ class DriveFirmware:
             consecutive_misses=min(c.consecutive_misses if missed else 0, 15),
         )
         self.last_feedback = fb
-        out.append(encode(fb, self.node_id))
         if self._status_dirty:
+            # A state change goes out before the Feedback that shows it, so a host learns
+            # the fault code before it sees the FAULT flag.
             self._status_dirty = False
             out.append(self._status())
+        out.append(encode(fb, self.node_id))
         if k % self._heartbeat_every == 0:
             out.append(self._heartbeat())
         return out

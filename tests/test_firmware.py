@@ -92,8 +92,9 @@ def test_boot_sends_status_heartbeat_and_refuses_commands_before_boot() -> None:
     st = command(fw, Opcode.ENABLE)
     assert (st.result, st.state) == (Result.WRONG_STATE, DriveState.BOOT)
     out = msgs(fw.on_period_boundary())
-    assert isinstance(out[0], Feedback) and out[0].seq == 0
-    assert any(isinstance(m, Status) and m.state == DriveState.DISABLED for m in out)
+    # A state change (boot done) is announced before the Feedback that shows it.
+    assert isinstance(out[0], Status) and out[0].state == DriveState.DISABLED
+    assert isinstance(out[1], Feedback) and out[1].seq == 0
     hb = [m for m in out if isinstance(m, HeartbeatDrive)]
     assert hb and (hb[0].period_us, hb[0].n, hb[0].torque_limit_mnm) == (2000, 3, 10_000)
     # Heartbeat every 0.1 s of control time = 50 periods of 2 ms.

@@ -14,6 +14,8 @@ import can
 import numpy as np
 import pytest
 
+from drivers.client import DriveClient
+from drivers.errors import DriveFault, DriveRefused
 from drivers.protocol import (
     DriveState,
     FaultCode,
@@ -120,7 +122,7 @@ def test_miss_holds_last_value_and_watchdog_faults_until_reset(start_drive: Star
     fb = host.feedback()
     assert fb.flags & FeedbackFlags.MISSED and fb.flags & FeedbackFlags.FAULT
     assert fb.consecutive_misses == 2 and not fb.flags & FeedbackFlags.ENABLED
-    st = host.status()
+    st = host.statuses[-1]  # unsolicited, sent just before the Feedback that shows the fault
     assert (st.state, st.fault_code, st.reply_opcode) == (DriveState.FAULT, FaultCode.WATCHDOG, 0)
     assert st.total_misses == 2
     st = host.command(Opcode.ENABLE)
@@ -256,7 +258,7 @@ def test_injected_drive_fault_and_bus_off(start_drive: Start) -> None:
         if fb.flags & FeedbackFlags.FAULT:
             break
         assert not fb.flags & FeedbackFlags.MISSED
-    st = host.status()  # unsolicited, right after the Feedback that shows the fault
+    st = host.statuses[-1]  # unsolicited, sent just before the Feedback that shows the fault
     assert (st.state, st.fault_code) == (DriveState.FAULT, FaultCode.INJECTED)
     assert host.command(Opcode.FAULT_RESET).result == Result.OK
     fb = host.enable()
@@ -270,7 +272,7 @@ def test_injected_drive_fault_and_bus_off(start_drive: Start) -> None:
     # The drive went silent for 25 periods (bus-off) and came back faulted with BUS_OFF.
     gaps = [(b - a) & 0xFF for a, b in itertools.pairwise(seqs)]
     assert max(gaps) >= 25
-    st = host.status()  # the BUS_OFF Status was lost on the bus; repeated on recovery
+    st = host.statuses[-1]  # the BUS_OFF Status was lost on the bus; repeated on recovery
     assert (st.state, st.fault_code, st.reply_opcode) == (DriveState.FAULT, FaultCode.BUS_OFF, 0)
     report = dut.counters()
     assert report["faults"]["drive_faults"] == 1 and report["faults"]["bus_off_tx"] > 25
@@ -306,3 +308,40 @@ def test_random_faults_every_bad_input_counted(start_drive: Start, backend: str)
     assert c["expected"] == c["applied"] + c["misses"] and c["misses"] > 50
     assert c["applied"] > 0.8 * c["expected"]
     assert c["faults"] == 0 and c["encoder_glitches"] == fc["glitches"] > 5
+
+
+def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start) -> None:
+    """The host-side DriveClient: heartbeat, configure, enable, a PD loop, DriveFault(WATCHDOG).
+
+    PD on the DMB1045 inertia (J = 23e-3 kg·m², friction off), designed for the d = 2 wire
+    delay: k_p = 50 N·m/rad, k_d = 3 N·m·s/rad (ω_n ≈ 47 rad/s, ζ ≈ 1.4; 4 ms of delay is
+    0.19 rad of phase at ω_n). A 0.5 rad step settles within 1e-3 rad in 1 s.
+    """
+    dut = start_drive(watchdog_periods=3)
+    client = DriveClient(dut.host.bus, dut.node)
+    client.wait_heartbeat(timeout_s=5.0)
+    client.configure(0.002, 3, 30.0, 3, timeout_s=5.0)
+    with pytest.raises(DriveRefused) as refused:
+        client.reset_fault(timeout_s=5.0)
+    assert refused.value.result_code == Result.WRONG_STATE
+    client.enable(timeout_s=5.0)
+    fb = client.recv_feedback(timeout_s=5.0)
+    assert client.position_rad is not None
+    y0 = client.position_rad
+    target, prev = y0 + 0.5, y0
+    for _ in range(500):
+        y = client.position_rad
+        u = 50.0 * (target - y) - 3.0 * (y - prev) / 0.002
+        prev = y
+        client.send_setpoint(fb.seq, [u, u, u])
+        fb = client.recv_feedback(timeout_s=5.0)
+        assert not fb.flags & FeedbackFlags.MISSED
+    assert abs(client.position_rad - target) < 1e-3
+    # Stop answering: after watchdog_periods misses the client raises the typed fault.
+    with pytest.raises(DriveFault) as fault:
+        for _ in range(10):
+            client.recv_feedback(timeout_s=5.0)
+    assert fault.value.fault_code == FaultCode.WATCHDOG
+    assert client.torque_off(timeout_s=5.0)
+    client.reset_fault(timeout_s=5.0)
+    assert client.state == DriveState.DISABLED
