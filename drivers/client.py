@@ -434,11 +434,19 @@ class DriveClient:
                     fault_code=msg.fault_code,
                 )
 
-    def wait_heartbeat(self, timeout_s: float) -> HeartbeatDrive:
+    def wait_heartbeat(self, timeout_s: float, *, skip_boot: bool = True) -> HeartbeatDrive:
         """Wait for the drive's next heartbeat (the way to find out a drive is there).
 
         Feedback frames received meanwhile are counted in ``skipped_feedback``; Status
         frames are recorded. A faulted drive still answers (reset it with :meth:`reset_fault`).
+
+        Parameters
+        ----------
+        timeout_s : float
+            Longest wait (s).
+        skip_boot : bool
+            Pass over heartbeats that report state BOOT (the drive refuses commands until it
+            has booted), so a returned heartbeat means the drive is ready for :meth:`configure`.
 
         Raises
         ------
@@ -453,6 +461,8 @@ class DriveClient:
                 raise DriveTimeout(f"node {self._node}: no heartbeat within {timeout_s} s")
             msg = self._classify(frame)
             if isinstance(msg, HeartbeatDrive):
+                if skip_boot and msg.state == DriveState.BOOT:
+                    continue
                 return msg
             if isinstance(msg, Feedback):
                 self.counters.skipped_feedback += 1

@@ -163,14 +163,20 @@ def test_wait_heartbeat(rig: tuple[DriveClient, FakeDrive]) -> None:
     with pytest.raises(DriveTimeout) as info:
         client.wait_heartbeat(timeout_s=0.0)
     assert isinstance(info.value, TimeoutError)
+    drive.state = DriveState.BOOT
+    drive.heartbeat()  # a booting drive's heartbeat is passed over (commands would be refused)
+    drive.state = DriveState.DISABLED
     drive.feedback(0)  # a Feedback before the heartbeat is skipped, and counted
     drive.send(Status(DriveState.DISABLED, 0, 0, 0, 0, 0))
     drive.heartbeat()
     hb = client.wait_heartbeat(timeout_s=1.0)
-    assert hb == HeartbeatDrive(0, DriveState.DISABLED, 0, 0, 0, 0)
+    assert hb == HeartbeatDrive(1, DriveState.DISABLED, 0, 0, 0, 0)
     assert client.last_heartbeat == hb and client.state == DriveState.DISABLED
     c = client.counters
-    assert (c.skipped_feedback, c.status, c.heartbeats, c.rx) == (1, 1, 1, 3)
+    assert (c.skipped_feedback, c.status, c.heartbeats, c.rx) == (1, 1, 2, 4)
+    drive.state = DriveState.BOOT
+    drive.heartbeat()
+    assert client.wait_heartbeat(timeout_s=1.0, skip_boot=False).state == DriveState.BOOT
 
 
 def test_configure_sends_wire_values_and_waits_for_matching_token(
@@ -417,3 +423,66 @@ def test_heartbeat_counter_wraps(rig: tuple[DriveClient, FakeDrive]) -> None:
 def test_bad_node_id() -> None:
     with pytest.raises(FieldRangeError):
         DriveClient(VirtualBus(channel="unused-node-test"), node_id=16)
+
+
+# ---------------------------------------------------------------------------------------------
+# Against the real drive firmware (firmware_sim), lockstep in one thread: the two ends of the
+# wire share only the codec, so this is where a disagreement about the protocol would show.
+
+
+def _emulated(channel: str) -> tuple[DriveClient, Any, Any]:
+    from firmware_sim.emulator import Emulator
+    from firmware_sim.firmware import DriveFirmware, OutputEncoder
+    from firmware_sim.plant import LtiPlant
+
+    plant = OutputEncoder(LtiPlant([1.0], [1.0, 0.0, 0.0], period_s=0.002, n=3))  # 1/s^2
+    firmware = DriveFirmware(
+        1, plant, period_s=0.002, n=3, torque_limit_nm=30.0, watchdog_periods=5
+    )
+    emulator = Emulator.on_virtual(channel, firmware)
+    return DriveClient(emulator.host_bus(channel), node_id=1), firmware, emulator
+
+
+def test_against_emulated_firmware_lockstep() -> None:
+    client, firmware, emulator = _emulated(f"test-client-emu-{next(_channels)}")
+    try:
+        hb = client.wait_heartbeat(timeout_s=1.0)
+        assert hb.state == DriveState.DISABLED
+        client.configure(period_s=0.002, n=3, torque_limit_nm=20.0, watchdog_periods=5)
+        client.enable()
+        for _ in range(50):
+            fb = client.recv_feedback(timeout_s=1.0)
+            # the multi-turn position is the encoder the firmware latched at this boundary
+            assert client.position_counts == firmware.plant.encoder_counts()
+            assert not fb.flags & FeedbackFlags.MISSED
+            client.send_setpoint(fb.seq, (25.0, 25.0, 25.0))  # above the 20 N·m limit
+        fb = client.recv_feedback(timeout_s=1.0)
+        assert fb.flags & FeedbackFlags.TORQUE_CLAMPED
+        assert client.torque_off() is True
+        c = client.counters
+        assert (c.crc_errors, c.bad_frames, c.stale_feedback, c.lost_feedback) == (0, 0, 0, 0)
+        assert c.feedback == 51
+        assert firmware.counters.misses == 0 and firmware.counters.crc_errors == 0
+    finally:
+        client.bus.shutdown()
+        emulator.close()
+
+
+def test_emulated_watchdog_fault_reaches_host_with_code() -> None:
+    client, _, emulator = _emulated(f"test-client-emu-{next(_channels)}")
+    try:
+        with pytest.raises(DriveRefused) as refused:
+            client.configure(period_s=0.002, n=3, torque_limit_nm=20.0, watchdog_periods=5)
+        assert refused.value.result_code == Result.WRONG_STATE  # still booting
+        assert client.wait_heartbeat(timeout_s=1.0).state == DriveState.DISABLED
+        client.configure(period_s=0.002, n=3, torque_limit_nm=20.0, watchdog_periods=5)
+        client.enable()
+        with pytest.raises(DriveFault) as info:
+            for _ in range(20):  # no setpoints: 5 consecutive misses fault the drive
+                client.recv_feedback(timeout_s=1.0)
+        assert info.value.fault_code == FaultCode.WATCHDOG
+        status = client.reset_fault()
+        assert status.state == DriveState.DISABLED
+    finally:
+        client.bus.shutdown()
+        emulator.close()
