@@ -421,8 +421,8 @@ def test_heartbeat_counter_wraps(rig: tuple[DriveClient, FakeDrive]) -> None:
 
 
 def test_bad_node_id() -> None:
-    with pytest.raises(FieldRangeError):
-        DriveClient(VirtualBus(channel="unused-node-test"), node_id=16)
+    with VirtualBus(channel="unused-node-test") as bus, pytest.raises(FieldRangeError):
+        DriveClient(bus, node_id=16)
 
 
 # ---------------------------------------------------------------------------------------------
