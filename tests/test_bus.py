@@ -66,6 +66,18 @@ def test_explicit_args_beat_env_and_env_beats_file(
         assert bus.channel_info == "Virtual bus channel arg-chan"
 
 
+def test_home_canrc_is_honoured(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, clean_env: Path
+) -> None:
+    """With no config_file, python-can's own files are read: ~/.canrc under a fake HOME."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / ".canrc").write_text("[default]\ninterface = virtual\nchannel = home-chan\n")
+    with open_bus() as bus:
+        assert bus.channel_info == "Virtual bus channel home-chan"
+    cfg = resolve_bus_config(channel="other")
+    assert (cfg["interface"], cfg["channel"]) == ("virtual", "other")
+
+
 def test_transport_defaults(clean_env: Path) -> None:
     cfg = resolve_bus_config("slcan", "/dev/pts/7", config_file=str(clean_env))
     assert cfg["sleep_after_open"] == 0
