@@ -56,14 +56,20 @@ def test_feedforward_identity(r: int, n: int) -> None:
     assert all(g.size == 1 for g in gs) == (n >= r)  # errata: scalar gains iff n >= r
 
 
-@pytest.mark.parametrize(("r", "n"), [(2, 2), (2, 3), (3, 3), (3, 2), (4, 4)])
+@pytest.mark.parametrize(("r", "n"), [(2, 2), (2, 3), (3, 3), (3, 2), (4, 4), (2, 8)])
 @pytest.mark.parametrize("omega_kind", ["step", "sine"])
-def test_identity_kept_and_differences_divisible_by_omega(r: int, n: int, omega_kind: str) -> None:
+@pytest.mark.parametrize("minimal", [False, True])
+def test_identity_kept_and_differences_divisible_by_omega(
+    r: int, n: int, omega_kind: str, minimal: bool
+) -> None:
     t = 0.03
     omega = np.array([1.0, -1.0]) if omega_kind == "step" else _sinusoid_model(2.0, t)
     b_l = limiting_zero_polys(r, n, t)
     b_star = [1.0]
-    gs = input_difference_compensators(b_l, b_star, omega=omega)
+    gs = input_difference_compensators(b_l, b_star, omega=omega, minimal_degree=minimal)
+    w = omega.size - 1
+    if not minimal:  # eq. (29): deg G_i = deg(prod_{k != i} B_kL) + deg T_i
+        assert all(g.size == (n - 1) * (r - 1) + w for g in gs)
     # eq. (30): the assigned zeros are unchanged
     assert pequal(_sum_gb(gs, b_l), b_star, rtol=1e-9)
     size = max(float(np.max(np.abs(g))) for g in gs)
@@ -97,6 +103,31 @@ def test_with_fitted_b_n_the_inputs_settle_to_equal_values() -> None:
     g0 = feedforward_compensators(b_l, [1.0])
     u0 = np.array([lfilter(g, bn, v) for g, bn in zip(g0, b_n, strict=True)])
     assert np.ptp(u0[:, -1]) / np.max(np.abs(u0[:, -1])) > 0.1  # the unfixed inputs alternate
+
+
+def test_minimal_degree_variant() -> None:
+    # n = r = 2: the joint minimal-degree solution is unique and equals the paper's
+    t = 0.002
+    c = t**2 / 8
+    b_l = limiting_zero_polys(2, 2, t)
+    h1, h2 = input_difference_compensators(b_l, [1.0], minimal_degree=True)
+    np.testing.assert_allclose(h1 * 16 * c, [5.0, -3.0], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(h2 * 16 * c, [1.0, 1.0], rtol=1e-10, atol=1e-10)
+    # n = 14 (a CAN FD setpoint), r = 2: 2 terms instead of 14
+    b_l14 = limiting_zero_polys(2, 14, t)
+    gs = input_difference_compensators(b_l14, [1.0], minimal_degree=True)
+    assert all(g.size == 2 for g in gs)
+    assert pequal(_sum_gb(gs, b_l14), [1.0], rtol=1e-9)
+    values = [float(np.sum(g)) for g in gs]  # G_j(1): equal for the step model
+    np.testing.assert_allclose(values, values[0], rtol=1e-9)
+    paper = input_difference_compensators(b_l14, [1.0])
+    assert all(g.size == 14 for g in paper)
+    # with fitted B_jN (plant 49, n = 3, r = 3)
+    lz = limiting_zero_model(ndelay_model(NUM49, DEN49, 0.03, 3), 3)
+    gm = input_difference_compensators(list(lz.b_l), [1.0], b_n=list(lz.b_n), minimal_degree=True)
+    assert pequal(_sum_gb(gm, list(lz.b_l)), [1.0], rtol=1e-9)
+    steady = [float(np.sum(g) / np.sum(bn)) for g, bn in zip(gm, lz.b_n, strict=True)]
+    np.testing.assert_allclose(steady, steady[0], rtol=1e-9)  # u_j(inf) equal for a step
 
 
 def test_sine_reference_differences_vanish() -> None:

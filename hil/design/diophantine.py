@@ -134,6 +134,11 @@ def solve_bezout(
         if np.max(np.abs(m @ sol - rhs)) <= 1e-9 * max(1.0, float(np.max(np.abs(sol)))):
             gs = sol.reshape(len(bs), terms)
             return [gs[j] * (t_scale / scales[j]) for j in range(len(bs))]
+    if len(bs) == 1:
+        raise DesignError(
+            "solve_bezout: with a single B_1 (n = 1) no polynomial G_1 gives G_1 B_1 = B* "
+            "unless B_1 divides B*; zero assignment needs n >= 2 when r >= 2"
+        )
     raise DesignError(
         f"solve_bezout: no solution with up to {limit} terms per G_j "
         "(the B_j have a common factor that does not divide B*)"
