@@ -1,0 +1,213 @@
+"""One run of the controller against a drive: connect, configure, enable, loop, torque off.
+
+:func:`execute` is what ``hil run`` and ``hil demo`` call. It owns the order of operations a
+servo engineer expects from a real-time target:
+
+1. wait for the drive's heartbeat and check its state (a latched fault is reported, not
+   cleared, unless ``reset_fault=True``);
+2. configure T, n, torque limit and watchdog (the drive must be disabled; an enabled drive is
+   disabled first);
+3. enable and start bumplessly from the current encoder position;
+4. run the law every period (:class:`hil.loop.ControlLoop`);
+5. on every exit path: torque off, then the telemetry is flushed and closed; the caller closes
+   the bus.
+
+:func:`lockstep_drive` builds the in-process emulator of the configured plant on a python-can
+``virtual`` channel, for ``hil demo --lockstep`` and the end-to-end tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from drivers.client import DriveClient
+from drivers.errors import DriveFault
+from drivers.protocol import DriveState
+from firmware_sim.emulator import Emulator
+from firmware_sim.firmware import DriveFirmware, OutputEncoder
+from firmware_sim.motor import MotorPlant
+from hil.config import RunConfig
+from hil.controller import Controller
+from hil.errors import ConfigError
+from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
+from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
+from hil.rt import StopFlag, pin_to_cpu
+
+__all__ = ["RunOutcome", "execute", "lockstep_drive", "prepare_drive"]
+
+
+@dataclass
+class RunOutcome:
+    """A finished run: the loop's result and where its data went."""
+
+    result: RunResult
+    telemetry: str | None
+    telemetry_rows: int
+    client_counters: dict[str, int]
+
+
+def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = False) -> None:
+    """Heartbeat, state check, configure and enable (steps 1-3 of the module docstring).
+
+    Raises
+    ------
+    DriveTimeout
+        No heartbeat or no reply.
+    DriveFault
+        The drive is in a latched fault and ``reset_fault`` is false.
+    DriveRefused
+        The drive refused the configuration.
+    """
+    timeout_s = cfg.drive.heartbeat_timeout_s
+    hb = client.wait_heartbeat(timeout_s)
+    if hb.state == DriveState.FAULT:
+        if not reset_fault:
+            status = client.last_status
+            code = status.fault_code if status is not None else 0
+            raise DriveFault(
+                f"node {client.node_id}: drive is in a latched FAULT (code {code}); "
+                "clear the cause, then run again with --reset-fault",
+                fault_code=code,
+            )
+        client.reset_fault()
+    elif hb.state == DriveState.ENABLED:
+        client.torque_off()
+    client.configure(
+        cfg.control.period_s,
+        cfg.control.n,
+        cfg.drive.torque_limit_nm,
+        cfg.drive.watchdog_periods,
+        timeout_s=timeout_s,
+    )
+    client.enable()
+
+
+def _controller(cfg: RunConfig, num_periods: int) -> Controller:
+    law = build_law(cfg)
+    reference = build_reference(cfg, num_periods + law.delay_periods + 1)
+    return Controller(
+        law,
+        reference,
+        torque_limit_nm=effective_torque_limit(cfg),
+        quantize_mnm=True,
+    )
+
+
+def execute(
+    cfg: RunConfig,
+    bus: can.BusABC,
+    *,
+    telemetry_sink: Any = None,
+    duration_s: float | None = None,
+    stop: StopFlag | None = None,
+    reset_fault: bool = False,
+    recording_name: str = "hil run",
+) -> RunOutcome:
+    """Run ``cfg`` against the drive on ``bus``. Torque is off when this returns or raises.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        Validated configuration (``[control]``, ``[drive]``, ``[timing]`` are used).
+    bus : can.BusABC
+        Open bus to the drive (the caller closes it).
+    telemetry_sink : hil.telemetry.TelemetrySink, optional
+        Where the run's telemetry goes; ``None`` for none.
+    duration_s : float, optional
+        Override the configured duration.
+    stop : StopFlag, optional
+        Set by SIGINT/SIGTERM handlers.
+    reset_fault : bool
+        Clear a latched drive fault before configuring.
+    recording_name : str
+        Name of the Rerun recording.
+    """
+    if duration_s is not None:
+        cfg = cfg.with_duration(duration_s)
+    if cfg.timing.overrun_policy not in {p.value for p in OverrunPolicy}:
+        raise ConfigError(f"timing.overrun_policy: unknown policy {cfg.timing.overrun_policy!r}")
+    num_periods = cfg.num_periods
+    ctrl = _controller(cfg, num_periods)
+    if cfg.timing.cpu is not None:
+        try:
+            pin_to_cpu(cfg.timing.cpu)
+        except ValueError as err:
+            raise ConfigError(f"timing.cpu: {err}") from err
+    options = LoopOptions(
+        period_s=cfg.control.period_s,
+        num_periods=num_periods,
+        torque_limit_nm=cfg.drive.torque_limit_nm,
+        overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
+        overrun_limit=cfg.timing.overrun_k,
+        gc_freeze=cfg.timing.gc_freeze,
+    )
+    telemetry = None
+    if telemetry_sink is not None:
+        from hil.telemetry import Telemetry
+
+        telemetry = Telemetry(
+            telemetry_sink,
+            recording_name=recording_name,
+            n=cfg.control.n,
+            period_s=cfg.control.period_s,
+            config=cfg.to_dict(),
+        )
+    client = DriveClient(bus, node_id=cfg.bus.node_id)
+    result: RunResult | None = None
+    rows = 0
+    try:
+        prepare_drive(client, cfg, reset_fault=reset_fault)
+        result = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop).run()
+    finally:
+        client.torque_off()
+        if telemetry is not None:
+            stats = telemetry.close()
+            rows = int(getattr(stats, "rows_written", 0))
+    counters = {k: int(v) for k, v in dataclasses.asdict(client.counters).items()}
+    return RunOutcome(
+        result=result,
+        telemetry=telemetry_sink.description() if telemetry_sink is not None else None,
+        telemetry_rows=rows,
+        client_counters=counters,
+    )
+
+
+_channels = itertools.count()
+
+
+@contextlib.contextmanager
+def lockstep_drive(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[can.BusABC, Emulator]]:
+    """The configured plant behind an in-process lockstep emulator; yields (host bus, emulator).
+
+    The host bus is a :class:`firmware_sim.emulator.LockstepHostBus`: waiting on it advances
+    the emulator, so a :class:`DriveClient` runs the whole protocol in one thread,
+    deterministically and as fast as the host computes.
+    """
+    c = cfg.control
+    plant = build_plant(cfg)
+    encoder_plant = plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)
+    firmware = DriveFirmware(
+        cfg.bus.node_id,
+        encoder_plant,
+        period_s=c.period_s,
+        n=c.n,
+        torque_limit_nm=cfg.drive.torque_limit_nm,
+        watchdog_periods=cfg.drive.watchdog_periods,
+        faults=faults,
+    )
+    channel = f"hil-lockstep-{os.getpid()}-{next(_channels)}"
+    emulator = Emulator.on_virtual(channel, firmware)
+    host = emulator.host_bus(channel)
+    try:
+        yield host, emulator
+    finally:
+        host.shutdown()
+        emulator.close()
