@@ -141,7 +141,9 @@ class Emulator:
         self._rx: list[_Entry] = []  # host → drive, by arrival time
         self._tx: list[_Entry] = []  # drive → host, by release time
         self._tie = itertools.count()
-        self._period_start_s = -firmware.period_s  # the boot boundary is at t = 0
+        # Control time of the last boundary (the boot boundary is at t = 0).
+        booted = firmware.period_index >= 0
+        self._period_start_s = firmware.time_s if booted else -firmware.period_s
         self._host_now_s = self._period_start_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -321,6 +323,8 @@ class Emulator:
                         # Enabled during an idle period: wait for the setpoint in full.
                         expected = True
                         deadline = clock() + self.lockstep_timeout_s
+            if stop.is_set():
+                break  # stopping is not a deadline: no boundary, no miss
             self._boundary()
             self._flush(self.next_boundary_s)
 

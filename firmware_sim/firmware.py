@@ -240,6 +240,8 @@ class DriveFirmware:
         self.time_s = 0.0
         """Control time of the last boundary, s (sum of the periods so far)."""
         self._k = -1  # index of the last boundary processed
+        self._k_base = 0  # boundary index and time where the current period started to apply
+        self._time_base_s = 0.0
         self._active_nm: list[float] = [0.0] * self.n  # torques for the period now playing
         self._hold_nm = 0.0  # last sub-period value played
         self._cut_from_j: int | None = None  # torque removed from this sub-interval on
@@ -432,6 +434,8 @@ class DriveFirmware:
             if self.plant_factory is None:
                 return Result.BAD_ARGUMENT
             self.plant = self.plant_factory(period_s, n)
+            if self._k >= 0:  # the next boundary is one new period after the last one
+                self._time_base_s, self._k_base = self.time_s, self._k
             self.period_s, self.n = period_s, n
             self._active_nm = [0.0] * n
             self._heartbeat_every = self._heartbeat_periods()
@@ -454,7 +458,8 @@ class DriveFirmware:
             if self._cut_from_j is not None:
                 torques = [t if j < self._cut_from_j else 0.0 for j, t in enumerate(torques)]
             self.plant.advance(torques)
-            self.time_s += self.period_s
+            # t_k = t_base + (k - k_base) T: exact nominal instants, no accumulated rounding.
+            self.time_s = self._time_base_s + (k - self._k_base) * self.period_s
         self._cut_from_j = None
         faults = self.faults
         if self.state == DriveState.BOOT:

@@ -1,0 +1,225 @@
+"""Emulator pacing: lockstep latency model, real-time deadlines on an injected clock, threads.
+
+No test here waits on the wall clock for its verdict: real-time pacing runs on a fake clock
+that only the fake bus advances, lockstep is deterministic by construction.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Callable
+
+import can
+import pytest
+
+from drivers.client import DriveClient
+from drivers.protocol import Command as Cmd
+from drivers.protocol import (
+    DriveState,
+    FaultCode,
+    Feedback,
+    FeedbackFlags,
+    Opcode,
+    Status,
+    decode,
+    encode,
+    encode_setpoint,
+)
+from firmware_sim.__main__ import make_plant_factory
+from firmware_sim.emulator import Emulator, LockstepHostBus
+from firmware_sim.faults import FaultConfig, FaultInjector
+from firmware_sim.firmware import DriveFirmware
+
+T = 0.002
+_names = itertools.count()
+
+
+def firmware(watchdog: int = 5, faults: FaultConfig | None = None) -> DriveFirmware:
+    factory = make_plant_factory(friction=False, current_lag=False)
+    return DriveFirmware(1, factory(T, 3), period_s=T, n=3, torque_limit_nm=30.0,
+                         watchdog_periods=watchdog,
+                         faults=FaultInjector(faults) if faults else None)
+
+
+def lockstep_pair(fw: DriveFirmware) -> tuple[Emulator, LockstepHostBus]:
+    channel = f"emu-test-{next(_names)}"
+    emu = Emulator.on_virtual(channel, fw)
+    return emu, emu.host_bus(channel)
+
+
+def test_service_api_one_period_per_call() -> None:
+    """The documented single-thread calls: service(), host recv, host send, service()..."""
+    fw = firmware()
+    channel = f"emu-test-{next(_names)}"
+    emu = Emulator.on_virtual(channel, fw)
+    host = can.Bus(interface="virtual", channel=channel)
+    try:
+        emu.service()  # boot boundary
+        first = [decode(f)[1] for f in iter(lambda: host.recv(0), None)]
+        assert [type(m).__name__ for m in first] == ["Status", "Feedback", "HeartbeatDrive"]
+        host.send(encode(Cmd(Opcode.ENABLE, 9), 1))
+        emu.poll()  # command answered, no time passes
+        reply = decode(host.recv(0))[1]
+        assert isinstance(reply, Status) and reply.state == DriveState.ENABLED
+        assert emu.time_s == 0.0
+        emu.service()
+        fb = decode(host.recv(0))[1]
+        assert isinstance(fb, Feedback) and fb.flags & FeedbackFlags.ENABLED
+        for _k in range(10):
+            host.send(encode_setpoint(1, fb.seq, [1000, 1000, 1000]))
+            emu.service()
+            prev, fb = fb.seq, decode(host.recv(0))[1]
+            assert isinstance(fb, Feedback) and fb.applied_seq == prev
+        assert emu.time_s == pytest.approx(11 * T)
+        assert fw.counters.misses == 0 and fw.counters.applied == 10
+    finally:
+        host.shutdown()
+        emu.close()
+
+
+@pytest.mark.parametrize(("latency_periods", "applied"), [(0.4, True), (0.6, False)])
+def test_lockstep_latency_is_simulated_time(latency_periods: float, applied: bool) -> None:
+    """Latency L each way: the answer to Feedback i arrives at iT + 2L; in time iff 2L < T."""
+    fw = firmware(watchdog=100, faults=FaultConfig(latency_s=latency_periods * T))
+    emu, bus = lockstep_pair(fw)
+    client = DriveClient(bus, 1)
+    try:
+        client.wait_heartbeat(timeout_s=5.0)
+        client.enable(timeout_s=5.0)
+        fb = client.recv_feedback(timeout_s=5.0)
+        for _ in range(50):
+            client.send_setpoint(fb.seq, [0.5, 0.5, 0.5])
+            fb = client.recv_feedback(timeout_s=5.0)
+        c = fw.counters
+        if applied:
+            assert (c.applied, c.misses, c.late) == (50, 0, 0)
+        else:
+            assert c.applied == 0 and c.misses >= 50 and c.late >= 49
+        fw.check_counters()
+    finally:
+        bus.shutdown()
+        emu.close()
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class ReactiveBus(can.BusABC):
+    """The drive's bus with a scripted host: each Feedback is answered after ``delay(seq)``.
+
+    ``recv(timeout)`` advances the fake clock to the next host frame or by the timeout (at
+    least 1 µs, so the emulator's final spin makes progress).
+    """
+
+    def __init__(self, clock: FakeClock, delay_s: Callable[[int], float | None]) -> None:
+        self.clock = clock
+        self.delay_s = delay_s
+        self.queue: list[tuple[float, int, can.Message]] = []
+        self.feedback_times: list[tuple[float, Feedback]] = []
+        self._tie = itertools.count()
+        super().__init__(channel="reactive")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        m = decode(msg)[1]
+        if isinstance(m, Feedback):
+            self.feedback_times.append((self.clock.t, m))
+            d = self.delay_s(m.seq) if m.flags & FeedbackFlags.ENABLED else None
+            if d is not None:
+                frame = encode_setpoint(1, m.seq, [1000, 1000, 1000])
+                heapq.heappush(self.queue, (self.clock.t + d, next(self._tie), frame))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        # One attempt: BusABC.recv would retry on the real clock until the timeout passed.
+        return self._recv_internal(timeout)[0]
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        step = max(timeout or 0.0, 1e-6)
+        if self.queue and self.queue[0][0] <= self.clock.t + step:
+            t, _, frame = heapq.heappop(self.queue)
+            self.clock.t = max(self.clock.t, t)
+            return frame, False
+        self.clock.t += step
+        return None, False
+
+
+def run_realtime(delay_s: Callable[[int], float | None], periods: int, watchdog: int = 100
+                 ) -> tuple[DriveFirmware, ReactiveBus, Emulator]:
+    clock = FakeClock()
+    bus = ReactiveBus(clock, delay_s)
+    fw = firmware(watchdog=watchdog)
+    fw.on_period_boundary()  # boot, then enable before pacing starts
+    fw.on_frame(encode(Cmd(Opcode.ENABLE, 1), 1))
+    emu = Emulator(bus, fw, pace="realtime", guard_s=0.1 * T, spin_s=50e-6, clock=clock)
+    emu.run(duration_s=periods * T)
+    bus.shutdown()
+    return fw, bus, emu
+
+
+def test_realtime_boundaries_at_nominal_instants_and_in_time_setpoints_applied() -> None:
+    fw, bus, emu = run_realtime(lambda seq: 0.3 * T, periods=100)
+    times = [t for t, _ in bus.feedback_times]
+    assert len(times) == 100
+    for k, t in enumerate(times):  # sent at the boundary (fake clock: no lateness)
+        assert t == pytest.approx(k * T, abs=2e-6)
+    c = fw.counters
+    assert c.misses == 0 and c.applied == 99 and emu.counters.late_wakeups == 0
+    assert fw.state == DriveState.DISABLED  # run() ends with torque off
+
+
+def test_realtime_setpoint_after_guard_is_late_and_watchdog_faults() -> None:
+    """Deadline = boundary - guard (0.9 T after the Feedback): 0.95 T is late, a miss."""
+    late = {10, 11, 30}
+    fw, _, _ = run_realtime(lambda seq: 0.95 * T if seq in late else 0.5 * T, periods=60)
+    c = fw.counters
+    assert (c.misses, c.late) == (3, 3) and c.max_consecutive_misses == 2
+    fw2, _, _ = run_realtime(lambda seq: 0.95 * T if seq >= 20 else 0.2 * T, periods=60,
+                             watchdog=4)
+    assert fw2.state == DriveState.FAULT and fw2.fault_code == FaultCode.WATCHDOG
+    assert fw2.counters.misses == 4
+
+
+def test_realtime_physics_equals_lockstep_physics() -> None:
+    """Same setpoints, same plant state: pacing does not change the physics."""
+    _fw_rt, bus, _ = run_realtime(lambda seq: 0.3 * T, periods=40)
+    fw_ls = firmware()
+    fw_ls.on_period_boundary()
+    fw_ls.on_frame(encode(Cmd(Opcode.ENABLE, 1), 1))
+    positions = []
+    fb = None
+    for _ in range(40):
+        out = [decode(f)[1] for f in fw_ls.on_period_boundary()]
+        fb = next(m for m in out if isinstance(m, Feedback))
+        positions.append(fb.position_counts)
+        fw_ls.on_frame(encode_setpoint(1, fb.seq, [1000, 1000, 1000]))
+    assert [f.position_counts for _, f in bus.feedback_times] == positions
+    assert positions[-1] > 1000
+
+
+def test_threaded_lockstep_runner_with_drive_client() -> None:
+    """start(): the emulator thread ends each period as soon as its setpoint arrives."""
+    fw = firmware(watchdog=2)
+    channel = f"emu-test-{next(_names)}"
+    emu = Emulator.on_virtual(channel, fw, lockstep_timeout_s=5.0, idle_period_s=0.001)
+    host = can.Bus(interface="virtual", channel=channel)
+    emu.start()
+    try:
+        client = DriveClient(host, 1)
+        client.wait_heartbeat(timeout_s=5.0)
+        client.enable(timeout_s=5.0)
+        fb = client.recv_feedback(timeout_s=5.0)
+        for _ in range(200):
+            client.send_setpoint(fb.seq, [0.1, 0.1, 0.1])
+            fb = client.recv_feedback(timeout_s=5.0)
+            assert not fb.flags & FeedbackFlags.MISSED
+        assert emu.counters.lockstep_timeouts == 0
+    finally:
+        emu.stop()
+        host.shutdown()
+        emu.close()
+    assert fw.state == DriveState.DISABLED and fw.counters.applied == 200
