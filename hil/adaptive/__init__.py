@@ -5,6 +5,12 @@ Public API: :class:`ControlLaw` (the protocol every law implements), :class:`Rls
 :class:`RelocatedZeroAmf` (Sogo section 4).
 """
 
+from hil.adaptive.amf import (
+    RelocatedZeroAmf,
+    sogo_desired_output,
+    sogo_plant,
+    sogo_reference_model,
+)
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs, limiting_zero_design, theta_from_polynomials
 from hil.adaptive.rls import Rls
@@ -13,8 +19,12 @@ __all__ = [
     "ControlLaw",
     "FloatArray",
     "NDelayMracs",
+    "RelocatedZeroAmf",
     "Rls",
     "TelemetryValue",
     "limiting_zero_design",
+    "sogo_desired_output",
+    "sogo_plant",
+    "sogo_reference_model",
     "theta_from_polynomials",
 ]
