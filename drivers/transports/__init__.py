@@ -4,6 +4,8 @@
   controller opens it with python-can's ``slcan`` interface, the emulator uses it as its bus.
 - :class:`SocketcandHub`: a socketcand-compatible TCP server on 127.0.0.1 that joins any
   number of python-can ``socketcand`` clients and in-process participants into one bus.
+- :class:`TappedBus`: copies a link's traffic to a monitor (a hub participant) so
+  python-can's tools can watch the pty link while the controller uses it.
 
 Only python-can, pyserial and the standard library are used.
 """
@@ -16,6 +18,7 @@ from drivers.transports.errors import (
 )
 from drivers.transports.slcan_pty import SlcanCounters, SlcanPtyEndpoint
 from drivers.transports.socketcand_hub import HubBus, HubCounters, SocketcandHub
+from drivers.transports.tap import TappedBus
 
 __all__ = [
     "HubBus",
@@ -23,6 +26,7 @@ __all__ = [
     "SlcanCounters",
     "SlcanPtyEndpoint",
     "SocketcandHub",
+    "TappedBus",
     "TransportClosed",
     "TransportConfigError",
     "TransportError",

@@ -115,12 +115,14 @@ class HubBus(can.BusABC):
         hub: SocketcandHub,
         *,
         queue_frames: int,
+        listen: bool = True,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
         self._hub = hub
         self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self._queue_frames = queue_frames
+        self.listen = listen
         self.channel = hub.channel
         self.channel_info = f"socketcand hub {hub.address[0]}:{hub.address[1]} {hub.channel}"
         super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
@@ -226,6 +228,7 @@ class SocketcandHub:
         self._local_queue_frames = local_queue_frames
         self._grace_s = handshake_grace_s
         self._lock = threading.Lock()  # the participant tuples below
+        self._attached = threading.Condition(self._lock)  # notified when a client attaches
         self._clients: tuple[_Client, ...] = ()  # clients in raw mode
         self._locals: tuple[HubBus, ...] = ()
         self._closed = False
@@ -264,17 +267,38 @@ class SocketcandHub:
         """TCP clients currently in raw mode (attached to the bus)."""
         return len(self._clients)
 
-    def local_bus(self, **kwargs: Any) -> HubBus:
+    def wait_clients(self, count: int, timeout_s: float) -> bool:
+        """Wait until at least ``count`` TCP clients are attached (in raw mode).
+
+        Parameters
+        ----------
+        count : int
+            Number of clients to wait for.
+        timeout_s : float
+            Upper bound on the wait, seconds.
+
+        Returns
+        -------
+        bool
+            Whether that many clients are attached.
+        """
+        with self._attached:
+            return self._attached.wait_for(lambda: len(self._clients) >= count, timeout_s)
+
+    def local_bus(self, *, listen: bool = True, **kwargs: Any) -> HubBus:
         """A new in-process participant (a :class:`can.BusABC`) on this hub's bus.
 
         Parameters
         ----------
+        listen : bool
+            False for a send-only participant (a mirror feeding watchers): it is never
+            delivered frames, so nothing queues up for it.
         **kwargs : Any
             Passed to :class:`can.BusABC` (e.g. ``can_filters``).
         """
         if self._closed:
             raise TransportClosed("socketcand hub is shut down")
-        bus = HubBus(self, queue_frames=self._local_queue_frames, **kwargs)
+        bus = HubBus(self, queue_frames=self._local_queue_frames, listen=listen, **kwargs)
         with self._lock:
             self._locals = (*self._locals, bus)
         return bus
@@ -322,7 +346,7 @@ class SocketcandHub:
                 if client is not origin:
                     self._client_write(client, line)
         for bus in self._locals:
-            if bus is origin:
+            if bus is origin or not bus.listen:
                 continue
             msg = can.Message(
                 timestamp=now,
@@ -515,6 +539,7 @@ class SocketcandHub:
             client.grace_until = time.monotonic() + self._grace_s
             with self._lock:
                 self._clients = (*self._clients, client)
+                self._attached.notify_all()
             self._reply(client, _OK)
         elif cmd == b"echo":
             self._reply(client, b"< echo >")
