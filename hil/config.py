@@ -19,7 +19,9 @@ Sections
     ``period_s`` (T), ``n`` (sub-period inputs), ``delay_periods`` (d, Mizuno eq. 6),
     ``law`` = ``"mracs" | "amf" | "pid" | "naive_mrac"`` and the law's design parameters.
     Polynomials in z^-1 are lists in *ascending* powers of z^-1 (``a_star = [1, -1.4, 0.49]``).
-    ``torque_limit_nm`` is in plant input units (N·m for the DD motor).
+    ``torque_limit_nm`` is in plant input units (N·m for the DD motor). ``on_unstable_zero``
+    (``"hold"``/``"flag"``): what the MRACS/AMF do with an estimate whose cancelled zeros left
+    the unit circle (``"flag"`` reproduces the unguarded controllers of the papers).
 ``[estimator]``
     RLS (Mizuno eqs. 38–41): ``lambda1``, ``lambda2``, ``p0`` (P(0) = p0·I), ``dead_zone``
     (δ, in output units: rad for the DD motor), initial estimates ``theta0`` (a list, or the
@@ -77,6 +79,7 @@ PRESETS = ("DMB1045",)
 REFERENCE_KINDS = ("step", "sine", "step_sine", "pulse_train", "csv", "move")
 OVERRUN_POLICIES = ("warn", "hold", "torque_off")
 ANTI_WINDUP = ("clamp", "back_calculation", "none")
+UNSTABLE_ZERO_POLICIES = ("hold", "flag")
 THETA0_MODES = ("true", "scaled", "zero")
 #: Relative degree of each preset's rigid-body model (torque -> angle: 1/(J s^2)).
 _PRESET_RELATIVE_DEGREE = {"DMB1045": 2}
@@ -161,6 +164,7 @@ class ControlConfig:
     poles: tuple[float, ...] = ()
     model_order: int | None = None
     torque_limit_nm: float | None = None
+    on_unstable_zero: str = "hold"
     pid: PidConfig = field(default_factory=PidConfig)
 
 
@@ -628,6 +632,7 @@ def _parse_control(data: Any, errors: list[str]) -> ControlConfig:
             s.err("poles", f"pole {k} = {pole!r} must lie inside the unit circle")
     model_order = s.int_("model_order", None, ge=1, le=10)
     limit = s.float_("torque_limit_nm", None, gt=0.0)
+    on_unstable_zero = s.str_("on_unstable_zero", "hold", UNSTABLE_ZERO_POLICIES)
     pid = _parse_pid(s.table("pid"))
     if law == "amf" and not poles:
         s.err("poles", "required for law = amf (feedback poles π_k, Sogo eq. 27)")
@@ -645,6 +650,7 @@ def _parse_control(data: Any, errors: list[str]) -> ControlConfig:
         poles=poles,
         model_order=model_order,
         torque_limit_nm=limit,
+        on_unstable_zero=on_unstable_zero,
         pid=pid,
     )
 
@@ -831,8 +837,8 @@ def _cross_checks(cfg: RunConfig, errors: list[str]) -> None:
     if c.law == "pid":
         if cfg.plant.preset is None and c.pid.inertia_kg_m2 is None:
             errors.append("control.pid.inertia_kg_m2: required for law = pid without a preset")
-    if c.law == "naive_mrac" and c.n != 1:
-        errors.append("control.n: law = naive_mrac is single-rate, n must be 1")
+    if c.law in ("naive_mrac", "amf") and c.n != 1:
+        errors.append(f"control.n: law = {c.law} is single-rate, n must be 1")
     if cfg.sim.wire:
         if c.delay_periods != 2:
             errors.append(

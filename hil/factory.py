@@ -9,6 +9,7 @@ torque in N·m; for coefficient plants both are the plant's own units.
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -271,16 +272,42 @@ def _build_mracs(cfg: RunConfig, model: NDelayModel, limit: float | None) -> Con
         trace_min=est.trace_min if est.trace_min is not None else 0.0,
         trace_max=est.trace_max if est.trace_max is not None else math.inf,
         input_limit=limit if limit is not None else math.inf,
+        on_unstable_zero="flag" if c.on_unstable_zero == "flag" else "hold",
     )
 
 
 def _build_amf(cfg: RunConfig, model: NDelayModel, limit: float | None) -> ControlLaw:
-    raise ConfigError("control.law: 'amf' is not available yet (hil.adaptive.amf missing)")
-
-
-# --------------------------------------------------------------------------------------------
-# Reference
-# --------------------------------------------------------------------------------------------
+    """Sogo section 4: RLS model following with full zero cancellation on the ZOH model of
+    C(s)G(s) (the relocation filter is part of the plant); feedback poles ``control.poles``."""
+    try:
+        amf = importlib.import_module("hil.adaptive.amf")
+    except ImportError as err:
+        raise ConfigError("control.law: 'amf' is unavailable (hil.adaptive.amf missing)") from err
+    c = cfg.control
+    est = cfg.estimator
+    a = [float(x) for x in model.a]
+    b = [float(x) for x in np.trim_zeros(np.asarray(model.b[0]), "b")]
+    na = len(a) - 1
+    nb = max(len(b), na)
+    b = b + [0.0] * (nb - len(b))
+    th = _theta0(cfg, a[1:] + b, na)
+    law: ControlLaw = amf.RelocatedZeroAmf(
+        na=na,
+        nb=nb,
+        feedback_poles=c.poles,
+        theta0=th,
+        delay_periods=c.delay_periods,
+        adaptive=est.adaptive,
+        p0=est.p0,
+        lambda1=est.lambda1,
+        lambda2=est.lambda2,
+        dead_zone=est.dead_zone,
+        trace_min=est.trace_min if est.trace_min is not None else 0.0,
+        trace_max=est.trace_max if est.trace_max is not None else 1e4,
+        input_limit=limit if limit is not None else math.inf,
+        on_unstable_zero="flag" if c.on_unstable_zero == "flag" else "hold",
+    )
+    return law
 
 
 def build_reference(cfg: RunConfig, num_periods: int) -> FloatArray:

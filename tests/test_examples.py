@@ -41,6 +41,7 @@ def test_examples_present() -> None:
         "dd_motor_robust_adaptive.toml",
         "dd_motor_robust_pid.toml",
         "demo.toml",
+        "naive_mrac_plant49.toml",
     } <= names
 
 
@@ -49,6 +50,10 @@ def test_example_loads_and_runs_briefly(path: Path) -> None:
     """Short run (0.6 s): bounded, finite, the stated number of periods."""
     cfg = load_config(path)
     res = simulate(cfg, duration_s=0.6)
+    if cfg.control.law == "naive_mrac":
+        # The naive MRAC's input blows up by design (see test_sim.py): it must be caught.
+        assert res.diverged and "max_abs_u" in res.divergence
+        return
     assert not res.diverged, res.divergence
     assert res.periods == round(0.6 / cfg.control.period_s)
     assert res.u.shape == (res.periods, cfg.control.n)

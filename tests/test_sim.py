@@ -113,3 +113,4 @@ def test_transport_delay_shifts_response_by_one_period() -> None:
     assert r1.y[0] == r2.y[0] == r2.y[1] == 0.0
     assert r1.y[1] > 0.0
     assert r2.y[2] == pytest.approx(r1.y[1], rel=1e-12)
+
