@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from hil.design.diophantine import solve_bezout, solve_diophantine
@@ -21,7 +21,7 @@ def _shift(p: np.ndarray, d: int) -> np.ndarray:
     return np.concatenate([np.zeros(d), p])
 
 
-@settings(max_examples=80)
+@settings(max_examples=80, deadline=None)
 @given(zero_lists, zero_lists, st.integers(1, 4))
 def test_diophantine_residual_is_zero(a_zeros: list[float], s_zeros: list[float], d: int) -> None:
     a = pfrom_zeros(a_zeros)  # monic: 1 + a_1 z^-1 + ...
@@ -50,7 +50,7 @@ def test_diophantine_rejects_bad_delay_and_a0() -> None:
         solve_diophantine([0, 1], [1], 1)
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(
     st.lists(st.lists(zero_values, min_size=1, max_size=3), min_size=2, max_size=3),
     st.lists(zero_values, max_size=2),
@@ -59,8 +59,7 @@ def test_bezout_residual_is_zero(b_zero_sets: list[list[float]], s_zeros: list[f
     bs = [pfrom_zeros(zs, 1.0 + k) for k, zs in enumerate(b_zero_sets)]
     # skip nearly-common zeros (then the identity is ill-posed, not a solver bug)
     for z in b_zero_sets[0]:
-        if all(min(abs(z - w) for w in zs) < 0.05 for zs in b_zero_sets[1:]):
-            return
+        assume(not all(min(abs(z - w) for w in zs) < 0.05 for zs in b_zero_sets[1:]))
     b_star = pfrom_zeros(s_zeros)
     gs = solve_bezout(bs, b_star)
     assert len({g.size for g in gs}) == 1

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from hil.design.poly import (
@@ -87,6 +87,7 @@ def test_as_poly_rejects_bad_input() -> None:
         pdivmod([1, 2], [0])
 
 
+@settings(deadline=None)  # no wall-clock deadline on a shared 2-core machine
 @given(polys, polys, points)
 def test_product_evaluates_to_product_of_values(a: np.ndarray, b: np.ndarray, z: complex) -> None:
     lhs = complex(peval(pmul(a, b), z))
@@ -94,6 +95,7 @@ def test_product_evaluates_to_product_of_values(a: np.ndarray, b: np.ndarray, z:
     assert abs(lhs - rhs) <= 1e-9 * (1 + abs(rhs)) * 100
 
 
+@settings(deadline=None)  # no wall-clock deadline on a shared 2-core machine
 @given(polys, polys, polys)
 def test_ring_identities(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> None:
     assert pequal(pmul(a, b), pmul(b, a))
@@ -102,16 +104,17 @@ def test_ring_identities(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> None:
     assert pequal(psub(padd(a, b), b), a, atol=1e-12)
 
 
+@settings(deadline=None)  # no wall-clock deadline on a shared 2-core machine
 @given(polys, polys)
 def test_division_identity(a: np.ndarray, b: np.ndarray) -> None:
-    if np.max(np.abs(ptrim(b))) < 1e-3 or abs(ptrim(b)[-1]) < 1e-3:
-        return  # near-zero leading coefficient: division is ill-posed, not tested here
+    # a near-zero leading coefficient makes the division ill-posed: not a case tested here
+    assume(abs(ptrim(b)[-1]) >= 1e-3)
     q, r = pdivmod(a, b)
     assert r.size <= max(pdeg(b), 1)
     assert pequal(padd(pmul(q, b), r), a, rtol=1e-7, atol=1e-9)
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(real_zero_sets(), st.floats(0.5, 5.0))
 def test_zeros_round_trip_stable_and_unstable(zs: np.ndarray, gain: float) -> None:
     p = pfrom_zeros(zs, gain)
