@@ -250,7 +250,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser = subparsers.add_parser(
         "design",
         help="control design: limiting zeros, n-delay models, zero relocation",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description=(
+            "Control design from the command line: n-delay limiting zeros (Mizuno 2007 "
+            "eq. 15), exact n-delay models (eqs. 5-8) and Sogo's zero-relocation filter "
+            "(eq. 22). Polynomials in z^-1 are printed in ascending powers; --json output "
+            "writes complex numbers as [re, im]."
+        ),
     )
     sub = parser.add_subparsers(dest="design_command", metavar="WHAT")
     sub.required = True
