@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.signal import lfilter
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045, MotorParams, MotorPlant
@@ -318,7 +319,8 @@ def build_reference(cfg: RunConfig, num_periods: int) -> FloatArray:
     discrete model ``model_num``/``model_den``, ascending z^-1, normalised to DC gain 1 —
     erratum: eq. 28 as printed has DC gain 980; without a model: the raw pulses), csv
     (``time_s``,``value`` table, linear interpolation) and move (minimum-jerk moves of
-    ``move_time_s``, back and forth with ``dwell_s`` rests).
+    ``move_time_s``, back and forth with ``dwell_s`` rests). With ``model_num``/``model_den``
+    every other kind is also filtered through H_m (unit DC gain, starting at rest at y_m(0)).
     """
     from hil import reference as refmod
 
@@ -373,4 +375,14 @@ def build_reference(cfg: RunConfig, num_periods: int) -> FloatArray:
             offset=r.offset,
             **grid,
         )
+    if r.model_den and r.kind != "pulse_train":
+        # Any other kind through the reference model H_m (unit DC gain): a smooth y_m the
+        # plant can follow (the MRACS makes y follow y_m itself, eq. 22, not A*'s response).
+        gain = refmod.dc_gain(r.model_num, r.model_den)
+        if not math.isfinite(gain) or gain == 0.0:
+            raise ConfigError("reference.model_num: H_m needs a finite, non-zero DC gain")
+        num = np.asarray(r.model_num, dtype=float) / gain
+        den = np.asarray(r.model_den, dtype=float)
+        y0 = float(y[0])
+        y = y0 + lfilter(num, den, np.asarray(y, dtype=float) - y0)
     return np.ascontiguousarray(y, dtype=float)
