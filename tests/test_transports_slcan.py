@@ -151,14 +151,15 @@ def test_endpoint_to_host_all_kinds(endpoint: SlcanPtyEndpoint, host: can.BusABC
 
 def test_can_fd_both_ways(endpoint: SlcanPtyEndpoint, host: can.BusABC) -> None:
     """python-can 4.6.1's slcan speaks CANable-2.0 FD: a 32-byte SetpointFD-sized frame passes."""
-    fd = can.Message(arbitration_id=0x051, is_fd=True, bitrate_switch=True,
-                     data=bytes(range(32)), is_extended_id=False)
-    host.send(fd)
-    got = endpoint.recv(RECV_S)
-    assert _same_frame(got, fd) and got is not None and got.bitrate_switch
-    endpoint.send(fd)
-    back = host.recv(RECV_S)
-    assert _same_frame(back, fd)
+    for brs, ext in ((False, False), (True, False), (False, True)):
+        fd = can.Message(arbitration_id=0x051, is_fd=True, bitrate_switch=brs,
+                         data=bytes(range(32)), is_extended_id=ext)
+        host.send(fd)
+        got = endpoint.recv(RECV_S)
+        assert _same_frame(got, fd) and got is not None and got.bitrate_switch == brs
+        endpoint.send(fd)
+        back = host.recv(RECV_S)
+        assert _same_frame(back, fd) and back is not None and back.bitrate_switch == brs
 
 
 def test_closed_channel_passes_nothing(endpoint: SlcanPtyEndpoint) -> None:

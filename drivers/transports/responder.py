@@ -60,7 +60,12 @@ def echo_responder(bus: can.BusABC, stop: threading.Event) -> None:
             data=msg.data,
             check=False,
         )
-        bus.send(reply)
+        try:
+            bus.send(reply)
+        except TransportClosed:
+            return
+        except can.CanError:  # host not reading: the reply is lost, as on a real bus
+            continue
 
 
 def load_responder(spec: str) -> Responder:

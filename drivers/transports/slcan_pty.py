@@ -101,7 +101,9 @@ class SlcanPtyEndpoint(can.BusABC):
         behaviour, the default) instead of a bare ``\\r``.
     send_timeout_s : float
         Default time :meth:`send` waits for room in the pty when the host is not reading
-        (used when ``send`` gets ``timeout=None``).
+        (used when ``send`` gets ``timeout=None``). The default 0 never blocks the emulator:
+        a host that stops reading loses frames, as with a real adapter whose buffer
+        overflows. The pty holds about 18 kB (some 800 classic frames).
     rx_queue_frames : int
         Bound on parsed host frames waiting for the emulator; beyond it frames are dropped
         and the data-overrun status bit is set.
@@ -123,7 +125,7 @@ class SlcanPtyEndpoint(can.BusABC):
         *,
         bitrate: int = 1_000_000,
         ack_frames: bool = True,
-        send_timeout_s: float = 1.0,
+        send_timeout_s: float = 0.0,
         rx_queue_frames: int = 4096,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,

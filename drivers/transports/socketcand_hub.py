@@ -217,7 +217,7 @@ class SocketcandHub:
         allow_non_loopback: bool = False,
         client_buffer_bytes: int = 1 << 20,
         local_queue_frames: int = 65536,
-        handshake_grace_s: float = 0.1,
+        handshake_grace_s: float = 0.25,
     ) -> None:
         if not channel or any(c.isspace() or c in "<>" for c in channel):
             raise TransportConfigError(f"bad channel name {channel!r}")
