@@ -9,7 +9,6 @@ torque in N·m; for coefficient plants both are the plant's own units.
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -280,10 +279,8 @@ def _build_mracs(cfg: RunConfig, model: NDelayModel, limit: float | None) -> Con
 def _build_amf(cfg: RunConfig, model: NDelayModel, limit: float | None) -> ControlLaw:
     """Sogo section 4: RLS model following with full zero cancellation on the ZOH model of
     C(s)G(s) (the relocation filter is part of the plant); feedback poles ``control.poles``."""
-    try:
-        amf = importlib.import_module("hil.adaptive.amf")
-    except ImportError as err:
-        raise ConfigError("control.law: 'amf' is unavailable (hil.adaptive.amf missing)") from err
+    from hil.adaptive.amf import RelocatedZeroAmf
+
     c = cfg.control
     est = cfg.estimator
     a = [float(x) for x in model.a]
@@ -292,7 +289,7 @@ def _build_amf(cfg: RunConfig, model: NDelayModel, limit: float | None) -> Contr
     nb = max(len(b), na)
     b = b + [0.0] * (nb - len(b))
     th = _theta0(cfg, a[1:] + b, na)
-    law: ControlLaw = amf.RelocatedZeroAmf(
+    law: ControlLaw = RelocatedZeroAmf(
         na=na,
         nb=nb,
         feedback_poles=c.poles,
