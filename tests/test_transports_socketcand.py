@@ -349,3 +349,19 @@ def test_cross_process_echo_over_socketcand() -> None:
         if child.poll() is None:
             child.kill()
             child.wait(timeout=5)
+
+
+def test_a_client_leaving_does_not_disturb_the_others(hub: SocketcandHub) -> None:
+    leaver, stayer = _client(hub), _client(hub)
+    local = hub.local_bus()
+    try:
+        leaver.shutdown()  # abrupt close: the hub notices on its next write or read
+        for i in range(20):
+            local.send(_std(0x31, bytes([i])))
+        got = [stayer.recv(RECV_S) for _ in range(20)]
+        assert [m.data[0] for m in got if m] == list(range(20))
+        stayer.send(_std(0x21, b"ok"))
+        assert _same(local.recv(RECV_S), _std(0x21, b"ok"))
+    finally:
+        stayer.shutdown()
+        local.shutdown()
