@@ -13,7 +13,7 @@ from hil.adaptive.amf import (
     sogo_plant,
     sogo_reference_model,
 )
-from hil.adaptive.mracs import _max_zero_radius
+from hil.adaptive.mracs import max_zero_radius
 from hil.design.relocation import zoh_pulse_tf
 
 PERIODS = 2000  # 20 s at τ = 0.01 s; the time constant changes at t = 10 s (section 5)
@@ -37,7 +37,7 @@ def run(law: RelocatedZeroAmf, *, with_filter: bool, change: bool = True) -> Run
         e[k] = y - y_d[k]
         uk = law.step(y, float(y_d[k + 1]))
         u[k] = uk[0]
-        used_radius.append(_max_zero_radius(law._ctrl_theta[law.nd :]))
+        used_radius.append(max_zero_radius(law.controller_theta[law.nd :]))
         plant.advance(uk.tolist())
     return e, u, used_radius
 
@@ -86,7 +86,7 @@ def test_exact_model_following_with_true_parameters(with_filter: bool) -> None:
     tail = u[-100:]
     ringing = du_rms(tail) / float(np.sqrt(np.mean(tail**2)))
     if with_filter:
-        assert _max_zero_radius(law.theta[law.nd :]) == pytest.approx(0.4505, abs=5e-4)
+        assert max_zero_radius(law.theta[law.nd :]) == pytest.approx(0.4505, abs=5e-4)
         assert ringing < 0.5
     else:
         assert ringing > 1.5

@@ -43,7 +43,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from hil.adaptive.base import FloatArray, TelemetryValue
-from hil.adaptive.mracs import Coeffs, NDelayMracs, UnstableZeroPolicy, _max_zero_radius
+from hil.adaptive.mracs import Coeffs, NDelayMracs, UnstableZeroPolicy, max_zero_radius
 from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like
 from hil.design.poly import pfrom_zeros
 from hil.design.relocation import (
@@ -244,7 +244,7 @@ class RelocatedZeroAmf(NDelayMracs):
     def b_hat_zero_radius(self) -> float:
         """Largest |zero| of the B̂ currently estimated (inf if β̂_1 = 0)."""
         th = self.theta
-        return _max_zero_radius(th[self.nd :])
+        return max_zero_radius(th[self.nd :])
 
     def telemetry(self) -> Mapping[str, TelemetryValue]:
         """As :meth:`NDelayMracs.telemetry`, plus ``zero_radius`` (max |zero| of B̂)."""

@@ -62,6 +62,7 @@ __all__ = [
     "NDelayMracs",
     "UnstableZeroPolicy",
     "limiting_zero_design",
+    "max_zero_radius",
     "theta_from_polynomials",
 ]
 
@@ -157,7 +158,7 @@ def _poly_mul(a: Sequence[float], b: Sequence[float]) -> list[float]:
     return out
 
 
-def _max_zero_radius(b: Sequence[float]) -> float:
+def max_zero_radius(b: Sequence[float]) -> float:
     """Largest |zero| (z-plane) of b_0 + b_1 z^-1 + ... ; inf if b_0 = 0."""
     deg = len(b) - 1
     while deg > 0 and b[deg] == 0.0:
@@ -665,6 +666,8 @@ class NDelayMracs:
         self._pending: list[float] | None = None
         self._started = False
         self._ctrl_theta = list(self._theta0)
+        self._est_seen: list[float] | None = self.rls.theta if self.rls is not None else None
+        self._theta_cur = list(self._theta0)
         self._theta_lag = [list(self._theta0) for _ in range(self.d_c + 1)]
         self.v = 0.0
         self.u = [0.0] * n
@@ -710,11 +713,14 @@ class NDelayMracs:
         """True if the B̂_jN of θ are safe to cancel (zeros inside zero_radius_max, b_j0 != 0)."""
         nd = self.nd
         m1 = self.m + 1
+        if m1 == 1:
+            bs = theta[nd:]
+            return 0.0 not in bs and math.isfinite(sum(bs))
         for j in range(self.n):
             bn = theta[nd + j * m1 : nd + (j + 1) * m1]
             if bn[0] == 0.0 or not math.isfinite(bn[0]):
                 return False
-            if m1 > 1 and _max_zero_radius(bn) >= self.zero_radius_max:
+            if m1 > 1 and max_zero_radius(bn) >= self.zero_radius_max:
                 return False
         return True
 
@@ -754,10 +760,16 @@ class NDelayMracs:
         for wh in self._w:
             xi += wh[d - 1 : d - 1 + m1]
         rls = self.rls
+        redesign = False
         if rls is not None:
             if self._started:
                 self.prediction_error = rls.update(y, xi)
-            theta = [t * c for t, c in zip(rls.theta, self._from_est, strict=True)]
+            est = rls.theta
+            if est is not self._est_seen:  # a new estimate (none inside the dead zone)
+                self._est_seen = est
+                self._theta_cur = list(map(mul, est, self._from_est))
+                redesign = True
+            theta = self._theta_cur
         else:
             theta = self._theta0
             xi_raw = [x * c for x, c in zip(xi, self._to_est, strict=True)]
@@ -770,7 +782,7 @@ class NDelayMracs:
         ymh.pop()
         self.mr_error = y - ymh[d]
         # 3. controller parameters: lag by d_c, guard the cancelled zeros, re-solve (44)
-        if rls is not None:
+        if rls is not None and (redesign or self.d_c > 0):
             if self.d_c > 0:
                 lag = self._theta_lag
                 lag.insert(0, theta)
@@ -834,6 +846,14 @@ class NDelayMracs:
         if self.rls is None:
             return list(self._theta0)
         return [t / c for t, c in zip(self.rls.theta, self._to_est, strict=True)]
+
+    @property
+    def controller_theta(self) -> list[float]:
+        """The parameters the control law is currently designed from (eq. 36 units), a copy.
+
+        Differs from :attr:`theta` while the zero guard holds a safe design, or with d_c > 0.
+        """
+        return list(self._ctrl_theta)
 
     @property
     def compensators(self) -> list[list[float]]:

@@ -42,7 +42,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from operator import mul
+from itertools import repeat
+from operator import add, mul, sub
 from typing import Literal
 
 import numpy as np
@@ -253,8 +254,7 @@ class Rls:
         if in_dead_zone:
             self.dead_zone_hits += 1
         else:
-            gain = eps / (1.0 + xpx)
-            new_theta = [t + q * gain for t, q in zip(theta, pxi, strict=True)]
+            new_theta = list(map(add, theta, map(mul, pxi, repeat(eps / (1.0 + xpx)))))
             # a sum is non-finite iff an entry is (or the estimate overflows): one cheap test
             if not math.isfinite(sum(new_theta)):
                 self._nonfinite("non-finite parameter estimate")
@@ -264,17 +264,14 @@ class Rls:
         update_p = self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance)
         if update_p:
             c = lam2 / (lam1 + lam2 * xpx)
-            if lam1 == 1.0:
-                new_p = [
-                    [x - cq * q for x, q in zip(row, pxi, strict=True)]
-                    for row, cq in zip(p, [c * q for q in pxi], strict=True)
-                ]
-            else:
+            # row r of P - c (Pξ)(Pξ)ᵀ is row_r - (c q_r) q, all inner loops in C
+            new_p = [
+                list(map(sub, row, map(mul, pxi, repeat(c * qr))))
+                for row, qr in zip(p, pxi, strict=True)
+            ]
+            if lam1 != 1.0:
                 inv1 = 1.0 / lam1
-                new_p = [
-                    [(x - cq * q) * inv1 for x, q in zip(row, pxi, strict=True)]
-                    for row, cq in zip(p, [c * q for q in pxi], strict=True)
-                ]
+                new_p = [list(map(mul, row, repeat(inv1))) for row in new_p]
             trace = 0.0
             for k in range(size):
                 trace += new_p[k][k]
