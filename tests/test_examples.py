@@ -107,3 +107,18 @@ def test_hil_sim_divergence_exit_code(tmp_path: Path, capsys: pytest.CaptureFixt
     doc = json.loads(capsys.readouterr().out)
     assert code == EXIT_FAULT
     assert doc["diverged"] is True
+
+
+def test_hil_sim_rrd_has_every_period(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--rrd writes one sample per period on each servo path (0.2 s = 100 periods)."""
+    from hil.telemetry.readback import read_rrd
+
+    rrd = tmp_path / "sim.rrd"
+    code = main(["sim", str(EXAMPLES / "dd_motor_mracs.toml"), "--duration", "0.2",
+                 "--rrd", str(rrd), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert code == EXIT_OK and doc["rrd"] == str(rrd)
+    back = read_rrd(rrd)
+    for path in ("servo/reference", "servo/position", "servo/error", "servo/torque/u1",
+                 "servo/torque/u2", "adaptive/theta/0"):
+        assert len(back.scalars[path]) == 100, path
