@@ -129,6 +129,18 @@ def test_dead_time_of_one_sub_period_moves_the_last_input_to_the_next_period() -
     assert abs(model.b[0][0]) > 0.0
 
 
+def test_fractional_dead_time_structure_is_exact() -> None:
+    # tau = 0.047 = 1 T + 1.7 T/n (T = 0.03, n = 3): the delayed windows of u_1, u_2, u_3
+    # are [1.7, 2.7), [2.7, 3.7), [3.7, 4.7) sub-periods into the period after the dead time:
+    # u_1 stays inside (last coefficient exactly 0), u_2 straddles, u_3 moves to the next.
+    model = ndelay_model(NUM49, DEN49, 0.03, 3, dead_time_s=0.047)
+    assert model.delay_periods == 2
+    b1, b2, b3 = model.b
+    assert b1[-1] == 0.0 and b1[0] != 0.0
+    assert b2[0] != 0.0 and b2[-1] != 0.0
+    assert b3[0] == 0.0 and b3[-1] != 0.0
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

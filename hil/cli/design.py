@@ -119,6 +119,15 @@ def _guarded(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Name
     return run
 
 
+def _series_text(r: int) -> str:
+    terms = ["b_i0", "b_i1 z^-1"][:r]
+    if r == 3:
+        terms.append("b_i2 z^-2")
+    elif r > 3:
+        terms += ["...", f"b_i{r - 1} z^-{r - 1}"]
+    return " + ".join(terms)
+
+
 def _limiting_zeros(args: argparse.Namespace) -> int:
     r, n = args.relative_degree, args.n
     rows = limiting_zero_coefficients(r, n)
@@ -133,7 +142,7 @@ def _limiting_zeros(args: argparse.Namespace) -> int:
     unstable = [_unstable(z) for z in zeros]
     lines = [
         f"n-delay limiting zeros, relative degree r = {r}, n = {n} (Mizuno 2007, eqs. 14-15)",
-        f"B_iL(z^-1) = {scale_text} * (b_i0 + b_i1 z^-1 + ... + b_i{r - 1} z^-{r - 1})",
+        f"B_iL(z^-1) = {scale_text} * ({_series_text(r)})",
     ]
     for i, (row, z, bad) in enumerate(zip(rows, zeros, unstable, strict=True), start=1):
         flag = "UNSTABLE" if bad else "stable"

@@ -276,7 +276,13 @@ def ndelay_model(
     for j in range(1, n + 1):
         hj = np.array([g[i * n - j + 1] if i * n - j + 1 >= 0 else 0.0 for i in range(n_periods)])
         nj = np.convolve(a_poly, hj)[: d + size_b]
-        b_list.append(nj[d : d + size_b].copy())
+        bj = nj[d : d + size_b].copy()
+        # The delayed window of u_j, in sub-periods from the start of its period, is
+        # [j - 1 + offset, j + offset). If it ends within the period, u_j has no effect on
+        # the next one and the extra coefficient is exactly zero (not rounding noise).
+        if straddles and j + (q % n) + phi <= n + _SNAP:
+            bj[-1] = 0.0
+        b_list.append(bj)
     return NDelayModel(
         a=a_poly,
         b=tuple(b_list),
