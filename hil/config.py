@@ -312,7 +312,11 @@ class RunConfig:
         return p if p.is_absolute() else Path(self.base_dir) / p
 
     def with_duration(self, duration_s: float) -> RunConfig:
-        """A copy with another ``sim.duration_s`` (validated > 0)."""
+        """A copy with another ``sim.duration_s`` (validated > 0).
+
+        The metric window is kept where it fits: its start is capped at half the new
+        duration and an end beyond the new duration becomes open (the run's end).
+        """
         if not (duration_s > 0 and math.isfinite(duration_s)):
             raise ConfigError(f"sim.duration_s: must be > 0 (got {duration_s!r})")
         import dataclasses
