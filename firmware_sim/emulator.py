@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -52,6 +53,7 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from drivers.protocol import DriveState, Status, encode
 from firmware_sim.faults import FaultInjector
@@ -146,6 +148,8 @@ class Emulator:
         self._period_start_s = firmware.time_s if booted else -firmware.period_s
         self._host_now_s = self._period_start_s
         self._stop = threading.Event()
+        # Set by a zero-copy LockstepHostBus: frames go straight into the host's queue.
+        self._direct_sink: queue.Queue[can.Message] | None = None
         self._thread: threading.Thread | None = None
         self._closed = False
 
@@ -214,6 +218,13 @@ class Emulator:
                 self._host_now_s = t
 
     def _send(self, frame: can.Message) -> None:
+        sink = self._direct_sink
+        if sink is not None:
+            frame.timestamp = time.time()
+            frame.is_rx = True
+            sink.put_nowait(frame)
+            self.counters.tx_frames += 1
+            return
         try:
             self.bus.send(frame)
         except (can.CanError, OSError):
@@ -223,8 +234,11 @@ class Emulator:
 
     def _read_all(self, now_s: float) -> int:
         bus = self.bus
+        pending = _queue_of(bus)
         count = 0
         while True:
+            if pending is not None and pending.empty():
+                return count  # python-can virtual: skip a blocking get(timeout=0)
             frame = bus.recv(0.0)
             if frame is None:
                 return count
@@ -404,6 +418,13 @@ class Emulator:
         self.bus.shutdown()
 
 
+def _queue_of(bus: can.BusABC) -> queue.Queue[can.Message] | None:
+    """The receive queue of a python-can ``virtual`` bus (cheap emptiness test), else None."""
+    if isinstance(bus, VirtualBus):
+        return bus.queue
+    return None
+
+
 class LockstepHostBus(can.BusABC):
     """The host's side of an in-process lockstep emulator: ``recv`` pumps the emulator.
 
@@ -414,38 +435,71 @@ class LockstepHostBus(can.BusABC):
     waiting host sends nothing more). A blocking :class:`drivers.client.DriveClient` thus
     runs the full protocol against the emulator in one thread, deterministically.
 
+    With ``zero_copy`` (the default) and only the two of them on the ``virtual`` channel,
+    frames are handed over without python-can's per-receiver ``deepcopy`` (a quarter of the
+    cost of a lockstep period): host frames go straight to the emulator, the emulator's
+    straight into this bus' receive queue. Neither side mutates a frame after sending it.
+    Any other participant on the channel (a logger, a second host) turns this off.
+
     Parameters
     ----------
     bus : can.BusABC
         The host's bus on the emulator's ``virtual`` channel.
     emulator : Emulator
         The emulator to pump (not started: nothing else may call it).
+    zero_copy : bool
+        Allow the copy-free hand-over described above.
     """
 
-    def __init__(self, bus: can.BusABC, emulator: Emulator) -> None:
+    def __init__(self, bus: can.BusABC, emulator: Emulator, *, zero_copy: bool = True) -> None:
         self._inner = bus
+        self._pending = _queue_of(bus)
         self.emulator = emulator
+        self._zero_copy = zero_copy
         self.channel_info = f"lockstep host on {bus.channel_info}"
         super().__init__(channel="lockstep")
 
+    def _direct(self) -> bool:
+        """Whether the copy-free hand-over applies now (only host and emulator on the channel)."""
+        inner, emu = self._inner, self.emulator
+        ok = (
+            self._zero_copy
+            and self._pending is not None
+            and isinstance(inner, VirtualBus)
+            and isinstance(emu.bus, VirtualBus)
+            and inner.channel is emu.bus.channel
+            and len(inner.channel) == 2
+        )
+        emu._direct_sink = self._pending if ok else None
+        return ok
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send to the emulator (delivered synchronously on ``virtual``)."""
+        """Send to the emulator (delivered synchronously, as ``virtual`` does)."""
+        emu = self.emulator
+        if not emu._closed and self._direct():
+            emu._ingest(msg, emu._host_now_s)
+            return
         self._inner.send(msg, timeout)
 
+    def _take(self) -> can.Message | None:
+        pending = self._pending
+        if pending is not None and pending.empty():
+            return None
+        return self._inner.recv(0.0)
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        inner = self._inner
-        frame = inner.recv(0.0)
+        frame = self._take()
         if frame is not None:
             return frame, False
         emu = self.emulator
         if emu._closed:
-            return inner.recv(timeout), False
+            return self._inner.recv(timeout), False
         emu.poll()
-        frame = inner.recv(0.0)
+        frame = self._take()
         if frame is not None:
             return frame, False
         emu.service()
-        return inner.recv(0.0), False
+        return self._take(), False
 
     def shutdown(self) -> None:
         """Shut the wrapped bus down (the emulator is closed separately)."""

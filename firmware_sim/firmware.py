@@ -74,6 +74,12 @@ _SETPOINT_LEN = {_FN_SETPOINT: 8, _FN_SETPOINT_FD: 32}
 _SETPOINT_SLOTS = {_FN_SETPOINT: 3, _FN_SETPOINT_FD: 14}
 
 _HEARTBEAT_INTERVAL_S = 0.1
+# FeedbackFlags as plain ints on the per-period path (IntFlag arithmetic is slow).
+_F_ENABLED = int(FeedbackFlags.ENABLED)
+_F_CLAMPED = int(FeedbackFlags.TORQUE_CLAMPED)
+_F_FAULT = int(FeedbackFlags.FAULT)
+_F_MISSED = int(FeedbackFlags.MISSED)
+_FLAGS = tuple(FeedbackFlags(v) for v in range(16))
 
 
 class EncoderPlant(Protocol):
@@ -501,14 +507,14 @@ class DriveFirmware:
                 c.consecutive_misses = 0
                 if clamped:
                     c.clamped += 1
-                    flags |= FeedbackFlags.TORQUE_CLAMPED
+                    flags |= _F_CLAMPED
             else:
                 missed = True
                 c.misses += 1
                 c.consecutive_misses += 1
                 c.max_consecutive_misses = max(c.max_consecutive_misses, c.consecutive_misses)
                 self._active_nm = [self._hold_nm] * self.n
-                flags |= FeedbackFlags.MISSED
+                flags |= _F_MISSED
                 if c.consecutive_misses >= self.watchdog_periods:
                     self._fault(FaultCode.WATCHDOG)
         elif pending is not None:
@@ -520,9 +526,9 @@ class DriveFirmware:
 
         enabled = self.state == DriveState.ENABLED
         if enabled:
-            flags |= FeedbackFlags.ENABLED
+            flags |= _F_ENABLED
         if self.state == DriveState.FAULT:
-            flags |= FeedbackFlags.FAULT
+            flags |= _F_FAULT
         seq = k & 0xFF
         self._expect_seq = seq if enabled else None
         self._window_open = True
@@ -530,7 +536,7 @@ class DriveFirmware:
             seq=seq,
             position_counts=wrap_int32(counts),
             applied_seq=applied_seq,
-            flags=FeedbackFlags(flags),
+            flags=_FLAGS[flags],
             consecutive_misses=min(c.consecutive_misses if missed else 0, 15),
         )
         self.last_feedback = fb

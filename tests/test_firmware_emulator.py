@@ -223,3 +223,41 @@ def test_threaded_lockstep_runner_with_drive_client() -> None:
         host.shutdown()
         emu.close()
     assert fw.state == DriveState.DISABLED and fw.counters.applied == 200
+
+
+def _run_pd(zero_copy: bool, listener: bool) -> tuple[list[int], int]:
+    fw = firmware()
+    channel = f"emu-test-{next(_names)}"
+    emu = Emulator.on_virtual(channel, fw)
+    bus = LockstepHostBus(can.Bus(interface="virtual", channel=channel), emu, zero_copy=zero_copy)
+    spy = can.Bus(interface="virtual", channel=channel) if listener else None
+    client = DriveClient(bus, 1)
+    try:
+        client.wait_heartbeat(timeout_s=5.0)
+        client.enable(timeout_s=5.0)
+        fb = client.recv_feedback(timeout_s=5.0)
+        positions = []
+        for _ in range(100):
+            y = client.position_rad or 0.0
+            client.send_setpoint(fb.seq, [-20.0 * (y - 0.1)] * 3)
+            fb = client.recv_feedback(timeout_s=5.0)
+            positions.append(fb.position_counts)
+        seen = 0
+        if spy is not None:
+            while spy.recv(0) is not None:
+                seen += 1
+        return positions, seen
+    finally:
+        if spy is not None:
+            spy.shutdown()
+        bus.shutdown()
+        emu.close()
+
+
+def test_zero_copy_hand_over_changes_nothing_but_the_cost() -> None:
+    """Copy-free and copying paths give the same run; a third participant sees every frame."""
+    fast, _ = _run_pd(zero_copy=True, listener=False)
+    slow, _ = _run_pd(zero_copy=False, listener=False)
+    spied, seen = _run_pd(zero_copy=True, listener=True)
+    assert fast == slow == spied and max(fast) > 1000
+    assert seen >= 2 * 100  # 100 setpoints + 100 feedbacks (+ status, heartbeats)
