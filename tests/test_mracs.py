@@ -260,3 +260,21 @@ def test_reset_telemetry_and_factories() -> None:
         NDelayMracs(n=2, delay_periods=0, nd=2, b_l=law.b_l, a_star=A_STAR_DD, theta0=[0.0] * 4)
     with pytest.raises(ConfigError):
         NDelayMracs(n=2, delay_periods=1, nd=2, b_l=law.b_l, a_star=A_STAR_DD, theta0=[0.0] * 3)
+
+
+def test_computational_delay_uses_the_previous_estimate() -> None:
+    # Eqs. (42)-(43) with d_c = 1: the law is designed from θ̂(i - 1), not θ̂(i) (exact equality).
+    kwargs = dict(
+        n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
+        theta0=[-2.0, 1.0, 30.0, 30.0], p0=0.1,
+    )
+    law = NDelayMracs(computational_delay_periods=1, **kwargs)  # type: ignore[arg-type]
+    y_m = smooth_reference(60, 0.002, A_STAR_DD, 1.0)
+    plant = LtiPlant([1.0 / DD_MOTOR_INERTIA_KG_M2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
+    previous = law.theta
+    for i in range(50):
+        u = law.step(plant.output(), float(y_m[i + 1]))
+        assert law.controller_theta == previous
+        previous = law.theta
+        plant.advance(u.tolist())
+    assert law.theta != [-2.0, 1.0, 30.0, 30.0]

@@ -668,7 +668,7 @@ class NDelayMracs:
         self._ctrl_theta = list(self._theta0)
         self._est_seen: list[float] | None = self.rls.theta if self.rls is not None else None
         self._theta_cur = list(self._theta0)
-        self._theta_lag = [list(self._theta0) for _ in range(self.d_c + 1)]
+        self._theta_lag = [list(self._theta0) for _ in range(self.d_c)]
         self.v = 0.0
         self.u = [0.0] * n
         self.mr_error = 0.0
@@ -832,7 +832,12 @@ class NDelayMracs:
         return np.array(u)
 
     def record_applied(self, u_applied: Sequence[float] | FloatArray) -> None:
-        """Replace the inputs last returned by :meth:`step` with what the plant really got."""
+        """Replace the inputs last returned by :meth:`step` with what the plant really got.
+
+        Call it before the next :meth:`step` (the inputs of period i enter the regressor and
+        the B̂_jN recursion at the start of period i + 1), e.g. with the drive's clamped
+        values or, after a missed setpoint, the held last sub-period value.
+        """
         if len(u_applied) != self.n:
             raise ConfigError(f"record_applied: need {self.n} values, got {len(u_applied)}")
         vals = [float(x) for x in u_applied]
@@ -845,7 +850,7 @@ class NDelayMracs:
         """Current estimate θ̂ in the units of eq. (36) (a copy)."""
         if self.rls is None:
             return list(self._theta0)
-        return [t / c for t, c in zip(self.rls.theta, self._to_est, strict=True)]
+        return list(map(mul, self.rls.theta, self._from_est))
 
     @property
     def controller_theta(self) -> list[float]:
