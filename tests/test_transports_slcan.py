@@ -337,3 +337,21 @@ def test_cross_process_echo_over_pty() -> None:
         if child.poll() is None:
             child.kill()
             child.wait(timeout=5)
+
+
+def test_stable_symlink_to_the_pty(tmp_path: Path) -> None:
+    link = tmp_path / "hil-slcan"
+    link.symlink_to("/nonexistent")  # a stale link from an earlier run is replaced
+    ep = SlcanPtyEndpoint(link=link)
+    try:
+        assert os.readlink(link) == ep.channel
+        host = can.Bus(interface="slcan", channel=str(link), sleep_after_open=0)
+        try:
+            assert ep.wait_open(RECV_S)
+            host.send(_std(0x21, b"\x01"))
+            assert _same_frame(ep.recv(RECV_S), _std(0x21, b"\x01"))
+        finally:
+            host.shutdown()
+    finally:
+        ep.shutdown()
+    assert not link.exists() and not link.is_symlink()

@@ -107,6 +107,10 @@ class SlcanPtyEndpoint(can.BusABC):
     rx_queue_frames : int
         Bound on parsed host frames waiting for the emulator; beyond it frames are dropped
         and the data-overrun status bit is set.
+    link : str or os.PathLike or None
+        If given, a symbolic link created at this path to the pty slave (a stable name for
+        configuration files, like ``/dev/serial/by-id/...``); replaced if it is already a
+        symlink, removed on shutdown.
     can_filters : can.typechecking.CanFilters or None
         python-can software filters for :meth:`recv`.
     **kwargs : Any
@@ -127,6 +131,7 @@ class SlcanPtyEndpoint(can.BusABC):
         ack_frames: bool = True,
         send_timeout_s: float = 0.0,
         rx_queue_frames: int = 4096,
+        link: str | os.PathLike[str] | None = None,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
@@ -161,6 +166,9 @@ class SlcanPtyEndpoint(can.BusABC):
         self._poller = select.poll()
         self._poller.register(master, select.POLLIN)
         self._poller.register(wake_r, select.POLLIN)
+        self.link: str | None = None
+        if link is not None:
+            self._make_link(os.fspath(link))
 
         # Adapter state, changed only by host commands.
         self._open = False
@@ -178,6 +186,21 @@ class SlcanPtyEndpoint(can.BusABC):
         self.channel_info = f"slcan pty endpoint {self.channel}"
         self._can_protocol = can.CanProtocol.CAN_FD
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    def _make_link(self, path: str) -> None:
+        try:
+            if os.path.islink(path):
+                os.unlink(path)
+            os.symlink(self.channel, path)
+        except OSError as err:
+            self._close_fds()
+            raise TransportError(f"cannot link {path} -> {self.channel}: {err}") from err
+        self.link = path
+
+    def _close_fds(self) -> None:
+        for fd in (self._master, self._slave, self._wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     # ------------------------------------------------------------------ adapter state
     @property
@@ -497,6 +520,8 @@ class SlcanPtyEndpoint(can.BusABC):
         with contextlib.suppress(OSError):
             os.write(self._wake_w, b"x")
         with self._rx_lock, self._tx_lock:  # wait for a blocked receiver/sender to leave
-            for fd in (self._master, self._slave, self._wake_r, self._wake_w):
-                with contextlib.suppress(OSError):
-                    os.close(fd)
+            self._close_fds()
+        if self.link is not None:
+            with contextlib.suppress(OSError):
+                if os.path.islink(self.link) and os.readlink(self.link) == self.channel:
+                    os.unlink(self.link)
