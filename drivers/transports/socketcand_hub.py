@@ -392,7 +392,7 @@ class SocketcandHub:
                 client.dead = True
                 wake = True
                 sent = len(line)
-            else:
+            if not client.dead:
                 self.counters.deliveries += 1
             if sent < len(line):
                 client.out += line[sent:]
