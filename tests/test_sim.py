@@ -51,7 +51,7 @@ def test_mracs_on_same_plant_stays_bounded() -> None:
 def test_robustness_adaptive_beats_pid_after_inertia_step() -> None:
     """DD motor over the wire, load inertia 5x at t = 5 s (examples/dd_motor_robust_*.toml).
     Both loops stay bounded (|e| < 0.05 rad, |u| < 30 N·m); after the step the adaptive
-    MRACS's RMS error is below the fixed-gain PD's (measured: ≈ 1.2e-3 vs 4.5e-3 rad)."""
+    MRACS's RMS error is below half the fixed-gain PD's (measured: 0.87e-3 vs 4.1e-3 rad)."""
     ada = simulate(load_config(EXAMPLES / "dd_motor_robust_adaptive.toml"))
     pid = simulate(load_config(EXAMPLES / "dd_motor_robust_pid.toml"))
     for res in (ada, pid):
