@@ -30,7 +30,9 @@ def test_quantiles_are_nearest_rank() -> None:
     assert bench._quantile(values, 0.999) == 999.0
 
 
-@pytest.mark.parametrize("transport", ["virtual", "slcan", "socketcand"])
+@pytest.mark.parametrize(
+    "transport", ["virtual", "slcan", "socketcand", "slcan-thread", "socketcand-thread"]
+)
 def test_every_transport_round_trips(transport: str) -> None:
     bench = _bench()
     with bench.open_transport(transport, bench.DEFAULT_RESPONDER) as bus:

@@ -46,11 +46,14 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from drivers.transports import SlcanPtyEndpoint, SocketcandHub  # noqa: E402
 from drivers.transports.responder import Responder, load_responder  # noqa: E402
 
 __all__ = ["EchoProbe", "Probe", "RoundTripStats", "main", "measure", "open_transport"]
 
 TRANSPORTS = ("virtual", "slcan", "socketcand")
+#: the same endpoints with the responder in a thread of the measuring process
+THREAD_TRANSPORTS = ("slcan-thread", "socketcand-thread")
 DEFAULT_RESPONDER = "drivers.transports.responder:echo_responder"
 
 
@@ -141,35 +144,19 @@ def open_transport(transport: str, responder: str) -> Iterator[can.BusABC]:
 
     Parameters
     ----------
-    transport : {"virtual", "slcan", "socketcand"}
+    transport : str
+        ``virtual``, ``slcan``, ``socketcand`` (device side in a second process, except
+        ``virtual``), or ``slcan-thread`` / ``socketcand-thread`` (device side in a thread).
     responder : str
         ``module:function`` of the device-side responder.
     """
-    if transport == "virtual":
-        func: Responder = load_responder(responder)
-        channel = f"bench-{os.getpid()}"
-        device = can.Bus(interface="virtual", channel=channel)
-        host = can.Bus(interface="virtual", channel=channel)
-        stop = threading.Event()
-        worker = threading.Thread(target=func, args=(device, stop), daemon=True)
-        worker.start()
-        try:
+    if transport.endswith("-thread") or transport == "virtual":
+        with _in_process(transport.removesuffix("-thread"), load_responder(responder)) as host:
             yield host
-        finally:
-            stop.set()
-            worker.join(5.0)
-            host.shutdown()
-            device.shutdown()
         return
     child, info = _spawn_responder(transport, responder)
     try:
-        if transport == "slcan":
-            host = can.Bus(interface="slcan", channel=str(info["channel"]), sleep_after_open=0,
-                           bitrate=1_000_000)
-        else:
-            host = can.Bus(interface="socketcand", host=str(info["host"]),
-                           port=int(str(info["port"])), channel=str(info["channel"]),
-                           tcp_tune=True)
+        host = _host_bus(transport, info)
         try:
             yield host
         finally:
@@ -182,6 +169,49 @@ def open_transport(transport: str, responder: str) -> Iterator[can.BusABC]:
         except subprocess.TimeoutExpired:
             child.kill()
             child.wait(5.0)
+
+
+def _host_bus(transport: str, info: dict[str, object]) -> can.BusABC:
+    """python-can's own client for the endpoint described by ``info``."""
+    if transport == "slcan":
+        return can.Bus(interface="slcan", channel=str(info["channel"]), sleep_after_open=0,
+                       bitrate=1_000_000)
+    return can.Bus(interface="socketcand", host=str(info["host"]), port=int(str(info["port"])),
+                   channel=str(info["channel"]), tcp_tune=True)
+
+
+@contextmanager
+def _in_process(kind: str, func: Responder) -> Iterator[can.BusABC]:
+    """Device side in a thread of this process (``virtual`` can only be used this way)."""
+    closers: list[Callable[[], None]] = []
+    device: can.BusABC
+    if kind == "virtual":
+        channel = f"bench-{os.getpid()}"
+        device = can.Bus(interface="virtual", channel=channel)
+        host = can.Bus(interface="virtual", channel=channel)
+    elif kind == "slcan":
+        endpoint = SlcanPtyEndpoint()
+        device = endpoint
+        host = _host_bus("slcan", {"channel": endpoint.channel})
+    else:
+        hub = SocketcandHub()
+        closers.append(hub.close)
+        device = hub.local_bus()
+        address = hub.address
+        host = _host_bus("socketcand", {"host": address[0], "port": address[1],
+                                        "channel": hub.channel})
+    stop = threading.Event()
+    worker = threading.Thread(target=func, args=(device, stop), daemon=True)
+    worker.start()
+    try:
+        yield host
+    finally:
+        stop.set()
+        worker.join(5.0)
+        host.shutdown()
+        device.shutdown()
+        for close in closers:
+            close()
 
 
 def measure(
@@ -241,12 +271,12 @@ def _load_probe(spec: str | None) -> Callable[[], Probe]:
 
 def format_table(rows: Sequence[RoundTripStats]) -> str:
     """The results as a fixed-width table."""
-    head = f"{'transport':<12}{'n':>8}{'timeouts':>10}{'median µs':>12}{'p99 µs':>10}" \
+    head = f"{'transport':<18}{'n':>8}{'timeouts':>10}{'median µs':>12}{'p99 µs':>10}" \
         f"{'p99.9 µs':>10}{'max µs':>10}"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r.transport:<12}{r.count:>8}{r.timeouts:>10}{r.median_us:>12.1f}"
+            f"{r.transport:<18}{r.count:>8}{r.timeouts:>10}{r.median_us:>12.1f}"
             f"{r.p99_us:>10.1f}{r.p999_us:>10.1f}{r.max_us:>10.1f}"
         )
     return "\n".join(lines)
@@ -258,14 +288,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--count", type=int, default=20_000, help="timed round trips per transport")
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--transports", default=",".join(TRANSPORTS),
-                        help=f"comma-separated subset of {','.join(TRANSPORTS)}")
+                        help="comma-separated subset of "
+                        f"{','.join(TRANSPORTS + THREAD_TRANSPORTS)}")
     parser.add_argument("--responder", default=DEFAULT_RESPONDER,
                         help="device side, module:function(bus, stop_event)")
     parser.add_argument("--probe", default=None,
                         help="controller side, module:factory() -> Probe (default: echo)")
     args = parser.parse_args(argv)
     chosen = [t.strip() for t in args.transports.split(",") if t.strip()]
-    unknown = sorted(set(chosen) - set(TRANSPORTS))
+    unknown = sorted(set(chosen) - set(TRANSPORTS) - set(THREAD_TRANSPORTS))
     if unknown or args.count < 1:
         parser.error(f"unknown transports {unknown}" if unknown else "--count must be >= 1")
     make_probe = _load_probe(args.probe)
