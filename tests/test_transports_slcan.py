@@ -355,3 +355,19 @@ def test_stable_symlink_to_the_pty(tmp_path: Path) -> None:
     finally:
         ep.shutdown()
     assert not link.exists() and not link.is_symlink()
+
+
+def test_protocol_setpoint_fd_n14_crosses_the_pty(
+    endpoint: SlcanPtyEndpoint, host: can.BusABC
+) -> None:
+    """n = 14: the drive protocol's 32-byte SetpointFD passes slcan intact (decode, CRC)."""
+    from drivers.protocol import Setpoint, decode, encode
+
+    torques = tuple(range(-7000, 7000, 1000))  # 14 values, mN·m
+    frame = encode(Setpoint(seq=42, torques_mnm=torques), 1)
+    assert frame.is_fd and len(frame.data) == 32
+    host.send(frame)
+    got = endpoint.recv(RECV_S)
+    assert got is not None and got.is_fd
+    node, msg = decode(got)
+    assert node == 1 and msg == Setpoint(seq=42, torques_mnm=torques)

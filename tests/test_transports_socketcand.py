@@ -365,3 +365,20 @@ def test_a_client_leaving_does_not_disturb_the_others(hub: SocketcandHub) -> Non
     finally:
         stayer.shutdown()
         local.shutdown()
+
+
+def test_protocol_setpoint_fd_n14_crosses_the_hub(hub: SocketcandHub) -> None:
+    """n = 14 over python-can's socketcand client: 32 bytes arrive, the codec accepts them."""
+    from drivers.protocol import Setpoint, decode, encode
+
+    torques = tuple(range(-7000, 7000, 1000))
+    local = hub.local_bus()
+    client = _client(hub)
+    try:
+        client.send(encode(Setpoint(seq=7, torques_mnm=torques), 1))
+        got = local.recv(RECV_S)
+        assert got is not None
+        assert decode(got) == (1, Setpoint(seq=7, torques_mnm=torques))
+    finally:
+        client.shutdown()
+        local.shutdown()
