@@ -6,7 +6,9 @@ One period, as the drive (the clock master) drives it (``DESIGN.md`` section 3):
     period that starts now ─► law step ─► Setpoint(i) sent ─► timing recorded ─► telemetry
 
 Nothing in the period allocates beyond the frames and one telemetry row; every figure is written
-into preallocated arrays. Timing is data: per period the loop records
+into preallocated arrays. Freezing the garbage collector (:func:`hil.rt.gc_frozen`) is the
+caller's job and must happen *before* the drive is enabled: a full collection takes tens of ms,
+long enough for the drive's watchdog. Timing is data: per period the loop records
 
 - ``wake_latency``: Feedback(i) received, minus the period boundary it belongs to, extrapolated
   from the first Feedback on the host clock (drive jitter + transport + host wake-up);
@@ -39,7 +41,7 @@ from drivers.protocol import FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
 from hil.errors import EstimatorError
-from hil.rt import StopFlag, gc_frozen, percentiles_us
+from hil.rt import StopFlag, percentiles_us
 
 __all__ = [
     "ControlLoop",
@@ -110,8 +112,6 @@ class LoopOptions:
         No Feedback for this long ends the run (``FEEDBACK_LOST``) with torque off.
     divergence_limit_rad : float
         |y − y_m| beyond this ends the run (``DIVERGED``) with torque off.
-    gc_freeze : bool
-        Freeze and disable the garbage collector during the run.
     """
 
     period_s: float
@@ -121,7 +121,6 @@ class LoopOptions:
     overrun_limit: int = 5
     feedback_timeout_s: float = 0.1
     divergence_limit_rad: float = 2.0 * math.pi
-    gc_freeze: bool = True
 
 
 @dataclass
@@ -225,8 +224,7 @@ class ControlLoop:
             overrun=np.zeros(num, dtype=bool),
         )
         try:
-            with gc_frozen(opts.gc_freeze):
-                self._periods(res)
+            self._periods(res)
         except DriveFault as err:
             self._stop_with(res, StopReason.DRIVE_FAULT, str(err))
             res.fault_code = err.fault_code

@@ -39,7 +39,7 @@ from hil.controller import Controller
 from hil.errors import ConfigError
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
-from hil.rt import StopFlag, pin_to_cpu
+from hil.rt import StopFlag, gc_frozen, pin_to_cpu
 
 __all__ = ["RunOutcome", "execute", "lockstep_drive", "prepare_drive"]
 
@@ -147,7 +147,6 @@ def execute(
         torque_limit_nm=cfg.drive.torque_limit_nm,
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
-        gc_freeze=cfg.timing.gc_freeze,
     )
     telemetry = None
     if telemetry_sink is not None:
@@ -164,8 +163,10 @@ def execute(
     result: RunResult | None = None
     rows = 0
     try:
-        prepare_drive(client, cfg, reset_fault=reset_fault)
-        result = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop).run()
+        # Collect and freeze before enabling: a collection inside the run would be a stall.
+        with gc_frozen(cfg.timing.gc_freeze):
+            prepare_drive(client, cfg, reset_fault=reset_fault)
+            result = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop).run()
     finally:
         client.torque_off()
         if telemetry is not None:
@@ -174,7 +175,7 @@ def execute(
     counters = {k: int(v) for k, v in dataclasses.asdict(client.counters).items()}
     return RunOutcome(
         result=result,
-        telemetry=telemetry_sink.description() if telemetry_sink is not None else None,
+        telemetry=telemetry_sink.description if telemetry_sink is not None else None,
         telemetry_rows=rows,
         client_counters=counters,
     )

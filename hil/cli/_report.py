@@ -1,0 +1,69 @@
+"""End-of-run summary for ``hil run`` and ``hil demo`` (text for people, JSON for machines)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+from hil.loop import StopReason
+from hil.runner import RunOutcome
+
+__all__ = ["exit_code", "print_outcome", "summary_dict"]
+
+
+def summary_dict(outcome: RunOutcome, **extra: Any) -> dict[str, Any]:
+    """The run's figures; errors in encoder counts, torque in N·m, latencies in µs."""
+    out: dict[str, Any] = dict(outcome.result.summary())
+    out["telemetry"] = outcome.telemetry
+    out["telemetry_rows"] = outcome.telemetry_rows
+    out["bus"] = outcome.client_counters
+    out["events"] = outcome.result.events
+    out["units"] = {"error": "counts (655,360 per rev)", "torque": "N·m", "latency": "µs"}
+    out.update(extra)
+    return out
+
+
+def exit_code(outcome: RunOutcome) -> int:
+    """0 completed, 130 stopped by a signal, 1 any fault."""
+    reason = outcome.result.stop_reason
+    if reason is StopReason.COMPLETED:
+        return EXIT_OK
+    if reason in (StopReason.INTERRUPTED, StopReason.TERMINATED):
+        return EXIT_INTERRUPTED
+    return EXIT_FAULT
+
+
+def _fmt(stats: dict[str, float]) -> str:
+    return (f"median {stats['median_us']:.0f} / p99 {stats['p99_us']:.0f} / "
+            f"p99.9 {stats['p999_us']:.0f} / max {stats['max_us']:.0f} µs")
+
+
+def print_outcome(outcome: RunOutcome, *, as_json: bool, **extra: Any) -> None:
+    """Print the summary to stdout."""
+    s = summary_dict(outcome, **extra)
+    if as_json:
+        print(json.dumps(s, indent=2, sort_keys=True, default=str))
+        return
+    res = outcome.result
+    lines = [
+        f"run: {s['stop_reason']} after {s['periods']} periods ({s['message']})",
+    ]
+    if s["fault_code"] is not None:
+        lines.append(f"drive fault code: {s['fault_code']}")
+    if s["rms_error_counts"] is not None:
+        lines.append(f"tracking error: RMS {s['rms_error_counts']:.1f} counts, "
+                     f"max {s['max_abs_error_counts']:.1f} counts")
+    lines.append(f"peak torque: {s['peak_torque_nm']:.3f} N·m")
+    lines.append(f"misses: {s['misses']} reported by the drive, {s['overruns']} local overruns")
+    if res.periods:
+        lines.append(f"reply latency: {_fmt(s['reply_latency'])}")
+        lines.append(f"compute: {_fmt(s['compute'])}")
+    bus = s["bus"]
+    lines.append(f"bus: {bus['tx']} frames sent, {bus['rx']} received, "
+                 f"{bus['crc_errors']} CRC errors, {bus['lost_feedback']} feedback lost")
+    for key, value in extra.items():
+        lines.append(f"{key}: {value}")
+    if outcome.telemetry:
+        lines.append(f"telemetry: {outcome.telemetry} ({outcome.telemetry_rows} periods)")
+    print("\n".join(lines))

@@ -1,0 +1,60 @@
+"""``hil demo``: the adaptive controller against the DMB1045 emulator, telemetry saved."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from hil.cli._report import exit_code, print_outcome
+from hil.cli.run import add_telemetry_options, telemetry_sink
+from hil.demo import demo_config, emulator_process
+from hil.rt import StopFlag
+from hil.runner import RunOutcome, execute, lockstep_drive
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add ``hil demo``."""
+    p = subparsers.add_parser(
+        "demo",
+        help="run the adaptive controller against the drive emulator (saves demo.rrd)",
+        description=__doc__,
+    )
+    p.add_argument("--lockstep", action="store_true",
+                   help="in-process lockstep emulator: deterministic, faster than real time")
+    p.add_argument("--transport", choices=("pty", "socketcand"), default="pty",
+                   help="real-time demo: slcan on a pseudo-terminal (default) or socketcand "
+                        "on 127.0.0.1")
+    p.add_argument("--duration", type=float, metavar="S", help="run length, s (default 5)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_telemetry_options(p)
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    cfg = demo_config()
+    if args.duration is not None:
+        cfg = cfg.with_duration(args.duration)
+    sink = telemetry_sink(args, cfg)
+    outcome: RunOutcome
+    extra: dict[str, Any] = {}
+    with StopFlag() as stop:
+        if args.lockstep:
+            with lockstep_drive(cfg) as (bus, _emulator):
+                outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
+                                  recording_name="hil demo (lockstep)")
+            extra["mode"] = "lockstep, in-process virtual bus"
+        else:
+            with emulator_process(cfg, transport=args.transport) as emu:
+                bus = emu.open_bus()
+                try:
+                    outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
+                                      recording_name="hil demo (real time)")
+                finally:
+                    bus.shutdown()
+                extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
+    print_outcome(outcome, as_json=args.json, **extra)
+    if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
+        print(f"open it with: rerun {outcome.telemetry}")
+    return exit_code(outcome)

@@ -1,0 +1,91 @@
+"""``hil run CONFIG.toml``: run the configured law against a drive on a CAN bus."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from typing import Any
+
+from drivers.bus import open_bus
+from drivers.trace import TracingBus
+from hil.cli._report import exit_code, print_outcome
+from hil.config import RunConfig, load_config
+from hil.rt import StopFlag
+from hil.runner import RunOutcome, execute
+
+__all__ = ["add_telemetry_options", "register", "telemetry_sink"]
+
+
+def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
+    """``--rrd FILE`` / ``--spawn`` / ``--serve-web`` (web viewer on 127.0.0.1 only)."""
+    group = parser.add_argument_group("telemetry (Rerun)")
+    group.add_argument("--rrd", metavar="FILE", help="save the recording to FILE (.rrd)")
+    group.add_argument("--spawn", action="store_true", help="stream to a native Rerun viewer")
+    group.add_argument("--serve-web", action="store_true",
+                       help="serve a web viewer on 127.0.0.1 and print its URL")
+    group.add_argument("--no-telemetry", action="store_true", help="record nothing")
+
+
+def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
+    """The sink the options and the ``[telemetry]`` section ask for (``None``: none)."""
+    from hil.telemetry import make_sink
+
+    if args.no_telemetry:
+        return None
+    rrd = args.rrd
+    if rrd is None and cfg.telemetry.enabled and not (args.spawn or args.serve_web):
+        rrd = cfg.telemetry.rrd
+    sink = make_sink(rrd, spawn=args.spawn, serve_web=args.serve_web)
+    if sink is not None and args.serve_web:
+        print(f"telemetry: {sink.description}", flush=True)
+    return sink
+
+
+def register(subparsers: Any) -> None:
+    """Add ``hil run``."""
+    p = subparsers.add_parser(
+        "run",
+        help="run a controller against a drive on a CAN bus",
+        description=__doc__,
+    )
+    p.add_argument("config", help="run configuration (TOML, as for `hil sim` plus [bus], [drive])")
+    p.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
+    p.add_argument("-c", "--channel", help="channel (can0, /dev/ttyACM0, ...)")
+    p.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
+    p.add_argument("--node", type=int, help="drive node id 0..15 (overrides [bus] node_id)")
+    p.add_argument("--duration", type=float, metavar="S", help="run length, s")
+    p.add_argument("--log-can", metavar="FILE",
+                   help="write the CAN trace (.blf, .asc, .log candump) with python-can's writers")
+    p.add_argument("--reset-fault", action="store_true",
+                   help="clear a latched drive fault before configuring")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_telemetry_options(p)
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    if args.node is not None:
+        cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, node_id=args.node))
+    b = cfg.bus
+    interface = args.interface or b.interface
+    channel = args.channel or b.channel
+    bitrate = args.bitrate or b.bitrate
+    sink = telemetry_sink(args, cfg)
+    bus = open_bus(interface, channel, bitrate, fd=b.fd)
+    if args.log_can:
+        bus = TracingBus(bus, args.log_can)
+    outcome: RunOutcome | None = None
+    try:
+        with StopFlag() as stop:
+            outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
+                              stop=stop, reset_fault=args.reset_fault,
+                              recording_name=f"hil run {args.config}")
+    finally:
+        bus.shutdown()
+    extra = {"can_trace": args.log_can} if args.log_can else {}
+    print_outcome(outcome, as_json=args.json, **extra)
+    if outcome.result.stop_reason.value != "completed":
+        print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
+    return exit_code(outcome)

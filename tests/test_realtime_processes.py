@@ -1,0 +1,222 @@
+"""Real time across processes: the emulator in its own process, the controller in another.
+
+These are the only tests that run on the wall clock. Pass/fail never depends on how fast the
+machine is: the VMs stall now and then (DESIGN.md section 5), so misses are tolerated and
+counted, and every wait is bounded. What is asserted is behaviour: no fault in a normal run,
+tracking within a bound, the watchdog removing torque after a controller is killed, torque-off
+sent on SIGINT before the process exits, and a complete ``.rrd``.
+
+The watcher in the SIGKILL/SIGINT tests is a second python-can ``socketcand`` client on the
+emulator's bus (the hub broadcasts every frame to every client), so it sees exactly what the
+drive and the controller put on the wire.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.bus import open_bus
+from drivers.errors import FrameError
+from drivers.protocol import (
+    Command,
+    DriveState,
+    FaultCode,
+    Feedback,
+    FeedbackFlags,
+    Opcode,
+    Setpoint,
+    Status,
+    decode,
+)
+from hil.config import RunConfig
+from hil.demo import DEMO_CONFIG, EmulatorProcess, demo_config, emulator_process
+from hil.loop import StopReason
+from hil.runner import execute
+from hil.telemetry.readback import read_rrd
+
+pytestmark = pytest.mark.slow
+
+# 100 ms: long enough to ride out the VMs' stalls, short enough for a test.
+WATCHDOG_PERIODS = 50
+
+
+def _config(watchdog_periods: int = WATCHDOG_PERIODS) -> RunConfig:
+    cfg = demo_config()
+    return dataclasses.replace(
+        cfg, drive=dataclasses.replace(cfg.drive, watchdog_periods=watchdog_periods)
+    )
+
+
+def _config_file(tmp_path: Path, watchdog_periods: int = WATCHDOG_PERIODS) -> Path:
+    text = DEMO_CONFIG.read_text()
+    lines = [
+        f"watchdog_periods = {watchdog_periods}" if line.startswith("watchdog_periods") else line
+        for line in text.splitlines()
+    ]
+    path = tmp_path / "run.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def socketcand_emulator() -> Iterator[EmulatorProcess]:
+    with emulator_process(_config(), transport="socketcand") as emu:
+        yield emu
+
+
+def _controller(emu: EmulatorProcess, config: Path, *args: str) -> subprocess.Popen[str]:
+    """``hil run`` in its own process, finding the bus the python-can way (environment)."""
+    env = dict(
+        os.environ,
+        CAN_INTERFACE="socketcand",
+        CAN_CHANNEL=emu.channel,
+        CAN_CONFIG=json.dumps({"host": emu.options["host"], "port": emu.options["port"]}),
+    )
+    return subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", str(config), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def _frames(watcher: can.BusABC, deadline: float) -> Iterator[object]:
+    """Decoded frames seen by the watcher until the deadline (undecodable ones skipped)."""
+    while time.monotonic() < deadline:
+        frame = watcher.recv(timeout=0.2)
+        if frame is None:
+            continue
+        try:
+            yield decode(frame)[1]
+        except FrameError:
+            continue
+
+
+def _wait_for_setpoints(
+    watcher: can.BusABC, ctrl: subprocess.Popen[str], count: int, timeout_s: float
+) -> None:
+    seen = 0
+    for msg in _frames(watcher, time.monotonic() + timeout_s):
+        if isinstance(msg, Setpoint):
+            seen += 1
+            if seen >= count:
+                return
+        if ctrl.poll() is not None:
+            break
+    out, err = ctrl.communicate(timeout=10.0) if ctrl.poll() is not None else ("", "")
+    pytest.fail(f"saw only {seen} setpoints within {timeout_s} s; controller: {out} {err}")
+
+
+def test_realtime_run_across_processes_has_no_fault_and_tracks() -> None:
+    """2 s in real time over slcan on a pty to the emulator process (issue 5).
+
+    Tolerances: zero faults; misses allowed (VM stalls) but at most 10 % of periods, and all
+    of them counted; tracking RMS below 400 counts (the lockstep run of this configuration,
+    with no misses, has 79 counts RMS; 400 counts = 3.8 mrad).
+    """
+    cfg = _config().with_duration(2.0)
+    with emulator_process(cfg, transport="pty") as emu:
+        bus = emu.open_bus()
+        try:
+            out = execute(cfg, bus)
+        finally:
+            bus.shutdown()
+    res = out.result
+    assert res.stop_reason is StopReason.COMPLETED, res.message
+    assert res.periods == 1000
+    summary = res.summary()
+    assert summary["misses"] <= 100, summary
+    assert summary["rms_error_counts"] < 400, summary
+    assert out.client_counters["crc_errors"] == 0
+    counters = json.loads(emu.counters_line or "{}")
+    # The drive counted at least the misses the controller was told about.
+    assert counters["firmware"]["misses"] >= summary["misses"]
+
+
+def test_sigkill_controller_watchdog_removes_torque(
+    socketcand_emulator: EmulatorProcess, tmp_path: Path
+) -> None:
+    """Kill -9 the controller mid-run: the drive faults (WATCHDOG) after watchdog_periods
+    periods without a setpoint, torque off, latched (DESIGN.md section 3)."""
+    emu = socketcand_emulator
+    watcher = open_bus("socketcand", emu.channel, **emu.options)  # type: ignore[arg-type]
+    ctrl = _controller(emu, _config_file(tmp_path), "--duration", "60", "--no-telemetry")
+    try:
+        _wait_for_setpoints(watcher, ctrl, 200, timeout_s=30.0)
+        ctrl.kill()
+        ctrl.wait(timeout=10.0)
+        feedback_after = 0
+        fault: Status | None = None
+        for msg in _frames(watcher, time.monotonic() + 10.0):
+            if isinstance(msg, Setpoint):
+                feedback_after = 0  # frames already on the wire when the kill landed
+            elif isinstance(msg, Feedback):
+                feedback_after += 1
+            elif isinstance(msg, Status) and msg.state == DriveState.FAULT:
+                fault = msg
+                break
+        assert fault is not None, "the drive never faulted after the controller died"
+        assert fault.fault_code == FaultCode.WATCHDOG
+        # The fault comes with the Feedback of the watchdog_periods-th missed period.
+        assert feedback_after <= WATCHDOG_PERIODS + 1
+        # From then on the drive reports FAULT and not ENABLED: no torque.
+        for msg in _frames(watcher, time.monotonic() + 5.0):
+            if isinstance(msg, Feedback):
+                assert msg.flags & FeedbackFlags.FAULT
+                assert not msg.flags & FeedbackFlags.ENABLED
+                break
+        else:
+            pytest.fail("no Feedback after the fault")
+    finally:
+        if ctrl.poll() is None:
+            ctrl.kill()
+            ctrl.wait(timeout=10.0)
+        watcher.shutdown()
+
+
+def test_sigint_sends_torque_off_and_keeps_a_complete_rrd(
+    socketcand_emulator: EmulatorProcess, tmp_path: Path
+) -> None:
+    """Ctrl-C the controller: torque-off goes on the wire before it exits, exit code 130, and
+    the ``.rrd`` holds one row per period run on every servo path."""
+    emu = socketcand_emulator
+    rrd = tmp_path / "run.rrd"
+    watcher = open_bus("socketcand", emu.channel, **emu.options)  # type: ignore[arg-type]
+    ctrl = _controller(emu, _config_file(tmp_path), "--duration", "60", "--rrd", str(rrd),
+                       "--json")
+    try:
+        _wait_for_setpoints(watcher, ctrl, 200, timeout_s=30.0)
+        ctrl.send_signal(signal.SIGINT)
+        torque_off = False
+        for msg in _frames(watcher, time.monotonic() + 10.0):
+            if isinstance(msg, Command) and msg.opcode == Opcode.TORQUE_OFF:
+                torque_off = True
+                break
+        assert torque_off, "no TORQUE_OFF command on the bus after SIGINT"
+        out, err = ctrl.communicate(timeout=30.0)
+    finally:
+        if ctrl.poll() is None:
+            ctrl.kill()
+            ctrl.communicate(timeout=10.0)
+        watcher.shutdown()
+    assert ctrl.returncode == 130, err
+    summary = json.loads(out)
+    assert summary["stop_reason"] == "interrupted"
+    periods = summary["periods"]
+    assert periods >= 200
+    counts = read_rrd(rrd).row_counts()
+    for path in ("servo/position", "servo/reference", "servo/error", "servo/torque/u1",
+                 "servo/torque/u2", "timing/reply_latency_us"):
+        assert counts.get(path) == periods, (path, counts.get(path), periods)
