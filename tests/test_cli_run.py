@@ -1,0 +1,68 @@
+"""``hil run`` and ``hil demo`` from the command line: exit codes, JSON, one-line errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
+from hil.demo import DEMO_CONFIG
+from hil.telemetry.readback import read_rrd
+
+
+def test_demo_lockstep_saves_telemetry_and_prints_json(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The README's demo, in lockstep: completes, tracks, and the .rrd has every period."""
+    monkeypatch.chdir(tmp_path)
+    code = main(["demo", "--lockstep", "--duration", "1.0", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == EXIT_OK
+    assert out["stop_reason"] == "completed"
+    assert out["periods"] == 500
+    assert out["misses"] == 0
+    assert out["rms_error_counts"] < 200  # counts; 1 rad move, see examples/demo.toml
+    assert out["telemetry"] == "demo.rrd"
+    counts = read_rrd(tmp_path / "demo.rrd").row_counts()
+    assert counts["servo/position"] == 500
+    assert counts["adaptive/theta/0"] == 500
+
+
+def test_run_with_a_bad_config_names_the_field_and_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(DEMO_CONFIG.read_text().replace("period_s = 0.002", "period_s = -1"))
+    code = main(["run", str(bad), "-i", "virtual", "-c", "nobody"])
+    err = capsys.readouterr().err
+    assert code == EXIT_CONFIG
+    assert "control.period_s" in err
+    assert "Traceback" not in err
+    assert err.startswith("hil run: error:")
+
+
+def test_run_without_a_drive_is_a_fault_exit_with_torque_off(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No drive on the bus: no heartbeat within the timeout -> exit 1, a clear message."""
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(DEMO_CONFIG.read_text().replace("heartbeat_timeout_s = 1.0",
+                                                   "heartbeat_timeout_s = 0.2"))
+    code = main(["run", str(cfg), "-i", "virtual", "-c", "empty-bus", "--no-telemetry"])
+    err = capsys.readouterr().err
+    assert code == EXIT_FAULT
+    assert "heartbeat" in err
+    assert "Traceback" not in err
+
+
+def test_run_with_an_unknown_interface_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["run", str(DEMO_CONFIG), "-i", "no-such-interface", "-c", "x",
+                 "--no-telemetry"])
+    err = capsys.readouterr().err
+    assert code == EXIT_FAULT
+    assert "no-such-interface" in err
+    assert "Traceback" not in err
