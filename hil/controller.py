@@ -158,10 +158,11 @@ class Controller:
         u = self.law.step(y, (ref[k] if k <= self._last else ref[-1]) + self._offset)
         ul: list[float] = u.tolist()
         lim = self.torque_limit_nm
-        if lim is not None or self.quantize_mnm:
+        quant = self.quantize_mnm
+        # Fast path: nothing to clamp or round (checked with two C-level calls).
+        if quant or (lim is not None and (max(ul) > lim or min(ul) < -lim)):
             changed = False
             clamped = False
-            quant = self.quantize_mnm
             for j, v in enumerate(ul):
                 w = v
                 if lim is not None:
@@ -188,18 +189,15 @@ class Controller:
             if abs(e) > self._max_e:
                 self._max_e = abs(e)
             self._count += 1
-            prev = ul[0]
-            mu = self._max_u
-            a = abs(prev)
-            if a > mu:
-                mu = a
-            for cur in ul[1:]:
-                du = prev - cur
-                self._sum_du2 += du * du
-                a = abs(cur)
-                if a > mu:
-                    mu = a
-                prev = cur
+            mu = max(self._max_u, max(ul), -min(ul))
+            if self.n > 1:
+                prev = ul[0]
+                acc = 0.0
+                for cur in ul[1:]:
+                    du = prev - cur
+                    acc += du * du
+                    prev = cur
+                self._sum_du2 += acc
             self._max_u = mu
         return u
 
