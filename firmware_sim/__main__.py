@@ -83,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     drive.add_argument("--n", type=int, default=3, help="sub-period setpoints per period")
     drive.add_argument("--torque-limit-nm", type=float, default=30.0)
     drive.add_argument("--watchdog-periods", type=int, default=5)
+    drive.add_argument("--host-heartbeat-timeout-s", type=float, default=None,
+                       help="fault HOST_HEARTBEAT_LOST when an enabled drive hears no host "
+                            "heartbeat for this long (default: off)")
     drive.add_argument("--duration", type=float, default=None,
                        help="stop after this much control time, s (default: until a signal)")
     drive.add_argument("--lockstep-timeout-s", type=float, default=1.0,
@@ -197,8 +200,8 @@ def _validate(args: argparse.Namespace) -> str | None:
         return f"--period-s must be > 0, got {args.period_s}"
     if not 1 <= args.n <= 14:
         return f"--n must be 1..14, got {args.n}"
-    if args.watchdog_periods < 1:
-        return f"--watchdog-periods must be >= 1, got {args.watchdog_periods}"
+    if not 1 <= args.watchdog_periods <= 255:
+        return f"--watchdog-periods must be 1..255, got {args.watchdog_periods}"
     if not args.torque_limit_nm > 0.0:
         return f"--torque-limit-nm must be > 0, got {args.torque_limit_nm}"
     if args.duration is not None and not args.duration > 0.0:
@@ -227,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
         args.node, plant, period_s=args.period_s, n=args.n,
         torque_limit_nm=args.torque_limit_nm, watchdog_periods=args.watchdog_periods,
         faults=faults, plant_factory=factory,
+        host_heartbeat_timeout_s=args.host_heartbeat_timeout_s,
     )
     try:
         bus, endpoint, extra = _open_transport(args)

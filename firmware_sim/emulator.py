@@ -10,24 +10,41 @@ under lockstep, a host frame is sent at the time the host last heard from the dr
 computation takes no simulated time) plus any injected latency; under real-time pacing, at the
 wall-clock instant it was read plus any injected latency.
 
-Lockstep, single thread (in-process ``virtual`` bus, deterministic)::
+Lockstep, single thread (in-process ``virtual`` bus, deterministic). The raw calls::
 
-    from firmware_sim.emulator import Emulator, LockstepHostBus
-    emu = Emulator.on_virtual("drive0", firmware)        # emulator side of channel "drive0"
+    from firmware_sim.emulator import Emulator
+    emu = Emulator.on_virtual("drive0", firmware)          # emulator side of channel "drive0"
     host = can.Bus(interface="virtual", channel="drive0")  # the host's side
-    emu.service()                                          # boot: Feedback 0 (+ Status, heartbeat)
-    fb = host.recv(0)                                      # Feedback i
-    host.send(encode_setpoint(1, seq_of_fb, torques))      # Setpoint i
-    emu.service()                                          # reads it, ends the period: Feedback i+1
-    fb = host.recv(0)                                      # ...
+    emu.service()                                          # boot: Status, Feedback 0, heartbeat
+    fb = decode(host.recv(0))[1] ...                       # Feedback i
+    host.send(encode_setpoint(1, fb.seq, torques_mnm))     # Setpoint i
+    emu.service()                                          # reads it, ends the period
+    fb = ... host.recv(0) ...                              # Feedback i+1 is already queued
 
 ``service()`` reads every frame waiting on its bus, answers commands, buffers the setpoint,
 then ends the period (the host calling it means it has sent all it will send: the simulated
-deadline has passed). ``poll()`` does the first part only. A host that blocks on replies
-(``DriveClient.configure`` waiting for its Status) runs on :class:`LockstepHostBus`, a bus
-whose ``recv`` pumps the emulator while the host waits: ``poll()`` first (commands answered
-at no time cost), then, if still nothing for the host, ``service()``. ``DriveClient`` on a
-``LockstepHostBus`` is therefore the whole protocol in one thread, deterministic.
+deadline has passed) and sends the boundary's frames. ``poll()`` does the first part only
+(no simulated time passes).
+
+With the host-side :class:`drivers.client.DriveClient`, whose calls block on replies, use
+:class:`LockstepHostBus`: its ``recv`` pumps the emulator while the host waits (``poll()``
+first, so commands are answered at no cost in simulated time, then ``service()``). The whole
+protocol then runs in one thread, deterministically, and the host code is the same as on a
+real bus::
+
+    emu = Emulator.on_virtual("drive0", firmware)
+    bus = emu.host_bus("drive0")            # LockstepHostBus on the same virtual channel
+    client = DriveClient(bus, node_id=1)
+    client.wait_heartbeat(1.0); client.configure(0.002, 3, 30.0, 5); client.enable()
+    fb = client.recv_feedback(1.0)          # Feedback i (the period ends inside this call)
+    while ...:
+        client.send_setpoint(fb.seq, law(fb))   # Setpoint i, applied over [(i+1)T, (i+2)T)
+        fb = client.recv_feedback(1.0)          # Feedback i+1
+    client.torque_off(); bus.shutdown(); emu.close()
+
+While only these two are on the channel, frames skip python-can's per-receiver ``deepcopy``
+(see :class:`LockstepHostBus`); a third participant (``can.logger`` style listener) sees every
+frame as usual.
 
 Lockstep, threaded (:meth:`Emulator.run`, or :meth:`Emulator.start` for a thread; the
 ``python -m firmware_sim --pace lockstep`` process): a period ends as soon as its expected

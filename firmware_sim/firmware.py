@@ -208,6 +208,10 @@ class DriveFirmware:
         it such a CONFIGURE is refused with BAD_ARGUMENT.
     max_torque_limit_nm : float
         Largest torque limit CONFIGURE accepts.
+    host_heartbeat_timeout_s : float or None
+        If set, an ENABLED drive that has not received a HeartbeatHost for longer than this
+        (control time, counted from ENABLE or the last heartbeat) faults with
+        HOST_HEARTBEAT_LOST. Off by default (hosts are not required to send heartbeats).
     """
 
     def __init__(
@@ -222,6 +226,7 @@ class DriveFirmware:
         faults: FaultInjectorLike | None = None,
         plant_factory: PlantFactory | None = None,
         max_torque_limit_nm: float = 32.767,
+        host_heartbeat_timeout_s: float | None = None,
     ) -> None:
         if not 0 <= node_id <= 15:
             raise ValueError(f"node_id must be 0..15, got {node_id}")
@@ -229,8 +234,8 @@ class DriveFirmware:
             raise ValueError(f"n must be 1..{MAX_N}, got {n}")
         if not period_s > 0.0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
-        if watchdog_periods < 1:
-            raise ValueError(f"watchdog_periods must be >= 1, got {watchdog_periods}")
+        if not 1 <= watchdog_periods <= 255:
+            raise ValueError(f"watchdog_periods must be 1..255, got {watchdog_periods}")
         self.node_id = node_id
         self.plant = plant
         self.plant_factory = plant_factory
@@ -240,6 +245,8 @@ class DriveFirmware:
         self.n = int(n)
         self.torque_limit_mnm = round(torque_limit_nm * 1000.0)
         self.watchdog_periods = int(watchdog_periods)
+        self.host_heartbeat_timeout_s = host_heartbeat_timeout_s
+        self._host_heartbeat_s = 0.0  # control time of the last HeartbeatHost (or ENABLE)
         self.counters = FirmwareCounters()
         self.state = DriveState.BOOT
         self.fault_code = FaultCode.NONE
@@ -339,6 +346,7 @@ class DriveFirmware:
                 return []
             if isinstance(hb, HeartbeatHost):
                 self.counters.host_heartbeats += 1
+                self._host_heartbeat_s = self.time_s
             return []
         self.counters.other_frames += 1
         return []
@@ -399,6 +407,7 @@ class DriveFirmware:
         result = Result.OK
         if op == Opcode.ENABLE:
             if state == DriveState.DISABLED:
+                self._host_heartbeat_s = self.time_s
                 self._set_state(DriveState.ENABLED)
             elif state != DriveState.ENABLED:
                 result = Result.WRONG_STATE
@@ -431,7 +440,7 @@ class DriveFirmware:
     def _configure(self, cmd: Command) -> Result:
         period_us, n = int(cmd.period_us), int(cmd.n)
         wd, limit = int(cmd.watchdog_periods), int(cmd.torque_limit_mnm)
-        if not (100 <= period_us <= 65_535 and 1 <= n <= MAX_N and wd >= 1):
+        if not (100 <= period_us <= 65_535 and 1 <= n <= MAX_N and 1 <= wd <= 255):
             return Result.BAD_ARGUMENT
         if not 1 <= limit <= self.max_torque_limit_mnm:
             return Result.BAD_ARGUMENT
@@ -481,6 +490,13 @@ class DriveFirmware:
                 self._status_dirty = True  # tell the host what happened while off the bus
             if faults.drive_fault_due(self.time_s) and self.state != DriveState.FAULT:
                 self._fault(FaultCode.INJECTED)
+        hb_timeout = self.host_heartbeat_timeout_s
+        if (
+            hb_timeout is not None
+            and self.state == DriveState.ENABLED
+            and self.time_s - self._host_heartbeat_s > hb_timeout + 1e-12
+        ):
+            self._fault(FaultCode.HOST_HEARTBEAT_LOST)
         counts = self.plant.encoder_counts()
         if faults is not None:
             glitch = faults.encoder_glitch(k)

@@ -351,3 +351,26 @@ def test_counters_add_up_under_random_traffic(seed: int) -> None:
     c = fw.counters
     assert c.applied > 100 and c.misses > 10 and c.crc_errors > 5 and c.duplicates > 10
     assert c.faults > 0
+
+
+def test_host_heartbeat_loss_faults_when_enabled() -> None:
+    """Opt-in: no HeartbeatHost for > timeout while ENABLED -> FAULT(HOST_HEARTBEAT_LOST)."""
+    from drivers.protocol import HeartbeatHost
+
+    fw = make(watchdog=100, host_heartbeat_timeout_s=0.02)
+    fb = boot_enable(fw)
+    for k in range(30):  # heartbeats every 5 periods (10 ms): fine
+        if k % 5 == 0:
+            fw.on_frame(encode(HeartbeatHost(k & 0xFF), NODE))
+        fw.on_frame(encode_setpoint(NODE, fb.seq, [0, 0, 0]))
+        fb = feedback(fw.on_period_boundary())
+    assert fw.state == DriveState.ENABLED and fw.counters.host_heartbeats == 6
+    # The last heartbeat came 5 periods (10 ms) ago; silence of exactly 20 ms is tolerated,
+    # the boundary after it (22 ms) faults.
+    silent = 5
+    while fw.state == DriveState.ENABLED:
+        fw.on_frame(encode_setpoint(NODE, fb.seq, [0, 0, 0]))
+        fb = feedback(fw.on_period_boundary())
+        silent += 1
+    assert silent == 11
+    assert (fw.state, fw.fault_code) == (DriveState.FAULT, FaultCode.HOST_HEARTBEAT_LOST)
