@@ -11,7 +11,8 @@ caller's job and must happen *before* the drive is enabled: a full collection ta
 long enough for the drive's watchdog. Timing is data: per period the loop records
 
 - ``wake_latency``: Feedback(i) received, minus the period boundary it belongs to, extrapolated
-  from the first Feedback on the host clock (drive jitter + transport + host wake-up);
+  on the host clock from the earliest Feedback arrival so far (drive jitter + transport + host
+  wake-up);
 - ``compute``: the law step alone;
 - ``reply_latency``: Feedback(i) received -> Setpoint(i) sent;
 - ``slack``: the deadline (the next boundary, when the drive latches the setpoint) minus the send
@@ -263,7 +264,7 @@ class ControlLoop:
         clamped_flag = FeedbackFlags.TORQUE_CLAMPED
 
         origin_counts = 0
-        t_first = 0.0
+        phase = 0.0
         consecutive = 0
         # What the drive holds after a miss: the last sub-period value it applied.
         last_applied: list[float] = [0.0] * n
@@ -279,8 +280,11 @@ class ControlLoop:
             if i == 0:
                 # Bumpless start: positions are relative to where the motor was at enable.
                 origin_counts = counts
-                t_first = t_rx
-            boundary = t_first + i * period_s
+                phase = t_rx
+            # The boundary phase on the host clock: the earliest arrival seen so far (a late
+            # first Feedback must not make every later one look early).
+            phase = min(phase, t_rx - i * period_s)
+            boundary = phase + i * period_s
             y = (counts - origin_counts) * RAD_PER_COUNT
 
             # What the drive latched for the period that starts now (PROTOCOL.md, Feedback):

@@ -1,0 +1,98 @@
+"""Benchmark: the real-time loop against the emulator in another process, telemetry on and off.
+
+Runs the demo configuration (DMB1045, n-delay MRACS, T = 2 ms) in real time over a
+cross-process transport (slcan on a pty by default) twice, once without and once with Rerun
+telemetry to an .rrd file, and prints per run:
+
+- reply latency (Feedback received -> Setpoint sent) median / p99 / p99.9 / max, µs;
+- misses per 10,000 periods (setpoints the drive did not get in time) and local overruns;
+- the components: wake-up lateness (Feedback receive time minus its extrapolated boundary;
+  includes the emulator's own wake-up and the transport) and the law's compute time;
+- with telemetry: rows recorded vs written (no sample may be dropped).
+
+Usage::
+
+    .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand]
+
+On an idle dedicated core the reply latency is compute + codec + the transport's send
+(printed as "idle-core estimate": compute p50 + the fastest 1 % of reply latencies).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from hil.demo import demo_config, emulator_process
+from hil.rt import percentiles_us
+from hil.runner import RunOutcome, execute
+
+
+def _run(duration_s: float, transport: str, rrd: Path | None) -> tuple[RunOutcome, dict]:
+    cfg = demo_config().with_duration(duration_s)
+    # The demo's moves repeat; a long run keeps following them.
+    cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, watchdog_periods=50))
+    sink = None
+    if rrd is not None:
+        from hil.telemetry import RrdSink
+
+        sink = RrdSink(rrd)
+    with emulator_process(cfg, transport=transport) as emu:
+        bus = emu.open_bus()
+        try:
+            out = execute(cfg, bus, telemetry_sink=sink, recording_name="bench_loop")
+        finally:
+            bus.shutdown()
+    counters = json.loads(emu.counters_line or "{}")
+    return out, counters
+
+
+def _fmt(stats: dict[str, float]) -> str:
+    return (f"{stats['median_us']:8.1f} {stats['p99_us']:8.1f} {stats['p999_us']:8.1f} "
+            f"{stats['max_us']:9.1f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds per run")
+    parser.add_argument("--transport", choices=("pty", "socketcand"), default="pty")
+    args = parser.parse_args()
+
+    print(f"bench_loop: {args.duration:g} s per run, transport {args.transport}, "
+          f"T = 2 ms, n = 2, pid {os.getpid()}, load {os.getloadavg()[0]:.2f}")
+    print(f"{'run':<14} {'figure':<16} {'median':>8} {'p99':>8} {'p99.9':>8} {'max':>9}  (µs)")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, rrd in (("no telemetry", None), ("telemetry", Path(tmp) / "bench.rrd")):
+            out, drive = _run(args.duration, args.transport, rrd)
+            res = out.result
+            k = res.periods
+            results[name] = res
+            for label, arr in (("reply latency", res.reply_latency_s[:k]),
+                               ("wake lateness", res.wake_latency_s[:k]),
+                               ("compute", res.compute_s[:k])):
+                print(f"{name:<14} {label:<16} {_fmt(percentiles_us(arr))}")
+            misses = int(np.count_nonzero(res.miss[:k]))
+            overruns = int(np.count_nonzero(res.overrun[:k]))
+            print(f"{name:<14} periods {k}, stop {res.stop_reason}, misses {misses} "
+                  f"({1e4 * misses / max(k, 1):.1f} per 10,000), local overruns {overruns}, "
+                  f"drive late wake-ups {drive.get('emulator', {}).get('late_wakeups')}")
+            if rrd is not None:
+                print(f"{name:<14} telemetry rows written {out.telemetry_rows} of {k} periods")
+            fast = np.sort(res.reply_latency_s[:k])[: max(1, k // 100)]
+            est = np.median(res.compute_s[:k]) + np.median(fast)
+            print(f"{name:<14} idle-core estimate of reply latency: {est * 1e6:.1f} µs")
+    a = percentiles_us(results["no telemetry"].reply_latency_s)
+    b = percentiles_us(results["telemetry"].reply_latency_s)
+    print(f"reply latency p99 with/without telemetry: {b['p99_us']:.1f} / {a['p99_us']:.1f} µs "
+          f"= {b['p99_us'] / a['p99_us']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
