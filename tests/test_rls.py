@@ -23,7 +23,7 @@ def arx_data(num: int, seed: int = 0, theta: np.ndarray = THETA_TRUE) -> list[Sa
     y = np.zeros(num + 2)
     out = []
     for i in range(2, num + 2):
-        xi = [-y[i - 1], -y[i - 2], u[i - 1], u[i - 2]]
+        xi = [float(-y[i - 1]), float(-y[i - 2]), float(u[i - 1]), float(u[i - 2])]
         y[i] = float(np.dot(theta, xi))
         out.append((float(y[i]), xi))
     return out
@@ -188,3 +188,19 @@ def test_bad_configuration_is_rejected() -> None:
         Rls([0.0], 1.0, dead_zone=-1.0)
     with pytest.raises(ConfigError):
         Rls([0.0], 100.0, trace_max=10.0)
+
+
+def test_unrolled_kernel_matches_generic_code() -> None:
+    # The generated straight-line update (size <= UNROLL_MAX) is the same arithmetic as the
+    # generic list code: estimates and covariance agree to 1e-13 relative, with forgetting.
+    rng = np.random.default_rng(12)
+    for size in (1, 3, 6, 10):
+        theta_true = rng.normal(size=size)
+        fast = Rls([0.0] * size, 10.0, lambda1=0.97, lambda2=1.0, trace_max=1e3)
+        slow = Rls([0.0] * size, 10.0, lambda1=0.97, lambda2=1.0, trace_max=1e3, unroll=False)
+        for _ in range(300):
+            xi = [float(x) for x in rng.normal(size=size)]
+            y = float(np.dot(theta_true, xi))
+            assert fast.update(y, xi) == pytest.approx(slow.update(y, xi), rel=1e-12, abs=1e-14)
+        np.testing.assert_allclose(fast.theta_array(), slow.theta_array(), rtol=1e-13)
+        np.testing.assert_allclose(fast.p_array(), slow.p_array(), rtol=1e-12, atol=1e-15)

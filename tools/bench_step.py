@@ -44,15 +44,19 @@ def _law(case: str) -> tuple[ControlLaw, float]:
     raise SystemExit(f"unknown case {case!r}")
 
 
-def bench(case: str, steps: int) -> tuple[float, float, float]:
-    """Return (median, p99, max) of one ``step`` in microseconds."""
+def bench(case: str, steps: int, clock_name: str = "wall") -> tuple[float, float, float]:
+    """Return (median, p99, max) of one ``step`` in microseconds.
+
+    ``clock_name="wall"`` times with ``perf_counter_ns`` (includes being descheduled on a
+    loaded machine); ``"cpu"`` with ``thread_time_ns`` (this thread's CPU time only).
+    """
     law, period_s = _law(case)
     t = np.arange(steps + 2) * period_s
     y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
     rng = np.random.default_rng(0)
     noise = (1e-4 * rng.standard_normal(steps + 2)).tolist()
     times = [0] * steps
-    clock = time.perf_counter_ns
+    clock = time.perf_counter_ns if clock_name == "wall" else time.thread_time_ns
     d = law.delay_periods
     gc.collect()
     gc.disable()
@@ -72,13 +76,17 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--case", default="all", choices=["dd", "dd2", "p49n3", "amf", "all"])
+    parser.add_argument("--clock", default="wall", choices=["wall", "cpu"])
     args = parser.parse_args()
     cases = ["dd", "dd2", "p49n3", "amf"] if args.case == "all" else [args.case]
-    print(f"one control step (estimator + law), {args.steps} steps, microseconds")
+    print(
+        f"one control step (estimator + law), {args.steps} steps, microseconds "
+        f"({args.clock} clock)"
+    )
     print(f"{'case':8s} {'median':>8s} {'p99':>8s} {'max':>9s}")
     for case in cases:
         try:
-            med, p99, worst = bench(case, args.steps)
+            med, p99, worst = bench(case, args.steps, args.clock)
         except ImportError as err:
             print(f"{case:8s} unavailable: {err}")
             continue

@@ -42,7 +42,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from operator import mul
+from itertools import repeat
+from operator import add, mul
 from typing import Literal
 
 import numpy as np
@@ -586,7 +587,16 @@ class NDelayMracs:
             self._rnum = [
                 sum(self._rg0[k][j] * self._rinvp[k][j] for j in range(n)) for k in range(q)
             ]
-            self._rq = [[[c.real for c in self._q_basis[j][k]] for k in range(q)] for j in range(n)]
+            len_g = max(max(len(g) for g in self._g0), len(self._q_basis[0][0]))
+            self._g0_pad = [g + [0.0] * (len_g - len(g)) for g in self._g0]
+            self._rq_pad = [
+                [
+                    [c.real for c in self._q_basis[j][k]]
+                    + [0.0] * (len_g - len(self._q_basis[j][k]))
+                    for k in range(q)
+                ]
+                for j in range(n)
+            ]
 
     def _compensators(self, b_n: list[list[float]]) -> list[list[float]]:
         """G_1..G_n for the current B̂_jN: eq. (21) alone, or with the Ω design (eq. 33)."""
@@ -627,8 +637,7 @@ class NDelayMracs:
     def _compensators_real(self, b_n: list[list[float]]) -> list[list[float]]:
         """Float-only :meth:`_compensators` for an Ω with real, simple zeros."""
         n = self.n
-        len_g = self._len_g
-        out = [(g + [0.0] * (len_g - len(g))) for g in self._g0]
+        taus_by_k = []
         for k, x in enumerate(self._rx):
             if x == 1.0:
                 bn_at = [sum(b) for b in b_n]
@@ -645,11 +654,13 @@ class NDelayMracs:
                 return self._g0
             c = self._rnum[k] / den
             g0k = self._rg0[k]
-            for j in range(n):
-                tau = (c * bn_at[j] - g0k[j]) * invp[j]
-                g = out[j]
-                for i, qc in enumerate(self._rq[j][k]):
-                    g[i] += tau * qc
+            taus_by_k.append([(c * bn_at[j] - g0k[j]) * invp[j] for j in range(n)])
+        out = []
+        for j in range(n):
+            g = self._g0_pad[j]
+            for k, taus in enumerate(taus_by_k):
+                g = list(map(add, g, map(mul, self._rq_pad[j][k], repeat(taus[j]))))
+            out.append(g)
         return out
 
     # ------------------------------------------------------------------ state
@@ -744,6 +755,8 @@ class NDelayMracs:
         nd = self.nd
         m1 = self.m + 1
         d = self.delay_periods
+        y = float(y)  # numpy scalars would make every later operation several times slower
+        y_m_ahead = float(y_m_ahead)
         # 1. commit the inputs applied in the previous period and filter them by B_jL
         pend = self._pending
         if pend is not None:

@@ -40,24 +40,76 @@ Safeguards
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from itertools import repeat
 from operator import add, mul, sub
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.errors import ConfigError, EstimatorError
 
-__all__ = ["BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
+__all__ = ["UNROLL_MAX", "BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
 
 BandPolicy = Literal["clamp", "reset"]
 NonFinitePolicy = Literal["freeze", "raise"]
 
 
 P0Like = float | Sequence[float] | Sequence[Sequence[float]] | FloatArray
+
+#: Largest parameter count for which the update runs as unrolled scalar code.
+UNROLL_MAX = 12
+
+_Front = Callable[
+    [list[float], list[list[float]], Sequence[float], float], tuple[float, float, list[float]]
+]
+_ThetaUpd = Callable[[list[float], list[float], float], list[float]]
+_PUpd = Callable[[list[list[float]], list[float], float, float], tuple[list[list[float]], float]]
+
+
+@functools.cache
+def _unrolled(size: int) -> tuple[_Front, _ThetaUpd, _PUpd]:
+    """Straight-line scalar code for eqs. (38)-(41) with ``size`` parameters.
+
+    The interpreter overhead per arithmetic operation is what a 4-6 parameter RLS costs in
+    Python; unrolling the loops (generated once per size, like :func:`collections.namedtuple`
+    does) roughly halves it. The generic list code in :meth:`Rls.update` is the reference;
+    a test checks both agree.
+    """
+    ks = range(size)
+    xs = "".join(f"x{k}, " for k in ks)
+    ts = "".join(f"t{k}, " for k in ks)
+    qs = "".join(f"q{k}, " for k in ks)
+    rows = "".join(f"r{k}, " for k in ks)
+    src = [f"def front(th, p, xi, y):\n    {xs}= xi\n    {ts}= th\n    {rows}= p"]
+    for r in ks:
+        src.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
+    for r in ks:
+        src.append(f"    q{r} = " + " + ".join(f"a{r}_{c} * x{c}" for c in ks))
+    src.append("    eps = y - (" + " + ".join(f"t{k} * x{k}" for k in ks) + ")")
+    src.append("    xpx = " + " + ".join(f"x{k} * q{k}" for k in ks))
+    src.append(f"    return eps, xpx, [{qs}]")
+    src.append(f"def theta_upd(th, q, g):\n    {ts}= th\n    {qs}= q")
+    src.append("    return [" + ", ".join(f"t{k} + q{k} * g" for k in ks) + "]")
+    src.append(f"def p_upd(p, q, c, inv):\n    {qs}= q\n    {rows}= p")
+    for r in ks:
+        src.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
+        src.append(f"    cq{r} = c * q{r}")
+    out_rows = []
+    for r in ks:
+        out_rows.append("[" + ", ".join(f"(a{r}_{c} - cq{r} * q{c}) * inv" for c in ks) + "]")
+    src.append("    new = [" + ", ".join(out_rows) + "]")
+    src.append("    return new, " + " + ".join(f"new[{k}][{k}]" for k in ks))
+    namespace: dict[str, object] = {}
+    exec("\n".join(src), namespace)  # the source is built from integers only
+    return (
+        cast(_Front, namespace["front"]),
+        cast(_ThetaUpd, namespace["theta_upd"]),
+        cast(_PUpd, namespace["p_upd"]),
+    )
 
 
 def _as_matrix(p0: P0Like, size: int) -> list[list[float]]:
@@ -109,6 +161,9 @@ class Rls:
         Per-parameter projection bounds (use ``-inf``/``inf`` for unbounded entries).
     on_nonfinite : {"freeze", "raise"}
         Policy on non-finite data (see module docstring).
+    unroll : bool
+        Use generated straight-line code for up to ``UNROLL_MAX`` parameters (faster, same
+        arithmetic); False forces the generic list code.
 
     Attributes
     ----------
@@ -135,6 +190,7 @@ class Rls:
         theta_min: Sequence[float] | FloatArray | None = None,
         theta_max: Sequence[float] | FloatArray | None = None,
         on_nonfinite: NonFinitePolicy = "freeze",
+        unroll: bool = True,
     ) -> None:
         size = len(theta0)
         if size < 1:
@@ -177,6 +233,7 @@ class Rls:
         self._bounded = [k for k in range(size) if math.isfinite(lo[k]) or math.isfinite(hi[k])]
         self._project = bool(self._bounded)
         self._p_moves = self.lambda2 != 0.0 or self.lambda1 != 1.0
+        self._kernels = _unrolled(size) if unroll and size <= UNROLL_MAX else None
         trace0 = sum(self._p0[k][k] for k in range(size))
         if not self.trace_min <= trace0 <= self.trace_max:
             raise ConfigError(f"p0: trace {trace0} outside the band [{trace_min}, {trace_max}]")
@@ -236,16 +293,21 @@ class Rls:
         """
         size = self.size
         theta = self.theta
-        eps = y - sum(map(mul, theta, xi))
+        p = self.p
+        kernels = self._kernels
+        if kernels is not None:
+            eps, xpx, pxi = kernels[0](theta, p, xi, y)
+        else:
+            eps = y - sum(map(mul, theta, xi))
         self.epsilon = eps
         if self.frozen:
             return eps
         if not math.isfinite(eps):
             self._nonfinite("non-finite measurement or regressor")
             return eps
-        p = self.p
-        pxi = [sum(map(mul, row, xi)) for row in p]
-        xpx = sum(map(mul, xi, pxi))
+        if kernels is None:
+            pxi = [sum(map(mul, row, xi)) for row in p]
+            xpx = sum(map(mul, xi, pxi))
         if not math.isfinite(xpx):
             self._nonfinite("regressor too large: xi^T P xi overflows")
             return eps
@@ -254,7 +316,10 @@ class Rls:
         if in_dead_zone:
             self.dead_zone_hits += 1
         else:
-            new_theta = list(map(add, theta, map(mul, pxi, repeat(eps / (1.0 + xpx)))))
+            if kernels is not None:
+                new_theta = kernels[1](theta, pxi, eps / (1.0 + xpx))
+            else:
+                new_theta = list(map(add, theta, map(mul, pxi, repeat(eps / (1.0 + xpx)))))
             # a sum is non-finite iff an entry is (or the estimate overflows): one cheap test
             if not math.isfinite(sum(new_theta)):
                 self._nonfinite("non-finite parameter estimate")
@@ -264,17 +329,20 @@ class Rls:
         update_p = self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance)
         if update_p:
             c = lam2 / (lam1 + lam2 * xpx)
-            # row r of P - c (Pξ)(Pξ)ᵀ is row_r - (c q_r) q, all inner loops in C
-            new_p = [
-                list(map(sub, row, map(mul, pxi, repeat(c * qr))))
-                for row, qr in zip(p, pxi, strict=True)
-            ]
-            if lam1 != 1.0:
-                inv1 = 1.0 / lam1
-                new_p = [list(map(mul, row, repeat(inv1))) for row in new_p]
-            trace = 0.0
-            for k in range(size):
-                trace += new_p[k][k]
+            if kernels is not None:
+                new_p, trace = kernels[2](p, pxi, c, 1.0 / lam1)
+            else:
+                # row r of P - c (Pξ)(Pξ)ᵀ is row_r - (c q_r) q, all inner loops in C
+                new_p = [
+                    list(map(sub, row, map(mul, pxi, repeat(c * qr))))
+                    for row, qr in zip(p, pxi, strict=True)
+                ]
+                if lam1 != 1.0:
+                    inv1 = 1.0 / lam1
+                    new_p = [list(map(mul, row, repeat(inv1))) for row in new_p]
+                trace = 0.0
+                for k in range(size):
+                    trace += new_p[k][k]
             if not math.isfinite(trace):
                 self._nonfinite("non-finite covariance")
                 return eps
