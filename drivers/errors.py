@@ -11,10 +11,12 @@ from __future__ import annotations
 
 __all__ = [
     "BusError",
+    "CrcError",
     "DriveError",
     "DriveFault",
     "DriveRefused",
     "DriveTimeout",
+    "FieldRangeError",
     "FrameError",
     "HilError",
     "ProtocolError",
@@ -67,3 +69,23 @@ class DriveFault(DriveError):
     def __init__(self, message: str, *, fault_code: int) -> None:
         super().__init__(message)
         self.fault_code = fault_code
+
+
+class FieldRangeError(ProtocolError, ValueError):
+    """A message field outside the range its wire encoding can carry.
+
+    Parameters
+    ----------
+    field : str
+        The offending field, e.g. ``"Setpoint.torques_mnm[2]"``.
+    message : str
+        What is wrong with it.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class CrcError(FrameError):
+    """A periodic frame whose end-to-end CRC-8 does not match (dropped, counted, never applied)."""

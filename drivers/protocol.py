@@ -27,7 +27,7 @@ from typing import Any, TypeAlias
 import can
 
 from drivers.crc import CRC8_INIT, CRC8_TABLE, crc8, crc8_register
-from drivers.errors import FrameError, ProtocolError
+from drivers.errors import CrcError, FieldRangeError, FrameError
 
 __all__ = [
     "FEEDBACK_LENGTH",
@@ -67,26 +67,6 @@ SETPOINT_FD_SLOTS = 14
 MAX_N = SETPOINT_FD_SLOTS
 FEEDBACK_LENGTH = 8
 SETPOINT_FD_LENGTH = 32
-
-
-class FieldRangeError(ProtocolError, ValueError):
-    """A message field outside the range its wire encoding can carry.
-
-    Parameters
-    ----------
-    field : str
-        The offending field, e.g. ``"Setpoint.torques_mnm[2]"``.
-    message : str
-        What is wrong with it.
-    """
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-
-
-class CrcError(FrameError):
-    """A periodic frame whose end-to-end CRC-8 does not match (dropped, counted, never applied)."""
 
 
 class Function(IntEnum):

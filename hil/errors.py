@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from drivers.errors import (
     BusError,
+    CrcError,
     DriveError,
     DriveFault,
     DriveRefused,
     DriveTimeout,
+    FieldRangeError,
     FrameError,
     HilError,
     ProtocolError,
@@ -16,12 +18,14 @@ from drivers.errors import (
 __all__ = [
     "BusError",
     "ConfigError",
+    "CrcError",
     "DesignError",
     "DriveError",
     "DriveFault",
     "DriveRefused",
     "DriveTimeout",
     "EstimatorError",
+    "FieldRangeError",
     "FrameError",
     "HilError",
     "ProtocolError",
