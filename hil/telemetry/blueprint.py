@@ -9,11 +9,71 @@ configuration. The time panel starts on the control-time timeline.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Literal
+
+import rerun as rr
 import rerun.blueprint as rrb
 
 from hil.telemetry import paths
 
-__all__ = ["VIEW_NAMES", "servo_blueprint"]
+__all__ = ["SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines", "servo_blueprint"]
+
+
+@dataclass(frozen=True, slots=True)
+class SeriesStyle:
+    """How one scalar path is drawn: RGB colour, line width (ui points), zoomed-out summary.
+
+    ``aggregation`` is what the viewer shows when several samples fall on one pixel:
+    ``"Max"`` keeps latency spikes and misses visible, ``"Min"`` the worst slack,
+    ``"MinMax"`` the envelope of fast signals (the default here; the viewer's own
+    default is ``"Average"``, which hides spikes). ``step`` draws held values (misses,
+    state) as steps.
+    """
+
+    color: tuple[int, int, int]
+    width: float = 1.5
+    aggregation: Literal["Average", "Max", "Min", "MinMax"] = "MinMax"
+    step: bool = False
+
+
+#: Fixed colours for the standard paths (the rest get the viewer's own palette).
+SERIES_STYLES: dict[str, SeriesStyle] = {
+    paths.SERVO_REFERENCE: SeriesStyle((255, 127, 14), 2.0),
+    paths.SERVO_POSITION: SeriesStyle((31, 119, 180), 2.0),
+    paths.SERVO_ERROR: SeriesStyle((214, 39, 40)),
+    paths.ADAPTIVE_TRACE_P: SeriesStyle((23, 190, 207)),
+    paths.ADAPTIVE_V: SeriesStyle((188, 189, 34)),
+    paths.ADAPTIVE_MR_ERROR: SeriesStyle((227, 119, 194)),
+    paths.ADAPTIVE_PREDICTION_ERROR: SeriesStyle((140, 86, 75)),
+    paths.TIMING_REPLY_LATENCY_US: SeriesStyle((148, 103, 189), 2.0, "Max"),
+    paths.TIMING_SLACK_US: SeriesStyle((44, 160, 44), 1.5, "Min"),
+    paths.TIMING_WAKE_LATENCY_US: SeriesStyle((140, 86, 75), 1.0, "Max"),
+    paths.TIMING_COMPUTE_US: SeriesStyle((127, 127, 127), 1.0, "Max"),
+    paths.TIMING_MISS: SeriesStyle((230, 0, 120), 1.5, "Max", step=True),
+    paths.DRIVE_CONSECUTIVE_MISSES: SeriesStyle((255, 127, 14), 1.5, "Max", step=True),
+    paths.DRIVE_CLAMPED: SeriesStyle((188, 189, 34), 1.5, "Max", step=True),
+    paths.DRIVE_STATE: SeriesStyle((31, 119, 180), 1.5, "Max", step=True),
+}
+
+
+def series_lines(path: str) -> rr.SeriesLines:
+    """The static ``SeriesLines`` logged once at ``path``: legend name and style.
+
+    The legend name is the last path component; standard paths get
+    :data:`SERIES_STYLES`, others only the name (viewer palette, min/max envelope).
+    """
+    name = path.rstrip("/").rsplit("/", 1)[-1]
+    style = SERIES_STYLES.get(path)
+    if style is None:
+        return rr.SeriesLines(names=name, aggregation_policy="MinMax")
+    return rr.SeriesLines(
+        names=name,
+        colors=style.color,
+        widths=style.width,
+        aggregation_policy=style.aggregation,
+        interpolation_mode="StepAfter" if style.step else "Linear",
+    )
 
 #: Names of the views of :func:`servo_blueprint`, in layout order.
 VIEW_NAMES: tuple[str, ...] = (
@@ -98,7 +158,7 @@ def servo_blueprint() -> rrb.Blueprint:
             ),
             row_shares=[3, 3, 3, 2],
         ),
-        rrb.TimePanel(timeline=paths.TIME_TIMELINE),
+        rrb.TimePanel(timeline=paths.TIME_TIMELINE, state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )

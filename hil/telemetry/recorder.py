@@ -37,7 +37,7 @@ import numpy.typing as npt
 import rerun as rr
 
 from hil.telemetry import paths
-from hil.telemetry.blueprint import servo_blueprint
+from hil.telemetry.blueprint import series_lines, servo_blueprint
 from hil.telemetry.config_text import to_toml
 from hil.telemetry.errors import TelemetryError
 from hil.telemetry.sinks import TelemetrySink
@@ -316,7 +316,7 @@ class Telemetry:
         if r + 1 == batch.capacity or time_s - batch.t0_s >= self.flush_interval_s:
             self._hand_off(batch)
 
-    def log_event(self, period: int, time_s: float, text: str, level: str = "WARN") -> None:
+    def log_event(self, period: int, time_s: float, text: str, level: str = "INFO") -> None:
         """Record a fault, warning or note (a ``TextLog`` at ``events``); never calls Rerun.
 
         Parameters
@@ -424,9 +424,7 @@ class Telemetry:
             try:
                 if path not in self._styled:
                     self._styled.add(path)
-                    self._rec.log(
-                        path, rr.SeriesLines(names=path.rsplit("/", 1)[-1]), static=True
-                    )
+                    self._rec.log(path, series_lines(path), static=True)
                 self._rec.send_columns(
                     path,
                     indexes=indexes,
