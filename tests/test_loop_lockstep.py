@@ -86,7 +86,7 @@ def test_dropped_setpoints_are_misses_the_law_is_told_about(demo_cfg: RunConfig)
 def test_lost_feedback_ends_the_run_with_torque_off(demo_cfg: RunConfig) -> None:
     """Bus-off from 0.3 s: no Feedback arrives, the loop stops (FEEDBACK_LOST) and torque is
     removed by the drive's watchdog, whose fault is latched."""
-    faults = FaultInjector(FaultConfig(bus_off=((0.3, 10.0),)))
+    faults = FaultInjector(FaultConfig(bus_off=((0.3, 1e9),)))
     with lockstep_drive(demo_cfg, faults=faults) as (bus, emulator):
         out = execute(demo_cfg, bus)
         assert emulator.firmware.state == DriveState.FAULT
