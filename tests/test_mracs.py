@@ -222,12 +222,20 @@ def test_regressor_uses_the_applied_input() -> None:
 
 
 def test_nonfinite_measurement_policies() -> None:
+    # A NaN measurement never reaches the histories: the law outputs zero torque, freezes the
+    # estimator and keeps producing finite inputs afterwards ("freeze"); with "raise" it raises
+    # EstimatorError (an ArithmeticError) so the loop can go torque-off.
     law = NDelayMracs.dd_motor()
     for i in range(10):
         law.step(0.001 * i, 0.001 * i)
+    theta = law.theta
     u = law.step(math.nan, 0.0)
-    assert law.telemetry()["frozen"] == 1.0
-    assert np.all(np.isfinite(u))
+    assert law.telemetry()["frozen"] == 1.0 and law.nonfinite_inputs == 1
+    np.testing.assert_array_equal(u, [0.0, 0.0])
+    for i in range(10, 20):
+        assert np.all(np.isfinite(law.step(0.001 * i, 0.001 * i)))
+    assert law.theta == theta  # frozen until reset()
+    assert np.isfinite(law.v) and np.all(np.isfinite(law.telemetry()["u"]))
     strict = NDelayMracs(
         n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
         theta0=[-2.0, 1.0, 40.0, 40.0], on_nonfinite="raise",
@@ -235,6 +243,12 @@ def test_nonfinite_measurement_policies() -> None:
     strict.step(0.0, 0.0)
     with pytest.raises(EstimatorError):
         strict.step(math.inf, 0.0)
+    fixed = NDelayMracs(
+        n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
+        theta0=[-2.0, 1.0, 40.0, 40.0], adaptive=False, on_nonfinite="raise",
+    )
+    with pytest.raises(ArithmeticError):
+        fixed.step(0.0, math.nan)
 
 
 def test_reset_telemetry_and_factories() -> None:

@@ -53,7 +53,7 @@ from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like, Rls
 from hil.design.diophantine import solve_bezout
 from hil.design.limiting_zeros import limiting_zero_model
 from hil.design.ndelay import ndelay_model
-from hil.errors import ConfigError, DesignError
+from hil.errors import ConfigError, DesignError, EstimatorError
 
 __all__ = [
     "DD_MOTOR_INERTIA_KG_M2",
@@ -334,6 +334,7 @@ class NDelayMracs:
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
         self.rls: Rls | None = None
+        self._raise_nonfinite = on_nonfinite == "raise"
         if self.adaptive:
             self.rls = Rls(
                 theta0_est,
@@ -687,6 +688,7 @@ class NDelayMracs:
         self.saturated = False
         self.unstable_zero = False
         self.unstable_zero_events = 0
+        self.nonfinite_inputs = 0
         self.periods = 0
         self._update_controller(list(self._theta0))
 
@@ -757,6 +759,8 @@ class NDelayMracs:
         d = self.delay_periods
         y = float(y)  # numpy scalars would make every later operation several times slower
         y_m_ahead = float(y_m_ahead)
+        if not (math.isfinite(y) and math.isfinite(y_m_ahead)):
+            return self._nonfinite_input()
         # 1. commit the inputs applied in the previous period and filter them by B_jL
         pend = self._pending
         if pend is not None:
@@ -843,6 +847,25 @@ class NDelayMracs:
         self._pending = u
         self.periods += 1
         return np.array(u)
+
+    def _nonfinite_input(self) -> FloatArray:
+        """A NaN/inf measurement or reference: zero input, histories untouched, estimator frozen.
+
+        With ``on_nonfinite="raise"`` raises :class:`hil.errors.EstimatorError` instead so the
+        loop turns the torque off.
+        """
+        self.nonfinite_inputs += 1
+        if self.rls is not None:
+            self.rls.frozen = True
+            if self.rls.on_nonfinite == "raise":
+                raise EstimatorError("non-finite measurement or reference given to the law")
+        elif self._raise_nonfinite:
+            raise EstimatorError("non-finite measurement or reference given to the law")
+        u = [0.0] * self.n
+        self.u = u
+        self._pending = u
+        self.saturated = True
+        return np.zeros(self.n)
 
     def record_applied(self, u_applied: Sequence[float] | FloatArray) -> None:
         """Replace the inputs last returned by :meth:`step` with what the plant really got.
