@@ -292,3 +292,19 @@ def test_computational_delay_uses_the_previous_estimate() -> None:
         previous = law.theta
         plant.advance(u.tolist())
     assert law.theta != [-2.0, 1.0, 30.0, 30.0]
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_per_period_omega_design_equals_hil_design(n: int) -> None:
+    # The law's closed-form per-period solution of eq. (33) (at the zero of Ω = 1 - z^-1) and
+    # the polynomial construction of eqs. (29)-(34) in hil.design give the same G_j for the
+    # same B_jN (plant (49) fit). Tolerance 1e-12 relative to the largest coefficient.
+    from hil.design.zero_assignment import input_difference_compensators
+
+    law = NDelayMracs.mizuno_section6(n, adaptive=False)
+    m1 = law.m + 1
+    b_n = [law.theta[law.nd + j * m1 : law.nd + (j + 1) * m1] for j in range(n)]
+    reference = input_difference_compensators(law.b_l, law.b_star, (1.0, -1.0), b_n)
+    for mine, theirs in zip(law.compensators, reference, strict=True):
+        scale = float(np.max(np.abs(theirs)))
+        np.testing.assert_allclose(mine, theirs, rtol=0.0, atol=1e-12 * scale)
