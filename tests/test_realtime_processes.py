@@ -122,9 +122,12 @@ def _wait_for_setpoints(
 def test_realtime_run_across_processes_has_no_fault_and_tracks() -> None:
     """2 s in real time over slcan on a pty to the emulator process (issue 5).
 
-    Tolerances: zero faults; misses allowed (VM stalls) but at most 10 % of periods, and all
-    of them counted; tracking RMS below 400 counts (the lockstep run of this configuration,
-    with no misses, has 79 counts RMS; 400 counts = 3.8 mrad).
+    Tolerances: zero faults; misses allowed but at most 25 % of periods, and all of them
+    counted by the drive too; tracking RMS below 400 counts (the lockstep run of this
+    configuration, with no misses, has 79 counts RMS; 400 counts = 3.8 mrad). The miss bound is
+    loose on purpose: on an idle VM this run misses a handful of periods, but with other work on
+    the two cores (measured: load average 4) 12-16 % of the periods miss, and a test must not
+    fail on machine load. ``tools/bench_loop.py`` measures the miss rate.
     """
     cfg = _config().with_duration(2.0)
     with emulator_process(cfg, transport="pty") as emu:
@@ -137,7 +140,7 @@ def test_realtime_run_across_processes_has_no_fault_and_tracks() -> None:
     assert res.stop_reason is StopReason.COMPLETED, res.message
     assert res.periods == 1000
     summary = res.summary()
-    assert summary["misses"] <= 100, summary
+    assert summary["misses"] <= 250, summary
     assert summary["rms_error_counts"] < 400, summary
     assert out.client_counters["crc_errors"] == 0
     counters = json.loads(emu.counters_line or "{}")
