@@ -231,6 +231,11 @@ class NDelayMracs:
     on_unstable_zero : {"hold", "flag"}
         "hold": keep controlling with the last estimate whose B̂_jN zeros were inside
         ``zero_radius_max`` (and count the event); "flag": use it anyway, only report it.
+    shared_b_n : bool
+        Estimate one B_N common to all j (θ = (a_1..a_nd, b_0..b_m), regressor entries
+        sum_j w_j). Exact for 1/(J s^r) plants; it keeps b̂ identifiable when the section-4
+        improvement makes u_1 ≈ ... ≈ u_n (then the separate b_j0 of eq. 36 are nearly
+        collinear in the regressor). Default False (eq. 36 as printed).
 
     Notes
     -----
@@ -265,6 +270,7 @@ class NDelayMracs:
         computational_delay_periods: int = 0,
         zero_radius_max: float = 1.0,
         on_unstable_zero: UnstableZeroPolicy = "hold",
+        shared_b_n: bool = False,
     ) -> None:
         if int(n) != n or n < 1:
             raise ConfigError(f"n: must be an integer >= 1, got {n}")
@@ -288,9 +294,13 @@ class NDelayMracs:
         b_st = [float(x) for x in b_star]
         if not b_st or b_st[0] == 0.0:
             raise ConfigError("b_star: b*_0 must be non-zero")
-        n_theta = nd + n * (m + 1)
+        self.shared_b_n = bool(shared_b_n)
+        n_b = 1 if self.shared_b_n else n  # number of estimated B_jN polynomials
+        n_theta = nd + n_b * (m + 1)
         if len(theta0) != n_theta:
-            raise ConfigError(f"theta0: need nd + n(m+1) = {n_theta} entries, got {len(theta0)}")
+            raise ConfigError(
+                f"theta0: need nd + {n_b}(m+1) = {n_theta} entries, got {len(theta0)}"
+            )
         if not (input_limit > 0.0):
             raise ConfigError(f"input_limit: must be > 0, got {input_limit}")
         if int(computational_delay_periods) != computational_delay_periods or (
@@ -318,7 +328,7 @@ class NDelayMracs:
             raise ConfigError("b_l: all coefficients are zero")
         self.regressor_scale = scale
         # θ in the estimator's (normalized) coordinates: b-entries multiplied by s.
-        self._to_est = [1.0] * nd + [scale] * (n * (m + 1))
+        self._to_est = [1.0] * nd + [scale] * (n_b * (m + 1))
         self._theta0 = [float(x) for x in theta0]
         if not all(math.isfinite(x) for x in self._theta0):
             raise ConfigError("theta0: must be finite")
@@ -328,9 +338,9 @@ class NDelayMracs:
             if not b0_min > 0.0:
                 raise ConfigError(f"b0_min: must be > 0, got {b0_min}")
             lo = [-math.inf] * n_theta
-            for j in range(n):
+            for j in range(n_b):
                 lo[nd + j * (m + 1)] = b0_min * scale
-            for j in range(n):
+            for j in range(n_b):
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
         self.rls: Rls | None = None
@@ -400,16 +410,21 @@ class NDelayMracs:
         trace_max: float = math.inf,
         b0_min: float | None = None,
         input_limit: float = math.inf,
+        shared_b_n: bool = False,
     ) -> NDelayMracs:
         """Design for a nominal G(s): B_jL, nd, m from its limiting-zero model.
 
-        ``theta0`` defaults to the nominal model's θ (eq. 36); ``delay_periods`` to the
-        model's d (pass 2 over the drive's double buffer). Other parameters as in the class.
+        ``theta0`` defaults to the nominal model's θ (eq. 36; with ``shared_b_n`` the mean of
+        the B_jN); ``delay_periods`` to the model's d (pass 2 over the drive's double buffer).
+        Other parameters as in the class.
         """
         theta_nom, b_l, nd, d_model = limiting_zero_design(
             num, den, period_s=period_s, n=n, relative_degree=relative_degree
         )
         m = (len(theta_nom) - nd) // n - 1
+        if shared_b_n:
+            b_all = np.asarray(theta_nom[nd:]).reshape(n, m + 1)
+            theta_nom = theta_nom[:nd] + [float(x) for x in b_all.mean(axis=0)]
         return cls(
             n=n,
             delay_periods=d_model if delay_periods is None else delay_periods,
@@ -428,6 +443,7 @@ class NDelayMracs:
             trace_max=trace_max,
             b0_min=b0_min,
             input_limit=input_limit,
+            shared_b_n=shared_b_n,
         )
 
     @classmethod
@@ -484,6 +500,7 @@ class NDelayMracs:
         omega: Coeffs | None = (1.0, -1.0),
         adaptive: bool = True,
         trace_max: float = 1e3,
+        shared_b_n: bool = False,
     ) -> NDelayMracs:
         """The DD-motor design of Mizuno section 7 (model 1/(J s^2), eq. 51).
 
@@ -512,6 +529,7 @@ class NDelayMracs:
             trace_max=trace_max,
             b0_min=1e-3 / inertia_kg_m2,
             input_limit=torque_limit_nm,
+            shared_b_n=shared_b_n,
         )
 
     # ------------------------------------------------------------------ design helpers
@@ -695,9 +713,8 @@ class NDelayMracs:
     def _update_controller(self, theta: list[float]) -> None:
         """L, D̂ (eq. 44), L B*, G_j and B̂_jN from the parameters the law uses."""
         nd = self.nd
-        m1 = self.m + 1
         a = theta[:nd]
-        b_n = [theta[nd + j * m1 : nd + (j + 1) * m1] for j in range(self.n)]
+        b_n = self._split_b(theta)
         d = self.delay_periods
         a_st = self._a_star_pad
         if d == 1:  # L = 1, D = z (A* - Â): d_k = a*_{k+1} - â_{k+1}
@@ -722,6 +739,14 @@ class NDelayMracs:
         self._bn = b_n
         self._g = self._compensators(b_n)
 
+    def _split_b(self, theta: list[float]) -> list[list[float]]:
+        """B̂_1N..B̂_nN from θ (the same list n times with ``shared_b_n``)."""
+        nd = self.nd
+        m1 = self.m + 1
+        if self.shared_b_n:
+            return [theta[nd : nd + m1]] * self.n
+        return [theta[nd + j * m1 : nd + (j + 1) * m1] for j in range(self.n)]
+
     def _guard(self, theta: list[float]) -> bool:
         """True if the B̂_jN of θ are safe to cancel (zeros inside zero_radius_max, b_j0 != 0)."""
         nd = self.nd
@@ -729,8 +754,7 @@ class NDelayMracs:
         if m1 == 1:
             bs = theta[nd:]
             return 0.0 not in bs and math.isfinite(sum(bs))
-        for j in range(self.n):
-            bn = theta[nd + j * m1 : nd + (j + 1) * m1]
+        for bn in self._split_b(theta):
             if bn[0] == 0.0 or not math.isfinite(bn[0]):
                 return False
             if m1 > 1 and max_zero_radius(bn) >= self.zero_radius_max:
@@ -774,8 +798,12 @@ class NDelayMracs:
         # 2. regressor ξ(i-1) (eq. 37 with -y) and prediction error
         yh = self._y
         xi = [-x for x in yh[:nd]]
-        for wh in self._w:
-            xi += wh[d - 1 : d - 1 + m1]
+        if self.shared_b_n:  # one B_N for all j: the regressor sums the filtered inputs
+            for k in range(d - 1, d - 1 + m1):
+                xi.append(sum(wh[k] for wh in self._w))
+        else:
+            for wh in self._w:
+                xi += wh[d - 1 : d - 1 + m1]
         rls = self.rls
         redesign = False
         if rls is not None:
