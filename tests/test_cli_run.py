@@ -23,7 +23,7 @@ def test_demo_lockstep_saves_telemetry_and_prints_json(
     assert out["stop_reason"] == "completed"
     assert out["periods"] == 500
     assert out["misses"] == 0
-    assert out["rms_error_counts"] < 200  # counts; 1 rad move, see examples/demo.toml
+    assert out["rms_error_counts"] < 200  # counts; 1 rad move, see hil/data/demo.toml
     assert out["telemetry"] == "demo.rrd"
     counts = read_rrd(tmp_path / "demo.rrd").row_counts()
     assert counts["servo/position"] == 500

@@ -6,25 +6,22 @@ Everything here is deterministic: the emulator advances only when the host waits
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from drivers.protocol import DriveState, FaultCode
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.config import RunConfig, load_config
+from hil.demo import DEMO_CONFIG
 from hil.loop import StopReason
 from hil.rt import StopFlag
 from hil.runner import execute, lockstep_drive
 from hil.sim import simulate
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
 
 @pytest.fixture(scope="module")
 def demo_cfg() -> RunConfig:
-    return load_config(EXAMPLES / "demo.toml").with_duration(1.5)
+    return load_config(DEMO_CONFIG).with_duration(1.5)
 
 
 def test_lockstep_run_matches_hil_sim_bit_for_bit(demo_cfg: RunConfig) -> None:
