@@ -260,6 +260,8 @@ class ControlLoop:
         stop_on_overrun = opts.overrun_policy is OverrunPolicy.TORQUE_OFF
         recv = client.recv_feedback  # type: ignore[attr-defined]
         send = client.send_setpoint  # type: ignore[attr-defined]
+        heartbeat = client.send_heartbeat  # type: ignore[attr-defined]
+        heartbeat_every = max(1, round(0.1 / period_s))  # 10 Hz, after the setpoint
         missed_flag = FeedbackFlags.MISSED
         clamped_flag = FeedbackFlags.TORQUE_CLAMPED
 
@@ -319,6 +321,8 @@ class ControlLoop:
             else:
                 send(fb.seq, u)
             t_tx = clock()
+            if i % heartbeat_every == 0:
+                heartbeat()
 
             slack = boundary + period_s - t_tx
             overrun = slack < 0.0

@@ -37,6 +37,7 @@ def test_lockstep_run_matches_hil_sim_bit_for_bit(demo_cfg: RunConfig) -> None:
         out = execute(demo_cfg, bus)
         firmware = emulator.firmware
         assert firmware.state == DriveState.DISABLED  # torque off at the end
+        heartbeats = firmware.counters.host_heartbeats
     res = out.result
     assert res.stop_reason is StopReason.COMPLETED, res.message
     sim = simulate(demo_cfg)
@@ -47,6 +48,7 @@ def test_lockstep_run_matches_hil_sim_bit_for_bit(demo_cfg: RunConfig) -> None:
     assert np.max(np.abs(res.reference_rad)) > 0.9
     assert out.client_counters["crc_errors"] == 0
     assert not res.miss.any()
+    assert heartbeats == -(-res.periods // 50)  # 10 Hz host heartbeat at T = 2 ms
 
 
 def test_drive_fault_mid_run_stops_with_its_code_and_keeps_the_data(demo_cfg: RunConfig) -> None:
