@@ -310,3 +310,22 @@ def test_per_period_omega_design_equals_hil_design(n: int) -> None:
     for mine, theirs in zip(law.compensators, reference, strict=True):
         scale = float(np.max(np.abs(theirs)))
         np.testing.assert_allclose(mine, theirs, rtol=0.0, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_error_obeys_the_design_polynomial_from_an_offset_start(delay: int) -> None:
+    # Eqs. (22)-(25): with true parameters, A*(z^-1) e(i) = 0 once the regressor history is
+    # real (i >= nd + d + deg A*), so an initial offset decays exactly with the poles of A*
+    # (0.7, 0.7 for the DD design). Plant 1/s^2 starting at y = 0.1 rad, ẏ = 0.5 rad/s, y_m = 0.
+    # Tolerance: |A* e| < 1e-12 rad while |e| is still > 1e-4 rad at the start of the window.
+    law = NDelayMracs(
+        n=2, delay_periods=delay, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
+        theta0=integrator_theta(2, 2), adaptive=False,
+    )
+    plant = LtiPlant([1.0], [1.0, 0.0, 0.0], period_s=0.002, n=2)
+    plant.set_state([0.1, 0.5])
+    ys, _ = closed_loop(law, plant, np.zeros(80), 60)
+    start = 2 + delay + 2
+    residual = np.convolve(ys, A_STAR_DD)[start:60]
+    assert np.max(np.abs(residual)) < 1e-12
+    assert abs(ys[start]) > 1e-4
