@@ -7,6 +7,7 @@ Every test writes a real recording with the installed rerun-sdk and reads it bac
 from __future__ import annotations
 
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import textwrap
 import threading
 import time
 import tomllib
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -304,3 +306,50 @@ def test_torque_and_theta_paths() -> None:
         f"servo/torque/u{j}" for j in range(1, 5)
     ]
     assert all(p.startswith("servo/") for p in std[:3])
+
+
+class _ClosesMidway(Mapping[str, float]):
+    """A row whose iteration calls ``close()`` halfway, as a signal handler could."""
+
+    def __init__(self, tel: Telemetry, row: dict[str, float]) -> None:
+        self._tel, self._row = tel, row
+
+    def __getitem__(self, key: str) -> float:
+        return self._row[key]
+
+    def __len__(self) -> int:
+        return len(self._row)
+
+    def __iter__(self) -> Iterator[str]:
+        for k, key in enumerate(self._row):
+            if k == len(self._row) // 2:
+                self._tel.close()
+            yield key
+
+
+def test_close_interrupting_record_sends_each_row_once(tmp_path: Path) -> None:
+    rrd = tmp_path / "midway.rrd"
+    columns = ("servo/position", "servo/error", "timing/slack_us", "timing/miss")
+    tel = Telemetry(
+        RrdSink(rrd), recording_name="midway", n=1, period_s=PERIOD_S, batch_size=100,
+        columns=columns,
+    )
+    _run(tel, 250, columns)  # two batches sent or queued, 50 rows in the open one
+    tel.record(250, 250 * PERIOD_S, _ClosesMidway(tel, {c: -1.0 for c in columns}))
+    assert tel.closed
+    # the interrupted period 250 was not complete when close() sealed the batch
+    _check_series(rrd, columns, 250)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux")
+def test_flusher_thread_runs_niced(tmp_path: Path) -> None:
+    tel = Telemetry(RrdSink(tmp_path / "nice.rrd"), recording_name="nice", n=1, period_s=PERIOD_S)
+    try:
+        tid = tel._thread.native_id
+        assert tid is not None
+        base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        assert tel._flusher_ready.wait(10.0)  # the flusher renices itself when it starts
+        assert os.getpriority(os.PRIO_PROCESS, tid) == min(19, base + 10)
+        assert os.sched_getscheduler(tid) == os.SCHED_OTHER
+    finally:
+        tel.close()

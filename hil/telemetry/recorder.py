@@ -1,7 +1,7 @@
 """Per-run telemetry recorder: an O(1) append on the control thread, Rerun off it.
 
 The control loop calls :meth:`Telemetry.record` once per period. That call only writes
-the period's values into preallocated numpy column buffers (one column per entity path);
+the period's values into preallocated column buffers (one list per entity path);
 when a buffer is full (``batch_size`` rows) or ``flush_interval_s`` of control time has
 passed, it is handed to a background thread through a ``deque`` and a spare buffer takes
 its place. The background thread sends each column with ``RecordingStream.send_columns``
@@ -25,6 +25,8 @@ from __future__ import annotations
 import atexit
 import collections
 import math
+import os
+import sys
 import threading
 import time
 import uuid
@@ -33,7 +35,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import rerun as rr
 
 from hil.telemetry import paths
@@ -97,25 +98,55 @@ class TelemetryStats:
     last_error: str
 
 
-class _Batch:
-    """Column buffers for up to ``capacity`` periods (``values[j]`` is column ``j``)."""
+def _deprioritise_this_thread() -> None:
+    """Make the calling (flusher) thread yield the CPU to the control thread (Linux).
 
-    __slots__ = ("by_key", "capacity", "period", "rows", "t0_s", "time_s", "values")
+    A thread inherits its creator's policy: if the controller already runs under
+    SCHED_FIFO/RR, the flusher would compete at real-time priority. Move it back to
+    SCHED_OTHER and nice it by +10. Best effort: refused changes are ignored.
+    """
+    tid = threading.get_native_id()
+    if hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_OTHER"):
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    if sys.platform.startswith("linux"):
+        try:  # on Linux, setpriority(PRIO_PROCESS, tid) renices this thread only
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + 10))
+        except OSError:
+            pass
+
+
+class _Batch:
+    """Column buffers for up to ``capacity`` periods (``cols[j]`` is column ``j``).
+
+    Plain lists, not numpy arrays: a list store costs about half a numpy scalar store on
+    the control thread (4 vs 8 µs per 28-value row with cold caches); the background
+    thread converts each column to float64 once per batch.
+    """
+
+    __slots__ = (
+        "by_key", "capacity", "cols", "nans", "period", "rows", "sealed", "t0_s", "time_s"
+    )
 
     def __init__(self, columns: Sequence[str], capacity: int) -> None:
         self.capacity = capacity
         self.rows = 0
+        self.sealed = False  # True: full (or closing), owned by the flusher from now on
         self.t0_s = 0.0
-        self.period: npt.NDArray[np.int64] = np.zeros(capacity, dtype=np.int64)
-        self.time_s: npt.NDArray[np.float64] = np.zeros(capacity, dtype=np.float64)
-        self.values: npt.NDArray[np.float64] = np.full((len(columns), capacity), np.nan)
-        self.by_key: dict[str, npt.NDArray[np.float64]] = {
-            key: self.values[j] for j, key in enumerate(columns)
-        }
+        self.period: list[int] = [0] * capacity
+        self.time_s: list[float] = [0.0] * capacity
+        self.nans: list[Any] = [math.nan] * capacity
+        self.cols: list[list[Any]] = [list(self.nans) for _ in columns]
+        self.by_key: dict[str, list[Any]] = dict(zip(columns, self.cols, strict=True))
 
     def reset(self) -> None:
-        self.values[:, : self.rows] = np.nan  # a key missing in a period is NaN, not stale
+        for col in self.cols:  # a key missing in a period is NaN, not a stale value
+            col[:] = self.nans
         self.rows = 0
+        self.sealed = False
 
 
 class Telemetry:
@@ -196,11 +227,16 @@ class Telemetry:
         self._buffers_allocated = 0
 
         # Hand-over (deque append/popleft are atomic).
-        self._full: collections.deque[_Batch] = collections.deque()
+        # _queue holds every batch given to the producer, oldest first, the one being
+        # filled last; the flusher takes sealed ones from the left. Sealing is one
+        # attribute store, so close() from a signal handler can never send a batch twice
+        # or lose one, whatever bytecode of record() it interrupted.
+        self._queue: collections.deque[_Batch] = collections.deque()
         self._free: collections.deque[_Batch] = collections.deque()
         self._events: collections.deque[tuple[int, float, str, str]] = collections.deque()
         self._wake = threading.Event()
         self._stopping = threading.Event()
+        self._flusher_ready = threading.Event()  # set once the flusher has reniced itself
 
         # Consumer-side counters (background thread only).
         self._rows_written = 0
@@ -286,7 +322,7 @@ class Telemetry:
             self._hand_off(batch)
 
     def record_row(self, period: int, time_s: float, row: Sequence[float]) -> None:
-        """Record one period's values given in :attr:`columns` order (a faster :meth:`record`).
+        """Record one period's values given in :attr:`columns` order (no key look-ups).
 
         Raises
         ------
@@ -305,12 +341,11 @@ class Telemetry:
             batch.t0_s = time_s
         batch.period[r] = period
         batch.time_s[r] = time_s
-        try:
-            batch.values[:, r] = row
-        except ValueError as err:
-            raise TelemetryError(
-                f"record_row: expected {batch.values.shape[0]} values, got {len(row)}"
-            ) from err
+        cols = batch.cols
+        if len(row) != len(cols):
+            raise TelemetryError(f"record_row: expected {len(cols)} values, got {len(row)}")
+        for col, value in zip(cols, row, strict=True):
+            col[r] = value
         batch.rows = r + 1
         self._rows_recorded += 1
         if r + 1 == batch.capacity or time_s - batch.t0_s >= self.flush_interval_s:
@@ -367,41 +402,43 @@ class Telemetry:
             raise TelemetryError(f"columns may not use the reserved paths {sorted(reserved)}")
         self._columns = cols
         self._batch = _Batch(cols, self.batch_size)
+        self._queue.append(self._batch)
         for _ in range(_SPARE_BUFFERS):
             self._free.append(_Batch(cols, self.batch_size))
 
     def _hand_off(self, batch: _Batch) -> None:
-        if batch.rows == 0:
-            return
-        self._full.append(batch)
+        batch.sealed = True
         try:
-            self._batch = self._free.popleft()
+            fresh = self._free.popleft()
         except IndexError:  # background thread behind: grow, never drop
             assert self._columns is not None
-            self._batch = _Batch(self._columns, self.batch_size)
+            fresh = _Batch(self._columns, self.batch_size)
             self._buffers_allocated += 1
+        self._queue.append(fresh)
+        self._batch = fresh
         self._wake.set()
 
     # ------------------------------------------------------------ background
 
     def _run(self) -> None:
+        _deprioritise_this_thread()
+        self._flusher_ready.set()
         while True:
             self._wake.wait(_IDLE_WAKE_S)
             self._wake.clear()
-            # Read after the wake-up: close() appends the last batch before setting it.
+            # Read after the wake-up: close() seals the last batch before setting it.
             stopping = self._stopping.is_set()
             self._drain()
             if stopping:
                 return
 
     def _drain(self) -> None:
-        self._max_pending = max(self._max_pending, len(self._full))
-        while True:
-            try:
-                batch = self._full.popleft()
-            except IndexError:
-                break
-            self._send_batch(batch)
+        queue = self._queue
+        self._max_pending = max(self._max_pending, len(queue) - 1)
+        while queue and queue[0].sealed:
+            batch = queue.popleft()
+            if batch.rows:
+                self._send_batch(batch)
             batch.reset()
             self._free.append(batch)
         if self._events:
@@ -412,8 +449,12 @@ class Telemetry:
         assert self._columns is not None
         try:
             indexes = [
-                rr.TimeColumn(paths.TIME_TIMELINE, duration=batch.time_s[:rows]),
-                rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=batch.period[:rows]),
+                rr.TimeColumn(
+                    paths.TIME_TIMELINE, duration=np.array(batch.time_s[:rows], dtype=np.float64)
+                ),
+                rr.TimeColumn(
+                    paths.PERIOD_TIMELINE, sequence=np.array(batch.period[:rows], dtype=np.int64)
+                ),
             ]
         except Exception as err:  # counted, the run goes on
             self._send_errors += 1
@@ -425,10 +466,11 @@ class Telemetry:
                 if path not in self._styled:
                     self._styled.add(path)
                     self._rec.log(path, series_lines(path), static=True)
+                scalars = np.array(batch.cols[j][:rows], dtype=np.float64)
                 self._rec.send_columns(
                     path,
                     indexes=indexes,
-                    columns=rr.Scalars.columns(scalars=batch.values[j, :rows]),
+                    columns=rr.Scalars.columns(scalars=scalars),
                     strict=True,
                 )
                 written += 1
@@ -521,7 +563,7 @@ class Telemetry:
             return self.stats()
         self._closed = True
         if self._batch is not None:
-            self._hand_off(self._batch)
+            self._batch.sealed = True
         self._stopping.set()
         self._wake.set()
         deadline = time.monotonic() + timeout_s
