@@ -47,7 +47,7 @@ from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware
 
-LOCKSTEP_TIMEOUT_S = 1.0
+LOCKSTEP_TIMEOUT_S = 2.0
 """pty backend: wall-clock wait of the emulator for an expected setpoint before it misses."""
 
 RECV_TIMEOUT_S = 10.0

@@ -317,10 +317,10 @@ def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start) 
     delay: k_p = 50 N·m/rad, k_d = 3 N·m·s/rad (ω_n ≈ 47 rad/s, ζ ≈ 1.4; 4 ms of delay is
     0.19 rad of phase at ω_n). A 0.5 rad step settles within 1e-3 rad in 1 s.
     """
-    dut = start_drive(watchdog_periods=3)
+    dut = start_drive(watchdog_periods=2)
     client = DriveClient(dut.host.bus, dut.node)
     client.wait_heartbeat(timeout_s=5.0)
-    client.configure(0.002, 3, 30.0, 3, timeout_s=5.0)
+    client.configure(0.002, 3, 30.0, 2, timeout_s=5.0)
     with pytest.raises(DriveRefused) as refused:
         client.reset_fault(timeout_s=5.0)
     assert refused.value.result_code == Result.WRONG_STATE
