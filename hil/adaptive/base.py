@@ -61,8 +61,9 @@ class ControlLaw(Protocol):
         """Tell the law what the plant really got for the inputs last returned by :meth:`step`.
 
         Called by the loop when the drive clamped the torque or missed the setpoint (it then
-        holds the last sub-period value). The regressor must use the applied input so a miss
-        or a clamp never corrupts the estimates.
+        holds the last sub-period value), always *before* the next :meth:`step`: the drive
+        reports what it latched in the Feedback that starts the next period. The regressor must
+        use the applied input so a miss or a clamp never corrupts the estimates.
         """
         ...
 
