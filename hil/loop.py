@@ -37,8 +37,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.client import DriveClient
 from drivers.errors import DriveFault, DriveTimeout, HilError
-from drivers.protocol import FeedbackFlags
+from drivers.protocol import Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
 from hil.errors import EstimatorError
@@ -113,6 +114,11 @@ class LoopOptions:
         No Feedback for this long ends the run (``FEEDBACK_LOST``) with torque off.
     divergence_limit_rad : float
         |y − y_m| beyond this ends the run (``DIVERGED``) with torque off.
+    busy_poll_s : float
+        0: wait for each Feedback in a blocking read. > 0: sleep until this long before the
+        next expected boundary, then poll the bus without blocking (saves the kernel wake-up
+        of the blocking read at the price of a spinning core). The runner never enables it
+        under a real-time scheduling class, where spinning starves the kernel.
     """
 
     period_s: float
@@ -122,6 +128,7 @@ class LoopOptions:
     overrun_limit: int = 5
     feedback_timeout_s: float = 0.1
     divergence_limit_rad: float = 2.0 * math.pi
+    busy_poll_s: float = 0.0
 
 
 @dataclass
@@ -189,7 +196,7 @@ class ControlLoop:
 
     def __init__(
         self,
-        client: object,
+        client: DriveClient,
         controller: _Controller,
         options: LoopOptions,
         *,
@@ -258,10 +265,11 @@ class ControlLoop:
         n = ctrl.n
         hold_late = opts.overrun_policy is OverrunPolicy.HOLD
         stop_on_overrun = opts.overrun_policy is OverrunPolicy.TORQUE_OFF
-        recv = client.recv_feedback  # type: ignore[attr-defined]
-        send = client.send_setpoint  # type: ignore[attr-defined]
-        heartbeat = client.send_heartbeat  # type: ignore[attr-defined]
+        recv = client.recv_feedback
+        send = client.send_setpoint
+        heartbeat = client.send_heartbeat
         heartbeat_every = max(1, round(0.1 / period_s))  # 10 Hz, after the setpoint
+        busy_poll_s = opts.busy_poll_s
         missed_flag = FeedbackFlags.MISSED
         clamped_flag = FeedbackFlags.TORQUE_CLAMPED
 
@@ -276,9 +284,13 @@ class ControlLoop:
                           else StopReason.INTERRUPTED)
                 self._stop_with(res, reason, f"stopped by signal {stop.signal_number}")
                 return
-            fb = recv(opts.feedback_timeout_s)
+            if busy_poll_s > 0.0 and i > 0:
+                fb = self._poll(recv, phase + i * period_s - busy_poll_s)
+            else:
+                fb = recv(opts.feedback_timeout_s)
             t_rx = clock()
-            counts = client.position_counts  # type: ignore[attr-defined]
+            counts = client.position_counts
+            assert counts is not None  # set by every accepted Feedback
             if i == 0:
                 # Bumpless start: positions are relative to where the motor was at enable.
                 origin_counts = counts
@@ -345,8 +357,22 @@ class ControlLoop:
                 return
         res.message = f"completed {res.periods} periods"
 
+    def _poll(self, recv: Callable[[float], Feedback], spin_from_s: float) -> Feedback:
+        """Sleep until ``spin_from_s``, then poll without blocking until a Feedback arrives."""
+        clock = self._clock
+        deadline = clock() + self._options.feedback_timeout_s
+        wait_s = spin_from_s - clock()
+        if wait_s > 0.0:
+            time.sleep(wait_s)
+        while True:
+            try:
+                return recv(0.0)
+            except DriveTimeout:
+                if clock() > deadline:
+                    raise
+
     def _log_period(self, tel: _Telemetry, i: int, res: RunResult, missed: bool,
-                    fb: object) -> None:
+                    fb: Feedback) -> None:
         t_s = i * self._options.period_s
         row: dict[str, float] = {
             "servo/reference": res.reference_rad[i],
@@ -357,8 +383,8 @@ class ControlLoop:
             "timing/reply_latency_us": res.reply_latency_s[i] * 1e6,
             "timing/slack_us": res.slack_s[i] * 1e6,
             "timing/miss": float(missed),
-            "drive/consecutive_misses": float(fb.consecutive_misses),  # type: ignore[attr-defined]
-            "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),  # type: ignore[attr-defined]
+            "drive/consecutive_misses": float(fb.consecutive_misses),
+            "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),
         }
         for j, value in enumerate(res.torque_nm[i]):
             row[f"servo/torque/u{j + 1}"] = float(value)
@@ -382,7 +408,7 @@ class ControlLoop:
     def _torque_off(self, res: RunResult) -> None:
         """Best effort on a possibly dead bus: never raises."""
         try:
-            acked = self._client.torque_off()  # type: ignore[attr-defined]
+            acked = self._client.torque_off()
         except Exception as err:  # pragma: no cover - defensive, the client never raises here
             acked = False
             res.events.append(f"torque-off failed: {err}")

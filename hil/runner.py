@@ -39,7 +39,7 @@ from hil.controller import Controller
 from hil.errors import ConfigError
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
-from hil.rt import StopFlag, gc_frozen, pin_to_cpu
+from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
 
 __all__ = ["RunOutcome", "execute", "lockstep_drive", "prepare_drive"]
 
@@ -147,6 +147,7 @@ def execute(
         torque_limit_nm=cfg.drive.torque_limit_nm,
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
+        busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
     )
     telemetry = None
     if telemetry_sink is not None:

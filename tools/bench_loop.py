@@ -12,7 +12,7 @@ telemetry to an .rrd file, and prints per run:
 
 Usage::
 
-    .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand]
+    .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand] [--busy-poll]
 
 On an idle dedicated core the reply latency is compute + codec + the transport's send
 (printed as "idle-core estimate": compute p50 + the fastest 1 % of reply latencies).
@@ -34,10 +34,16 @@ from hil.rt import percentiles_us
 from hil.runner import RunOutcome, execute
 
 
-def _run(duration_s: float, transport: str, rrd: Path | None) -> tuple[RunOutcome, dict]:
+def _run(
+    duration_s: float, transport: str, rrd: Path | None, busy_poll: bool
+) -> tuple[RunOutcome, dict]:
     cfg = demo_config().with_duration(duration_s)
     # The demo's moves repeat; a long run keeps following them.
-    cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, watchdog_periods=50))
+    cfg = dataclasses.replace(
+        cfg,
+        drive=dataclasses.replace(cfg.drive, watchdog_periods=50),
+        timing=dataclasses.replace(cfg.timing, busy_wait=busy_poll),
+    )
     sink = None
     if rrd is not None:
         from hil.telemetry import RrdSink
@@ -62,6 +68,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds per run")
     parser.add_argument("--transport", choices=("pty", "socketcand"), default="pty")
+    parser.add_argument("--busy-poll", action="store_true",
+                        help="also run with the host busy-polling ([timing] busy_wait)")
     args = parser.parse_args()
 
     print(f"bench_loop: {args.duration:g} s per run, transport {args.transport}, "
@@ -69,8 +77,12 @@ def main() -> None:
     print(f"{'run':<14} {'figure':<16} {'median':>8} {'p99':>8} {'p99.9':>8} {'max':>9}  (µs)")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, rrd in (("no telemetry", None), ("telemetry", Path(tmp) / "bench.rrd")):
-            out, drive = _run(args.duration, args.transport, rrd)
+        runs: list[tuple[str, Path | None, bool]] = [
+            ("no telemetry", None, False), ("telemetry", Path(tmp) / "bench.rrd", False)]
+        if args.busy_poll:
+            runs.append(("busy poll", None, True))
+        for name, rrd, busy in runs:
+            out, drive = _run(args.duration, args.transport, rrd, busy)
             res = out.result
             k = res.periods
             results[name] = res
