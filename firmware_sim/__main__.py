@@ -21,6 +21,7 @@ firmware, emulator and fault-injection counters, and exit code 0. Exit code 2: b
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import signal
@@ -94,6 +95,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="lockstep: wall-clock period while no setpoint is expected")
     drive.add_argument("--guard-s", type=float, default=None,
                        help="realtime: the setpoint window closes this long before the boundary")
+    drive.add_argument("--slip-after-s", type=float, default=None,
+                       help="realtime: if the emulator itself stalls longer than this, shift "
+                            "its schedule instead of bursting overdue periods (default: strict)")
+    drive.add_argument("--no-gc-freeze", action="store_true",
+                       help="keep Python's cyclic garbage collector running during the run")
 
     plant = parser.add_argument_group("plant")
     plant.add_argument("--preset", choices=PRESETS, default="DMB1045")
@@ -241,6 +247,7 @@ def run(args: argparse.Namespace) -> int:
     emulator = Emulator(
         bus, firmware, pace=args.pace, guard_s=args.guard_s,
         lockstep_timeout_s=args.lockstep_timeout_s, idle_period_s=args.idle_period_s,
+        slip_after_s=args.slip_after_s,
     )
     stop = threading.Event()
 
@@ -250,12 +257,20 @@ def run(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"ENDPOINT {endpoint}", flush=True)
     code = EXIT_OK
+    freeze = not args.no_gc_freeze
+    if freeze:  # this process is the drive: no collector pauses mid-run (frames hold no cycles)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
     try:
         emulator.run(duration_s=args.duration, stop=stop)
     except (OSError, can.CanError, HilError) as err:
         print(f"firmware_sim: error: {err}", file=sys.stderr)
         code = EXIT_FAULT
     finally:
+        if freeze:
+            gc.enable()
+            gc.unfreeze()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         report = {

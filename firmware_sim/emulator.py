@@ -99,6 +99,10 @@ class EmulatorCounters:
     """Real time: boundaries processed more than one period after their nominal instant."""
     max_lateness_s: float = 0.0
     """Real time: worst boundary lateness, s."""
+    slips: int = 0
+    """Real time with ``slip_after_s``: stalls of this process cut out of the schedule."""
+    slipped_s: float = 0.0
+    """Real time with ``slip_after_s``: total wall time cut out, s."""
 
     def as_dict(self) -> dict[str, float]:
         """All counters by name."""
@@ -127,6 +131,12 @@ class Emulator:
         (default: the control period).
     spin_s : float
         Real time: busy-wait this long before each boundary (after sleeping).
+    slip_after_s : float or None
+        Real time: when this process itself wakes up more than this late (a VM stall, the
+        emulator starved of CPU), shift the wall-clock schedule by the stall instead of
+        processing the overdue boundaries back to back, so the emulator's own stalls do not
+        turn into host misses (counted in ``slips``/``slipped_s``). None (default): strict,
+        boundaries stay locked to ``t0 + iT``.
     clock : callable
         Wall clock, s (injectable).
     """
@@ -141,6 +151,7 @@ class Emulator:
         lockstep_timeout_s: float = 1.0,
         idle_period_s: float | None = None,
         spin_s: float = 200e-6,
+        slip_after_s: float | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if pace not in ("lockstep", "realtime"):
@@ -155,6 +166,7 @@ class Emulator:
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.idle_period_s = idle_period_s
         self.spin_s = float(spin_s)
+        self.slip_after_s = slip_after_s
         self.clock = clock
         self.counters = EmulatorCounters()
         self._rx: list[_Entry] = []  # host → drive, by arrival time
@@ -368,14 +380,15 @@ class Emulator:
         sim0 = self.next_boundary_s  # control time at wall0
         c = self.counters
         spin = self.spin_s
+        slip = self.slip_after_s
         while not self._done(duration_s, stop):
             nb_sim = self.next_boundary_s
-            nb_wall = wall0 + (nb_sim - sim0)
             guard = self.guard_s if self.guard_s is not None else 0.1 * fw.period_s
             deadline_sim = nb_sim - guard
-            deadline_wall = nb_wall - guard
             window_closed = False
             while True:
+                nb_wall = wall0 + (nb_sim - sim0)
+                deadline_wall = nb_wall - guard
                 now = clock()
                 now_sim = sim0 + (now - wall0)
                 if not window_closed:
@@ -395,11 +408,21 @@ class Emulator:
                     target = min(target, wall0 + (self._rx[0][0] - sim0))
                 if self._tx:
                     target = min(target, wall0 + (self._tx[0][0] - sim0))
-                timeout = target - now - (spin if target == nb_wall else 0.0)
-                frame = bus.recv(timeout if timeout > 0.0 else 0.0)
+                timeout = max(target - now - (spin if target == nb_wall else 0.0), 0.0)
+                frame = bus.recv(timeout)
                 if frame is not None:
                     self._ingest(frame, sim0 + (clock() - wall0))
-            lateness = clock() - nb_wall
+                elif slip is not None:
+                    over = clock() - (now + timeout)
+                    if over > slip:  # this process was not running: cut the stall out
+                        wall0 += over
+                        c.slips += 1
+                        c.slipped_s += over
+            lateness = clock() - (wall0 + (nb_sim - sim0))
+            if slip is not None and lateness > slip:
+                wall0 += lateness
+                c.slips += 1
+                c.slipped_s += lateness
             if lateness > c.max_lateness_s:
                 c.max_lateness_s = lateness
             if lateness > fw.period_s:

@@ -117,9 +117,11 @@ class ReactiveBus(can.BusABC):
     least 1 µs, so the emulator's final spin makes progress).
     """
 
-    def __init__(self, clock: FakeClock, delay_s: Callable[[int], float | None]) -> None:
+    def __init__(self, clock: FakeClock, delay_s: Callable[[int], float | None],
+                 stall: tuple[float, float] | None = None) -> None:
         self.clock = clock
         self.delay_s = delay_s
+        self.stall = stall  # (at_s, length_s): the emulator process is not scheduled
         self.queue: list[tuple[float, int, can.Message]] = []
         self.feedback_times: list[tuple[float, Feedback]] = []
         self._tie = itertools.count()
@@ -140,6 +142,10 @@ class ReactiveBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         step = max(timeout or 0.0, 1e-6)
+        if self.stall is not None and self.clock.t >= self.stall[0]:
+            self.clock.t += step + self.stall[1]
+            self.stall = None
+            return None, False
         if self.queue and self.queue[0][0] <= self.clock.t + step:
             t, _, frame = heapq.heappop(self.queue)
             self.clock.t = max(self.clock.t, t)
@@ -148,14 +154,16 @@ class ReactiveBus(can.BusABC):
         return None, False
 
 
-def run_realtime(delay_s: Callable[[int], float | None], periods: int, watchdog: int = 100
+def run_realtime(delay_s: Callable[[int], float | None], periods: int, watchdog: int = 100,
+                 stall: tuple[float, float] | None = None, slip_after_s: float | None = None,
                  ) -> tuple[DriveFirmware, ReactiveBus, Emulator]:
     clock = FakeClock()
-    bus = ReactiveBus(clock, delay_s)
+    bus = ReactiveBus(clock, delay_s, stall)
     fw = firmware(watchdog=watchdog)
     fw.on_period_boundary()  # boot, then enable before pacing starts
     fw.on_frame(encode(Cmd(Opcode.ENABLE, 1), 1))
-    emu = Emulator(bus, fw, pace="realtime", guard_s=0.1 * T, spin_s=50e-6, clock=clock)
+    emu = Emulator(bus, fw, pace="realtime", guard_s=0.1 * T, spin_s=50e-6, clock=clock,
+                   slip_after_s=slip_after_s)
     emu.run(duration_s=periods * T)
     bus.shutdown()
     return fw, bus, emu
@@ -261,3 +269,21 @@ def test_zero_copy_hand_over_changes_nothing_but_the_cost() -> None:
     spied, seen = _run_pd(zero_copy=True, listener=True)
     assert fast == slow == spied and max(fast) > 1000
     assert seen >= 2 * 100  # 100 setpoints + 100 feedbacks (+ status, heartbeats)
+
+
+def test_realtime_stall_of_the_emulator_strict_bursts_or_slips() -> None:
+    """A 50 ms stall of the emulator process at t = 41 ms (inside the setpoint window).
+
+    Strict pacing processes the ~25 overdue boundaries back to back: the host cannot answer
+    them in time, so they miss. With ``slip_after_s`` the stall is cut out of the schedule:
+    no miss, one slip of 50 ms, and the physics is the same as without the stall.
+    """
+    stall = (0.041, 0.050)
+    fw, _, emu = run_realtime(lambda seq: 0.3 * T, periods=60, stall=stall)
+    assert fw.counters.misses >= 20 and emu.counters.late_wakeups >= 1
+    fw2, bus2, emu2 = run_realtime(lambda seq: 0.3 * T, periods=60, stall=stall,
+                                   slip_after_s=0.5e-3)
+    assert fw2.counters.misses == 0 and emu2.counters.slips == 1
+    assert emu2.counters.slipped_s == pytest.approx(0.050, abs=1e-3)
+    _, bus3, _ = run_realtime(lambda seq: 0.3 * T, periods=60)
+    assert [f for _, f in bus2.feedback_times] == [f for _, f in bus3.feedback_times]
