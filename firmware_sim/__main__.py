@@ -27,6 +27,7 @@ import math
 import signal
 import sys
 import threading
+import time
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
@@ -98,6 +99,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     drive.add_argument("--slip-after-s", type=float, default=None,
                        help="realtime: if the emulator itself stalls longer than this, shift "
                             "its schedule instead of bursting overdue periods (default: strict)")
+    drive.add_argument("--linger-s", type=float, default=0.5,
+                       help="after torque-off, keep the transport open this long so the host "
+                            "can read the last Status (a pty drops unread data on close)")
     drive.add_argument("--no-gc-freeze", action="store_true",
                        help="keep Python's cyclic garbage collector running during the run")
 
@@ -215,6 +219,16 @@ def _validate(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _linger(bus: can.BusABC, linger_s: float) -> None:
+    """Keep the bus open ``linger_s`` (reading and dropping frames) before closing it."""
+    deadline = time.monotonic() + max(linger_s, 0.0)
+    while (remaining := deadline - time.monotonic()) > 0.0:
+        try:
+            bus.recv(min(remaining, 0.05))
+        except (OSError, can.CanError, HilError):
+            return
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the emulator from parsed options; returns the exit code."""
     problem = _validate(args)
@@ -283,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
             "encoder_counts": int(firmware.plant.encoder_counts()),
         }
         try:
+            _linger(bus, args.linger_s)
             bus.shutdown()
         finally:
             for obj in extra:

@@ -32,7 +32,7 @@ def test_bad_options_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str])
 def test_hil_emulate_is_the_same_command(capsys: pytest.CaptureFixture[str]) -> None:
     args = build_parser().parse_args(
         ["emulate", "--transport", "virtual", "-c", "cli-test", "--pace", "lockstep",
-         "--idle-period-s", "0.0001", "--duration", "0.02"])
+         "--idle-period-s", "0.0001", "--duration", "0.02", "--linger-s", "0"])
     assert args.func(args) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "ENDPOINT virtual cli-test"
@@ -77,6 +77,49 @@ def test_socketcand_endpoint_serves_python_can_and_sigterm_turns_torque_off() ->
         assert proc.wait(timeout=10.0) == 0
         report = json.loads(rest.strip().splitlines()[-1].removeprefix("COUNTERS "))
         assert report["firmware"]["applied"] == 20 and report["firmware"]["misses"] == 0
+        assert report["state"] == DriveState.DISABLED
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_realtime_pty_process_sigint_torque_off_exit_0() -> None:
+    """Real-time pacing over the pty adapter; Ctrl-C while enabled: torque-off Status, exit 0.
+
+    Nothing here depends on timing: the host only checks the state machine and the exit path.
+    """
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim", "--transport", "pty", "--pace", "realtime",
+         "--watchdog-periods", "255"],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout is not None
+        kind, channel = proc.stdout.readline().split()[1:]
+        assert kind == "slcan" and channel.startswith("/dev/")
+        bus = can.Bus(interface="slcan", channel=channel, sleep_after_open=0)
+        try:
+            client = DriveClient(bus, 1)
+            client.wait_heartbeat(timeout_s=10.0)
+            client.enable(timeout_s=10.0)
+            for _ in range(50):
+                fb = client.recv_feedback(timeout_s=10.0)
+                client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+            proc.send_signal(signal.SIGINT)
+            states = []
+            while not states or states[-1] != DriveState.DISABLED:
+                frame = bus.recv(10.0)
+                assert frame is not None, "no torque-off Status before the emulator exited"
+                msg = decode(frame)[1]
+                if isinstance(msg, Status):
+                    states.append(msg.state)
+        finally:
+            bus.shutdown()
+        rest = proc.stdout.read()
+        assert proc.wait(timeout=10.0) == 0
+        report = json.loads(rest.strip().splitlines()[-1].removeprefix("COUNTERS "))
+        assert report["firmware"]["expected"] == (report["firmware"]["applied"]
+                                                  + report["firmware"]["misses"])
         assert report["state"] == DriveState.DISABLED
     finally:
         if proc.poll() is None:
