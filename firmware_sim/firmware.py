@@ -204,8 +204,9 @@ class DriveFirmware:
     faults : FaultInjector or None
         Firmware-side fault injection (encoder glitches, a drive fault at a time, bus-off).
     plant_factory : PlantFactory or None
-        Used when CONFIGURE changes the period or n (the new plant starts from rest); without
-        it such a CONFIGURE is refused with BAD_ARGUMENT.
+        Used when CONFIGURE changes the period or n: the plant is rebuilt for the new T/n and
+        takes over the old one's state (angle, velocity; or the LTI state vector), so the
+        encoder does not jump. Without it such a CONFIGURE is refused with BAD_ARGUMENT.
     max_torque_limit_nm : float
         Largest torque limit CONFIGURE accepts.
     host_heartbeat_timeout_s : float or None
@@ -448,7 +449,9 @@ class DriveFirmware:
         if n != self.n or abs(period_s - self.period_s) > 1e-9:
             if self.plant_factory is None:
                 return Result.BAD_ARGUMENT
-            self.plant = self.plant_factory(period_s, n)
+            new_plant = self.plant_factory(period_s, n)
+            _carry_state(self.plant, new_plant)
+            self.plant = new_plant
             if self._k >= 0:  # the next boundary is one new period after the last one
                 self._time_base_s, self._k_base = self.time_s, self._k
             self.period_s, self.n = period_s, n
@@ -638,6 +641,23 @@ class DriveFirmware:
             ),
             self.node_id,
         )
+
+
+def _carry_state(old: object, new: object) -> None:
+    """Give a rebuilt plant the old one's state, so the encoder does not jump on CONFIGURE.
+
+    MotorPlant: angle and velocity (torque is off: the drive is DISABLED). LtiPlant (inside an
+    OutputEncoder): the continuous-time state vector, which does not depend on T or n.
+    """
+    if isinstance(old, OutputEncoder) and isinstance(new, OutputEncoder):
+        old, new = old.plant, new.plant
+    set_state = getattr(new, "set_state", None)
+    if set_state is None:
+        return
+    if hasattr(old, "position_rad") and hasattr(old, "velocity_rad_s"):
+        set_state(position_rad=old.position_rad, velocity_rad_s=old.velocity_rad_s)
+    elif hasattr(old, "state"):
+        set_state(old.state)
 
 
 class FaultInjectorLike(Protocol):

@@ -374,3 +374,27 @@ def test_host_heartbeat_loss_faults_when_enabled() -> None:
         silent += 1
     assert silent == 11
     assert (fw.state, fw.fault_code) == (DriveState.FAULT, FaultCode.HOST_HEARTBEAT_LOST)
+
+
+@pytest.mark.parametrize("kind", ["motor", "tf"])
+def test_configure_new_period_keeps_the_plant_state(kind: str) -> None:
+    """Rebuilding the plant for a new T, n keeps angle and velocity: no encoder jump."""
+    from firmware_sim.__main__ import make_plant_factory
+
+    tf = {"tf_num": [1 / 0.023], "tf_den": [1.0, 0.0, 0.0]} if kind == "tf" else {}
+    factory = make_plant_factory(friction=False, current_lag=False, **tf)  # type: ignore[arg-type]
+    fw = DriveFirmware(NODE, factory(0.002, 3), period_s=0.002, n=3, torque_limit_nm=30.0,
+                       watchdog_periods=5, plant_factory=factory)
+    fb = boot_enable(fw)
+    for _ in range(20):
+        fw.on_frame(encode_setpoint(NODE, fb.seq, [2000, 2000, 2000]))
+        fb = feedback(fw.on_period_boundary())
+    command(fw, Opcode.TORQUE_OFF)
+    before = [feedback(fw.on_period_boundary()).position_counts for _ in range(3)]
+    step = before[2] - before[1]  # coasting (no friction): constant counts per 2 ms
+    st = command(fw, Opcode.CONFIGURE, period_us=1000, n=2, watchdog_periods=5,
+                 torque_limit_mnm=10_000)
+    assert st.result == Result.OK and fw.n == 2
+    after = feedback(fw.on_period_boundary()).position_counts
+    assert abs(after - before[2] - step / 2) <= 1  # half a 2 ms step in 1 ms
+    assert fw.time_s == pytest.approx(0.002 * (fb.seq + 3) + 0.001)
