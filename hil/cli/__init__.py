@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Sequence
 
@@ -64,10 +65,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         code: int = args.func(args)
+        sys.stdout.flush()
     except HilError as err:
         # Every deliberate error is one line, never a traceback.
         print(f"hil {args.command}: error: {err}", file=sys.stderr)
         return EXIT_CONFIG if isinstance(err, ValueError) else EXIT_FAULT
+    except BrokenPipeError:
+        # `hil ... --json | head`: the reader left; not an error of ours.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
     return code
 
 

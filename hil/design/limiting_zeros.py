@@ -36,11 +36,18 @@ __all__ = [
 ]
 
 
+#: Largest relative degree and sub-period count accepted. Far beyond any servo (the wire
+#: carries n <= 14), and it keeps the exact-integer work bounded (r = n = 400 takes minutes).
+MAX_RELATIVE_DEGREE = 30
+MAX_SUB_PERIODS = 64
+
+
 def _check_rn(r: int, n: int) -> tuple[int, int]:
-    if isinstance(r, bool) or int(r) != r or r < 1:
-        raise DesignError(f"relative degree r must be an integer >= 1, got {r}")
-    if isinstance(n, bool) or int(n) != n or n < 1:
-        raise DesignError(f"n must be an integer >= 1, got {n}")
+    if isinstance(r, bool) or int(r) != r or not 1 <= r <= MAX_RELATIVE_DEGREE:
+        raise DesignError(
+            f"relative degree r must be an integer in 1..{MAX_RELATIVE_DEGREE}, got {r}")
+    if isinstance(n, bool) or int(n) != n or not 1 <= n <= MAX_SUB_PERIODS:
+        raise DesignError(f"n must be an integer in 1..{MAX_SUB_PERIODS}, got {n}")
     return int(r), int(n)
 
 
