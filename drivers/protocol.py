@@ -122,7 +122,11 @@ class FaultCode(IntEnum):
 
 
 class FeedbackFlags(IntFlag):
-    """Feedback status bits (low nibble of Feedback byte 7), about the period that just ended."""
+    """Feedback status bits (low nibble of Feedback byte 7).
+
+    TORQUE_CLAMPED and MISSED describe the setpoint the drive latched at this boundary for the
+    period that starts now (``PROTOCOL.md``), so the host learns of a miss before its next step.
+    """
 
     ENABLED = 1
     TORQUE_CLAMPED = 2
@@ -141,7 +145,7 @@ class Feedback:
     position_counts : int
         Encoder count, int32, wraps modulo 2^32 (use :class:`drivers.units.Unwrapper`).
     applied_seq : int
-        Seq of the setpoint played out in the period that just ended (u8).
+        Seq of the setpoint latched at this boundary for the period that starts now (u8).
     flags : FeedbackFlags
         Status bits, 0..15.
     consecutive_misses : int
