@@ -23,7 +23,7 @@ from typing import Any
 import can
 import can.util
 
-from drivers.errors import BusError
+from drivers.errors import BusConfigError, BusError
 
 __all__ = ["SOCKETCAND_PROBE_TIMEOUT_S", "open_bus", "resolve_bus_config"]
 
@@ -79,7 +79,7 @@ def resolve_bus_config(
     try:
         config = dict(can.util.load_config(path=config_file, config=explicit, context=context))
     except (can.CanError, ValueError, TypeError, OSError) as err:
-        raise BusError(
+        raise BusConfigError(
             f"cannot configure CAN bus (interface={interface!r}, channel={channel!r}): {err}"
             + (
                 "; give an interface or set CAN_INTERFACE / ~/.canrc"
@@ -88,7 +88,7 @@ def resolve_bus_config(
             )
         ) from err
     if config.get("interface") is None:  # pragma: no cover - load_config raises first
-        raise BusError("no CAN interface given (argument, CAN_INTERFACE or ~/.canrc)")
+        raise BusConfigError("no CAN interface given (argument, CAN_INTERFACE or ~/.canrc)")
     name = config["interface"]
     chan = config.get("channel")
     if name == "slcan" and isinstance(chan, str) and chan.startswith("/dev/pts/"):
@@ -151,10 +151,16 @@ def open_bus(
     name = config["interface"]
     chan = config.get("channel")
     where = f"interface={name!r}, channel={chan!r}"
+    if name not in can.interfaces.VALID_INTERFACES:
+        raise BusConfigError(
+            f"cannot open CAN bus ({where}): unknown python-can interface {name!r} "
+            f"(known: {', '.join(sorted(can.interfaces.VALID_INTERFACES))})"
+        )
     if name == "socketcand":
         host, port = config.get("host"), config.get("port")
         if host is None or port is None:
-            raise BusError(f"cannot open CAN bus ({where}): socketcand needs host= and port=")
+            raise BusConfigError(
+                f"cannot open CAN bus ({where}): socketcand needs host= and port=")
         try:
             _probe_tcp(host, port, SOCKETCAND_PROBE_TIMEOUT_S)
         except OSError as err:

@@ -10,6 +10,7 @@ library; :mod:`hil.errors` re-exports it and adds the controller-side classes.
 from __future__ import annotations
 
 __all__ = [
+    "BusConfigError",
     "BusError",
     "CrcError",
     "DriveError",
@@ -37,6 +38,10 @@ class FrameError(ProtocolError, ValueError):
 
 class BusError(HilError, OSError):
     """The CAN bus could not be opened, was lost or refused a frame."""
+
+
+class BusConfigError(BusError, ValueError):
+    """The bus configuration itself is wrong (unknown interface name, missing channel or host)."""
 
 
 class DriveError(HilError):

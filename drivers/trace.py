@@ -19,11 +19,31 @@ from typing import Any
 
 import can
 
-from drivers.errors import BusError
+from drivers.errors import BusConfigError, BusError
 
-__all__ = ["TracingBus"]
+__all__ = ["TRACE_SUFFIXES", "TracingBus", "check_trace_path"]
+
+#: Trace formats python-can writes and ``python -m can.player`` replays.
+TRACE_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc", ".txt")
 
 _STOP = object()
+
+
+def check_trace_path(path: str | Path) -> Path:
+    """Check a trace file name before anything is opened.
+
+    Raises
+    ------
+    BusConfigError
+        The suffix is not a format python-can writes, or the directory does not exist.
+    """
+    p = Path(path)
+    if p.suffix.lower() not in TRACE_SUFFIXES:
+        raise BusConfigError(
+            f"CAN trace {p}: unknown format {p.suffix!r} (use one of {', '.join(TRACE_SUFFIXES)})")
+    if not p.parent.exists():
+        raise BusConfigError(f"CAN trace {p}: directory {p.parent} does not exist")
+    return p
 
 
 class TracingBus(can.BusABC):

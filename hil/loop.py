@@ -20,8 +20,10 @@ long enough for the drive's watchdog. Timing is data: per period the loop record
 - ``miss``: the drive reported that the previous setpoint did not make it (``MISSED`` flag).
 
 Overrun policy (``warn`` / ``hold`` / ``torque_off``, like the real-time targets): ``warn`` counts
-and logs; ``hold`` also withholds a setpoint that is already late (the drive holds its last value,
-which the law is told); ``torque_off`` stops the run with torque off after K consecutive misses.
+and logs a warning event when a streak of late periods starts; ``hold`` also withholds a
+setpoint that is already late (the drive holds its last value, which the law is told);
+``torque_off`` stops the run with torque off after K consecutive late or missed periods. Against
+a lockstep emulator (simulated time) no period is late and the policy never acts.
 """
 
 from __future__ import annotations
@@ -114,6 +116,10 @@ class LoopOptions:
         No Feedback for this long ends the run (``FEEDBACK_LOST``) with torque off.
     divergence_limit_rad : float
         |y − y_m| beyond this ends the run (``DIVERGED``) with torque off.
+    simulated_time : bool
+        The drive is a lockstep emulator: its time is simulated, so the host's wall-clock slack
+        means nothing. Slack is still recorded, but no period counts as an overrun and the
+        overrun policy never acts (the run stays deterministic).
     busy_poll_s : float
         0: wait for each Feedback in a blocking read. > 0: sleep until this long before the
         next expected boundary, then poll the bus without blocking (saves the kernel wake-up
@@ -128,6 +134,7 @@ class LoopOptions:
     overrun_limit: int = 5
     feedback_timeout_s: float = 0.1
     divergence_limit_rad: float = 2.0 * math.pi
+    simulated_time: bool = False
     busy_poll_s: float = 0.0
 
 
@@ -210,6 +217,10 @@ class ControlLoop:
         self._telemetry = telemetry
         self._stop = stop if stop is not None else StopFlag()
         self._clock = clock
+        # Telemetry key names, built once (no string formatting per period).
+        self._torque_keys = [f"servo/torque/u{j + 1}" for j in range(controller.n)]
+        self._vector_keys: dict[str, list[str]] = {}
+        self._scalar_keys: dict[str, str] = {}
 
     def run(self) -> RunResult:
         """Run until the end, a stop request or a fault. Torque is off when this returns."""
@@ -263,8 +274,9 @@ class ControlLoop:
         period_s = opts.period_s
         limit = opts.torque_limit_nm
         n = ctrl.n
-        hold_late = opts.overrun_policy is OverrunPolicy.HOLD
-        stop_on_overrun = opts.overrun_policy is OverrunPolicy.TORQUE_OFF
+        wall_clock = not opts.simulated_time
+        hold_late = wall_clock and opts.overrun_policy is OverrunPolicy.HOLD
+        stop_on_overrun = wall_clock and opts.overrun_policy is OverrunPolicy.TORQUE_OFF
         recv = client.recv_feedback
         send = client.send_setpoint
         heartbeat = client.send_heartbeat
@@ -337,8 +349,15 @@ class ControlLoop:
                 heartbeat()
 
             slack = boundary + period_s - t_tx
-            overrun = slack < 0.0
-            consecutive = consecutive + 1 if (overrun or missed) else 0
+            overrun = wall_clock and slack < 0.0
+            if overrun or missed:
+                if consecutive == 0 and tel is not None:
+                    tel.log_event(i, i * period_s,
+                                  f"late period {i}: slack {slack * 1e6:.0f} µs"
+                                  + (", drive missed the setpoint" if missed else ""), "WARN")
+                consecutive += 1
+            else:
+                consecutive = 0
             res.reference_rad[i] = y_m
             res.position_rad[i] = y
             res.torque_nm[i] = u
@@ -373,7 +392,8 @@ class ControlLoop:
 
     def _log_period(self, tel: _Telemetry, i: int, res: RunResult, missed: bool,
                     fb: Feedback) -> None:
-        t_s = i * self._options.period_s
+        """One telemetry row; after the setpoint is sent, so it never delays the reply."""
+        counters = self._client.counters
         row: dict[str, float] = {
             "servo/reference": res.reference_rad[i],
             "servo/position": res.position_rad[i],
@@ -383,18 +403,33 @@ class ControlLoop:
             "timing/reply_latency_us": res.reply_latency_s[i] * 1e6,
             "timing/slack_us": res.slack_s[i] * 1e6,
             "timing/miss": float(missed),
+            "timing/overrun": float(res.overrun[i]),
+            "bus/tx": float(counters.tx),
+            "bus/rx": float(counters.rx),
+            "bus/crc_errors": float(counters.crc_errors),
+            "bus/dropped": float(counters.bad_frames + counters.stale_feedback),
+            "bus/lost_feedback": float(counters.lost_feedback),
+            "drive/state": float(self._client.state or 0),
             "drive/consecutive_misses": float(fb.consecutive_misses),
             "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),
         }
-        for j, value in enumerate(res.torque_nm[i]):
-            row[f"servo/torque/u{j + 1}"] = float(value)
+        for key, value in zip(self._torque_keys, res.torque_nm[i], strict=True):
+            row[key] = value
         for key, value in self._controller.law.telemetry().items():
             if isinstance(value, np.ndarray):
-                for k, v in enumerate(value):
-                    row[f"adaptive/{key}/{k}"] = float(v)
+                keys = self._vector_keys.get(key)
+                if keys is None or len(keys) != value.size:
+                    keys = self._vector_keys[key] = [f"adaptive/{key}/{k}"
+                                                     for k in range(value.size)]
+                for name, v in zip(keys, value.tolist(), strict=True):
+                    row[name] = v
             else:
-                row[f"adaptive/{key}"] = float(value)
-        tel.record(i, t_s, row)
+                row[self._scalar_keys.get(key) or self._scalar_key(key)] = float(value)
+        tel.record(i, i * self._options.period_s, row)
+
+    def _scalar_key(self, key: str) -> str:
+        name = self._scalar_keys[key] = f"adaptive/{key}"
+        return name
 
     def _stop_with(self, res: RunResult, reason: StopReason, message: str) -> None:
         if res.stop_reason is StopReason.COMPLETED:

@@ -29,9 +29,9 @@ from typing import Any
 import can
 
 from drivers.client import DriveClient
-from drivers.errors import DriveFault
+from drivers.errors import DriveFault, DriveRefused
 from drivers.protocol import DriveState
-from firmware_sim.emulator import Emulator
+from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.firmware import DriveFirmware, OutputEncoder
 from firmware_sim.motor import MotorPlant
 from hil.config import RunConfig
@@ -64,7 +64,7 @@ def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = Fa
     DriveFault
         The drive is in a latched fault and ``reset_fault`` is false.
     DriveRefused
-        The drive refused the configuration.
+        The drive refused the configuration, or its heartbeat does not show it afterwards.
     """
     timeout_s = cfg.drive.heartbeat_timeout_s
     hb = client.wait_heartbeat(timeout_s)
@@ -87,6 +87,15 @@ def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = Fa
         cfg.drive.watchdog_periods,
         timeout_s=timeout_s,
     )
+    # Trust, but verify: the drive's next heartbeat must carry what was asked for.
+    hb = client.wait_heartbeat(timeout_s)
+    wanted = (round(cfg.control.period_s * 1e6), cfg.control.n, cfg.drive.watchdog_periods,
+              round(cfg.drive.torque_limit_nm * 1000.0))
+    got = (hb.period_us, hb.n, hb.watchdog_periods, hb.torque_limit_mnm)
+    if got != wanted:
+        raise DriveRefused(
+            f"node {client.node_id}: drive reports (period_us, n, watchdog_periods, "
+            f"torque_limit_mnm) = {got} after CONFIGURE {wanted}")
     client.enable()
 
 
@@ -147,6 +156,7 @@ def execute(
         torque_limit_nm=cfg.drive.torque_limit_nm,
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
+        simulated_time=isinstance(bus, LockstepHostBus),
         busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
     )
     telemetry = None
@@ -169,7 +179,8 @@ def execute(
             prepare_drive(client, cfg, reset_fault=reset_fault)
             result = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop).run()
     finally:
-        client.torque_off()
+        if result is None:  # the loop did not run (it sends torque-off itself when it does)
+            client.torque_off()
         if telemetry is not None:
             stats = telemetry.close()
             rows = int(getattr(stats, "rows_written", 0))

@@ -57,12 +57,22 @@ def test_run_without_a_drive_is_a_fault_exit_with_torque_off(
     assert "Traceback" not in err
 
 
+def test_run_with_an_unknown_trace_format_is_refused_before_the_bus_opens(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["run", str(DEMO_CONFIG), "-i", "virtual", "-c", "x", "--no-telemetry",
+                 "--log-can", str(tmp_path / "trace.bad")])
+    err = capsys.readouterr().err
+    assert code == EXIT_CONFIG
+    assert "unknown format '.bad'" in err
+
+
 def test_run_with_an_unknown_interface_is_a_clear_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     code = main(["run", str(DEMO_CONFIG), "-i", "no-such-interface", "-c", "x",
                  "--no-telemetry"])
     err = capsys.readouterr().err
-    assert code == EXIT_FAULT
+    assert code == EXIT_CONFIG
     assert "no-such-interface" in err
     assert "Traceback" not in err

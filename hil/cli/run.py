@@ -8,9 +8,10 @@ import sys
 from typing import Any
 
 from drivers.bus import open_bus
-from drivers.trace import TracingBus
+from drivers.trace import TracingBus, check_trace_path
 from hil.cli._report import exit_code, print_outcome
 from hil.config import RunConfig, load_config
+from hil.errors import ConfigError
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
 
@@ -29,14 +30,17 @@ def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
 
 def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     """The sink the options and the ``[telemetry]`` section ask for (``None``: none)."""
-    from hil.telemetry import make_sink
+    from hil.telemetry import TelemetryError, make_sink
 
     if args.no_telemetry:
         return None
     rrd = args.rrd
     if rrd is None and cfg.telemetry.enabled and not (args.spawn or args.serve_web):
         rrd = cfg.telemetry.rrd
-    sink = make_sink(rrd, spawn=args.spawn, serve_web=args.serve_web)
+    try:
+        sink = make_sink(rrd, spawn=args.spawn, serve_web=args.serve_web)
+    except TelemetryError as err:  # e.g. --spawn without a display: a usage problem
+        raise ConfigError(f"telemetry: {err}") from err
     if sink is not None and args.serve_web:
         print(f"telemetry: {sink.description}", flush=True)
     return sink
@@ -72,12 +76,14 @@ def _main(args: argparse.Namespace) -> int:
     interface = args.interface or b.interface
     channel = args.channel or b.channel
     bitrate = args.bitrate or b.bitrate
+    if args.log_can:
+        check_trace_path(args.log_can)
     sink = telemetry_sink(args, cfg)
     bus = open_bus(interface, channel, bitrate, fd=b.fd)
-    if args.log_can:
-        bus = TracingBus(bus, args.log_can)
     outcome: RunOutcome | None = None
     try:
+        if args.log_can:
+            bus = TracingBus(bus, args.log_can)
         with StopFlag() as stop:
             outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
                               stop=stop, reset_fault=args.reset_fault,
