@@ -33,6 +33,7 @@ __all__ = [
     "FEEDBACK_LENGTH",
     "MAX_N",
     "MAX_NODE_ID",
+    "PERIODIC_FUNCTIONS",
     "SETPOINT_CLASSIC_SLOTS",
     "SETPOINT_FD_LENGTH",
     "SETPOINT_FD_SLOTS",
@@ -79,6 +80,12 @@ class Function(IntEnum):
     SETPOINT_FD = 0x5
     HEARTBEAT_HOST = 0x6
     HEARTBEAT_DRIVE = 0x7
+
+
+PERIODIC_FUNCTIONS: frozenset[Function] = frozenset(
+    {Function.SETPOINT, Function.FEEDBACK, Function.SETPOINT_FD}
+)
+"""The periodic frame types, which carry end-to-end protection (seq + CRC-8)."""
 
 
 class Opcode(IntEnum):

@@ -24,10 +24,9 @@ from dataclasses import asdict, dataclass, field
 
 import can
 
+from drivers.protocol import PERIODIC_FUNCTIONS, split_id
+
 __all__ = ["FaultConfig", "FaultCounters", "FaultInjector"]
-
-_PERIODIC_FUNCTIONS = frozenset({0x2, 0x3, 0x5})
-
 
 @dataclass(frozen=True)
 class FaultConfig:
@@ -163,7 +162,7 @@ class FaultInjector:
             f = frame
             if (
                 cfg.corrupt_rate > 0.0
-                and frame.arbitration_id >> 4 in _PERIODIC_FUNCTIONS
+                and split_id(frame.arbitration_id)[0] in PERIODIC_FUNCTIONS
                 and rng.random() < cfg.corrupt_rate
             ):
                 f = _flip_bit(frame, rng.randrange(8 * len(frame.data)))

@@ -37,11 +37,17 @@ import can
 
 from drivers.errors import FrameError
 from drivers.protocol import (
+    MAX_N,
+    MAX_NODE_ID,
+    SETPOINT_CLASSIC_SLOTS,
+    SETPOINT_FD_SLOTS,
     Command,
     DriveState,
     FaultCode,
     Feedback,
     FeedbackFlags,
+    FrameLengths,
+    Function,
     HeartbeatDrive,
     HeartbeatHost,
     Opcode,
@@ -50,6 +56,7 @@ from drivers.protocol import (
     Status,
     decode,
     encode,
+    split_id,
 )
 from drivers.units import COUNTS_PER_REV, wrap_int32
 
@@ -62,16 +69,16 @@ __all__ = [
     "PlantFactory",
 ]
 
-MAX_N = 14
-"""Largest number of sub-period setpoints per period (a 32-byte CAN FD SetpointFD frame)."""
+# MAX_N (largest n per period: a 32-byte CAN FD SetpointFD frame) is drivers.protocol's,
+# re-exported here for existing imports.
 
-# Frame functions (``id = function << 4 | node_id``, drivers/PROTOCOL.md).
-_FN_COMMAND = 0x1
-_FN_SETPOINT = 0x2
-_FN_SETPOINT_FD = 0x5
-_FN_HEARTBEAT_HOST = 0x6
-_SETPOINT_LEN = {_FN_SETPOINT: 8, _FN_SETPOINT_FD: 32}
-_SETPOINT_SLOTS = {_FN_SETPOINT: 3, _FN_SETPOINT_FD: 14}
+# Setpoint frame function -> (data length, torque slots), from the protocol module.
+_SETPOINT_FRAMES: dict[int, tuple[int, int]] = {
+    Function.SETPOINT: (FrameLengths.SETPOINT, SETPOINT_CLASSIC_SLOTS),
+    Function.SETPOINT_FD: (FrameLengths.SETPOINT_FD, SETPOINT_FD_SLOTS),
+}
+_FN_COMMAND = int(Function.COMMAND)
+_FN_HEARTBEAT_HOST = int(Function.HEARTBEAT_HOST)
 
 _HEARTBEAT_INTERVAL_S = 0.1
 # FeedbackFlags as plain ints on the per-period path (IntFlag arithmetic is slow).
@@ -229,8 +236,8 @@ class DriveFirmware:
         max_torque_limit_nm: float = 32.767,
         host_heartbeat_timeout_s: float | None = None,
     ) -> None:
-        if not 0 <= node_id <= 15:
-            raise ValueError(f"node_id must be 0..15, got {node_id}")
+        if not 0 <= node_id <= MAX_NODE_ID:
+            raise ValueError(f"node_id must be 0..{MAX_NODE_ID}, got {node_id}")
         if not 1 <= n <= MAX_N:
             raise ValueError(f"n must be 1..{MAX_N}, got {n}")
         if not period_s > 0.0:
@@ -321,13 +328,13 @@ class DriveFirmware:
             Time since the last boundary when it arrived; a torque removal (TORQUE_OFF) takes
             effect from the sub-interval containing it.
         """
-        fid = frame.arbitration_id
-        if frame.is_extended_id or fid & 0xF != self.node_id or frame.is_remote_frame:
+        function, node_id = split_id(frame.arbitration_id)
+        if frame.is_extended_id or node_id != self.node_id or frame.is_remote_frame:
             self.counters.other_frames += 1
             return []
-        function = fid >> 4
-        if function in _SETPOINT_LEN:
-            self._on_setpoint(frame, function)
+        layout = _SETPOINT_FRAMES.get(function)
+        if layout is not None:
+            self._on_setpoint(frame, layout)
             return []
         if function == _FN_COMMAND:
             try:
@@ -352,10 +359,11 @@ class DriveFirmware:
         self.counters.other_frames += 1
         return []
 
-    def _on_setpoint(self, frame: can.Message, function: int) -> None:
+    def _on_setpoint(self, frame: can.Message, layout: tuple[int, int]) -> None:
         c = self.counters
         c.setpoints_rx += 1
-        if len(frame.data) != _SETPOINT_LEN[function] or _SETPOINT_SLOTS[function] < self.n:
+        length, slots = layout
+        if len(frame.data) != length or slots < self.n:
             c.length_errors += 1
             return
         try:
