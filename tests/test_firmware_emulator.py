@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import can
 import pytest
@@ -21,6 +21,7 @@ from drivers.protocol import (
     Feedback,
     FeedbackFlags,
     Opcode,
+    Setpoint,
     Status,
     decode,
     encode,
@@ -29,7 +30,7 @@ from drivers.protocol import (
 from firmware_sim.__main__ import make_plant_factory
 from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.faults import FaultConfig, FaultInjector
-from firmware_sim.firmware import DriveFirmware
+from firmware_sim.firmware import DriveFirmware, EncoderPlant
 
 T = 0.002
 _names = itertools.count()
@@ -287,3 +288,94 @@ def test_realtime_stall_of_the_emulator_strict_bursts_or_slips() -> None:
     assert emu2.counters.slipped_s == pytest.approx(0.050, abs=1e-3)
     _, bus3, _ = run_realtime(lambda seq: 0.3 * T, periods=60)
     assert [f for _, f in bus2.feedback_times] == [f for _, f in bus3.feedback_times]
+
+
+class RecordingInjector(FaultInjector):
+    """A FaultInjector that records when each Setpoint reaches the firmware (simulated s)."""
+
+    def __init__(self, config: FaultConfig) -> None:
+        super().__init__(config)
+        self.setpoint_arrivals: dict[int, list[float]] = {}
+
+    def filter_rx(self, frame: can.Message, now_s: float) -> list[tuple[float, can.Message]]:
+        out = super().filter_rx(frame, now_s)
+        msg = decode(frame)[1]
+        if isinstance(msg, Setpoint):
+            self.setpoint_arrivals.setdefault(msg.seq, []).extend(t for t, _ in out)
+        return out
+
+
+class RecordingPlant:
+    """Wraps the firmware's plant and records the torques played in every period."""
+
+    def __init__(self, plant: EncoderPlant) -> None:
+        self.plant = plant
+        self.played: list[tuple[float, ...]] = []
+
+    def advance(self, torques_nm: Sequence[float]) -> object:
+        self.played.append(tuple(torques_nm))
+        return self.plant.advance(torques_nm)
+
+    def encoder_counts(self) -> int:
+        return self.plant.encoder_counts()
+
+
+def test_lockstep_latency_plus_jitter_late_setpoints_are_misses_not_applied() -> None:
+    """Latency L = 0.2 T each way plus uniform jitter [0, 0.5 T) each way.
+
+    The answer to Feedback i reaches the drive at iT + 2L + j1 + j2, in [iT + 0.4 T,
+    iT + 1.4 T): in time (applied over [(i+1)T, (i+2)T)) iff it arrives before (i+1)T. The
+    arrival instants the injector drew are recorded and the firmware's verdict is checked
+    against them period by period: a late setpoint is a miss (MISSED flag, applied_seq and the
+    torque held at the last applied value), counted ``late``, never played; the counter
+    identities hold (``check_counters``).
+    """
+    injector = RecordingInjector(FaultConfig(seed=3, latency_s=0.2 * T, jitter_s=0.5 * T))
+    factory = make_plant_factory(friction=False, current_lag=False)
+    plant = RecordingPlant(factory(T, 3))
+    fw = DriveFirmware(1, plant, period_s=T, n=3, torque_limit_nm=30.0, watchdog_periods=100,
+                       faults=injector)
+    emu, bus = lockstep_pair(fw)
+    client = DriveClient(bus, 1)
+    periods = 150  # < 256: a seq names one period
+    try:
+        client.wait_heartbeat(timeout_s=5.0)
+        client.enable(timeout_s=5.0)
+        fb = client.recv_feedback(timeout_s=5.0)
+        feedbacks = [fb]
+        for _ in range(periods):
+            s = fb.seq
+            client.send_setpoint(s, [0.001 * s, 0.002 * s, 0.003 * s])
+            fb = client.recv_feedback(timeout_s=5.0)
+            feedbacks.append(fb)
+    finally:
+        bus.shutdown()
+        emu.close()
+    c = fw.counters
+    assert c.misses + c.applied == c.expected == periods
+    assert c.stale == c.duplicates == c.crc_errors == 0
+    fw.check_counters()
+    held_seq, hold_nm = feedbacks[0].applied_seq, 0.0
+    late_seen = 0
+    for prev, fb in itertools.pairwise(feedbacks):
+        k = fb.seq  # boundary index (no wrap below 256)
+        (arrival_s,) = injector.setpoint_arrivals[prev.seq]
+        in_time = arrival_s < k * T
+        # latched at boundary k, played over [kT, (k+1)T) (the last period is not played yet)
+        played = plant.played[k] if k < len(plant.played) else None
+        assert played is not None or fb is feedbacks[-1]
+        if in_time:
+            assert not fb.flags & FeedbackFlags.MISSED and fb.applied_seq == prev.seq
+            s = prev.seq
+            expect_nm = (0.001 * s, 0.002 * s, 0.003 * s)
+            assert played is None or played == pytest.approx(expect_nm, abs=1e-12)
+            held_seq, hold_nm = prev.seq, expect_nm[-1]
+        else:
+            late_seen += 1
+            assert fb.flags & FeedbackFlags.MISSED and fb.applied_seq == held_seq
+            assert played is None or played == pytest.approx((hold_nm,) * 3, abs=1e-12)
+    assert late_seen == c.misses
+    # Every late setpoint reached the firmware and was counted late, except the last one if
+    # it was late: it arrives after the last boundary processed, still in flight at the end.
+    assert c.late == c.misses - (1 if feedbacks[-1].flags & FeedbackFlags.MISSED else 0)
+    assert 0.2 * periods < c.misses < 0.6 * periods  # P(late) = 0.32 for these L, J
