@@ -41,7 +41,7 @@ from hil.factory import build_law, build_plant, build_reference, effective_torqu
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
 from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
 
-__all__ = ["RunOutcome", "execute", "lockstep_drive", "prepare_drive"]
+__all__ = ["RunOutcome", "build_firmware", "execute", "lockstep_drive", "prepare_drive"]
 
 
 @dataclass
@@ -196,18 +196,12 @@ def execute(
 _channels = itertools.count()
 
 
-@contextlib.contextmanager
-def lockstep_drive(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[can.BusABC, Emulator]]:
-    """The configured plant behind an in-process lockstep emulator; yields (host bus, emulator).
-
-    The host bus is a :class:`firmware_sim.emulator.LockstepHostBus`: waiting on it advances
-    the emulator, so a :class:`DriveClient` runs the whole protocol in one thread,
-    deterministically and as fast as the host computes.
-    """
+def build_firmware(cfg: RunConfig, *, faults: Any = None) -> DriveFirmware:
+    """The drive firmware with the configured plant (the same plant ``hil sim`` builds)."""
     c = cfg.control
     plant = build_plant(cfg)
     encoder_plant = plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)
-    firmware = DriveFirmware(
+    return DriveFirmware(
         cfg.bus.node_id,
         encoder_plant,
         period_s=c.period_s,
@@ -216,6 +210,17 @@ def lockstep_drive(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[can.
         watchdog_periods=cfg.drive.watchdog_periods,
         faults=faults,
     )
+
+
+@contextlib.contextmanager
+def lockstep_drive(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[can.BusABC, Emulator]]:
+    """The configured plant behind an in-process lockstep emulator; yields (host bus, emulator).
+
+    The host bus is a :class:`firmware_sim.emulator.LockstepHostBus`: waiting on it advances
+    the emulator, so a :class:`DriveClient` runs the whole protocol in one thread,
+    deterministically and as fast as the host computes.
+    """
+    firmware = build_firmware(cfg, faults=faults)
     channel = f"hil-lockstep-{os.getpid()}-{next(_channels)}"
     emulator = Emulator.on_virtual(channel, firmware)
     host = emulator.host_bus(channel)

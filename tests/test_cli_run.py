@@ -5,10 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import can
 import pytest
 
+from drivers.protocol import Command, Feedback, Setpoint, decode
+from firmware_sim.emulator import Emulator
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
+from hil.config import load_config
 from hil.demo import DEMO_CONFIG
+from hil.runner import build_firmware
 from hil.telemetry.readback import read_rrd
 
 
@@ -76,3 +81,31 @@ def test_run_with_an_unknown_interface_is_a_clear_error(
     assert code == EXIT_CONFIG
     assert "no-such-interface" in err
     assert "Traceback" not in err
+
+
+def test_run_writes_a_replayable_can_trace(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``hil run --log-can trace.asc`` against a threaded lockstep emulator on ``virtual``:
+    every Setpoint the controller sent and every Feedback it got is in the trace, and
+    python-can reads the file back (what ``python -m can.player`` replays)."""
+    channel = "cli-trace-test"
+    emulator = Emulator.on_virtual(channel, build_firmware(load_config(DEMO_CONFIG)))
+    emulator.start()
+    trace = tmp_path / "trace.asc"
+    try:
+        code = main(["run", str(DEMO_CONFIG), "-i", "virtual", "-c", channel, "--duration",
+                     "0.4", "--no-telemetry", "--json", "--log-can", str(trace)])
+    finally:
+        emulator.stop()
+        emulator.close()
+    out = json.loads(capsys.readouterr().out)
+    assert code == EXIT_OK, out
+    assert out["periods"] == 200
+    kinds: dict[type, int] = {}
+    for frame in can.LogReader(str(trace)):
+        _, msg = decode(frame)
+        kinds[type(msg)] = kinds.get(type(msg), 0) + 1
+    assert kinds[Setpoint] == 200
+    assert kinds[Feedback] >= 200
+    assert kinds[Command] >= 3  # configure, enable, torque-off

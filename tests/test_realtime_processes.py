@@ -189,11 +189,12 @@ def test_sigkill_controller_watchdog_removes_torque(
         watcher.shutdown()
 
 
-def test_sigint_sends_torque_off_and_keeps_a_complete_rrd(
-    socketcand_emulator: EmulatorProcess, tmp_path: Path
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_stop_signal_sends_torque_off_and_keeps_a_complete_rrd(
+    socketcand_emulator: EmulatorProcess, tmp_path: Path, signum: int
 ) -> None:
-    """Ctrl-C the controller: torque-off goes on the wire before it exits, exit code 130, and
-    the ``.rrd`` holds one row per period run on every servo path."""
+    """Ctrl-C (or SIGTERM) the controller: torque-off goes on the wire before it exits, exit
+    code 130, and the ``.rrd`` holds one row per period run on every servo path."""
     emu = socketcand_emulator
     rrd = tmp_path / "run.rrd"
     watcher = open_bus("socketcand", emu.channel, **emu.options)  # type: ignore[arg-type]
@@ -201,13 +202,13 @@ def test_sigint_sends_torque_off_and_keeps_a_complete_rrd(
                        "--json")
     try:
         _wait_for_setpoints(watcher, ctrl, 200, timeout_s=30.0)
-        ctrl.send_signal(signal.SIGINT)
+        ctrl.send_signal(signum)
         torque_off = False
         for msg in _frames(watcher, time.monotonic() + 10.0):
             if isinstance(msg, Command) and msg.opcode == Opcode.TORQUE_OFF:
                 torque_off = True
                 break
-        assert torque_off, "no TORQUE_OFF command on the bus after SIGINT"
+        assert torque_off, f"no TORQUE_OFF command on the bus after {signal.Signals(signum).name}"
         out, err = ctrl.communicate(timeout=30.0)
     finally:
         if ctrl.poll() is None:
@@ -216,7 +217,7 @@ def test_sigint_sends_torque_off_and_keeps_a_complete_rrd(
         watcher.shutdown()
     assert ctrl.returncode == 130, err
     summary = json.loads(out)
-    assert summary["stop_reason"] == "interrupted"
+    assert summary["stop_reason"] == ("interrupted" if signum == signal.SIGINT else "terminated")
     periods = summary["periods"]
     assert periods >= 200
     counts = read_rrd(rrd).row_counts()
