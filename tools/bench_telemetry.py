@@ -15,6 +15,7 @@ Usage::
 
     .venv/bin/python tools/bench_telemetry.py                 # 60,000 periods at 500 Hz
     .venv/bin/python tools/bench_telemetry.py --baseline      # + the same loop without telemetry
+    .venv/bin/python tools/bench_telemetry.py --periods 120000 --ab 1000   # interleaved A/B
     .venv/bin/python tools/bench_telemetry.py --unpaced       # as fast as possible (stress)
     .venv/bin/python tools/bench_telemetry.py --row           # time record_row() instead
 """
@@ -58,8 +59,15 @@ def _paced_loop(
     *,
     paced: bool,
     use_row: bool,
+    record_mask: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """Run the loop; return (record() cost ns, wake latency ns) per period."""
+    """Run the loop; return (record() cost ns, wake latency ns) per period.
+
+    Wake latency is the time past the period's deadline. A period woken more than one
+    period late re-anchors the schedule (as the event-driven loop restarts on the next
+    Feedback), so one stall counts once instead of delaying every following period.
+    ``record_mask[i]`` False skips ``record()`` in period i (cost 0).
+    """
     cost = np.zeros(num_periods, dtype=np.int64)
     wake = np.zeros(num_periods, dtype=np.int64)
     period_ns = round(period_s * 1e9)
@@ -70,10 +78,11 @@ def _paced_loop(
             delay = next_ns - clock()
             if delay > 0:
                 time.sleep(delay / 1e9)
-            wake[i] = clock() - next_ns
-            next_ns += period_ns
+            now = clock()
+            wake[i] = now - next_ns
+            next_ns = now + period_ns if wake[i] > period_ns else next_ns + period_ns
         values = _row(i, columns)
-        if tel is not None:
+        if tel is not None and (record_mask is None or record_mask[i]):
             if use_row:
                 row = list(values.values())
                 t0 = clock()
@@ -95,9 +104,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--unpaced", action="store_true", help="no pacing: stress the flusher")
     parser.add_argument("--row", action="store_true", help="time record_row() instead")
     parser.add_argument("--baseline", action="store_true", help="also run without telemetry")
+    parser.add_argument(
+        "--ab",
+        type=int,
+        default=0,
+        metavar="BLOCK",
+        help="alternate blocks of BLOCK periods with and without record() in one run, "
+        "so machine load hits both alike; wake latency reported per group",
+    )
     parser.add_argument("--rrd", type=Path, default=None, help="keep the file here")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--switch-interval-s",
+        type=float,
+        default=None,
+        help="sys.setswitchinterval for the run (CPython default 0.005)",
+    )
     args = parser.parse_args(argv)
+    if args.switch_interval_s is not None:
+        sys.setswitchinterval(args.switch_interval_s)
 
     columns = paths.standard_paths(args.n, num_theta=args.theta)
     out_dir = Path(tempfile.mkdtemp(prefix="bench_telemetry_"))
@@ -113,9 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         columns=columns,
         config={"bench": {"periods": args.periods, "period_s": args.period_s}},
     )
+    mask = None
+    if args.ab > 0:
+        mask = (np.arange(args.periods) // args.ab) % 2 == 0
     start = time.perf_counter()
     cost, wake = _paced_loop(
-        args.periods, args.period_s, columns, tel, paced=paced, use_row=args.row
+        args.periods, args.period_s, columns, tel, paced=paced, use_row=args.row,
+        record_mask=mask,
     )
     loop_s = time.perf_counter() - start
     t0 = time.perf_counter()
@@ -125,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     back = read_rrd(rrd)
     counts = back.row_counts()
     rows_in_file = {p: counts.get(p, 0) for p in columns}
-    file_ok = all(v == args.periods for v in rows_in_file.values()) and set(counts) == set(
+    expected_rows = args.periods if mask is None else int(mask.sum())
+    file_ok = all(v == expected_rows for v in rows_in_file.values()) and set(counts) == set(
         columns
     )
 
@@ -134,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         "period_s": args.period_s,
         "paced": paced,
         "columns": len(columns),
+        "switch_interval_s": sys.getswitchinterval(),
         "call": "record_row" if args.row else "record",
-        "record_cost": _percentiles_us(cost),
+        "record_cost": _percentiles_us(cost if mask is None else cost[mask]),
         "loop_s": loop_s,
         "close_s": close_s,
         "rows_recorded": stats.rows_recorded,
@@ -149,9 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         "send_errors": stats.send_errors,
         "rrd_bytes": rrd.stat().st_size,
     }
-    if paced:
+    if paced and mask is None:
         result["wake_latency_with_telemetry"] = _percentiles_us(wake)
-    if args.baseline and paced:
+    elif paced and mask is not None:
+        result["wake_latency_with_telemetry"] = _percentiles_us(wake[mask])
+        result["wake_latency_without_telemetry"] = _percentiles_us(wake[~mask])
+    if args.baseline and paced and mask is None:
         _, wake0 = _paced_loop(
             args.periods, args.period_s, columns, None, paced=True, use_row=False
         )
@@ -164,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         assert isinstance(rc, dict)
         print(f"Telemetry.{result['call']}() on the control thread, {args.periods} periods, "
               f"{len(columns)} columns, T = {args.period_s * 1e3:g} ms, "
-              f"{'paced' if paced else 'unpaced'}:")
+              f"{'paced' if paced else 'unpaced'}, GIL switch interval "
+              f"{sys.getswitchinterval() * 1e3:g} ms:")
         print(f"  cost      median {rc['median_us']:.2f} µs  p99 {rc['p99_us']:.2f} µs  "
               f"p99.9 {rc['p99.9_us']:.2f} µs  max {rc['max_us']:.1f} µs")
         for key in ("wake_latency_with_telemetry", "wake_latency_without_telemetry"):

@@ -49,7 +49,16 @@ __all__ = ["EVENT_LEVELS", "Telemetry", "TelemetryStats"]
 EVENT_LEVELS = ("CRITICAL", "ERROR", "WARN", "INFO", "DEBUG", "TRACE")
 
 _SPARE_BUFFERS = 3
-_IDLE_WAKE_S = 0.1
+#: How often the flusher looks for sealed batches and events. The producer never signals
+#: it: ``Event.set`` takes a non-reentrant lock, and ``close()`` from a signal handler that
+#: interrupted it would deadlock. Plain attribute stores and deque appends cannot.
+_POLL_S = 0.02
+
+#: The flusher sleeps this long between its Rerun calls (each holds the GIL for ~30-40 µs
+#: per 500-row column). ``sleep(0)`` is not enough: it releases the GIL but usually takes
+#: it back before a waiting control thread is scheduled, which then waits for the whole
+#: switch interval (5 ms by default). A real sleep leaves the GIL to the control thread.
+_YIELD_S = 50e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,8 +243,7 @@ class Telemetry:
         self._queue: collections.deque[_Batch] = collections.deque()
         self._free: collections.deque[_Batch] = collections.deque()
         self._events: collections.deque[tuple[int, float, str, str]] = collections.deque()
-        self._wake = threading.Event()
-        self._stopping = threading.Event()
+        self._stop_requested = False
         self._flusher_ready = threading.Event()  # set once the flusher has reniced itself
 
         # Consumer-side counters (background thread only).
@@ -372,7 +380,6 @@ class Telemetry:
             lvl = "INFO"
         self._events.append((int(period), float(time_s), str(text), lvl))
         self._events_recorded += 1
-        self._wake.set()
 
     def _record_slow(self, batch: _Batch, r: int, values: Mapping[str, float]) -> None:
         by_key = batch.by_key
@@ -416,7 +423,6 @@ class Telemetry:
             self._buffers_allocated += 1
         self._queue.append(fresh)
         self._batch = fresh
-        self._wake.set()
 
     # ------------------------------------------------------------ background
 
@@ -424,13 +430,12 @@ class Telemetry:
         _deprioritise_this_thread()
         self._flusher_ready.set()
         while True:
-            self._wake.wait(_IDLE_WAKE_S)
-            self._wake.clear()
-            # Read after the wake-up: close() seals the last batch before setting it.
-            stopping = self._stopping.is_set()
+            # Read before draining: close() seals the last batch before requesting the stop.
+            stopping = self._stop_requested
             self._drain()
             if stopping:
                 return
+            time.sleep(_POLL_S)
 
     def _drain(self) -> None:
         queue = self._queue
@@ -466,7 +471,11 @@ class Telemetry:
                 if path not in self._styled:
                     self._styled.add(path)
                     self._rec.log(path, series_lines(path), static=True)
-                scalars = np.array(batch.cols[j][:rows], dtype=np.float64)
+                try:
+                    scalars = np.fromiter(batch.cols[j], dtype=np.float64, count=rows)
+                except (TypeError, ValueError):  # None -> NaN; a bad value still raises
+                    scalars = np.array(batch.cols[j][:rows], dtype=np.float64)
+                time.sleep(_YIELD_S)
                 self._rec.send_columns(
                     path,
                     indexes=indexes,
@@ -477,7 +486,7 @@ class Telemetry:
             except Exception as err:  # counted, the run goes on
                 self._send_errors += 1
                 self._last_error = repr(err)
-            time.sleep(0)  # let the control thread take the GIL between entities
+            time.sleep(_YIELD_S)
         if written == len(self._columns):
             self._rows_written += rows
         self._samples_written += written * rows
@@ -564,8 +573,7 @@ class Telemetry:
         self._closed = True
         if self._batch is not None:
             self._batch.sealed = True
-        self._stopping.set()
-        self._wake.set()
+        self._stop_requested = True
         deadline = time.monotonic() + timeout_s
         self._thread.join(timeout_s)
         if self._thread.is_alive():
