@@ -40,6 +40,7 @@ def test_examples_present() -> None:
         "dd_motor_wire.toml",
         "dd_motor_robust_adaptive.toml",
         "dd_motor_robust_pid.toml",
+        "dd_motor_robust_mracs_fixed.toml",
         "naive_mrac_plant49.toml",
         "sogo_with_filter.toml",
         "sogo_without_filter.toml",

@@ -50,16 +50,29 @@ def test_mracs_on_same_plant_stays_bounded() -> None:
 
 def test_robustness_adaptive_beats_pid_after_inertia_step() -> None:
     """DD motor over the wire, load inertia 5x at t = 5 s (examples/dd_motor_robust_*.toml).
-    Both loops stay bounded (|e| < 0.05 rad, |u| < 30 N·m); after the step the adaptive
-    MRACS's RMS error is below half the fixed-gain PD's (measured: 0.87e-3 vs 4.1e-3 rad)."""
+    All three loops stay bounded (|e| < 0.05 rad, |u| < 30 N·m). After the step the adaptive
+    MRACS's RMS error is below half the same MRACS with adaptive = false from the same
+    (rotor-only) estimates — adaptation, not the MRACS structure alone, is what helps — and
+    that fixed-gain MRACS is itself below the fixed-gain PD (measured: 3.0e-4 adaptive,
+    1.33e-3 fixed MRACS, 4.1e-3 rad PD). The identifiable gain b̂_10 + b̂_20 (the section-4
+    design makes u_1 ≈ u_2, so only the sum is excited) moves from 2/J to within 30 % of
+    2/(5J) (measured 19.8 vs 17.4; friction biases it, see tests/test_fidelity_dd_motor.py)."""
     ada = simulate(load_config(EXAMPLES / "dd_motor_robust_adaptive.toml"))
+    fixed = simulate(load_config(EXAMPLES / "dd_motor_robust_mracs_fixed.toml"))
     pid = simulate(load_config(EXAMPLES / "dd_motor_robust_pid.toml"))
-    for res in (ada, pid):
+    for res in (ada, fixed, pid):
         assert not res.diverged
         assert res.window_s == (5.0, 12.0)
         assert res.max_abs_error < 0.05
         assert res.max_abs_u < 30.0
-    assert ada.rms_error < 0.5 * pid.rms_error
+    assert fixed.theta_final == list(fixed.theta[0])  # really not adapting
+    assert ada.rms_error < 0.5 * fixed.rms_error
+    assert fixed.rms_error < 0.5 * pid.rms_error
+    inv_j = 1.0 / 23e-3
+    b_sum_0 = sum(ada.theta[0][2:])
+    b_sum = sum(ada.theta_final[2:])
+    assert b_sum_0 == pytest.approx(2.0 * inv_j, rel=1e-9)
+    assert b_sum == pytest.approx(2.0 * inv_j / 5.0, rel=0.3)
 
 
 def test_metrics_match_arrays_over_window() -> None:
