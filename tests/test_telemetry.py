@@ -30,9 +30,11 @@ from hil.telemetry import (
     SpawnViewerSink,
     Telemetry,
     TelemetryError,
+    WebViewerSink,
     make_sink,
     paths,
     to_toml,
+    web_viewer_url,
 )
 from hil.telemetry.readback import read_rrd
 
@@ -252,11 +254,32 @@ def test_spawn_without_display_fails_fast_with_a_clear_reason(
         make_sink(spawn=True)
 
 
+def test_spawned_viewer_that_cannot_open_a_window_fails_with_its_reason(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    if not sys.platform.startswith("linux") or Path("/tmp/.X11-unix/X77").exists():
+        pytest.skip("needs Linux with no X server on display :77")
+    monkeypatch.setenv("DISPLAY", ":77")  # set, but nothing serves it
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    start = time.monotonic()
+    with pytest.raises(TelemetryError, match="exited with code") as info:
+        Telemetry(SpawnViewerSink(start_timeout_s=10.0), recording_name="x", n=1,
+                  period_s=PERIOD_S)
+    assert time.monotonic() - start < 10.0
+    assert "X server" in str(info.value) or "display" in str(info.value).lower()
+
+
 def test_make_sink_combinations(tmp_path: Path) -> None:
     assert make_sink() is None
     single = make_sink(tmp_path / "a.rrd")
     assert isinstance(single, RrdSink) and single.description == str(tmp_path / "a.rrd")
     assert single.path == tmp_path / "a.rrd"
+    web = WebViewerSink(grpc_port=40001, web_port=40002)  # not opened: nothing listens
+    assert web.url == (
+        "http://127.0.0.1:40002/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A40001%2Fproxy"
+    )
+    assert web_viewer_url(MultiSink(single, web)) == web.url
+    assert web_viewer_url(single) is None and web_viewer_url(None) is None
     both = MultiSink(RrdSink(tmp_path / "b.rrd"), RrdSink(tmp_path / "c.rrd"))
     tel = Telemetry(both, recording_name="tee", n=1, period_s=PERIOD_S)
     _run(tel, 20, ("servo/position",))

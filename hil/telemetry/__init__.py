@@ -32,6 +32,7 @@ from hil.telemetry.sinks import (
     WebViewerSink,
     display_available,
     make_sink,
+    web_viewer_url,
 )
 
 __all__ = [
@@ -51,4 +52,5 @@ __all__ = [
     "paths",
     "servo_blueprint",
     "to_toml",
+    "web_viewer_url",
 ]

@@ -14,12 +14,14 @@ the CLI options ``--rrd FILE | --spawn | --serve-web``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import socket
 import subprocess
 import sys
 import sysconfig
+import tempfile
 import time
 import urllib.parse
 from collections.abc import Sequence
@@ -42,6 +44,7 @@ __all__ = [
     "free_local_port",
     "make_sink",
     "rerun_executable",
+    "web_viewer_url",
 ]
 
 #: The only address any telemetry server listens on.
@@ -133,7 +136,12 @@ def _with_parent_death_signal(argv: list[str]) -> list[str]:
 
 
 class _RerunProcess:
-    """A ``rerun`` CLI child process whose listening ports are awaited with a bound."""
+    """A ``rerun`` CLI child process whose listening ports are awaited with a bound.
+
+    After the ports listen, the process must stay up for ``settle_s`` more: the native
+    viewer opens its gRPC port *before* it fails to open a window (~50 ms later). Its
+    log goes to an anonymous temporary file whose tail is quoted in errors.
+    """
 
     def __init__(
         self,
@@ -142,43 +150,60 @@ class _RerunProcess:
         start_timeout_s: float,
         *,
         die_with_parent: bool,
+        settle_s: float = 0.5,
     ) -> None:
         env = dict(os.environ)
         argv = [rerun_executable(), *args]
         if die_with_parent:
             argv = _with_parent_death_signal(argv)
         env["RERUN_APP_ONLY"] = "true"  # as rr.spawn does: no analytics opt-in prompt
+        self._log = tempfile.TemporaryFile()
+        self._args = " ".join(args)
         try:
             self.process = subprocess.Popen(
                 argv,
                 stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
+                stdout=self._log,
+                stderr=subprocess.STDOUT,
                 env=env,
             )
         except OSError as err:
+            self._log.close()
             raise TelemetryError(f"could not start the rerun viewer: {err}") from err
         deadline = time.monotonic() + start_timeout_s
         pending = list(ports)
-        while pending:
+        settled_at: float | None = None
+        while True:
             if self.process.poll() is not None:
-                self.stop()
-                raise TelemetryError(
-                    f"the rerun viewer exited with code {self.process.returncode} while starting"
-                    f" (args: {' '.join(args)})"
-                )
-            if _port_open(pending[0]):
+                raise self._failure(f"exited with code {self.process.returncode} while starting")
+            now = time.monotonic()
+            if pending and _port_open(pending[0]):
                 pending.pop(0)
                 continue
-            if time.monotonic() > deadline:
-                self.stop()
-                raise TelemetryError(
-                    f"the rerun viewer did not listen on 127.0.0.1:{pending[0]} within "
-                    f"{start_timeout_s:g} s"
+            if not pending:
+                if settled_at is None:
+                    settled_at = now + settle_s
+                elif now >= settled_at:
+                    return
+            elif now > deadline:
+                raise self._failure(
+                    f"did not listen on 127.0.0.1:{pending[0]} within {start_timeout_s:g} s"
                 )
             time.sleep(0.05)
 
-    def stop(self, timeout_s: float = 5.0) -> None:
+    def _failure(self, what: str) -> TelemetryError:
+        self.stop(close_log=False)
+        tail = ""
+        with contextlib.suppress(OSError, ValueError):
+            self._log.seek(0)
+            text = self._log.read().decode("utf-8", "replace")
+            lines = [ln for ln in text.splitlines() if ln.strip()]
+            tail = lines[-1][-300:] if lines else ""
+        self._log.close()
+        message = f"the rerun viewer ({self._args}) {what}"
+        return TelemetryError(f"{message}: {tail}" if tail else message)
+
+    def stop(self, timeout_s: float = 5.0, *, close_log: bool = True) -> None:
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -186,6 +211,8 @@ class _RerunProcess:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(timeout=timeout_s)
+        if close_log:
+            self._log.close()
 
 
 class RrdSink:
@@ -411,3 +438,15 @@ def make_sink(
     if not sinks:
         return None
     return sinks[0] if len(sinks) == 1 else MultiSink(*sinks)
+
+
+def web_viewer_url(sink: TelemetrySink | None) -> str | None:
+    """The browser URL of the web viewer in ``sink`` (alone or in a :class:`MultiSink`)."""
+    if isinstance(sink, WebViewerSink):
+        return sink.url
+    if isinstance(sink, MultiSink):
+        for child in sink.sinks:
+            url = web_viewer_url(child)
+            if url is not None:
+                return url
+    return None
