@@ -10,13 +10,16 @@ precomputed reference array into "measurement in, torques out" for period i:
    regressor sees the input the drive will really apply (``record_applied``);
 3. update cheap running metrics of the tracking error e(i) = y(i) − y_m(i) and the inputs.
 
-No I/O, no clocks, no allocation beyond the law's own output array.
+No I/O, no clocks, no allocation beyond the law's own output. A law that has
+``step_list(y, y_m_ahead) -> list[float]`` (e.g. :class:`hil.adaptive.mracs.NDelayMracs`) is
+called through it and :meth:`Controller.step_list` never builds a numpy array; :meth:`step`
+and :attr:`Controller.last_u` give the same values as arrays.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,9 +124,17 @@ class Controller:
         self._sum_du2 = 0.0
         self._count = 0
         self.clamped_periods = 0
-        self.last_u: FloatArray = np.zeros(self.n)
         #: The last output as a list of floats (what the loop sends; no numpy conversion).
+        #: Do not mutate it (it may be the law's own list).
         self.last_u_list: list[float] = [0.0] * self.n
+        self._law_step_list: Callable[[float, float], list[float]] | None = getattr(
+            law, "step_list", None
+        )
+
+    @property
+    def last_u(self) -> FloatArray:
+        """The last output as an array, shape (n,) (a new array from :attr:`last_u_list`)."""
+        return np.array(self.last_u_list, dtype=float)
 
     # ---------------------------------------------------------------- reference
     @property
@@ -153,17 +164,31 @@ class Controller:
             The n sub-period inputs to send (input units), clamped and, with
             ``quantize_mnm``, on the mN·m grid.
         """
+        return np.array(self.step_list(i, y))
+
+    def step_list(self, i: int, y: float) -> list[float]:
+        """:meth:`step` returning the inputs as a list of floats (also :attr:`last_u_list`).
+
+        Do not mutate the returned list.
+        """
         k = i + self.delay_periods
         ref = self._ref_list
-        u = self.law.step(y, (ref[k] if k <= self._last else ref[-1]) + self._offset)
-        ul: list[float] = u.tolist()
+        last = self._last
+        offset = self._offset
+        y_m_ahead = (ref[k] if k <= last else ref[-1]) + offset
+        law_step = self._law_step_list
+        if law_step is not None:
+            ul = law_step(y, y_m_ahead)
+        else:
+            ul = self.law.step(y, y_m_ahead).tolist()
         lim = self.torque_limit_nm
         quant = self.quantize_mnm
         # Fast path: nothing to clamp or round (checked with two C-level calls).
         if quant or (lim is not None and (max(ul) > lim or min(ul) < -lim)):
+            out = list(ul)
             changed = False
             clamped = False
-            for j, v in enumerate(ul):
+            for j, v in enumerate(out):
                 w = v
                 if lim is not None:
                     if w > lim:
@@ -173,18 +198,17 @@ class Controller:
                 if quant and w - w == 0.0:  # finite
                     w = _round_mnm(w)
                 if w != v:
-                    ul[j] = w
+                    out[j] = w
                     changed = True
             if changed:
-                u = np.array(ul)
-                self.law.record_applied(ul)
+                ul = out
+                self.law.record_applied(out)
             if clamped:
                 self.clamped_periods += 1
-        self.last_u = u
         self.last_u_list = ul
         # ------------------------------------------------------------ metrics
         if i >= self.metric_start and (self.metric_end is None or i < self.metric_end):
-            e = y - ((ref[i] if i <= self._last else ref[-1]) + self._offset)
+            e = y - ((ref[i] if i <= last else ref[-1]) + offset)
             self._sum_e2 += e * e
             if abs(e) > self._max_e:
                 self._max_e = abs(e)
@@ -199,7 +223,7 @@ class Controller:
                     prev = cur
                 self._sum_du2 += acc
             self._max_u = mu
-        return u
+        return ul
 
     def record_applied(self, u_applied: Sequence[float]) -> None:
         """Tell the law the plant got ``u_applied`` instead of the last output (miss or clamp)."""

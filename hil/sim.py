@@ -37,6 +37,7 @@ import numpy as np
 from drivers.units import COUNTS_PER_REV, RAD_PER_COUNT
 from firmware_sim.motor import MotorPlant
 from hil.adaptive.base import ControlLaw, FloatArray
+from hil.adaptive.mracs import NDelayMracs
 from hil.config import RunConfig
 from hil.controller import Controller
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit, plant_tf
@@ -152,7 +153,8 @@ def simulate(
     law : ControlLaw, optional
         Use this law instead of building one from the configuration.
     record_estimates : bool
-        Record θ̂ and trace P every period (costs a ``telemetry()`` call per period).
+        Record θ̂ and trace P every period (for :class:`~hil.adaptive.mracs.NDelayMracs` a
+        reference to the estimator's θ list per period; other laws: a ``telemetry()`` call).
 
     Returns
     -------
@@ -201,23 +203,35 @@ def simulate(
         else None
     )
 
-    ys: list[float] = []
-    us: list[list[float]] = []
-    ths: list[list[float]] = []
-    tps: list[float] = []
+    ys: list[float] = [0.0] * num_periods
+    us: list[list[float]] = [[]] * num_periods
     theta0, _ = _estimates(law)
     p = len(theta0)
     rec = record_estimates and p > 0
+    # θ̂ and trace P: an NDelayMracs estimator publishes a new θ list on every update and never
+    # mutates it, so a reference per period is a record (scaled to eq. 36 units after the run,
+    # the same products as its telemetry()); other laws go through telemetry().
+    mracs = law if isinstance(law, NDelayMracs) else None
+    rls = mracs.rls if mracs is not None else None
+    raw_rec = rec and rls is not None
+    ths: list[list[float]] = [[]] * (num_periods if raw_rec else 0)
+    tps: list[float] = [0.0] * (num_periods if raw_rec else 0)
+    ths_tel: list[list[float]] = []
+    tps_tel: list[float] = []
+    tel_rec = rec and not raw_rec
     telemetry = law.telemetry
     max_y = cfg.sim.max_abs_y
     max_u = cfg.sim.max_abs_u
     diverged = ""
     torque_dist = 0.0
-    step = ctrl.step
+    add_torque = False
+    step = ctrl.step_list
     advance = plant.advance
     encoder = plant.encoder_counts if isinstance(plant, MotorPlant) else None
     output = plant.output
     noise_list = noise.tolist() if noise is not None else None
+    clamp_drive = wire and math.isfinite(drive_limit)
+    periods = num_periods
     t0 = time.perf_counter()
     for i in range(num_periods):
         # ---- measurement y(i)
@@ -235,17 +249,20 @@ def simulate(
             diverged = (
                 f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} at t = {i * period_s:g} s"
             )
+            periods = i
             break
-        ys.append(y)
+        ys[i] = y
         # ---- control
-        step(i, y)
-        u_list = ctrl.last_u_list
-        us.append(u_list)
-        if rec:
+        u_list = step(i, y)
+        us[i] = u_list
+        if raw_rec:
+            ths[i] = rls.theta  # type: ignore[union-attr]
+            tps[i] = rls.trace_p  # type: ignore[union-attr]
+        elif tel_rec:
             tel = telemetry()
-            ths.append(np.asarray(tel["theta"], dtype=float).tolist())
+            ths_tel.append(np.asarray(tel["theta"], dtype=float).tolist())
             tp = tel.get("trace_p")
-            tps.append(math.nan if tp is None else float(np.asarray(tp)))
+            tps_tel.append(math.nan if tp is None else float(np.asarray(tp)))
         big = sum(map(abs, u_list))
         if not big <= max_u:
             big = max(abs(v) if v == v else math.inf for v in u_list)
@@ -253,6 +270,7 @@ def simulate(
                 diverged = (
                     f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} at t = {i * period_s:g} s"
                 )
+                periods = i + 1
                 break
         # ---- plant over [iT, (i+1)T)
         if i == change_i and change is not None:
@@ -262,25 +280,36 @@ def simulate(
             torque_dist = dist.torque_nm
             if is_motor:
                 plant.set_load_torque(torque_dist)  # type: ignore[union-attr]
+            else:
+                add_torque = bool(torque_dist)
         if transport:
             pending.append(u_list)
             applied = pending.pop(0)
         else:
             applied = u_list
-        if wire:
+        if clamp_drive and (max(applied) > drive_limit or min(applied) < -drive_limit):
             applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
-        if torque_dist and not is_motor:
+        if add_torque:
             applied = [v + torque_dist for v in applied]
         advance(applied)
     wall = time.perf_counter() - t0
 
-    periods = len(us)
-    y_arr = np.asarray(ys[:periods], dtype=float)
+    del ys[periods:]
+    del us[periods:]
+    if raw_rec:
+        del ths[periods:]
+        del tps[periods:]
+        assert mracs is not None
+        scale = np.array(mracs.estimate_scale, dtype=np.float64)
+        th_arr = np.asarray(ths, dtype=float).reshape(periods, p) * scale
+        tp_arr = np.asarray(tps, dtype=float)
+    else:
+        th_arr = np.asarray(ths_tel, dtype=float).reshape(len(ths_tel), p)
+        tp_arr = np.asarray(tps_tel, dtype=float)
+    y_arr = np.asarray(ys, dtype=float)
     u_arr = np.asarray(us, dtype=float).reshape(periods, n)
     ym = ref[:periods].copy()
     t = np.arange(periods, dtype=np.float64) * period_s
-    th_arr = np.asarray(ths, dtype=float).reshape(len(ths), p)
-    tp_arr = np.asarray(tps, dtype=float)
     m = ctrl.metrics()
     theta_final, _ = _estimates(law)
     motor = cfg.plant.preset is not None

@@ -41,10 +41,10 @@ holds s·b_jk; θ in telemetry is always in the units of eq. (36).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from itertools import repeat
 from operator import add, mul
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
@@ -180,6 +180,252 @@ def max_zero_radius(b: Sequence[float]) -> float:
     if not all(math.isfinite(x) for x in b[: deg + 1]):
         return math.inf
     return float(np.max(np.abs(np.roots(np.asarray(b[: deg + 1], dtype=float)))))
+
+
+def _lit(x: float) -> str:
+    """A float as an exact Python literal (repr round-trips), parenthesized."""
+    return f"({float(x)!r})"
+
+
+def _dot0(coeffs: Sequence[str], values: Sequence[str]) -> str:
+    """``sum(map(mul, coeffs, values))`` as straight-line code: same operations, same order.
+
+    ``sum`` of floats starts from the int 0, i.e. computes ((0.0 + c0 v0) + c1 v1) + ...
+    """
+    terms = [f"{c} * {v}" for c, v in zip(coeffs, values, strict=False)]
+    return "(0.0 + " + " + ".join(terms) + ")" if terms else "0"
+
+
+_FastStep = Callable[["NDelayMracs", float, float], list[float]]
+
+
+def _fast_step(law: NDelayMracs) -> _FastStep | None:
+    """Straight-line code for :meth:`NDelayMracs.step_list` of this law's structure, or None.
+
+    Built for the common configurations (adaptive with the fused RLS update, m = 0, no
+    computational delay, no Ω or Ω with real zeros); everything fixed at construction
+    (B_jL/s, A*, B*, the Ω-design constants, the normalization) is a literal, every signal
+    a local. It performs exactly the floating-point operations of the generic code
+    (:meth:`NDelayMracs._step_generic`, :meth:`NDelayMracs._update_controller`,
+    :meth:`NDelayMracs._compensators_real`) in the same order, so both give identical
+    floats (``sum`` of a map becomes ``0.0 + a + b ...``); tests/test_perf_equivalence.py
+    checks them against each other. Rare paths (first period, non-finite data, a frozen
+    estimator) run the generic code. The controller design (44), (33) is cached keyed on the
+    identity of ``_ctrl_theta`` and written back to the generic attributes only when they are
+    read (``_design_stale``).
+    """
+    rls = law.rls
+    if rls is None or rls._fused is None or law.m != 0 or law.d_c != 0:
+        return None
+    if law._omega_roots and not law._real_omega:
+        return None
+    n, nd, d = law.n, law.nd, law.delay_periods
+    shared = law.shared_b_n
+    n_b = 1 if shared else n
+    size = nd + n_b
+    len_u, len_w, len_y = law._len_u, law._len_w, law._len_y
+    len_ym, len_v, len_d, len_g = law._len_ym, law._len_v, law._len_d, law._len_g
+    a_st = law.a_star
+    a_pad = law._a_star_pad
+    b_st = law.b_star
+    g0 = law._g0
+    L: list[str] = ["def fast(self, y, y_m_ahead):"]
+
+    def emit(line: str, ind: int = 1) -> None:
+        L.append("    " * ind + line)
+
+    emit("y = float(y)")
+    emit("y_m_ahead = float(y_m_ahead)")
+    emit("rls = self.rls")
+    emit("if y - y != 0.0 or y_m_ahead - y_m_ahead != 0.0 or rls.frozen or not self._started:")
+    emit("return self._step_generic(y, y_m_ahead)", 2)
+    # 1. commit the applied inputs, filter by B_jL / s
+    emit("pend = self._pending")
+    emit("W = self._w")
+    emit("if pend is not None:")
+    emit("".join(f"p{j}, " for j in range(n)) + "= pend", 2)
+    emit("U = self._u", 2)
+    for j in range(n):
+        emit(f"uh = U[{j}]", 2)
+        olds = [f"o{k}" for k in range(len_u)]
+        emit("".join(f"{o}, " for o in olds) + "= uh", 2)
+        new_u = [f"p{j}", *olds[: len_u - 1]]
+        for k in range(len_u - 1, -1, -1):
+            emit(f"uh[{k}] = {new_u[k]}", 2)
+        bl = [_lit(x) for x in law._bl_norm[j]]
+        emit(f"wn = {_dot0(bl, new_u)}", 2)
+        emit(f"wh = W[{j}]", 2)
+        for k in range(len_w - 1, 0, -1):
+            emit(f"wh[{k}] = wh[{k - 1}]", 2)
+        emit("wh[0] = wn", 2)
+    # 2. regressor (37) and the estimator
+    emit("yh = self._y")
+    ys = [f"y{k}" for k in range(len_y)]
+    emit("".join(f"{v}, " for v in ys) + "= yh")
+    xi = [f"-y{k}" for k in range(nd)]
+    if shared:
+        xi.append("(0.0 + " + " + ".join(f"W[{j}][{d - 1}]" for j in range(n)) + ")")
+    else:
+        xi += [f"W[{j}][{d - 1}]" for j in range(n)]
+    emit("self.prediction_error = rls._fused(rls, y, [" + ", ".join(xi) + "])")
+    emit("est = rls.theta")
+    emit("redesign = est is not self._est_seen")
+    emit("if redesign:")
+    emit("self._est_seen = est", 2)
+    emit("".join(f"e{k}, " for k in range(size)) + "= est", 2)
+    fe = law._from_est
+    emit("theta = [" + ", ".join(f"e{k} * {_lit(fe[k])}" for k in range(size)) + "]", 2)
+    emit("self._theta_cur = theta", 2)
+    # histories of y and y_m
+    new_y = ["y", *ys[: len_y - 1]]
+    for k in range(len_y - 1, -1, -1):
+        emit(f"yh[{k}] = {new_y[k]}")
+    emit("ymh = self._ym")
+    yms = [f"m{k}" for k in range(len_ym)]
+    emit("".join(f"{v}, " for v in yms) + "= ymh")
+    new_ym = ["y_m_ahead", *yms[: len_ym - 1]]
+    for k in range(len_ym - 1, -1, -1):
+        emit(f"ymh[{k}] = {new_ym[k]}")
+    emit(f"self.mr_error = y - {new_ym[d]}")
+    # 3. guard (m = 0: b_j0 != 0 and finite) and redesign
+    emit("if redesign:")
+    bs = [f"theta[{k}]" for k in range(nd, size)]
+    emit("bsum = (0.0 + " + " + ".join(bs) + ")", 2)
+    emit("ok = " + " and ".join(f"{b} != 0.0" for b in bs) + " and bsum - bsum == 0.0", 2)
+    emit("self.unstable_zero = not ok", 2)
+    emit("if not ok:", 2)
+    emit("self.unstable_zero_events += 1", 3)
+    emit("if ok or self.on_unstable_zero == 'flag':", 2)
+    emit("self._ctrl_theta = theta", 3)
+    emit("self._design_stale = True", 3)
+    # controller design from _ctrl_theta, cached on its identity
+    ds = [f"D{k}" for k in range(len_d)]
+    lbs = [f"lb{k}" for k in range(d + len(b_st) - 1)] if d >= 2 else []
+    gs = [f"g{j}_{i}" for j in range(n) for i in range(len_g)] if law._omega_roots else []
+    bns = [f"bn{j}" for j in range(n)]
+    fd = ds + lbs + gs + bns + ["gbad"]
+    emit("ct = self._ctrl_theta")
+    emit("if ct is self._fd_src:")
+    emit("".join(f"{v}, " for v in fd) + "= self._fd", 2)
+    emit("else:")
+    emit("".join(f"c{k}, " for k in range(size)) + "= ct", 2)
+    a_names = [f"c{k}" for k in range(nd)]
+    for j in range(n):
+        emit(f"bn{j} = c{nd if shared else nd + j}", 2)
+    if d == 1:
+        for k in range(len_d):
+            emit(
+                f"D{k} = {_lit(a_pad[k + 1])} - {a_names[k]}"
+                if k < nd
+                else f"D{k} = {_lit(a_pad[k + 1] - 0.0)}",
+                2,
+            )
+    else:
+        size_r = d + len_d
+        for k in range(size_r):
+            emit(f"rem{k} = {_lit(a_pad[k])}", 2)
+        for k in range(d):
+            emit(f"l{k} = rem{k}", 2)
+            js = range(min(nd, size_r - k - 1))
+            if js:
+                emit(f"if l{k} != 0.0:", 2)
+                for j in js:
+                    emit(f"rem{k + 1 + j} = rem{k + 1 + j} - l{k} * {a_names[j]}", 3)
+        for k in range(len_d):
+            emit(f"D{k} = rem{d + k}", 2)
+        for t in range(len(lbs)):
+            emit(f"lb{t} = 0.0", 2)
+        for i in range(d):
+            for k2, bc in enumerate(b_st):
+                emit(f"lb{i + k2} = lb{i + k2} + l{i} * {_lit(bc)}", 2)
+    emit("gbad = False", 2)
+    if law._omega_roots:
+        # eq. (33) closed form at each real zero x_k of Ω (see _compensators_real)
+        ind = 2
+        q = len(law._rx)
+        for k, x in enumerate(law._rx):
+            for j in range(n):
+                if x == 1.0:
+                    emit(f"bat{k}_{j} = 0.0 + bn{j}", ind)
+                else:
+                    emit(f"bat{k}_{j} = 0.0 * {_lit(x)} + bn{j}", ind)
+            ip = law._rinvp[k]
+            emit(
+                f"den{k} = " + _dot0([f"bat{k}_{j}" for j in range(n)], [_lit(v) for v in ip]), ind
+            )
+            emit(f"if den{k} == 0.0 or den{k} - den{k} != 0.0:", ind)
+            emit("gbad = True", ind + 1)
+            emit("else:", ind)
+            ind += 1
+            emit(f"cc{k} = {_lit(law._rnum[k])} / den{k}", ind)
+            for j in range(n):
+                emit(
+                    f"tau{k}_{j} = (cc{k} * bat{k}_{j} - {_lit(law._rg0[k][j])}) * {_lit(ip[j])}",
+                    ind,
+                )
+        for j in range(n):
+            for i in range(len_g):
+                expr = _lit(law._g0_pad[j][i])
+                for k in range(q):
+                    expr = f"({expr} + {_lit(law._rq_pad[j][k][i])} * tau{k}_{j})"
+                emit(f"g{j}_{i} = {expr}", ind)
+        # values for the unpacking when gbad (never used then)
+        emit("if gbad:", 2)
+        emit("".join(f"{v}, " for v in gs) + f"= {(0.0,) * len(gs)!r}", 3)
+    emit("self._fd = (" + ", ".join(fd) + ",)", 2)
+    emit("self._fd_src = ct", 2)
+    # 4. model reference law (43)
+    emit("vh = self._v")
+    vs = [f"v{k}" for k in range(len_v)]
+    emit("".join(f"{v}, " for v in vs) + "= vh")
+    acc = _dot0([_lit(x) for x in a_st], new_ym) + " - " + _dot0(ds, new_y)
+    emit(f"acc = {acc}")
+    if d >= 2:
+        emit(f"acc -= {_dot0(lbs[1:], vs)}")
+        emit("v = acc / lb0")
+    else:
+        lb_c = law._lb
+        if law._lb_tail:
+            emit(f"acc -= {_dot0([_lit(x) for x in lb_c[1:]], vs)}")
+        emit(f"v = acc / {_lit(lb_c[0])}")
+    new_v = ["v", *vs[: len_v - 1]]
+    for k in range(len_v - 1, -1, -1):
+        emit(f"vh[{k}] = {new_v[k]}")
+    emit("self.v = v")
+    # 5. feedforward zero assignment (42), m = 0: u_j = (G_j v) / b_j0
+    for j in range(n):
+        g0s = _dot0([_lit(x) for x in g0[j]], new_v)
+        if law._omega_roots:
+            emit("if gbad:")
+            emit(f"s{j} = {g0s}", 2)
+            emit("else:")
+            emit(f"s{j} = {_dot0([f'g{j}_{i}' for i in range(len_g)], new_v)}", 2)
+        else:
+            emit(f"s{j} = {g0s}")
+    emit("lim = self.input_limit")
+    emit("sat = False")
+    for j in range(n):
+        emit(f"u{j} = s{j} / bn{j}")
+        emit(f"if u{j} > lim:")
+        emit(f"u{j} = lim", 2)
+        emit("sat = True", 2)
+        emit(f"elif u{j} < -lim:")
+        emit(f"u{j} = -lim", 2)
+        emit("sat = True", 2)
+        emit(f"elif u{j} != u{j}:")
+        emit(f"u{j} = 0.0", 2)
+        emit("sat = True", 2)
+    emit("self.saturated = sat")
+    emit("u = [" + ", ".join(f"u{j}" for j in range(n)) + "]")
+    emit("self.u = u")
+    emit("self._pending = u")
+    emit("self.periods += 1")
+    emit("return u")
+    namespace: dict[str, object] = {}
+    exec("\n".join(L), namespace)  # built from integers and float literals only
+    fn = cast(_FastStep, namespace["fast"])
+    fn.__doc__ = "\n".join(L)  # the generated source, for inspection
+    return fn
 
 
 class NDelayMracs:
@@ -385,7 +631,11 @@ class NDelayMracs:
         self._lb = _poly_mul([1.0] + [0.0] * (self.delay_periods - 1), b_st)
         self._lb_tail = self._lb[1:]
         self._from_est = [1.0 / c for c in self._to_est]
+        self._fd_src: list[float] | None = None
+        self._fd: tuple[float | bool, ...] = ()
+        self._design_stale = False
         self.reset()
+        self._fast = _fast_step(self)
 
     # ------------------------------------------------------------------ factories
     @classmethod
@@ -708,6 +958,7 @@ class NDelayMracs:
         self.unstable_zero_events = 0
         self.nonfinite_inputs = 0
         self.periods = 0
+        self._fd_src = None
         self._update_controller(list(self._theta0))
 
     def _update_controller(self, theta: list[float]) -> None:
@@ -738,6 +989,12 @@ class NDelayMracs:
         self._D = dd
         self._bn = b_n
         self._g = self._compensators(b_n)
+        self._design_stale = False
+
+    def _sync_design(self) -> None:
+        """Bring L, D̂, G_j, B̂_jN up to date after fast steps (they follow ``_ctrl_theta``)."""
+        if self._design_stale:
+            self._update_controller(self._ctrl_theta)
 
     def _split_b(self, theta: list[float]) -> list[list[float]]:
         """B̂_1N..B̂_nN from θ (the same list n times with ``shared_b_n``)."""
@@ -777,6 +1034,23 @@ class NDelayMracs:
         ndarray, shape (n,)
             u_1(i)..u_n(i), limited to ``input_limit``.
         """
+        return np.array(self.step_list(y, y_m_ahead))
+
+    def step_list(self, y: float, y_m_ahead: float) -> list[float]:
+        """:meth:`step` returning a list of floats (no numpy conversion; do not mutate it).
+
+        Runs the generated straight-line step when this law's structure has one (see
+        :func:`_fast_step`), otherwise the generic code; both give identical floats.
+        """
+        fast = self._fast
+        if fast is not None:
+            return fast(self, y, y_m_ahead)
+        return self._step_generic(y, y_m_ahead)
+
+    def _step_generic(self, y: float, y_m_ahead: float) -> list[float]:
+        """The reference implementation of :meth:`step_list` (any structure)."""
+        if self._design_stale:
+            self._update_controller(self._ctrl_theta)
         n = self.n
         nd = self.nd
         m1 = self.m + 1
@@ -874,9 +1148,9 @@ class NDelayMracs:
         self.u = u
         self._pending = u
         self.periods += 1
-        return np.array(u)
+        return u
 
-    def _nonfinite_input(self) -> FloatArray:
+    def _nonfinite_input(self) -> list[float]:
         """A NaN/inf measurement or reference: zero input, histories untouched, estimator frozen.
 
         With ``on_nonfinite="raise"`` raises :class:`hil.errors.EstimatorError` instead so the
@@ -893,7 +1167,7 @@ class NDelayMracs:
         self.u = u
         self._pending = u
         self.saturated = True
-        return np.zeros(self.n)
+        return list(u)
 
     def record_applied(self, u_applied: Sequence[float] | FloatArray) -> None:
         """Replace the inputs last returned by :meth:`step` with what the plant really got.
@@ -917,6 +1191,15 @@ class NDelayMracs:
         return list(map(mul, self.rls.theta, self._from_est))
 
     @property
+    def estimate_scale(self) -> list[float]:
+        """Factors from the estimator's coordinates to eq. (36): θ = rls.theta ⊙ scale, a copy.
+
+        ``rls.theta`` is replaced (never mutated) on every update, so a recorder may keep a
+        reference per period and scale after the run (what :func:`hil.sim.simulate` does).
+        """
+        return list(self._from_est)
+
+    @property
     def controller_theta(self) -> list[float]:
         """The parameters the control law is currently designed from (eq. 36 units), a copy.
 
@@ -927,11 +1210,13 @@ class NDelayMracs:
     @property
     def compensators(self) -> list[list[float]]:
         """The G_j in use (ascending powers of z^-1), a copy."""
+        self._sync_design()
         return [list(g) for g in self._g]
 
     @property
     def diophantine(self) -> tuple[list[float], list[float]]:
         """(L, D̂) in use (eq. 44), copies."""
+        self._sync_design()
         return list(self._L), list(self._D)
 
     def telemetry(self) -> Mapping[str, TelemetryValue]:

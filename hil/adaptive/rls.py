@@ -63,53 +63,114 @@ P0Like = float | Sequence[float] | Sequence[Sequence[float]] | FloatArray
 #: Largest parameter count for which the update runs as unrolled scalar code.
 UNROLL_MAX = 12
 
-_Front = Callable[
-    [list[float], list[list[float]], Sequence[float], float], tuple[float, float, list[float]]
-]
-_ThetaUpd = Callable[[list[float], list[float], float], list[float]]
-_PUpd = Callable[[list[list[float]], list[float], float, float], tuple[list[list[float]], float]]
+_Update = Callable[["Rls", float, Sequence[float]], float]
 
 
 @functools.cache
-def _unrolled(size: int) -> tuple[_Front, _ThetaUpd, _PUpd]:
-    """Straight-line scalar code for eqs. (38)-(41) with ``size`` parameters.
+def _fused(size: int, bounded: tuple[int, ...]) -> _Update:
+    """Straight-line scalar code for the whole of :meth:`Rls.update` with ``size`` parameters.
 
     The interpreter overhead per arithmetic operation is what a 4-6 parameter RLS costs in
-    Python; unrolling the loops (generated once per size, like :func:`collections.namedtuple`
-    does) roughly halves it. The generic list code in :meth:`Rls.update` is the reference;
-    a test checks both agree.
+    Python; one generated function (built once per size and set of projected entries, like
+    :func:`collections.namedtuple` does) with every entry of θ, P and Pξ in a local roughly
+    halves it. It performs exactly the operations of the generic list code in
+    :meth:`Rls.update`, in the same order (eqs. 38-41, dead zone, band, projection), so both
+    give identical floats; a test checks they agree. ``x - x != 0.0`` is the finiteness test
+    (true exactly for inf and NaN).
     """
     ks = range(size)
     xs = "".join(f"x{k}, " for k in ks)
     ts = "".join(f"t{k}, " for k in ks)
-    qs = "".join(f"q{k}, " for k in ks)
     rows = "".join(f"r{k}, " for k in ks)
-    src = [f"def front(th, p, xi, y):\n    {xs}= xi\n    {ts}= th\n    {rows}= p"]
+    ln = [
+        "def update(self, y, xi):",
+        f"    {xs}= xi",
+        "    theta = self.theta",
+        f"    {ts}= theta",
+        "    p = self.p",
+        f"    {rows}= p",
+    ]
     for r in ks:
-        src.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
+        ln.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
     for r in ks:
-        src.append(f"    q{r} = " + " + ".join(f"a{r}_{c} * x{c}" for c in ks))
-    src.append("    eps = y - (" + " + ".join(f"t{k} * x{k}" for k in ks) + ")")
-    src.append("    xpx = " + " + ".join(f"x{k} * q{k}" for k in ks))
-    src.append(f"    return eps, xpx, [{qs}]")
-    src.append(f"def theta_upd(th, q, g):\n    {ts}= th\n    {qs}= q")
-    src.append("    return [" + ", ".join(f"t{k} + q{k} * g" for k in ks) + "]")
-    src.append(f"def p_upd(p, q, c, inv):\n    {qs}= q\n    {rows}= p")
+        ln.append(f"    q{r} = " + " + ".join(f"a{r}_{c} * x{c}" for c in ks))
+    ln += [
+        "    eps = y - (" + " + ".join(f"t{k} * x{k}" for k in ks) + ")",
+        "    xpx = " + " + ".join(f"x{k} * q{k}" for k in ks),
+        "    self.epsilon = eps",
+        "    if self.frozen:",
+        "        return eps",
+        "    if eps - eps != 0.0:",
+        "        self._nonfinite('non-finite measurement or regressor')",
+        "        return eps",
+        "    if xpx - xpx != 0.0:",
+        "        self._nonfinite('regressor too large: xi^T P xi overflows')",
+        "        return eps",
+        "    in_dead_zone = abs(eps) <= self.dead_zone",
+        "    moved = not in_dead_zone",
+        "    if in_dead_zone:",
+        "        self.dead_zone_hits += 1",
+        "    else:",
+        "        g = eps / (1.0 + xpx)",
+    ]
+    for k in ks:
+        ln.append(f"        t{k} = t{k} + q{k} * g")
+    ln += [
+        "        s = " + " + ".join(f"t{k}" for k in ks),
+        "        if s - s != 0.0:",
+        "            self._nonfinite('non-finite parameter estimate')",
+        "            return eps",
+        "    if self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance):",
+        "        lam1 = self.lambda1",
+        "        lam2 = self.lambda2",
+        "        c = lam2 / (lam1 + lam2 * xpx)",
+        "        inv = 1.0 / lam1",
+    ]
     for r in ks:
-        src.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
-        src.append(f"    cq{r} = c * q{r}")
+        ln.append(f"        cq{r} = c * q{r}")
+    for r in ks:
+        ln.append(f"        d{r} = (a{r}_{r} - cq{r} * q{r}) * inv")
     out_rows = []
     for r in ks:
-        out_rows.append("[" + ", ".join(f"(a{r}_{c} - cq{r} * q{c}) * inv" for c in ks) + "]")
-    src.append("    new = [" + ", ".join(out_rows) + "]")
-    src.append("    return new, " + " + ".join(f"new[{k}][{k}]" for k in ks))
+        out_rows.append(
+            "["
+            + ", ".join(f"d{r}" if c == r else f"(a{r}_{c} - cq{r} * q{c}) * inv" for c in ks)
+            + "]"
+        )
+    ln += [
+        "        new_p = [" + ", ".join(out_rows) + "]",
+        "        trace = " + " + ".join(f"d{k}" for k in ks),
+        "        if trace - trace != 0.0:",
+        "            self._nonfinite('non-finite covariance')",
+        "            return eps",
+        "        if trace > self.trace_max or trace < self.trace_min:",
+        "            new_p, trace = self._band(new_p, trace)",
+        "    else:",
+        "        new_p = p",
+        "        trace = self.trace_p",
+        "    if moved:",
+    ]
+    if bounded:
+        ln += ["        lo = self._lo", "        hi = self._hi"]
+        for k in bounded:
+            ln += [
+                f"        if t{k} < lo[{k}]:",
+                f"            t{k} = lo[{k}]",
+                "            self.projection_events += 1",
+                f"        elif t{k} > hi[{k}]:",
+                f"            t{k} = hi[{k}]",
+                "            self.projection_events += 1",
+            ]
+    ln += [
+        "        self.theta = [" + ", ".join(f"t{k}" for k in ks) + "]",
+        "    self.p = new_p",
+        "    self.trace_p = trace",
+        "    self.updates += 1",
+        "    return eps",
+    ]
     namespace: dict[str, object] = {}
-    exec("\n".join(src), namespace)  # the source is built from integers only
-    return (
-        cast(_Front, namespace["front"]),
-        cast(_ThetaUpd, namespace["theta_upd"]),
-        cast(_PUpd, namespace["p_upd"]),
-    )
+    exec("\n".join(ln), namespace)  # the source is built from integers only
+    return cast(_Update, namespace["update"])
 
 
 def _as_matrix(p0: P0Like, size: int) -> list[list[float]]:
@@ -233,7 +294,9 @@ class Rls:
         self._bounded = [k for k in range(size) if math.isfinite(lo[k]) or math.isfinite(hi[k])]
         self._project = bool(self._bounded)
         self._p_moves = self.lambda2 != 0.0 or self.lambda1 != 1.0
-        self._kernels = _unrolled(size) if unroll and size <= UNROLL_MAX else None
+        self._fused: _Update | None = (
+            _fused(size, tuple(self._bounded)) if unroll and size <= UNROLL_MAX else None
+        )
         trace0 = sum(self._p0[k][k] for k in range(size))
         if not self.trace_min <= trace0 <= self.trace_max:
             raise ConfigError(f"p0: trace {trace0} outside the band [{trace_min}, {trace_max}]")
@@ -291,23 +354,21 @@ class Rls:
         EstimatorError
             Only with ``on_nonfinite="raise"``, on non-finite data or results.
         """
+        fused = self._fused
+        if fused is not None:
+            return fused(self, y, xi)
         size = self.size
         theta = self.theta
         p = self.p
-        kernels = self._kernels
-        if kernels is not None:
-            eps, xpx, pxi = kernels[0](theta, p, xi, y)
-        else:
-            eps = y - sum(map(mul, theta, xi))
+        eps = y - sum(map(mul, theta, xi))
         self.epsilon = eps
         if self.frozen:
             return eps
         if not math.isfinite(eps):
             self._nonfinite("non-finite measurement or regressor")
             return eps
-        if kernels is None:
-            pxi = [sum(map(mul, row, xi)) for row in p]
-            xpx = sum(map(mul, xi, pxi))
+        pxi = [sum(map(mul, row, xi)) for row in p]
+        xpx = sum(map(mul, xi, pxi))
         if not math.isfinite(xpx):
             self._nonfinite("regressor too large: xi^T P xi overflows")
             return eps
@@ -316,10 +377,7 @@ class Rls:
         if in_dead_zone:
             self.dead_zone_hits += 1
         else:
-            if kernels is not None:
-                new_theta = kernels[1](theta, pxi, eps / (1.0 + xpx))
-            else:
-                new_theta = list(map(add, theta, map(mul, pxi, repeat(eps / (1.0 + xpx)))))
+            new_theta = list(map(add, theta, map(mul, pxi, repeat(eps / (1.0 + xpx)))))
             # a sum is non-finite iff an entry is (or the estimate overflows): one cheap test
             if not math.isfinite(sum(new_theta)):
                 self._nonfinite("non-finite parameter estimate")
@@ -329,20 +387,17 @@ class Rls:
         update_p = self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance)
         if update_p:
             c = lam2 / (lam1 + lam2 * xpx)
-            if kernels is not None:
-                new_p, trace = kernels[2](p, pxi, c, 1.0 / lam1)
-            else:
-                # row r of P - c (Pξ)(Pξ)ᵀ is row_r - (c q_r) q, all inner loops in C
-                new_p = [
-                    list(map(sub, row, map(mul, pxi, repeat(c * qr))))
-                    for row, qr in zip(p, pxi, strict=True)
-                ]
-                if lam1 != 1.0:
-                    inv1 = 1.0 / lam1
-                    new_p = [list(map(mul, row, repeat(inv1))) for row in new_p]
-                trace = 0.0
-                for k in range(size):
-                    trace += new_p[k][k]
+            # row r of P - c (Pξ)(Pξ)ᵀ is row_r - (c q_r) q, all inner loops in C
+            new_p = [
+                list(map(sub, row, map(mul, pxi, repeat(c * qr))))
+                for row, qr in zip(p, pxi, strict=True)
+            ]
+            if lam1 != 1.0:
+                inv1 = 1.0 / lam1
+                new_p = [list(map(mul, row, repeat(inv1))) for row in new_p]
+            trace = 0.0
+            for k in range(size):
+                trace += new_p[k][k]
             if not math.isfinite(trace):
                 self._nonfinite("non-finite covariance")
                 return eps

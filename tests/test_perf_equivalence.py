@@ -1,0 +1,229 @@
+"""The fast paths give exactly the floats of the reference code (no behaviour change).
+
+* :func:`hil.adaptive.mracs._fast_step` (generated straight-line NDelayMracs step) against
+  :meth:`NDelayMracs._step_generic` (the reference implementation of eqs. 37-44, 33, 42);
+* the fused RLS update (``Rls(unroll=True)``) against the generic list code (eqs. 38-41);
+* :func:`hil.sim.simulate` with its direct θ record and :meth:`Controller.step_list` against
+  the same run through the ControlLaw protocol only (``step`` -> ndarray, ``telemetry()``).
+
+Tolerance: none. Every comparison is ``==`` on Python floats or ``np.array_equal``, because
+both paths perform the same IEEE operations in the same order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
+from hil.adaptive.mracs import DD_MOTOR_INERTIA_KG_M2, NDelayMracs
+from hil.adaptive.rls import Rls
+from hil.config import load_config
+from hil.sim import simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+
+_CASES: dict[str, dict[str, Any]] = {
+    "dd_d1": {"dead_zone_rad": 0.0},
+    "dd_d2": {"dead_zone_rad": 0.0, "delay_periods": 2},
+    "dd_dead_zone": {"dead_zone_rad": 2e-5},
+    "dd_no_omega": {"dead_zone_rad": 0.0, "omega": None},
+    "dd_shared": {"dead_zone_rad": 0.0, "shared_b_n": True, "delay_periods": 2},
+    "dd_n3_d2": {"dead_zone_rad": 0.0, "n": 3, "delay_periods": 2},
+    "dd_two_zero_omega": {"dead_zone_rad": 0.0, "omega": (1.0, -1.5, 0.5)},
+    "dd_forgetting_band": {
+        "dead_zone_rad": 0.0,
+        "lambda1": 0.9,
+        "trace_max": 0.5,
+        "delay_periods": 2,
+    },
+    "dd_saturating": {"dead_zone_rad": 0.0, "torque_limit_nm": 0.05},
+}
+
+
+def _state(law: NDelayMracs) -> dict[str, Any]:
+    rls = law.rls
+    assert rls is not None
+    return {
+        "theta": law.theta,
+        "p": rls.p,
+        "trace_p": rls.trace_p,
+        "epsilon": rls.epsilon,
+        "counters": (
+            rls.updates,
+            rls.dead_zone_hits,
+            rls.band_events,
+            rls.projection_events,
+            rls.nonfinite_events,
+            rls.frozen,
+        ),
+        "controller_theta": law.controller_theta,
+        "compensators": law.compensators,
+        "diophantine": law.diophantine,
+        "signals": (
+            law.v,
+            law.u,
+            law.mr_error,
+            law.prediction_error,
+            law.saturated,
+            law.unstable_zero,
+            law.unstable_zero_events,
+            law.periods,
+        ),
+        "histories": (law._y, law._ym, law._v, law._u, law._w),
+    }
+
+
+def _drive(law: NDelayMracs, steps: int, seed: int) -> list[list[float]]:
+    """A closed loop on a double integrator (the DD motor's rigid body, d - 1 periods of
+    transport delay) with noise, missed setpoints now and then (the law is told the held
+    value), and one NaN measurement near the end."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps + 3) * 0.002
+    ref = 0.3 * np.sin(2 * math.pi * 1.3 * t) + 0.1 * np.sign(np.sin(2 * math.pi * 0.7 * t))
+    ym = ref.tolist()
+    noise = (2e-5 * rng.standard_normal(steps + 3)).tolist()
+    pos, vel = 0.0, 0.0
+    inv_j = 1.0 / (1.5 * DD_MOTOR_INERTIA_KG_M2)
+    sub = 0.002 / law.n
+    outs = []
+    d = law.delay_periods
+    queue = [[0.0] * law.n for _ in range(d - 1)]
+    for i in range(steps):
+        y = pos + noise[i]
+        if i == steps - 50:
+            y = math.nan
+        u = law.step_list(y, ym[i + d])
+        outs.append(list(u))
+        applied = list(u)
+        if i % 37 == 11:
+            applied = [applied[-1]] * law.n  # a missed setpoint: the drive holds the last value
+            law.record_applied(applied)
+        queue.append(applied)
+        for uj in queue.pop(0):
+            acc = uj * inv_j - 2.0 * vel
+            pos += vel * sub + 0.5 * acc * sub * sub
+            vel += acc * sub
+    return outs
+
+
+@pytest.mark.parametrize("case", sorted(_CASES))
+def test_generated_step_equals_generic_step(case: str) -> None:
+    kw = _CASES[case]
+    fast = NDelayMracs.dd_motor(inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, **kw)
+    ref = NDelayMracs.dd_motor(inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, **kw)
+    assert fast._fast is not None  # the fast path really is under test
+    ref._fast = None
+    steps = 1500
+    out_fast = _drive(fast, steps, seed=3)
+    out_ref = _drive(ref, steps, seed=3)
+    assert out_fast == out_ref
+    assert _state(fast) == _state(ref)
+    assert fast.rls is not None and fast.rls.updates > steps // 2  # it really adapted
+    # after reset both start again identically
+    fast.reset()
+    ref.reset()
+    assert _drive(fast, 200, seed=4) == _drive(ref, 200, seed=4)
+    assert _state(fast) == _state(ref)
+
+
+def test_generated_step_holds_the_last_safe_design_like_the_reference() -> None:
+    # An estimate with b_20 = 0 cannot be cancelled by (42): the zero guard fails and, with
+    # on_unstable_zero = "hold", both paths keep controlling with the last safe design.
+    kw: dict[str, Any] = {
+        "n": 2,
+        "delay_periods": 1,
+        "nd": 2,
+        "b_l": [[1.0, 3.0], [3.0, 1.0]],
+        "a_star": [1.0, -1.4, 0.49],
+        "theta0": [-2.0, 1.0, 1.0, 0.5],
+        "p0": 0.1,
+    }
+    fast = NDelayMracs(**kw)
+    ref = NDelayMracs(**kw)
+    assert fast._fast is not None
+    ref._fast = None
+    for law in (fast, ref):
+        law.step_list(0.0, 0.1)
+        law.record_applied([0.0, 0.0])
+        law.rls.theta = [-2.0, 1.0, 0.0, 0.5]  # type: ignore[union-attr]
+    for i in range(20):
+        assert fast.step_list(0.01 * i, 0.1) == ref.step_list(0.01 * i, 0.1)
+    assert _state(fast) == _state(ref)
+    assert fast.unstable_zero_events > 0
+
+
+def test_fused_rls_update_equals_generic_code_exactly() -> None:
+    # eqs. (38)-(41) with dead zone, forgetting, covariance band and projection
+    rng = np.random.default_rng(5)
+    for size in (1, 4, 7):
+        lo = [-math.inf] * size
+        lo[-1] = 0.05
+        kw: dict[str, Any] = {
+            "lambda1": 0.95,
+            "trace_min": 0.5 * size,
+            "trace_max": 10.0 * size,
+            "theta_min": lo,
+            "dead_zone": 0.02,
+        }
+        fast = Rls([0.1] * size, 2.0, **kw)
+        slow = Rls([0.1] * size, 2.0, unroll=False, **kw)
+        assert fast._fused is not None and slow._fused is None
+        theta_true = rng.normal(size=size)
+        theta_true[-1] = -0.5  # outside the projection bound: projection events
+        for _ in range(400):
+            xi = [float(x) for x in rng.normal(size=size)]
+            y = float(np.dot(theta_true, xi)) + 0.05 * float(rng.normal())
+            assert fast.update(y, xi) == slow.update(y, xi)
+            assert fast.theta == slow.theta and fast.p == slow.p
+            assert fast.trace_p == slow.trace_p
+        for attr in ("updates", "dead_zone_hits", "band_events", "projection_events"):
+            assert getattr(fast, attr) == getattr(slow, attr), attr
+        assert fast.projection_events > 0 and fast.dead_zone_hits > 0 and fast.band_events > 0
+        eps_fast = fast.update(math.nan, [0.0] * size)
+        eps_slow = slow.update(math.nan, [0.0] * size)
+        assert math.isnan(eps_fast) and math.isnan(eps_slow)
+        assert fast.frozen and slow.frozen and fast.theta == slow.theta
+
+
+class _ProtocolOnly:
+    """Hides everything but the ControlLaw protocol (ndarray steps, telemetry())."""
+
+    def __init__(self, law: ControlLaw) -> None:
+        self._law = law
+        self.n = law.n
+        self.delay_periods = law.delay_periods
+
+    def step(self, y: float, y_m_ahead: float) -> FloatArray:
+        return self._law.step(y, y_m_ahead)
+
+    def record_applied(self, u_applied: Sequence[float]) -> None:
+        self._law.record_applied(u_applied)
+
+    def reset(self) -> None:
+        self._law.reset()
+
+    def telemetry(self) -> Mapping[str, TelemetryValue]:
+        return self._law.telemetry()
+
+
+@pytest.mark.parametrize("example", ["dd_motor_mracs.toml", "dd_motor_wire.toml"])
+def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
+    from hil.factory import build_law
+
+    cfg = load_config(ROOT / "examples" / example)
+    cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, dead_zone=0.0))
+    fast = simulate(cfg, duration_s=1.5)
+    slow = simulate(cfg, duration_s=1.5, law=_ProtocolOnly(build_law(cfg)))
+    for name in ("y", "u", "theta", "trace_p", "error"):
+        assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+    assert fast.theta.shape == (fast.periods, 4)
+    assert fast.summary()["rms_error"] == slow.summary()["rms_error"]
+    assert fast.theta_final == slow.theta_final
+    assert fast.theta_final == fast.theta[-1].tolist()
