@@ -55,9 +55,10 @@ _SPARE_BUFFERS = 3
 _POLL_S = 0.02
 
 #: The flusher sleeps this long between its Rerun calls (each holds the GIL for ~30-40 µs
-#: per 500-row column). ``sleep(0)`` is not enough: it releases the GIL but usually takes
-#: it back before a waiting control thread is scheduled, which then waits for the whole
-#: switch interval (5 ms by default). A real sleep leaves the GIL to the control thread.
+#: per 500-row column). ``sleep(0)`` releases the GIL but can take it back before a
+#: waiting control thread has been scheduled, which then waits up to the switch interval
+#: (5 ms by default); a real sleep leaves the GIL to it. In an interleaved A/B run this
+#: cut the added wake-latency p99 from ~330 to ~180 µs (tools/bench_telemetry.py --ab).
 _YIELD_S = 50e-6
 
 
