@@ -12,10 +12,17 @@ The first line on stdout names the endpoint to connect to, machine-readable, the
     ENDPOINT socketcand 127.0.0.1 40123 vcan0
     ENDPOINT socketcan vcan0
 
-(``ENDPOINT <python-can interface> <channel...>``). SIGINT/SIGTERM (or ``--duration`` of control
-time) stop it: torque off, a final Status frame, then one line ``COUNTERS {json}`` with the
-firmware, emulator and fault-injection counters, and exit code 0. Exit code 2: bad options.
-``hil emulate`` is the same command.
+(``ENDPOINT <python-can interface> <channel...>``). With ``--monitor`` the second line names a
+socketcand watch point on 127.0.0.1 that sees every frame of the drive's link (both
+directions; watchers cannot inject), so python-can's tools can watch a pty run::
+
+    MONITOR socketcand 127.0.0.1 40124 vcan0
+    python -m can.logger -i socketcand -c vcan0 --bus-kwargs host=127.0.0.1 port=40124
+
+SIGINT/SIGTERM (or ``--duration`` of control time) stop it: torque off, a final Status frame
+(the pty endpoint waits, bounded, until the host has read it before closing), then one line
+``COUNTERS {json}`` with the firmware, emulator and fault-injection counters, and exit code 0.
+Exit code 2: bad options. ``hil emulate`` is the same command.
 """
 
 from __future__ import annotations
@@ -27,7 +34,6 @@ import math
 import signal
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
@@ -78,6 +84,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bus.add_argument("--port", type=int, default=0,
                      help="socketcand TCP port on 127.0.0.1 (default: any free port)")
     bus.add_argument("--node", type=int, default=1, help="drive node id 0..15 (default 1)")
+    bus.add_argument("--monitor", action="store_true",
+                     help="also copy every frame of the link to a socketcand watch point on "
+                          "127.0.0.1 (printed as 'MONITOR socketcand 127.0.0.1 PORT vcan0' "
+                          "after the ENDPOINT line), for python -m can.logger / can.viewer")
+    bus.add_argument("--monitor-port", type=int, default=0,
+                     help="TCP port of the --monitor watch point (default: any free port)")
 
     drive = parser.add_argument_group("drive")
     drive.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime")
@@ -99,9 +111,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     drive.add_argument("--slip-after-s", type=float, default=None,
                        help="realtime: if the emulator itself stalls longer than this, shift "
                             "its schedule instead of bursting overdue periods (default: strict)")
-    drive.add_argument("--linger-s", type=float, default=0.5,
-                       help="after torque-off, keep the transport open this long so the host "
-                            "can read the last Status (a pty drops unread data on close)")
     drive.add_argument("--no-gc-freeze", action="store_true",
                        help="keep Python's cyclic garbage collector running during the run")
 
@@ -216,17 +225,28 @@ def _validate(args: argparse.Namespace) -> str | None:
         return f"--torque-limit-nm must be > 0, got {args.torque_limit_nm}"
     if args.duration is not None and not args.duration > 0.0:
         return f"--duration must be > 0, got {args.duration}"
+    if not 0 <= args.monitor_port <= 65_535:
+        return f"--monitor-port must be 0..65535, got {args.monitor_port}"
     return None
 
 
-def _linger(bus: can.BusABC, linger_s: float) -> None:
-    """Keep the bus open ``linger_s`` (reading and dropping frames) before closing it."""
-    deadline = time.monotonic() + max(linger_s, 0.0)
-    while (remaining := deadline - time.monotonic()) > 0.0:
-        try:
-            bus.recv(min(remaining, 0.05))
-        except (OSError, can.CanError, HilError):
-            return
+MONITOR_CHANNEL = "vcan0"
+
+
+def _add_monitor(
+    bus: can.BusABC, port: int, extra: list[Any]
+) -> tuple[can.BusABC, str]:
+    """Wrap ``bus`` so every frame is copied to a socketcand hub; return it and its address.
+
+    The hub is appended to ``extra`` (closed after the bus).
+    """
+    from drivers.transports import SocketcandHub, TappedBus
+
+    hub = SocketcandHub(host="127.0.0.1", port=port, channel=MONITOR_CHANNEL)
+    extra.append(hub)
+    tapped = TappedBus(bus, hub.local_bus(listen=False))
+    host, bound = hub.address
+    return tapped, f"socketcand {host} {bound} {MONITOR_CHANNEL}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -258,6 +278,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"firmware_sim: error: cannot open transport {args.transport!r}: {err}",
               file=sys.stderr)
         return EXIT_FAULT
+    monitor: str | None = None
+    if args.monitor:
+        try:
+            bus, monitor = _add_monitor(bus, args.monitor_port, extra)
+        except (OSError, can.CanError, HilError) as err:
+            print(f"firmware_sim: error: cannot serve the monitor: {err}", file=sys.stderr)
+            bus.shutdown()
+            for obj in extra:
+                obj.close()
+            return EXIT_FAULT
     emulator = Emulator(
         bus, firmware, pace=args.pace, guard_s=args.guard_s,
         lockstep_timeout_s=args.lockstep_timeout_s, idle_period_s=args.idle_period_s,
@@ -270,6 +300,8 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"ENDPOINT {endpoint}", flush=True)
+    if monitor is not None:
+        print(f"MONITOR {monitor}", flush=True)
     code = EXIT_OK
     freeze = not args.no_gc_freeze
     if freeze:  # this process is the drive: no collector pauses mid-run (frames hold no cycles)
@@ -297,8 +329,7 @@ def run(args: argparse.Namespace) -> int:
             "encoder_counts": int(firmware.plant.encoder_counts()),
         }
         try:
-            _linger(bus, args.linger_s)
-            bus.shutdown()
+            bus.shutdown()  # a pty endpoint drains (bounded) what the host has not read yet
         finally:
             for obj in extra:
                 obj.close()

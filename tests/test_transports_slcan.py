@@ -7,6 +7,7 @@ Every wait is bounded by a recv timeout; nothing sleeps.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -300,6 +301,62 @@ def test_shutdown_wakes_blocked_receiver_and_is_idempotent() -> None:
     ep.shutdown()
     with pytest.raises(TransportClosed):
         ep.send(_std(0x1, b""))
+
+
+def test_shutdown_drains_unread_output_before_closing() -> None:
+    """Closing a pty discards unread data: shutdown first waits until the host read it all."""
+    ep = SlcanPtyEndpoint(drain_timeout_s=30.0)
+    host = _open_host(ep)
+    frames = [_std(0x031, i.to_bytes(2, "little") + b"\x5a" * 6) for i in range(300)]
+    closer = threading.Thread(target=ep.shutdown)
+    try:
+        for msg in frames:
+            ep.send(msg)
+        assert ep.unread_bytes > 0  # the host has not read anything yet
+        closer.start()  # shutdown now blocks in drain() until the host has read it all
+        got = [host.recv(RECV_S) for _ in frames]
+        assert all(_same_frame(a, b) for a, b in zip(got, frames, strict=True))
+        closer.join(RECV_S)
+        assert not closer.is_alive()
+        assert ep.counters.shutdown_unread_bytes == 0
+    finally:
+        ep.shutdown()
+        with contextlib.suppress(can.CanError, OSError):  # its "C" meets a closed pty
+            host.shutdown()
+
+
+def test_shutdown_drain_is_bounded_and_counts_what_is_lost() -> None:
+    """A host that never reads delays shutdown by at most ``drain_timeout_s``; loss counted."""
+    ep = SlcanPtyEndpoint(drain_timeout_s=0.05)
+    host = _open_host(ep)
+    msg = _std(0x041, b"\x01" * 8)
+    try:
+        for _ in range(10):
+            ep.send(msg)
+        t0 = time.monotonic()
+        ep.shutdown()
+        assert time.monotonic() - t0 < RECV_S
+        line = len(encode_frame(msg))
+        # the 10 frames, plus at most the adapter's replies to the host's open commands
+        assert 10 * line <= ep.counters.shutdown_unread_bytes <= 10 * line + 16
+    finally:
+        with contextlib.suppress(can.CanError, OSError):
+            host.shutdown()
+
+
+def test_shutdown_does_not_wait_for_a_host_that_closed_the_channel() -> None:
+    """After the host's ``C`` nothing more will be read: no drain wait, nothing counted."""
+    ep = SlcanPtyEndpoint(drain_timeout_s=30.0)
+    host = _open_host(ep)
+    try:
+        ep.send(_std(0x041, b"\x02" * 8))
+        host.shutdown()  # python-can sends "C" and closes the serial port unread
+        t0 = time.monotonic()
+        ep.shutdown()
+        assert time.monotonic() - t0 < RECV_S and not ep.is_open
+        assert ep.counters.shutdown_unread_bytes == 0
+    finally:
+        ep.shutdown()
 
 
 # ---------------------------------------------------------------- cross-process

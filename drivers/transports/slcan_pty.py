@@ -9,7 +9,9 @@ appear on the host as received frames, frames the host transmits come out of
 :meth:`SlcanPtyEndpoint.recv`. The endpoint plays the adapter's firmware: it answers the
 configuration commands python-can sends (``C``, ``Sn``, ``O``/``L``, ``V``, ``N``, ``F``,
 ``Z``, ...) with ``\\r`` (ok) or BELL (error), and, like a closed adapter, passes no frames
-while the host has not opened the channel.
+while the host has not opened the channel. Closing a pty discards what the host has not read
+yet, so :meth:`SlcanPtyEndpoint.shutdown` first waits (bounded) until the host has read
+everything sent, e.g. the emulator's final torque-off Status.
 
 The endpoint has no thread of its own. Host input (commands and frames) is parsed in chunks
 whenever the emulator calls :meth:`~can.BusABC.recv` or :meth:`send`, so an emulator that is
@@ -18,6 +20,7 @@ waiting for setpoints is also answering the adapter protocol.
 
 from __future__ import annotations
 
+import array
 import collections
 import contextlib
 import fcntl
@@ -58,6 +61,7 @@ _BELL = b"\a"
 _FRAME_LETTERS = frozenset(b"tTrRdDbB")
 _MAX_LINE = 256  # longest legal line: "B" + 8 + 1 + 128 + 4 = 142 bytes
 _READ_CHUNK = 65536
+_FLIP_SETTLE_S = 0.001  # written bytes reach the slave's input queue within this (flip buffer)
 
 # Lawicel "F" status bits.
 _F_DATA_OVERRUN = 0x08
@@ -84,6 +88,8 @@ class SlcanCounters:
     tx_timeouts: int = 0
     #: frames dropped (both ways) because the host's ``Sn`` bit rate differs from the bus
     bitrate_drops: int = 0
+    #: output bytes the host had not read when shutdown gave up draining (lost on close)
+    shutdown_unread_bytes: int = 0
 
 
 class SlcanPtyEndpoint(can.BusABC):
@@ -107,6 +113,9 @@ class SlcanPtyEndpoint(can.BusABC):
     rx_queue_frames : int
         Bound on parsed host frames waiting for the emulator; beyond it frames are dropped
         and the data-overrun status bit is set.
+    drain_timeout_s : float
+        Longest time :meth:`shutdown` waits for the host to read what was sent (closing a
+        pty discards unread data); see :meth:`drain`.
     link : str or os.PathLike or None
         If given, a symbolic link created at this path to the pty slave (a stable name for
         configuration files, like ``/dev/serial/by-id/...``); replaced if it is already a
@@ -131,15 +140,19 @@ class SlcanPtyEndpoint(can.BusABC):
         ack_frames: bool = True,
         send_timeout_s: float = 0.0,
         rx_queue_frames: int = 4096,
+        drain_timeout_s: float = 0.5,
         link: str | os.PathLike[str] | None = None,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
         if bitrate not in SLCAN_BITRATES.values():
             raise ValueError(f"bitrate {bitrate} has no slcan Sn code")
-        if send_timeout_s < 0 or rx_queue_frames < 1:
-            raise ValueError("send_timeout_s must be >= 0 and rx_queue_frames >= 1")
+        if send_timeout_s < 0 or rx_queue_frames < 1 or not drain_timeout_s >= 0:
+            raise ValueError(
+                "send_timeout_s and drain_timeout_s must be >= 0 and rx_queue_frames >= 1"
+            )
         self.bitrate = bitrate
+        self.drain_timeout_s = drain_timeout_s
         self.ack_frames = ack_frames
         self.send_timeout_s = send_timeout_s
         self.counters = SlcanCounters()
@@ -511,10 +524,66 @@ class SlcanPtyEndpoint(can.BusABC):
         """The pty master, readable when the host has written something."""
         return self._master
 
+    @property
+    def unread_bytes(self) -> int:
+        """Output bytes the host has not read yet (kernel pty queue plus our own backlog)."""
+        count = array.array("i", [0])
+        try:
+            fcntl.ioctl(self._slave, termios.FIONREAD, count, True)
+        except OSError:
+            return len(self._tx_backlog)
+        return count[0] + len(self._tx_backlog)
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until the host has read everything sent so far, or has closed the channel.
+
+        Host input keeps being served meanwhile (frames are queued for :meth:`recv`, a ``C``
+        ends the wait: a closed adapter reads nothing more). Written bytes reach the slave's
+        input queue through the kernel's flip buffer a little later, so an empty queue counts
+        only when it is still empty a millisecond later.
+
+        Parameters
+        ----------
+        timeout_s : float
+            Upper bound on the wait, seconds.
+
+        Returns
+        -------
+        bool
+            Whether nothing is left unread (or the host closed the channel).
+        """
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        empty_since: float | None = None
+        while not self._closed:
+            self._flush_backlog()
+            self._poll_drain()
+            if not self._open:
+                return True
+            now = time.monotonic()
+            if self.unread_bytes == 0:
+                if empty_since is None:
+                    empty_since = now
+                elif now - empty_since >= _FLIP_SETTLE_S:
+                    return True
+            else:
+                empty_since = None
+            left = deadline - now
+            if left <= 0.0:
+                return False
+            # woken early by host input (e.g. its "C"); otherwise re-check the queue
+            select.select([self._master], [], [], min(left, _FLIP_SETTLE_S))
+        return False
+
     def shutdown(self) -> None:
-        """Close the pty (the host then sees an I/O error); safe to call more than once."""
+        """Drain pending output (:meth:`drain`, at most ``drain_timeout_s``), close the pty.
+
+        The host then sees an I/O error. Output still unread after the drain is lost and
+        counted (:attr:`SlcanCounters.shutdown_unread_bytes`). Safe to call more than once.
+        """
         if self._closed:
             return
+        if not self.drain(self.drain_timeout_s):
+            self.counters.shutdown_unread_bytes += self.unread_bytes
         super().shutdown()
         self._closed = True
         with contextlib.suppress(OSError):

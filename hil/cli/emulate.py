@@ -1,7 +1,8 @@
 """``hil emulate``: run the drive-firmware emulator as its own process on a chosen bus.
 
 The same command as ``python -m firmware_sim`` (same options, same ``ENDPOINT`` line on
-stdout, same exit codes); see :mod:`firmware_sim.__main__`.
+stdout, with ``--monitor`` a ``MONITOR socketcand 127.0.0.1 PORT vcan0`` line after it, same
+exit codes); see :mod:`firmware_sim.__main__`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ def register(subparsers: Any) -> None:
         "emulate",
         help="run the drive emulator (firmware + motor) on a pty, socketcand or CAN interface",
         description="Run the drive-firmware emulator as its own process. Prints "
-        "'ENDPOINT <interface> <channel...>' on the first stdout line.",
+        "'ENDPOINT <interface> <channel...>' on the first stdout line; with --monitor, "
+        "'MONITOR socketcand 127.0.0.1 PORT vcan0' (a watch point for python -m can.logger / "
+        "can.viewer) on the second.",
     )
     add_arguments(parser)
     parser.set_defaults(func=run)

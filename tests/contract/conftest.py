@@ -274,7 +274,7 @@ def _start_lockstep(options: DriveOptions) -> DriveUnderTest:
 def _start_pty(options: DriveOptions) -> DriveUnderTest:
     cmd = [sys.executable, "-m", "firmware_sim", "--transport", "pty", "--pace", "lockstep",
            "--lockstep-timeout-s", repr(LOCKSTEP_TIMEOUT_S), "--idle-period-s",
-           repr(options.period_s), "--linger-s", "0", *options.cli()]
+           repr(options.period_s), *options.cli()]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
     lines: queue.Queue[str] = queue.Queue()
