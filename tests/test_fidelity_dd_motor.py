@@ -45,7 +45,10 @@ def test_section7_dead_zone_in_degrees_lets_the_example_adapt(name: str) -> None
     rad (104 counts) it exceeds every prediction error: θ̂ never moves. With the degree
     reading the estimate moves (b̂ by > 10 %) and the example tracks better than the same law
     with adaptive = false over the metric window (measured 2.0e-4 vs 3.05e-4 rad direct,
-    4.5e-4 vs 4.9e-4 rad over the wire), within 1e-3 rad."""
+    4.5e-4 vs 4.9e-4 rad over the wire), within 1e-3 rad, with the input bounded by 5 N·m
+    (1/6 of rated). It is burstier, though: the friction-biased low gain estimate raises the
+    loop gain (period-to-period RMS change of u_1: 0.29 vs 0.02 N·m direct, 0.46 vs 0.24 over
+    the wire; not asserted, documented in the examples)."""
     cfg = _cfg(name)
     dz = cfg.estimator.dead_zone
     assert dz == pytest.approx(math.radians(0.001), rel=1e-4)
@@ -61,6 +64,7 @@ def test_section7_dead_zone_in_degrees_lets_the_example_adapt(name: str) -> None
     assert np.max(moved) > 0.1
     assert ada.rms_error < 0.95 * fixed.rms_error
     assert ada.max_abs_error < 1e-3
+    assert ada.max_abs_u < 5.0
 
 
 @pytest.mark.parametrize("scale", [0.2, 5.0])

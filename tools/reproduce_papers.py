@@ -5,7 +5,10 @@ Runs every ``examples/*.toml`` (full configured duration), writes ``out/papers/r
 run, ``out/papers/<name>.png`` with output vs reference, tracking error and the sub-period
 inputs — the three panels of Mizuno Fig. 2/4 and Sogo Figs. 5–6. Comparison figures overlay
 the runs the papers compare: Mizuno Fig. 2 (n = 2 vs n = 3), the robustness run (adaptive vs
-PD), the naive MRAC against the MRACS on plant (49), and Sogo with vs without the filter.
+the same MRACS with fixed gains vs PD), the naive MRAC against the MRACS on plant (49), and Sogo
+with vs without the filter. ``results.md`` ends with the differences from the papers, their
+figures computed from the runs (units of the section-7 dead zone and P(0), Fig. 2's n = 2 vs
+n = 3 ordering, the Sogo estimates).
 
 Usage: .venv/bin/python tools/reproduce_papers.py [--out out/papers] [--only NAME ...]
 """
@@ -21,9 +24,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 
 from hil.config import load_config
+from hil.design.ndelay import ndelay_model
 from hil.errors import HilError
+from hil.factory import plant_tf
 from hil.sim import SimResult, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,6 +43,7 @@ SOURCES = {
     "dd_motor_wire": "Mizuno 2007 sec. 7 design over the wire (d = 2)",
     "dd_motor_robust_adaptive": "robustness: 5x load inertia at 5 s, MRACS",
     "dd_motor_robust_pid": "robustness: 5x load inertia at 5 s, fixed-gain PD",
+    "dd_motor_robust_mracs_fixed": "robustness: 5x load inertia at 5 s, MRACS, adaptive = false",
     "sogo_with_filter": "Sogo sec. 5, Figs. 5-8 (with relocation filter)",
     "sogo_without_filter": "Sogo sec. 5, Fig. 9 (without the filter)",
     "demo": "hil demo configuration",
@@ -45,7 +52,11 @@ SOURCES = {
 COMPARISONS = {
     "mizuno_fig2_n2_vs_n3": ("mizuno_sec6_n2", "mizuno_sec6_n3"),
     "plant49_naive_vs_mracs": ("naive_mrac_plant49", "mizuno_sec6_n3"),
-    "robust_adaptive_vs_pid": ("dd_motor_robust_adaptive", "dd_motor_robust_pid"),
+    "robust_adaptive_vs_pid": (
+        "dd_motor_robust_adaptive",
+        "dd_motor_robust_mracs_fixed",
+        "dd_motor_robust_pid",
+    ),
     "sogo_with_vs_without_filter": ("sogo_with_filter", "sogo_without_filter"),
 }
 
@@ -95,6 +106,73 @@ def _plot_compare(title: str, runs: dict[str, SimResult], path: Path) -> None:
 
 def _fmt(x: float) -> str:
     return f"{x:.3g}"
+
+
+def _sogo_truth_after_change(path: Path) -> list[float]:
+    """α_1..α_3 of the changed plant's ZOH model behind the fixed relocation filter."""
+    cfg = load_config(path)
+    tf = plant_tf(cfg, changed=True)
+    model = ndelay_model(tf.num, tf.den, cfg.control.period_s, 1, 0.0)
+    return [float(x) for x in model.a[1:]]
+
+
+def _fidelity_notes(results: dict[str, SimResult]) -> str:
+    """Where the runs differ from the papers, with this run's figures (markdown)."""
+    out = ["", "## Differences from the papers", ""]
+    n2, n3 = results.get("mizuno_sec6_n2"), results.get("mizuno_sec6_n3")
+    if n2 is not None and n3 is not None:
+        ok = n3.rms_error < n2.rms_error
+        out.append(
+            f"- **Mizuno Fig. 2 (n = 3 tracks better than n = 2): "
+            f"{'reproduced' if ok else 'NOT reproduced'}.** RMS e over [10, 60) s: "
+            f"n = 2 {_fmt(n2.rms_error)}, n = 3 {_fmt(n3.rms_error)}. With the nominal "
+            "parameters fixed both n give the same error (3.20e-3 vs 3.27e-3: the B_je neglected "
+            "by the limiting-zero model at T = 0.03 dominate), so the ordering comes from the "
+            "adaptation and moves with what the paper leaves open (P(0), initial estimates, y_m; "
+            "λ2 = 0 makes eq. 41 a constant-gain gradient, P(i) = P(0)). Faster y_m favour n = 3 "
+            "but need |u| up to 3e4; P(0) from 0.01 to 100 keeps n = 2 ahead. Details in "
+            "`examples/mizuno_sec6_n3.toml`."
+        )
+    out.append(
+        "- **Mizuno section 7, units of δ = 0.001 and P(0) = 0.1 (not stated).** δ is read as "
+        "degrees: 0.001° = 1.745e-5 rad = 1.82 encoder counts, just above the quantisation part "
+        "of the prediction error (±2 counts); read as rad (104 counts) the estimator never "
+        "adapts. P(0) = 0.1·I acts on the law's normalized parameters (y in rad, b-regressor ≈ "
+        "u in N·m); in degrees its a-block would be 328 rad⁻², and its b-block depends on input "
+        "units the paper does not give."
+    )
+    for name in ("dd_motor_mracs", "dd_motor_wire"):
+        res = results.get(name)
+        if res is not None and len(res.theta):
+            b0 = [float(x) for x in res.theta[0][2:]]
+            b1 = [float(x) for x in res.theta_final[2:]]
+            out.append(
+                f"  - `{name}`: b̂_j0 {', '.join(map(_fmt, b0))} → {', '.join(map(_fmt, b1))} "
+                f"(1/J = {_fmt(1.0 / 23e-3)}): friction biases the rigid-body gain low; "
+                "tracking still improves over fixed gains (tests/test_fidelity_dd_motor.py)."
+            )
+    rob = [results.get(k) for k in COMPARISONS["robust_adaptive_vs_pid"]]
+    if all(r is not None for r in rob):
+        a, f, p = (r.rms_error for r in rob if r is not None)
+        out.append(
+            "- **Robustness (5x inertia at 5 s), RMS e after the step:** adaptive MRACS "
+            f"{_fmt(a)}, same MRACS with fixed gains {_fmt(f)}, PD {_fmt(p)} rad."
+        )
+    sogo = results.get("sogo_with_filter")
+    if sogo is not None and len(sogo.theta):
+        truth = _sogo_truth_after_change(ROOT / "examples" / "sogo_with_filter.toml")
+        est = [float(x) for x in sogo.theta_final[:3]]
+        err = float(np.max(np.abs(np.subtract(est, truth))))
+        out.append(
+            f"- **Sogo Figs. 7-8 (estimates converge): not reproduced.** Final α̂ "
+            f"[{', '.join(map(_fmt, est))}] vs the changed plant's [{', '.join(map(_fmt, truth))}] "
+            f"(max error {_fmt(err)}). The estimate is data-equivalent (it predicts the last pulse "
+            "period to ~2e-5 rad); the pulse train does not excite the loop persistently (the "
+            "error lies on the information matrix's weakest eigenvector) and λ1 = 0.98 forgets "
+            "within 0.5 s of 2 s flat segments (tests/test_fidelity_sogo.py). Tracking is not "
+            "affected."
+        )
+    return "\n".join(out) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "| max abs error | error units | max abs u | du_rms | diverged |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
-    (out / "results.md").write_text(header + "\n".join(rows) + "\n")
+    (out / "results.md").write_text(header + "\n".join(rows) + "\n" + _fidelity_notes(results))
     print(f"wrote {out / 'results.md'} and {len(results)} plots")
     return 0
 
