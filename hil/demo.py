@@ -43,29 +43,52 @@ def demo_config() -> RunConfig:
 class EmulatorProcess:
     """A running emulator child process and the endpoint it printed."""
 
-    process: subprocess.Popen[str]
+    process: subprocess.Popen[bytes]
     interface: str
     channel: str
     options: dict[str, object]
     counters_line: str | None = None
+    #: ``(host, port, channel)`` of the socketcand watch point (``monitor=True``), else None.
+    monitor: tuple[str, int, str] | None = None
+
+    def watch_command(self) -> str | None:
+        """A python-can command that shows the live bus, when there is a watch point."""
+        if self.monitor is None:
+            return None
+        host, port, channel = self.monitor
+        return (f"python -m can.viewer -i socketcand -c {channel} "
+                f"--bus-kwargs host={host} port={port} tcp_tune=True")
 
     def open_bus(self) -> can.BusABC:
         """Open the host's side of the endpoint with python-can."""
         return open_bus(self.interface, self.channel, **self.options)  # type: ignore[arg-type]
 
 
-def _read_line(proc: subprocess.Popen[str], deadline: float) -> str | None:
-    """One line of the child's stdout, or None at EOF / the deadline."""
-    assert proc.stdout is not None
-    fd = proc.stdout.fileno()
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return None
-        ready, _, _ = select.select([fd], [], [], remaining)
-        if ready:
-            line = proc.stdout.readline()
-            return line if line else None
+class _LineReader:
+    """Lines of a child's stdout with a deadline (select on the raw fd, our own buffer)."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._buf = b""
+
+    def line(self, deadline: float) -> str | None:
+        """The next line, or None at EOF or the deadline."""
+        while b"\n" not in self._buf:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            ready, _, _ = select.select([self._fd], [], [], remaining)
+            if ready:
+                chunk = os.read(self._fd, 4096)
+                if not chunk:
+                    return None
+                self._buf += chunk
+        line, _, self._buf = self._buf.partition(b"\n")
+        return line.decode(errors="replace")
+
+    def rest(self) -> str:
+        """What was read but not returned as a line yet."""
+        return self._buf.decode(errors="replace")
 
 
 def _parse_endpoint(line: str) -> tuple[str, str, dict[str, object]]:
@@ -85,13 +108,15 @@ def emulator_process(
     transport: str = "pty",
     pace: str = "realtime",
     extra_args: tuple[str, ...] = (),
+    monitor: bool = False,
     start_timeout_s: float = 20.0,
 ) -> Iterator[EmulatorProcess]:
     """Start ``python -m firmware_sim`` for the configured DD motor; stop it on exit.
 
-    The child prints ``ENDPOINT ...`` once its bus is up; this waits for it at most
-    ``start_timeout_s``. On exit the child gets SIGTERM (it removes torque and prints its
-    counters), then SIGKILL if it has not ended within 5 s.
+    The child prints ``ENDPOINT ...`` once its bus is up (and with ``monitor`` a
+    ``MONITOR socketcand HOST PORT CHANNEL`` watch point for python-can's tools); this waits
+    for them at most ``start_timeout_s``. On exit the child gets SIGTERM (it removes torque
+    and prints its counters), then SIGKILL if it has not ended within 5 s.
 
     Raises
     ------
@@ -111,16 +136,19 @@ def emulator_process(
         *(["--preset", cfg.plant.preset] if cfg.plant.preset else []),
         *(() if cfg.plant.friction else ("--no-friction",)),
         *(() if cfg.plant.current_lag else ("--no-current-lag",)),
+        *(("--monitor",) if monitor else ()),
         *extra_args,
     ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=None, text=True, env=env)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=None, bufsize=0, env=env)
+    assert proc.stdout is not None
+    reader = _LineReader(proc.stdout.fileno())
     handle: EmulatorProcess | None = None
     try:
         deadline = time.monotonic() + start_timeout_s
         endpoint = None
         while endpoint is None:
-            line = _read_line(proc, deadline)
+            line = reader.line(deadline)
             if line is None:
                 raise BusError(
                     f"the emulator printed no ENDPOINT within {start_timeout_s} s "
@@ -129,6 +157,13 @@ def emulator_process(
                 endpoint = line.strip()
         interface, channel, options = _parse_endpoint(endpoint)
         handle = EmulatorProcess(proc, interface, channel, options)
+        while monitor and handle.monitor is None:
+            line = reader.line(deadline)
+            if line is None:
+                raise BusError(f"the emulator printed no MONITOR line within {start_timeout_s} s")
+            if line.startswith("MONITOR "):
+                parts = line.split()
+                handle.monitor = (parts[2], int(parts[3]), parts[4])
         yield handle
     finally:
         if proc.poll() is None:
@@ -138,6 +173,7 @@ def emulator_process(
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate(timeout=5.0)
-        for line in (out or "").splitlines():
+        rest = reader.rest() + (out or b"").decode(errors="replace")
+        for line in rest.splitlines():
             if line.startswith("COUNTERS ") and handle is not None:
                 handle.counters_line = line[len("COUNTERS "):]

@@ -46,7 +46,12 @@ def _main(args: argparse.Namespace) -> int:
                                   recording_name="hil demo (lockstep)")
             extra["mode"] = "lockstep, in-process virtual bus"
         else:
-            with emulator_process(cfg, transport=args.transport) as emu:
+            with emulator_process(cfg, transport=args.transport,
+                                  monitor=args.transport == "pty") as emu:
+                watch = emu.watch_command()
+                if watch and not args.json:
+                    print(f"emulator on {emu.interface} {emu.channel}; watch the bus live with:\n"
+                          f"  {watch}", flush=True)
                 bus = emu.open_bus()
                 try:
                     outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
