@@ -111,7 +111,10 @@ def test_division_identity(a: np.ndarray, b: np.ndarray) -> None:
     assume(abs(ptrim(b)[-1]) >= 1e-3)
     q, r = pdivmod(a, b)
     assert r.size <= max(pdeg(b), 1)
-    assert pequal(padd(pmul(q, b), r), a, rtol=1e-7, atol=1e-9)
+    # Backward-error bound: rounding in q*b + r scales with |q||b|, which a small trailing
+    # coefficient of b (a big quotient, e.g. b = [2.1875, 0.002]) makes large next to |a|.
+    scale = np.abs(q).sum() * np.abs(b).sum() + np.abs(r).sum() + np.abs(a).sum()
+    assert np.max(np.abs(psub(padd(pmul(q, b), r), a))) <= 1e-12 * scale
 
 
 @settings(max_examples=60, deadline=None)
