@@ -100,6 +100,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     drive.add_argument("--host-heartbeat-timeout-s", type=float, default=None,
                        help="fault HOST_HEARTBEAT_LOST when an enabled drive hears no host "
                             "heartbeat for this long (default: off)")
+    drive.add_argument("--encoder-jump-limit-counts", type=int, default=None,
+                       help="fault ENCODER when two consecutive latched encoder counts differ "
+                            "by more than this (default: off)")
     drive.add_argument("--duration", type=float, default=None,
                        help="stop after this much control time, s (default: until a signal)")
     drive.add_argument("--lockstep-timeout-s", type=float, default=1.0,
@@ -225,6 +228,9 @@ def _validate(args: argparse.Namespace) -> str | None:
         return f"--torque-limit-nm must be > 0, got {args.torque_limit_nm}"
     if args.duration is not None and not args.duration > 0.0:
         return f"--duration must be > 0, got {args.duration}"
+    limit = args.encoder_jump_limit_counts
+    if limit is not None and limit < 1:
+        return f"--encoder-jump-limit-counts must be >= 1, got {limit}"
     if not 0 <= args.monitor_port <= 65_535:
         return f"--monitor-port must be 0..65535, got {args.monitor_port}"
     return None
@@ -271,6 +277,7 @@ def run(args: argparse.Namespace) -> int:
         torque_limit_nm=args.torque_limit_nm, watchdog_periods=args.watchdog_periods,
         faults=faults, plant_factory=factory,
         host_heartbeat_timeout_s=args.host_heartbeat_timeout_s,
+        encoder_jump_limit_counts=args.encoder_jump_limit_counts,
     )
     try:
         bus, endpoint, extra = _open_transport(args)

@@ -17,6 +17,10 @@ the frames to transmit. Timing contract (``DESIGN.md`` section 3, ``drivers/PROT
   sent with the ENABLED flag; only expected periods can miss. ``expected == applied + misses``.
 - After ``watchdog_periods`` consecutive misses the drive faults (WATCHDOG): torque off, latched
   until FAULT_RESET. DISABLED, FAULT and BOOT play zero torque.
+- With ``encoder_jump_limit_counts`` set, two consecutive latched encoder counts that differ by
+  more than it (an implausible jump: a glitch, not motion) fault the drive (ENCODER) at that
+  boundary; the Feedback still reports the latched count (``drivers/PROTOCOL.md``,
+  "Encoder glitches"). Off by default.
 - Every Command gets a Status reply; a command not allowed in the current state is refused with
   ``Result.WRONG_STATE`` and changes nothing; out-of-range arguments get ``Result.BAD_ARGUMENT``.
 
@@ -184,6 +188,8 @@ class FirmwareCounters:
     """Frames for other nodes or of drive-to-host types (not for us)."""
     faults: int = 0
     encoder_glitches: int = 0
+    encoder_jumps: int = 0
+    """Implausible encoder jumps detected (each faulted the drive with ENCODER)."""
 
     def as_dict(self) -> dict[str, int]:
         """All counters by name."""
@@ -220,6 +226,10 @@ class DriveFirmware:
         If set, an ENABLED drive that has not received a HeartbeatHost for longer than this
         (control time, counted from ENABLE or the last heartbeat) faults with
         HOST_HEARTBEAT_LOST. Off by default (hosts are not required to send heartbeats).
+    encoder_jump_limit_counts : int or None
+        If set, a latched encoder count differing from the previous one by more than this
+        faults the drive with ENCODER (a plausibility check: choose it above the largest
+        motion per period). Off by default.
     """
 
     def __init__(
@@ -235,6 +245,7 @@ class DriveFirmware:
         plant_factory: PlantFactory | None = None,
         max_torque_limit_nm: float = 32.767,
         host_heartbeat_timeout_s: float | None = None,
+        encoder_jump_limit_counts: int | None = None,
     ) -> None:
         if not 0 <= node_id <= MAX_NODE_ID:
             raise ValueError(f"node_id must be 0..{MAX_NODE_ID}, got {node_id}")
@@ -244,6 +255,12 @@ class DriveFirmware:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not 1 <= watchdog_periods <= 255:
             raise ValueError(f"watchdog_periods must be 1..255, got {watchdog_periods}")
+        if encoder_jump_limit_counts is not None and encoder_jump_limit_counts < 1:
+            raise ValueError(
+                f"encoder_jump_limit_counts must be >= 1, got {encoder_jump_limit_counts}"
+            )
+        self.encoder_jump_limit_counts = encoder_jump_limit_counts
+        self._last_counts: int | None = None  # encoder count latched at the last boundary
         self.node_id = node_id
         self.plant = plant
         self.plant_factory = plant_factory
@@ -514,6 +531,16 @@ class DriveFirmware:
             if glitch:
                 c.encoder_glitches += 1
                 counts += glitch
+        jump_limit = self.encoder_jump_limit_counts
+        if jump_limit is not None:
+            last, self._last_counts = self._last_counts, counts
+            if (
+                last is not None
+                and abs(counts - last) > jump_limit
+                and self.state != DriveState.FAULT
+            ):
+                c.encoder_jumps += 1
+                self._fault(FaultCode.ENCODER)
         c.periods += 1
 
         # Latch the double buffer for [iT, (i+1)T).

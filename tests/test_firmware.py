@@ -398,3 +398,69 @@ def test_configure_new_period_keeps_the_plant_state(kind: str) -> None:
     after = feedback(fw.on_period_boundary()).position_counts
     assert abs(after - before[2] - step / 2) <= 1  # half a 2 ms step in 1 ms
     assert fw.time_s == pytest.approx(0.002 * (fb.seq + 3) + 0.001)
+
+
+def test_implausible_encoder_jump_faults_encoder_and_reports_the_count() -> None:
+    """encoder_jump_limit_counts: motion up to the limit per period passes, a larger jump faults.
+
+    PROTOCOL.md "Encoder glitches": the Status (FAULT, ENCODER) goes out before the Feedback,
+    which carries the jumped count and the FAULT flag; torque is off from that boundary on.
+    """
+    fw = make(watchdog=100, encoder_jump_limit_counts=500)
+    fb = boot_enable(fw)
+    enc = plant(fw)
+    for _ in range(20):  # 500 counts per period is still plausible motion (|Δ| <= limit)
+        fw.on_frame(encode_setpoint(NODE, fb.seq, [1000, 1000, 1000]))
+        enc.counts += 500
+        fb = feedback(fw.on_period_boundary())
+        assert fw.state == DriveState.ENABLED and not fb.flags & FeedbackFlags.FAULT
+    fw.on_frame(encode_setpoint(NODE, fb.seq, [1000, 1000, 1000]))
+    enc.counts += 501
+    out = msgs(fw.on_period_boundary())
+    kinds = [type(m).__name__ for m in out]
+    assert kinds[:2] == ["Status", "Feedback"]
+    status, fb = out[0], out[1]
+    assert isinstance(status, Status) and isinstance(fb, Feedback)
+    assert (status.state, status.fault_code) == (DriveState.FAULT, FaultCode.ENCODER)
+    assert fb.flags & FeedbackFlags.FAULT and fb.position_counts == 20 * 500 + 501
+    assert fw.applied_torques_nm == (0.0, 0.0, 0.0)
+    assert fw.counters.encoder_jumps == fw.counters.faults == 1
+    feedback(fw.on_period_boundary())
+    assert plant(fw).periods[-1] == (0.0, 0.0, 0.0)  # the faulting period played no torque
+    # Latched until reset; the check keeps tracking the count meanwhile (no second fault).
+    enc.counts += 100
+    feedback(fw.on_period_boundary())
+    assert command(fw, Opcode.FAULT_RESET).result == Result.OK
+    assert command(fw, Opcode.ENABLE).result == Result.OK
+    fb = feedback(fw.on_period_boundary())
+    assert fw.state == DriveState.ENABLED and fw.counters.encoder_jumps == 1
+    fw.check_counters()
+
+
+def test_encoder_glitches_fault_only_beyond_the_jump_limit() -> None:
+    """Injected glitches of ±1000 counts: a 2000-count limit lets them through (a glitch and
+    the return from it differ by at most 2000); a 999-count limit faults at the first one."""
+    cfg = FaultConfig(seed=5, glitch_rate=0.3, glitch_counts=1000)
+    tolerant = make(watchdog=100, faults=FaultInjector(cfg), encoder_jump_limit_counts=2000)
+    fb = boot_enable(tolerant)
+    for _ in range(100):
+        tolerant.on_frame(encode_setpoint(NODE, fb.seq, [0, 0, 0]))
+        fb = feedback(tolerant.on_period_boundary())
+    assert tolerant.state == DriveState.ENABLED and tolerant.counters.encoder_glitches > 10
+    assert tolerant.counters.encoder_jumps == 0
+
+    strict = make(watchdog=100, faults=FaultInjector(cfg), encoder_jump_limit_counts=999)
+    positions = [feedback(strict.on_period_boundary()).position_counts]  # boot
+    command(strict, Opcode.ENABLE)
+    states = [strict.state]
+    while strict.state == DriveState.ENABLED and len(positions) < 100:
+        fb = feedback(strict.on_period_boundary())
+        positions.append(fb.position_counts)
+        states.append(strict.state)
+        strict.on_frame(encode_setpoint(NODE, fb.seq, [0, 0, 0]))
+    # the fault comes at the first latch more than 999 counts from the previous one
+    first_jump = next(k for k in range(1, len(positions))
+                      if abs(positions[k] - positions[k - 1]) > 999)
+    assert first_jump == len(positions) - 1 and DriveState.FAULT not in states[:-1]
+    assert (strict.state, strict.fault_code) == (DriveState.FAULT, FaultCode.ENCODER)
+    assert strict.counters.encoder_jumps == 1 and strict.counters.encoder_glitches >= 1

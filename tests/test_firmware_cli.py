@@ -40,6 +40,7 @@ def _close_host(bus: can.BusABC) -> None:
 @pytest.mark.parametrize("argv", [
     ["--node", "16"], ["--n", "0"], ["--period-s", "0"], ["--watchdog-periods", "0"],
     ["--tf-num", "1"], ["--pace", "fast"], ["--drop-rate", "2"], ["--bus-off", "3:1"],
+    ["--encoder-jump-limit-counts", "0"], ["--monitor-port", "70000"],
 ])
 def test_bad_options_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--transport", "virtual", *argv]) == 2
