@@ -214,7 +214,11 @@ class Controller:
                 self._max_e = abs(e)
             self._count += 1
             mu = max(self._max_u, max(ul), -min(ul))
-            if self.n > 1:
+            n = self.n
+            if n == 2:
+                du = ul[0] - ul[1]
+                self._sum_du2 += du * du  # = 0.0 + du * du of the loop below (du * du >= 0)
+            elif n > 1:
                 prev = ul[0]
                 acc = 0.0
                 for cur in ul[1:]:

@@ -27,6 +27,7 @@ Divergence: a non-finite or too large output (|y| > ``sim.max_abs_y``) or input
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -232,67 +233,77 @@ def simulate(
     noise_list = noise.tolist() if noise is not None else None
     clamp_drive = wire and math.isfinite(drive_limit)
     periods = num_periods
-    t0 = time.perf_counter()
-    for i in range(num_periods):
-        # ---- measurement y(i)
-        if wire:
-            if encoder is not None:
-                counts = encoder()
+    # The loop creates no reference cycles: the cyclic GC only costs time here (its passes
+    # over the growing records), so it is paused for the loop and restored after.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        t0 = time.perf_counter()
+        for i in range(num_periods):
+            # ---- measurement y(i)
+            if wire:
+                if encoder is not None:
+                    counts = encoder()
+                else:
+                    counts = math.floor(output() * _COUNTS_PER_RAD)
+                y = counts * RAD_PER_COUNT
             else:
-                counts = math.floor(output() * _COUNTS_PER_RAD)
-            y = counts * RAD_PER_COUNT
-        else:
-            y = output()
-            if noise_list is not None:
-                y += noise_list[i]
-        if not (-max_y <= y <= max_y):
-            diverged = (
-                f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} at t = {i * period_s:g} s"
-            )
-            periods = i
-            break
-        ys[i] = y
-        # ---- control
-        u_list = step(i, y)
-        us[i] = u_list
-        if raw_rec:
-            ths[i] = rls.theta  # type: ignore[union-attr]
-            tps[i] = rls.trace_p  # type: ignore[union-attr]
-        elif tel_rec:
-            tel = telemetry()
-            ths_tel.append(np.asarray(tel["theta"], dtype=float).tolist())
-            tp = tel.get("trace_p")
-            tps_tel.append(math.nan if tp is None else float(np.asarray(tp)))
-        big = sum(map(abs, u_list))
-        if not big <= max_u:
-            big = max(abs(v) if v == v else math.inf for v in u_list)
-            if not big <= max_u:
+                y = output()
+                if noise_list is not None:
+                    y += noise_list[i]
+            if not (-max_y <= y <= max_y):
                 diverged = (
-                    f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} at t = {i * period_s:g} s"
+                    f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} "
+                    f"at t = {i * period_s:g} s"
                 )
-                periods = i + 1
+                periods = i
                 break
-        # ---- plant over [iT, (i+1)T)
-        if i == change_i and change is not None:
-            tf = plant_tf(cfg, changed=True)
-            plant.set_transfer_function(tf.num, tf.den)  # type: ignore[union-attr]
-        if i == torque_i:
-            torque_dist = dist.torque_nm
-            if is_motor:
-                plant.set_load_torque(torque_dist)  # type: ignore[union-attr]
+            ys[i] = y
+            # ---- control
+            u_list = step(i, y)
+            us[i] = u_list
+            if raw_rec:
+                ths[i] = rls.theta  # type: ignore[union-attr]
+                tps[i] = rls.trace_p  # type: ignore[union-attr]
+            elif tel_rec:
+                tel = telemetry()
+                ths_tel.append(np.asarray(tel["theta"], dtype=float).tolist())
+                tp = tel.get("trace_p")
+                tps_tel.append(math.nan if tp is None else float(np.asarray(tp)))
+            big = sum(map(abs, u_list))
+            if not big <= max_u:
+                big = max(abs(v) if v == v else math.inf for v in u_list)
+                if not big <= max_u:
+                    diverged = (
+                        f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} "
+                        f"at t = {i * period_s:g} s"
+                    )
+                    periods = i + 1
+                    break
+            # ---- plant over [iT, (i+1)T)
+            if i == change_i and change is not None:
+                tf = plant_tf(cfg, changed=True)
+                plant.set_transfer_function(tf.num, tf.den)  # type: ignore[union-attr]
+            if i == torque_i:
+                torque_dist = dist.torque_nm
+                if is_motor:
+                    plant.set_load_torque(torque_dist)  # type: ignore[union-attr]
+                else:
+                    add_torque = bool(torque_dist)
+            if transport:
+                pending.append(u_list)
+                applied = pending.pop(0)
             else:
-                add_torque = bool(torque_dist)
-        if transport:
-            pending.append(u_list)
-            applied = pending.pop(0)
-        else:
-            applied = u_list
-        if clamp_drive and (max(applied) > drive_limit or min(applied) < -drive_limit):
-            applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
-        if add_torque:
-            applied = [v + torque_dist for v in applied]
-        advance(applied)
-    wall = time.perf_counter() - t0
+                applied = u_list
+            if clamp_drive and (max(applied) > drive_limit or min(applied) < -drive_limit):
+                applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
+            if add_torque:
+                applied = [v + torque_dist for v in applied]
+            advance(applied)
+        wall = time.perf_counter() - t0
+    finally:
+        if gc_was_enabled:
+            gc.enable()
 
     del ys[periods:]
     del us[periods:]

@@ -1,18 +1,32 @@
 """Simulation speed of ``hil sim`` for the DD-motor case, as a multiple of real time.
 
-Runs examples/dd_motor_mracs.toml (DMB1045 with friction and current lag, n-delay MRACS,
-T = 2 ms, n = 2, d = 1, no bus) and examples/dd_motor_wire.toml (d = 2 wire model) for
-``--seconds`` of simulated time, ``--repeats`` times each, and prints periods simulated per
-second of wall time and the real-time factor (median and best), plus a breakdown of the
-per-period cost into law step, plant advance and the simulator's own overhead.
+Runs, ``--repeats`` times each for ``--seconds`` of simulated time:
 
-Usage: .venv/bin/python tools/bench_sim.py [--seconds 20] [--repeats 5]
+* ``dd_motor_mracs.toml`` (DMB1045 with friction and current lag, n-delay MRACS, T = 2 ms,
+  n = 2, d = 1, no bus) with ``estimator.dead_zone = 0``: the estimator updates and the law
+  is redesigned in every period (the issue-3 benchmark case, target >= 200x real time);
+* the same file as shipped (its own dead zone: few periods update, so this is cheaper);
+* ``dd_motor_wire.toml`` (the d = 2 wire model: encoder counts, mN·m rounding) with dead
+  zone 0 and as shipped.
+
+For each it prints the median and best over the repeats of periods simulated per wall-clock
+second of the simulation loop (``SimResult.wall_time_s``) and their ratio to real time, the
+same from this process's CPU time (setup excluded), and the share of periods in which the
+estimate moved. Then a breakdown of the per-period cost: the simulator, Controller and plant
+alone with a zero-cost law. The load average is printed before and after: on a shared
+machine the wall-clock figures are only comparable at similar load.
+
+Usage: .venv/bin/python tools/bench_sim.py [--seconds 20] [--repeats 5] [--no-record]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import gc
+import os
 import statistics
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -20,6 +34,7 @@ import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.config import RunConfig, load_config
+from hil.factory import build_law
 from hil.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,9 +47,13 @@ class _NullLaw:
         self.n = n
         self.delay_periods = delay_periods
         self._u = np.zeros(n)
+        self._ul = [0.0] * n
 
     def step(self, y: float, y_m_ahead: float) -> FloatArray:
         return self._u
+
+    def step_list(self, y: float, y_m_ahead: float) -> list[float]:
+        return self._ul
 
     def record_applied(self, u_applied: Sequence[float]) -> None:
         return None
@@ -44,6 +63,29 @@ class _NullLaw:
 
     def telemetry(self) -> Mapping[str, TelemetryValue]:
         return {}
+
+
+def _no_dead_zone(cfg: RunConfig) -> RunConfig:
+    return dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, dead_zone=0.0))
+
+
+def _run(cfg: RunConfig, seconds: float, record: bool) -> tuple[float, float, float]:
+    """(periods/s wall, periods/s CPU, share of periods that moved the estimate)."""
+    law = build_law(cfg)
+    rls = getattr(law, "rls", None)
+    gc.collect()
+    c0 = time.process_time()
+    res = simulate(cfg, duration_s=seconds, law=law, record_estimates=record)
+    cpu = time.process_time() - c0
+    # CPU time of the loop alone: minus the setup (reference, plant, Controller, arrays)
+    # measured on a one-period run of a fresh law
+    c1 = time.process_time()
+    simulate(cfg, duration_s=cfg.control.period_s, law=build_law(cfg), record_estimates=record)
+    setup = time.process_time() - c1
+    moved = 0.0
+    if rls is not None:
+        moved = (rls.updates - rls.dead_zone_hits) / res.periods
+    return res.periods / res.wall_time_s, res.periods / max(cpu - setup, 1e-9), moved
 
 
 def _harness_us(cfg: RunConfig, seconds: float, repeats: int) -> float:
@@ -56,33 +98,57 @@ def _harness_us(cfg: RunConfig, seconds: float, repeats: int) -> float:
     return statistics.median(costs)
 
 
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} ({os.cpu_count()} CPUs)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument(
+        "--no-record", action="store_true", help="record_estimates=False (default: True)"
+    )
     args = ap.parse_args()
+    record = not args.no_record
+    print(
+        f"hil sim speed, {args.seconds:g} s simulated per run, {args.repeats} repeats, "
+        f"record_estimates={record}"
+    )
+    print(_load())
+    print(
+        f"{'configuration':34s} {'wall median':>20s} {'wall best':>10s} "
+        f"{'CPU median':>20s} {'adapted':>8s}"
+    )
     for name in ("dd_motor_mracs.toml", "dd_motor_wire.toml"):
-        path = ROOT / "examples" / name
-        cfg = load_config(path)
-        for record in (True, False):
-            rates = []
-            for _ in range(args.repeats):
-                res = simulate(cfg, duration_s=args.seconds, record_estimates=record)
-                rates.append(res.periods / res.wall_time_s)
-            med = statistics.median(rates)
-            best = max(rates)
-            rt = 1.0 / cfg.control.period_s
+        base = load_config(ROOT / "examples" / name)
+        rt = 1.0 / base.control.period_s
+        for label, cfg in (
+            ("dead_zone=0", _no_dead_zone(base)),
+            (f"dead_zone={base.estimator.dead_zone:g}", base),
+        ):
+            runs = [_run(cfg, args.seconds, record) for _ in range(args.repeats)]
+            wall = statistics.median(r[0] for r in runs)
+            best = max(r[0] for r in runs)
+            cpu = statistics.median(r[1] for r in runs)
+            moved = statistics.median(r[2] for r in runs)
+            if label == "dead_zone=0":
+                wall0 = wall
             print(
-                f"{name:24s} record_estimates={record!s:5s}: {med:9.0f} periods/s median "
-                f"({med / rt:6.1f}x real time), best {best:9.0f} ({best / rt:6.1f}x)"
+                f"{name[:-5] + ' ' + label:34s} {wall:7.0f}/s {wall / rt:6.1f}x "
+                f"{best / rt:9.1f}x {cpu:7.0f}/s {cpu / rt:6.1f}x {moved:8.1%}"
             )
+        cfg = _no_dead_zone(base)
         harness = _harness_us(cfg, args.seconds, args.repeats)
-        total_us = 1e6 / med
+        total_us = 1e6 / wall0
         print(
-            f"{'':24s} per period: total {total_us:5.1f} us = law (estimator + control) "
+            f"{'':34s} per period (dead_zone=0 median): {total_us:5.1f} us = law "
             f"{total_us - harness:5.1f} us + simulator/Controller/plant {harness:4.1f} us "
-            f"(harness alone: {1e6 / harness / rt:5.0f}x real time)"
+            f"(harness alone {1e6 / harness / rt:5.0f}x real time)"
         )
+    print(_load())
+    print("target (issue 3): DD case without a bus, adapting every period, >= 200x real time")
 
 
 if __name__ == "__main__":

@@ -2,14 +2,20 @@
 
 Usage::
 
-    .venv/bin/python tools/bench_step.py [--steps 100000] [--case dd|dd2|p49n3|all]
+    .venv/bin/python tools/bench_step.py [--steps 100000] [--case dd|dd2|p49n3|amf|all]
 
-Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1),
-``dd2`` the same with d = 2 (over the drive's double buffer), ``p49n3`` the section-6
-design for plant (49) with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero
-model following. Each step is timed with ``time.perf_counter_ns`` around ``law.step``
-only (the plant is a cheap precomputed output sequence so the estimator keeps adapting);
-garbage collection is disabled during the timing as in the real-time loop.
+Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1, dead
+zone 0 so the estimator updates and the law is redesigned every period), ``dd2`` the same
+with d = 2 (over the drive's double buffer), ``p49n3`` the section-6 design for plant (49)
+with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following.
+
+Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
+law has it, around ``law.step_list`` (what :class:`hil.controller.Controller` calls); the
+"plant" is a cheap precomputed output sequence with noise so the estimator keeps adapting.
+Two passes per case on fresh laws: one timed with ``perf_counter_ns`` (wall clock: includes
+being descheduled on a loaded machine), one with ``thread_time_ns`` (this thread's CPU time).
+Garbage collection is disabled during the timing, as in the real-time loop. The load average
+is printed before and after: the figures are only comparable at similar load.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -44,13 +52,19 @@ def _law(case: str) -> tuple[ControlLaw, float]:
     raise SystemExit(f"unknown case {case!r}")
 
 
-def bench(case: str, steps: int, clock_name: str = "wall") -> tuple[float, float, float]:
-    """Return (median, p99, max) of one ``step`` in microseconds.
+def bench(
+    case: str, steps: int, clock_name: str = "wall", call: str = "step"
+) -> tuple[float, float, float, float] | None:
+    """Return (median, p99, max) of one step in microseconds and the fraction of steps that
+    updated the estimate; None if the law has no ``call`` method.
 
-    ``clock_name="wall"`` times with ``perf_counter_ns`` (includes being descheduled on a
-    loaded machine); ``"cpu"`` with ``thread_time_ns`` (this thread's CPU time only).
+    ``clock_name="wall"`` times with ``perf_counter_ns``; ``"cpu"`` with ``thread_time_ns``.
+    ``call`` is ``"step"`` or ``"step_list"``.
     """
     law, period_s = _law(case)
+    fn: Callable[[float, float], object] | None = getattr(law, call, None)
+    if fn is None:
+        return None
     t = np.arange(steps + 2) * period_s
     y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
     rng = np.random.default_rng(0)
@@ -58,39 +72,59 @@ def bench(case: str, steps: int, clock_name: str = "wall") -> tuple[float, float
     times = [0] * steps
     clock = time.perf_counter_ns if clock_name == "wall" else time.thread_time_ns
     d = law.delay_periods
+    rls = getattr(law, "rls", None)
+    updates0 = rls.updates - rls.dead_zone_hits if rls is not None else 0
     gc.collect()
     gc.disable()
     try:
         for i in range(steps):
             y = y_m[i] + noise[i]
+            ym = y_m[i + d] if i + d < len(y_m) else 0.0
             t0 = clock()
-            law.step(y, y_m[i + d] if i + d < len(y_m) else 0.0)
+            fn(y, ym)
             times[i] = clock() - t0
     finally:
         gc.enable()
+    moved = (rls.updates - rls.dead_zone_hits - updates0) / steps if rls is not None else 0.0
     us = sorted(x / 1000.0 for x in times)
-    return statistics.median(us), us[int(0.99 * (len(us) - 1))], us[-1]
+    return statistics.median(us), us[int(0.99 * (len(us) - 1))], us[-1], moved
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} ({os.cpu_count()} CPUs)"
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--case", default="all", choices=["dd", "dd2", "p49n3", "amf", "all"])
-    parser.add_argument("--clock", default="wall", choices=["wall", "cpu"])
     args = parser.parse_args()
     cases = ["dd", "dd2", "p49n3", "amf"] if args.case == "all" else [args.case]
+    print(f"one control step (estimator + law), {args.steps} steps per pass, microseconds")
+    print(_load())
     print(
-        f"one control step (estimator + law), {args.steps} steps, microseconds "
-        f"({args.clock} clock)"
+        f"{'case':6s} {'call':9s} {'clock':5s} {'median':>8s} {'p99':>8s} {'max':>9s}"
+        f" {'adapted':>8s}"
     )
-    print(f"{'case':8s} {'median':>8s} {'p99':>8s} {'max':>9s}")
     for case in cases:
-        try:
-            med, p99, worst = bench(case, args.steps, args.clock)
-        except ImportError as err:
-            print(f"{case:8s} unavailable: {err}")
-            continue
-        print(f"{case:8s} {med:8.2f} {p99:8.2f} {worst:9.1f}")
+        for call in ("step", "step_list"):
+            for clock in ("wall", "cpu"):
+                try:
+                    res = bench(case, args.steps, clock, call)
+                except ImportError as err:
+                    print(f"{case:6s} unavailable: {err}")
+                    break
+                if res is None:
+                    break
+                med, p99, worst, moved = res
+                print(
+                    f"{case:6s} {call:9s} {clock:5s} {med:8.2f} {p99:8.2f} {worst:9.1f}"
+                    f" {moved:8.1%}"
+                )
+    print(_load())
+    print("targets (issue 3, dd): median <= 15 us, p99 <= 40 us; 'adapted' = share of steps")
+    print("in which the estimate moved (outside the dead zone), i.e. the law was redesigned")
     return 0
 
 

@@ -274,7 +274,9 @@ def _fast_step(law: NDelayMracs) -> _FastStep | None:
     emit("self._est_seen = est", 2)
     emit("".join(f"e{k}, " for k in range(size)) + "= est", 2)
     fe = law._from_est
-    emit("theta = [" + ", ".join(f"e{k} * {_lit(fe[k])}" for k in range(size)) + "]", 2)
+    for k in range(size):
+        emit(f"th{k} = e{k} * {_lit(fe[k])}", 2)
+    emit("theta = [" + ", ".join(f"th{k}" for k in range(size)) + "]", 2)
     emit("self._theta_cur = theta", 2)
     # histories of y and y_m
     new_y = ["y", *ys[: len_y - 1]]
@@ -289,7 +291,7 @@ def _fast_step(law: NDelayMracs) -> _FastStep | None:
     emit(f"self.mr_error = y - {new_ym[d]}")
     # 3. guard (m = 0: b_j0 != 0 and finite) and redesign
     emit("if redesign:")
-    bs = [f"theta[{k}]" for k in range(nd, size)]
+    bs = [f"th{k}" for k in range(nd, size)]
     emit("bsum = (0.0 + " + " + ".join(bs) + ")", 2)
     emit("ok = " + " and ".join(f"{b} != 0.0" for b in bs) + " and bsum - bsum == 0.0", 2)
     emit("self.unstable_zero = not ok", 2)
@@ -421,10 +423,12 @@ def _fast_step(law: NDelayMracs) -> _FastStep | None:
     emit("self._pending = u")
     emit("self.periods += 1")
     emit("return u")
+    # x * 1.0 == x / 1.0 == x exactly (IEEE 754): drop the unit factors (B_jL/s, B*, ...)
+    src = "\n".join(L).replace("(1.0) * ", "").replace(" * (1.0)", "").replace(" / (1.0)", "")
     namespace: dict[str, object] = {}
-    exec("\n".join(L), namespace)  # built from integers and float literals only
+    exec(src, namespace)  # built from integers and float literals only
     fn = cast(_FastStep, namespace["fast"])
-    fn.__doc__ = "\n".join(L)  # the generated source, for inspection
+    fn.__doc__ = src  # the generated source, for inspection
     return fn
 
 
@@ -1220,16 +1224,28 @@ class NDelayMracs:
         return list(self._L), list(self._D)
 
     def telemetry(self) -> Mapping[str, TelemetryValue]:
-        """theta, trace_p, v, u, mr_error (y - y_m), prediction_error, flags."""
+        """theta, trace_p, v, u, mr_error (y - y_m), prediction_error, flags.
+
+        Vectors are new arrays; the scalars are Python floats (the law only ever stores
+        floats in them).
+        """
         rls = self.rls
+        if rls is None:
+            theta = np.array(self._theta0)
+            trace_p = 0.0
+            frozen = 0.0
+        else:
+            theta = np.array(list(map(mul, rls.theta, self._from_est)))
+            trace_p = rls.trace_p
+            frozen = 1.0 if rls.frozen else 0.0
         return {
-            "theta": np.array(self.theta),
-            "trace_p": float(rls.trace_p) if rls is not None else 0.0,
-            "v": float(self.v),
+            "theta": theta,
+            "trace_p": trace_p,
+            "v": self.v,
             "u": np.array(self.u),
-            "mr_error": float(self.mr_error),
-            "prediction_error": float(self.prediction_error),
-            "frozen": 1.0 if rls is not None and rls.frozen else 0.0,
+            "mr_error": self.mr_error,
+            "prediction_error": self.prediction_error,
+            "frozen": frozen,
             "saturated": 1.0 if self.saturated else 0.0,
             "unstable_zero": 1.0 if self.unstable_zero else 0.0,
         }

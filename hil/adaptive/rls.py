@@ -128,17 +128,22 @@ def _fused(size: int, bounded: tuple[int, ...]) -> _Update:
     ]
     for r in ks:
         ln.append(f"        cq{r} = c * q{r}")
-    for r in ks:
-        ln.append(f"        d{r} = (a{r}_{r} - cq{r} * q{r}) * inv")
-    out_rows = []
-    for r in ks:
-        out_rows.append(
-            "["
-            + ", ".join(f"d{r}" if c == r else f"(a{r}_{c} - cq{r} * q{c}) * inv" for c in ks)
-            + "]"
-        )
+    # x * 1.0 == x exactly: without forgetting (λ1 = 1) the scaling is skipped, as in the
+    # generic code
+    for scaled in (False, True):
+        sc = " * inv" if scaled else ""
+        ln.append("        else:" if scaled else "        if inv == 1.0:")
+        for r in ks:
+            ln.append(f"            d{r} = (a{r}_{r} - cq{r} * q{r}){sc}")
+        out_rows = []
+        for r in ks:
+            out_rows.append(
+                "["
+                + ", ".join(f"d{r}" if c == r else f"(a{r}_{c} - cq{r} * q{c}){sc}" for c in ks)
+                + "]"
+            )
+        ln.append("            new_p = [" + ", ".join(out_rows) + "]")
     ln += [
-        "        new_p = [" + ", ".join(out_rows) + "]",
         "        trace = " + " + ".join(f"d{k}" for k in ks),
         "        if trace - trace != 0.0:",
         "            self._nonfinite('non-finite covariance')",
