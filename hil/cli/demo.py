@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from hil.cli import EXIT_INTERRUPTED
 from hil.cli._report import exit_code, print_outcome
-from hil.cli.run import add_telemetry_options, telemetry_sink
+from hil.cli.run import add_telemetry_options, serve_until_interrupted, telemetry_sink
 from hil.demo import demo_config, emulator_process
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute, lockstep_drive
@@ -62,4 +63,7 @@ def _main(args: argparse.Namespace) -> int:
     print_outcome(outcome, as_json=args.json, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
         print(f"open it with: rerun {outcome.telemetry}")
-    return exit_code(outcome)
+    code = exit_code(outcome)
+    if code != EXIT_INTERRUPTED:
+        serve_until_interrupted(args, sink)
+    return code

@@ -5,17 +5,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from typing import Any
 
 from drivers.bus import open_bus
 from drivers.trace import TracingBus, check_trace_path
+from hil.cli import EXIT_INTERRUPTED
 from hil.cli._report import exit_code, print_outcome
 from hil.config import RunConfig, load_config
 from hil.errors import ConfigError
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
 
-__all__ = ["add_telemetry_options", "register", "telemetry_sink"]
+__all__ = ["add_telemetry_options", "register", "serve_until_interrupted", "telemetry_sink"]
 
 
 def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +46,23 @@ def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     if sink is not None and args.serve_web:
         print(f"telemetry: {sink.description}", flush=True)
     return sink
+
+
+def serve_until_interrupted(args: argparse.Namespace, sink: Any) -> None:
+    """With ``--serve-web``, keep the web viewer up after the run until Ctrl-C / SIGTERM.
+
+    The viewer server lives in a child ``rerun`` process that ends with this one, so leaving
+    at once would take the finished run away from the browser.
+    """
+    from hil.telemetry import web_viewer_url
+
+    url = web_viewer_url(sink) if args.serve_web else None
+    if url is None:
+        return
+    print(f"web viewer still serving the run at {url}; press Ctrl-C to stop", flush=True)
+    with StopFlag() as stop:
+        while not stop.is_set:
+            time.sleep(0.2)
 
 
 def register(subparsers: Any) -> None:
@@ -94,4 +113,7 @@ def _main(args: argparse.Namespace) -> int:
     print_outcome(outcome, as_json=args.json, **extra)
     if outcome.result.stop_reason.value != "completed":
         print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
-    return exit_code(outcome)
+    code = exit_code(outcome)
+    if code != EXIT_INTERRUPTED:  # a Ctrl-C during the run means the user wants out
+        serve_until_interrupted(args, sink)
+    return code
