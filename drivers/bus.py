@@ -17,6 +17,7 @@ Every failure is a :class:`drivers.errors.BusError` naming the interface and cha
 
 from __future__ import annotations
 
+import contextlib
 import socket
 from typing import Any
 
@@ -25,7 +26,12 @@ import can.util
 
 from drivers.errors import BusConfigError, BusError
 
-__all__ = ["SOCKETCAND_PROBE_TIMEOUT_S", "open_bus", "resolve_bus_config"]
+__all__ = [
+    "SOCKETCAND_PROBE_TIMEOUT_S",
+    "close_bus",
+    "open_bus",
+    "resolve_bus_config",
+]
 
 SOCKETCAND_PROBE_TIMEOUT_S = 2.0
 """How long ``open_bus`` waits for a socketcand server's TCP port before giving up."""
@@ -171,3 +177,10 @@ def open_bus(
         return can.Bus(ignore_config=True, **config)
     except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as err:
         raise BusError(f"cannot open CAN bus ({where}): {err}") from err
+
+
+def close_bus(bus: can.BusABC) -> None:
+    """Shut a bus down, never raising: the far end may already be gone (an slcan adapter whose
+    pty closed first refuses python-can's closing ``C``). Used on exit paths."""
+    with contextlib.suppress(can.CanError, OSError, ValueError):
+        bus.shutdown()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from drivers.bus import close_bus
 from hil.cli import EXIT_INTERRUPTED
 from hil.cli._report import exit_code, print_outcome
 from hil.cli.run import add_telemetry_options, serve_until_interrupted, telemetry_sink
@@ -58,7 +59,7 @@ def _main(args: argparse.Namespace) -> int:
                     outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
                                       recording_name="hil demo (real time)")
                 finally:
-                    bus.shutdown()
+                    close_bus(bus)
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
     print_outcome(outcome, as_json=args.json, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):

@@ -8,7 +8,7 @@ import sys
 import time
 from typing import Any
 
-from drivers.bus import open_bus
+from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
 from hil.cli import EXIT_INTERRUPTED
 from hil.cli._report import exit_code, print_outcome
@@ -108,7 +108,7 @@ def _main(args: argparse.Namespace) -> int:
                               stop=stop, reset_fault=args.reset_fault,
                               recording_name=f"hil run {args.config}")
     finally:
-        bus.shutdown()
+        close_bus(bus)
     extra = {"can_trace": args.log_can} if args.log_can else {}
     print_outcome(outcome, as_json=args.json, **extra)
     if outcome.result.stop_reason.value != "completed":
