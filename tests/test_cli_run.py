@@ -109,3 +109,11 @@ def test_run_writes_a_replayable_can_trace(
     assert kinds[Setpoint] == 200
     assert kinds[Feedback] >= 200
     assert kinds[Command] >= 3  # configure, enable, torque-off
+
+
+def test_run_refuses_a_cpu_that_does_not_exist(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["run", str(DEMO_CONFIG), "-i", "virtual", "-c", "cpu-test", "--cpu", "4096",
+                 "--no-telemetry"])
+    err = capsys.readouterr().err
+    assert code == EXIT_CONFIG
+    assert "timing.cpu" in err

@@ -83,6 +83,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--reset-fault", action="store_true",
                    help="clear a latched drive fault before configuring")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rt = p.add_argument_group("real time (override [timing])")
+    rt.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU N")
+    rt.add_argument("--no-gc-freeze", action="store_true",
+                    help="leave the garbage collector running during the run")
+    rt.add_argument("--busy-wait", action="store_true",
+                    help="poll for Feedback instead of blocking (refused under SCHED_FIFO/RR)")
+    rt.add_argument("--overrun-policy", choices=("warn", "hold", "torque_off"),
+                    help="what a late period does")
     add_telemetry_options(p)
     p.set_defaults(func=_main)
 
@@ -91,6 +99,16 @@ def _main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.node is not None:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, node_id=args.node))
+    timing = cfg.timing
+    if args.cpu is not None:
+        timing = dataclasses.replace(timing, cpu=args.cpu)
+    if args.no_gc_freeze:
+        timing = dataclasses.replace(timing, gc_freeze=False)
+    if args.busy_wait:
+        timing = dataclasses.replace(timing, busy_wait=True)
+    if args.overrun_policy:
+        timing = dataclasses.replace(timing, overrun_policy=args.overrun_policy)
+    cfg = dataclasses.replace(cfg, timing=timing)
     b = cfg.bus
     interface = args.interface or b.interface
     channel = args.channel or b.channel
