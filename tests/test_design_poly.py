@@ -114,7 +114,8 @@ def test_division_identity(a: np.ndarray, b: np.ndarray) -> None:
     # Backward-error bound: rounding in q*b + r scales with |q||b|, which a small trailing
     # coefficient of b (a big quotient, e.g. b = [2.1875, 0.002]) makes large next to |a|.
     scale = np.abs(q).sum() * np.abs(b).sum() + np.abs(r).sum() + np.abs(a).sum()
-    assert np.max(np.abs(psub(padd(pmul(q, b), r), a))) <= 1e-12 * scale
+    # (+ 1e-300: subnormal inputs such as 5e-324 / 2 underflow to 0)
+    assert np.max(np.abs(psub(padd(pmul(q, b), r), a))) <= 1e-12 * scale + 1e-300
 
 
 @settings(max_examples=60, deadline=None)
