@@ -148,12 +148,22 @@ def pdivmod(a: ArrayLike, b: ArrayLike) -> tuple[FloatArray, FloatArray]:
         raise DesignError("pdivmod: division by the zero polynomial")
     if pa.size < pb.size:
         return np.zeros(1), pa
-    # numpy.polydiv takes descending powers: in w that is the reversed array.
-    q_desc, r_desc = np.polydiv(pa[::-1], pb[::-1])
-    q = np.asarray(q_desc, dtype=np.float64)[::-1].copy()
-    r_full = np.asarray(r_desc, dtype=np.float64)[::-1]
+    # Long division on descending powers of w (the reversed arrays). Not numpy.polydiv: it
+    # drops remainder terms below an *absolute* 1e-8, which is the size of every coefficient
+    # of a limiting-zero polynomial at T = 2 ms ((T/n)^r / r!).
+    rem = pa[::-1].copy()
+    bd = pb[::-1]
+    nq = pa.size - pb.size + 1
+    q_desc = np.zeros(nq)
+    lead = bd[0]
+    for k in range(nq):
+        coef = rem[k] / lead
+        q_desc[k] = coef
+        rem[k : k + bd.size] -= coef * bd
+    q = q_desc[::-1].copy()
     r = np.zeros(max(pb.size - 1, 1))
-    r[: min(r.size, r_full.size)] = r_full[: min(r.size, r_full.size)]
+    tail = rem[nq:][::-1]
+    r[: tail.size] = tail
     return q, r
 
 
