@@ -31,6 +31,7 @@ import gc
 import math
 import time
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,9 @@ class SimResult:
         Over the metric window (see :class:`hil.controller.ControllerMetrics`).
     diverged : bool
         The run was stopped by the divergence check (``divergence`` says why).
+    wall_time_s, cpu_time_s : float
+        Wall-clock and this thread's CPU time of the simulation loop, s (setup and the
+        conversion to arrays excluded); ``cpu_time_s`` is not part of :meth:`summary`.
     """
 
     t: FloatArray
@@ -97,6 +101,7 @@ class SimResult:
     wire: bool
     wall_time_s: float
     extra: dict[str, Any] = field(default_factory=dict)
+    cpu_time_s: float = math.nan
 
     @property
     def realtime_factor(self) -> float:
@@ -239,6 +244,7 @@ def simulate(
     gc.disable()
     try:
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         for i in range(num_periods):
             # ---- measurement y(i)
             if wire:
@@ -301,6 +307,7 @@ def simulate(
                 applied = [v + torque_dist for v in applied]
             advance(applied)
         wall = time.perf_counter() - t0
+        cpu = time.thread_time() - c0
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -312,13 +319,14 @@ def simulate(
         del tps[periods:]
         assert mracs is not None
         scale = np.array(mracs.estimate_scale, dtype=np.float64)
-        th_arr = np.asarray(ths, dtype=float).reshape(periods, p) * scale
+        th_arr = np.fromiter(chain.from_iterable(ths), np.float64, periods * p)
+        th_arr = th_arr.reshape(periods, p) * scale
         tp_arr = np.asarray(tps, dtype=float)
     else:
         th_arr = np.asarray(ths_tel, dtype=float).reshape(len(ths_tel), p)
         tp_arr = np.asarray(tps_tel, dtype=float)
     y_arr = np.asarray(ys, dtype=float)
-    u_arr = np.asarray(us, dtype=float).reshape(periods, n)
+    u_arr = np.fromiter(chain.from_iterable(us), np.float64, periods * n).reshape(periods, n)
     ym = ref[:periods].copy()
     t = np.arange(periods, dtype=np.float64) * period_s
     m = ctrl.metrics()
@@ -350,4 +358,5 @@ def simulate(
         delay_periods=d,
         wire=wire,
         wall_time_s=wall,
+        cpu_time_s=cpu,
     )

@@ -10,11 +10,12 @@ Runs, ``--repeats`` times each for ``--seconds`` of simulated time:
   zone 0 and as shipped.
 
 For each it prints the median and best over the repeats of periods simulated per wall-clock
-second of the simulation loop (``SimResult.wall_time_s``) and their ratio to real time, the
-same from this process's CPU time (setup excluded), and the share of periods in which the
-estimate moved. Then a breakdown of the per-period cost: the simulator, Controller and plant
-alone with a zero-cost law. The load average is printed before and after: on a shared
-machine the wall-clock figures are only comparable at similar load.
+second of the simulation loop (``SimResult.wall_time_s``: setup and the final conversion to
+arrays excluded) and their ratio to real time, the median from the loop's CPU time
+(``SimResult.cpu_time_s``, robust to being descheduled, not to sharing a core), and the share
+of periods in which the estimate moved. Then a breakdown of the per-period cost: the
+simulator, Controller and plant alone with a zero-cost law. The load average is printed before
+and after: on a shared machine the wall-clock figures are only comparable at similar load.
 
 Usage: .venv/bin/python tools/bench_sim.py [--seconds 20] [--repeats 5] [--no-record]
 """
@@ -24,9 +25,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
+import math
 import os
 import statistics
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -74,18 +75,12 @@ def _run(cfg: RunConfig, seconds: float, record: bool) -> tuple[float, float, fl
     law = build_law(cfg)
     rls = getattr(law, "rls", None)
     gc.collect()
-    c0 = time.process_time()
     res = simulate(cfg, duration_s=seconds, law=law, record_estimates=record)
-    cpu = time.process_time() - c0
-    # CPU time of the loop alone: minus the setup (reference, plant, Controller, arrays)
-    # measured on a one-period run of a fresh law
-    c1 = time.process_time()
-    simulate(cfg, duration_s=cfg.control.period_s, law=build_law(cfg), record_estimates=record)
-    setup = time.process_time() - c1
+    cpu_s = getattr(res, "cpu_time_s", math.nan)  # absent before the perf work
     moved = 0.0
     if rls is not None:
         moved = (rls.updates - rls.dead_zone_hits) / res.periods
-    return res.periods / res.wall_time_s, res.periods / max(cpu - setup, 1e-9), moved
+    return res.periods / res.wall_time_s, res.periods / cpu_s, moved
 
 
 def _harness_us(cfg: RunConfig, seconds: float, repeats: int) -> float:

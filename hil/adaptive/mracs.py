@@ -1182,7 +1182,7 @@ class NDelayMracs:
         """
         if len(u_applied) != self.n:
             raise ConfigError(f"record_applied: need {self.n} values, got {len(u_applied)}")
-        vals = [float(x) for x in u_applied]
+        vals = list(map(float, u_applied))
         self._pending = vals
         self.u = vals
 
