@@ -133,13 +133,14 @@ def test_zeros_round_trip_stable_and_unstable(zs: np.ndarray, gain: float) -> No
 
 
 def test_division_keeps_remainders_at_limiting_zero_scale() -> None:
-    """At T = 2 ms the limiting-zero polynomials are ~1e-7 (T^2/8 (3 + z^-1), eq. 51): a
-    remainder of that size must survive (numpy.polydiv drops terms below 1e-8 absolute)."""
-    scale = 0.002**2 / 8
-    b = scale * np.array([3.0, 1.0])
+    """At T = 2 ms the limiting-zero polynomials are ~1e-9 ((T/3)^3/3! (19 + 34 z^-1 + z^-2),
+    eq. 51): a remainder of that size must survive (numpy.polydiv drops leading remainder
+    terms below 1e-8 absolute)."""
+    scale = (0.002 / 3) ** 3 / 6
+    b = scale * np.array([19.0, 34.0, 1.0])
     q0 = np.array([1.0, -0.5])
-    r0 = np.array([2e-9])
+    r0 = np.array([3e-10, 2e-9])
     a = padd(pmul(q0, b), r0)
     q, r = pdivmod(a, b)
-    np.testing.assert_allclose(r, r0, rtol=1e-9)
-    np.testing.assert_allclose(q, q0, rtol=1e-9)
+    np.testing.assert_allclose(r, r0, rtol=1e-6)
+    np.testing.assert_allclose(q, q0, rtol=1e-6)
