@@ -219,7 +219,9 @@ def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
 
     cfg = load_config(ROOT / "examples" / example)
     cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, dead_zone=0.0))
-    fast = simulate(cfg, duration_s=1.5)
+    law = build_law(cfg)
+    assert isinstance(law, NDelayMracs) and law._fast is not None  # the generated step runs
+    fast = simulate(cfg, duration_s=1.5, law=law)
     slow = simulate(cfg, duration_s=1.5, law=_ProtocolOnly(build_law(cfg)))
     for name in ("y", "u", "theta", "trace_p", "error"):
         assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
