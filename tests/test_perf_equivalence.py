@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -229,3 +229,39 @@ def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
     assert fast.summary()["rms_error"] == slow.summary()["rms_error"]
     assert fast.theta_final == slow.theta_final
     assert fast.theta_final == fast.theta[-1].tolist()
+
+
+def _amf_nb1() -> NDelayMracs:
+    from hil.adaptive.amf import RelocatedZeroAmf
+
+    return RelocatedZeroAmf(
+        na=2, nb=1, feedback_poles=[0.5, 0.5], theta0=[-1.5, 0.6, 0.4], p0=10.0, lambda1=0.98
+    )
+
+
+def _r1_n1() -> NDelayMracs:
+    return NDelayMracs.from_transfer_function(
+        [1.0], [1.0, 0.0], period_s=0.01, n=1, a_star=[1.0, -0.6], theta0=[-1.0, 0.005], p0=1.0
+    )
+
+
+def _r1_n2_d3() -> NDelayMracs:
+    return NDelayMracs.from_transfer_function(
+        [1.0], [1.0, 0.5], period_s=0.01, n=2, a_star=[1.0, -0.6], p0=1.0, delay_periods=3
+    )
+
+
+@pytest.mark.parametrize("make", [_amf_nb1, _r1_n1, _r1_n2_d3])
+def test_generated_step_equals_generic_step_for_other_structures(
+    make: Callable[[], NDelayMracs],
+) -> None:
+    # r = 1, n = 1, d = 3, unnormalized regressor, Sogo's law with one β (m = 0)
+    fast, ref = make(), make()
+    assert fast._fast is not None
+    ref._fast = None
+    rng = np.random.default_rng(0)
+    for i in range(1000):
+        y = math.sin(0.01 * i) + 0.01 * float(rng.standard_normal())
+        ym = math.sin(0.01 * (i + 1))
+        assert fast.step_list(y, ym) == ref.step_list(y, ym)
+    assert _state(fast) == _state(ref)
