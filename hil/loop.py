@@ -83,7 +83,7 @@ class _Controller(Protocol):
     last_u_list: list[float]
     law: ControlLaw
 
-    def step(self, i: int, y: float) -> NDArray[np.float64]: ...
+    def step_list(self, i: int, y: float) -> list[float]: ...
 
     def record_applied(self, u_applied: Sequence[float]) -> None: ...
 
@@ -331,14 +331,13 @@ class ControlLoop:
             res.miss[i] = missed
 
             t0 = clock()
-            ctrl.step(i, y)
+            u = ctrl.step_list(i, y)
             t1 = clock()
             y_m = ctrl.y_m(i)
             if not abs(y - y_m) <= opts.divergence_limit_rad:
                 raise EstimatorError(
                     f"tracking error {y - y_m:.3g} rad exceeds the divergence limit "
                     f"{opts.divergence_limit_rad:.3g} rad at period {i}")
-            u = ctrl.last_u_list
             if hold_late and (t1 - boundary) > period_s:
                 # Too late to matter: send nothing, the drive holds (and says so next period).
                 pass

@@ -92,13 +92,13 @@ class FakeController:
     applied: list[tuple[int, list[float]]] = field(default_factory=list)
     i: int = 0
 
-    def step(self, i: int, y: float) -> np.ndarray:
+    def step_list(self, i: int, y: float) -> list[float]:
         if i == self.fail_at:
             raise ZeroDivisionError("bug in a law")
         self.i = i
         self.clock.now += self.compute_s.get(i, 10e-6)
         self.last_u_list = [float(i), -float(i)]
-        return np.array(self.last_u_list)
+        return self.last_u_list
 
     def record_applied(self, u_applied: Sequence[float]) -> None:
         self.applied.append((self.i, list(u_applied)))
