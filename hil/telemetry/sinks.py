@@ -14,9 +14,12 @@ the CLI options ``--rrd FILE | --spawn | --serve-web``.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import importlib.util
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -73,18 +76,30 @@ class TelemetrySink(Protocol):
 
 
 def rerun_executable() -> str:
-    """Path of the ``rerun`` CLI that ships with the installed rerun-sdk.
+    """Path of the native ``rerun`` viewer binary that ships with the installed rerun-sdk.
 
-    Looks next to the running interpreter first (the venv's ``bin/``), then on ``PATH``.
+    The ``rerun`` console script in the venv's ``bin/`` is a Python wrapper that runs the
+    native binary (``rerun_cli/rerun``) as *its* child and forwards no signal: stopping the
+    wrapper, or the parent-death signal reaching it, would leave the real server running
+    as an orphan. So the binary inside the ``rerun_cli`` package is preferred; the
+    wrapper (next to the interpreter, then on ``PATH``) is the fallback.
 
     Raises
     ------
     TelemetryError
         If no ``rerun`` executable is found.
     """
-    candidates = [
-        Path(sys.executable).parent / "rerun",
-        Path(sysconfig.get_path("scripts")) / "rerun",
+    suffix = ".exe" if sys.platform.startswith("win") else ""
+    candidates: list[Path] = []
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        package = Path(spec.origin).parent
+        if sys.platform == "darwin":
+            candidates.append(package / "Rerun.app" / "Contents" / "MacOS" / "Rerun")
+        candidates.append(package / f"rerun{suffix}")
+    candidates += [
+        Path(sys.executable).parent / f"rerun{suffix}",
+        Path(sysconfig.get_path("scripts")) / f"rerun{suffix}",
     ]
     for candidate in candidates:
         if candidate.is_file() and os.access(candidate, os.X_OK):
@@ -125,9 +140,18 @@ def _port_open(port: int) -> bool:
 def _with_parent_death_signal(argv: list[str]) -> list[str]:
     """Prefix ``argv`` so Linux SIGTERMs the child when the controller dies (even by SIGKILL).
 
-    Uses util-linux ``setpriv --pdeathsig`` when present (a ``preexec_fn`` is not safe in a
-    process that runs Rerun's threads). The signal follows the *thread* that started the
-    child: open the sink from the main thread.
+    Uses util-linux ``setpriv --pdeathsig``, which sets ``PR_SET_PDEATHSIG`` in the forked
+    child and then execs ``argv`` (the setting survives ``execve``), so no Python code runs
+    between fork and exec (a ``preexec_fn`` is not safe in a process running Rerun's
+    threads). ``argv[0]`` must be the server itself, not a wrapper that forks it again:
+    the signal reaches only the direct child (see :func:`rerun_executable`).
+
+    Limitations (``prctl(2)``): the "parent" is the *thread* that forked, so the child
+    is signalled when that thread exits, not only when the process does: start the sink
+    from a thread that lives as long as the run (the main thread). If the parent dies
+    between the fork and the ``prctl`` the child is not signalled. Without ``setpriv``
+    (or off Linux) nothing is added and only :meth:`_RerunProcess.stop` / ``atexit``
+    clean up.
     """
     setpriv = shutil.which("setpriv")
     if sys.platform.startswith("linux") and setpriv is not None:
@@ -141,6 +165,10 @@ class _RerunProcess:
     After the ports listen, the process must stay up for ``settle_s`` more: the native
     viewer opens its gRPC port *before* it fails to open a window (~50 ms later). Its
     log goes to an anonymous temporary file whose tail is quoted in errors.
+
+    The child leads a new session and process group (``start_new_session``): a Ctrl-C
+    in the terminal does not reach it before the controller has torn down, and
+    :meth:`stop` signals the whole group, so anything the viewer forked goes too.
     """
 
     def __init__(
@@ -166,10 +194,18 @@ class _RerunProcess:
                 stdout=self._log,
                 stderr=subprocess.STDOUT,
                 env=env,
+                start_new_session=True,
             )
         except OSError as err:
             self._log.close()
             raise TelemetryError(f"could not start the rerun viewer: {err}") from err
+        try:
+            self._await_ports(ports, start_timeout_s, settle_s)
+        except BaseException:  # a timeout, Ctrl-C: never leave the child behind
+            self.stop(close_log=False)
+            raise
+
+    def _await_ports(self, ports: Sequence[int], start_timeout_s: float, settle_s: float) -> None:
         deadline = time.monotonic() + start_timeout_s
         pending = list(ports)
         settled_at: float | None = None
@@ -203,14 +239,30 @@ class _RerunProcess:
         message = f"the rerun viewer ({self._args}) {what}"
         return TelemetryError(f"{message}: {tail}" if tail else message)
 
+    def _signal_group(self, signum: int) -> None:
+        """Send ``signum`` to the child's process group (the child itself if that fails)."""
+        try:
+            os.killpg(self.process.pid, signum)
+        except (ProcessLookupError, PermissionError):
+            if self.process.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    self.process.send_signal(signum)
+
     def stop(self, timeout_s: float = 5.0, *, close_log: bool = True) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
+        """SIGTERM the process group, wait (bounded), then SIGKILL it. Idempotent.
+
+        On return the child has been reaped and no member of its group is left.
+        """
+        if self.process.returncode is None:
+            self._signal_group(signal.SIGTERM)
             try:
                 self.process.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                self.process.kill()
+                self._signal_group(signal.SIGKILL)
                 self.process.wait(timeout=timeout_s)
+            # stragglers the viewer forked (its group outlives it while they run)
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.process.pid, signal.SIGKILL)
         if close_log:
             self._log.close()
 
@@ -358,10 +410,19 @@ class WebViewerSink:
     def running(self) -> bool:
         return self._process is not None and self._process.process.poll() is None
 
-    def open(self) -> list[RerunSink]:
-        if self._process is None:
-            import atexit
+    @property
+    def server_process(self) -> subprocess.Popen[bytes] | None:
+        """The ``rerun --serve-web`` server process (``None`` before :meth:`open`)."""
+        return None if self._process is None else self._process.process
 
+    def open(self) -> list[RerunSink]:
+        """Start the server (once) and return the gRPC sink streaming to it.
+
+        Open it from the main thread (or one that lives as long as the run): on Linux the
+        server gets SIGTERM when the thread that started it ends
+        (:func:`_with_parent_death_signal`), so even a SIGKILLed controller leaves no server.
+        """
+        if self._process is None:
             self._process = _RerunProcess(
                 [
                     "--serve-web",
@@ -384,10 +445,15 @@ class WebViewerSink:
     def close(self) -> None:
         """Keep serving: the finished run stays viewable until :meth:`shutdown`."""
 
-    def shutdown(self) -> None:
-        """Stop the web viewer and its proxy. Idempotent."""
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        """Stop the web viewer and its proxy, and reap them. Idempotent.
+
+        SIGTERM to the server's process group, then SIGKILL after ``timeout_s``; on return
+        the server process has exited and been waited for.
+        """
         if self._process is not None:
-            self._process.stop()
+            self._process.stop(timeout_s)
+            atexit.unregister(self.shutdown)
 
 
 class MultiSink:
