@@ -47,8 +47,9 @@ from hil.telemetry.readback import read_rrd
 
 pytestmark = pytest.mark.slow
 
-# 100 ms: long enough to ride out the VMs' stalls, short enough for a test.
-WATCHDOG_PERIODS = 50
+# 500 ms: rides out the VMs' stalls (up to ~70 ms seen, more under load) so a normal run never
+# faults; the SIGKILL test still sees the watchdog fire within a second.
+WATCHDOG_PERIODS = 250
 
 
 def _config(watchdog_periods: int = WATCHDOG_PERIODS) -> RunConfig:

@@ -41,7 +41,7 @@ def _run(
     # The demo's moves repeat; a long run keeps following them.
     cfg = dataclasses.replace(
         cfg,
-        drive=dataclasses.replace(cfg.drive, watchdog_periods=50),
+        drive=dataclasses.replace(cfg.drive, watchdog_periods=250),  # measure, do not fault
         timing=dataclasses.replace(cfg.timing, busy_wait=busy_poll),
     )
     sink = None
