@@ -61,6 +61,7 @@ DEMO_START_S = 60.0  # interpreter start, lockstep run of 2 s, viewer server sta
 CHROMIUM_START_S = 30.0
 RENDER_DEADLINE_S = 90.0
 EXIT_BOUND_S = 15.0
+CALL_GRACE_S = 20.0  # a DevTools call in flight at the render deadline may finish
 PERIOD_S = 0.002
 
 CHROMIUM_FLAGS = (
@@ -432,7 +433,9 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DemoServer]:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=stderr,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
+            env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p
+            )},
         )
     try:
         assert process.stdout is not None
@@ -538,14 +541,16 @@ def _render(
 ) -> npt.NDArray[np.uint8]:
     """Load ``url``, then screenshot after each burst of frames until ``done(rgb)`` or deadline.
 
-    The waiting happens in the page (animation frames, bounded by a page-side timeout).
+    The waiting happens in the page (animation frames, bounded by a page-side timeout);
+    the last screenshot is returned either way, for the caller's assertion to explain.
     """
-    devtools.navigate(url, deadline)
+    calls = deadline + CALL_GRACE_S
+    devtools.navigate(url, calls)
     remaining_ms = max(1, int((deadline - time.monotonic()) * 1000))
-    assert devtools.evaluate(CANVAS_JS % remaining_ms, deadline) is True, "no viewer canvas"
+    assert devtools.evaluate(CANVAS_JS % remaining_ms, calls) is True, "no viewer canvas"
     while True:
-        devtools.evaluate(FRAMES_JS % (30, 2000), deadline)
-        png, rgb = devtools.screenshot(deadline)
+        devtools.evaluate(FRAMES_JS % (30, 2000), calls)
+        png, rgb = devtools.screenshot(calls)
         devtools.last_png = png
         if done(rgb) or time.monotonic() > deadline:
             return rgb

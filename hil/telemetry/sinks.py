@@ -260,7 +260,8 @@ class _RerunProcess:
             except subprocess.TimeoutExpired:
                 self._signal_group(signal.SIGKILL)
                 self.process.wait(timeout=timeout_s)
-            # stragglers the viewer forked (its group outlives it while they run)
+            # stragglers the viewer forked: the group outlives its leader while they run,
+            # and Linux does not reuse a PID that is still some live process's group id
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.process.pid, signal.SIGKILL)
         if close_log:
