@@ -428,3 +428,25 @@ def test_protocol_setpoint_fd_n14_crosses_the_pty(
     assert got is not None and got.is_fd
     node, msg = decode(got)
     assert node == 1 and msg == Setpoint(seq=42, torques_mnm=torques)
+
+
+def test_sub_millisecond_waits_are_not_rounded_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 0.3 ms recv timeout must wait 0.3 ms, not a whole millisecond: the emulator waits that
+    way for its next period boundary, and poll()'s millisecond timeouts made every boundary up
+    to 1 ms late (Feedback lateness spread uniformly over 0-1 ms)."""
+    waits: list[float | None] = []
+    real_select = select.select
+
+    def recording_select(r: Any, w: Any, x: Any, timeout: float | None = None) -> Any:
+        waits.append(timeout)
+        return real_select(r, w, x, timeout)
+
+    ep = SlcanPtyEndpoint()
+    try:
+        monkeypatch.setattr(select, "select", recording_select)
+        assert ep.recv(timeout=0.0003) is None
+    finally:
+        monkeypatch.undo()
+        ep.shutdown()
+    assert waits, "recv did not wait in select"
+    assert all(w is not None and 0.0 < w <= 0.0003 for w in waits), waits

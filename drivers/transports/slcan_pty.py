@@ -176,9 +176,6 @@ class SlcanPtyEndpoint(can.BusABC):
         self._wake_r = wake_r
         self._wake_w = wake_w
         self._closed = False
-        self._poller = select.poll()
-        self._poller.register(master, select.POLLIN)
-        self._poller.register(wake_r, select.POLLIN)
         self.link: str | None = None
         if link is not None:
             self._make_link(os.fspath(link))
@@ -387,27 +384,25 @@ class SlcanPtyEndpoint(can.BusABC):
                 if done():
                     return True
                 if deadline is None:
-                    wait_ms = -1
+                    wait_s: float | None = None
                 else:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
+                    wait_s = deadline - time.monotonic()
+                    if wait_s <= 0:
                         self._drain_input()  # one last non-blocking look
                         return done()
-                    wait_ms = max(1, int(left * 1000.0 + 0.999))
-                poller = self._poller
-                if self._tx_backlog:
-                    poller.modify(self._master, select.POLLIN | select.POLLOUT)
-                    events = poller.poll(wait_ms)
-                    poller.modify(self._master, select.POLLIN)
-                else:
-                    events = poller.poll(wait_ms)
-                for fd, _ev in events:
-                    if fd == self._wake_r:
-                        with contextlib.suppress(OSError):
-                            os.read(self._wake_r, 64)
+                # select, not poll: poll's timeout is whole milliseconds (a 0.3 ms wait became
+                # up to 1 ms, which made the emulator's period boundaries up to 1 ms late);
+                # select's is microseconds.
+                master, wake_r = self._master, self._wake_r
+                readable, _, _ = select.select(
+                    [master, wake_r], [master] if self._tx_backlog else [], [], wait_s
+                )
+                if wake_r in readable:
+                    with contextlib.suppress(OSError):
+                        os.read(wake_r, 64)
                 if self._closed:
                     raise TransportClosed("slcan endpoint is shut down")
-                if any(fd == self._master and ev & select.POLLIN for fd, ev in events):
+                if master in readable:
                     if not self._drain_input():
                         raise TransportError(f"pty {self.channel} failed")
 
