@@ -54,6 +54,7 @@ __all__ = [
     "Setpoint",
     "Status",
     "crc8",
+    "dbc_signals",
     "decode",
     "e2e_crc",
     "encode",
@@ -652,3 +653,59 @@ def decode(frame: can.Message) -> tuple[int, Message]:
     if len(data) != length:
         raise FrameError(f"id 0x{arb:03X}: {len(data)} data bytes, expected {length}")
     return arb & 0xF, decoder(arb, data)
+
+
+def dbc_signals(msg: Message) -> dict[str, int]:
+    """The message as the raw signal values of ``drivers/hil_drive.dbc`` (``Crc`` excluded).
+
+    Unused Setpoint slots are 0; ``Reserved``/``Pad`` are 0. For checking this codec against
+    cantools (tests, ``tools/bench_codec.py``); the hot path never builds these dicts.
+    """
+    if isinstance(msg, Setpoint):
+        slots = 3 if len(msg.torques_mnm) <= 3 else 14
+        torques = msg.torques_mnm + (0,) * (slots - len(msg.torques_mnm))
+        out = {"Seq": msg.seq, **{f"U{j + 1}": v for j, v in enumerate(torques)}}
+        if slots == 14:
+            out["Pad"] = 0
+        return out
+    if isinstance(msg, Feedback):
+        f = int(msg.flags)
+        return {
+            "Seq": msg.seq,
+            "Position": msg.position_counts,
+            "AppliedSeq": msg.applied_seq,
+            "Enabled": f & 1,
+            "TorqueClamped": (f >> 1) & 1,
+            "Fault": (f >> 2) & 1,
+            "Missed": (f >> 3) & 1,
+            "ConsecutiveMisses": msg.consecutive_misses,
+        }
+    if isinstance(msg, Command):
+        return {
+            "Opcode": msg.opcode,
+            "Token": msg.token,
+            "PeriodUs": msg.period_us,
+            "N": msg.n,
+            "WatchdogPeriods": msg.watchdog_periods,
+            "TorqueLimit": msg.torque_limit_mnm,
+        }
+    if isinstance(msg, Status):
+        return {
+            "State": msg.state,
+            "FaultCode": msg.fault_code,
+            "ReplyOpcode": msg.reply_opcode,
+            "Token": msg.token,
+            "Result": msg.result,
+            "Reserved": 0,
+            "TotalMisses": msg.total_misses,
+        }
+    if isinstance(msg, HeartbeatHost):
+        return {"Counter": msg.counter, "Reserved": 0}
+    return {
+        "Counter": msg.counter,
+        "State": msg.state,
+        "PeriodUs": msg.period_us,
+        "N": msg.n,
+        "WatchdogPeriods": msg.watchdog_periods,
+        "TorqueLimit": msg.torque_limit_mnm,
+    }

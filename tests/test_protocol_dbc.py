@@ -34,6 +34,7 @@ from drivers.protocol import (
     Result,
     Setpoint,
     Status,
+    dbc_signals,
     decode,
     e2e_crc,
     encode,
@@ -47,58 +48,6 @@ E2E = {Function.SETPOINT, Function.SETPOINT_FD, Function.FEEDBACK}
 @pytest.fixture(scope="module")
 def db() -> Any:
     return cantools.database.load_file(str(DBC_PATH), strict=True)
-
-
-def _signals(msg: Message) -> dict[str, int]:
-    """Our message as DBC signal values (Crc excluded)."""
-    if isinstance(msg, Setpoint):
-        slots = 3 if len(msg.torques_mnm) <= 3 else 14
-        torques = msg.torques_mnm + (0,) * (slots - len(msg.torques_mnm))
-        out = {"Seq": msg.seq, **{f"U{j + 1}": v for j, v in enumerate(torques)}}
-        if slots == 14:
-            out["Pad"] = 0
-        return out
-    if isinstance(msg, Feedback):
-        f = int(msg.flags)
-        return {
-            "Seq": msg.seq,
-            "Position": msg.position_counts,
-            "AppliedSeq": msg.applied_seq,
-            "Enabled": f & 1,
-            "TorqueClamped": (f >> 1) & 1,
-            "Fault": (f >> 2) & 1,
-            "Missed": (f >> 3) & 1,
-            "ConsecutiveMisses": msg.consecutive_misses,
-        }
-    if isinstance(msg, Command):
-        return {
-            "Opcode": msg.opcode,
-            "Token": msg.token,
-            "PeriodUs": msg.period_us,
-            "N": msg.n,
-            "WatchdogPeriods": msg.watchdog_periods,
-            "TorqueLimit": msg.torque_limit_mnm,
-        }
-    if isinstance(msg, Status):
-        return {
-            "State": msg.state,
-            "FaultCode": msg.fault_code,
-            "ReplyOpcode": msg.reply_opcode,
-            "Token": msg.token,
-            "Result": msg.result,
-            "Reserved": 0,
-            "TotalMisses": msg.total_misses,
-        }
-    if isinstance(msg, HeartbeatHost):
-        return {"Counter": msg.counter, "Reserved": 0}
-    return {
-        "Counter": msg.counter,
-        "State": msg.state,
-        "PeriodUs": msg.period_us,
-        "N": msg.n,
-        "WatchdogPeriods": msg.watchdog_periods,
-        "TorqueLimit": msg.torque_limit_mnm,
-    }
 
 
 def _u(rng: random.Random, bits: int) -> int:
@@ -176,7 +125,7 @@ def test_hand_encode_equals_cantools(db: Any, name: str) -> None:
         ours = encode(msg, node)
         assert ours.arbitration_id == arb
         assert ours.is_fd is dbc_msg.is_fd
-        signals = _signals(msg)
+        signals = dbc_signals(msg)
         if function in E2E:
             no_crc = dbc_msg.encode({**signals, "Crc": 0}, scaling=False, strict=True)
             signals["Crc"] = e2e_crc(arb, no_crc)
@@ -201,7 +150,7 @@ def test_hand_decode_equals_cantools(db: Any, name: str) -> None:
         node_out, msg = decode(frame)
         assert node_out == node
         theirs = dbc_msg.decode(bytes(data), decode_choices=False, scaling=False)
-        ours = _signals(msg)
+        ours = dbc_signals(msg)
         for ignored in ("Reserved", "Pad"):
             ours.pop(ignored, None)
             theirs.pop(ignored, None)

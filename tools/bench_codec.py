@@ -26,74 +26,24 @@ import cantools
 
 import drivers
 from drivers.protocol import (
+    PERIODIC_FUNCTIONS,
     Command,
     Feedback,
     FeedbackFlags,
+    Function,
     HeartbeatDrive,
     HeartbeatHost,
     Message,
     Opcode,
     Setpoint,
     Status,
+    dbc_signals,
     decode,
     e2e_crc,
     encode,
 )
 
 NODE = 1
-
-
-def _signals(msg: Message) -> dict[str, int]:
-    if isinstance(msg, Setpoint):
-        slots = 3 if len(msg.torques_mnm) <= 3 else 14
-        t = msg.torques_mnm + (0,) * (slots - len(msg.torques_mnm))
-        out = {"Seq": msg.seq, "Crc": 0, **{f"U{j + 1}": v for j, v in enumerate(t)}}
-        if slots == 14:
-            out["Pad"] = 0
-        return out
-    if isinstance(msg, Feedback):
-        f = int(msg.flags)
-        return {
-            "Seq": msg.seq,
-            "Crc": 0,
-            "Position": msg.position_counts,
-            "AppliedSeq": msg.applied_seq,
-            "Enabled": f & 1,
-            "TorqueClamped": (f >> 1) & 1,
-            "Fault": (f >> 2) & 1,
-            "Missed": (f >> 3) & 1,
-            "ConsecutiveMisses": msg.consecutive_misses,
-        }
-    if isinstance(msg, Command):
-        return {
-            "Opcode": msg.opcode,
-            "Token": msg.token,
-            "PeriodUs": msg.period_us,
-            "N": msg.n,
-            "WatchdogPeriods": msg.watchdog_periods,
-            "TorqueLimit": msg.torque_limit_mnm,
-        }
-    if isinstance(msg, Status):
-        return {
-            "State": msg.state,
-            "FaultCode": msg.fault_code,
-            "ReplyOpcode": msg.reply_opcode,
-            "Token": msg.token,
-            "Result": msg.result,
-            "Reserved": 0,
-            "TotalMisses": msg.total_misses,
-        }
-    if isinstance(msg, HeartbeatHost):
-        return {"Counter": msg.counter, "Reserved": 0}
-    assert isinstance(msg, HeartbeatDrive)
-    return {
-        "Counter": msg.counter,
-        "State": msg.state,
-        "PeriodUs": msg.period_us,
-        "N": msg.n,
-        "WatchdogPeriods": msg.watchdog_periods,
-        "TorqueLimit": msg.torque_limit_mnm,
-    }
 
 
 def _time(fn: Callable[[], object], samples: int) -> list[float]:
@@ -199,8 +149,8 @@ def main() -> None:
     for label, msg in cases:
         frame = encode(msg, NODE)
         dbc = db.get_message_by_frame_id((frame.arbitration_id & ~0xF) | 1)
-        signals = _signals(msg)
-        e2e = "Crc" in signals
+        e2e = Function(frame.arbitration_id >> 4) in PERIODIC_FUNCTIONS
+        signals = dbc_signals(msg) | ({"Crc": 0} if e2e else {})
         expected = dbc.encode({**signals, "Crc": frame.data[1]} if e2e else signals, scaling=False)
         assert bytes(frame.data) == expected, label  # same bytes before timing anything
         e_med, _ = _stats(_time(_hand_encode(msg), args.samples))
