@@ -151,6 +151,7 @@ class DriveClient:
         self._n: int | None = None
         self._torque_limit_nm: float | None = None
         self._watchdog_periods: int | None = None
+        self._configured: Command | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -569,7 +570,35 @@ class DriveClient:
         self._n = n
         self._torque_limit_nm = limit_mnm * 1e-3
         self._watchdog_periods = watchdog_periods
+        self._configured = command
         return status
+
+    def verify_configuration(self, timeout_s: float = 0.5) -> HeartbeatDrive:
+        """Wait for the next heartbeat and check it carries what :meth:`configure` sent.
+
+        Trust, but verify: a drive that acknowledged CONFIGURE must then report the same
+        period, n, watchdog and torque limit in its heartbeat.
+
+        Raises
+        ------
+        DriveRefused
+            The heartbeat shows another configuration (both are named), or nothing was
+            configured yet.
+        DriveTimeout
+            No heartbeat within ``timeout_s``.
+        """
+        sent = self._configured
+        if sent is None:
+            raise DriveRefused(f"node {self._node}: verify_configuration before configure")
+        hb = self.wait_heartbeat(timeout_s)
+        wanted = (sent.period_us, sent.n, sent.watchdog_periods, sent.torque_limit_mnm)
+        got = (hb.period_us, hb.n, hb.watchdog_periods, hb.torque_limit_mnm)
+        if got != wanted:
+            raise DriveRefused(
+                f"node {self._node}: drive reports (period_us, n, watchdog_periods, "
+                f"torque_limit_mnm) = {got} after CONFIGURE {wanted}"
+            )
+        return hb
 
     def enable(self, timeout_s: float = 0.5) -> Status:
         """Enable torque (DISABLED → ENABLED); feedback sequence tracking restarts.

@@ -29,7 +29,7 @@ from typing import Any
 import can
 
 from drivers.client import DriveClient
-from drivers.errors import DriveFault, DriveRefused
+from drivers.errors import DriveFault
 from drivers.protocol import DriveState
 from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.firmware import DriveFirmware, OutputEncoder
@@ -87,15 +87,7 @@ def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = Fa
         cfg.drive.watchdog_periods,
         timeout_s=timeout_s,
     )
-    # Trust, but verify: the drive's next heartbeat must carry what was asked for.
-    hb = client.wait_heartbeat(timeout_s)
-    wanted = (round(cfg.control.period_s * 1e6), cfg.control.n, cfg.drive.watchdog_periods,
-              round(cfg.drive.torque_limit_nm * 1000.0))
-    got = (hb.period_us, hb.n, hb.watchdog_periods, hb.torque_limit_mnm)
-    if got != wanted:
-        raise DriveRefused(
-            f"node {client.node_id}: drive reports (period_us, n, watchdog_periods, "
-            f"torque_limit_mnm) = {got} after CONFIGURE {wanted}")
+    client.verify_configuration(timeout_s)
     client.enable()
 
 
