@@ -46,9 +46,8 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, **extra: Any) -> None:
         print(json.dumps(s, indent=2, sort_keys=True, default=str))
         return
     res = outcome.result
-    lines = [
-        f"run: {s['stop_reason']} after {s['periods']} periods ({s['message']})",
-    ]
+    head = f"run: {s['stop_reason']} after {s['periods']} periods"
+    lines = [head if res.ok else f"{head} ({s['message']})"]
     if s["fault_code"] is not None:
         lines.append(f"drive fault code: {s['fault_code']}")
     if s["rms_error_counts"] is not None:
