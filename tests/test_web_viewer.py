@@ -310,10 +310,13 @@ class Expectation:
 # Where servo_blueprint() puts these views (rows 3:3:3:2 below the top bar; the
 # first and third rows split 3:2 left/right). In the demo the position tracks the
 # reference to ~1e-3 rev and is drawn under it: the reference line is what shows.
+# The third series is the drive's miss flag (a flat line in a lockstep demo, so the check
+# does not depend on machine load; the reply latency's purple is shared with an estimate's
+# default colour and its wall-clock line hides under the others on a busy machine).
 EXPECTED = (
     Expectation(paths.SERVO_REFERENCE, x=(0.0, 0.62), y=(0.0, 0.40)),
     Expectation(paths.SERVO_ERROR, x=(0.55, 1.0), y=(0.0, 0.40)),
-    Expectation(paths.TIMING_REPLY_LATENCY_US, x=(0.0, 0.62), y=(0.40, 0.85)),
+    Expectation(paths.TIMING_MISS, x=(0.55, 1.0), y=(0.40, 0.85)),
 )
 MIN_LINE_PIXELS = 150
 MIN_INSIDE_FRACTION = 0.7
