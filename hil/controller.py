@@ -24,26 +24,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.units import torque_nm_to_mnm_sat
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.errors import ConfigError
 
 __all__ = ["Controller", "ControllerMetrics"]
 
-_INT16_MIN = -32768
-_INT16_MAX = 32767
-
-
 def _round_mnm(torque_nm: float) -> float:
-    """Round N·m to a whole mN·m like ``drivers.units.torque_nm_to_mnm`` (half away from 0).
+    """The torque as the drive receives it: whole mN·m, saturated to int16, back in N·m.
 
-    Returns the value back in N·m (k · 0.001), saturated to the int16 range.
+    The wire's own rule (:func:`drivers.units.torque_nm_to_mnm_sat`), so the law's regressor
+    and the drive cannot disagree by a rounding. Only called with finite values.
     """
-    x = torque_nm * 1000.0
-    if x >= 0.0:
-        k = _INT16_MAX if x >= 32767.5 else int(x + 0.5)
-    else:
-        k = _INT16_MIN if x <= -32768.5 else -int(-x + 0.5)
-    return k * 0.001
+    return torque_nm_to_mnm_sat(torque_nm)[0] * 0.001
 
 
 @dataclass(frozen=True)

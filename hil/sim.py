@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.units import COUNTS_PER_REV, RAD_PER_COUNT
+from drivers.units import RAD_PER_COUNT
+from firmware_sim.firmware import OutputEncoder
 from firmware_sim.motor import MotorPlant
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
@@ -46,9 +47,6 @@ from hil.factory import build_law, build_plant, build_reference, effective_torqu
 
 __all__ = ["SimResult", "simulate"]
 
-#: Same expressions as the emulator's encoder (firmware_sim.firmware.OutputEncoder / MotorPlant)
-#: and the host's conversion (drivers.units.counts_to_rad), so the wire model matches bit for bit.
-_COUNTS_PER_RAD = COUNTS_PER_REV / (2.0 * math.pi)
 
 
 @dataclass
@@ -233,7 +231,8 @@ def simulate(
     add_torque = False
     step = ctrl.step_list
     advance = plant.advance
-    encoder = plant.encoder_counts if isinstance(plant, MotorPlant) else None
+    # The emulator's own encoders: the motor's, or floor(y·655,360/2π) for an LTI plant.
+    encoder = (plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)).encoder_counts
     output = plant.output
     noise_list = noise.tolist() if noise is not None else None
     clamp_drive = wire and math.isfinite(drive_limit)
@@ -248,11 +247,7 @@ def simulate(
         for i in range(num_periods):
             # ---- measurement y(i)
             if wire:
-                if encoder is not None:
-                    counts = encoder()
-                else:
-                    counts = math.floor(output() * _COUNTS_PER_RAD)
-                y = counts * RAD_PER_COUNT
+                y = encoder() * RAD_PER_COUNT
             else:
                 y = output()
                 if noise_list is not None:
