@@ -3,7 +3,7 @@
 :class:`DriveFirmware` is pure: no I/O and no clock. The pacing layer
 (:mod:`firmware_sim.emulator`) hands it every received frame (:meth:`DriveFirmware.on_frame`)
 and calls :meth:`DriveFirmware.on_period_boundary` at every boundary ``t_i = iT``; both return
-the frames to transmit. Timing contract (``DESIGN.md`` section 3, ``drivers/PROTOCOL.md``):
+the frames to transmit. Timing contract (``docs/architecture.md``, ``drivers/PROTOCOL.md``):
 
 - At boundary ``iT`` the drive advances the plant over ``[(i-1)T, iT)`` with the sub-period
   torques latched for that period (``u_j`` held on the j-th ``T/n`` sub-interval), latches the

@@ -117,7 +117,7 @@ class MotorParams:
 #: current-loop lag 0.25 ms (a ~640 Hz current-loop bandwidth, typical of DD servo
 #: amplifiers: it is 1/4 of the T/n = 1 ms sub-interval at T = 2 ms, n = 2, so it
 #: visibly smooths each sub-period step without dominating). Torque limit 30 N·m: the rated
-#: torque, as the drive is configured in DESIGN.md (the amplifier's peak may be higher).
+#: torque, as the demo configures the drive (the amplifier's peak may be higher).
 DMB1045 = MotorParams(
     inertia_kgm2=23e-3,
     rated_torque_nm=30.0,

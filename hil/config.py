@@ -223,7 +223,7 @@ class DisturbanceConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Simulation length, metric window and the wire model (DESIGN.md section 3)."""
+    """Simulation length, metric window and the wire model (docs/architecture.md#timing-model)."""
 
     duration_s: float = 10.0
     metric_start_s: float = 0.0
@@ -847,7 +847,7 @@ def _cross_checks(cfg: RunConfig, errors: list[str]) -> None:
         if c.delay_periods != 2:
             errors.append(
                 "control.delay_periods: sim.wire = true models the drive's double buffer, "
-                "which is a delay of d = 2 periods (DESIGN.md section 3)"
+                "which is a delay of d = 2 periods (docs/architecture.md#timing-model)"
             )
         if c.torque_limit_nm is not None and c.torque_limit_nm > cfg.drive.torque_limit_nm:
             errors.append(

@@ -1,6 +1,6 @@
 """The real-time controller loop: event-driven on each Feedback frame, torque-off on every exit.
 
-One period, as the drive (the clock master) drives it (``DESIGN.md`` section 3)::
+One period, as the drive (the clock master) drives it (``docs/architecture.md#timing-model``)::
 
     Feedback(i) arrives ─► unwrap position ─► tell the law what the drive latched for the
     period that starts now ─► law step ─► Setpoint(i) sent ─► timing recorded ─► telemetry

@@ -14,7 +14,7 @@ Kinds (``build_reference`` names, matching ``hil.config.REFERENCE_KINDS``):
   (Mizuno section 6 uses a step plus a sinusoid);
 - ``pulse_train``: :func:`pulse_train_through_model`, Sogo section 5: unit pulses of period
   4 s, duty 50 %, through :math:`H_m(z) = (z-0.01)^2/(z-0.9)^3` (Sogo eq. (28)), whose DC
-  gain as printed is :math:`0.99^2/0.1^3 = 980.1`; it is normalised to 1 (DESIGN.md errata);
+  gain as printed is :math:`0.99^2/0.1^3 = 980.1`; it is normalised to 1 (docs/papers.md, errata);
 - ``csv``: :func:`from_csv`, a (time, value) table linearly interpolated;
 - ``move``: :func:`min_jerk_move`, a smooth point-to-point move for the DD motor demo.
 """

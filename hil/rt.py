@@ -3,7 +3,7 @@
 These are the knobs researchers know from real-time targets. None of them is required for
 correctness; all of them are reported in the run's timing data so their effect is visible.
 
-Notes (measured on the 2-core VMs, see ``DESIGN.md`` section 3): ``time.sleep`` to a deadline is
+Notes (measured on the 2-core VMs, ``docs/architecture.md``): ``time.sleep`` to a deadline is
 late by ~140 µs median and 1–5 ms at p99.9; sleeping to shortly before the deadline and then
 spinning brings the median to ~0.2 µs. Spinning under a real-time scheduling class is throttled
 by the kernel (stalls of ~50 ms), so :func:`wait_until` refuses to spin when the process runs

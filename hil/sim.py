@@ -8,7 +8,7 @@ Direct (``sim.wire = false``)
     papers' simulations. If ``control.delay_periods`` exceeds 1 + (plant dead time in whole
     periods), the extra periods are modelled as a transport delay of the input.
 Wire (``sim.wire = true``, d = 2)
-    The drive's double buffer exactly as the emulator plays it (DESIGN.md section 3): at
+    The drive's double buffer exactly as the emulator plays it (docs/architecture.md): at
     t_i = iT the drive latches the encoder, floor(θ·655,360/2π) counts (plus the plant's
     encoder noise), which the controller converts to rad; the setpoint answering period i is
     rounded to int16 mN·m (:func:`drivers.units.torque_nm_to_mnm` semantics), clamped to the

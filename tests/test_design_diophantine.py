@@ -71,7 +71,7 @@ def test_bezout_residual_is_zero(b_zero_sets: list[list[float]], s_zeros: list[f
 
 @pytest.mark.parametrize(("r", "n"), [(1, 1), (2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (5, 6)])
 def test_bezout_scalar_gains_iff_n_ge_r(r: int, n: int) -> None:
-    # errata: scalar g_j exist iff n >= r (DESIGN.md section 7)
+    # errata: scalar g_j exist iff n >= r (docs/papers.md, errata)
     b_l = limiting_zero_polys(r, n, 0.002)
     gs = solve_bezout(b_l, [1.0])
     assert all(g.size == 1 for g in gs)

@@ -1,7 +1,7 @@
 """DriveFirmware as a pure state machine: playout timing, misses, watchdog, E2E, clamping.
 
 No bus and no clock: frames go in through ``on_frame``, boundaries through
-``on_period_boundary``. The timing contract tested is DESIGN.md section 3 / PROTOCOL.md.
+``on_period_boundary``. The timing contract tested is docs/architecture.md / PROTOCOL.md.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def test_boot_sends_status_heartbeat_and_refuses_commands_before_boot() -> None:
 
 
 def test_double_buffer_setpoint_i_plays_over_i_plus_1_to_i_plus_2() -> None:
-    """DESIGN.md §3: the answer to Feedback i acts on [(i+1)T, (i+2)T), u_j on the j-th T/n."""
+    """Timing model: the answer to Feedback i acts on [(i+1)T, (i+2)T), u_j on the j-th T/n."""
     fw = make()
     fb = boot_enable(fw)
     i0 = fb.seq

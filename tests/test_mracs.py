@@ -36,7 +36,7 @@ def closed_loop(
     """Run the law against an exact n-delay plant; d = 2 adds one period of transport delay.
 
     ``miss_every`` > 0 emulates a drive that misses every k-th setpoint and holds the last
-    sub-period value instead; the law is told through record_applied (DESIGN.md section 3).
+    sub-period value instead; the law is told through record_applied (docs/architecture.md).
     """
     d = law.delay_periods
     n = law.n
@@ -198,7 +198,7 @@ def test_adaptive_convergence_on_dd_motor(delay: int, j_factor: float, shared: b
 
 
 def test_regressor_uses_the_applied_input() -> None:
-    # Saturation/miss awareness (DESIGN.md section 3): a drive that misses every 7th setpoint
+    # Saturation/miss awareness (docs/architecture.md): a drive that misses every 7th setpoint
     # and holds the last sub-period value. With the true parameters and record_applied the
     # prediction error (eq. 40) stays at rounding level (< 1e-12 rad) and the torque never
     # exceeds the limit.

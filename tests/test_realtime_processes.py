@@ -1,7 +1,7 @@
 """Real time across processes: the emulator in its own process, the controller in another.
 
 These are the only tests that run on the wall clock. Pass/fail never depends on how fast the
-machine is: the VMs stall now and then (DESIGN.md section 5), so misses are tolerated and
+machine is: the VMs stall now and then (docs/architecture.md), so misses are tolerated and
 counted, and every wait is bounded. What is asserted is behaviour: no fault in a normal run,
 tracking within a bound, the watchdog removing torque after a controller is killed, torque-off
 sent on SIGINT before the process exits, and a complete ``.rrd``.
@@ -153,7 +153,7 @@ def test_sigkill_controller_watchdog_removes_torque(
     socketcand_emulator: EmulatorProcess, tmp_path: Path
 ) -> None:
     """Kill -9 the controller mid-run: the drive faults (WATCHDOG) after watchdog_periods
-    periods without a setpoint, torque off, latched (DESIGN.md section 3)."""
+    periods without a setpoint, torque off, latched (docs/architecture.md#timing-model)."""
     emu = socketcand_emulator
     watcher = open_bus("socketcand", emu.channel, **emu.options)  # type: ignore[arg-type]
     ctrl = _controller(emu, _config_file(tmp_path), "--duration", "60", "--no-telemetry")

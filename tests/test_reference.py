@@ -48,7 +48,7 @@ def test_sogo_pulse_train_timing() -> None:
 
 
 def test_sogo_model_dc_gain_erratum() -> None:
-    # Sogo eq. (28) as printed: H_m(1) = 0.99^2 / 0.1^3 = 980.1 (DESIGN.md errata).
+    # Sogo eq. (28) as printed: H_m(1) = 0.99^2 / 0.1^3 = 980.1 (docs/papers.md, errata).
     assert ref.dc_gain(ref.SOGO_HM_NUM, ref.SOGO_HM_DEN) == pytest.approx(980.1, rel=1e-12)
     assert np.roots(ref.SOGO_HM_DEN) == pytest.approx([0.9, 0.9, 0.9], abs=1e-4)
 

@@ -1,6 +1,6 @@
 """The simulator's wire model (sim.wire = true, d = 2) against the drive firmware itself.
 
-DESIGN.md section 3: the setpoint answering Feedback i is applied over [(i+1)T, (i+2)T),
+docs/architecture.md: the setpoint answering Feedback i is applied over [(i+1)T, (i+2)T),
 torques are int16 mN·m clamped to the drive limit, position is floor(θ·655,360/2π) counts.
 Here the real :class:`firmware_sim.firmware.DriveFirmware` (the emulator's state machine and
 playout) is driven frame by frame through the real codec with the same law and reference;

@@ -11,7 +11,7 @@ Every wait is bounded and event-driven: the demo's stdout and Chromium's
 are DevTools events received with socket timeouts, and "is it drawn yet" waits happen
 inside the page (a promise on animation frames / a ``MutationObserver`` with a timeout,
 awaited by ``Runtime.evaluate``), never in ``time.sleep``. The first render with software
-WebGL takes tens of seconds (DESIGN.md section 6).
+WebGL takes tens of seconds (docs/architecture.md#telemetry).
 
 What "rendered the blueprint" means here, so that a blank, loading or error page fails:
 the series colours fixed in :data:`hil.telemetry.blueprint.SERIES_STYLES` must appear

@@ -6,7 +6,7 @@ run, ``out/papers/<name>.png`` with output vs reference, tracking error and the 
 inputs — the three panels of Mizuno Fig. 2/4 and Sogo Figs. 5–6. Comparison figures overlay
 the runs the papers compare: Mizuno Fig. 2 (n = 2 vs n = 3), the robustness run (adaptive vs
 the same MRACS with fixed gains vs PD), the naive MRAC against the MRACS on plant (49), and Sogo
-with vs without the filter. ``results.md`` ends with the differences from the papers, their
+with vs without the filter. The markdown ends with the differences from the papers, their
 figures computed from the runs (units of the section-7 dead zone and P(0), Fig. 2's n = 2 vs
 n = 3 ordering, the Sogo estimates).
 

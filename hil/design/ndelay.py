@@ -12,7 +12,7 @@ u_j(i) on [iT + (j-1)T/n, iT + jT/n). Then, exactly,
     B_j(z^{-1}) = z^{-(n_c-1)} C \\operatorname{adj}(zI - \\Phi^n) \\Phi^{n-j} \\Gamma  \\qquad (8)
 
 with Φ = exp(A_c T/n), Γ = ∫_0^{T/n} exp(A_c t) dt B_c. Following the erratum in
-DESIGN.md section 7, d counts periods of T: d = 1 without dead time.
+docs/papers.md, d counts periods of T: d = 1 without dead time.
 
 Dead time τ ≥ 0 of any size is handled exactly: with τ = D T + θ (0 ≤ θ < T) the delay is
 d = 1 + D, and when θ > 0 a sub-interval may straddle a period boundary, so each B_j gets

@@ -173,7 +173,7 @@ def numerator_series_31(
     """Numerator coefficients β_1..β_3 of the ZOH pulse TF to order τ^4 (Sogo eqs. 16-18).
 
     H(z) = (β_1 z^2 + β_2 z + β_3)/(z^3 + ...) for G(s) = (b_0 s + b_1)/(s^3 + a_1 s^2 + ...).
-    Eq. (16) is used with the erratum of DESIGN.md section 7: its τ^4 term is
+    Eq. (16) is used with the erratum of docs/papers.md: its τ^4 term is
     (a_1^2 b_0 - a_2 b_0 - a_1 b_1) τ^4/4!, not -(a_2 b_0 + a_1 b_1) τ^4/4!.
     """
     tau = _check_tau(tau_s)

@@ -14,7 +14,7 @@ which keeps (21) (eq. 30), and picks T_i such that every difference
 G_{j-1}/B_{j-1,N} - G_j/B_{jN} has the reference model Ω(z^-1) as a factor (eq. 33):
 with Ω(z^-1) y_m = 0, the inputs u_{j-1} - u_j = Ω R_j v -> 0 (eq. 34).
 
-(The paper's eq. (31) writes B_jN where B_jL is meant; see DESIGN.md section 7.)
+(The paper's eq. (31) writes B_jN where B_jL is meant; see docs/papers.md, errata.)
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ Typical use by the loop::
     finally:
         telemetry.close()   # the .rrd is complete on return
 
-See DESIGN.md section 6.
+See docs/architecture.md#telemetry.
 """
 
 from __future__ import annotations

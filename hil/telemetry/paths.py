@@ -1,4 +1,4 @@
-"""Entity paths of a run's recording, grouped by concern (DESIGN.md section 6).
+"""Entity paths of a run's recording, grouped by concern (docs/architecture.md#telemetry).
 
 The loop may log any other key too; these are the ones the blueprint
 (:mod:`hil.telemetry.blueprint`) lays out. Units are in the names where they are not the

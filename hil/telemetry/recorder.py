@@ -8,7 +8,7 @@ its place. The background thread sends each column with ``RecordingStream.send_c
 on two timelines, control time in seconds (``time``, a duration) and the period index
 (``period``, a sequence), then recycles the buffer. Rerun is never called on the control
 thread: ``rr.log`` of one scalar costs ~34 µs median with ms outliers, ``send_columns``
-~0.3 µs per sample in batches of 500 (DESIGN.md section 6).
+~0.3 µs per sample in batches of 500 (docs/architecture.md#telemetry).
 
 Nothing is dropped: if the background thread falls behind and no spare buffer is left,
 a new one is allocated (counted in :attr:`TelemetryStats.buffers_allocated`);

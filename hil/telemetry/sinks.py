@@ -1,9 +1,9 @@
 """Where a run's telemetry goes: an ``.rrd`` file, a spawned native viewer, a web viewer.
 
-Every server is bound to 127.0.0.1 (COMMON.md safety rule). The SDK's own ``rr.spawn()``
+Every server is bound to 127.0.0.1 (docs/architecture.md#safety). The SDK's own ``rr.spawn()``
 and ``rr.serve_web_viewer()`` listen on 0.0.0.0 and cannot be told otherwise, so the
 viewer and web-viewer sinks start the ``rerun`` CLI themselves with ``--bind 127.0.0.1``
-and stream to it with a gRPC client sink (DESIGN.md section 6).
+and stream to it with a gRPC client sink (docs/architecture.md#telemetry).
 
 A sink is opened once by :class:`hil.telemetry.Telemetry`, which attaches the Rerun sinks
 it returns to its own :class:`rerun.RecordingStream`; after the last data has been
@@ -115,7 +115,7 @@ def display_available(environ: dict[str, str] | None = None) -> bool:
 
     macOS and Windows always have a display; on Linux and other Unixes without either
     variable a spawned viewer cannot open a window (the SDK's ``rr.spawn`` then blocks
-    about 11 s and the data is lost; DESIGN.md section 6).
+    about 11 s and the data is lost; docs/architecture.md#telemetry).
     """
     env = os.environ if environ is None else environ
     if sys.platform in ("darwin", "win32"):

@@ -1,4 +1,4 @@
-"""The drive contract (DESIGN.md section 3, drivers/PROTOCOL.md), run on every backend.
+"""The drive contract (docs/architecture.md, drivers/PROTOCOL.md), run on every backend.
 
 Each test states the documented reaction it checks. Backends: see ``conftest.py``.
 """
@@ -76,7 +76,7 @@ def test_playout_equals_exact_ndelay_model_with_d_2(start_drive: Start, kind: st
     """Encoder trajectory == Mizuno eq. (6) with the B_j of eq. (8) and d = 2, to rounding.
 
     The setpoint answering Feedback i acts over [(i+1)T, (i+2)T), u_j on the j-th T/n: one
-    period of sampling delay plus one of transport (DESIGN.md §3). Quantisation: torques are
+    period of sampling delay plus one of transport (docs/architecture.md). Quantisation: torques are
     whole mN·m on the wire, positions whole counts (floor) — so the tolerance is one count.
     """
     opts, num, den = _linear_plant(kind)
