@@ -40,15 +40,10 @@ def _b_sum(theta: Any) -> float:
 
 @pytest.mark.parametrize("name", ["dd_motor_mracs.toml", "dd_motor_wire.toml"])
 def test_section7_dead_zone_in_degrees_lets_the_example_adapt(name: str) -> None:
-    """The paper's δ = 0.001 (units not given) read as degrees: 0.001° = 1.745e-5 rad = 1.82
-    encoder counts, just above the ±2-count quantisation part of the prediction error. Read as
-    rad (104 counts) it exceeds every prediction error: θ̂ never moves. With the degree
-    reading the estimate moves (b̂ by > 10 %) and the example tracks better than the same law
-    with adaptive = false over the metric window (measured 2.0e-4 vs 3.05e-4 rad direct,
-    4.5e-4 vs 4.9e-4 rad over the wire), within 1e-3 rad, with the input bounded by 5 N·m
-    (1/6 of rated). It is burstier, though: the friction-biased low gain estimate raises the
-    loop gain (period-to-period RMS change of u_1: 0.29 vs 0.02 N·m direct, 0.46 vs 0.24 over
-    the wire; not asserted, documented in the examples)."""
+    """The paper's δ = 0.001 read as degrees (docs/papers.md#units-of-δ-and-p0): read as rad it
+    exceeds every prediction error and θ̂ never moves; read as degrees the estimate moves (b̂ by
+    > 10 %) and the example tracks better than the same law with adaptive = false over the
+    metric window, within 1e-3 rad, with the input bounded by 5 N·m (1/6 of rated)."""
     cfg = _cfg(name)
     dz = cfg.estimator.dead_zone
     assert dz == pytest.approx(math.radians(0.001), rel=1e-4)
