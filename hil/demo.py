@@ -26,6 +26,7 @@ import can
 
 from drivers.bus import open_bus
 from drivers.errors import BusError
+from firmware_sim.cli import parse_endpoint
 from hil.config import RunConfig, load_config
 
 __all__ = ["DEMO_CONFIG", "EmulatorProcess", "demo_config", "emulator_process"]
@@ -91,16 +92,6 @@ class _LineReader:
         return self._buf.decode(errors="replace")
 
 
-def _parse_endpoint(line: str) -> tuple[str, str, dict[str, object]]:
-    parts = line.split()
-    kind = parts[1]
-    if kind == "slcan":
-        return "slcan", parts[2], {"sleep_after_open": 0}
-    if kind == "socketcand":
-        return "socketcand", parts[4], {"host": parts[2], "port": int(parts[3])}
-    return kind, parts[2] if len(parts) > 2 else "", {}
-
-
 @contextlib.contextmanager
 def emulator_process(
     cfg: RunConfig,
@@ -155,15 +146,15 @@ def emulator_process(
                     f"(exit code {proc.poll()})")
             if line.startswith("ENDPOINT "):
                 endpoint = line.strip()
-        interface, channel, options = _parse_endpoint(endpoint)
-        handle = EmulatorProcess(proc, interface, channel, options)
+        where = parse_endpoint(endpoint)
+        handle = EmulatorProcess(proc, where.interface, where.channel, where.options)
         while monitor and handle.monitor is None:
             line = reader.line(deadline)
             if line is None:
                 raise BusError(f"the emulator printed no MONITOR line within {start_timeout_s} s")
             if line.startswith("MONITOR "):
-                parts = line.split()
-                handle.monitor = (parts[2], int(parts[3]), parts[4])
+                watch = parse_endpoint(line, "MONITOR")
+                handle.monitor = (str(watch.host), int(watch.port or 0), watch.channel)
         yield handle
     finally:
         if proc.poll() is None:

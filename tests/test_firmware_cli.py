@@ -25,7 +25,7 @@ from drivers.protocol import (
     Status,
     decode,
 )
-from firmware_sim.__main__ import main
+from firmware_sim.cli import main, parse_endpoint
 from hil.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,12 +175,14 @@ def test_pty_run_watched_through_the_monitor() -> None:
         stdout=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stdout is not None
-        first = proc.stdout.readline().split()
-        assert first[:2] == ["ENDPOINT", "slcan"]
-        second = proc.stdout.readline().split()
-        assert second[:3] == ["MONITOR", "socketcand", "127.0.0.1"] and second[4] == "vcan0"
-        watcher = can.Bus(interface="socketcand", host=second[2], port=int(second[3]),
-                          channel=second[4], tcp_tune=True)
+        first = proc.stdout.readline()
+        assert first.split()[:2] == ["ENDPOINT", "slcan"]
+        second = proc.stdout.readline()
+        assert second.split()[:3] == ["MONITOR", "socketcand", "127.0.0.1"]
+        watch = parse_endpoint(second, "MONITOR")
+        assert watch.channel == "vcan0"
+        watcher = can.Bus(interface="socketcand", channel=watch.channel, tcp_tune=True,
+                          **watch.options)
         seen: list[Message] = []
         torque_off_seen = threading.Event()
         attached = threading.Event()  # the hub holds a new client's frames for a grace period
@@ -205,7 +207,8 @@ def test_pty_run_watched_through_the_monitor() -> None:
         reader.start()
         # the idle drive sends Feedback every period: the watcher is live once it sees one
         assert attached.wait(10.0), "the watcher saw nothing from the idle drive"
-        bus = can.Bus(interface="slcan", channel=first[2], sleep_after_open=0)
+        where = parse_endpoint(first)
+        bus = can.Bus(interface="slcan", channel=where.channel, **where.options)
         try:
             client = DriveClient(bus, 1)
             client.wait_heartbeat(timeout_s=10.0)

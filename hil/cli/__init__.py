@@ -46,9 +46,27 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_CONFIG, f"{self.prog}: error: {message}\n")
 
 
+def _version() -> str:
+    """The installed distribution's version (the package's own when run from a checkout)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("hil")
+    except metadata.PackageNotFoundError:
+        from hil import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every installed subcommand."""
-    parser = _Parser(prog="hil", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _Parser(
+        prog="hil",
+        description="hil: adaptive servo control over CAN, hardware in the loop.",
+        epilog="Exit codes: 0 success, 1 fault or runtime failure, 2 bad input, 130 stopped "
+        "by Ctrl-C or SIGTERM. 'hil COMMAND --help' describes a command.",
+    )
+    parser.add_argument("--version", action="version", version=f"hil {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for module_name in _COMMANDS.values():
@@ -62,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``hil`` command line; returns the process exit code."""
     parser = build_parser()
+    if not (sys.argv[1:] if argv is None else list(argv)):
+        # Bare `hil`: say what it can do (usage and commands), as for any usage error.
+        parser.print_help(sys.stderr)
+        return EXIT_CONFIG
     args = parser.parse_args(argv)
     try:
         code: int = args.func(args)

@@ -2,7 +2,7 @@
 
 The same command as ``python -m firmware_sim`` (same options, same ``ENDPOINT`` line on
 stdout, with ``--monitor`` a ``MONITOR socketcand 127.0.0.1 PORT vcan0`` line after it, same
-exit codes); see :mod:`firmware_sim.__main__`.
+exit codes); see :mod:`firmware_sim.cli`.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from firmware_sim.__main__ import add_arguments, run
+from firmware_sim.cli import add_arguments, run
 
 __all__ = ["register"]
 

@@ -42,7 +42,7 @@ from drivers.protocol import (
     encode_setpoint,
 )
 from drivers.units import Unwrapper
-from firmware_sim.__main__ import make_plant_factory
+from firmware_sim.cli import make_plant_factory, parse_endpoint
 from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware
@@ -290,9 +290,9 @@ def _start_pty(options: DriveOptions) -> DriveUnderTest:
     except queue.Empty:
         proc.kill()
         raise TimeoutError("emulator subprocess printed no ENDPOINT line") from None
-    parts = first.split()
-    assert parts[:2] == ["ENDPOINT", "slcan"], first
-    bus = can.Bus(interface="slcan", channel=parts[2], sleep_after_open=0)
+    where = parse_endpoint(first)
+    assert where.interface == "slcan", first
+    bus = can.Bus(interface="slcan", channel=where.channel, **where.options)
     dut = DriveUnderTest("pty", Host(bus, options.node), options)
     dut.process = proc
     dut._lines = lines
