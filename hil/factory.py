@@ -229,8 +229,12 @@ def build_law(cfg: RunConfig) -> ControlLaw:
 
 
 def _build_mracs(cfg: RunConfig, model: NDelayModel, limit: float | None) -> ControlLaw:
-    from hil.adaptive.mracs import NDelayMracs, theta_from_polynomials
-    from hil.design.limiting_zeros import limiting_zero_model, limiting_zero_polys
+    from hil.adaptive.mracs import NDelayMracs
+    from hil.design.limiting_zeros import (
+        limiting_zero_model,
+        limiting_zero_polys,
+        theta_from_polynomials,
+    )
 
     c = cfg.control
     est = cfg.estimator

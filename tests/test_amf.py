@@ -13,7 +13,7 @@ from hil.adaptive.amf import (
     sogo_plant,
     sogo_reference_model,
 )
-from hil.adaptive.mracs import max_zero_radius
+from hil.design.poly import max_zero_radius
 from hil.design.relocation import zoh_pulse_tf
 
 PERIODS = 2000  # 20 s at τ = 0.01 s; the time constant changes at t = 10 s (section 5)

@@ -68,10 +68,11 @@ def test_naive_mrac_is_a_control_law() -> None:
 
 def test_pid_gains_pole_placement() -> None:
     """Kp = J ω², Kd = 2ζJω (closed loop s² + 2ζωs + ω²), exact."""
-    kp, kd, ki = pid_gains(0.023, 10.0, 0.8, 0.1)
+    j = DMB1045.inertia_kgm2
+    kp, kd, ki = pid_gains(j, 10.0, 0.8, 0.1)
     w = 2 * np.pi * 10.0
-    assert kp == pytest.approx(0.023 * w * w, rel=1e-12)
-    assert kd == pytest.approx(2 * 0.8 * 0.023 * w, rel=1e-12)
+    assert kp == pytest.approx(j * w * w, rel=1e-12)
+    assert kd == pytest.approx(2 * 0.8 * j * w, rel=1e-12)
     assert ki == pytest.approx(0.1 * kp * w, rel=1e-12)
 
 

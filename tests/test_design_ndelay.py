@@ -8,6 +8,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.signal import cont2discrete, residue, tf2ss
 
+from firmware_sim.motor import DMB1045
 from hil.design.ndelay import NDelayModel, ndelay_model
 from hil.design.poly import pequal
 from hil.errors import DesignError
@@ -16,7 +17,7 @@ from hil.errors import DesignError
 NUM49 = [1.0, 5.0]
 DEN49 = [1.0, 10.0, 35.0, 50.0, 24.0]
 NUM_DD = [1.0]
-DEN_DD = [0.023, 0.05, 0.0]
+DEN_DD = [DMB1045.inertia_kgm2, 0.05, 0.0]
 
 
 def _simulate_continuous(

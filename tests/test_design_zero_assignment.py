@@ -6,11 +6,25 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from hil.design.diophantine import solve_bezout
 from hil.design.limiting_zeros import limiting_zero_model, limiting_zero_polys
 from hil.design.ndelay import ndelay_model
-from hil.design.poly import FloatArray, padd, pdivmod, pequal, pmul, psub
-from hil.design.zero_assignment import feedforward_compensators, input_difference_compensators
-from hil.errors import DesignError
+from hil.design.poly import (
+    FloatArray,
+    max_zero_radius,
+    padd,
+    pdivmod,
+    pequal,
+    pmul,
+    pmul_floats,
+    psub,
+)
+from hil.design.zero_assignment import (
+    ClosedFormInputDifference,
+    feedforward_compensators,
+    input_difference_compensators,
+)
+from hil.errors import ConfigError, DesignError
 
 NUM49 = [1.0, 5.0]
 DEN49 = [1.0, 10.0, 35.0, 50.0, 24.0]
@@ -160,3 +174,60 @@ def test_single_channel_and_constant_omega_return_the_plain_solution() -> None:
         assert pequal(g1, g2)
     with pytest.raises(DesignError):
         input_difference_compensators(b_l2, [1.0], b_n=[[1.0]])
+
+
+@pytest.mark.parametrize(
+    "omega",
+    [
+        (1.0, -1.0),  # steps: the real-zero float path
+        (1.0, -1.5, 0.5),  # two real zeros
+        tuple(_sinusoid_model(2.0 * np.pi * 2.0, 0.03)),  # a 2 Hz sinusoid: complex zeros
+    ],
+)
+@pytest.mark.parametrize("n", [2, 3])
+def test_closed_form_input_difference_equals_the_polynomial_construction(
+    n: int, omega: tuple[float, ...]
+) -> None:
+    # The closed form the laws re-solve every period (values at the zeros of Ω, Lagrange
+    # interpolation) and the least-squares construction of eqs. (29)-(34) are the same G_j for
+    # the same B_jN (plant (49) fit, m = 1). Tolerance 1e-9 of the largest coefficient.
+    lz = limiting_zero_model(ndelay_model(NUM49, DEN49, 0.03, n), 3)
+    b_l = [[float(x) for x in b] for b in lz.b_l]
+    b_n = [[float(x) for x in b] for b in lz.b_n]
+    g0 = [[float(x) for x in g] for g in solve_bezout([np.asarray(b) for b in b_l], [1.0])]
+    design = ClosedFormInputDifference(b_l, g0, omega)
+    assert design.active and design.real == (len(omega) == 2 or omega[1] == -1.5)
+    mine = design.compensators(b_n)
+    theirs = input_difference_compensators(b_l, [1.0], omega, b_n)
+    for gm, gt in zip(mine, theirs, strict=True):
+        scale = float(np.max(np.abs(gt)))
+        np.testing.assert_allclose(gm[: gt.size], gt, rtol=0.0, atol=1e-9 * scale)
+        assert np.all(np.abs(gm[gt.size :]) <= 1e-9 * scale)
+
+
+def test_closed_form_input_difference_off_and_refused_cases() -> None:
+    b_l = [[1.0, 3.0], [3.0, 1.0]]
+    g0 = [[0.375], [-0.125]]
+    off = ClosedFormInputDifference(b_l, g0, None)
+    assert not off.active and off.compensators([[1.0], [1.0]]) is g0
+    assert not ClosedFormInputDifference([[1.0]], [[1.0]], (1.0, -1.0)).active  # n = 1
+    with pytest.raises(ConfigError, match="simple zeros"):
+        ClosedFormInputDifference(b_l, g0, (1.0, -2.0, 1.0))  # (1 - z^-1)^2
+    with pytest.raises(ConfigError, match="omega"):
+        ClosedFormInputDifference(b_l, g0, (0.0, 1.0))
+    # Ω = 1 + 3 z^-1 vanishes where B_1L = 1 + 3 z^-1 does: P_2 = B_1L is zero there
+    with pytest.raises(ConfigError, match="zero of Ω"):
+        ClosedFormInputDifference(b_l, g0, (1.0, 3.0))
+
+
+def test_max_zero_radius_and_pmul_floats_agree_with_the_array_functions() -> None:
+    rng = np.random.default_rng(1)
+    for deg in (1, 2, 3):
+        for _ in range(20):
+            b = [float(x) for x in rng.normal(size=deg + 1)]
+            expected = float(np.max(np.abs(np.roots(b))))
+            assert max_zero_radius(b) == pytest.approx(expected, rel=1e-9)
+            other = [float(x) for x in rng.normal(size=3)]
+            np.testing.assert_allclose(pmul_floats(b, other), pmul(b, other), rtol=1e-12)
+    assert max_zero_radius([0.0, 1.0]) == np.inf
+    assert max_zero_radius([2.0, 0.0, 0.0]) == 0.0

@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from drivers.units import RAD_PER_COUNT
+from firmware_sim.motor import DMB1045
 from hil.config import RunConfig, parse_config
 from hil.sim import SimResult, simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-INV_J = 1.0 / 23e-3  # 1/J of the DMB1045 rotor (Mizuno Table 1), the true b_j0 of eq. (51)
+INV_J = 1.0 / DMB1045.inertia_kgm2  # 1/J of the rotor (Mizuno Table 1), true b_j0 of eq. (51)
 
 
 def _cfg(name: str, **sections: dict[str, Any]) -> RunConfig:

@@ -29,6 +29,7 @@ from drivers.protocol import (
 from drivers.units import wrap_int32
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware
+from firmware_sim.motor import DMB1045
 
 NODE = 1
 
@@ -381,7 +382,7 @@ def test_configure_new_period_keeps_the_plant_state(kind: str) -> None:
     """Rebuilding the plant for a new T, n keeps angle and velocity: no encoder jump."""
     from firmware_sim.__main__ import make_plant_factory
 
-    tf = {"tf_num": [1 / 0.023], "tf_den": [1.0, 0.0, 0.0]} if kind == "tf" else {}
+    tf = {"tf_num": [1 / DMB1045.inertia_kgm2], "tf_den": [1.0, 0.0, 0.0]} if kind == "tf" else {}
     factory = make_plant_factory(friction=False, current_lag=False, **tf)  # type: ignore[arg-type]
     fw = DriveFirmware(NODE, factory(0.002, 3), period_s=0.002, n=3, torque_limit_nm=30.0,
                        watchdog_periods=5, plant_factory=factory)

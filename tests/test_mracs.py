@@ -8,16 +8,12 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
 from hil.adaptive import ControlLaw, NDelayMracs
-from hil.adaptive.mracs import (
-    DD_MOTOR_INERTIA_KG_M2,
-    PLANT49_DEN,
-    PLANT49_NUM,
-    limiting_zero_design,
-)
+from hil.adaptive.presets import PLANT49_DEN, PLANT49_NUM, dd_motor, mizuno_section6
 from hil.design.diophantine import solve_diophantine
-from hil.design.limiting_zeros import limiting_zero_polys
+from hil.design.limiting_zeros import limiting_zero_design, limiting_zero_polys
 from hil.design.poly import pmul
 from hil.errors import ConfigError, EstimatorError
 
@@ -130,7 +126,7 @@ def test_diophantine_and_zero_assignment_identities() -> None:
 def test_near_exact_following_on_plant_49(n: int) -> None:
     # Section 6 design with the limiting-zero fit of (49) as fixed parameters: B_je (eq. 18)
     # is ignored, so following is near-exact. Tolerance: max|e| < 1 % of max|y_m|.
-    law = NDelayMracs.mizuno_section6(n, adaptive=False)
+    law = mizuno_section6(n, adaptive=False)
     plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=0.03, n=n)
     y_m = smooth_reference(2000, 0.03, A_STAR_49, 0.08)
     ys, _ = closed_loop(law, plant, y_m, 2000)
@@ -144,7 +140,7 @@ def test_input_difference_improvement_for_a_step(n: int) -> None:
     # settle at a non-zero value (above 1 % of |u|). Plant (49), fixed parameters.
     results = {}
     for omega in ((1.0, -1.0), None):
-        law = NDelayMracs.mizuno_section6(n, adaptive=False, omega=omega)
+        law = mizuno_section6(n, adaptive=False, omega=omega)
         plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=0.03, n=n)
         y_m = smooth_reference(1500, 0.03, A_STAR_49, 0.0)  # pure step through the model
         _, us = closed_loop(law, plant, y_m, 1500)
@@ -163,7 +159,7 @@ def test_adaptive_convergence_on_plant_49(n: int) -> None:
     theta_wrong, _, _, _ = limiting_zero_design(
         [2.0, 8.0], np.poly([-1.5, -2.5, -3.5, -5.0]).tolist(), period_s=0.03, n=n
     )
-    law = NDelayMracs.mizuno_section6(n, theta0=theta_wrong)
+    law = mizuno_section6(n, theta0=theta_wrong)
     plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=0.03, n=n)
     periods = 3000
     y_m = smooth_reference(periods, 0.03, A_STAR_49, 0.08)
@@ -183,8 +179,8 @@ def test_adaptive_convergence_on_dd_motor(delay: int, j_factor: float, shared: b
     # inertia. δ = 1e-6 rad (about one encoder count; the paper's 0.001 rad leaves b̂ inside
     # the dead zone once tracking is good). Tolerance: the b̂_j0 converge to 1/J within 1 %,
     # and the error over the last 5 s is < 1e-5 rad. ``shared``: one B_N for both inputs.
-    j_true = DD_MOTOR_INERTIA_KG_M2
-    law = NDelayMracs.dd_motor(
+    j_true = DMB1045.inertia_kgm2
+    law = dd_motor(
         delay_periods=delay, inertia_kg_m2=j_factor * j_true, dead_zone_rad=1e-6,
         shared_b_n=shared,
     )
@@ -202,8 +198,8 @@ def test_regressor_uses_the_applied_input() -> None:
     # and holds the last sub-period value. With the true parameters and record_applied the
     # prediction error (eq. 40) stays at rounding level (< 1e-12 rad) and the torque never
     # exceeds the limit.
-    law = NDelayMracs.dd_motor(adaptive=False, torque_limit_nm=5.0)
-    plant = LtiPlant([1.0 / DD_MOTOR_INERTIA_KG_M2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
+    law = dd_motor(adaptive=False, torque_limit_nm=5.0)
+    plant = LtiPlant([1.0 / DMB1045.inertia_kgm2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
     y_m = smooth_reference(1000, 0.002, A_STAR_DD, 2.0)
     worst = 0.0
     clamped = 0
@@ -227,7 +223,7 @@ def test_nonfinite_measurement_policies() -> None:
     # A NaN measurement never reaches the histories: the law outputs zero torque, freezes the
     # estimator and keeps producing finite inputs afterwards ("freeze"); with "raise" it raises
     # EstimatorError (an ArithmeticError) so the loop can go torque-off.
-    law = NDelayMracs.dd_motor()
+    law = dd_motor()
     for i in range(10):
         law.step(0.001 * i, 0.001 * i)
     theta = law.theta
@@ -254,7 +250,7 @@ def test_nonfinite_measurement_policies() -> None:
 
 
 def test_reset_telemetry_and_factories() -> None:
-    law = NDelayMracs.dd_motor()
+    law = dd_motor()
     # eq. (51): B_1L = T^2/8 (3 + z^-1), B_2L = T^2/8 (1 + 3 z^-1); tolerance 1e-15 relative
     t2 = 0.002**2 / 8
     np.testing.assert_allclose(law.b_l, [[3 * t2, t2], [t2, 3 * t2]], rtol=1e-12)
@@ -286,7 +282,7 @@ def test_computational_delay_uses_the_previous_estimate() -> None:
     )
     law = NDelayMracs(computational_delay_periods=1, **kwargs)  # type: ignore[arg-type]
     y_m = smooth_reference(60, 0.002, A_STAR_DD, 1.0)
-    plant = LtiPlant([1.0 / DD_MOTOR_INERTIA_KG_M2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
+    plant = LtiPlant([1.0 / DMB1045.inertia_kgm2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
     previous = law.theta
     for i in range(50):
         u = law.step(plant.output(), float(y_m[i + 1]))
@@ -303,7 +299,7 @@ def test_per_period_omega_design_equals_hil_design(n: int) -> None:
     # same B_jN (plant (49) fit). Tolerance 1e-12 relative to the largest coefficient.
     from hil.design.zero_assignment import input_difference_compensators
 
-    law = NDelayMracs.mizuno_section6(n, adaptive=False)
+    law = mizuno_section6(n, adaptive=False)
     m1 = law.m + 1
     b_n = [law.theta[law.nd + j * m1 : law.nd + (j + 1) * m1] for j in range(n)]
     reference = input_difference_compensators(law.b_l, law.b_star, (1.0, -1.0), b_n)

@@ -1,8 +1,10 @@
 """The fast paths give exactly the floats of the reference code (no behaviour change).
 
-* :func:`hil.adaptive.mracs._fast_step` (generated straight-line NDelayMracs step) against
-  :meth:`NDelayMracs._step_generic` (the reference implementation of eqs. 37-44, 33, 42);
-* the fused RLS update (``Rls(unroll=True)``) against the generic list code (eqs. 38-41);
+* the generated straight-line NDelayMracs step (:mod:`hil.adaptive.mracs_codegen`,
+  ``NDelayMracs(generated=True)``) against the generic code (``generated=False``, the
+  reference implementation of eqs. 37-44, 33, 42);
+* the generated RLS update (:mod:`hil.adaptive.rls_codegen`, ``Rls(unroll=True)``) against
+  the generic list code (eqs. 38-41);
 * :func:`hil.sim.simulate` with its direct θ record and :meth:`Controller.step_list` against
   the same run through the ControlLaw protocol only (``step`` -> ndarray, ``telemetry()``).
 
@@ -21,8 +23,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
-from hil.adaptive.mracs import DD_MOTOR_INERTIA_KG_M2, NDelayMracs
+from hil.adaptive.mracs import NDelayMracs
+from hil.adaptive.presets import dd_motor, from_transfer_function
 from hil.adaptive.rls import Rls
 from hil.config import load_config
 from hil.sim import simulate
@@ -90,7 +94,7 @@ def _drive(law: NDelayMracs, steps: int, seed: int) -> list[list[float]]:
     ym = ref.tolist()
     noise = (2e-5 * rng.standard_normal(steps + 3)).tolist()
     pos, vel = 0.0, 0.0
-    inv_j = 1.0 / (1.5 * DD_MOTOR_INERTIA_KG_M2)
+    inv_j = 1.0 / (1.5 * DMB1045.inertia_kgm2)
     sub = 0.002 / law.n
     outs = []
     d = law.delay_periods
@@ -116,10 +120,9 @@ def _drive(law: NDelayMracs, steps: int, seed: int) -> list[list[float]]:
 @pytest.mark.parametrize("case", sorted(_CASES))
 def test_generated_step_equals_generic_step(case: str) -> None:
     kw = _CASES[case]
-    fast = NDelayMracs.dd_motor(inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, **kw)
-    ref = NDelayMracs.dd_motor(inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, **kw)
-    assert fast._fast is not None  # the fast path really is under test
-    ref._fast = None
+    fast = dd_motor(inertia_kg_m2=2 * DMB1045.inertia_kgm2, **kw)
+    ref = dd_motor(inertia_kg_m2=2 * DMB1045.inertia_kgm2, generated=False, **kw)
+    assert fast.generated and not ref.generated  # the fast path really is under test
     steps = 1500
     out_fast = _drive(fast, steps, seed=3)
     out_ref = _drive(ref, steps, seed=3)
@@ -146,9 +149,8 @@ def test_generated_step_holds_the_last_safe_design_like_the_reference() -> None:
         "p0": 0.1,
     }
     fast = NDelayMracs(**kw)
-    ref = NDelayMracs(**kw)
-    assert fast._fast is not None
-    ref._fast = None
+    ref = NDelayMracs(generated=False, **kw)
+    assert fast.generated and not ref.generated
     for law in (fast, ref):
         law.step_list(0.0, 0.1)
         law.record_applied([0.0, 0.0])
@@ -174,7 +176,7 @@ def test_fused_rls_update_equals_generic_code_exactly() -> None:
         }
         fast = Rls([0.1] * size, 2.0, **kw)
         slow = Rls([0.1] * size, 2.0, unroll=False, **kw)
-        assert fast._fused is not None and slow._fused is None
+        assert fast.generated and not slow.generated
         theta_true = rng.normal(size=size)
         theta_true[-1] = -0.5  # outside the projection bound: projection events
         for _ in range(400):
@@ -220,7 +222,7 @@ def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
     cfg = load_config(ROOT / "examples" / example)
     cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, dead_zone=0.0))
     law = build_law(cfg)
-    assert isinstance(law, NDelayMracs) and law._fast is not None  # the generated step runs
+    assert isinstance(law, NDelayMracs) and law.generated  # the generated step runs
     fast = simulate(cfg, duration_s=1.5, law=law)
     slow = simulate(cfg, duration_s=1.5, law=_ProtocolOnly(build_law(cfg)))
     for name in ("y", "u", "theta", "trace_p", "error"):
@@ -231,34 +233,53 @@ def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
     assert fast.theta_final == fast.theta[-1].tolist()
 
 
-def _amf_nb1() -> NDelayMracs:
+def _amf_nb1(generated: bool) -> NDelayMracs:
     from hil.adaptive.amf import RelocatedZeroAmf
 
     return RelocatedZeroAmf(
-        na=2, nb=1, feedback_poles=[0.5, 0.5], theta0=[-1.5, 0.6, 0.4], p0=10.0, lambda1=0.98
+        na=2,
+        nb=1,
+        feedback_poles=[0.5, 0.5],
+        theta0=[-1.5, 0.6, 0.4],
+        p0=10.0,
+        lambda1=0.98,
+        generated=generated,
     )
 
 
-def _r1_n1() -> NDelayMracs:
-    return NDelayMracs.from_transfer_function(
-        [1.0], [1.0, 0.0], period_s=0.01, n=1, a_star=[1.0, -0.6], theta0=[-1.0, 0.005], p0=1.0
+def _r1_n1(generated: bool) -> NDelayMracs:
+    return from_transfer_function(
+        [1.0],
+        [1.0, 0.0],
+        period_s=0.01,
+        n=1,
+        a_star=[1.0, -0.6],
+        theta0=[-1.0, 0.005],
+        p0=1.0,
+        generated=generated,
     )
 
 
-def _r1_n2_d3() -> NDelayMracs:
-    return NDelayMracs.from_transfer_function(
-        [1.0], [1.0, 0.5], period_s=0.01, n=2, a_star=[1.0, -0.6], p0=1.0, delay_periods=3
+def _r1_n2_d3(generated: bool) -> NDelayMracs:
+    return from_transfer_function(
+        [1.0],
+        [1.0, 0.5],
+        period_s=0.01,
+        n=2,
+        a_star=[1.0, -0.6],
+        p0=1.0,
+        delay_periods=3,
+        generated=generated,
     )
 
 
 @pytest.mark.parametrize("make", [_amf_nb1, _r1_n1, _r1_n2_d3])
 def test_generated_step_equals_generic_step_for_other_structures(
-    make: Callable[[], NDelayMracs],
+    make: Callable[[bool], NDelayMracs],
 ) -> None:
     # r = 1, n = 1, d = 3, unnormalized regressor, Sogo's law with one β (m = 0)
-    fast, ref = make(), make()
-    assert fast._fast is not None
-    ref._fast = None
+    fast, ref = make(True), make(False)
+    assert fast.generated and not ref.generated
     rng = np.random.default_rng(0)
     for i in range(1000):
         y = math.sin(0.01 * i) + 0.01 * float(rng.standard_normal())

@@ -11,6 +11,7 @@ import pytest
 import scipy.signal as sg
 from numpy.typing import NDArray
 
+from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant, PlantError, discretize, observability_realization
 
 PLANT49_NUM = [1.0, 5.0]
@@ -76,7 +77,7 @@ def test_equal_subinputs_are_zoh_at_period() -> None:
 
 def test_double_integrator_closed_form() -> None:
     # 1/(J s^2) under constant torque: y = tau t^2 / (2 J) exactly (to rounding).
-    j = 0.023
+    j = DMB1045.inertia_kgm2
     plant = LtiPlant([1.0 / j], [1.0, 0.0, 0.0], period_s=0.002, n=2)
     for _ in range(500):
         y = plant.advance([3.0, 3.0])

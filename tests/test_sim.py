@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_sim.motor import DMB1045
 from hil.config import load_config, parse_config
 from hil.sim import simulate
 
@@ -68,7 +69,7 @@ def test_robustness_adaptive_beats_pid_after_inertia_step() -> None:
     assert fixed.theta_final == list(fixed.theta[0])  # really not adapting
     assert ada.rms_error < 0.5 * fixed.rms_error
     assert fixed.rms_error < 0.5 * pid.rms_error
-    inv_j = 1.0 / 23e-3
+    inv_j = 1.0 / DMB1045.inertia_kgm2
     b_sum_0 = sum(ada.theta[0][2:])
     b_sum = sum(ada.theta_final[2:])
     assert b_sum_0 == pytest.approx(2.0 * inv_j, rel=1e-9)

@@ -30,21 +30,22 @@ from collections.abc import Callable
 
 import numpy as np
 
+from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw
-from hil.adaptive.mracs import DD_MOTOR_INERTIA_KG_M2, NDelayMracs
+from hil.adaptive.presets import dd_motor, mizuno_section6
 
 
 def _law(case: str) -> tuple[ControlLaw, float]:
     if case == "dd":
-        law = NDelayMracs.dd_motor(inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, dead_zone_rad=0.0)
+        law = dd_motor(inertia_kg_m2=2 * DMB1045.inertia_kgm2, dead_zone_rad=0.0)
         return law, 0.002
     if case == "dd2":
-        law = NDelayMracs.dd_motor(
-            inertia_kg_m2=2 * DD_MOTOR_INERTIA_KG_M2, dead_zone_rad=0.0, delay_periods=2
+        law = dd_motor(
+            inertia_kg_m2=2 * DMB1045.inertia_kgm2, dead_zone_rad=0.0, delay_periods=2
         )
         return law, 0.002
     if case == "p49n3":
-        return NDelayMracs.mizuno_section6(3), 0.03
+        return mizuno_section6(3), 0.03
     if case == "amf":
         from hil.adaptive.amf import RelocatedZeroAmf
 

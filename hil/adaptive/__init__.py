@@ -12,8 +12,9 @@ from hil.adaptive.amf import (
     sogo_reference_model,
 )
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
-from hil.adaptive.mracs import NDelayMracs, limiting_zero_design, theta_from_polynomials
+from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.rls import Rls
+from hil.design.limiting_zeros import limiting_zero_design, theta_from_polynomials
 
 __all__ = [
     "ControlLaw",

@@ -43,9 +43,10 @@ import numpy as np
 from scipy.signal import lfilter
 
 from hil.adaptive.base import FloatArray, TelemetryValue
-from hil.adaptive.mracs import Coeffs, NDelayMracs, UnstableZeroPolicy, max_zero_radius
+from hil.adaptive.mracs import NDelayMracs, UnstableZeroPolicy
 from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like
-from hil.design.poly import pfrom_zeros
+from hil.design.limiting_zeros import Coeffs
+from hil.design.poly import max_zero_radius, pfrom_zeros
 from hil.design.relocation import (
     filter_tf,
     relocation_filter_for_plant,
@@ -147,6 +148,8 @@ class RelocatedZeroAmf(NDelayMracs):
         Largest |zero| of B̂ that may be cancelled (default 1.0).
     on_unstable_zero : {"hold", "flag"}
         See module docstring.
+    generated : bool
+        Run the generated step where the structure has one (see :class:`NDelayMracs`).
     """
 
     def __init__(
@@ -169,6 +172,7 @@ class RelocatedZeroAmf(NDelayMracs):
         input_limit: float = math.inf,
         zero_radius_max: float = 1.0,
         on_unstable_zero: UnstableZeroPolicy = "hold",
+        generated: bool = True,
     ) -> None:
         poles = [float(x) for x in feedback_poles]
         if not poles or any(not abs(x) < 1.0 for x in poles):
@@ -200,6 +204,7 @@ class RelocatedZeroAmf(NDelayMracs):
             normalize_regressor=False,
             zero_radius_max=zero_radius_max,
             on_unstable_zero=on_unstable_zero,
+            generated=generated,
         )
 
     @classmethod

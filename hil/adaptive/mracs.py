@@ -23,13 +23,13 @@ With the section-4 input-difference improvement (``omega`` given, default Ω = 1
 compensators become G_j = G_j0 + (prod_{k≠j} B_kL) T_j with sum_j T_j = 0 (eqs. 29, 30), the
 T_j chosen so that G_j/B̂_jN - G_{j+1}/B̂_{j+1,N} vanishes at every zero of Ω (eq. 33): the
 sub-period input differences then converge to zero for references modelled by Ω (eq. 34).
-Because B̂_jN is estimated, the T_j are re-solved every period, in closed form: at each zero
-ζ of Ω (written x = ζ^-1) every G_j(x)/B̂_jN(x) must equal one common value c, and
-sum_j T_j(x) = 0 fixes c = [sum_j G_j0(x)/P_j(x)] / [sum_j B̂_jN(x)/P_j(x)]; the T_j are
-then the Lagrange interpolants of their values at the zeros (Ω must have simple zeros).
+Because B̂_jN is estimated, the T_j are re-solved every period, in closed form
+(:class:`hil.design.zero_assignment.ClosedFormInputDifference`).
 
 The Diophantine (44) is re-solved every period by power-series division (deg L = d - 1,
-a handful of flops for d = 1, 2). All of the hot path uses plain Python floats.
+a handful of flops for d = 1, 2). All of the hot path uses plain Python floats; for the
+common structures it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`).
+Ready-made designs (Mizuno sections 6 and 7) are in :mod:`hil.adaptive.presets`.
 
 Units: the law works in the plant's output and input units (DD motor factories: y in rad,
 u in N·m). The dead zone δ is in output units; P(0) applies to the *normalized* parameters
@@ -41,395 +41,24 @@ holds s·b_jk; θ in telemetry is always in the units of eq. (36).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
-from itertools import repeat
-from operator import add, mul
-from typing import Literal, cast
+from collections.abc import Mapping, Sequence
+from operator import mul
+from typing import Literal
 
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.adaptive.mracs_codegen import generate_step
 from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like, Rls
 from hil.design.diophantine import solve_bezout
-from hil.design.limiting_zeros import limiting_zero_model
-from hil.design.ndelay import ndelay_model
+from hil.design.limiting_zeros import Coeffs
+from hil.design.poly import max_zero_radius, pmul_floats
+from hil.design.zero_assignment import ClosedFormInputDifference
 from hil.errors import ConfigError, DesignError, EstimatorError
 
-__all__ = [
-    "DD_MOTOR_INERTIA_KG_M2",
-    "PLANT49_DEN",
-    "PLANT49_NUM",
-    "Coeffs",
-    "NDelayMracs",
-    "UnstableZeroPolicy",
-    "limiting_zero_design",
-    "max_zero_radius",
-    "theta_from_polynomials",
-]
-
-#: Mizuno eq. (49): G(s) = (s + 5) / ((s + 1)(s + 2)(s + 3)(s + 4)), descending powers of s.
-PLANT49_NUM: tuple[float, ...] = (1.0, 5.0)
-PLANT49_DEN: tuple[float, ...] = (1.0, 10.0, 35.0, 50.0, 24.0)
-#: Rotor inertia of the Yokogawa DMB1045 (Mizuno Table 1), kg·m².
-DD_MOTOR_INERTIA_KG_M2 = 23e-3
+__all__ = ["NDelayMracs", "UnstableZeroPolicy"]
 
 UnstableZeroPolicy = Literal["flag", "hold"]
-#: A polynomial or vector: a sequence of floats or a 1-D float array.
-Coeffs = Sequence[float] | FloatArray
-
-
-def theta_from_polynomials(a: Coeffs, b_n: Sequence[Coeffs]) -> list[float]:
-    """Pack A(z^-1) = 1 + a_1 z^-1 + ... and B_1N..B_nN into θ of eq. (36).
-
-    Parameters
-    ----------
-    a : sequence of float
-        A's coefficients including the leading 1 (ascending powers of z^-1).
-    b_n : sequence of sequences
-        B_jN coefficients b_j0..b_jm for j = 1..n (all the same length m + 1).
-
-    Returns
-    -------
-    list of float
-        (a_1..a_nd, b_10..b_1m, ..., b_n0..b_nm).
-    """
-    if abs(float(a[0]) - 1.0) > 1e-12:
-        raise ConfigError(f"A must be monic (a_0 = 1), got a_0 = {a[0]}")
-    lengths = {len(b) for b in b_n}
-    if len(lengths) != 1:
-        raise ConfigError("all B_jN must have the same number of coefficients (m + 1)")
-    theta = [float(x) for x in a[1:]]
-    for b in b_n:
-        theta.extend(float(x) for x in b)
-    return theta
-
-
-def limiting_zero_design(
-    num: Coeffs,
-    den: Coeffs,
-    *,
-    period_s: float,
-    n: int,
-    relative_degree: int | None = None,
-    dead_time_s: float = 0.0,
-) -> tuple[list[float], list[list[float]], int, int]:
-    """θ of the n-delay limiting-zero model (19) fitted to G(s), plus B_jL, nd and d.
-
-    Parameters
-    ----------
-    num, den : sequence of float
-        G(s) numerator and denominator, descending powers of s.
-    period_s : float
-        T, seconds.
-    n : int
-        Sub-period inputs.
-    relative_degree : int, optional
-        r (default deg den - deg num).
-    dead_time_s : float
-        Plant dead time, seconds.
-
-    Returns
-    -------
-    theta : list of float
-        (a_1..a_nd, b_10..b_nm), eq. (36), from :func:`hil.design.ndelay.ndelay_model` and
-        :func:`hil.design.limiting_zeros.limiting_zero_model` (B_jN by least squares).
-    b_l : list of list of float
-        B_1L..B_nL (eq. 14).
-    nd : int
-        Order of A.
-    delay_periods : int
-        d of the exact model (1 without dead time).
-    """
-    numt = np.trim_zeros(np.asarray(num, dtype=float), "f")
-    dent = np.trim_zeros(np.asarray(den, dtype=float), "f")
-    r = int(dent.size - numt.size) if relative_degree is None else int(relative_degree)
-    model = ndelay_model(numt, dent, period_s, n, dead_time_s)
-    lz = limiting_zero_model(model, r)
-    theta = theta_from_polynomials(
-        [float(x) for x in model.a], [[float(x) for x in b] for b in lz.b_n]
-    )
-    return theta, [[float(x) for x in b] for b in lz.b_l], model.order, model.delay_periods
-
-
-def _poly_mul(a: Sequence[float], b: Sequence[float]) -> list[float]:
-    out = [0.0] * (len(a) + len(b) - 1)
-    for i, x in enumerate(a):
-        for k, y in enumerate(b):
-            out[i + k] += x * y
-    return out
-
-
-def max_zero_radius(b: Sequence[float]) -> float:
-    """Largest |zero| (z-plane) of b_0 + b_1 z^-1 + ... ; inf if b_0 = 0."""
-    deg = len(b) - 1
-    while deg > 0 and b[deg] == 0.0:
-        deg -= 1
-    if deg == 0:
-        return 0.0
-    b0 = b[0]
-    if b0 == 0.0 or not math.isfinite(b0):
-        return math.inf
-    if deg == 1:
-        return abs(b[1] / b0)
-    if deg == 2:
-        disc = b[1] * b[1] - 4.0 * b0 * b[2]
-        if disc >= 0.0:
-            sq = math.sqrt(disc)
-            return max(abs((-b[1] + sq) / (2 * b0)), abs((-b[1] - sq) / (2 * b0)))
-        return math.sqrt(abs(b[2] / b0))
-    if not all(math.isfinite(x) for x in b[: deg + 1]):
-        return math.inf
-    return float(np.max(np.abs(np.roots(np.asarray(b[: deg + 1], dtype=float)))))
-
-
-def _lit(x: float) -> str:
-    """A float as an exact Python literal (repr round-trips), parenthesized."""
-    return f"({float(x)!r})"
-
-
-def _dot0(coeffs: Sequence[str], values: Sequence[str]) -> str:
-    """``sum(map(mul, coeffs, values))`` as straight-line code: same operations, same order.
-
-    ``sum`` of floats starts from the int 0, i.e. computes ((0.0 + c0 v0) + c1 v1) + ...
-    """
-    terms = [f"{c} * {v}" for c, v in zip(coeffs, values, strict=False)]
-    return "(0.0 + " + " + ".join(terms) + ")" if terms else "0"
-
-
-_FastStep = Callable[["NDelayMracs", float, float], list[float]]
-
-
-def _fast_step(law: NDelayMracs) -> _FastStep | None:
-    """Straight-line code for :meth:`NDelayMracs.step_list` of this law's structure, or None.
-
-    Built for the common configurations (adaptive with the fused RLS update, m = 0, no
-    computational delay, no Ω or Ω with real zeros); everything fixed at construction
-    (B_jL/s, A*, B*, the Ω-design constants, the normalization) is a literal, every signal
-    a local. It performs exactly the floating-point operations of the generic code
-    (:meth:`NDelayMracs._step_generic`, :meth:`NDelayMracs._update_controller`,
-    :meth:`NDelayMracs._compensators_real`) in the same order, so both give identical
-    floats (``sum`` of a map becomes ``0.0 + a + b ...``); tests/test_perf_equivalence.py
-    checks them against each other. Rare paths (first period, non-finite data, a frozen
-    estimator) run the generic code. The controller design (44), (33) is cached keyed on the
-    identity of ``_ctrl_theta`` and written back to the generic attributes only when they are
-    read (``_design_stale``).
-    """
-    rls = law.rls
-    if rls is None or rls._fused is None or law.m != 0 or law.d_c != 0:
-        return None
-    if law._omega_roots and not law._real_omega:
-        return None
-    n, nd, d = law.n, law.nd, law.delay_periods
-    shared = law.shared_b_n
-    n_b = 1 if shared else n
-    size = nd + n_b
-    len_u, len_w, len_y = law._len_u, law._len_w, law._len_y
-    len_ym, len_v, len_d, len_g = law._len_ym, law._len_v, law._len_d, law._len_g
-    a_st = law.a_star
-    a_pad = law._a_star_pad
-    b_st = law.b_star
-    g0 = law._g0
-    L: list[str] = ["def fast(self, y, y_m_ahead):"]
-
-    def emit(line: str, ind: int = 1) -> None:
-        L.append("    " * ind + line)
-
-    emit("y = float(y)")
-    emit("y_m_ahead = float(y_m_ahead)")
-    emit("rls = self.rls")
-    emit("if y - y != 0.0 or y_m_ahead - y_m_ahead != 0.0 or rls.frozen or not self._started:")
-    emit("return self._step_generic(y, y_m_ahead)", 2)
-    # 1. commit the applied inputs, filter by B_jL / s
-    emit("pend = self._pending")
-    emit("W = self._w")
-    emit("if pend is not None:")
-    emit("".join(f"p{j}, " for j in range(n)) + "= pend", 2)
-    emit("U = self._u", 2)
-    for j in range(n):
-        emit(f"uh = U[{j}]", 2)
-        olds = [f"o{k}" for k in range(len_u)]
-        emit("".join(f"{o}, " for o in olds) + "= uh", 2)
-        new_u = [f"p{j}", *olds[: len_u - 1]]
-        for k in range(len_u - 1, -1, -1):
-            emit(f"uh[{k}] = {new_u[k]}", 2)
-        bl = [_lit(x) for x in law._bl_norm[j]]
-        emit(f"wn = {_dot0(bl, new_u)}", 2)
-        emit(f"wh = W[{j}]", 2)
-        for k in range(len_w - 1, 0, -1):
-            emit(f"wh[{k}] = wh[{k - 1}]", 2)
-        emit("wh[0] = wn", 2)
-    # 2. regressor (37) and the estimator
-    emit("yh = self._y")
-    ys = [f"y{k}" for k in range(len_y)]
-    emit("".join(f"{v}, " for v in ys) + "= yh")
-    xi = [f"-y{k}" for k in range(nd)]
-    if shared:
-        xi.append("(0.0 + " + " + ".join(f"W[{j}][{d - 1}]" for j in range(n)) + ")")
-    else:
-        xi += [f"W[{j}][{d - 1}]" for j in range(n)]
-    emit("self.prediction_error = rls._fused(rls, y, [" + ", ".join(xi) + "])")
-    emit("est = rls.theta")
-    emit("redesign = est is not self._est_seen")
-    emit("if redesign:")
-    emit("self._est_seen = est", 2)
-    emit("".join(f"e{k}, " for k in range(size)) + "= est", 2)
-    fe = law._from_est
-    for k in range(size):
-        emit(f"th{k} = e{k} * {_lit(fe[k])}", 2)
-    emit("theta = [" + ", ".join(f"th{k}" for k in range(size)) + "]", 2)
-    emit("self._theta_cur = theta", 2)
-    # histories of y and y_m
-    new_y = ["y", *ys[: len_y - 1]]
-    for k in range(len_y - 1, -1, -1):
-        emit(f"yh[{k}] = {new_y[k]}")
-    emit("ymh = self._ym")
-    yms = [f"m{k}" for k in range(len_ym)]
-    emit("".join(f"{v}, " for v in yms) + "= ymh")
-    new_ym = ["y_m_ahead", *yms[: len_ym - 1]]
-    for k in range(len_ym - 1, -1, -1):
-        emit(f"ymh[{k}] = {new_ym[k]}")
-    emit(f"self.mr_error = y - {new_ym[d]}")
-    # 3. guard (m = 0: b_j0 != 0 and finite) and redesign
-    emit("if redesign:")
-    bs = [f"th{k}" for k in range(nd, size)]
-    emit("bsum = (0.0 + " + " + ".join(bs) + ")", 2)
-    emit("ok = " + " and ".join(f"{b} != 0.0" for b in bs) + " and bsum - bsum == 0.0", 2)
-    emit("self.unstable_zero = not ok", 2)
-    emit("if not ok:", 2)
-    emit("self.unstable_zero_events += 1", 3)
-    emit("if ok or self.on_unstable_zero == 'flag':", 2)
-    emit("self._ctrl_theta = theta", 3)
-    emit("self._design_stale = True", 3)
-    # controller design from _ctrl_theta, cached on its identity
-    ds = [f"D{k}" for k in range(len_d)]
-    lbs = [f"lb{k}" for k in range(d + len(b_st) - 1)] if d >= 2 else []
-    gs = [f"g{j}_{i}" for j in range(n) for i in range(len_g)] if law._omega_roots else []
-    bns = [f"bn{j}" for j in range(n)]
-    fd = ds + lbs + gs + bns + ["gbad"]
-    emit("ct = self._ctrl_theta")
-    emit("if ct is self._fd_src:")
-    emit("".join(f"{v}, " for v in fd) + "= self._fd", 2)
-    emit("else:")
-    emit("".join(f"c{k}, " for k in range(size)) + "= ct", 2)
-    a_names = [f"c{k}" for k in range(nd)]
-    for j in range(n):
-        emit(f"bn{j} = c{nd if shared else nd + j}", 2)
-    if d == 1:
-        for k in range(len_d):
-            emit(
-                f"D{k} = {_lit(a_pad[k + 1])} - {a_names[k]}"
-                if k < nd
-                else f"D{k} = {_lit(a_pad[k + 1] - 0.0)}",
-                2,
-            )
-    else:
-        size_r = d + len_d
-        for k in range(size_r):
-            emit(f"rem{k} = {_lit(a_pad[k])}", 2)
-        for k in range(d):
-            emit(f"l{k} = rem{k}", 2)
-            js = range(min(nd, size_r - k - 1))
-            if js:
-                emit(f"if l{k} != 0.0:", 2)
-                for j in js:
-                    emit(f"rem{k + 1 + j} = rem{k + 1 + j} - l{k} * {a_names[j]}", 3)
-        for k in range(len_d):
-            emit(f"D{k} = rem{d + k}", 2)
-        for t in range(len(lbs)):
-            emit(f"lb{t} = 0.0", 2)
-        for i in range(d):
-            for k2, bc in enumerate(b_st):
-                emit(f"lb{i + k2} = lb{i + k2} + l{i} * {_lit(bc)}", 2)
-    emit("gbad = False", 2)
-    if law._omega_roots:
-        # eq. (33) closed form at each real zero x_k of Ω (see _compensators_real)
-        ind = 2
-        q = len(law._rx)
-        for k, x in enumerate(law._rx):
-            for j in range(n):
-                if x == 1.0:
-                    emit(f"bat{k}_{j} = 0.0 + bn{j}", ind)
-                else:
-                    emit(f"bat{k}_{j} = 0.0 * {_lit(x)} + bn{j}", ind)
-            ip = law._rinvp[k]
-            emit(
-                f"den{k} = " + _dot0([f"bat{k}_{j}" for j in range(n)], [_lit(v) for v in ip]), ind
-            )
-            emit(f"if den{k} == 0.0 or den{k} - den{k} != 0.0:", ind)
-            emit("gbad = True", ind + 1)
-            emit("else:", ind)
-            ind += 1
-            emit(f"cc{k} = {_lit(law._rnum[k])} / den{k}", ind)
-            for j in range(n):
-                emit(
-                    f"tau{k}_{j} = (cc{k} * bat{k}_{j} - {_lit(law._rg0[k][j])}) * {_lit(ip[j])}",
-                    ind,
-                )
-        for j in range(n):
-            for i in range(len_g):
-                expr = _lit(law._g0_pad[j][i])
-                for k in range(q):
-                    expr = f"({expr} + {_lit(law._rq_pad[j][k][i])} * tau{k}_{j})"
-                emit(f"g{j}_{i} = {expr}", ind)
-        # values for the unpacking when gbad (never used then)
-        emit("if gbad:", 2)
-        emit("".join(f"{v}, " for v in gs) + f"= {(0.0,) * len(gs)!r}", 3)
-    emit("self._fd = (" + ", ".join(fd) + ",)", 2)
-    emit("self._fd_src = ct", 2)
-    # 4. model reference law (43)
-    emit("vh = self._v")
-    vs = [f"v{k}" for k in range(len_v)]
-    emit("".join(f"{v}, " for v in vs) + "= vh")
-    acc = _dot0([_lit(x) for x in a_st], new_ym) + " - " + _dot0(ds, new_y)
-    emit(f"acc = {acc}")
-    if d >= 2:
-        emit(f"acc -= {_dot0(lbs[1:], vs)}")
-        emit("v = acc / lb0")
-    else:
-        lb_c = law._lb
-        if law._lb_tail:
-            emit(f"acc -= {_dot0([_lit(x) for x in lb_c[1:]], vs)}")
-        emit(f"v = acc / {_lit(lb_c[0])}")
-    new_v = ["v", *vs[: len_v - 1]]
-    for k in range(len_v - 1, -1, -1):
-        emit(f"vh[{k}] = {new_v[k]}")
-    emit("self.v = v")
-    # 5. feedforward zero assignment (42), m = 0: u_j = (G_j v) / b_j0
-    for j in range(n):
-        g0s = _dot0([_lit(x) for x in g0[j]], new_v)
-        if law._omega_roots:
-            emit("if gbad:")
-            emit(f"s{j} = {g0s}", 2)
-            emit("else:")
-            emit(f"s{j} = {_dot0([f'g{j}_{i}' for i in range(len_g)], new_v)}", 2)
-        else:
-            emit(f"s{j} = {g0s}")
-    emit("lim = self.input_limit")
-    emit("sat = False")
-    for j in range(n):
-        emit(f"u{j} = s{j} / bn{j}")
-        emit(f"if u{j} > lim:")
-        emit(f"u{j} = lim", 2)
-        emit("sat = True", 2)
-        emit(f"elif u{j} < -lim:")
-        emit(f"u{j} = -lim", 2)
-        emit("sat = True", 2)
-        emit(f"elif u{j} != u{j}:")
-        emit(f"u{j} = 0.0", 2)
-        emit("sat = True", 2)
-    emit("self.saturated = sat")
-    emit("u = [" + ", ".join(f"u{j}" for j in range(n)) + "]")
-    emit("self.u = u")
-    emit("self._pending = u")
-    emit("self.periods += 1")
-    emit("return u")
-    # x * 1.0 == x / 1.0 == x exactly (IEEE 754): drop the unit factors (B_jL/s, B*, ...)
-    src = "\n".join(L).replace("(1.0) * ", "").replace(" * (1.0)", "").replace(" / (1.0)", "")
-    namespace: dict[str, object] = {}
-    exec(src, namespace)  # built from integers and float literals only
-    fn = cast(_FastStep, namespace["fast"])
-    fn.__doc__ = src  # the generated source, for inspection
-    return fn
 
 
 class NDelayMracs:
@@ -486,6 +115,10 @@ class NDelayMracs:
         sum_j w_j). Exact for 1/(J s^r) plants; it keeps b̂ identifiable when the section-4
         improvement makes u_1 ≈ ... ≈ u_n (then the separate b_j0 of eq. 36 are nearly
         collinear in the regressor). Default False (eq. 36 as printed).
+    generated : bool
+        Run the generated straight-line step of :mod:`hil.adaptive.mracs_codegen` where this
+        structure has one (default True; identical floats, about twice as fast). False runs
+        the generic code only; :attr:`generated` says which one runs.
 
     Notes
     -----
@@ -521,6 +154,7 @@ class NDelayMracs:
         zero_radius_max: float = 1.0,
         on_unstable_zero: UnstableZeroPolicy = "hold",
         shared_b_n: bool = False,
+        generated: bool = True,
     ) -> None:
         if int(n) != n or n < 1:
             raise ConfigError(f"n: must be an integer >= 1, got {n}")
@@ -616,12 +250,12 @@ class NDelayMracs:
         except DesignError as err:
             raise ConfigError(f"b_l/b_star: no compensators solve eq. (21): {err}") from err
         self._g0 = [[float(x) for x in g] for g in g0]
-        self._setup_input_difference(omega)
+        # Section 4 (eqs. 29-34): the T_j of eq. (33), re-solved every period in closed form.
+        self.omega_design = ClosedFormInputDifference(bl, self._g0, omega)
+        self.omega = self.omega_design.omega
 
         # History lengths.
-        len_g = max(len(g) for g in self._g0)
-        if self._omega_roots:
-            len_g = max(len_g, len(self._q_basis[0][0]))
+        len_g = self.omega_design.len_g
         self._len_g = len_g
         self._len_d = max(nd, len(a_st) - self.delay_periods, 1)
         self._len_lb = self.delay_periods + len(b_st) - 1
@@ -632,309 +266,14 @@ class NDelayMracs:
         self._len_ym = max(len(a_st), self.delay_periods + 1)
         self._a_star_pad = a_st + [0.0] * (self.delay_periods + self._len_d - len(a_st))
         self._zeros_d = [0.0] * self._len_d
-        self._lb = _poly_mul([1.0] + [0.0] * (self.delay_periods - 1), b_st)
+        self._lb = pmul_floats([1.0] + [0.0] * (self.delay_periods - 1), b_st)
         self._lb_tail = self._lb[1:]
         self._from_est = [1.0 / c for c in self._to_est]
         self._fd_src: list[float] | None = None
         self._fd: tuple[float | bool, ...] = ()
         self._design_stale = False
         self.reset()
-        self._fast = _fast_step(self)
-
-    # ------------------------------------------------------------------ factories
-    @classmethod
-    def from_transfer_function(
-        cls,
-        num: Coeffs,
-        den: Coeffs,
-        *,
-        period_s: float,
-        n: int,
-        a_star: Coeffs,
-        relative_degree: int | None = None,
-        delay_periods: int | None = None,
-        theta0: Coeffs | None = None,
-        b_star: Coeffs = (1.0,),
-        omega: Coeffs | None = (1.0, -1.0),
-        adaptive: bool = True,
-        p0: P0Like = 1.0,
-        lambda1: float = 1.0,
-        lambda2: float = 1.0,
-        dead_zone: float = 0.0,
-        trace_max: float = math.inf,
-        b0_min: float | None = None,
-        input_limit: float = math.inf,
-        shared_b_n: bool = False,
-    ) -> NDelayMracs:
-        """Design for a nominal G(s): B_jL, nd, m from its limiting-zero model.
-
-        ``theta0`` defaults to the nominal model's θ (eq. 36; with ``shared_b_n`` the mean of
-        the B_jN); ``delay_periods`` to the model's d (pass 2 over the drive's double buffer).
-        Other parameters as in the class.
-        """
-        theta_nom, b_l, nd, d_model = limiting_zero_design(
-            num, den, period_s=period_s, n=n, relative_degree=relative_degree
-        )
-        m = (len(theta_nom) - nd) // n - 1
-        if shared_b_n:
-            b_all = np.asarray(theta_nom[nd:]).reshape(n, m + 1)
-            theta_nom = theta_nom[:nd] + [float(x) for x in b_all.mean(axis=0)]
-        return cls(
-            n=n,
-            delay_periods=d_model if delay_periods is None else delay_periods,
-            nd=nd,
-            m=m,
-            b_l=b_l,
-            a_star=a_star,
-            theta0=theta_nom if theta0 is None else theta0,
-            b_star=b_star,
-            omega=omega,
-            adaptive=adaptive,
-            p0=p0,
-            lambda1=lambda1,
-            lambda2=lambda2,
-            dead_zone=dead_zone,
-            trace_max=trace_max,
-            b0_min=b0_min,
-            input_limit=input_limit,
-            shared_b_n=shared_b_n,
-        )
-
-    @classmethod
-    def mizuno_section6(
-        cls,
-        n: int = 3,
-        *,
-        theta0: Coeffs | None = None,
-        adaptive: bool = True,
-        p0: P0Like | None = None,
-        omega: Coeffs | None = (1.0, -1.0),
-        dead_zone: float = 0.0,
-    ) -> NDelayMracs:
-        """The simulation design of Mizuno section 6 for plant (49).
-
-        T = 0.03 s, d = 1, n = 2 or 3, A* = (1 - 0.85 z^-1)^4, B* = 1, Ω = 1 - z^-1,
-        λ1 = 1, λ2 = 0 (P constant: normalized-gradient adaptation). P(0) is not given in
-        the paper; the default diag(1e4 for the four a_k, 0.1 for the b_jk, normalized
-        regressor) is our choice (tuned on the section-6 reference). ``theta0`` defaults to
-        the limiting-zero fit of (49) (B_je ignored).
-        """
-        a_star = [float(x) for x in np.polynomial.polynomial.polypow([1.0, -0.85], 4)]
-        if p0 is None:
-            p0 = [1e4] * 4 + [0.1] * (2 * n)
-        return cls.from_transfer_function(
-            PLANT49_NUM,
-            PLANT49_DEN,
-            period_s=0.03,
-            n=n,
-            a_star=a_star,
-            relative_degree=3,
-            theta0=theta0,
-            omega=omega,
-            adaptive=adaptive,
-            p0=p0,
-            lambda1=1.0,
-            lambda2=0.0,
-            dead_zone=dead_zone,
-        )
-
-    @classmethod
-    def dd_motor(
-        cls,
-        *,
-        period_s: float = 0.002,
-        n: int = 2,
-        delay_periods: int = 1,
-        inertia_kg_m2: float = DD_MOTOR_INERTIA_KG_M2,
-        torque_limit_nm: float = 30.0,
-        p0: P0Like = 0.1,
-        lambda1: float = 1.0,
-        lambda2: float = 1.0,
-        dead_zone_rad: float = 0.001,
-        omega: Coeffs | None = (1.0, -1.0),
-        adaptive: bool = True,
-        trace_max: float = 1e3,
-        shared_b_n: bool = False,
-    ) -> NDelayMracs:
-        """The DD-motor design of Mizuno section 7 (model 1/(J s^2), eq. 51).
-
-        T = 2 ms, n = 2, r = 2, A* = (1 - 0.7 z^-1)^2, B* = 1, P(0) = 0.1 (normalized
-        regressor), λ1 = λ2 = 1, δ = 0.001 rad. Units: y in rad, u in N·m. θ0 from the
-        nominal inertia (``inertia_kg_m2``; pass a wrong value to start from wrong
-        estimates); the estimate of b_j0 = 1/J is projected onto b_j0 >= 1e-3 / J_nominal.
-        ``delay_periods`` = 2 over the drive's double buffer.
-        """
-        if not inertia_kg_m2 > 0.0:
-            raise ConfigError(f"inertia_kg_m2: must be > 0, got {inertia_kg_m2}")
-        return cls.from_transfer_function(
-            [1.0 / inertia_kg_m2],
-            [1.0, 0.0, 0.0],
-            period_s=period_s,
-            n=n,
-            a_star=[1.0, -1.4, 0.49],
-            relative_degree=2,
-            delay_periods=delay_periods,
-            omega=omega,
-            adaptive=adaptive,
-            p0=p0,
-            lambda1=lambda1,
-            lambda2=lambda2,
-            dead_zone=dead_zone_rad,
-            trace_max=trace_max,
-            b0_min=1e-3 / inertia_kg_m2,
-            input_limit=torque_limit_nm,
-            shared_b_n=shared_b_n,
-        )
-
-    # ------------------------------------------------------------------ design helpers
-    def _setup_input_difference(self, omega: Coeffs | None) -> None:
-        """Precompute the Ω-zero data of the section-4 improvement (eqs. 29-34)."""
-        self._omega_roots: list[complex] = []
-        self._q_basis: list[list[list[complex]]] = []
-        self._g0_at: list[list[complex]] = []
-        self._p_at: list[list[complex]] = []
-        self.omega = None if omega is None else [float(x) for x in omega]
-        if omega is None or self.n == 1:
-            return
-        om = np.trim_zeros(np.asarray(omega, dtype=float), "b")
-        if om.size < 2 or om[0] == 0.0:
-            raise ConfigError("omega: need ω_0 + ω_1 z^-1 + ... with ω_0 != 0 and degree >= 1")
-        zeros = np.roots(om)  # zeros ζ in the z-plane of z^q Ω(z^-1)
-        xs = [complex(1.0 / z) for z in zeros]  # evaluation points x = ζ^-1 (powers of z^-1)
-        for a in range(len(xs)):
-            for b in range(a + 1, len(xs)):
-                if abs(xs[a] - xs[b]) < 1e-9 * max(1.0, abs(xs[a])):
-                    raise ConfigError("omega: Ω must have simple zeros for the closed-form design")
-        n = self.n
-        prods: list[list[float]] = []
-        for j in range(n):
-            p = [1.0]
-            for k in range(n):
-                if k != j:
-                    p = _poly_mul(p, self.b_l[k])
-            prods.append(p)
-
-        def ev(poly: Sequence[float], x: complex) -> complex:
-            acc = 0j
-            for c in reversed(poly):
-                acc = acc * x + c
-            return acc
-
-        q = len(xs)
-        basis: list[list[complex]] = []  # Lagrange basis ℓ_k(x), ascending powers of x = z^-1
-        for k in range(q):
-            poly: list[complex] = [1.0 + 0j]
-            den = 1.0 + 0j
-            for l_ in range(q):
-                if l_ != k:
-                    poly = [
-                        (poly[i] if i < len(poly) else 0j) * (-xs[l_])
-                        + (poly[i - 1] if i >= 1 else 0j)
-                        for i in range(len(poly) + 1)
-                    ]
-                    den *= xs[k] - xs[l_]
-            basis.append([c / den for c in poly])
-        self._omega_roots = [complex(z) for z in zeros]
-        self._omega_x = xs
-        for j in range(n):
-            pj_at = [ev(prods[j], x) for x in xs]
-            if any(abs(v) < 1e-300 for v in pj_at):
-                raise ConfigError("omega: a zero of Ω is a zero of prod_{k!=j} B_kL")
-            self._p_at.append(pj_at)
-            self._g0_at.append([ev(self._g0[j], x) for x in xs])
-            qj = []
-            for k in range(q):
-                qjk = [0j] * (len(prods[j]) + q - 1)
-                for i, pc in enumerate(prods[j]):
-                    for t, bc in enumerate(basis[k]):
-                        qjk[i + t] += pc * bc
-                qj.append(qjk)
-            self._q_basis.append(qj)
-        # Real zeros of Ω (steps, ramps of distinct poles...): a float-only fast path with
-        # the constant parts precomputed: num_k = sum_j G_j0(x_k)/P_j(x_k), 1/P_j(x_k), G_j0 padded.
-        self._real_omega = all(abs(x.imag) <= 1e-12 * max(1.0, abs(x)) for x in xs)
-        if self._real_omega:
-            self._rx = [x.real for x in xs]
-            self._rinvp = [[1.0 / self._p_at[j][k].real for j in range(n)] for k in range(q)]
-            self._rg0 = [[self._g0_at[j][k].real for j in range(n)] for k in range(q)]
-            self._rnum = [
-                sum(self._rg0[k][j] * self._rinvp[k][j] for j in range(n)) for k in range(q)
-            ]
-            len_g = max(max(len(g) for g in self._g0), len(self._q_basis[0][0]))
-            self._g0_pad = [g + [0.0] * (len_g - len(g)) for g in self._g0]
-            self._rq_pad = [
-                [
-                    [c.real for c in self._q_basis[j][k]]
-                    + [0.0] * (len_g - len(self._q_basis[j][k]))
-                    for k in range(q)
-                ]
-                for j in range(n)
-            ]
-
-    def _compensators(self, b_n: list[list[float]]) -> list[list[float]]:
-        """G_1..G_n for the current B̂_jN: eq. (21) alone, or with the Ω design (eq. 33)."""
-        if not self._omega_roots:
-            return self._g0
-        if self._real_omega:
-            return self._compensators_real(b_n)
-        n = self.n
-        xs = self._omega_x
-        out: list[list[float]] = []
-        taus: list[list[complex]] = [[0j] * len(xs) for _ in range(n)]
-        for k, x in enumerate(xs):
-            bn_at = []
-            for j in range(n):
-                acc = 0j
-                for coef in reversed(b_n[j]):
-                    acc = acc * x + coef
-                bn_at.append(acc)
-            num = sum(self._g0_at[j][k] / self._p_at[j][k] for j in range(n))
-            den = sum(bn_at[j] / self._p_at[j][k] for j in range(n))
-            if den == 0:
-                return self._g0
-            c = num / den
-            for j in range(n):
-                taus[j][k] = (c * bn_at[j] - self._g0_at[j][k]) / self._p_at[j][k]
-        len_g = self._len_g
-        for j in range(n):
-            g = [0.0] * len_g
-            for i, x0 in enumerate(self._g0[j]):
-                g[i] = x0
-            for k in range(len(xs)):
-                tau = taus[j][k]
-                for i, qc in enumerate(self._q_basis[j][k]):
-                    g[i] += (tau * qc).real
-            out.append(g)
-        return out
-
-    def _compensators_real(self, b_n: list[list[float]]) -> list[list[float]]:
-        """Float-only :meth:`_compensators` for an Ω with real, simple zeros."""
-        n = self.n
-        taus_by_k = []
-        for k, x in enumerate(self._rx):
-            if x == 1.0:
-                bn_at = [sum(b) for b in b_n]
-            else:
-                bn_at = []
-                for b in b_n:
-                    acc = 0.0
-                    for coef in reversed(b):
-                        acc = acc * x + coef
-                    bn_at.append(acc)
-            invp = self._rinvp[k]
-            den = sum(map(mul, bn_at, invp))
-            if den == 0.0 or not math.isfinite(den):
-                return self._g0
-            c = self._rnum[k] / den
-            g0k = self._rg0[k]
-            taus_by_k.append([(c * bn_at[j] - g0k[j]) * invp[j] for j in range(n)])
-        out = []
-        for j in range(n):
-            g = self._g0_pad[j]
-            for k, taus in enumerate(taus_by_k):
-                g = list(map(add, g, map(mul, self._rq_pad[j][k], repeat(taus[j]))))
-            out.append(g)
-        return out
+        self._fast = generate_step(self) if generated else None
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -987,12 +326,12 @@ class NDelayMracs:
                     for j in range(min(nd, size - k - 1)):
                         rem[k + 1 + j] -= lk * a[j]
             dd = rem[d:size]
-            self._lb = _poly_mul(ell, self.b_star)
+            self._lb = pmul_floats(ell, self.b_star)
             self._lb_tail = self._lb[1:]
         self._L = ell
         self._D = dd
         self._bn = b_n
-        self._g = self._compensators(b_n)
+        self._g = self.omega_design.compensators(b_n)
         self._design_stale = False
 
     def _sync_design(self) -> None:
@@ -1044,7 +383,8 @@ class NDelayMracs:
         """:meth:`step` returning a list of floats (no numpy conversion; do not mutate it).
 
         Runs the generated straight-line step when this law's structure has one (see
-        :func:`_fast_step`), otherwise the generic code; both give identical floats.
+        :mod:`hil.adaptive.mracs_codegen`), otherwise the generic code; both give identical
+        floats.
         """
         fast = self._fast
         if fast is not None:
@@ -1187,6 +527,11 @@ class NDelayMracs:
         self.u = vals
 
     # ------------------------------------------------------------------ observation
+    @property
+    def generated(self) -> bool:
+        """True when :meth:`step_list` runs the generated straight-line code."""
+        return self._fast is not None
+
     @property
     def theta(self) -> list[float]:
         """Current estimate θ̂ in the units of eq. (36) (a copy)."""

@@ -40,16 +40,16 @@ Safeguards
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from itertools import repeat
 from operator import add, mul, sub
-from typing import Literal, cast
+from typing import Literal
 
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.adaptive.rls_codegen import UNROLL_MAX, GeneratedUpdate, generated_update
 from hil.errors import ConfigError, EstimatorError
 
 __all__ = ["UNROLL_MAX", "BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
@@ -59,124 +59,6 @@ NonFinitePolicy = Literal["freeze", "raise"]
 
 
 P0Like = float | Sequence[float] | Sequence[Sequence[float]] | FloatArray
-
-#: Largest parameter count for which the update runs as unrolled scalar code.
-UNROLL_MAX = 12
-
-_Update = Callable[["Rls", float, Sequence[float]], float]
-
-
-@functools.cache
-def _fused(size: int, bounded: tuple[int, ...]) -> _Update:
-    """Straight-line scalar code for the whole of :meth:`Rls.update` with ``size`` parameters.
-
-    The interpreter overhead per arithmetic operation is what a 4-6 parameter RLS costs in
-    Python; one generated function (built once per size and set of projected entries, like
-    :func:`collections.namedtuple` does) with every entry of θ, P and Pξ in a local roughly
-    halves it. It performs exactly the operations of the generic list code in
-    :meth:`Rls.update`, in the same order (eqs. 38-41, dead zone, band, projection), so both
-    give identical floats; a test checks they agree. ``x - x != 0.0`` is the finiteness test
-    (true exactly for inf and NaN).
-    """
-    ks = range(size)
-    xs = "".join(f"x{k}, " for k in ks)
-    ts = "".join(f"t{k}, " for k in ks)
-    rows = "".join(f"r{k}, " for k in ks)
-    ln = [
-        "def update(self, y, xi):",
-        f"    {xs}= xi",
-        "    theta = self.theta",
-        f"    {ts}= theta",
-        "    p = self.p",
-        f"    {rows}= p",
-    ]
-    for r in ks:
-        ln.append("    " + "".join(f"a{r}_{c}, " for c in ks) + f"= r{r}")
-    for r in ks:
-        ln.append(f"    q{r} = " + " + ".join(f"a{r}_{c} * x{c}" for c in ks))
-    ln += [
-        "    eps = y - (" + " + ".join(f"t{k} * x{k}" for k in ks) + ")",
-        "    xpx = " + " + ".join(f"x{k} * q{k}" for k in ks),
-        "    self.epsilon = eps",
-        "    if self.frozen:",
-        "        return eps",
-        "    if eps - eps != 0.0:",
-        "        self._nonfinite('non-finite measurement or regressor')",
-        "        return eps",
-        "    if xpx - xpx != 0.0:",
-        "        self._nonfinite('regressor too large: xi^T P xi overflows')",
-        "        return eps",
-        "    in_dead_zone = abs(eps) <= self.dead_zone",
-        "    moved = not in_dead_zone",
-        "    if in_dead_zone:",
-        "        self.dead_zone_hits += 1",
-        "    else:",
-        "        g = eps / (1.0 + xpx)",
-    ]
-    for k in ks:
-        ln.append(f"        t{k} = t{k} + q{k} * g")
-    ln += [
-        "        s = " + " + ".join(f"t{k}" for k in ks),
-        "        if s - s != 0.0:",
-        "            self._nonfinite('non-finite parameter estimate')",
-        "            return eps",
-        "    if self._p_moves and not (in_dead_zone and self.dead_zone_freezes_covariance):",
-        "        lam1 = self.lambda1",
-        "        lam2 = self.lambda2",
-        "        c = lam2 / (lam1 + lam2 * xpx)",
-        "        inv = 1.0 / lam1",
-    ]
-    for r in ks:
-        ln.append(f"        cq{r} = c * q{r}")
-    # x * 1.0 == x exactly: without forgetting (λ1 = 1) the scaling is skipped, as in the
-    # generic code
-    for scaled in (False, True):
-        sc = " * inv" if scaled else ""
-        ln.append("        else:" if scaled else "        if inv == 1.0:")
-        for r in ks:
-            ln.append(f"            d{r} = (a{r}_{r} - cq{r} * q{r}){sc}")
-        out_rows = []
-        for r in ks:
-            out_rows.append(
-                "["
-                + ", ".join(f"d{r}" if c == r else f"(a{r}_{c} - cq{r} * q{c}){sc}" for c in ks)
-                + "]"
-            )
-        ln.append("            new_p = [" + ", ".join(out_rows) + "]")
-    ln += [
-        "        trace = " + " + ".join(f"d{k}" for k in ks),
-        "        if trace - trace != 0.0:",
-        "            self._nonfinite('non-finite covariance')",
-        "            return eps",
-        "        if trace > self.trace_max or trace < self.trace_min:",
-        "            new_p, trace = self._band(new_p, trace)",
-        "    else:",
-        "        new_p = p",
-        "        trace = self.trace_p",
-        "    if moved:",
-    ]
-    if bounded:
-        ln += ["        lo = self._lo", "        hi = self._hi"]
-        for k in bounded:
-            ln += [
-                f"        if t{k} < lo[{k}]:",
-                f"            t{k} = lo[{k}]",
-                "            self.projection_events += 1",
-                f"        elif t{k} > hi[{k}]:",
-                f"            t{k} = hi[{k}]",
-                "            self.projection_events += 1",
-            ]
-    ln += [
-        "        self.theta = [" + ", ".join(f"t{k}" for k in ks) + "]",
-        "    self.p = new_p",
-        "    self.trace_p = trace",
-        "    self.updates += 1",
-        "    return eps",
-    ]
-    namespace: dict[str, object] = {}
-    exec("\n".join(ln), namespace)  # the source is built from integers only
-    return cast(_Update, namespace["update"])
-
 
 def _as_matrix(p0: P0Like, size: int) -> list[list[float]]:
     """Build P(0) from a scalar (times identity), a diagonal or a full symmetric matrix."""
@@ -228,8 +110,9 @@ class Rls:
     on_nonfinite : {"freeze", "raise"}
         Policy on non-finite data (see module docstring).
     unroll : bool
-        Use generated straight-line code for up to ``UNROLL_MAX`` parameters (faster, same
-        arithmetic); False forces the generic list code.
+        Use generated straight-line code (:mod:`hil.adaptive.rls_codegen`) for up to
+        ``UNROLL_MAX`` parameters (faster, same arithmetic); False forces the generic list
+        code. :attr:`generated` says which one runs.
 
     Attributes
     ----------
@@ -299,8 +182,8 @@ class Rls:
         self._bounded = [k for k in range(size) if math.isfinite(lo[k]) or math.isfinite(hi[k])]
         self._project = bool(self._bounded)
         self._p_moves = self.lambda2 != 0.0 or self.lambda1 != 1.0
-        self._fused: _Update | None = (
-            _fused(size, tuple(self._bounded)) if unroll and size <= UNROLL_MAX else None
+        self._fused: GeneratedUpdate | None = (
+            generated_update(size, tuple(self._bounded)) if unroll and size <= UNROLL_MAX else None
         )
         trace0 = sum(self._p0[k][k] for k in range(size))
         if not self.trace_min <= trace0 <= self.trace_max:
@@ -332,6 +215,11 @@ class Rls:
             elif theta[k] > hi[k]:
                 theta[k] = hi[k]
         return theta
+
+    @property
+    def generated(self) -> bool:
+        """True when :meth:`update` runs the generated straight-line code."""
+        return self._fused is not None
 
     def predict(self, xi: Sequence[float]) -> float:
         """ŷ = θ̂ᵀ ξ (eq. 38)."""

@@ -8,15 +8,18 @@ from hil.design.diophantine import convolution_matrix, solve_bezout, solve_dioph
 from hil.design.limiting_zeros import (
     LimitingZeroModel,
     limiting_zero_coefficients,
+    limiting_zero_design,
     limiting_zero_model,
     limiting_zero_polys,
     limiting_zero_scale,
+    theta_from_polynomials,
 )
 from hil.design.ndelay import NDelayModel, continuous_tf, ndelay_model
 from hil.design.poly import (
     ComplexArray,
     FloatArray,
     as_poly,
+    max_zero_radius,
     padd,
     pdeg,
     pdivmod,
@@ -25,6 +28,7 @@ from hil.design.poly import (
     pfrom_zeros,
     pmul,
     pmul_all,
+    pmul_floats,
     pscale,
     psub,
     ptrim,
@@ -40,9 +44,14 @@ from hil.design.relocation import (
     sample_zero_series,
     zoh_pulse_tf,
 )
-from hil.design.zero_assignment import feedforward_compensators, input_difference_compensators
+from hil.design.zero_assignment import (
+    ClosedFormInputDifference,
+    feedforward_compensators,
+    input_difference_compensators,
+)
 
 __all__ = [
+    "ClosedFormInputDifference",
     "ComplexArray",
     "FloatArray",
     "LimitingZeroModel",
@@ -56,9 +65,11 @@ __all__ = [
     "filtered_pulse_tf",
     "input_difference_compensators",
     "limiting_zero_coefficients",
+    "limiting_zero_design",
     "limiting_zero_model",
     "limiting_zero_polys",
     "limiting_zero_scale",
+    "max_zero_radius",
     "ndelay_model",
     "numerator_series_31",
     "padd",
@@ -69,6 +80,7 @@ __all__ = [
     "pfrom_zeros",
     "pmul",
     "pmul_all",
+    "pmul_floats",
     "pscale",
     "psub",
     "ptrim",
@@ -78,5 +90,6 @@ __all__ = [
     "sample_zero_series",
     "solve_bezout",
     "solve_diophantine",
+    "theta_from_polynomials",
     "zoh_pulse_tf",
 ]

@@ -17,23 +17,30 @@ For G(s) = 1/s^r these are not limits but the exact B_i of the n-delay model (eq
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from math import comb, factorial
 
 import numpy as np
 
 from hil.design.diophantine import convolution_matrix
-from hil.design.ndelay import NDelayModel
+from hil.design.ndelay import NDelayModel, ndelay_model
 from hil.design.poly import FloatArray, pmul, psub
-from hil.errors import DesignError
+from hil.errors import ConfigError, DesignError
 
 __all__ = [
+    "Coeffs",
     "LimitingZeroModel",
     "limiting_zero_coefficients",
+    "limiting_zero_design",
     "limiting_zero_model",
     "limiting_zero_polys",
     "limiting_zero_scale",
+    "theta_from_polynomials",
 ]
+
+#: A polynomial or vector: a sequence of floats or a 1-D float array.
+Coeffs = Sequence[float] | FloatArray
 
 
 #: Largest relative degree and sub-period count accepted. Far beyond any servo (the wire
@@ -159,3 +166,76 @@ def limiting_zero_model(model: NDelayModel, relative_degree: int) -> LimitingZer
     if den == 0.0:
         raise DesignError("limiting_zero_model: all B_j are zero")
     return LimitingZeroModel(tuple(b_n), tuple(b_l), tuple(b_e), num / den)
+
+
+def theta_from_polynomials(a: Coeffs, b_n: Sequence[Coeffs]) -> list[float]:
+    """Pack A(z^-1) = 1 + a_1 z^-1 + ... and B_1N..B_nN into θ of eq. (36).
+
+    Parameters
+    ----------
+    a : sequence of float
+        A's coefficients including the leading 1 (ascending powers of z^-1).
+    b_n : sequence of sequences
+        B_jN coefficients b_j0..b_jm for j = 1..n (all the same length m + 1).
+
+    Returns
+    -------
+    list of float
+        (a_1..a_nd, b_10..b_1m, ..., b_n0..b_nm).
+    """
+    if abs(float(a[0]) - 1.0) > 1e-12:
+        raise ConfigError(f"A must be monic (a_0 = 1), got a_0 = {a[0]}")
+    lengths = {len(b) for b in b_n}
+    if len(lengths) != 1:
+        raise ConfigError("all B_jN must have the same number of coefficients (m + 1)")
+    theta = [float(x) for x in a[1:]]
+    for b in b_n:
+        theta.extend(float(x) for x in b)
+    return theta
+
+
+def limiting_zero_design(
+    num: Coeffs,
+    den: Coeffs,
+    *,
+    period_s: float,
+    n: int,
+    relative_degree: int | None = None,
+    dead_time_s: float = 0.0,
+) -> tuple[list[float], list[list[float]], int, int]:
+    """θ of the n-delay limiting-zero model (19) fitted to G(s), plus B_jL, nd and d.
+
+    Parameters
+    ----------
+    num, den : sequence of float
+        G(s) numerator and denominator, descending powers of s.
+    period_s : float
+        T, seconds.
+    n : int
+        Sub-period inputs.
+    relative_degree : int, optional
+        r (default deg den - deg num).
+    dead_time_s : float
+        Plant dead time, seconds.
+
+    Returns
+    -------
+    theta : list of float
+        (a_1..a_nd, b_10..b_nm), eq. (36), from :func:`hil.design.ndelay.ndelay_model` and
+        :func:`limiting_zero_model` (B_jN by least squares).
+    b_l : list of list of float
+        B_1L..B_nL (eq. 14).
+    nd : int
+        Order of A.
+    delay_periods : int
+        d of the exact model (1 without dead time).
+    """
+    numt = np.trim_zeros(np.asarray(num, dtype=float), "f")
+    dent = np.trim_zeros(np.asarray(den, dtype=float), "f")
+    r = int(dent.size - numt.size) if relative_degree is None else int(relative_degree)
+    model = ndelay_model(numt, dent, period_s, n, dead_time_s)
+    lz = limiting_zero_model(model, r)
+    theta = theta_from_polynomials(
+        [float(x) for x in model.a], [[float(x) for x in b] for b in lz.b_n]
+    )
+    return theta, [[float(x) for x in b] for b in lz.b_l], model.order, model.delay_periods

@@ -11,6 +11,7 @@ here returns a new array and never modifies its arguments.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -22,6 +23,7 @@ __all__ = [
     "ComplexArray",
     "FloatArray",
     "as_poly",
+    "max_zero_radius",
     "padd",
     "pdeg",
     "pdivmod",
@@ -30,6 +32,7 @@ __all__ = [
     "pfrom_zeros",
     "pmul",
     "pmul_all",
+    "pmul_floats",
     "pscale",
     "psub",
     "ptrim",
@@ -123,6 +126,19 @@ def pscale(a: ArrayLike, factor: float) -> FloatArray:
 def pmul(a: ArrayLike, b: ArrayLike) -> FloatArray:
     """Product a(z^-1) b(z^-1) (a convolution of the coefficient arrays)."""
     return np.convolve(as_poly(a), as_poly(b))
+
+
+def pmul_floats(a: Sequence[float], b: Sequence[float]) -> list[float]:
+    """:func:`pmul` on lists of floats, for the per-period code of the laws.
+
+    No array conversion, and a fixed order of the additions (ascending index of ``a``), so
+    the laws' generated and generic code paths can reproduce it exactly.
+    """
+    out = [0.0] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for k, y in enumerate(b):
+            out[i + k] += x * y
+    return out
 
 
 def pmul_all(polys: Iterable[ArrayLike]) -> FloatArray:
@@ -231,3 +247,30 @@ def pequal(a: ArrayLike, b: ArrayLike, *, rtol: float = 1e-9, atol: float = 0.0)
     xa, xb = _pad(pa, size), _pad(pb, size)
     ref = max(float(np.max(np.abs(xa))), float(np.max(np.abs(xb))))
     return bool(np.max(np.abs(xa - xb)) <= atol + rtol * ref)
+
+
+def max_zero_radius(b: Sequence[float]) -> float:
+    """Largest |zero| (z-plane) of b_0 + b_1 z^-1 + ... ; inf if b_0 = 0.
+
+    Closed form for degree 1 and 2 (it runs every period in the zero guard of
+    :class:`hil.adaptive.mracs.NDelayMracs`), :func:`numpy.roots` beyond.
+    """
+    deg = len(b) - 1
+    while deg > 0 and b[deg] == 0.0:
+        deg -= 1
+    if deg == 0:
+        return 0.0
+    b0 = b[0]
+    if b0 == 0.0 or not math.isfinite(b0):
+        return math.inf
+    if deg == 1:
+        return abs(b[1] / b0)
+    if deg == 2:
+        disc = b[1] * b[1] - 4.0 * b0 * b[2]
+        if disc >= 0.0:
+            sq = math.sqrt(disc)
+            return max(abs((-b[1] + sq) / (2 * b0)), abs((-b[1] - sq) / (2 * b0)))
+        return math.sqrt(abs(b[2] / b0))
+    if not all(math.isfinite(x) for x in b[: deg + 1]):
+        return math.inf
+    return float(np.max(np.abs(np.roots(np.asarray(b[: deg + 1], dtype=float)))))

@@ -19,16 +19,33 @@ with Ω(z^-1) y_m = 0, the inputs u_{j-1} - u_j = Ω R_j v -> 0 (eq. 34).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
+from itertools import repeat
+from operator import add, mul
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from hil.design.diophantine import solve_bezout
-from hil.design.poly import FloatArray, as_poly, padd, pdivmod, pmul, pmul_all, psub, ptrim
-from hil.errors import DesignError
+from hil.design.poly import (
+    FloatArray,
+    as_poly,
+    padd,
+    pdivmod,
+    pmul,
+    pmul_all,
+    pmul_floats,
+    psub,
+    ptrim,
+)
+from hil.errors import ConfigError, DesignError
 
-__all__ = ["feedforward_compensators", "input_difference_compensators"]
+__all__ = [
+    "ClosedFormInputDifference",
+    "feedforward_compensators",
+    "input_difference_compensators",
+]
 
 
 def _normalized(b_l: Sequence[ArrayLike]) -> tuple[list[FloatArray], float]:
@@ -187,3 +204,203 @@ def input_difference_compensators(
     gs = compensators(t_sol)
     size = max(g.size for g in gs)
     return [np.concatenate([g, np.zeros(size - g.size)]) / scale for g in gs]
+
+
+class ClosedFormInputDifference:
+    """The T_j of eq. (33) in closed form, for re-solving every period from the current B̂_jN.
+
+    :func:`input_difference_compensators` solves eqs. (29)-(34) by least squares on
+    polynomials; a law whose B̂_jN change every period needs something cheaper. At each zero
+    ζ of Ω (written x = ζ^-1) every G_j(x)/B̂_jN(x) must equal one common value c, and
+    sum_j T_j(x) = 0 fixes c = [sum_j G_j0(x)/P_j(x)] / [sum_j B̂_jN(x)/P_j(x)] with
+    P_j = prod_{k≠j} B_kL; the T_j are then the Lagrange interpolants of their values at the
+    zeros (Ω must have simple zeros). Everything that does not depend on B̂_jN is computed
+    here once; for an Ω with real zeros (steps, ramps of distinct poles) also a float-only
+    set of constants (``rx``, ``rinvp``, ``rg0``, ``rnum``, ``g0_pad``, ``rq_pad``) that
+    :meth:`compensators` and the generated step of :mod:`hil.adaptive.mracs_codegen` use.
+
+    Parameters
+    ----------
+    b_l : sequence of n lists of float
+        B_1L..B_nL (eq. 14).
+    g0 : sequence of n lists of float
+        A particular solution G_j0 of eq. (21).
+    omega : sequence of float or None
+        Ω(z^-1) (eq. 32); ``None`` (or n = 1) turns the improvement off: then
+        :attr:`active` is False and :meth:`compensators` returns ``g0``.
+    """
+
+    def __init__(
+        self,
+        b_l: Sequence[Sequence[float]],
+        g0: list[list[float]],
+        omega: Sequence[float] | FloatArray | None,
+    ) -> None:
+        n = len(b_l)
+        self.n = n
+        self.g0 = g0
+        self.omega = None if omega is None else [float(x) for x in omega]
+        self.roots: list[complex] = []
+        self.x: list[complex] = []
+        self.q_basis: list[list[list[complex]]] = []
+        self.g0_at: list[list[complex]] = []
+        self.p_at: list[list[complex]] = []
+        self.real = False
+        self.rx: list[float] = []
+        self.rinvp: list[list[float]] = []
+        self.rg0: list[list[float]] = []
+        self.rnum: list[float] = []
+        self.g0_pad: list[list[float]] = []
+        self.rq_pad: list[list[list[float]]] = []
+        #: Common length of the compensators :meth:`compensators` returns (when active).
+        self.len_g = max(len(g) for g in g0)
+        if omega is None or n == 1:
+            return
+        om = np.trim_zeros(np.asarray(omega, dtype=float), "b")
+        if om.size < 2 or om[0] == 0.0:
+            raise ConfigError("omega: need ω_0 + ω_1 z^-1 + ... with ω_0 != 0 and degree >= 1")
+        zeros = np.roots(om)  # zeros ζ in the z-plane of z^q Ω(z^-1)
+        xs = [complex(1.0 / z) for z in zeros]  # evaluation points x = ζ^-1 (powers of z^-1)
+        for a in range(len(xs)):
+            for b in range(a + 1, len(xs)):
+                if abs(xs[a] - xs[b]) < 1e-9 * max(1.0, abs(xs[a])):
+                    raise ConfigError("omega: Ω must have simple zeros for the closed-form design")
+        prods: list[list[float]] = []
+        for j in range(n):
+            p = [1.0]
+            for k in range(n):
+                if k != j:
+                    p = pmul_floats(p, b_l[k])
+            prods.append(p)
+
+        def ev(poly: Sequence[float] | Sequence[complex], x: complex) -> complex:
+            acc = 0j
+            for c in reversed(poly):
+                acc = acc * x + c
+            return acc
+
+        q = len(xs)
+        basis: list[list[complex]] = []  # Lagrange basis ℓ_k(x), ascending powers of x = z^-1
+        for k in range(q):
+            poly: list[complex] = [1.0 + 0j]
+            den = 1.0 + 0j
+            for l_ in range(q):
+                if l_ != k:
+                    poly = [
+                        (poly[i] if i < len(poly) else 0j) * (-xs[l_])
+                        + (poly[i - 1] if i >= 1 else 0j)
+                        for i in range(len(poly) + 1)
+                    ]
+                    den *= xs[k] - xs[l_]
+            basis.append([c / den for c in poly])
+        self.roots = [complex(z) for z in zeros]
+        self.x = xs
+        for j in range(n):
+            pj_at = [ev(prods[j], x) for x in xs]
+            if any(abs(v) < 1e-300 for v in pj_at):
+                raise ConfigError("omega: a zero of Ω is a zero of prod_{k!=j} B_kL")
+            self.p_at.append(pj_at)
+            self.g0_at.append([ev(g0[j], x) for x in xs])
+            qj = []
+            for k in range(q):
+                qjk = [0j] * (len(prods[j]) + q - 1)
+                for i, pc in enumerate(prods[j]):
+                    for t, bc in enumerate(basis[k]):
+                        qjk[i + t] += pc * bc
+                qj.append(qjk)
+            self.q_basis.append(qj)
+        self.len_g = max(self.len_g, len(self.q_basis[0][0]))
+        # Real zeros of Ω: the constant parts precomputed, num_k = sum_j G_j0(x_k)/P_j(x_k),
+        # 1/P_j(x_k), G_j0 padded.
+        self.real = all(abs(x.imag) <= 1e-12 * max(1.0, abs(x)) for x in xs)
+        if self.real:
+            len_g = self.len_g
+            self.rx = [x.real for x in xs]
+            self.rinvp = [[1.0 / self.p_at[j][k].real for j in range(n)] for k in range(q)]
+            self.rg0 = [[self.g0_at[j][k].real for j in range(n)] for k in range(q)]
+            self.rnum = [
+                sum(self.rg0[k][j] * self.rinvp[k][j] for j in range(n)) for k in range(q)
+            ]
+            self.g0_pad = [g + [0.0] * (len_g - len(g)) for g in g0]
+            self.rq_pad = [
+                [
+                    [c.real for c in self.q_basis[j][k]]
+                    + [0.0] * (len_g - len(self.q_basis[j][k]))
+                    for k in range(q)
+                ]
+                for j in range(n)
+            ]
+
+    @property
+    def active(self) -> bool:
+        """True when the improvement is on (an Ω of degree >= 1 and n >= 2)."""
+        return bool(self.roots)
+
+    def compensators(self, b_n: list[list[float]]) -> list[list[float]]:
+        """G_1..G_n for B̂_1N..B̂_nN: eq. (21) alone (``g0``), or with eq. (33).
+
+        Returns ``g0`` itself when inactive or when the design is singular at a zero of Ω
+        (sum_j B̂_jN(x)/P_j(x) = 0 or not finite).
+        """
+        if not self.roots:
+            return self.g0
+        if self.real:
+            return self._compensators_real(b_n)
+        n = self.n
+        xs = self.x
+        out: list[list[float]] = []
+        taus: list[list[complex]] = [[0j] * len(xs) for _ in range(n)]
+        for k, x in enumerate(xs):
+            bn_at = []
+            for j in range(n):
+                acc = 0j
+                for coef in reversed(b_n[j]):
+                    acc = acc * x + coef
+                bn_at.append(acc)
+            num = sum(self.g0_at[j][k] / self.p_at[j][k] for j in range(n))
+            den = sum(bn_at[j] / self.p_at[j][k] for j in range(n))
+            if den == 0:
+                return self.g0
+            c = num / den
+            for j in range(n):
+                taus[j][k] = (c * bn_at[j] - self.g0_at[j][k]) / self.p_at[j][k]
+        len_g = self.len_g
+        for j in range(n):
+            g = [0.0] * len_g
+            for i, x0 in enumerate(self.g0[j]):
+                g[i] = x0
+            for k in range(len(xs)):
+                tau = taus[j][k]
+                for i, qc in enumerate(self.q_basis[j][k]):
+                    g[i] += (tau * qc).real
+            out.append(g)
+        return out
+
+    def _compensators_real(self, b_n: list[list[float]]) -> list[list[float]]:
+        """Float-only :meth:`compensators` for an Ω with real, simple zeros."""
+        n = self.n
+        taus_by_k = []
+        for k, x in enumerate(self.rx):
+            if x == 1.0:
+                bn_at = [sum(b) for b in b_n]
+            else:
+                bn_at = []
+                for b in b_n:
+                    acc = 0.0
+                    for coef in reversed(b):
+                        acc = acc * x + coef
+                    bn_at.append(acc)
+            invp = self.rinvp[k]
+            den = sum(map(mul, bn_at, invp))
+            if den == 0.0 or not math.isfinite(den):
+                return self.g0
+            c = self.rnum[k] / den
+            g0k = self.rg0[k]
+            taus_by_k.append([(c * bn_at[j] - g0k[j]) * invp[j] for j in range(n)])
+        out = []
+        for j in range(n):
+            g = self.g0_pad[j]
+            for k, taus in enumerate(taus_by_k):
+                g = list(map(add, g, map(mul, self.rq_pad[j][k], repeat(taus[j]))))
+            out.append(g)
+        return out

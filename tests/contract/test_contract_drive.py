@@ -26,10 +26,11 @@ from drivers.protocol import (
 )
 from drivers.units import COUNTS_PER_REV
 from firmware_sim.faults import FaultConfig
+from firmware_sim.motor import DMB1045
 from hil.design.ndelay import NDelayModel, ndelay_model
 
 Start = Callable[..., Any]  # conftest.start_drive: (**DriveOptions) -> DriveUnderTest
-J_KGM2 = 23e-3  # DMB1045 rotor inertia (Mizuno 2007, Table 1)
+J_KGM2 = DMB1045.inertia_kgm2  # rotor inertia (Mizuno 2007, Table 1)
 
 
 def test_state_machine_refuses_wrong_state_commands(start_drive: Start) -> None:

@@ -1,0 +1,110 @@
+"""The generated fast paths, as source: a change to an emitter shows up here as a diff.
+
+:mod:`hil.adaptive.mracs_codegen` and :mod:`hil.adaptive.rls_codegen` write Python source
+from a law's structure and constants and run it with ``exec``. tests/test_perf_equivalence.py
+checks that the generated code computes the same floats as the generic code; this file keeps
+the text itself under review, for a few representative structures, against the files in
+tests/snapshots/. After a deliberate change to an emitter, regenerate them with
+
+    UPDATE_SNAPSHOTS=1 python -m pytest -q tests/test_codegen_snapshots.py
+
+and review the diff of tests/snapshots/ in the commit.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from hil.adaptive.mracs import NDelayMracs
+from hil.adaptive.mracs_codegen import step_source
+from hil.adaptive.presets import dd_motor, mizuno_section6
+from hil.adaptive.rls_codegen import update_source
+
+SNAPSHOTS = Path(__file__).resolve().parent / "snapshots"
+UPDATE = os.environ.get("UPDATE_SNAPSHOTS") == "1"
+
+
+def _r1_n1_d3() -> NDelayMracs:
+    # r = 1, n = 1, d = 3: the d >= 2 Diophantine (44) inline, no Ω design (n = 1)
+    return NDelayMracs(
+        n=1, delay_periods=3, nd=1, b_l=[[1.0]], a_star=[1.0, -0.5], theta0=[-0.9, 1.0]
+    )
+
+
+def _dd_motor_n2_d2() -> NDelayMracs:
+    # Mizuno section 7 over the drive's double buffer: n = 2, r = 2, d = 2, Ω = 1 - z^-1
+    return dd_motor(delay_periods=2)
+
+
+def _dd_motor_n3_two_zero_omega() -> NDelayMracs:
+    # n = 3 (prod_{k≠j} B_kL of degree 2) and an Ω with two real zeros
+    return dd_motor(n=3, omega=(1.0, -1.5, 0.5))
+
+
+MRACS_CASES: dict[str, Callable[[], NDelayMracs]] = {
+    "mracs_r1_n1_d3": _r1_n1_d3,
+    "mracs_dd_motor_n2_d2": _dd_motor_n2_d2,
+    "mracs_dd_motor_n3_two_zero_omega": _dd_motor_n3_two_zero_omega,
+}
+
+
+def _check(name: str, source: str) -> None:
+    path = SNAPSHOTS / f"{name}.py.txt"
+    if UPDATE:
+        path.write_text(source + "\n", encoding="utf-8")
+        return
+    assert path.exists(), f"no snapshot {path}; create it with UPDATE_SNAPSHOTS=1"
+    stored = path.read_text(encoding="utf-8").removesuffix("\n")
+    if stored != source:
+        diff = "\n".join(
+            difflib.unified_diff(
+                stored.splitlines(),
+                source.splitlines(),
+                fromfile=f"tests/snapshots/{path.name}",
+                tofile="generated now",
+                lineterm="",
+            )
+        )
+        pytest.fail(
+            f"the generated source of {name} changed:\n{diff}\n\nIf the change is intended, "
+            "regenerate with UPDATE_SNAPSHOTS=1 python -m pytest -q "
+            "tests/test_codegen_snapshots.py and commit the new snapshot.",
+            pytrace=False,
+        )
+
+
+@pytest.mark.parametrize("name", sorted(MRACS_CASES))
+def test_generated_mracs_step_source_matches_snapshot(name: str) -> None:
+    law = MRACS_CASES[name]()
+    source = step_source(law)
+    assert source is not None and law.generated
+    _check(name, source)
+
+
+def test_structures_without_a_generated_step_run_the_generic_code() -> None:
+    # Mizuno section 6 (plant 49, r = 3, m = 1: B̂_jN is cancelled by a recursion) has no
+    # straight-line step; its RLS update (10 parameters) is generated (snapshot below).
+    law = mizuno_section6(3)
+    assert step_source(law) is None and not law.generated
+    assert law.rls is not None and law.rls.generated
+    assert not dd_motor(generated=False).generated
+
+
+@pytest.mark.parametrize(
+    ("name", "size", "bounded"),
+    [
+        # the DD-motor law: a_1, a_2, b_10, b_20 with b_j0 projected (b0_min)
+        ("rls_size4_bounded_2_3", 4, (2, 3)),
+        # Mizuno section 6, n = 3: four a_k and 3 x (b_j0, b_j1), no projection
+        ("rls_size10_unbounded", 10, ()),
+    ],
+)
+def test_generated_rls_update_source_matches_snapshot(
+    name: str, size: int, bounded: tuple[int, ...]
+) -> None:
+    _check(name, update_source(size, bounded))
