@@ -4,7 +4,7 @@
 precomputed reference array into "measurement in, torques out" for period i:
 
 1. look up y_m(i + d) (d = the law's ``delay_periods``; the reference holds its last value
-   past its end) and call ``law.step(y, y_m(i + d))``;
+   past its end) and call ``law.step_list(y, y_m(i + d))``;
 2. clamp to ``torque_limit_nm`` and, with ``quantize_mnm=True``, round to the wire's int16
    mN·m grid (exactly what :func:`drivers.units.torque_nm_to_mnm` sends), so the law's
    regressor sees the input the drive will really apply (``record_applied``);
@@ -120,9 +120,7 @@ class Controller:
         #: The last output as a list of floats (what the loop sends; no numpy conversion).
         #: Do not mutate it (it may be the law's own list).
         self.last_u_list: list[float] = [0.0] * self.n
-        self._law_step_list: Callable[[float, float], list[float]] | None = getattr(
-            law, "step_list", None
-        )
+        self._law_step_list: Callable[[float, float], list[float]] = law.step_list
 
     @property
     def last_u(self) -> FloatArray:
@@ -169,11 +167,7 @@ class Controller:
         last = self._last
         offset = self._offset
         y_m_ahead = (ref[k] if k <= last else ref[-1]) + offset
-        law_step = self._law_step_list
-        if law_step is not None:
-            ul = law_step(y, y_m_ahead)
-        else:
-            ul = self.law.step(y, y_m_ahead).tolist()
+        ul = self._law_step_list(y, y_m_ahead)
         lim = self.torque_limit_nm
         quant = self.quantize_mnm
         # Fast path: nothing to clamp or round (checked with two C-level calls).

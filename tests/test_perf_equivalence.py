@@ -194,8 +194,10 @@ def test_fused_rls_update_equals_generic_code_exactly() -> None:
         assert fast.frozen and slow.frozen and fast.theta == slow.theta
 
 
-class _ProtocolOnly:
-    """Hides everything but the ControlLaw protocol (ndarray steps, telemetry())."""
+class _ProtocolOnly(ControlLaw):
+    """Hides everything but the ControlLaw protocol (ndarray steps, telemetry()).
+
+    Its ``step_list`` is the protocol's default: :meth:`step` converted to a list."""
 
     def __init__(self, law: ControlLaw) -> None:
         self._law = law

@@ -7,12 +7,12 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pytest
 
-from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.controller import Controller
 from hil.errors import ConfigError
 
 
-class _Echo:
+class _Echo(ControlLaw):
     """A law returning fixed torques; records what it was given."""
 
     def __init__(self, torques: Sequence[float], delay_periods: int = 2) -> None:

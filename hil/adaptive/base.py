@@ -12,7 +12,7 @@ happen at the wire, in ``drivers``.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +26,12 @@ TelemetryValue = float | FloatArray
 @runtime_checkable
 class ControlLaw(Protocol):
     """One control period in, n sub-period inputs out.
+
+    This is everything the loop, the simulator and the runner call (:mod:`hil.controller`,
+    :mod:`hil.loop`, :mod:`hil.sim`, :mod:`hil.runner`): ``n``, ``delay_periods``,
+    :meth:`step_list` (or :meth:`step`), :meth:`record_applied`, :meth:`telemetry`, and
+    :meth:`reset`. A law may implement it structurally; one that subclasses it explicitly
+    inherits :meth:`step_list` as :meth:`step` converted to a list.
 
     Attributes
     ----------
@@ -56,6 +62,15 @@ class ControlLaw(Protocol):
             assumes these are applied unless :meth:`record_applied` says otherwise.
         """
         ...
+
+    def step_list(self, y: float, y_m_ahead: float) -> list[float]:
+        """:meth:`step` returning a list of Python floats: what the loop calls every period.
+
+        Do not mutate the returned list (it may be the law's own). The default converts
+        :meth:`step`; a law with a faster list path overrides it (both must give the same
+        floats).
+        """
+        return cast(list[float], self.step(y, y_m_ahead).tolist())
 
     def record_applied(self, u_applied: Sequence[float]) -> None:
         """Tell the law what the plant really got for the inputs last returned by :meth:`step`.

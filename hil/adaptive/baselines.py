@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.errors import DesignError
 
 __all__ = ["NaiveMrac", "PidPositionLaw", "pid_gains"]
@@ -55,7 +55,7 @@ def pid_gains(
     return kp, kd, ki_ratio * kp * w
 
 
-class PidPositionLaw:
+class PidPositionLaw(ControlLaw):
     """Fixed-gain PD/PID position loop, n identical sub-period outputs.
 
     .. math::
@@ -219,7 +219,7 @@ def _poly_div_first(a_star: Sequence[float], a: Sequence[float], d: int) -> tupl
     return ell, dpoly
 
 
-class NaiveMrac:
+class NaiveMrac(ControlLaw):
     """Single-rate MRAC that cancels all sampled zeros (the scheme the papers replace).
 
     ZOH model (Mizuno eq. 6 with n = 1): A(z^-1) y(i) = z^-d B(z^-1) u(i), with B the *full*
