@@ -20,12 +20,23 @@ __all__ = [
     "FieldRangeError",
     "FrameError",
     "HilError",
+    "ParameterError",
     "ProtocolError",
 ]
 
 
 class HilError(Exception):
     """Root of every error this project raises on purpose."""
+
+
+class ParameterError(HilError, ValueError):
+    """A constructor or function got an argument it cannot work with; the message names it.
+
+    The one type every bad constructor argument in ``hil`` and ``firmware_sim`` raises
+    (directly or as a subclass: ``hil.errors.ConfigError``, ``hil.errors.DesignError``,
+    ``firmware_sim.plant.PlantError``, ``hil.telemetry.errors.TelemetryConfigError``), so
+    ``except ParameterError`` catches them all and ``except ValueError`` keeps working.
+    """
 
 
 class ProtocolError(HilError):

@@ -42,7 +42,7 @@ from typing import Any
 
 import can
 
-from drivers.errors import HilError
+from drivers.errors import HilError, ParameterError
 from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware, EncoderPlant, OutputEncoder, PlantFactory
@@ -268,7 +268,7 @@ def make_plant_factory(
     (:class:`~firmware_sim.firmware.OutputEncoder`).
     """
     if (tf_num is None) != (tf_den is None):
-        raise ValueError("give both tf_num and tf_den, or neither")
+        raise ParameterError("give both tf_num and tf_den, or neither")
     if tf_num is not None and tf_den is not None:
         from firmware_sim.plant import LtiPlant
 
@@ -279,7 +279,7 @@ def make_plant_factory(
 
         return lti
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+        raise ParameterError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
     from firmware_sim.motor import DMB1045, MotorPlant
 
     def motor(period_s: float, n: int) -> EncoderPlant:

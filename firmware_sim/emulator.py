@@ -72,6 +72,7 @@ from typing import Literal
 import can
 from can.interfaces.virtual import VirtualBus
 
+from drivers.errors import ParameterError
 from drivers.protocol import DriveState, Status, encode
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
@@ -155,7 +156,7 @@ class Emulator:
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if pace not in ("lockstep", "realtime"):
-            raise ValueError(f"pace must be 'lockstep' or 'realtime', got {pace!r}")
+            raise ParameterError(f"pace must be 'lockstep' or 'realtime', got {pace!r}")
         self.bus = bus
         self.firmware = firmware
         self.pace: Pace = pace

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 import can
 
+from drivers.errors import ParameterError
 from drivers.protocol import PERIODIC_FUNCTIONS, split_id
 
 __all__ = ["FaultConfig", "FaultCounters", "FaultInjector"]
@@ -71,14 +72,14 @@ class FaultConfig:
         for name in ("drop_rx", "drop_tx", "duplicate_rate", "corrupt_rate", "glitch_rate"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
+                raise ParameterError(f"{name} must be in [0, 1], got {value}")
         for name in ("latency_s", "jitter_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be >= 0, got {value}")
+                raise ParameterError(f"{name} must be >= 0, got {value}")
         for start_s, end_s in self.bus_off:
             if not end_s > start_s:
-                raise ValueError(f"bus_off interval ({start_s}, {end_s}) is empty")
+                raise ParameterError(f"bus_off interval ({start_s}, {end_s}) is empty")
 
     @property
     def active(self) -> bool:

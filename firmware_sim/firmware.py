@@ -39,7 +39,7 @@ from typing import Protocol
 
 import can
 
-from drivers.errors import FrameError
+from drivers.errors import FrameError, ParameterError
 from drivers.protocol import (
     MAX_N,
     MAX_NODE_ID,
@@ -248,15 +248,15 @@ class DriveFirmware:
         encoder_jump_limit_counts: int | None = None,
     ) -> None:
         if not 0 <= node_id <= MAX_NODE_ID:
-            raise ValueError(f"node_id must be 0..{MAX_NODE_ID}, got {node_id}")
+            raise ParameterError(f"node_id must be 0..{MAX_NODE_ID}, got {node_id}")
         if not 1 <= n <= MAX_N:
-            raise ValueError(f"n must be 1..{MAX_N}, got {n}")
+            raise ParameterError(f"n must be 1..{MAX_N}, got {n}")
         if not period_s > 0.0:
-            raise ValueError(f"period_s must be > 0, got {period_s}")
+            raise ParameterError(f"period_s must be > 0, got {period_s}")
         if not 1 <= watchdog_periods <= 255:
-            raise ValueError(f"watchdog_periods must be 1..255, got {watchdog_periods}")
+            raise ParameterError(f"watchdog_periods must be 1..255, got {watchdog_periods}")
         if encoder_jump_limit_counts is not None and encoder_jump_limit_counts < 1:
-            raise ValueError(
+            raise ParameterError(
                 f"encoder_jump_limit_counts must be >= 1, got {encoder_jump_limit_counts}"
             )
         self.encoder_jump_limit_counts = encoder_jump_limit_counts

@@ -45,7 +45,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.errors import HilError
+from drivers.errors import ParameterError
 
 __all__ = [
     "FloatArray",
@@ -68,7 +68,7 @@ InputHook = Callable[[FloatArray, float, float], float]
 _REL_TOL_TIME = 1e-9
 
 
-class PlantError(HilError, ValueError):
+class PlantError(ParameterError):
     """A plant was given coefficients, periods or inputs it cannot simulate."""
 
 

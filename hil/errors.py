@@ -12,6 +12,7 @@ from drivers.errors import (
     FieldRangeError,
     FrameError,
     HilError,
+    ParameterError,
     ProtocolError,
 )
 
@@ -28,18 +29,19 @@ __all__ = [
     "FieldRangeError",
     "FrameError",
     "HilError",
+    "ParameterError",
     "ProtocolError",
 ]
 
 
-class ConfigError(HilError, ValueError):
+class ConfigError(ParameterError):
     """A configuration value is missing, of the wrong type or out of range.
 
     The message names every bad field (``plant.period_s: must be > 0``).
     """
 
 
-class DesignError(HilError, ValueError):
+class DesignError(ParameterError):
     """A control-design computation got inputs it cannot work with (non-proper plant, n < 1...)."""
 
 

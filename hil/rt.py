@@ -23,6 +23,8 @@ from types import FrameType
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.errors import ParameterError
+
 __all__ = [
     "StopFlag",
     "gc_frozen",
@@ -38,12 +40,12 @@ def pin_to_cpu(cpu: int) -> None:
 
     Raises
     ------
-    ValueError
+    ParameterError
         If ``cpu`` is not one of the CPUs this process may run on.
     """
     allowed = os.sched_getaffinity(0)
     if cpu not in allowed:
-        raise ValueError(f"cpu {cpu} is not available (allowed: {sorted(allowed)})")
+        raise ParameterError(f"cpu {cpu} is not available (allowed: {sorted(allowed)})")
     os.sched_setaffinity(0, {cpu})
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from drivers.errors import HilError
+from drivers.errors import HilError, ParameterError
 
-__all__ = ["TelemetryError"]
+__all__ = ["TelemetryConfigError", "TelemetryError"]
 
 
 class TelemetryError(HilError, RuntimeError):
@@ -13,3 +13,7 @@ class TelemetryError(HilError, RuntimeError):
     Raised at construction time, never from the per-period hot path
     (:meth:`hil.telemetry.Telemetry.record` only counts problems).
     """
+
+
+class TelemetryConfigError(TelemetryError, ParameterError):
+    """A bad argument to a telemetry constructor (batch size, n, period, no sinks)."""

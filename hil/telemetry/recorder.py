@@ -40,7 +40,7 @@ import rerun as rr
 from hil.telemetry import paths
 from hil.telemetry.blueprint import series_lines, servo_blueprint
 from hil.telemetry.config_text import to_toml
-from hil.telemetry.errors import TelemetryError
+from hil.telemetry.errors import TelemetryConfigError, TelemetryError
 from hil.telemetry.sinks import TelemetrySink
 
 __all__ = ["EVENT_LEVELS", "Telemetry", "TelemetryStats"]
@@ -213,11 +213,11 @@ class Telemetry:
         blueprint: bool = True,
     ) -> None:
         if batch_size < 1:
-            raise TelemetryError(f"batch_size must be >= 1, got {batch_size}")
+            raise TelemetryConfigError(f"batch_size must be >= 1, got {batch_size}")
         if n < 1:
-            raise TelemetryError(f"n must be >= 1, got {n}")
+            raise TelemetryConfigError(f"n must be >= 1, got {n}")
         if not period_s > 0.0:
-            raise TelemetryError(f"period_s must be > 0, got {period_s}")
+            raise TelemetryConfigError(f"period_s must be > 0, got {period_s}")
         self.sink = sink
         self.recording_name = recording_name
         self.n = n

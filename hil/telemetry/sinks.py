@@ -33,7 +33,7 @@ from typing import Protocol, TypeAlias, runtime_checkable
 
 import rerun as rr
 
-from hil.telemetry.errors import TelemetryError
+from hil.telemetry.errors import TelemetryConfigError, TelemetryError
 
 __all__ = [
     "LOCALHOST",
@@ -462,7 +462,7 @@ class MultiSink:
 
     def __init__(self, *sinks: TelemetrySink) -> None:
         if not sinks:
-            raise TelemetryError("MultiSink needs at least one sink")
+            raise TelemetryConfigError("MultiSink needs at least one sink")
         self.sinks: tuple[TelemetrySink, ...] = sinks
 
     @property
