@@ -175,7 +175,7 @@ def test_adaptive_convergence_on_plant_49(n: int) -> None:
 @pytest.mark.parametrize("delay", [1, 2])
 @pytest.mark.parametrize("j_factor", [0.5, 5.0])
 def test_adaptive_convergence_on_dd_motor(delay: int, j_factor: float, shared: bool) -> None:
-    # Section 7 design on 1/(J s^2), J = 23e-3 kg m^2, torque limit 30 N·m, started from a wrong
+    # Section 7 design on 1/(J s^2), J of the DMB1045, torque limit 30 N·m, started from a wrong
     # inertia. δ = 1e-6 rad (about one encoder count; the paper's 0.001 rad leaves b̂ inside
     # the dead zone once tracking is good). Tolerance: the b̂_j0 converge to 1/J within 1 %,
     # and the error over the last 5 s is < 1e-5 rad. ``shared``: one B_N for both inputs.

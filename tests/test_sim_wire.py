@@ -18,6 +18,7 @@ import pytest
 from drivers.protocol import Command, Feedback, Opcode, decode, encode, encode_setpoint
 from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm
 from firmware_sim.firmware import DriveFirmware, OutputEncoder
+from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
 from hil.config import RunConfig, load_config, parse_config
 from hil.controller import Controller
@@ -81,11 +82,12 @@ def test_wire_sim_equals_drive_firmware_playout(name: str) -> None:
 
 def test_wire_sim_lti_plant_equals_firmware() -> None:
     """A coefficient plant behind the emulator's OutputEncoder: identical to the wire model."""
+    J = DMB1045.inertia_kgm2  # a DD-motor-like plant (1/J) / (s^2 + 0.5 s)
     cfg = parse_config(
         {
-            "plant": {"num": [43.478], "den": [1.0, 0.5, 0.0]},
+            "plant": {"num": [1.0 / J], "den": [1.0, 0.5, 0.0]},
             "control": {"period_s": 0.002, "n": 2, "delay_periods": 2, "law": "pid",
-                        "pid": {"inertia_kg_m2": 0.023, "bandwidth_hz": 8.0}},
+                        "pid": {"inertia_kg_m2": J, "bandwidth_hz": 8.0}},
             "reference": {"kind": "sine", "amplitude": 0.3, "frequency_hz": 1.0},
             "sim": {"duration_s": 1.0, "wire": True},
         }

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from drivers.units import RAD_PER_COUNT
+from firmware_sim.motor import DMB1045
 from hil.config import RunConfig, load_config, parse_config
 from hil.design.ndelay import ndelay_model
 from hil.errors import HilError
@@ -278,7 +279,7 @@ def fidelity_notes(runs: dict[str, Run]) -> str:
         if run is not None and len(run.res.theta):
             b0 = [float(x) for x in run.res.theta[0][2:]]
             b1 = [float(x) for x in run.res.theta_final[2:]]
-            inv_j = 1.0 / 23e-3
+            inv_j = 1.0 / DMB1045.inertia_kgm2
             out.append(
                 f"- **`{name}`: gain estimates b̂_j0** {', '.join(map(_fmt, b0))} → "
                 f"{', '.join(map(_fmt, b1))} (1/J = {_fmt(inv_j)} 1/(kg·m²)): friction biases "
