@@ -10,22 +10,40 @@ Per period the loop calls :meth:`DriveClient.recv_feedback` then
 :meth:`DriveClient.send_setpoint`; both are kept lean (no logging, no allocation beyond the
 frame and the decoded message).
 
-Feedback sequence check: a Feedback whose seq equals or is behind (mod 256) the last accepted
-one is a duplicate/stale frame, dropped and counted; a jump forward counts the skipped frames
-as lost. After 3 consecutive stale frames the client resynchronises on the new sequence (the
-drive restarted its counter). Sequence tracking restarts on enable() and reset_fault().
+Feedback sequence check (acceptance only moves forward): with ``step = (seq - last) mod 256``,
+step 0 is a duplicate and step >= 128 an older frame; both are rejected, counted by reason
+and never applied. A step of 2..8 counts ``step - 1`` lost frames and is accepted. A larger
+jump forward is accepted only when the next Feedback continues it (``seq + 1``): one frame
+alone never moves the host, so a replayed copy cannot. Stale frames never resynchronise the
+tracking; the drive's own fresh reply (the token-matched Status of enable() and
+reset_fault()) restarts it. Rejections beyond what a transport explains (a leaky bucket: each
+rejection adds 1, each accepted Feedback drains ``reject_drain``, the run stops at
+``reject_limit``) raise :class:`~drivers.errors.FeedbackIntegrityError`: another sender is
+using this drive's Feedback identifier.
+
+Waits end only when the bus is empty: when a wait's deadline passes (the process may have
+been stopped: SIGSTOP, a VM stall), the frames already queued are still read, without
+waiting, up to a bound, before a timeout is concluded. A drive's FAULT Status behind a
+backlog is therefore found, and a command's reply behind one is not a timeout.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 
 import can
 
-from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout, FrameError
+from drivers.errors import (
+    BusError,
+    DriveFault,
+    DriveRefused,
+    DriveTimeout,
+    FeedbackIntegrityError,
+    FrameError,
+)
 from drivers.protocol import (
     MAX_N,
     Command,
@@ -50,8 +68,10 @@ from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm_sat
 
 __all__ = ["ClientCounters", "DriveClient"]
 
-_RESYNC_AFTER_STALE = 3
-_MAX_FRAMES_PAST_DEADLINE = 64
+_MAX_GAP = 8  # a forward step up to this is accepted at once (step - 1 frames lost)
+# Frames read without waiting once a deadline has passed (a backlog after a stall): a bound,
+# so a flooded bus cannot hold the caller forever (~1 s of a saturated 1 Mbit/s bus).
+_MAX_FRAMES_PAST_DEADLINE = 8192
 _FAULT_FLAG = int(FeedbackFlags.FAULT)
 _KNOWN_FUNCTIONS = frozenset(int(f) for f in Function)
 
@@ -85,11 +105,19 @@ class ClientCounters:
     ignored_frames : int
         Host→drive frames of this node seen on the bus (another host, or an echo).
     stale_feedback : int
-        Feedback with a duplicate or older seq (dropped).
+        Feedback with a duplicate or older seq (rejected):
+        ``rejected_duplicate + rejected_older``.
+    rejected_duplicate : int
+        Feedback with the seq of the last accepted one (rejected, never applied).
+    rejected_older : int
+        Feedback with a seq behind the last accepted one (rejected, never applied).
+    rejected_jump : int
+        Feedback jumping forward by more than 8 that the next frame did not continue
+        (rejected, never applied).
     lost_feedback : int
         Feedback seqs skipped over (never received).
     feedback_resyncs : int
-        Times the sequence tracking restarted after repeated stale frames.
+        Forward jumps accepted because the next Feedback continued them.
     skipped_feedback : int
         Feedback consumed while waiting for a command reply or heartbeat.
     torque_saturations : int
@@ -108,6 +136,9 @@ class ClientCounters:
     other_frames: int = 0
     ignored_frames: int = 0
     stale_feedback: int = 0
+    rejected_duplicate: int = 0
+    rejected_older: int = 0
+    rejected_jump: int = 0
     lost_feedback: int = 0
     feedback_resyncs: int = 0
     skipped_feedback: int = 0
@@ -123,15 +154,40 @@ class DriveClient:
         An open bus (the client does not own it and never shuts it down).
     node_id : int
         Drive node id, 0..15 (default 1).
+    reject_limit : float or None
+        Level of the rejected-Feedback bucket at which :meth:`recv_feedback` raises
+        :class:`~drivers.errors.FeedbackIntegrityError` (None: never).
+    reject_drain : float
+        What each accepted Feedback drains from the bucket. With the defaults (100, 1.0) a
+        transport that duplicates every frame is tolerated (and counted), while a second
+        sender adding more than one frame per period stops the run within ~100 periods.
+    clock : callable
+        Monotonic clock for every wait's deadline, s (injectable for tests).
 
     Notes
     -----
     Used as a context manager, the client sends torque-off on exit, whatever the exit path.
     """
 
-    def __init__(self, bus: can.BusABC, node_id: int = 1) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_id: int = 1,
+        *,
+        reject_limit: float | None = 100.0,
+        reject_drain: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if not 0 <= node_id <= 15:
             raise FieldRangeError("node_id", f"{node_id!r} not in 0..15")
+        if reject_limit is not None and not reject_limit >= 1.0:
+            raise FieldRangeError("reject_limit", f"{reject_limit!r} not >= 1 (or None)")
+        if not reject_drain >= 0.0:
+            raise FieldRangeError("reject_drain", f"{reject_drain!r} not >= 0")
+        self._reject_limit = reject_limit
+        self._reject_drain = reject_drain
+        self._reject_level = 0.0
+        self._clock = clock
         self._bus = bus
         self._node = node_id
         self._feedback_id = (Function.FEEDBACK << 4) | node_id
@@ -139,7 +195,7 @@ class DriveClient:
         self._token = 0
         self._hb_counter = 0
         self._last_fb_seq: int | None = None
-        self._stale_run = 0
+        self._jump_seq: int | None = None  # an unconfirmed forward jump (its seq)
         self._unwrapper = Unwrapper()
         self.last_status: Status | None = None
         """The latest Status frame received (any reply or unsolicited)."""
@@ -205,6 +261,19 @@ class DriveClient:
     def reset_counters(self) -> None:
         """Zero every counter."""
         self.counters = ClientCounters()
+
+    def _restart_tracking(self) -> None:
+        """Feedback tracking restarts on the drive's own token-matched reply (not replayable)."""
+        self._last_fb_seq = None
+        self._jump_seq = None
+        self._reject_level = 0.0
+
+    @property
+    def feedback_rejected(self) -> dict[str, int]:
+        """Rejected Feedback frames by reason (never applied)."""
+        c = self.counters
+        return {"duplicate": c.rejected_duplicate, "older": c.rejected_older,
+                "jump": c.rejected_jump}
 
     def reset_position(self, start_counts: int | None = None) -> None:
         """Restart multi-turn tracking (next Feedback is taken near ``start_counts``)."""
@@ -336,34 +405,69 @@ class DriveClient:
         return msg
 
     def _recv(self, deadline: float, past_deadline: list[int]) -> can.Message | None:
-        remaining = deadline - time.monotonic()
+        """The next frame, or None once ``deadline`` has passed and nothing is queued.
+
+        Past the deadline, queued frames are still returned (without waiting) up to
+        ``_MAX_FRAMES_PAST_DEADLINE``. A wait that expired while this process was not running
+        (SIGSTOP, a VM stall) returns None although frames are queued: look once more.
+        """
+        clock = self._clock
+        remaining = deadline - clock()
         if remaining <= 0.0:
-            # deadline passed: drain what is already queued, without waiting, a bounded number
             past_deadline[0] += 1
             if past_deadline[0] > _MAX_FRAMES_PAST_DEADLINE:
                 return None
             remaining = 0.0
         try:
-            return self._bus.recv(remaining)
+            frame = self._bus.recv(remaining)
+            if frame is None and remaining > 0.0:
+                frame = self._bus.recv(0.0)
         except (can.CanError, OSError) as err:
             raise BusError(f"node {self._node}: receive failed: {err}") from err
+        return frame
 
     def _accept_feedback(self, fb: Feedback) -> bool:
-        """Sequence check; True if the Feedback is new and accepted."""
+        """Sequence check (module docstring); True if the Feedback is new and accepted."""
         last = self._last_fb_seq
+        c = self.counters
         if last is not None:
-            step = (fb.seq - last) & 0xFF
+            seq = fb.seq
+            step = (seq - last) & 0xFF
             if step == 0 or step >= 128:
-                self._stale_run += 1
-                if self._stale_run < _RESYNC_AFTER_STALE:
-                    self.counters.stale_feedback += 1
+                c.stale_feedback += 1
+                if step == 0:
+                    c.rejected_duplicate += 1
+                else:
+                    c.rejected_older += 1
+                self._rejected()
+                return False
+            if step > _MAX_GAP:
+                jump = self._jump_seq
+                if jump is None or seq != (jump + 1) & 0xFF:
+                    self._jump_seq = seq
+                    c.rejected_jump += 1
+                    self._rejected()
                     return False
-                self.counters.feedback_resyncs += 1
-            elif step > 1:
-                self.counters.lost_feedback += step - 1
-        self._stale_run = 0
+                c.feedback_resyncs += 1
+            c.lost_feedback += step - 1
+        self._jump_seq = None
         self._last_fb_seq = fb.seq
+        level = self._reject_level - self._reject_drain
+        self._reject_level = level if level > 0.0 else 0.0
         return True
+
+    def _rejected(self) -> None:
+        self._reject_level += 1.0
+        limit = self._reject_limit
+        if limit is not None and self._reject_level >= limit:
+            c = self.counters
+            raise FeedbackIntegrityError(
+                f"node {self._node}: Feedback id 0x{self._feedback_id:03X} carries frames"
+                f" that do not move forward faster than the drive sends new ones"
+                f" (rejected: {c.rejected_duplicate} duplicate, {c.rejected_older} older,"
+                f" {c.rejected_jump} jump; {c.feedback} accepted): another sender on the bus"
+                f" uses this node's Feedback identifier"
+            )
 
     def _fault_code(self) -> int:
         status = self.last_status
@@ -398,7 +502,7 @@ class DriveClient:
         BusError
             The bus failed.
         """
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         past = [0]
         feedback_id = self._feedback_id
         while True:
@@ -454,7 +558,7 @@ class DriveClient:
         DriveTimeout
             No heartbeat within ``timeout_s``.
         """
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         past = [0]
         while True:
             frame = self._recv(deadline, past)
@@ -476,7 +580,7 @@ class DriveClient:
     def _command(self, command: Command, timeout_s: float, *, raise_on_fault: bool) -> Status:
         """Send a Command and wait for the Status echoing its opcode and token."""
         self._send(encode(command, self._node))
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         past = [0]
         opcode, token = command.opcode, command.token
         while True:
@@ -612,8 +716,7 @@ class DriveClient:
         status = self._checked(
             Opcode.ENABLE, self._command(command, timeout_s, raise_on_fault=True)
         )
-        self._last_fb_seq = None
-        self._stale_run = 0
+        self._restart_tracking()
         return status
 
     def reset_fault(self, timeout_s: float = 0.5) -> Status:
@@ -630,8 +733,7 @@ class DriveClient:
         status = self._checked(
             Opcode.FAULT_RESET, self._command(command, timeout_s, raise_on_fault=False)
         )
-        self._last_fb_seq = None
-        self._stale_run = 0
+        self._restart_tracking()
         return status
 
     def torque_off(self, timeout_s: float = 0.05, attempts: int = 2) -> bool:

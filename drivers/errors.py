@@ -17,6 +17,7 @@ __all__ = [
     "DriveFault",
     "DriveRefused",
     "DriveTimeout",
+    "FeedbackIntegrityError",
     "FieldRangeError",
     "FrameError",
     "HilError",
@@ -85,6 +86,13 @@ class DriveFault(DriveError):
     def __init__(self, message: str, *, fault_code: int) -> None:
         super().__init__(message)
         self.fault_code = fault_code
+
+
+class FeedbackIntegrityError(DriveError):
+    """More Feedback frames of this node were rejected (duplicate, older, unconfirmed jump) than
+    a transport explains: another sender uses the drive's Feedback identifier (a second node
+    with the same id, or a replay). The host cannot trust the link and stops with torque off.
+    """
 
 
 class FieldRangeError(ProtocolError, ValueError):

@@ -17,7 +17,13 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 from drivers.client import DriveClient
-from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout
+from drivers.errors import (
+    BusError,
+    DriveFault,
+    DriveRefused,
+    DriveTimeout,
+    FeedbackIntegrityError,
+)
 from drivers.protocol import (
     Command,
     DriveState,
@@ -332,26 +338,69 @@ def test_interleaved_and_bad_frames_are_skipped_and_counted(
 
 def test_feedback_sequence_checks(rig: tuple[DriveClient, FakeDrive]) -> None:
     client, drive = _configured(rig)
-    for seq in (10, 10, 9, 11, 14):  # duplicate and older dropped; 12, 13 lost
+    for seq in (10, 10, 9, 11, 14):  # duplicate and older rejected; 12, 13 lost
         drive.feedback(seq, position=seq)
     assert client.recv_feedback(1.0).seq == 10
     assert client.recv_feedback(1.0).seq == 11
     assert client.recv_feedback(1.0).seq == 14
     c = client.counters
     assert (c.stale_feedback, c.lost_feedback, c.feedback) == (2, 2, 3)
-    # a drive that restarted its counter at 0 is resynchronised after 3 stale frames
-    for seq in (0, 1, 2, 3):
+    assert client.feedback_rejected == {"duplicate": 1, "older": 1, "jump": 0}
+    # gaps up to 8 are lost frames; 255 -> 0 is next
+    for seq in (22, *range(23, 30)):
         drive.feedback(seq)
-    assert client.recv_feedback(1.0).seq == 2
-    assert client.recv_feedback(1.0).seq == 3
-    assert (c.stale_feedback, c.feedback_resyncs) == (4, 1)
-    # forward jumps under half the seq space are accepted (frames lost), and 255 -> 0 is next
-    for seq in (100, 200, *range(250, 260)):
+    for seq in (22, *range(23, 30)):
+        assert client.recv_feedback(1.0).seq == seq
+    assert c.lost_feedback == 2 + 7
+    # a longer jump forward is taken only when the next frame continues it
+    for seq in (100, 110, 111, 200, 201):
         drive.feedback(seq)
-    for seq in (100, 200, *range(250, 260)):
+    assert client.recv_feedback(1.0).seq == 111  # 100 and 110 alone moved nothing
+    assert client.recv_feedback(1.0).seq == 201
+    assert (c.rejected_jump, c.feedback_resyncs) == (3, 2)
+    for seq in range(202, 262):  # 255 -> 0 is next
+        drive.feedback(seq)
         assert client.recv_feedback(1.0).seq == seq & 0xFF
-    assert c.lost_feedback == 2 + 96 + 99 + 49
-    assert c.stale_feedback == 4
+    assert c.lost_feedback == 2 + 7 + (111 - 29 - 1) + (201 - 111 - 1)
+    assert c.stale_feedback == 2
+
+
+def test_stale_frames_never_resynchronise(rig: tuple[DriveClient, FakeDrive]) -> None:
+    """Issue 9: three stale frames used to move the host back in time; now nothing does but
+    a forward frame (or the drive's own token-matched reply to enable/reset)."""
+    client, drive = _configured(rig)
+    drive.feedback(50, position=5000)
+    assert client.recv_feedback(1.0).seq == 50
+    for old in (45, 46, 47, 45, 50, 50):  # replayed copies, older and duplicate
+        drive.feedback(old, position=old * 100)
+    drive.feedback(51, position=5100)
+    fb = client.recv_feedback(1.0)
+    assert (fb.seq, client.position_counts) == (51, 5100)
+    assert client.feedback_rejected == {"duplicate": 2, "older": 4, "jump": 0}
+    assert client.counters.feedback_resyncs == 0
+    # the drive restarting its counter is known from its own reply: enable() restarts tracking
+    client.torque_off()
+    client.enable()
+    drive.feedback(0, position=5200)
+    assert client.recv_feedback(1.0).seq == 0
+
+
+def test_sustained_foreign_feedback_is_a_fault(rig: tuple[DriveClient, FakeDrive]) -> None:
+    """Duplicates at the rate of a transport are counted; a second sender is an error."""
+    client, drive = _configured(rig)
+    for seq in range(40):  # every frame duplicated: tolerated, counted
+        drive.feedback(seq)
+        drive.feedback(seq)
+    for seq in range(40):
+        assert client.recv_feedback(1.0).seq == seq
+    assert client.counters.rejected_duplicate == 39  # the last one is still queued
+    with pytest.raises(FeedbackIntegrityError, match=r"0x031.*another sender"):
+        for seq in range(40, 400):  # each new frame followed by two old copies
+            drive.feedback(seq)
+            drive.feedback(seq - 5)
+            drive.feedback(seq - 6)
+            assert client.recv_feedback(1.0).seq == seq
+    assert client.counters.feedback < 40 + 110
 
 
 def test_faults_are_typed_errors_with_code(rig: tuple[DriveClient, FakeDrive]) -> None:
