@@ -104,7 +104,9 @@ class Controller:
         self.n = int(law.n)
         self.delay_periods = int(law.delay_periods)
         self._ref = ref
-        self._ref_list: list[float] = ref.tolist()
+        # Indexed per period: a memoryview of the float64 array gives Python floats like a
+        # list, at 8 bytes per sample instead of a list's 32 (a long run's reference is long).
+        self._ref_list: memoryview = np.ascontiguousarray(ref).data
         self._last = len(self._ref_list) - 1
         self.torque_limit_nm = torque_limit_nm
         self.quantize_mnm = quantize_mnm

@@ -5,10 +5,15 @@ One period, as the drive (the clock master) drives it (``docs/architecture.md#ti
     Feedback(i) arrives ─► unwrap position ─► tell the law what the drive latched for the
     period that starts now ─► law step ─► Setpoint(i) sent ─► timing recorded ─► telemetry
 
-Nothing in the period allocates beyond the frames and one telemetry row; every figure is written
-into preallocated arrays. Freezing the garbage collector (:func:`hil.rt.gc_frozen`) is the
-caller's job and must happen *before* the drive is enabled: a full collection takes tens of ms,
-long enough for the drive's watchdog. Timing is data: per period the loop records
+Nothing in the period allocates beyond the frames and one telemetry row, and nothing grows with
+the run's length: every figure streams into fixed-size accumulators (:mod:`hil.runstats`:
+running RMS / extremes and log-bucket latency histograms), built with the loop, that is *before*
+the drive is enabled; :meth:`ControlLoop.run` allocates nothing sized by the run, so a run of a
+day starts exactly like a run of a second. An optional :class:`PeriodHistory` keeps the first
+``history_periods`` periods as arrays (for tests and benchmarks), also allocated up front.
+Freezing the garbage collector (:func:`hil.rt.gc_frozen`) is the caller's job and must happen
+*before* the drive is enabled: a full collection takes tens of ms, long enough for the drive's
+watchdog. Timing is data: per period the loop records
 
 - ``wake_latency``: Feedback(i) received, minus the period boundary it belongs to, extrapolated
   on the host clock from the earliest Feedback arrival so far (drive jitter + transport + host
@@ -28,13 +33,14 @@ a lockstep emulator (simulated time) no period is late and the policy never acts
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,13 +51,16 @@ from drivers.protocol import Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
 from hil.errors import EstimatorError
-from hil.rt import StopFlag, percentiles_us
+from hil.rt import StopFlag
+from hil.runstats import LogHistogram, RunningStats
 
 __all__ = [
     "ControlLoop",
     "LoopOptions",
     "OverrunPolicy",
+    "PeriodHistory",
     "RunResult",
+    "RunStats",
     "StopReason",
 ]
 
@@ -104,8 +113,8 @@ class LoopOptions:
     ----------
     period_s : float
         Control period T, s.
-    num_periods : int
-        Periods to run (duration or end of the reference, whichever is first).
+    num_periods : int or None
+        Periods to run; ``None``: until a stop request (Ctrl-C, SIGTERM) or a fault.
     torque_limit_nm : float
         The drive's configured limit, N·m; what the drive does to a larger value.
     overrun_policy : OverrunPolicy
@@ -125,10 +134,13 @@ class LoopOptions:
         next expected boundary, then poll the bus without blocking (saves the kernel wake-up
         of the blocking read at the price of a spinning core). The runner never enables it
         under a real-time scheduling class, where spinning starves the kernel.
+    history_periods : int
+        Keep the first this many periods as arrays in :attr:`RunResult.history` (0: none).
+        Allocated when the loop is built; periods beyond it are in the statistics only.
     """
 
     period_s: float
-    num_periods: int
+    num_periods: int | None
     torque_limit_nm: float
     overrun_policy: OverrunPolicy = OverrunPolicy.WARN
     overrun_limit: int = 5
@@ -136,25 +148,64 @@ class LoopOptions:
     divergence_limit_rad: float = 2.0 * math.pi
     simulated_time: bool = False
     busy_poll_s: float = 0.0
+    history_periods: int = 0
+
+
+@dataclass
+class PeriodHistory:
+    """The first ``capacity`` periods of a run, one array row per period (preallocated)."""
+
+    capacity: int
+    n: int
+    reference_rad: NDArray[np.float64] = field(init=False)
+    position_rad: NDArray[np.float64] = field(init=False)
+    torque_nm: NDArray[np.float64] = field(init=False)
+    wake_latency_s: NDArray[np.float64] = field(init=False)
+    compute_s: NDArray[np.float64] = field(init=False)
+    reply_latency_s: NDArray[np.float64] = field(init=False)
+    slack_s: NDArray[np.float64] = field(init=False)
+    miss: NDArray[np.bool_] = field(init=False)
+    overrun: NDArray[np.bool_] = field(init=False)
+
+    def __post_init__(self) -> None:
+        c = self.capacity
+        for name in ("reference_rad", "position_rad", "wake_latency_s", "compute_s",
+                     "reply_latency_s", "slack_s"):
+            setattr(self, name, np.full(c, np.nan))
+        self.torque_nm = np.zeros((c, self.n))
+        self.miss = np.zeros(c, dtype=bool)
+        self.overrun = np.zeros(c, dtype=bool)
+
+
+@dataclass
+class RunStats:
+    """Fixed-size accumulators of every figure of the summary (see :mod:`hil.runstats`)."""
+
+    error_rad: RunningStats = field(default_factory=RunningStats)
+    torque_nm: RunningStats = field(default_factory=RunningStats)
+    slack_s: RunningStats = field(default_factory=RunningStats)
+    wake_latency: LogHistogram = field(default_factory=LogHistogram)
+    compute: LogHistogram = field(default_factory=LogHistogram)
+    reply_latency: LogHistogram = field(default_factory=LogHistogram)
+    misses: int = 0
+    overruns: int = 0
 
 
 @dataclass
 class RunResult:
-    """What a run produced. Arrays have one row per period run (``periods``)."""
+    """What a run produced: the figures of every period in :attr:`stats` (fixed size).
+
+    The array attributes (``position_rad``, ``reply_latency_s``...) are those of
+    :attr:`history`, cut to the periods it holds: empty unless the loop was built with
+    ``history_periods``.
+    """
 
     stop_reason: StopReason
     message: str
     periods: int
     fault_code: int | None
-    reference_rad: NDArray[np.float64]
-    position_rad: NDArray[np.float64]
-    torque_nm: NDArray[np.float64]
-    wake_latency_s: NDArray[np.float64]
-    compute_s: NDArray[np.float64]
-    reply_latency_s: NDArray[np.float64]
-    slack_s: NDArray[np.float64]
-    miss: NDArray[np.bool_]
-    overrun: NDArray[np.bool_]
+    stats: RunStats = field(default_factory=RunStats)
+    history: PeriodHistory | None = None
     events: list[str] = field(default_factory=list)
 
     @property
@@ -162,33 +213,59 @@ class RunResult:
         """Whether the run completed without a fault."""
         return self.stop_reason is StopReason.COMPLETED
 
+    def _hist(self, name: str) -> NDArray[Any]:
+        h = self.history
+        if h is None:
+            return np.empty((0, 0) if name == "torque_nm" else 0)
+        arr: NDArray[Any] = getattr(h, name)
+        return arr[: min(self.periods, h.capacity)]
+
+    reference_rad = property(lambda self: self._hist("reference_rad"))
+    position_rad = property(lambda self: self._hist("position_rad"))
+    torque_nm = property(lambda self: self._hist("torque_nm"))
+    wake_latency_s = property(lambda self: self._hist("wake_latency_s"))
+    compute_s = property(lambda self: self._hist("compute_s"))
+    reply_latency_s = property(lambda self: self._hist("reply_latency_s"))
+    slack_s = property(lambda self: self._hist("slack_s"))
+    miss = property(lambda self: self._hist("miss"))
+    overrun = property(lambda self: self._hist("overrun"))
+
     def summary(self) -> dict[str, object]:
-        """End-of-run figures; tracking errors in encoder counts, torque in N·m, times in µs."""
-        err_counts = (self.position_rad - self.reference_rad) / RAD_PER_COUNT
-        finite = err_counts[np.isfinite(err_counts)]
+        """End-of-run figures; tracking errors in encoder counts, torque in N·m, times in µs.
+
+        Latency percentiles come from the log-bucket histograms: within ±0.5 % of the exact
+        order statistic; the maxima are exact.
+        """
+        st = self.stats
+        err = st.error_rad
         return {
             "stop_reason": str(self.stop_reason),
             "message": self.message,
             "fault_code": self.fault_code,
             "periods": self.periods,
-            "rms_error_counts": float(np.sqrt(np.mean(finite**2))) if finite.size else None,
-            "max_abs_error_counts": float(np.max(np.abs(finite))) if finite.size else None,
-            "peak_torque_nm": float(np.max(np.abs(self.torque_nm))) if self.periods else 0.0,
-            "misses": int(np.count_nonzero(self.miss)),
-            "overruns": int(np.count_nonzero(self.overrun)),
-            "reply_latency": percentiles_us(self.reply_latency_s),
-            "wake_latency": percentiles_us(self.wake_latency_s),
-            "compute": percentiles_us(self.compute_s),
+            "rms_error_counts": err.rms / RAD_PER_COUNT if err.count else None,
+            "max_abs_error_counts": err.max_abs / RAD_PER_COUNT if err.count else None,
+            "peak_torque_nm": st.torque_nm.max_abs if st.torque_nm.count else 0.0,
+            "misses": st.misses,
+            "overruns": st.overruns,
+            "min_slack_us": st.slack_s.min * 1e6 if st.slack_s.count else None,
+            "reply_latency": st.reply_latency.percentiles_us(),
+            "wake_latency": st.wake_latency.percentiles_us(),
+            "compute": st.compute.percentiles_us(),
         }
 
 
 class ControlLoop:
     """Run a controller against a drive, one law step per Feedback frame.
 
+    Build it before the drive is enabled: the constructor allocates everything the run
+    needs (statistics, the optional history, the telemetry columns); :meth:`run` allocates
+    nothing whose size depends on the run's length.
+
     Parameters
     ----------
     client : drivers.client.DriveClient
-        A connected, configured and enabled drive client.
+        A connected drive client (configured and enabled by the time :meth:`run` is called).
     controller : hil.controller.Controller
         The law with its reference and torque limits.
     options : LoopOptions
@@ -211,6 +288,8 @@ class ControlLoop:
         stop: StopFlag | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
+        if options.num_periods is not None and options.num_periods < 0:
+            raise ValueError("num_periods must be >= 0 or None")
         self._client = client
         self._controller = controller
         self._options = options
@@ -221,27 +300,29 @@ class ControlLoop:
         self._torque_keys = [f"servo/torque/u{j + 1}" for j in range(controller.n)]
         self._vector_keys: dict[str, list[str]] = {}
         self._scalar_keys: dict[str, str] = {}
+        history = (PeriodHistory(options.history_periods, controller.n)
+                   if options.history_periods > 0 else None)
+        self._result = RunResult(stop_reason=StopReason.COMPLETED, message="", periods=0,
+                                 fault_code=None, history=history)
+        if telemetry is not None:
+            self._fix_telemetry_columns(telemetry)
+
+    def _fix_telemetry_columns(self, tel: _Telemetry) -> None:
+        """Give the recorder its columns now, so its buffers exist before the drive is enabled."""
+        fix = getattr(tel, "fix_columns", None)
+        if fix is None:
+            return
+        row: dict[str, float] = dict.fromkeys(_ROW_KEYS, 0.0)
+        row.update(dict.fromkeys(self._torque_keys, 0.0))
+        self._law_keys(row)
+        fix(tuple(row))
 
     def run(self) -> RunResult:
-        """Run until the end, a stop request or a fault. Torque is off when this returns."""
-        opts = self._options
-        n = self._controller.n
-        num = opts.num_periods
-        res = RunResult(
-            stop_reason=StopReason.COMPLETED,
-            message="",
-            periods=0,
-            fault_code=None,
-            reference_rad=np.full(num, np.nan),
-            position_rad=np.full(num, np.nan),
-            torque_nm=np.zeros((num, n)),
-            wake_latency_s=np.full(num, np.nan),
-            compute_s=np.full(num, np.nan),
-            reply_latency_s=np.full(num, np.nan),
-            slack_s=np.full(num, np.nan),
-            miss=np.zeros(num, dtype=bool),
-            overrun=np.zeros(num, dtype=bool),
-        )
+        """Run until the end, a stop request or a fault. Torque is off when this returns.
+
+        Call it once per loop; the result (the same object each call) is returned.
+        """
+        res = self._result
         try:
             self._periods(res)
         except DriveFault as err:
@@ -284,13 +365,24 @@ class ControlLoop:
         busy_poll_s = opts.busy_poll_s
         missed_flag = FeedbackFlags.MISSED
         clamped_flag = FeedbackFlags.TORQUE_CLAMPED
+        st = res.stats
+        add_error = st.error_rad.add
+        add_torque = st.torque_nm.add
+        add_slack = st.slack_s.add
+        rec_wake = st.wake_latency.record
+        rec_compute = st.compute.record
+        rec_reply = st.reply_latency.record
+        hist = res.history
+        hist_cap = hist.capacity if hist is not None else 0
+        periods = (range(opts.num_periods) if opts.num_periods is not None
+                   else itertools.count())
 
         origin_counts = 0
         phase = 0.0
         consecutive = 0
         # What the drive holds after a miss: the last sub-period value it applied.
         last_applied: list[float] = [0.0] * n
-        for i in range(opts.num_periods):
+        for i in periods:
             if stop.is_set:
                 reason = (StopReason.TERMINATED if stop.signal_number == signal.SIGTERM
                           else StopReason.INTERRUPTED)
@@ -328,13 +420,13 @@ class ControlLoop:
                 else:
                     applied = sent
                 last_applied = applied
-            res.miss[i] = missed
 
             t0 = clock()
             u = ctrl.step_list(i, y)
             t1 = clock()
             y_m = ctrl.y_m(i)
             if not abs(y - y_m) <= opts.divergence_limit_rad:
+                res.periods = i  # this period's setpoint is not sent
                 raise EstimatorError(
                     f"tracking error {y - y_m:.3g} rad exceeds the divergence limit "
                     f"{opts.divergence_limit_rad:.3g} rad at period {i}")
@@ -357,17 +449,36 @@ class ControlLoop:
                 consecutive += 1
             else:
                 consecutive = 0
-            res.reference_rad[i] = y_m
-            res.position_rad[i] = y
-            res.torque_nm[i] = u
-            res.wake_latency_s[i] = t_rx - boundary
-            res.compute_s[i] = t1 - t0
-            res.reply_latency_s[i] = t_tx - t_rx
-            res.slack_s[i] = slack
-            res.overrun[i] = overrun
+            # Figures into the fixed-size accumulators.
+            wake = t_rx - boundary
+            compute = t1 - t0
+            reply = t_tx - t_rx
+            add_error(y - y_m)
+            for v in u:
+                add_torque(v)
+            add_slack(slack)
+            rec_wake(wake)
+            rec_compute(compute)
+            rec_reply(reply)
+            if missed:
+                st.misses += 1
+            if overrun:
+                st.overruns += 1
+            if i < hist_cap:
+                assert hist is not None
+                hist.reference_rad[i] = y_m
+                hist.position_rad[i] = y
+                hist.torque_nm[i] = u
+                hist.wake_latency_s[i] = wake
+                hist.compute_s[i] = compute
+                hist.reply_latency_s[i] = reply
+                hist.slack_s[i] = slack
+                hist.miss[i] = missed
+                hist.overrun[i] = overrun
             res.periods = i + 1
             if tel is not None:
-                self._log_period(tel, i, res, missed, fb)
+                self._log_period(tel, i, y_m, y, u, wake, compute, reply, slack, missed,
+                                 overrun, fb)
             if stop_on_overrun and consecutive >= opts.overrun_limit:
                 self._stop_with(res, StopReason.OVERRUN,
                                 f"{consecutive} consecutive late periods (limit "
@@ -389,20 +500,21 @@ class ControlLoop:
                 if clock() > deadline:
                     raise
 
-    def _log_period(self, tel: _Telemetry, i: int, res: RunResult, missed: bool,
-                    fb: Feedback) -> None:
+    def _log_period(self, tel: _Telemetry, i: int, y_m: float, y: float, u: Sequence[float],
+                    wake: float, compute: float, reply: float, slack: float, missed: bool,
+                    overrun: bool, fb: Feedback) -> None:
         """One telemetry row; after the setpoint is sent, so it never delays the reply."""
         counters = self._client.counters
         row: dict[str, float] = {
-            "servo/reference": res.reference_rad[i],
-            "servo/position": res.position_rad[i],
-            "servo/error": res.position_rad[i] - res.reference_rad[i],
-            "timing/wake_latency_us": res.wake_latency_s[i] * 1e6,
-            "timing/compute_us": res.compute_s[i] * 1e6,
-            "timing/reply_latency_us": res.reply_latency_s[i] * 1e6,
-            "timing/slack_us": res.slack_s[i] * 1e6,
+            "servo/reference": y_m,
+            "servo/position": y,
+            "servo/error": y - y_m,
+            "timing/wake_latency_us": wake * 1e6,
+            "timing/compute_us": compute * 1e6,
+            "timing/reply_latency_us": reply * 1e6,
+            "timing/slack_us": slack * 1e6,
             "timing/miss": float(missed),
-            "timing/overrun": float(res.overrun[i]),
+            "timing/overrun": float(overrun),
             "bus/tx": float(counters.tx),
             "bus/rx": float(counters.rx),
             "bus/crc_errors": float(counters.crc_errors),
@@ -412,8 +524,13 @@ class ControlLoop:
             "drive/consecutive_misses": float(fb.consecutive_misses),
             "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),
         }
-        for key, value in zip(self._torque_keys, res.torque_nm[i], strict=True):
+        for key, value in zip(self._torque_keys, u, strict=True):
             row[key] = value
+        self._law_keys(row)
+        tel.record(i, i * self._options.period_s, row)
+
+    def _law_keys(self, row: dict[str, float]) -> None:
+        """Add the law's own telemetry (scalars and vectors) to ``row``."""
         for key, value in self._controller.law.telemetry().items():
             if isinstance(value, np.ndarray):
                 keys = self._vector_keys.get(key)
@@ -424,7 +541,6 @@ class ControlLoop:
                     row[name] = v
             else:
                 row[self._scalar_keys.get(key) or self._scalar_key(key)] = float(value)
-        tel.record(i, i * self._options.period_s, row)
 
     def _scalar_key(self, key: str) -> str:
         name = self._scalar_keys[key] = f"adaptive/{key}"
@@ -447,3 +563,13 @@ class ControlLoop:
             acked = False
             res.events.append(f"torque-off failed: {err}")
         res.events.append("torque off" + (" (acknowledged)" if acked else " (no reply)"))
+
+
+#: The loop's own telemetry keys, in row order (the law's and the torques follow).
+_ROW_KEYS = (
+    "servo/reference", "servo/position", "servo/error",
+    "timing/wake_latency_us", "timing/compute_us", "timing/reply_latency_us", "timing/slack_us",
+    "timing/miss", "timing/overrun",
+    "bus/tx", "bus/rx", "bus/crc_errors", "bus/dropped", "bus/lost_feedback",
+    "drive/state", "drive/consecutive_misses", "drive/clamped",
+)

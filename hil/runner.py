@@ -7,8 +7,11 @@ servo engineer expects from a real-time target:
    cleared, unless ``reset_fault=True``);
 2. configure T, n, torque limit and watchdog (the drive must be disabled; an enabled drive is
    disabled first);
-3. enable and start bumplessly from the current encoder position;
-4. run the law every period (:class:`hil.loop.ControlLoop`);
+3. build the loop (:class:`hil.loop.ControlLoop`) with every buffer it needs, then enable and
+   start bumplessly from the current encoder position: nothing sized by the run's length is
+   allocated after the enable (a one-hour run would otherwise stall its first period for
+   tens of ms, beyond a tight drive watchdog);
+4. run the law every period, until the duration, a stop request (Ctrl-C) or a fault;
 5. on every exit path: torque off, then the telemetry is flushed and closed; the caller closes
    the bus.
 
@@ -92,6 +95,7 @@ def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = Fa
 
 
 def _controller(cfg: RunConfig, num_periods: int) -> Controller:
+    """The law and its reference over ``num_periods`` (held at its last value after that)."""
     law = build_law(cfg)
     reference = build_reference(cfg, num_periods + law.delay_periods + 1)
     return Controller(
@@ -108,9 +112,11 @@ def execute(
     *,
     telemetry_sink: Any = None,
     duration_s: float | None = None,
+    until_stopped: bool = False,
     stop: StopFlag | None = None,
     reset_fault: bool = False,
     recording_name: str = "hil run",
+    history_periods: int = 0,
 ) -> RunOutcome:
     """Run ``cfg`` against the drive on ``bus``. Torque is off when this returns or raises.
 
@@ -124,12 +130,17 @@ def execute(
         Where the run's telemetry goes; ``None`` for none.
     duration_s : float, optional
         Override the configured duration.
+    until_stopped : bool
+        Run until ``stop`` is set (Ctrl-C / SIGTERM) or a fault, whatever the duration; the
+        reference covers the configured ``sim.duration_s`` and then holds its last value.
     stop : StopFlag, optional
         Set by SIGINT/SIGTERM handlers.
     reset_fault : bool
         Clear a latched drive fault before configuring.
     recording_name : str
         Name of the Rerun recording.
+    history_periods : int
+        Keep the first this many periods as arrays in the result (tests, benchmarks).
     """
     if duration_s is not None:
         cfg = cfg.with_duration(duration_s)
@@ -144,12 +155,13 @@ def execute(
             raise ConfigError(f"timing.cpu: {err}") from err
     options = LoopOptions(
         period_s=cfg.control.period_s,
-        num_periods=num_periods,
+        num_periods=None if until_stopped else num_periods,
         torque_limit_nm=cfg.drive.torque_limit_nm,
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
         simulated_time=isinstance(bus, LockstepHostBus),
         busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
+        history_periods=history_periods,
     )
     telemetry = None
     if telemetry_sink is not None:
@@ -166,10 +178,11 @@ def execute(
     result: RunResult | None = None
     rows = 0
     try:
+        loop = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
         with gc_frozen(cfg.timing.gc_freeze):
             prepare_drive(client, cfg, reset_fault=reset_fault)
-            result = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop).run()
+            result = loop.run()
     finally:
         if result is None:  # the loop did not run (it sends torque-off itself when it does)
             client.torque_off()

@@ -34,7 +34,7 @@ def test_lockstep_run_matches_hil_sim_bit_for_bit(demo_cfg: RunConfig) -> None:
     """
     assert demo_cfg.sim.wire and demo_cfg.control.delay_periods == 2
     with lockstep_drive(demo_cfg) as (bus, emulator):
-        out = execute(demo_cfg, bus)
+        out = execute(demo_cfg, bus, history_periods=demo_cfg.num_periods)
         firmware = emulator.firmware
         assert firmware.state == DriveState.DISABLED  # torque off at the end
         heartbeats = firmware.counters.host_heartbeats
@@ -55,7 +55,7 @@ def test_drive_fault_mid_run_stops_with_its_code_and_keeps_the_data(demo_cfg: Ru
     """A drive fault at t = 0.5 s ends the loop with the fault code; data up to it is kept."""
     faults = FaultInjector(FaultConfig(fault_at_s=0.5))
     with lockstep_drive(demo_cfg, faults=faults) as (bus, emulator):
-        out = execute(demo_cfg, bus)
+        out = execute(demo_cfg, bus, history_periods=demo_cfg.num_periods)
         assert emulator.firmware.state == DriveState.FAULT
         assert emulator.firmware.applied_torques_nm == (0.0,) * demo_cfg.control.n
     res = out.result
@@ -63,7 +63,8 @@ def test_drive_fault_mid_run_stops_with_its_code_and_keeps_the_data(demo_cfg: Ru
     assert res.fault_code == FaultCode.INJECTED
     # The fault came at 0.5 s of drive time; the loop started a few periods after boot.
     assert 150 <= res.periods <= 251
-    assert np.all(np.isfinite(res.position_rad[: res.periods]))
+    assert res.position_rad.shape == (res.periods,)
+    assert np.all(np.isfinite(res.position_rad))
 
 
 def test_dropped_setpoints_are_misses_the_law_is_told_about(demo_cfg: RunConfig) -> None:
@@ -74,12 +75,11 @@ def test_dropped_setpoints_are_misses_the_law_is_told_about(demo_cfg: RunConfig)
         fw_misses = emulator.firmware.counters.misses
     res = out.result
     assert res.stop_reason is StopReason.COMPLETED, res.message
-    reported = int(np.count_nonzero(res.miss))
+    reported = res.stats.misses
     # Every miss the drive counted while the loop ran was reported in a Feedback flag.
     assert reported > 20
     assert reported <= fw_misses
-    err = res.position_rad - res.reference_rad
-    assert np.max(np.abs(err)) < 0.05  # rad: still tracking the 1 rad move
+    assert res.stats.error_rad.max_abs < 0.05  # rad: still tracking the 1 rad move
 
 
 def test_lost_feedback_ends_the_run_with_torque_off(demo_cfg: RunConfig) -> None:
@@ -87,7 +87,7 @@ def test_lost_feedback_ends_the_run_with_torque_off(demo_cfg: RunConfig) -> None
     removed by the drive's watchdog, whose fault is latched."""
     faults = FaultInjector(FaultConfig(bus_off=((0.3, 1e9),)))
     with lockstep_drive(demo_cfg, faults=faults) as (bus, emulator):
-        out = execute(demo_cfg, bus)
+        out = execute(demo_cfg, bus, history_periods=demo_cfg.num_periods)
         assert emulator.firmware.state == DriveState.FAULT
         assert emulator.firmware.applied_torques_nm == (0.0,) * demo_cfg.control.n
     assert out.result.stop_reason is StopReason.FEEDBACK_LOST

@@ -135,7 +135,7 @@ def _loop(
     tel = Events()
     opts = LoopOptions(period_s=PERIOD_S, num_periods=periods, torque_limit_nm=5.0,
                        overrun_policy=policy, overrun_limit=3, simulated_time=simulated,
-                       divergence_limit_rad=0.5)
+                       divergence_limit_rad=0.5, history_periods=periods)
     loop = ControlLoop(drive, ctrl, opts, telemetry=tel, clock=clock)  # type: ignore[arg-type]
     return loop, drive, ctrl, tel
 

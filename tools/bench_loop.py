@@ -52,7 +52,8 @@ def _run(
     with emulator_process(cfg, transport=transport) as emu:
         bus = emu.open_bus()
         try:
-            out = execute(cfg, bus, telemetry_sink=sink, recording_name="bench_loop")
+            out = execute(cfg, bus, telemetry_sink=sink, recording_name="bench_loop",
+                          history_periods=cfg.num_periods)
         finally:
             bus.shutdown()
     counters = json.loads(emu.counters_line or "{}")

@@ -1,4 +1,9 @@
-"""``hil run CONFIG.toml``: run the configured law against a drive on a CAN bus."""
+"""``hil run CONFIG.toml``: run the configured law against a drive on a CAN bus.
+
+Without ``--duration`` the run goes on until Ctrl-C or SIGTERM (exit 130, after torque-off
+and with the data flushed) or a fault; the reference follows its configured
+``sim.duration_s`` and then holds its last value.
+"""
 
 from __future__ import annotations
 
@@ -77,7 +82,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("-c", "--channel", help="channel (can0, /dev/ttyACM0, ...)")
     p.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
     p.add_argument("--node", type=int, help="drive node id 0..15 (overrides [bus] node_id)")
-    p.add_argument("--duration", type=float, metavar="S", help="run length, s")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="run length, s (default: until Ctrl-C / SIGTERM)")
     p.add_argument("--log-can", metavar="FILE",
                    help="write the CAN trace (.blf, .asc, .log candump) with python-can's writers")
     p.add_argument("--reset-fault", action="store_true",
@@ -123,7 +129,8 @@ def _main(args: argparse.Namespace) -> int:
             bus = TracingBus(bus, args.log_can)
         with StopFlag() as stop:
             outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
-                              stop=stop, reset_fault=args.reset_fault,
+                              until_stopped=args.duration is None, stop=stop,
+                              reset_fault=args.reset_fault,
                               recording_name=f"hil run {args.config}")
     finally:
         close_bus(bus)

@@ -414,6 +414,15 @@ class Telemetry:
         for _ in range(_SPARE_BUFFERS):
             self._free.append(_Batch(cols, self.batch_size))
 
+    def fix_columns(self, columns: Sequence[str]) -> None:
+        """Fix the columns (and allocate the buffers) now, if they are not fixed yet.
+
+        The loop calls this before the drive is enabled, so the first :meth:`record` of a
+        run allocates nothing.
+        """
+        if self._columns is None:
+            self._fix_columns(columns)
+
     def _hand_off(self, batch: _Batch) -> None:
         batch.sealed = True
         try:
