@@ -21,9 +21,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
+from hil.adaptive.friction import smooth_sign
 from hil.errors import DesignError
 
-__all__ = ["NaiveMrac", "PidPositionLaw", "pid_gains"]
+__all__ = ["REFERENCE_TIMINGS", "NaiveMrac", "PidPositionLaw", "pid_gains"]
 
 _ANTI_WINDUP = ("clamp", "back_calculation", "none")
 
@@ -55,24 +56,38 @@ def pid_gains(
     return kp, kd, ki_ratio * kp * w
 
 
+REFERENCE_TIMINGS = ("current", "ahead")
+
+
 class PidPositionLaw(ControlLaw):
-    """Fixed-gain PD/PID position loop, n identical sub-period outputs.
+    r"""Fixed-gain PID position loop with feedforward: the cascade a servo drive ships.
 
     .. math::
 
-        τ(i) = K_p e(i) + K_d \\hat{\\dot e}(i) + K_i x_I(i),
-        \\qquad e(i) = y_m(i + d) − y(i)
+        τ(i) = K_p e(i) + K_i x_I(i) + K_d D_f(i)
+               + J_{ff}\,\ddot y_m + b_{ff}\,\dot y_m + f_{ff}\,\mathrm{sgn}_ε(\dot y_m),
+        \qquad e(i) = r(i) − y(i)
 
-    The derivative term acts on the error, i.e. it contains the velocity feedforward
-    K_d ẏ_m (switch it off with ``velocity_feedforward=False``: then only −K_d ẏ). Velocities
-    are backward differences over one period. The reference is taken ``d`` periods ahead, as
-    the loop passes it, which leads the loop delay.
+    Reference timing (``reference_timing``): ``"current"`` compares y(i) with r(i) = y_m(i),
+    the position commanded *now* (the law keeps the last d values of y_m(i + d) the loop hands
+    it); ``"ahead"`` with r(i) = y_m(i + d), which leads the loop delay but makes a stiff loop
+    carry a lead error of about d·T·ẏ_m.
+
+    Derivative: D_f is the backward difference of (ṙ·[velocity_feedforward] − ẏ), i.e. of the
+    error (velocity feedforward K_d ṙ) or of the measurement only, through a first-order
+    low-pass of time constant ``derivative_filter_s`` (backward Euler; 0: unfiltered).
+
+    Feedforward: ẏ_m and ÿ_m over the interval the torque of period i acts on,
+    [(i + d − 1)T, (i + d)T): ẏ_m = (y_m(i+d) − y_m(i+d−1))/T and
+    ÿ_m = (y_m(i+d) − 2y_m(i+d−1) + y_m(i+d−2))/T² (known in advance, no measurement in it).
+    ``inertia_ff_kg_m2`` is the inertia of the acceleration feedforward (the nominal inertia),
+    ``viscous_ff`` (N·m·s/rad) and ``coulomb_ff_nm`` (with the smooth sign of width
+    ``friction_velocity``) the friction feedforward.
 
     Anti-windup: ``"clamp"`` stops integrating while the output is saturated in the direction
     of the error (conditional integration); ``"back_calculation"`` feeds
-    (u_applied − u_unsat)/T_t back into the integrator with T_t = 1/ω. Bumpless start: the
-    first step takes its velocity references from the first sample (zero derivative kick) and
-    the integrator starts at zero.
+    (u_applied − u_unsat)/T_t back into the integrator. Bumpless start: the first step takes
+    all histories from the first samples (no derivative kick), the integrator starts at zero.
 
     Parameters
     ----------
@@ -81,17 +96,23 @@ class PidPositionLaw(ControlLaw):
     n : int
         Sub-period outputs per period (all equal).
     kp, kd, ki : float
-        Gains (see :func:`pid_gains`), in input units per output unit (N·m/rad ...).
+        Gains in input units per output unit (N·m/rad, N·m·s/rad, N·m/(rad·s)).
     torque_limit_nm : float or None
         Output saturation (input units).
     delay_periods : int
-        d, used only by the loop to pick y_m(i + d).
+        d: the loop hands the law y_m(i + d).
     velocity_feedforward : bool
         Differentiate the error (True) or only the measurement (False).
     anti_windup : str
         ``"clamp"``, ``"back_calculation"`` or ``"none"``.
     tracking_time_s : float or None
-        T_t for back-calculation (default 1/ω estimated as kd/(2 kp)·2).
+        T_t for back-calculation (default kd / (2 kp), i.e. 1/ω for ζ = 1).
+    reference_timing : str
+        ``"current"`` (y_m(i)) or ``"ahead"`` (y_m(i + d)).
+    derivative_filter_s : float
+        Time constant of the derivative low-pass, s (0: none).
+    inertia_ff_kg_m2, viscous_ff, coulomb_ff_nm, friction_velocity : float
+        Feedforward of J ÿ_m, b ẏ_m and f sgn_ε(ẏ_m) (0: off); ε in output units per s.
     """
 
     def __init__(
@@ -107,15 +128,32 @@ class PidPositionLaw(ControlLaw):
         velocity_feedforward: bool = True,
         anti_windup: str = "clamp",
         tracking_time_s: float | None = None,
+        reference_timing: str = "ahead",
+        derivative_filter_s: float = 0.0,
+        inertia_ff_kg_m2: float = 0.0,
+        viscous_ff: float = 0.0,
+        coulomb_ff_nm: float = 0.0,
+        friction_velocity: float = 0.01,
     ) -> None:
         if not period_s > 0:
             raise DesignError("PidPositionLaw: period_s must be > 0")
         if n < 1:
             raise DesignError("PidPositionLaw: n must be >= 1")
+        if delay_periods < 1:
+            raise DesignError("PidPositionLaw: delay_periods must be >= 1")
         if anti_windup not in _ANTI_WINDUP:
             raise DesignError(f"PidPositionLaw: anti_windup must be one of {_ANTI_WINDUP}")
-        if kp < 0 or kd < 0 or ki < 0:
-            raise DesignError("PidPositionLaw: gains must be >= 0")
+        if reference_timing not in REFERENCE_TIMINGS:
+            raise DesignError(
+                f"PidPositionLaw: reference_timing must be one of {REFERENCE_TIMINGS}"
+            )
+        values = (kp, kd, ki, derivative_filter_s, inertia_ff_kg_m2, viscous_ff, coulomb_ff_nm)
+        if not all(math.isfinite(v) and v >= 0 for v in values):
+            raise DesignError(
+                "PidPositionLaw: gains, filter time and feedforward terms must be finite, >= 0"
+            )
+        if not friction_velocity >= 0:
+            raise DesignError("PidPositionLaw: friction_velocity must be >= 0")
         self.n = n
         self.delay_periods = delay_periods
         self.period_s = period_s
@@ -125,10 +163,17 @@ class PidPositionLaw(ControlLaw):
         self.torque_limit_nm = torque_limit_nm
         self.velocity_feedforward = velocity_feedforward
         self.anti_windup = anti_windup
+        self.reference_timing = reference_timing
+        self.derivative_filter_s = derivative_filter_s
+        self.inertia_ff_kg_m2 = inertia_ff_kg_m2
+        self.viscous_ff = viscous_ff
+        self.coulomb_ff_nm = coulomb_ff_nm
+        self.friction_velocity = friction_velocity
         if tracking_time_s is None:
             # ω = kp / (kd / (2ζ)) with ζ = 1 gives 1/ω = kd / (2 kp).
             tracking_time_s = kd / (2.0 * kp) if kp > 0 else period_s
         self.tracking_time_s = max(tracking_time_s, period_s)
+        self._alpha = derivative_filter_s / (derivative_filter_s + period_s)
         self._out = np.zeros(n)
         self.reset()
 
@@ -137,6 +182,8 @@ class PidPositionLaw(ControlLaw):
         self._started = False
         self._y_prev = 0.0
         self._r_prev = 0.0
+        self._ym: list[float] = []  # y_m(i + d), y_m(i + d - 1), ... (max(d, 2) + 1 values)
+        self._dfilt = 0.0
         self._integral = 0.0
         self._u_unsat = 0.0
         self._u = 0.0
@@ -146,16 +193,34 @@ class PidPositionLaw(ControlLaw):
     def step(self, y: float, y_m_ahead: float) -> FloatArray:
         """One period: returns n equal torques (see the class docstring)."""
         t = self.period_s
+        d = self.delay_periods
+        ym = self._ym
+        if not self._started:
+            ym[:] = [y_m_ahead] * (max(d, 2) + 1)
+        else:
+            ym.insert(0, y_m_ahead)
+            ym.pop()
+        r = ym[0] if self.reference_timing == "ahead" else ym[d]
         if not self._started:
             self._y_prev = y
-            self._r_prev = y_m_ahead
-            self._started = True
-        e = y_m_ahead - y
-        dy = (y - self._y_prev) / t
-        dr = (y_m_ahead - self._r_prev) / t if self.velocity_feedforward else 0.0
+            self._r_prev = r
+        e = r - y
+        raw = ((r - self._r_prev) if self.velocity_feedforward else 0.0) - (y - self._y_prev)
+        raw /= t
+        self._dfilt = self._alpha * self._dfilt + (1.0 - self._alpha) * raw
         self._y_prev = y
-        self._r_prev = y_m_ahead
-        u_unsat = self.kp * e + self.kd * (dr - dy) + self.ki * self._integral
+        self._r_prev = r
+        u_unsat = self.kp * e + self.kd * self._dfilt + self.ki * self._integral
+        if self.inertia_ff_kg_m2 or self.viscous_ff or self.coulomb_ff_nm:
+            y0, y1, y2 = ym[0], ym[1], ym[2]
+            v_ff = (y0 - y1) / t
+            a_ff = (y0 - 2.0 * y1 + y2) / (t * t)
+            u_unsat += (
+                self.inertia_ff_kg_m2 * a_ff
+                + self.viscous_ff * v_ff
+                + self.coulomb_ff_nm * smooth_sign(v_ff, self.friction_velocity)
+            )
+        self._started = True
         u = u_unsat
         lim = self.torque_limit_nm
         saturated = False

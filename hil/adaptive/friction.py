@@ -1,0 +1,184 @@
+"""Load terms of the extended MRACS regressor: bias, Coulomb and viscous friction.
+
+The n-delay limiting-zero model (Mizuno eq. 19) of a servo has no term for the torques the
+load adds: a constant offset (gravity, cable pull, a current-sensor offset) and friction.
+Left out, Coulomb friction alone (0.3 N·m on the DMB1045 preset) leaves tens of encoder
+counts of error at rest and biases the gain estimate (the estimator explains the friction's
+torque with a smaller b̂). Each term is an input-side torque
+τ_k(i) = c_k φ_k(i) with a known signal φ_k and an unknown coefficient c_k:
+
+=========  =====================  =========================================================
+term       φ_k(i)                 c_k (torque the plant adds)
+=========  =====================  =========================================================
+bias       1                      τ_b, N·m
+coulomb    sgn_ε(ẏ_m(i))          −F_c, N·m (friction opposes the motion)
+viscous    ẏ_m(i)                 −b_v, N·m·s/rad
+=========  =====================  =========================================================
+
+ẏ_m(i) = (y_m(i + d) − y_m(i + d − 1)) / T is the reference velocity over the interval
+[(i + d − 1)T, (i + d)T) on which the torque of period i acts (the law knows y_m(i + d)),
+and sgn_ε(v) = clip(v / ε, −1, 1) a sign that is linear through zero (ε =
+``friction_velocity``, output units per second).
+
+Why the reference velocity, not the measured one: it is known ahead and exactly (the
+measured velocity over the wire is d periods old and quantised to one encoder count per
+period, 4.8e-3 rad/s at T = 2 ms), it adds no feedback path through the friction estimate
+(no hunting or limit cycles at rest), and when the loop tracks (the point of the law) the
+two have the same sign except within ε of a reversal, where sgn_ε is small anyway.
+
+The torques enter the plant where u does, so the regression of eq. (35) gains, for each
+term, the entry Σ_j (B_jL/s)(z^-1) φ_k(i − d) (the inputs' own filtering, see
+:mod:`hil.adaptive.mracs`) with the coefficient β c_k, β the estimated gain of the b-entries
+(normalized coordinates, mean over j weighted by B_jL(1)). The same RLS estimates the
+coefficients, and the law adds the cancelling torque −Σ_k ĉ_k φ_k(i) to every u_j(i).
+
+Sliding gate: Coulomb friction describes a sliding contact. While the shaft sticks
+(static friction above the Coulomb level) the prediction error says nothing about B or F_c,
+and one update there can move b̂ by tens of percent (the estimator sees torque but no
+motion). With the coulomb term on, updates are skipped while any of the last two measured
+displacements |y(i) − y(i−1)|, |y(i−1) − y(i−2)| is below ε·T (the shaft slower than the
+smooth sign's width): the estimator learns only from sliding motion.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from operator import mul
+
+from hil.errors import ConfigError
+
+__all__ = ["LOAD_TERMS", "LoadTerms", "smooth_sign"]
+
+#: Known term names, in their order in θ.
+LOAD_TERMS: tuple[str, ...] = ("bias", "coulomb", "viscous")
+
+
+def smooth_sign(v: float, width: float) -> float:
+    """v / width clipped to [−1, 1] (the plain sign for width 0)."""
+    if width <= 0.0:
+        return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+    s = v / width
+    return 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
+
+
+class LoadTerms:
+    """Signals, regressor entries and compensation of the load terms of one law.
+
+    Parameters
+    ----------
+    terms : sequence of str
+        A subset of :data:`LOAD_TERMS` (kept in that order).
+    period_s : float
+        T, s (for the reference velocity).
+    delay_periods : int
+        d.
+    bl_norm : sequence of sequences
+        B_jL / s of the law (the inputs' regressor filter).
+    friction_velocity : float
+        ε of sgn_ε, output units per second (> 0).
+    """
+
+    def __init__(
+        self,
+        terms: Sequence[str],
+        *,
+        period_s: float,
+        delay_periods: int,
+        bl_norm: Sequence[Sequence[float]],
+        friction_velocity: float,
+    ) -> None:
+        unknown = [t for t in terms if t not in LOAD_TERMS]
+        if unknown:
+            raise ConfigError(f"load_terms: unknown {unknown}, known {list(LOAD_TERMS)}")
+        if len(set(terms)) != len(terms):
+            raise ConfigError("load_terms: each term at most once")
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ConfigError(f"period_s: must be > 0, got {period_s}")
+        if not (friction_velocity > 0 and math.isfinite(friction_velocity)):
+            raise ConfigError(f"friction_velocity: must be > 0, got {friction_velocity}")
+        self.terms = tuple(t for t in LOAD_TERMS if t in terms)
+        self.size = len(self.terms)
+        self.period_s = float(period_s)
+        self.delay_periods = int(delay_periods)
+        self.friction_velocity = float(friction_velocity)
+        self._bl = [[float(x) for x in b] for b in bl_norm]
+        self._weights = [sum(b) for b in self._bl]  # B_jL(1) / s
+        self._kappa = sum(self._weights)
+        self._len_phi = max(len(b) for b in self._bl)
+        self.sliding_gate = "coulomb" in self.terms
+        self.reset()
+
+    def reset(self) -> None:
+        """Zero signal history."""
+        k = self.size
+        self._phi = [[0.0] * self._len_phi for _ in range(k)]  # φ_k(i-1), φ_k(i-2), ...
+        self._reg = [[0.0] * self.delay_periods for _ in range(k)]  # filtered, (i-1).. (i-d)
+        self._pending = [0.0] * k
+        self.phi = [0.0] * k
+
+    def beta(self, b_est: Sequence[float], shared: bool) -> float:
+        """β: the b-entries' gain (normalized coordinates), weighted by B_jL(1)."""
+        if shared:
+            return float(b_est[0])
+        return sum(map(mul, b_est, self._weights)) / self._kappa
+
+    def commit(self) -> None:
+        """Enter the features of the period just applied into the regressor histories."""
+        for k in range(self.size):
+            ph = self._phi[k]
+            ph.insert(0, self._pending[k])
+            ph.pop()
+            filt = 0.0
+            for bl in self._bl:
+                filt += sum(map(mul, bl, ph))
+            reg = self._reg[k]
+            reg.insert(0, filt)
+            reg.pop()
+
+    def regressor(self) -> list[float]:
+        """The entries of ξ(i − 1): Σ_j (B_jL/s) φ_k(i − d)."""
+        d = self.delay_periods
+        return [reg[d - 1] for reg in self._reg]
+
+    def sliding(self, y: float, y_hist: Sequence[float]) -> bool:
+        """False while the shaft sticks (see the module docstring); always True without coulomb."""
+        if not self.sliding_gate:
+            return True
+        step = self.friction_velocity * self.period_s
+        if len(y_hist) < 2:
+            return abs(y - y_hist[0]) >= step if y_hist else True
+        return abs(y - y_hist[0]) >= step and abs(y_hist[0] - y_hist[1]) >= step
+
+    def compensation(self, coeffs_est: Sequence[float], beta: float, v_ref: float) -> float:
+        """−Σ_k ĉ_k φ_k(i), N·m, for the reference velocity ``v_ref``; remembers φ(i)."""
+        phi = self._pending
+        for k, term in enumerate(self.terms):
+            if term == "bias":
+                phi[k] = 1.0
+            elif term == "coulomb":
+                phi[k] = smooth_sign(v_ref, self.friction_velocity)
+            else:
+                phi[k] = v_ref
+        self.phi = list(phi)
+        if beta == 0.0 or not math.isfinite(beta):
+            return 0.0
+        return -sum(map(mul, coeffs_est, phi)) / beta
+
+    def coefficients_est(self, values: Sequence[float], beta: float) -> list[float]:
+        """Estimator coordinates β c_k of physical values (τ_b, F_c, b_v as the table names)."""
+        if len(values) != self.size:
+            raise ConfigError(f"load_theta0: need {self.size} values ({', '.join(self.terms)})")
+        out = []
+        for term, v in zip(self.terms, values, strict=True):
+            out.append(beta * (float(v) if term == "bias" else -float(v)))
+        return out
+
+    def physical(self, coeffs_est: Sequence[float], beta: float) -> dict[str, float]:
+        """τ_b (N·m), F_c (N·m), b_v (N·m·s/rad) from the estimator's coefficients."""
+        names = {"bias": "bias_nm", "coulomb": "coulomb_nm", "viscous": "viscous_nm_s_per_rad"}
+        out: dict[str, float] = {}
+        for term, c in zip(self.terms, coeffs_est, strict=True):
+            val = c / beta if beta != 0.0 else math.nan
+            out[names[term]] = val if term == "bias" else -val
+        return out
