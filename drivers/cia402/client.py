@@ -1,0 +1,800 @@
+"""Host side of a CiA 402 drive in cyclic synchronous torque mode, on the ``canopen`` library.
+
+:class:`Cia402Client` presents the interface of :class:`drivers.client.DriveClient` that the
+controller loop uses (``recv_feedback``, ``send_setpoint``, ``send_heartbeat``, ``torque_off``,
+``counters``, ``position_counts``, ``state``), so ``hil.loop.ControlLoop`` runs unchanged on
+either protocol. SDO, PDO, NMT, EMCY and the heartbeat are canopen's (``RemoteNode`` for the
+drive, a ``LocalNode`` for the host's own heartbeat producer); this module decides what to send
+when. The timing contract and the decisions behind it are in ``drivers/CIA402.md``:
+
+- the host sends SYNC every T/n; before SYNC ``c`` it sends the RPDO (target torque 0x6071)
+  that SYNC latches: with ``c = q·n + r`` that is ``u_{r+1}`` of the answer to TPDO ``q-1``;
+- the drive sends TPDO ``p`` (statusword, position, RPDO miss mask) at SYNC ``p·n``; the answer
+  to it plays over ``[(p+1)T, (p+2)T)``: the delay is d = 2, as with the hil protocol;
+- an answer not given in time (the loop withheld it) is not sent: the drive holds its last
+  torque over the whole period, and the next Feedback carries MISSED, as with the hil protocol.
+
+Every wait is bounded (:class:`~drivers.cia402.clock.HostClock`); a drive fault (statusword
+FAULT or an EMCY) raises :class:`Cia402Fault`; :meth:`Cia402Client.torque_off` never raises.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import canopen
+from canopen.emcy import EmcyError
+from canopen.objectdictionary import ObjectDictionary, ODVariable
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from drivers.cia402.clock import HostClock, RealtimeClock
+from drivers.cia402.objects import (
+    DEFAULT_EDS,
+    MODE_CST,
+    SW_INTERNAL_LIMIT,
+    Controlword,
+    Index,
+    PowerState,
+    fault_code_of_emcy,
+    interpolation_period,
+    pdo_struct,
+    power_state,
+)
+from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout, FieldRangeError
+from drivers.protocol import DriveState, FaultCode, Feedback, FeedbackFlags
+from drivers.units import INT16_MAX, INT16_MIN, RAD_PER_COUNT, Unwrapper
+
+__all__ = ["DEFAULT_HOST_NODE_ID", "Cia402Client", "Cia402Counters", "Cia402Fault"]
+
+DEFAULT_HOST_NODE_ID = 0x7F
+"""Node id of the host's heartbeat (the drive's heartbeat consumer watches 0x700 + this)."""
+HOST_HEARTBEAT_MS = 100
+"""The host's heartbeat period (canopen's producer of the host's LocalNode)."""
+DRIVE_HEARTBEAT_MS = 100
+"""The drive's heartbeat period the host configures (0x1017)."""
+_MAX_N = 16  # the RPDO miss mask is 16 bits
+
+_FLAG = {v: FeedbackFlags(v) for v in range(16)}
+_ENABLED = int(FeedbackFlags.ENABLED)
+_CLAMPED = int(FeedbackFlags.TORQUE_CLAMPED)
+_FAULTF = int(FeedbackFlags.FAULT)
+_MISSED = int(FeedbackFlags.MISSED)
+_NO_TORQUE_STATES = frozenset(
+    {PowerState.SWITCH_ON_DISABLED, PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON,
+     PowerState.FAULT, PowerState.NOT_READY_TO_SWITCH_ON, PowerState.QUICK_STOP_ACTIVE})
+
+
+class Cia402Fault(DriveFault):
+    """A CiA 402 drive fault: ``fault_code`` (ours) plus the EMCY it came with."""
+
+    def __init__(self, message: str, *, fault_code: int, emcy_code: int = 0,
+                 error_register: int = 0) -> None:
+        super().__init__(message, fault_code=fault_code)
+        self.emcy_code = emcy_code
+        self.error_register = error_register
+
+
+@dataclass(slots=True)
+class Cia402Counters:
+    """What the host sent and saw. The first fields mean what :class:`ClientCounters`' do.
+
+    ``rx`` counts TPDOs, EMCYs and heartbeats of this node; SDO traffic is not counted.
+    ``crc_errors``/``bad_frames``/``stale_feedback``/``lost_feedback`` exist for the loop's
+    telemetry; CAN's own CRC protects CANopen frames, so the first two stay 0.
+    """
+
+    tx: int = 0
+    tx_errors: int = 0
+    rx: int = 0
+    feedback: int = 0
+    status: int = 0
+    heartbeats: int = 0
+    crc_errors: int = 0
+    bad_frames: int = 0
+    stale_feedback: int = 0
+    lost_feedback: int = 0
+    torque_saturations: int = 0
+    syncs: int = 0
+    rpdos: int = 0
+    tpdos: int = 0
+    emcys: int = 0
+    held_periods: int = 0
+    """Periods whose answer the loop withheld (nothing sent: the drive held its torque)."""
+    drive_misses: int = 0
+    """Latches the drive reported without a fresh RPDO (TPDO miss mask bits)."""
+    sdo_transfers: int = 0
+
+
+class Cia402Client:
+    """Talk to one CiA 402 drive (see the module docstring).
+
+    Parameters
+    ----------
+    network : canopen.Network
+        A network on a python-can bus. Real time: connected (``network.connect(bus=...)``
+        runs canopen's notifier). Lockstep: the link's host network (frames delivered in the
+        calling thread).
+    node_id : int
+        The drive's node id, 1..127.
+    eds : path
+        The drive's EDS (default: the emulated drive's, ``drivers/cia402_drive.eds``).
+    clock : HostClock, optional
+        Default :class:`RealtimeClock`.
+    host_node_id : int
+        Node id of the host's heartbeat producer.
+    sdo_timeout_s : float
+        SDO response timeout (canopen's ``RESPONSE_TIMEOUT``).
+    """
+
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int = 1,
+        *,
+        eds: str | Path = DEFAULT_EDS,
+        clock: HostClock | None = None,
+        host_node_id: int = DEFAULT_HOST_NODE_ID,
+        sdo_timeout_s: float = 0.3,
+    ) -> None:
+        if not 1 <= node_id <= 127:
+            raise FieldRangeError("node_id", f"{node_id!r} not in 1..127 (CANopen)")
+        if not 1 <= host_node_id <= 127 or host_node_id == node_id:
+            raise FieldRangeError("host_node_id", f"{host_node_id!r}: 1..127, not the drive's")
+        self.network = network
+        self._node_id = node_id
+        try:
+            self.node: canopen.RemoteNode = network.add_node(node_id, str(eds))
+        except (OSError, KeyError, ValueError) as err:
+            raise FieldRangeError("eds", f"cannot read {eds}: {err}") from err
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        self._clock: HostClock = clock if clock is not None else RealtimeClock()
+        self._cond = threading.Condition()
+        self.counters = Cia402Counters()
+        self.host_node_id = host_node_id
+        self._host = _host_node(host_node_id)
+        network[host_node_id] = self._host
+        self.node.emcy.add_callback(self._on_emcy)
+        self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self._unwrapper = Unwrapper()
+        self._emcy: EmcyError | None = None
+        self._heartbeat_state: int | None = None
+        self._statusword: int | None = None
+        self._tpdo_count = 0
+        self._tpdo: tuple[int, int, int] | None = None
+        self._rpdo: Any = None
+        self._rpdo_cob = 0
+        self._rpdo_pack: Callable[..., bytes] = bytes
+        self._tpdo_unpack: Callable[[bytes], tuple[Any, ...]] = tuple
+        self._n: int | None = None
+        self._period_s: float | None = None
+        self._cycle_s = 0.0
+        self._rated_mnm = 1000
+        self._limit_pm = 0
+        self._torque_limit_nm: float | None = None
+        self._watchdog_periods: int | None = None
+        self._syncs = 0
+        self._t0 = 0.0
+        self._answers: dict[int, tuple[int, ...]] = {}
+        self._period = -1  # index p of the last TPDO received
+        self._first_period = 0
+        self._last_answered = -1
+        self._held_run = 0
+        self.last_feedback: Feedback | None = None
+        self.last_miss_mask = 0
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def node_id(self) -> int:
+        """The drive's node id."""
+        return self._node_id
+
+    @property
+    def n(self) -> int | None:
+        """Setpoints per period as configured (None before :meth:`configure`)."""
+        return self._n
+
+    @property
+    def period_s(self) -> float | None:
+        """Control period T as configured, s."""
+        return self._period_s
+
+    @property
+    def torque_limit_nm(self) -> float | None:
+        """Max torque as configured, N·m."""
+        return self._torque_limit_nm
+
+    @property
+    def watchdog_periods(self) -> int | None:
+        """Watchdog as configured, periods."""
+        return self._watchdog_periods
+
+    @property
+    def clock(self) -> HostClock:
+        """The clock pacing the SYNCs."""
+        return self._clock
+
+    @property
+    def power_state(self) -> PowerState | None:
+        """CiA 402 state from the last statusword seen (TPDO or SDO), None before."""
+        sw = self._statusword
+        return None if sw is None else power_state(sw)
+
+    @property
+    def state(self) -> int | None:
+        """The state as a :class:`drivers.protocol.DriveState` (for telemetry)."""
+        ps = self.power_state
+        if ps is None:
+            return None
+        if ps == PowerState.OPERATION_ENABLED:
+            return DriveState.ENABLED
+        if ps in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            return DriveState.FAULT
+        if ps == PowerState.NOT_READY_TO_SWITCH_ON:
+            return DriveState.BOOT
+        return DriveState.DISABLED
+
+    @property
+    def position_counts(self) -> int | None:
+        """Multi-turn encoder position of the last TPDO, counts (None before)."""
+        return self._unwrapper.counts if self._unwrapper.started else None
+
+    @property
+    def position_rad(self) -> float | None:
+        """Multi-turn position of the last TPDO, rad (None before)."""
+        return self._unwrapper.counts * RAD_PER_COUNT if self._unwrapper.started else None
+
+    @property
+    def last_emcy(self) -> EmcyError | None:
+        """The last EMCY received (an error reset clears it)."""
+        return self._emcy
+
+    def reset_counters(self) -> None:
+        """Zero every counter."""
+        self.counters = Cia402Counters()
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> Cia402Client:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.torque_off()
+
+    def close(self) -> None:
+        """Stop the host heartbeat and leave the network (the bus stays the caller's)."""
+        self._host.nmt.stop_heartbeat()
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_emcy(self, entry: EmcyError) -> None:
+        with self._cond:
+            self.counters.emcys += 1
+            self.counters.rx += 1
+            self._emcy = None if entry.code & 0xFF00 == 0 else entry
+            self._cond.notify_all()
+
+    def _on_heartbeat(self, state: int) -> None:
+        with self._cond:
+            self.counters.heartbeats += 1
+            self.counters.rx += 1
+            self._heartbeat_state = state
+            self._cond.notify_all()
+
+    def _on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        try:
+            sw, pos, mask = self._tpdo_unpack(bytes(data))
+        except Exception:
+            self.counters.bad_frames += 1
+            return
+        with self._cond:
+            self._tpdo = (sw, pos, mask)
+            self._tpdo_count += 1
+            self.counters.tpdos += 1
+            self.counters.rx += 1
+            self._cond.notify_all()
+
+    def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        return self._clock.run_until(predicate, timeout_s, self._cond)
+
+    # ------------------------------------------------------------------ SDO helpers
+    def _sdo_write(self, index: int, subindex: int | None, value: int) -> None:
+        obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
+        try:
+            obj.raw = value
+        except SdoAbortedError as err:
+            name = _obj_name(index, subindex)
+            raise DriveRefused(
+                f"node {self._node_id}: drive refused {name} = {value}: {err}",
+                result_code=int(err.code)) from err
+        except SdoCommunicationError as err:
+            raise DriveTimeout(f"node {self._node_id}: no SDO answer writing "
+                               f"{_obj_name(index, subindex)}: {err}") from err
+        self.counters.sdo_transfers += 1
+
+    def _sdo_read(self, index: int, subindex: int | None = None) -> int:
+        obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
+        try:
+            value = int(obj.raw)
+        except SdoAbortedError as err:
+            raise DriveRefused(f"node {self._node_id}: drive refused reading "
+                               f"{_obj_name(index, subindex)}: {err}",
+                               result_code=int(err.code)) from err
+        except SdoCommunicationError as err:
+            raise DriveTimeout(f"node {self._node_id}: no SDO answer reading "
+                               f"{_obj_name(index, subindex)}: {err}") from err
+        self.counters.sdo_transfers += 1
+        return value
+
+    def read_statusword(self) -> PowerState:
+        """Read 0x6041 by SDO; returns (and records) the state."""
+        sw = self._sdo_read(Index.STATUSWORD)
+        self._statusword = sw
+        return power_state(sw)
+
+    # ------------------------------------------------------------------ bring-up
+    def wait_heartbeat(self, timeout_s: float) -> int:
+        """Wait for the drive's next heartbeat; return its NMT state code (0x7F pre-op...).
+
+        Raises
+        ------
+        DriveTimeout
+            None within ``timeout_s``.
+        """
+        seen = self.counters.heartbeats
+        if not self._wait(lambda: self.counters.heartbeats > seen, timeout_s):
+            raise DriveTimeout(f"node {self._node_id}: no heartbeat within {timeout_s} s")
+        assert self._heartbeat_state is not None
+        return self._heartbeat_state
+
+    def configure(
+        self,
+        period_s: float,
+        n: int,
+        torque_limit_nm: float,
+        watchdog_periods: int,
+        *,
+        heartbeat_consumer_s: float = 0.35,
+    ) -> None:
+        """NMT pre-operational, then the SDO configuration, read back and verified.
+
+        Sets 0x6060 = 10 (CST), 0x1006 = T/n (µs), 0x60C2 = T/n, 0x6076 rated torque = 1 N·m
+        (so 0x6071/0x6072 per mille are mN·m; a drive whose 0x6076 is read-only keeps its own
+        and the host scales), 0x6072 max torque, 0x2000 watchdog = ``watchdog_periods × n``
+        cycles, 0x1017 drive heartbeat, 0x1016 host-heartbeat consumer, RPDO1 = 0x6071 type 1,
+        TPDO1 = 0x6041, 0x6064, 0x2001 type n.
+
+        Raises
+        ------
+        FieldRangeError
+            An argument out of range (nothing is sent).
+        DriveRefused
+            An SDO abort, or a read-back that differs (both values named).
+        DriveTimeout
+            No SDO answer.
+        """
+        cycle_us = round(period_s * 1e6 / n) if n >= 1 else 0
+        if not 1 <= n <= _MAX_N:
+            raise FieldRangeError("n", f"{n!r} not in 1..{_MAX_N} (16-bit RPDO miss mask)")
+        if not 100 <= cycle_us <= 0xFFFF or abs(cycle_us * n * 1e-6 - period_s) > 1e-9:
+            raise FieldRangeError(
+                "period_s", f"{period_s!r} s / n = {n} must be a whole number of µs "
+                "(100 µs .. 65.535 ms): the SYNC cycle 0x1006 is in µs")
+        try:
+            ip_value, ip_index = interpolation_period(cycle_us)
+        except ValueError as err:
+            raise FieldRangeError("period_s", f"T/n: {err} (0x60C2)") from err
+        if not 0.001 <= torque_limit_nm <= 32.767:
+            raise FieldRangeError("torque_limit_nm", f"{torque_limit_nm!r} not in 0.001..32.767")
+        if not 1 <= watchdog_periods * n <= 0xFFFF:
+            raise FieldRangeError("watchdog_periods", f"{watchdog_periods!r} × n out of range")
+        hb_ms = round(heartbeat_consumer_s * 1000)
+        if not HOST_HEARTBEAT_MS < hb_ms <= 0xFFFF:
+            raise FieldRangeError("heartbeat_consumer_s",
+                                  f"{heartbeat_consumer_s!r} s: over {HOST_HEARTBEAT_MS} ms")
+        node = self.node
+        node.nmt.state = "PRE-OPERATIONAL"
+        self._start_host_heartbeat()
+        writes: list[tuple[int, int | None, int]] = [
+            (Index.MODES_OF_OPERATION, None, MODE_CST),
+            (Index.CYCLE_PERIOD_US, None, cycle_us),
+            (Index.INTERPOLATION_PERIOD, 1, ip_value),
+            (Index.INTERPOLATION_PERIOD, 2, ip_index),
+        ]
+        for index, sub, value in writes:
+            self._sdo_write(index, sub, value)
+        rated = self._sdo_read(Index.RATED_TORQUE)
+        rated_od = node.object_dictionary.get_variable(Index.RATED_TORQUE)
+        if rated != 1000 and rated_od is not None and rated_od.writable:
+            try:
+                self._sdo_write(Index.RATED_TORQUE, None, 1000)
+                rated = 1000
+            except DriveRefused:
+                pass  # read-only on this drive: keep its rated torque and scale
+        self._rated_mnm = rated
+        limit_pm = round(torque_limit_nm * 1e6 / rated)
+        if not 1 <= limit_pm <= 0xFFFF:
+            raise FieldRangeError(
+                "torque_limit_nm",
+                f"{torque_limit_nm!r} N·m is {limit_pm} per mille of {rated} mN·m")
+        rest: list[tuple[int, int | None, int]] = [
+            (Index.MAX_TORQUE, None, limit_pm),
+            (Index.WATCHDOG_CYCLES, None, watchdog_periods * n),
+            (Index.PRODUCER_HEARTBEAT_MS, None, DRIVE_HEARTBEAT_MS),
+            (Index.CONSUMER_HEARTBEAT, 1, (self.host_node_id << 16) | hb_ms),
+        ]
+        for index, sub, value in rest:
+            self._sdo_write(index, sub, value)
+        self._map_pdos(n)
+        # Read back and verify every value written (a drive may accept and ignore).
+        for index, sub, value in writes + rest:
+            got = self._sdo_read(index, sub)
+            if got != value:
+                raise DriveRefused(f"node {self._node_id}: {_obj_name(index, sub)} reads "
+                                   f"{got} after writing {value}")
+        self._verify_pdos(n)
+        self._n, self._period_s, self._cycle_s = n, cycle_us * n * 1e-6, cycle_us * 1e-6
+        self._limit_pm = limit_pm
+        self._torque_limit_nm = limit_pm * rated * 1e-6
+        self._watchdog_periods = watchdog_periods
+
+    def _start_host_heartbeat(self) -> None:
+        nmt = self._host.nmt
+        if nmt._send_task is None:
+            nmt.state = "OPERATIONAL"
+            nmt.start_heartbeat(HOST_HEARTBEAT_MS)
+
+    def _map_pdos(self, n: int) -> None:
+        node = self.node
+        try:
+            node.rpdo.read()
+            node.tpdo.read()
+            rpdo, tpdo = node.rpdo[1], node.tpdo[1]
+            rpdo.clear()
+            rpdo.add_variable(Index.TARGET_TORQUE)
+            rpdo.trans_type = 1
+            rpdo.enabled = True
+            tpdo.clear()
+            tpdo.add_variable(Index.STATUSWORD)
+            tpdo.add_variable(Index.POSITION_ACTUAL)
+            tpdo.add_variable(Index.RPDO_MISS_MASK)
+            tpdo.trans_type = n
+            tpdo.enabled = True
+            node.rpdo.save()
+            node.tpdo.save()
+        except SdoAbortedError as err:
+            raise DriveRefused(f"node {self._node_id}: drive refused the PDO mapping: {err}",
+                               result_code=int(err.code)) from err
+        except SdoCommunicationError as err:
+            raise DriveTimeout(f"node {self._node_id}: no SDO answer mapping PDOs: {err}") from err
+
+    def _verify_pdos(self, n: int) -> None:
+        node = self.node
+        try:
+            node.rpdo.read()
+            node.tpdo.read()
+        except (SdoAbortedError, SdoCommunicationError) as err:
+            raise DriveRefused(f"node {self._node_id}: reading the PDO mapping back: {err}") \
+                from err
+        rpdo, tpdo = node.rpdo[1], node.tpdo[1]
+        got_r = [(v.index, v.subindex, v.length) for v in rpdo.map]
+        got_t = [(v.index, v.subindex, v.length) for v in tpdo.map]
+        want_r = [(Index.TARGET_TORQUE, 0, 16)]
+        want_t = [(Index.STATUSWORD, 0, 16), (Index.POSITION_ACTUAL, 0, 32),
+                  (Index.RPDO_MISS_MASK, 0, 16)]
+        if (got_r, rpdo.trans_type, rpdo.enabled) != (want_r, 1, True):
+            raise DriveRefused(f"node {self._node_id}: RPDO1 reads {got_r} type "
+                               f"{rpdo.trans_type} after mapping {want_r} type 1")
+        if (got_t, tpdo.trans_type, tpdo.enabled) != (want_t, n, True):
+            raise DriveRefused(f"node {self._node_id}: TPDO1 reads {got_t} type "
+                               f"{tpdo.trans_type} after mapping {want_t} type {n}")
+        # Hot path: the verified layouts as structs; canopen's PdoMap objects stay the
+        # configuration (their own per-frame decoding is not needed).
+        self._rpdo = rpdo
+        self._rpdo_cob = int(rpdo.cob_id)
+        self._rpdo_pack = pdo_struct(rpdo).pack
+        self._tpdo_unpack = pdo_struct(tpdo).unpack
+        net = self.network
+        cob = int(tpdo.cob_id)
+        if cob in net.subscribers and tpdo.on_message in net.subscribers[cob]:
+            net.unsubscribe(cob, tpdo.on_message)
+        net.subscribe(cob, self._on_tpdo)
+
+    def _controlword(self, word: int) -> PowerState:
+        self._sdo_write(Index.CONTROLWORD, None, word)
+        return self.read_statusword()
+
+    def enable(self, timeout_s: float = 0.5) -> None:
+        """NMT start, then shutdown → switch on → enable operation, each checked.
+
+        Raises
+        ------
+        DriveRefused
+            A transition did not happen (the state reached is named), or not configured.
+        DriveFault
+            The drive is in FAULT.
+        """
+        if self._n is None:
+            raise DriveRefused(f"node {self._node_id}: enable before configure")
+        self.node.nmt.state = "OPERATIONAL"
+        self._syncs = 0  # the drive counts SYNCs (TPDO type n) from NMT start
+        state = self.read_statusword()
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            raise self._fault_error("drive in FAULT at enable")
+        steps = ((Controlword.SHUTDOWN, PowerState.READY_TO_SWITCH_ON),
+                 (Controlword.SWITCH_ON, PowerState.SWITCHED_ON),
+                 (Controlword.ENABLE_OPERATION, PowerState.OPERATION_ENABLED))
+        for word, want in steps:
+            got = self._controlword(word)
+            if got != want:
+                raise DriveRefused(f"node {self._node_id}: controlword 0x{word:04X} left the "
+                                   f"drive in {got.name}, not {want.name}")
+        self._emcy = None
+        self._answers.clear()
+        self._period = -1
+        self._first_period = 1 << 62  # zero torque until the first TPDO's answer
+        self._held_run = 0
+        self._last_answered = -1
+        self._unwrapper.reset()
+        self._t0 = self._clock.now() - self._syncs * self._cycle_s
+
+    def reset_fault(self) -> None:
+        """Fault reset (controlword bit 7 rising edge); the drive goes to SWITCH ON DISABLED.
+
+        Raises
+        ------
+        DriveRefused
+            The drive stays in FAULT.
+        """
+        self._sdo_write(Index.CONTROLWORD, None, Controlword.DISABLE_VOLTAGE)
+        state = self._controlword(Controlword.FAULT_RESET)
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            raise DriveRefused(f"node {self._node_id}: fault reset refused (drive stays FAULT)")
+        self._emcy = None
+
+    def quick_stop(self) -> PowerState:
+        """Controlword quick stop (torque off, QUICK STOP ACTIVE); returns the state."""
+        return self._controlword(Controlword.QUICK_STOP)
+
+    def prepare(self, period_s: float, n: int, torque_limit_nm: float, watchdog_periods: int,
+                *, heartbeat_timeout_s: float = 1.0, reset_fault: bool = False) -> None:
+        """The whole bring-up: heartbeat, fault check, configure, enable.
+
+        Raises
+        ------
+        DriveFault
+            The drive is in a latched fault and ``reset_fault`` is false.
+        DriveTimeout, DriveRefused
+            As for :meth:`configure` and :meth:`enable`.
+        """
+        self.wait_heartbeat(heartbeat_timeout_s)
+        state = self.read_statusword()
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            if not reset_fault:
+                code = self._sdo_read(Index.ERROR_CODE)
+                raise Cia402Fault(
+                    f"node {self._node_id}: drive is in a latched FAULT (EMCY 0x{code:04X}); "
+                    "clear the cause, then run again with --reset-fault",
+                    fault_code=fault_code_of_emcy(code), emcy_code=code)
+            self.reset_fault()
+        elif state != PowerState.SWITCH_ON_DISABLED:
+            self._controlword(Controlword.DISABLE_VOLTAGE)
+        self.configure(period_s, n, torque_limit_nm, watchdog_periods)
+        self.enable()
+
+    # ------------------------------------------------------------------ streaming
+    def _fault_error(self, what: str) -> Cia402Fault:
+        e = self._emcy
+        if e is None:
+            return Cia402Fault(f"node {self._node_id}: {what}", fault_code=FaultCode.NONE)
+        code = fault_code_of_emcy(e.code, bytes(e.data))
+        return Cia402Fault(
+            f"node {self._node_id}: {what}: EMCY 0x{e.code:04X} ({e.get_desc()}), error "
+            f"register 0x{e.register:02X} ({FaultCode(code).name})",
+            fault_code=code, emcy_code=e.code, error_register=e.register)
+
+    def _slot(self, c: int) -> int | None:
+        """Target torque (per mille) the RPDO before SYNC ``c`` carries; None: send nothing."""
+        n = self._n or 1
+        q, r = divmod(c, n)
+        answer_of = q - 1  # the answer to TPDO q-1 plays over plant period q
+        if answer_of < self._first_period:
+            return 0  # before the first answer: zero torque, explicitly
+        answer = self._answers.get(answer_of)
+        return None if answer is None else answer[r]
+
+    def send_setpoint(self, seq: int, torques_nm: Sequence[float]) -> tuple[int, ...]:
+        """Give the answer u_1..u_n to the last Feedback (sent later, one RPDO per SYNC).
+
+        Parameters
+        ----------
+        seq : int
+            Seq of the Feedback being answered (checked against the last one, mod 256).
+        torques_nm : sequence of float
+            u_1..u_n, N·m; each becomes per mille of the rated torque, rounded half away from
+            zero and saturated to int16 (counted in ``torque_saturations``).
+
+        Returns
+        -------
+        tuple[int, ...]
+            The 0x6071 values (per mille of 0x6076; mN·m with the default 1 N·m).
+
+        Raises
+        ------
+        FieldRangeError
+            Wrong count, NaN, or ``seq`` not the last Feedback's.
+        """
+        n = self._n
+        if n is None or len(torques_nm) != n:
+            raise FieldRangeError("torques_nm", f"{len(torques_nm)} values, configured n = {n}")
+        if (seq - self._period) & 0xFF:
+            raise FieldRangeError("seq", f"{seq} does not answer Feedback {self._period & 0xFF}")
+        scale = 1e6 / self._rated_mnm
+        out = []
+        saturated = False
+        for t in torques_nm:
+            x = t * scale
+            if x != x:
+                raise FieldRangeError("torques_nm", "torque is NaN")
+            v = int(x + 0.5) if x >= 0.0 else -int(-x + 0.5)
+            if v > INT16_MAX:
+                v, saturated = INT16_MAX, True
+            elif v < INT16_MIN:
+                v, saturated = INT16_MIN, True
+            out.append(v)
+        if saturated:
+            self.counters.torque_saturations += 1
+        values = tuple(out)
+        self._answers[self._period] = values
+        self._answers.pop(self._period - 2, None)
+        return values
+
+    def send_heartbeat(self) -> None:
+        """No-op: canopen's producer (host LocalNode, 0x1017 = 100 ms) sends the heartbeat."""
+
+    def _send_rpdo(self, value: int) -> None:
+        try:
+            self.network.send_message(self._rpdo_cob, self._rpdo_pack(value))
+        except Exception as err:
+            self.counters.tx_errors += 1
+            raise BusError(f"node {self._node_id}: bus refused the RPDO: {err}") from err
+        self.counters.tx += 1
+        self.counters.rpdos += 1
+
+    def _send_sync(self) -> None:
+        try:
+            self.network.sync.transmit()
+        except Exception as err:
+            self.counters.tx_errors += 1
+            raise BusError(f"node {self._node_id}: bus refused SYNC: {err}") from err
+        self.counters.tx += 1
+        self.counters.syncs += 1
+
+    def recv_feedback(self, timeout_s: float) -> Feedback:
+        """Play the SYNC/RPDO slots up to the next period boundary; return its TPDO.
+
+        Raises
+        ------
+        Cia402Fault
+            The statusword shows FAULT or an EMCY arrived.
+        DriveTimeout
+            No TPDO within ``timeout_s`` after the boundary SYNC.
+        BusError
+            The bus refused a frame.
+        """
+        n = self._n
+        if n is None or self._rpdo is None:
+            raise DriveRefused(f"node {self._node_id}: recv_feedback before configure/enable")
+        clock = self._clock
+        seen = self._tpdo_count
+        while True:
+            c = self._syncs + 1
+            value = self._slot(c)
+            if value is not None:
+                self._send_rpdo(value)
+            clock.sleep_until(self._t0 + c * self._cycle_s)
+            self._send_sync()
+            self._syncs = c
+            if self._emcy is not None:
+                raise self._fault_error("drive fault")
+            if c % n == 0:
+                break
+        if not self._wait(lambda: self._tpdo_count > seen, timeout_s):
+            raise DriveTimeout(f"node {self._node_id}: no TPDO within {timeout_s} s")
+        tpdo = self._tpdo
+        assert tpdo is not None
+        sw, pos, mask = tpdo
+        self._statusword = sw
+        p = c // n
+        if self._period < 0:
+            self._first_period = p
+        self._period = p
+        self.counters.feedback += 1
+        self._unwrapper.update(pos)
+        state = power_state(sw)
+        flags = 0
+        if state == PowerState.OPERATION_ENABLED:
+            flags |= _ENABLED
+        self.last_miss_mask = mask
+        if mask:
+            self.counters.drive_misses += bin(mask).count("1")
+        answer = self._answers.get(p - 1)
+        if p > self._first_period:
+            if answer is None:
+                flags |= _MISSED
+                self._held_run += 1
+                self.counters.held_periods += 1
+            else:
+                self._held_run = 0
+                self._last_answered = p - 1
+                limit = self._limit_pm
+                if any(v > limit or v < -limit for v in answer):
+                    flags |= _CLAMPED
+        if sw & SW_INTERNAL_LIMIT:
+            flags |= _CLAMPED
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE) or self._emcy:
+            flags |= _FAULTF
+        fb = Feedback(seq=p & 0xFF, position_counts=pos,
+                      applied_seq=self._last_answered & 0xFF, flags=_FLAG[flags],
+                      consecutive_misses=min(self._held_run, 15))
+        self.last_feedback = fb
+        if flags & _FAULTF:
+            raise self._fault_error(f"TPDO {p} statusword 0x{sw:04X} ({state.name})")
+        return fb
+
+    def play_idle(self, syncs: int) -> None:
+        """Send ``syncs`` SYNCs with no RPDO (the drive holds): for tests of hold and loss."""
+        for _ in range(syncs):
+            c = self._syncs + 1
+            self._clock.sleep_until(self._t0 + c * self._cycle_s)
+            self._send_sync()
+            self._syncs = c
+
+    # ------------------------------------------------------------------ torque off
+    def torque_off(self, timeout_s: float = 0.05, attempts: int = 2) -> bool:
+        """Remove torque, best effort, never raises.
+
+        Controlword shutdown (0x06) by SDO, read back; if that fails, NMT pre-operational
+        (the drive disables voltage when it leaves OPERATIONAL with power on). Returns True if
+        the drive acknowledged a state without torque.
+        """
+        sdo = self.node.sdo
+        old = sdo.RESPONSE_TIMEOUT
+        sdo.RESPONSE_TIMEOUT = timeout_s
+        try:
+            for _ in range(max(1, attempts)):
+                try:
+                    state = self._controlword(Controlword.SHUTDOWN)
+                except Exception:  # best effort on every exit path: never raise from here
+                    continue
+                if state in _NO_TORQUE_STATES or state == PowerState.READY_TO_SWITCH_ON:
+                    return True
+            try:
+                self.node.nmt.state = "PRE-OPERATIONAL"
+            except Exception:
+                pass
+            return False
+        finally:
+            sdo.RESPONSE_TIMEOUT = old
+
+
+def _host_node(node_id: int) -> canopen.LocalNode:
+    """The host's own LocalNode: an object dictionary with just 0x1017 for the heartbeat."""
+    od = ObjectDictionary()
+    var = ODVariable("Producer heartbeat time", 0x1017)
+    var.data_type = canopen.objectdictionary.UNSIGNED16
+    var.access_type = "rw"
+    var.default = 0
+    od.add_object(var)
+    return canopen.LocalNode(node_id, od)
+
+
+def _obj_name(index: int, subindex: int | None) -> str:
+    try:
+        name = Index(index).name
+    except ValueError:
+        name = "object"
+    return f"0x{index:04X}" + (f"sub{subindex}" if subindex is not None else "") + f" ({name})"

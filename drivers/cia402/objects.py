@@ -1,0 +1,249 @@
+"""CiA 402 / CiA 301 facts both sides share: object indices, the power state machine, EMCY codes.
+
+Nothing here touches a bus: the host (:mod:`drivers.cia402.client`) and the emulated drive
+(:mod:`firmware_sim.cia402`) import these names so the two cannot disagree. The timing contract
+and every decision the standards leave open are in ``drivers/CIA402.md``.
+"""
+
+from __future__ import annotations
+
+import struct
+from enum import IntEnum
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from canopen.objectdictionary import datatypes
+
+from drivers.protocol import FaultCode
+
+__all__ = [
+    "DEFAULT_EDS",
+    "EMCY_FAULT_CODES",
+    "FAULT_EMCY_CODES",
+    "MODE_CST",
+    "Controlword",
+    "Index",
+    "PowerState",
+    "fault_code_of_emcy",
+    "interpolation_period",
+    "pdo_struct",
+    "power_state",
+    "statusword_of",
+]
+
+DEFAULT_EDS = Path(str(resources.files("drivers") / "cia402_drive.eds"))
+"""The EDS of the emulated drive (``drivers/cia402_drive.eds``, shipped as package data)."""
+
+MODE_CST = 10
+"""Modes of operation (0x6060) value of cyclic synchronous torque mode."""
+
+
+class Index(IntEnum):
+    """Object dictionary indices used by the driver and the emulated drive."""
+
+    DEVICE_TYPE = 0x1000
+    ERROR_REGISTER = 0x1001
+    COB_ID_SYNC = 0x1005
+    CYCLE_PERIOD_US = 0x1006
+    SYNC_WINDOW_US = 0x1007
+    COB_ID_EMCY = 0x1014
+    CONSUMER_HEARTBEAT = 0x1016
+    PRODUCER_HEARTBEAT_MS = 0x1017
+    IDENTITY = 0x1018
+    RPDO1_COMM = 0x1400
+    RPDO1_MAP = 0x1600
+    TPDO1_COMM = 0x1800
+    TPDO1_MAP = 0x1A00
+    WATCHDOG_CYCLES = 0x2000
+    """Vendor object: consecutive SYNC cycles without a fresh RPDO that fault the drive; also
+    the SYNC-loss timeout in cycles of 0x1006."""
+    RPDO_MISS_MASK = 0x2001
+    """Vendor object (TPDO-mappable): bit k set = the latch k SYNCs before this TPDO's SYNC
+    found no fresh RPDO and held the previous target torque."""
+    ERROR_CODE = 0x603F
+    CONTROLWORD = 0x6040
+    STATUSWORD = 0x6041
+    MODES_OF_OPERATION = 0x6060
+    MODES_OF_OPERATION_DISPLAY = 0x6061
+    POSITION_ACTUAL = 0x6064
+    TARGET_TORQUE = 0x6071
+    MAX_TORQUE = 0x6072
+    RATED_TORQUE = 0x6076
+    TORQUE_ACTUAL = 0x6077
+    ENCODER_RESOLUTION = 0x608F
+    INTERPOLATION_PERIOD = 0x60C2
+    SUPPORTED_MODES = 0x6502
+
+
+class Controlword(IntEnum):
+    """Device control commands (CiA 402 controlword 0x6040)."""
+
+    DISABLE_VOLTAGE = 0x0000
+    QUICK_STOP = 0x0002
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007
+    ENABLE_OPERATION = 0x000F
+    FAULT_RESET = 0x0080
+
+
+class PowerState(IntEnum):
+    """The CiA 402 power drive system state, as the statusword shows it."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = 1
+    READY_TO_SWITCH_ON = 2
+    SWITCHED_ON = 3
+    OPERATION_ENABLED = 4
+    QUICK_STOP_ACTIVE = 5
+    FAULT_REACTION_ACTIVE = 6
+    FAULT = 7
+
+
+# Statusword bits 0..6 of each state (CiA 402 table "state coding"); bit 5 (quick stop) is
+# active low, bit 4 (voltage enabled) is set while the power stage has voltage.
+_STATE_BITS: dict[PowerState, int] = {
+    PowerState.NOT_READY_TO_SWITCH_ON: 0x0000,
+    PowerState.SWITCH_ON_DISABLED: 0x0040,
+    PowerState.READY_TO_SWITCH_ON: 0x0021,
+    PowerState.SWITCHED_ON: 0x0033,
+    PowerState.OPERATION_ENABLED: 0x0037,
+    PowerState.QUICK_STOP_ACTIVE: 0x0017,
+    PowerState.FAULT_REACTION_ACTIVE: 0x001F,
+    PowerState.FAULT: 0x0008,
+}
+SW_REMOTE = 1 << 9
+"""Statusword bit 9: the drive follows the controlword from the bus."""
+SW_INTERNAL_LIMIT = 1 << 11
+"""Statusword bit 11: an internal limit (here: 0x6072 max torque) clamped a target torque."""
+SW_FOLLOWING = 1 << 12
+"""Statusword bit 12 in the cyclic synchronous modes: the drive follows the target value."""
+
+
+def statusword_of(state: PowerState, *, internal_limit: bool = False) -> int:
+    """The statusword the drive reports in ``state`` (remote bit set; bit 12 when enabled)."""
+    word = _STATE_BITS[state] | SW_REMOTE
+    if state == PowerState.OPERATION_ENABLED:
+        word |= SW_FOLLOWING
+    if internal_limit:
+        word |= SW_INTERNAL_LIMIT
+    return word
+
+
+def power_state(statusword: int) -> PowerState:
+    """Decode the state from a statusword (CiA 402 masks 0x4F / 0x6F)."""
+    low = statusword & 0x4F
+    if low == 0x00:
+        return PowerState.NOT_READY_TO_SWITCH_ON
+    if low == 0x40:
+        return PowerState.SWITCH_ON_DISABLED
+    if low == 0x0F:
+        return PowerState.FAULT_REACTION_ACTIVE
+    if low == 0x08:
+        return PowerState.FAULT
+    six = statusword & 0x6F
+    if six == 0x21:
+        return PowerState.READY_TO_SWITCH_ON
+    if six == 0x23:
+        return PowerState.SWITCHED_ON
+    if six == 0x27:
+        return PowerState.OPERATION_ENABLED
+    if six == 0x07:
+        return PowerState.QUICK_STOP_ACTIVE
+    return PowerState.NOT_READY_TO_SWITCH_ON
+
+
+# EMCY error codes (CiA 301 / CiA 402) the emulated drive sends for each of our fault codes.
+# The first vendor byte of every EMCY the drive sends is the FaultCode, so a host can map
+# codes it does not know.
+FAULT_EMCY_CODES: dict[FaultCode, int] = {
+    FaultCode.WATCHDOG: 0x8250,  # RPDO timeout (no fresh target torque for watchdog cycles)
+    FaultCode.HOST_HEARTBEAT_LOST: 0x8130,  # life guard / heartbeat error
+    FaultCode.OVERSPEED: 0x8400,  # velocity speed control
+    FaultCode.ENCODER: 0x7305,  # incremental sensor 1 fault
+    FaultCode.BUS_OFF: 0x8140,  # recovered from bus-off
+    FaultCode.INJECTED: 0xFF00,  # device specific: injected test fault
+    FaultCode.OVERCURRENT: 0x2310,  # continuous over current
+    FaultCode.INTERNAL: 0x6100,  # internal software
+}
+SYNC_LOSS_EMCY = 0x8100
+"""EMCY code of a SYNC loss (communication, generic; vendor byte 0 = WATCHDOG, byte 1 = 1)."""
+EMCY_FAULT_CODES: dict[int, FaultCode] = {v: k for k, v in FAULT_EMCY_CODES.items()}
+EMCY_FAULT_CODES[SYNC_LOSS_EMCY] = FaultCode.WATCHDOG
+
+# Error register (0x1001) bits.
+ERR_GENERIC = 0x01
+ERR_CURRENT = 0x02
+ERR_COMMUNICATION = 0x10
+ERR_MANUFACTURER = 0x80
+
+
+def error_register_of(code: FaultCode) -> int:
+    """The error register (0x1001) value a drive faulted with ``code`` shows."""
+    reg = ERR_GENERIC
+    if code in (FaultCode.WATCHDOG, FaultCode.HOST_HEARTBEAT_LOST, FaultCode.BUS_OFF):
+        reg |= ERR_COMMUNICATION
+    elif code == FaultCode.OVERCURRENT:
+        reg |= ERR_CURRENT
+    elif code == FaultCode.INJECTED:
+        reg |= ERR_MANUFACTURER
+    return reg
+
+
+def fault_code_of_emcy(emcy_code: int, vendor: bytes = b"") -> FaultCode:
+    """Our FaultCode for an EMCY: by its error code, else by vendor byte 0, else INTERNAL."""
+    known = EMCY_FAULT_CODES.get(emcy_code)
+    if known is not None:
+        return known
+    if vendor and vendor[0] in _FAULT_VALUES:
+        return FaultCode(vendor[0])
+    return FaultCode.INTERNAL
+
+
+_FAULT_VALUES = frozenset(int(v) for v in FaultCode)
+
+
+def interpolation_period(cycle_us: int) -> tuple[int, int]:
+    """0x60C2 (value u8, index i8) with value × 10^index s == ``cycle_us`` µs exactly.
+
+    Raises
+    ------
+    ValueError
+        No exact representation with 1 <= value <= 255 and -6 <= index <= 0.
+    """
+    for index in range(-6, 1):
+        scale = 10 ** (index + 6)  # µs per unit of value
+        if cycle_us % scale == 0 and 1 <= cycle_us // scale <= 255:
+            return cycle_us // scale, index
+    raise ValueError(f"{cycle_us} µs is not value × 10^index s with value 1..255")
+
+
+def pdo_struct(pdo_map: Any) -> struct.Struct:
+    """A ``struct.Struct`` for the process data of a canopen ``PdoMap`` (the hot path).
+
+    The layout comes from the mapping canopen read back from the drive (each variable's
+    offset, length and data type), so it is whatever the drive really uses; only
+    byte-aligned 8/16/32-bit integers are supported (enough for every CiA 402 CST object).
+
+    Raises
+    ------
+    ValueError
+        A variable that is not a byte-aligned 8/16/32-bit integer, or a gap in the layout.
+    """
+    fmt = "<"
+    offset = 0
+    for var in pdo_map.map:
+        code = _STRUCT_CODES.get((var.od.data_type, var.length))
+        if code is None or var.offset != offset:
+            raise ValueError(f"PDO variable {var.name} (0x{var.index:04X}): {var.length} bits"
+                             f" at bit {var.offset} is not supported")
+        fmt += code
+        offset += var.length
+    return struct.Struct(fmt)
+
+
+_STRUCT_CODES: dict[tuple[int, int], str] = {
+    (datatypes.INTEGER8, 8): "b", (datatypes.UNSIGNED8, 8): "B",
+    (datatypes.INTEGER16, 16): "h", (datatypes.UNSIGNED16, 16): "H",
+    (datatypes.INTEGER32, 32): "i", (datatypes.UNSIGNED32, 32): "I",
+}

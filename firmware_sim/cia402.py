@@ -1,0 +1,637 @@
+"""An emulated CiA 402 servo drive: a canopen ``LocalNode`` in cyclic synchronous torque mode.
+
+The object dictionary is the drive's EDS (``drivers/cia402_drive.eds``); canopen's LocalNode
+serves SDO, NMT and the heartbeat producer from it, and its PDO maps (read back from the OD at
+NMT start, so whatever the host mapped is what is sent) carry the process data. This module adds
+what a drive does: the CiA 402 power state machine on the controlword, the torque latch at each
+SYNC, the motor, the TPDO at every n-th SYNC, EMCY on faults and the watchdogs.
+
+Timing contract (``drivers/CIA402.md``): SYNC ``c`` (counted from 1 after NMT start) latches
+the target torque received since SYNC ``c-1`` and plays it over ``[t_c, t_c+1)``; with
+``c = p·n + r``, slot ``r`` of plant period ``p``. At ``r == 0`` the drive first advances the
+motor over period ``p-1`` with its n latched torques (the same exact
+:class:`~firmware_sim.motor.MotorPlant` step as the hil-protocol firmware), samples the encoder,
+latches slot 0 of period ``p`` and sends the TPDO (statusword, position, RPDO miss mask). A latch
+without a fresh RPDO holds the previous torque (a miss); ``watchdog cycles`` (0x2000) of them in
+a row fault the drive (EMCY 0x8250). The SYNC-loss watchdog (no SYNC for watchdog cycles ×
+0x1006) and the heartbeat consumer (0x1016) are checked on :meth:`Cia402Drive.tick` and at each
+SYNC; both remove torque.
+
+The drive has no clock of its own: ``clock()`` is the lockstep link's simulated time or the
+process' wall clock (:mod:`firmware_sim.cia402_emulator`). Plant time is SYNC time: the motor
+moves only when SYNCs come (a drive without SYNC is stopped or faulted anyway).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from drivers.cia402.objects import (
+    DEFAULT_EDS,
+    FAULT_EMCY_CODES,
+    MODE_CST,
+    SYNC_LOSS_EMCY,
+    Controlword,
+    Index,
+    PowerState,
+    error_register_of,
+    pdo_struct,
+    statusword_of,
+)
+from drivers.protocol import FaultCode
+from drivers.units import wrap_int32
+from firmware_sim.firmware import EncoderPlant, FaultInjectorLike, PlantFactory, _carry_state
+
+__all__ = ["Cia402Counters", "Cia402Drive"]
+
+_ABORT_VALUE_RANGE = 0x06090030
+_ABORT_WRONG_STATE = 0x08000022  # cannot be stored because of the present device state
+_ABORT_MAPPING = 0x06040041  # object cannot be mapped to the PDO
+_NMT_OPERATIONAL = "OPERATIONAL"
+
+
+@dataclass
+class Cia402Counters:
+    """What the emulated drive counted.
+
+    ``expected == applied + misses`` (latches while OPERATION ENABLED).
+    """
+
+    syncs: int = 0
+    """SYNC frames processed in NMT OPERATIONAL."""
+    tpdos: int = 0
+    rpdos: int = 0
+    """RPDOs received in NMT OPERATIONAL."""
+    overwritten: int = 0
+    """RPDOs that replaced a fresh, not yet latched one (the earlier value never played)."""
+    expected: int = 0
+    applied: int = 0
+    misses: int = 0
+    consecutive_misses: int = 0
+    max_consecutive_misses: int = 0
+    clamped: int = 0
+    late_syncs: int = 0
+    """SYNCs more than half a cycle late on the drive clock (real-time pacing only)."""
+    emcy: int = 0
+    faults: int = 0
+    host_heartbeats: int = 0
+    sdo_aborts: int = 0
+    ignored_rpdos: int = 0
+    """RPDOs outside NMT OPERATIONAL (not processed, as CiA 301 requires)."""
+
+    def as_dict(self) -> dict[str, int]:
+        """All counters by name."""
+        return asdict(self)
+
+
+class Cia402Drive:
+    """The drive (see the module docstring).
+
+    Parameters
+    ----------
+    node_id : int
+        CANopen node id, 1..127.
+    plant : EncoderPlant
+        The motor, built for the period ``n × cycle`` and ``n`` the host will configure
+        (or rebuilt by ``plant_factory`` when it configures something else).
+    clock : callable
+        Drive time, s.
+    eds : path
+        The drive's EDS (default: the shipped one).
+    plant_factory : PlantFactory, optional
+        Rebuilds the plant for ``(period_s, n)`` at NMT start when the configured cycle or n
+        differ from the plant's (state carried over). Without it a mismatch refuses NMT start
+        (the drive stays PRE-OPERATIONAL and sends EMCY 0x6100).
+    faults : FaultInjectorLike, optional
+        Encoder glitches and the injected drive fault (``fault_at_s``, on plant time).
+    """
+
+    def __init__(
+        self,
+        node_id: int,
+        plant: EncoderPlant,
+        *,
+        clock: Callable[[], float],
+        eds: str | Path = DEFAULT_EDS,
+        plant_factory: PlantFactory | None = None,
+        faults: FaultInjectorLike | None = None,
+        period_s: float | None = None,
+        n: int | None = None,
+    ) -> None:
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"node_id must be 1..127, got {node_id}")
+        self.node = canopen.LocalNode(node_id, str(eds))
+        self.node_id = node_id
+        self.plant = plant
+        self.plant_factory = plant_factory
+        self.faults = faults
+        self.clock = clock
+        self.counters = Cia402Counters()
+        self.state = PowerState.SWITCH_ON_DISABLED
+        self.fault_code = FaultCode.NONE
+        self._plant_period_s = period_s
+        self._plant_n = n
+        self._error_code = 0
+        self._error_register = 0
+        self._mode = 0
+        self._controlword = 0
+        self._network: canopen.Network | None = None
+        self._n = 1
+        self._cycle_s = 0.0
+        self._max_torque = 0
+        self._nm_per_unit = 1e-3
+        self._watchdog_cycles = 1
+        self._sync_count = 0
+        self._slots: list[float] = [0.0]
+        self._hold = 0
+        self._target = 0
+        self._fresh = False
+        self._last_target_latched = 0
+        self._miss_history = 0  # bit k: the latch k SYNCs ago missed
+        self._clamp_history = 0
+        self._last_sync_s: float | None = None
+        self._last_counts: int | None = None
+        self._position = 0
+        self._plant_time_s = 0.0
+        self._periods = 0
+        self._hb_consumer_id: int | None = None
+        self._hb_consumer_s = 0.0
+        self._hb_last_s: float | None = None
+        self._hb_reported = False
+        self._rpdo_cob: int | None = None
+        self._tpdo_cob: int | None = None
+        self._rpdo_unpack: Callable[[bytes], tuple[Any, ...]] = tuple
+        self._tpdo_pack: Callable[..., bytes] = bytes
+        self._rpdo_targets: list[int] = []
+        self._tpdo_sources: list[tuple[int, int]] = []
+        node = self.node
+        node.add_write_callback(self._on_write)
+        node.add_read_callback(self._on_read)
+
+    # ------------------------------------------------------------------ wiring
+    def attach(self, network: canopen.Network) -> None:
+        """Put the drive on ``network`` and boot it: boot-up message, PRE-OPERATIONAL."""
+        self._network = network
+        network[self.node_id] = self.node
+        network.subscribe(0, self._on_nmt)
+        self._subscribe_sync()
+        self._boot()
+
+    def _boot(self) -> None:
+        nmt = self.node.nmt
+        nmt.state = "INITIALISING"  # sends the boot-up message
+        nmt.state = "PRE-OPERATIONAL"  # starts the heartbeat producer (0x1017)
+
+    def _subscribe_sync(self) -> None:
+        net = self._network
+        assert net is not None
+        cob = self._raw(Index.COB_ID_SYNC) & 0x7FF
+        net.subscribe(cob, self._on_sync)
+
+    def _raw(self, index: int, subindex: int = 0) -> int:
+        """An integer object of the drive's own dictionary (stored value or EDS default)."""
+        var = self.node.object_dictionary.get_variable(index, subindex)
+        assert var is not None, f"0x{index:04X}sub{subindex} not in the EDS"
+        return int(var.decode_raw(self.node.get_data(index, subindex)))
+
+    # ------------------------------------------------------------------ inspection
+    @property
+    def nmt_state(self) -> str:
+        """The NMT state (canopen's name)."""
+        return str(self.node.nmt.state)
+
+    @property
+    def sync_count(self) -> int:
+        """SYNCs processed since NMT start."""
+        return self._sync_count
+
+    @property
+    def statusword(self) -> int:
+        """The statusword now."""
+        return statusword_of(self.state, internal_limit=bool(self._clamp_history & 1))
+
+    @property
+    def position_counts(self) -> int:
+        """Encoder count sampled at the last period boundary (unbounded)."""
+        return self._position
+
+    @property
+    def torque_nm_now(self) -> float:
+        """The torque playing in the current sub-interval, N·m."""
+        r = self._sync_count % self._n
+        return self._slots[r] if self.state == PowerState.OPERATION_ENABLED else 0.0
+
+    def check_counters(self) -> None:
+        """Raise AssertionError if ``expected == applied + misses`` fails."""
+        c = self.counters
+        assert c.expected == c.applied + c.misses, c
+
+    # ------------------------------------------------------------------ SDO hooks
+    def _on_read(self, *, index: int, subindex: int, od: Any) -> int | None:
+        if index == Index.STATUSWORD:
+            return self.statusword
+        if index == Index.MODES_OF_OPERATION_DISPLAY:
+            return self._mode
+        if index == Index.POSITION_ACTUAL:
+            return wrap_int32(self._position)
+        if index == Index.ERROR_REGISTER:
+            return self._error_register
+        if index == Index.ERROR_CODE:
+            return self._error_code
+        if index == Index.RPDO_MISS_MASK:
+            return self._miss_mask()
+        if index == Index.TORQUE_ACTUAL:
+            return round(self.torque_nm_now * 1e6 / max(self._rated_mnm(), 1))
+        return None
+
+    def _rated_mnm(self) -> int:
+        return self._raw(Index.RATED_TORQUE)
+
+    def _on_write(self, *, index: int, subindex: int, od: Any, data: bytes) -> None:
+        value = od.decode_raw(data)
+        operational = self.nmt_state == _NMT_OPERATIONAL
+        enabled = self.state in (PowerState.OPERATION_ENABLED, PowerState.SWITCHED_ON)
+        if index == Index.CONTROLWORD:
+            self._on_controlword(int(value))
+        elif index == Index.MODES_OF_OPERATION:
+            if value not in (0, MODE_CST):
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            if enabled:
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_WRONG_STATE)
+            self._mode = int(value)
+        elif index == Index.TARGET_TORQUE:
+            self._on_target(int(value))
+        elif index in (Index.CYCLE_PERIOD_US, Index.INTERPOLATION_PERIOD, Index.RPDO1_COMM,
+                       Index.RPDO1_MAP, Index.TPDO1_COMM, Index.TPDO1_MAP, Index.COB_ID_SYNC):
+            if operational:  # communication parameters change only in PRE-OPERATIONAL
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_WRONG_STATE)
+            if index in (Index.RPDO1_MAP, Index.TPDO1_MAP) and subindex > 0 and value:
+                obj = value >> 16
+                if obj not in self.node.object_dictionary:
+                    self.counters.sdo_aborts += 1
+                    raise SdoAbortedError(_ABORT_MAPPING)
+        elif index == Index.MAX_TORQUE:
+            if not 1 <= value <= 0xFFFF:
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+        elif index == Index.RATED_TORQUE:
+            if not value >= 1 or enabled:
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_VALUE_RANGE if value < 1 else _ABORT_WRONG_STATE)
+        elif index == Index.WATCHDOG_CYCLES:
+            if not value >= 1:
+                self.counters.sdo_aborts += 1
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+        elif index == Index.CONSUMER_HEARTBEAT and subindex == 1:
+            host, ms = (int(value) >> 16) & 0x7F, int(value) & 0xFFFF
+            self._set_consumer(host if ms else None, ms * 1e-3)
+
+    def _set_consumer(self, host: int | None, timeout_s: float) -> None:
+        net = self._network
+        old = self._hb_consumer_id
+        if net is not None and old is not None:
+            net.unsubscribe(0x700 + old, self._on_host_heartbeat)
+        self._hb_consumer_id = host
+        self._hb_consumer_s = timeout_s
+        self._hb_last_s = None  # monitoring starts at the first heartbeat (CiA 301)
+        self._hb_reported = False
+        if net is not None and host is not None:
+            net.subscribe(0x700 + host, self._on_host_heartbeat)
+
+    # ------------------------------------------------------------------ state machine
+    def _on_controlword(self, word: int) -> None:
+        prev, self._controlword = self._controlword, word
+        state = self.state
+        S = PowerState
+        if state == S.FAULT:
+            if word & Controlword.FAULT_RESET and not prev & Controlword.FAULT_RESET:
+                self._set_state(S.SWITCH_ON_DISABLED)
+                self._error_code = 0
+                self._error_register = 0
+                self.fault_code = FaultCode.NONE
+                self.counters.consecutive_misses = 0
+                self._emcy(0x0000, 0)  # error reset
+            return
+        if state in (S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
+            return
+        if not word & 0x02:  # disable voltage
+            self._set_state(S.SWITCH_ON_DISABLED)
+        elif not word & 0x04:  # quick stop
+            if state in (S.OPERATION_ENABLED,):
+                self._set_state(S.QUICK_STOP_ACTIVE)
+            elif state != S.QUICK_STOP_ACTIVE:
+                self._set_state(S.SWITCH_ON_DISABLED)
+        elif state == S.QUICK_STOP_ACTIVE:
+            pass  # leaves only by disable voltage (quick stop option: stay, torque off)
+        elif word & 0x0F == 0x06:  # shutdown
+            if state in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
+                self._set_state(S.READY_TO_SWITCH_ON)
+        elif word & 0x0F == 0x07:  # switch on / disable operation
+            if state in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
+                self._set_state(S.SWITCHED_ON)
+        elif word & 0x0F == 0x0F:  # switch on + enable operation
+            if state == S.READY_TO_SWITCH_ON:
+                self._set_state(S.SWITCHED_ON)
+                state = S.SWITCHED_ON
+            if state == S.SWITCHED_ON:
+                if self._mode != MODE_CST or self.nmt_state != _NMT_OPERATIONAL:
+                    return  # refuses: the statusword shows it stayed in SWITCHED ON
+                self._set_state(S.OPERATION_ENABLED)
+
+    def _set_state(self, state: PowerState) -> None:
+        if state == self.state:
+            return
+        was_enabled = self.state == PowerState.OPERATION_ENABLED
+        self.state = state
+        if state == PowerState.OPERATION_ENABLED:
+            # Expect a fresh RPDO before every SYNC from now on; hold starts at zero torque.
+            self._hold = 0
+            self._fresh = False
+            self.counters.consecutive_misses = 0
+            self._last_sync_s = self.clock()
+        elif was_enabled:
+            self._remove_torque()
+
+    def _remove_torque(self) -> None:
+        """Zero the sub-interval playing now and the rest of the period."""
+        r = self._sync_count % self._n
+        for j in range(r, self._n):
+            self._slots[j] = 0.0
+        self._hold = 0
+        self._fresh = False
+
+    def _fault(self, code: FaultCode, emcy_code: int | None = None, detail: int = 0) -> None:
+        if self.state == PowerState.FAULT:
+            return
+        self.counters.faults += 1
+        self.fault_code = code
+        self._error_code = FAULT_EMCY_CODES.get(code, 0x6100) if emcy_code is None else emcy_code
+        self._error_register = error_register_of(code)
+        self._set_state(PowerState.FAULT_REACTION_ACTIVE)  # torque off happens here
+        self._set_state(PowerState.FAULT)
+        self._emcy(self._error_code, self._error_register, bytes([int(code), detail]))
+
+    def _emcy(self, code: int, register: int, data: bytes = b"") -> None:
+        self.counters.emcy += 1
+        self.node.emcy.send(code, register, data.ljust(5, b"\0")[:5])
+
+    def inject_fault(self, code: FaultCode = FaultCode.INJECTED) -> None:
+        """Fault the drive now (torque off from the current sub-interval, EMCY, latched)."""
+        self._fault(code)
+
+    def power_down(self) -> None:
+        """Remove torque now (an exit path): enabled states go to SWITCH ON DISABLED."""
+        if self.state not in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            self._set_state(PowerState.SWITCH_ON_DISABLED)
+        self._remove_torque()
+
+    # ------------------------------------------------------------------ NMT
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        cmd = data[0]
+        nmt = self.node.nmt
+        if cmd == 0x01:  # start: rebuild process data from the OD
+            if not self._start():
+                nmt.state = "PRE-OPERATIONAL"
+                nmt.update_heartbeat()
+        elif cmd in (0x81, 0x82):  # reset node / communication: reboot
+            self.power_down()
+            if cmd == 0x81:
+                self.node.data_store.clear()
+                self._mode = 0
+            self._sync_count = 0
+            self._set_consumer(None, 0.0)
+            self._boot()
+        elif self.state in (PowerState.OPERATION_ENABLED, PowerState.SWITCHED_ON,
+                            PowerState.QUICK_STOP_ACTIVE):
+            # Leaving OPERATIONAL with the power stage on: abort connection, disable voltage.
+            self._set_state(PowerState.SWITCH_ON_DISABLED)
+
+    def _start(self) -> bool:
+        """NMT start: configure cycle, n, limits and PDO maps from the object dictionary."""
+        node = self.node
+        try:
+            cycle_us = self._raw(Index.CYCLE_PERIOD_US)
+            node.rpdo.read(from_od=False)
+            node.tpdo.read(from_od=False)
+            rpdo, tpdo = node.rpdo[1], node.tpdo[1]
+            n = int(tpdo.trans_type)
+            if cycle_us <= 0 or not 1 <= n <= 16 or rpdo.trans_type != 1:
+                raise ValueError("cycle, TPDO type n or RPDO type")
+        except (ValueError, KeyError, SdoAbortedError):
+            self._emcy(0x6100, 0x01, bytes([int(FaultCode.INTERNAL), 2]))
+            return False
+        period_s = cycle_us * 1e-6 * n
+        if self._plant_period_s is None or self._plant_n is None:
+            self._plant_period_s, self._plant_n = period_s, n
+        elif n != self._plant_n or abs(period_s - self._plant_period_s) > 1e-12:
+            if self.plant_factory is None:
+                self._emcy(0x6100, 0x01, bytes([int(FaultCode.INTERNAL), 3]))
+                return False
+            new = self.plant_factory(period_s, n)
+            _carry_state(self.plant, new)
+            self.plant = new
+            self._plant_period_s, self._plant_n = period_s, n
+        self._cycle_s = cycle_us * 1e-6
+        self._n = n
+        self._slots = [0.0] * n
+        self._max_torque = self._raw(Index.MAX_TORQUE)
+        self._nm_per_unit = self._rated_mnm() * 1e-6  # 0x6071 per mille of 0x6076 mN·m -> N·m
+        self._watchdog_cycles = max(1, self._raw(Index.WATCHDOG_CYCLES))
+        self._sync_count = 0
+        self._miss_history = 0
+        self._clamp_history = 0
+        try:
+            rpdo_struct, tpdo_struct = pdo_struct(rpdo), pdo_struct(tpdo)
+        except ValueError:
+            self._emcy(0x8210, 0x11, bytes([int(FaultCode.INTERNAL), 4]))  # PDO not processed
+            return False
+        net = self._network
+        assert net is not None
+        # Process data on the hot path: structs of the mapping just read from the OD.
+        for pdo_map in (rpdo, tpdo):
+            cob = int(pdo_map.cob_id)
+            if cob in net.subscribers and pdo_map.on_message in net.subscribers[cob]:
+                net.unsubscribe(cob, pdo_map.on_message)
+        if self._rpdo_cob is not None and self._rpdo_cob in net.subscribers:
+            net.unsubscribe(self._rpdo_cob, self._on_rpdo)
+        self._rpdo_cob = int(rpdo.cob_id) if rpdo.enabled else None
+        if self._rpdo_cob is not None:
+            net.subscribe(self._rpdo_cob, self._on_rpdo)
+        self._tpdo_cob = int(tpdo.cob_id) if tpdo.enabled else None
+        self._rpdo_unpack = rpdo_struct.unpack
+        self._tpdo_pack = tpdo_struct.pack
+        self._rpdo_targets = [int(var.index) for var in rpdo.map]
+        self._tpdo_sources = [(int(var.index), int(var.subindex)) for var in tpdo.map]
+        self._position = self.plant.encoder_counts()
+        return True
+
+    # ------------------------------------------------------------------ process data
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt._state != 5:
+            self.counters.ignored_rpdos += 1
+            return
+        try:
+            values = self._rpdo_unpack(bytes(data))
+        except Exception:  # struct.error: wrong length
+            self._emcy(0x8210, 0x11, bytes([int(FaultCode.INTERNAL), 5]))  # PDO length error
+            return
+        self.counters.rpdos += 1
+        for index, value in zip(self._rpdo_targets, values, strict=True):
+            if index == Index.TARGET_TORQUE:
+                self._on_target(value)
+            elif index == Index.CONTROLWORD:
+                self._on_controlword(value)
+
+    def _on_target(self, value: int) -> None:
+        if self._fresh:
+            self.counters.overwritten += 1
+        self._target = value
+        self._fresh = True
+
+    def _on_host_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.counters.host_heartbeats += 1
+        self._hb_last_s = self.clock()
+        self._hb_reported = False
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt._state != 5:
+            return
+        now = self.clock()
+        c = self.counters
+        c.syncs += 1
+        enabled = self.state == PowerState.OPERATION_ENABLED
+        last = self._last_sync_s
+        if enabled and last is not None and now - last > 1.5 * self._cycle_s:
+            c.late_syncs += 1
+        self.tick(now)  # heartbeat consumer and SYNC loss, before the latch
+        enabled = self.state == PowerState.OPERATION_ENABLED
+        self._last_sync_s = now
+        self._sync_count += 1
+        n = self._n
+        r = self._sync_count % n
+        missed = clamped = False
+        torque_nm = 0.0
+        if enabled:
+            c.expected += 1
+            if self._fresh:
+                value = self._target
+                self._fresh = False
+                c.applied += 1
+                c.consecutive_misses = 0
+            else:
+                value = self._hold
+                missed = True
+                c.misses += 1
+                c.consecutive_misses += 1
+                c.max_consecutive_misses = max(c.max_consecutive_misses, c.consecutive_misses)
+            limit = self._max_torque
+            if value > limit:
+                value, clamped = limit, True
+            elif value < -limit:
+                value, clamped = -limit, True
+            if clamped:
+                c.clamped += 1
+            self._hold = value
+            torque_nm = value * self._nm_per_unit
+        self._miss_history = ((self._miss_history << 1) | missed) & 0xFFFF
+        self._clamp_history = ((self._clamp_history << 1) | clamped) & 0xFFFF
+        if r == 0:
+            self._advance_plant()
+            self._slots = [0.0] * n
+        self._slots[r] = torque_nm
+        if enabled and missed and c.consecutive_misses >= self._watchdog_cycles:
+            self._fault(FaultCode.WATCHDOG)
+        if r == 0:
+            self._send_tpdo()
+
+    def _advance_plant(self) -> None:
+        """Play the last period's n latched torques on the motor and sample the encoder."""
+        plant = self.plant
+        plant.advance(self._slots)
+        self._periods += 1
+        self._plant_time_s = self._periods * self._n * self._cycle_s
+        counts = plant.encoder_counts()
+        faults = self.faults
+        if faults is not None:
+            counts += faults.encoder_glitch(self._periods)
+            if faults.drive_fault_due(self._plant_time_s):
+                self._fault(FaultCode.INJECTED)
+        self._position = counts
+
+    def _miss_mask(self) -> int:
+        return self._miss_history & ((1 << self._n) - 1)
+
+    def _send_tpdo(self) -> None:
+        cob = self._tpdo_cob
+        net = self._network
+        if cob is None or net is None:
+            return
+        sw = statusword_of(self.state, internal_limit=bool(self._clamp_history
+                                                            & ((1 << self._n) - 1)))
+        values: list[int] = []
+        for index, subindex in self._tpdo_sources:
+            if index == Index.STATUSWORD:
+                values.append(sw)
+            elif index == Index.POSITION_ACTUAL:
+                values.append(wrap_int32(self._position))
+            elif index == Index.RPDO_MISS_MASK:
+                values.append(self._miss_mask())
+            else:
+                got = self._on_read(index=index, subindex=subindex, od=None)
+                values.append(int(got) if got is not None else self._raw(index, subindex))
+        net.send_message(cob, self._tpdo_pack(*values))
+        self.counters.tpdos += 1
+
+    # ------------------------------------------------------------------ time
+    def tick(self, now: float | None = None) -> None:
+        """Check the time-based watchdogs (SYNC loss, heartbeat consumer) at drive time ``now``."""
+        if now is None:
+            now = self.clock()
+        hb = self._hb_last_s
+        if (
+            self._hb_consumer_id is not None
+            and hb is not None
+            and now - hb > self._hb_consumer_s + 1e-9
+            and not self._hb_reported
+        ):
+            self._hb_reported = True
+            if self.state in (PowerState.OPERATION_ENABLED, PowerState.SWITCHED_ON):
+                self._fault(FaultCode.HOST_HEARTBEAT_LOST)
+            else:
+                self._emcy(0x8130, 0x11, bytes([int(FaultCode.HOST_HEARTBEAT_LOST)]))
+        last = self._last_sync_s
+        if (
+            self.state == PowerState.OPERATION_ENABLED
+            and last is not None
+            and now - last > self._watchdog_cycles * self._cycle_s + 1e-9
+        ):
+            self._fault(FaultCode.WATCHDOG, SYNC_LOSS_EMCY, detail=1)
+
+    def next_deadline(self) -> float | None:
+        """The drive time at which :meth:`tick` may next act (None: nothing armed)."""
+        out: list[float] = []
+        if self._hb_consumer_id is not None and self._hb_last_s is not None \
+                and not self._hb_reported:
+            out.append(self._hb_last_s + self._hb_consumer_s + 2e-9)
+        if self.state == PowerState.OPERATION_ENABLED and self._last_sync_s is not None:
+            out.append(self._last_sync_s + self._watchdog_cycles * self._cycle_s + 2e-9)
+        return min(out) if out else None
+
+
+def unpack_emcy(data: bytes) -> tuple[int, int, bytes]:
+    """(error code, error register, vendor bytes) of an EMCY payload (for tests and tools)."""
+    code, reg = struct.unpack_from("<HB", data)
+    return code, reg, bytes(data[3:8])
+

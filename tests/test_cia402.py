@@ -1,0 +1,438 @@
+"""The CiA 402 drive protocol in lockstep: canopen host driver against the emulated drive.
+
+Golden bytes of one bring-up (NMT, SDO configuration, PDO mapping), of SYNC, RPDO and TPDO;
+the power state machine; playout timing against the exact n-delay model (Mizuno 2007 eq. (6)
+with the B_j of eq. (8)) with d = 2; the watchdogs (RPDO loss, SYNC loss, heartbeat consumer);
+miss handling; EMCY faults; torque off on every exit. See drivers/CIA402.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import can
+import numpy as np
+import pytest
+
+from drivers.cia402.client import Cia402Client, Cia402Fault
+from drivers.cia402.objects import (
+    Controlword,
+    Index,
+    PowerState,
+    interpolation_period,
+    power_state,
+    statusword_of,
+)
+from drivers.errors import DriveRefused, FieldRangeError
+from drivers.protocol import FaultCode, FeedbackFlags
+from drivers.units import COUNTS_PER_REV
+from firmware_sim.cia402 import Cia402Drive
+from firmware_sim.cia402_lockstep import Cia402Lockstep
+from firmware_sim.faults import FaultConfig, FaultInjector
+from firmware_sim.motor import DMB1045, MotorPlant
+from hil.design.ndelay import NDelayModel, ndelay_model
+
+J_KGM2 = DMB1045.inertia_kgm2
+
+
+class Recorder(can.Listener):
+    """Every frame on the lockstep channel as (time, id, bytes)."""
+
+    def __init__(self) -> None:
+        self.frames: list[tuple[float, int, bytes]] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+
+    def text(self, start: int = 0) -> list[str]:
+        return [f"{i:03X} {d.hex()}" for _, i, d in self.frames[start:]]
+
+
+@dataclass
+class Rig:
+    link: Cia402Lockstep
+    drive: Cia402Drive
+    client: Cia402Client
+    rec: Recorder
+
+
+def make_rig(n: int = 2, period_s: float = 0.002, *, friction: bool = False,
+             faults: FaultConfig | None = None) -> Rig:
+    def make(clock: object) -> Cia402Drive:
+        plant = MotorPlant(DMB1045, period_s=period_s, n=n, friction=friction,
+                           current_lag=friction)
+        inj = FaultInjector(faults) if faults is not None else None
+        return Cia402Drive(1, plant, clock=clock, period_s=period_s, n=n,  # type: ignore[arg-type]
+                           faults=inj)
+
+    rec = Recorder()
+    link = Cia402Lockstep(make, listeners=[rec])
+    return Rig(link, link.drive, link.client(), rec)
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    r = make_rig()
+    yield r
+    r.link.close()
+
+
+def enabled_rig(n: int = 2, watchdog_periods: int = 5, **kw: object) -> Rig:
+    r = make_rig(n, **kw)  # type: ignore[arg-type]
+    r.client.prepare(0.002, n, 30.0, watchdog_periods)
+    return r
+
+
+# ---------------------------------------------------------------------------- golden bytes
+
+# The whole bring-up of `prepare(0.002, 2, 30.0, 5)` on node 1 (heartbeats 0x701/0x77F left
+# out: they come on their own schedule), one "request response" pair per line, id:data hex.
+# CiA 301 SDO: 0x2F/0x2B/0x23 = expedited download of 1/2/4 bytes, 0x60 its response;
+# 0x40 = upload request, 0x4F/0x4B/0x43 = upload response of 1/2/4 bytes. In order: statusword
+# read (a latched fault?), NMT enter pre-operational (80 01), 0x6060 = 10 (CST), 0x1006 =
+# 1000 µs (T/n), 0x60C2 = 100 × 10^-5 s, 0x6076 read (1000 mN·m: kept), 0x6072 = 30000 per
+# mille (30 N·m), 0x2000 = 10 cycles (5 periods × n), 0x1017 = 100 ms, 0x1016.1 = host 0x7F
+# 350 ms; canopen's PdoMap.read of RPDO1/TPDO1, then PdoMap.save (invalidate COB-ID with bit
+# 31, transmission type 1 / n = 2, clear the count, map 0x60710010 / 0x60410010 0x60640020
+# 0x20010010, set the count, validate); the read-back of every value and both mappings; NMT
+# start (01 01); controlword 0x06, 0x07, 0x0F each followed by a statusword read (0x0240
+# switch on disabled, 0x0221 ready, 0x0233 switched on, 0x1237 operation enabled).
+GOLDEN_BRING_UP = [
+    "601:4041600000000000 581:4b41600040020000",
+    "000:8001",
+    "601:2f6060000a000000 581:6060600000000000",
+    "601:23061000e8030000 581:6006100000000000",
+    "601:2fc2600164000000 581:60c2600100000000",
+    "601:2fc26002fb000000 581:60c2600200000000",
+    "601:4076600000000000 581:43766000e8030000",
+    "601:2b72600030750000 581:6072600000000000",
+    "601:2b0020000a000000 581:6000200000000000",
+    "601:2b17100064000000 581:6017100000000000",
+    "601:231610015e017f00 581:6016100100000000",
+    "601:4000140100000000 581:4300140101020000",
+    "601:4000140200000000 581:4f00140201000000",
+    "601:4000160000000000 581:4f00160001000000",
+    "601:4000160100000000 581:4300160110007160",
+    "601:4000180100000000 581:4300180181010000",
+    "601:4000180200000000 581:4f00180201000000",
+    "601:40001a0000000000 581:4f001a0003000000",
+    "601:40001a0100000000 581:43001a0110004160",
+    "601:40001a0200000000 581:43001a0220006460",
+    "601:40001a0300000000 581:43001a0310000120",
+    "601:2300140101020080 581:6000140100000000",
+    "601:2f00140201000000 581:6000140200000000",
+    "601:2f00160000000000 581:6000160000000000",
+    "601:2300160110007160 581:6000160100000000",
+    "601:2f00160001000000 581:6000160000000000",
+    "601:2300140101020000 581:6000140100000000",
+    "601:2300180181010080 581:6000180100000000",
+    "601:2f00180202000000 581:6000180200000000",
+    "601:2f001a0000000000 581:60001a0000000000",
+    "601:23001a0110004160 581:60001a0100000000",
+    "601:23001a0220006460 581:60001a0200000000",
+    "601:23001a0310000120 581:60001a0300000000",
+    "601:2f001a0003000000 581:60001a0000000000",
+    "601:2300180181010000 581:6000180100000000",
+    "601:4060600000000000 581:4f6060000a000000",
+    "601:4006100000000000 581:43061000e8030000",
+    "601:40c2600100000000 581:4fc2600164000000",
+    "601:40c2600200000000 581:4fc26002fb000000",
+    "601:4072600000000000 581:4b72600030750000",
+    "601:4000200000000000 581:4b0020000a000000",
+    "601:4017100000000000 581:4b17100064000000",
+    "601:4016100100000000 581:431610015e017f00",
+    "601:4000140100000000 581:4300140101020000",
+    "601:4000140200000000 581:4f00140201000000",
+    "601:4000160000000000 581:4f00160001000000",
+    "601:4000160100000000 581:4300160110007160",
+    "601:4000180100000000 581:4300180181010000",
+    "601:4000180200000000 581:4f00180202000000",
+    "601:40001a0000000000 581:4f001a0003000000",
+    "601:40001a0100000000 581:43001a0110004160",
+    "601:40001a0200000000 581:43001a0220006460",
+    "601:40001a0300000000 581:43001a0310000120",
+    "000:0101",
+    "601:4041600000000000 581:4b41600040020000",
+    "601:2b40600006000000 581:6040600000000000",
+    "601:4041600000000000 581:4b41600021020000",
+    "601:2b40600007000000 581:6040600000000000",
+    "601:4041600000000000 581:4b41600033020000",
+    "601:2b4060000f000000 581:6040600000000000",
+    "601:4041600000000000 581:4b41600037120000",
+]
+
+
+def test_golden_bytes_of_bring_up_sync_rpdo_tpdo(rig: Rig) -> None:
+    rec = rig.rec
+    assert rec.text() == ["701 00"]  # boot-up (the heartbeat follows on simulated time)
+    start = len(rec.frames)
+    rig.client.prepare(0.002, 2, 30.0, 5)
+    got = [f.replace(" ", ":") for f in rec.text(start) if not f.startswith(("701", "77f"))]
+    assert got == " ".join(GOLDEN_BRING_UP).split()
+    # One period: RPDO (u_2 of the last answer), SYNC, RPDO (u_1 of this answer), SYNC, TPDO.
+    cl = rig.client
+    fb = cl.recv_feedback(0.1)
+    cl.send_setpoint(fb.seq, [0.5, -0.25])
+    fb = cl.recv_feedback(0.1)
+    mark = len(rec.frames)
+    cl.send_setpoint(fb.seq, [1.0, -32.768])
+    fb = cl.recv_feedback(0.1)
+    period = [f for f in rec.text(mark) if not f.startswith(("701", "77f"))]
+    pos = rig.drive.position_counts
+    assert pos > 0
+    assert period == [
+        "201 06ff",  # RPDO1: 0x6071 = -250 per mille = -0.25 N·m (u_2 of the last answer)
+        "080 ",  # SYNC: no counter byte
+        "201 e803",  # u_1 = 1.0 N·m of this answer
+        "080 ",
+        "181 3712" + pos.to_bytes(4, "little", signed=True).hex() + "0000",  # TPDO1
+    ]
+    # the next period starts with u_2 = -32.768 N·m: int16 min, which the drive clamps
+    mark = len(rec.frames)
+    cl.send_setpoint(fb.seq, [0.0, 0.0])
+    cl.recv_feedback(0.1)
+    assert rec.text(mark)[0] == "201 0080"
+    assert rig.drive.counters.clamped == 1
+    assert cl.counters.torque_saturations == 0  # -32.768 N·m is exactly int16 min
+
+
+def test_statusword_coding_round_trips() -> None:
+    for state in PowerState:
+        for limit in (False, True):
+            assert power_state(statusword_of(state, internal_limit=limit)) == state
+    assert statusword_of(PowerState.OPERATION_ENABLED) == 0x1237
+    assert interpolation_period(1000) == (100, -5)
+    assert interpolation_period(700) == (70, -5)
+    with pytest.raises(ValueError):
+        interpolation_period(667)
+
+
+# ---------------------------------------------------------------------------- state machine
+
+
+def test_state_machine_transitions_and_refusals(rig: Rig) -> None:
+    cl, drive = rig.client, rig.drive
+    assert cl.read_statusword() == PowerState.SWITCH_ON_DISABLED
+    cl.configure(0.002, 2, 10.0, 5)
+    # enable operation needs NMT OPERATIONAL: in PRE-OPERATIONAL it stays SWITCHED ON
+    for word, want in ((Controlword.SHUTDOWN, PowerState.READY_TO_SWITCH_ON),
+                       (Controlword.SWITCH_ON, PowerState.SWITCHED_ON),
+                       (Controlword.ENABLE_OPERATION, PowerState.SWITCHED_ON)):
+        assert cl._controlword(word) == want
+    assert cl._controlword(Controlword.DISABLE_VOLTAGE) == PowerState.SWITCH_ON_DISABLED
+    cl.enable()
+    assert drive.state == PowerState.OPERATION_ENABLED
+    # communication parameters change only in PRE-OPERATIONAL; mode not while enabled
+    with pytest.raises(DriveRefused, match="0x1006") as err:
+        cl._sdo_write(Index.CYCLE_PERIOD_US, None, 500)
+    assert err.value.result_code == 0x08000022
+    with pytest.raises(DriveRefused, match="0x6060"):
+        cl._sdo_write(Index.MODES_OF_OPERATION, None, 8)
+    assert cl.quick_stop() == PowerState.QUICK_STOP_ACTIVE
+    assert drive.torque_nm_now == 0.0
+    assert cl._controlword(Controlword.ENABLE_OPERATION) == PowerState.QUICK_STOP_ACTIVE
+    assert cl._controlword(Controlword.DISABLE_VOLTAGE) == PowerState.SWITCH_ON_DISABLED
+    # fault reset outside FAULT changes nothing
+    assert cl._controlword(Controlword.FAULT_RESET) == PowerState.SWITCH_ON_DISABLED
+
+
+def test_bad_configuration_is_refused_before_anything_is_sent(rig: Rig) -> None:
+    start = len(rig.rec.frames)
+    with pytest.raises(FieldRangeError, match="period_s"):
+        rig.client.configure(0.002, 3, 30.0, 5)  # 666.67 µs is no whole µs
+    with pytest.raises(FieldRangeError, match="n"):
+        rig.client.configure(0.0034, 17, 30.0, 5)
+    with pytest.raises(FieldRangeError, match="torque_limit_nm"):
+        rig.client.configure(0.002, 2, 0.0, 5)
+    assert [f for f in rig.rec.text(start) if not f.startswith("701")] == []
+
+
+# ---------------------------------------------------------------------------- playout timing
+
+
+@pytest.mark.parametrize(("n", "period_s"), [(2, 0.002), (3, 0.0021), (1, 0.001)])
+def test_playout_equals_exact_ndelay_model_with_d_2(n: int, period_s: float) -> None:
+    """Encoder trajectory == Mizuno eq. (6), d = 2, to one count (mN·m and count quantisation).
+
+    SYNC c = q·n + r latches u_{r+1} of the answer to TPDO q-1, so the answer to Feedback i
+    plays over [(i+1)T, (i+2)T) with u_j on the j-th T/n: exactly the hil protocol's timing.
+    """
+    r = make_rig(n, period_s)
+    cl = r.client
+    cl.prepare(period_s, n, 30.0, 5)
+    rng = np.random.default_rng(402 + n)
+    fb = cl.recv_feedback(0.1)
+    start = cl.position_counts
+    assert start is not None
+    sent: list[list[int]] = []
+    counts = [0]
+    for _ in range(200):
+        u = [int(v) for v in rng.integers(-3000, 3001, size=n)]
+        assert cl.send_setpoint(fb.seq, [v * 1e-3 for v in u]) == tuple(u)
+        sent.append(u)
+        fb = cl.recv_feedback(0.1)
+        assert not fb.flags & FeedbackFlags.MISSED
+        counts.append(cl.position_counts - start)  # type: ignore[operator]
+    m1 = ndelay_model([1.0 / J_KGM2], [1.0, 0.0, 0.0], period_s, n)
+    model = NDelayModel(m1.a, m1.b, 2, period_s, n)
+    y = model.simulate(np.array([*sent, [0] * n], dtype=np.float64) * 1e-3)
+    expected = np.floor(y * COUNTS_PER_REV / (2 * math.pi)).astype(np.int64)
+    got = np.array(counts, dtype=np.int64)
+    assert np.max(np.abs(got)) > 1000
+    assert np.max(np.abs(got - expected)) <= 1
+    assert np.mean(got == expected) > 0.95
+    d = r.drive.counters
+    assert (d.misses, d.expected) == (0, d.applied)
+    r.link.close()
+
+
+def test_each_sync_latches_the_rpdo_sent_before_it() -> None:
+    """The drive's latched torque per sub-interval is the RPDO of the window before its SYNC."""
+    r = enabled_rig(2)
+    cl, drive = r.client, r.drive
+    fb = cl.recv_feedback(0.1)
+    cl.send_setpoint(fb.seq, [1.0, 2.0])
+    fb = cl.recv_feedback(0.1)
+    played: list[float] = []
+    cl.send_setpoint(fb.seq, [3.0, 4.0])
+    # slot by slot: u_2 = 2.0 of the previous answer, then u_1 = 3.0 of this one
+    for _ in range(2):
+        c = cl._syncs + 1
+        cl._send_rpdo(cl._slot(c))  # type: ignore[arg-type]
+        r.link.sleep_until(cl._t0 + c * cl._cycle_s)
+        cl._send_sync()
+        cl._syncs = c
+        played.append(drive.torque_nm_now)
+    assert played == [2.0, 3.0]
+    r.link.close()
+
+
+# ---------------------------------------------------------------------------- misses, watchdog
+
+
+def test_withheld_answer_is_a_miss_the_drive_holds_and_reports() -> None:
+    r = enabled_rig(2, watchdog_periods=3)
+    cl, drive = r.client, r.drive
+    fb = cl.recv_feedback(0.1)
+    cl.send_setpoint(fb.seq, [0.5, 0.75])
+    fb = cl.recv_feedback(0.1)
+    assert not fb.flags & FeedbackFlags.MISSED
+    fb = cl.recv_feedback(0.1)  # nothing answered the last Feedback: nothing sent for it
+    assert fb.flags & FeedbackFlags.MISSED and fb.consecutive_misses == 1
+    assert cl.last_miss_mask == 0b1  # the latch at this boundary held u_2 = 0.75
+    assert drive.torque_nm_now == 0.75
+    fb = cl.recv_feedback(0.1)
+    assert fb.flags & FeedbackFlags.MISSED and fb.consecutive_misses == 2
+    assert cl.last_miss_mask == 0b11
+    assert drive.counters.misses == 3 and drive.counters.consecutive_misses == 3
+    with pytest.raises(Cia402Fault) as err:  # 3 periods × n = 6 cycles: watchdog
+        for _ in range(3):
+            cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.WATCHDOG and err.value.emcy_code == 0x8250
+    assert drive.state == PowerState.FAULT and drive.torque_nm_now == 0.0
+    drive.check_counters()
+    r.link.close()
+
+
+def test_lost_rpdos_trip_the_watchdog_with_emcy() -> None:
+    r = enabled_rig(2, watchdog_periods=2)
+    cl = r.client
+    r.link.drop = lambda msg, t: msg.arbitration_id == 0x201
+    fb = cl.recv_feedback(0.1)
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(4):
+            cl.send_setpoint(fb.seq, [1.0, 1.0])
+            fb = cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.WATCHDOG
+    assert r.drive.counters.max_consecutive_misses == 4  # 2 periods × n = 2
+    emcy = [d for _, i, d in r.rec.frames if i == 0x81]
+    assert emcy[-1] == bytes([0x50, 0x82, 0x11, int(FaultCode.WATCHDOG), 0, 0, 0, 0])
+    r.link.close()
+
+
+def test_sync_loss_removes_torque() -> None:
+    r = enabled_rig(2, watchdog_periods=2)
+    cl, drive = r.client, r.drive
+    fb = cl.recv_feedback(0.1)
+    cl.send_setpoint(fb.seq, [1.0, 1.0])
+    cl.recv_feedback(0.1)
+    assert drive.state == PowerState.OPERATION_ENABLED
+    r.link.advance(4 * 0.001)  # 4 cycles: exactly the limit, still fine
+    assert drive.state == PowerState.OPERATION_ENABLED
+    r.link.advance(1e-4)
+    assert drive.state == PowerState.FAULT and drive.fault_code == FaultCode.WATCHDOG
+    assert drive.torque_nm_now == 0.0
+    emcy = [d for _, i, d in r.rec.frames if i == 0x81]
+    assert emcy[-1][:5] == bytes([0x00, 0x81, 0x11, int(FaultCode.WATCHDOG), 1])
+    r.link.close()
+
+
+def test_host_heartbeat_loss_faults_the_enabled_drive() -> None:
+    r = enabled_rig(2, watchdog_periods=50)
+    cl, drive = r.client, r.drive
+    fb = cl.recv_feedback(0.1)
+    for _ in range(200):  # 0.4 s with the host heartbeat on: no fault
+        cl.send_setpoint(fb.seq, [0.0, 0.0])
+        fb = cl.recv_feedback(0.1)
+    assert drive.counters.host_heartbeats >= 4
+    cl.close()  # stops the host's heartbeat producer
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(400):
+            cl.send_setpoint(fb.seq, [0.0, 0.0])
+            fb = cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.HOST_HEARTBEAT_LOST
+    assert err.value.emcy_code == 0x8130
+    assert drive.torque_nm_now == 0.0
+    r.link.close()
+
+
+# ---------------------------------------------------------------------------- faults, EMCY
+
+
+def test_injected_fault_emcy_reset_and_reenable() -> None:
+    r = enabled_rig(2, faults=FaultConfig(fault_at_s=0.05))
+    cl, drive = r.client, r.drive
+    fb = cl.recv_feedback(0.1)
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(100):
+            cl.send_setpoint(fb.seq, [0.2, 0.2])
+            fb = cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.INJECTED and err.value.emcy_code == 0xFF00
+    assert err.value.error_register == 0x81
+    assert drive.state == PowerState.FAULT and drive.torque_nm_now == 0.0
+    with pytest.raises(Cia402Fault, match="latched FAULT"):
+        cl.prepare(0.002, 2, 30.0, 5)
+    cl.prepare(0.002, 2, 30.0, 5, reset_fault=True)
+    emcy = [d for _, i, d in r.rec.frames if i == 0x81]
+    assert emcy[-1][:3] == b"\0\0\0"  # error reset
+    assert drive.state == PowerState.OPERATION_ENABLED
+    fb = cl.recv_feedback(0.1)
+    assert fb.flags & FeedbackFlags.ENABLED
+    r.link.close()
+
+
+# ---------------------------------------------------------------------------- torque off
+
+
+def test_torque_off_on_exit_and_on_a_dead_bus() -> None:
+    r = enabled_rig(2)
+    cl, drive = r.client, r.drive
+    with pytest.raises(RuntimeError), cl:
+        fb = cl.recv_feedback(0.1)
+        cl.send_setpoint(fb.seq, [1.0, 1.0])
+        cl.recv_feedback(0.1)
+        raise RuntimeError("the law blew up")
+    assert drive.state == PowerState.READY_TO_SWITCH_ON and drive.torque_nm_now == 0.0
+    # a drive that no longer answers SDO: torque_off returns False, never raises, and falls
+    # back to NMT pre-operational
+    r.link.drop = lambda msg, t: msg.arbitration_id == 0x601
+    assert cl.torque_off(timeout_s=0.01, attempts=1) is False
+    assert rig_frames_end_with_nmt(r)
+    r.link.close()
+
+
+def rig_frames_end_with_nmt(r: Rig) -> bool:
+    ids = [i for _, i, _ in r.rec.frames if i not in (0x701, 0x77F)]
+    return ids[-1] == 0x000
