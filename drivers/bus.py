@@ -18,6 +18,7 @@ Every failure is a :class:`drivers.errors.BusError` naming the interface and cha
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
 from typing import Any
 
@@ -35,6 +36,36 @@ __all__ = [
 
 SOCKETCAND_PROBE_TIMEOUT_S = 2.0
 """How long ``open_bus`` waits for a socketcand server's TCP port before giving up."""
+
+
+class SocketcandPartialReadFilter(logging.Filter):
+    """Drops python-can's "Got incomplete message => waiting for more data" warning.
+
+    python-can's socketcand client (``can/interfaces/socketcand/socketcand.py``, 4.x) reads the
+    TCP stream 1024 bytes at a time and logs that WARNING whenever a read ends inside a frame.
+    TCP is a byte stream, so that is normal whenever more than one read's worth is queued (a
+    burst, or a host that woke up late) or the server's send was split; the client keeps the
+    partial frame and completes it on the next read, and no frame is lost. Only that record is
+    dropped: "Incomplete message exceeds 200 chars => Discarding" (a real loss) still shows.
+    """
+
+    PREFIX = "Got incomplete message"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.dropped = 0  #: records dropped so far
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.getMessage().startswith(self.PREFIX):
+            self.dropped += 1
+            return False
+        return True
+
+
+#: Installed once on python-can's socketcand logger when this module is imported.
+SOCKETCAND_PARTIAL_READ_FILTER = SocketcandPartialReadFilter()
+logging.getLogger("can.interfaces.socketcand.socketcand").addFilter(
+    SOCKETCAND_PARTIAL_READ_FILTER)
 
 
 def resolve_bus_config(

@@ -607,10 +607,11 @@ def test_headless_chromium_renders_the_demo_blueprint(
     assert blueprint_problems(rgb), "the check passed without the blueprint"
 
 
-def test_demo_exits_with_code_0_on_sigint_and_stops_its_server(demo: DemoServer) -> None:
+def test_demo_exits_130_on_sigint_and_stops_its_server(demo: DemoServer) -> None:
+    """Ctrl-C while serving the finished run: exit code 130, as the README says for Ctrl-C."""
     assert demo.process.poll() is None, "the demo should still be serving the finished run"
     demo.process.send_signal(signal.SIGINT)
-    assert demo.process.wait(timeout=EXIT_BOUND_S) == 0
+    assert demo.process.wait(timeout=EXIT_BOUND_S) == 130
     if sys.platform.startswith("linux"):
         for port in (demo.grpc_port, demo.web_port):
             assert _listening_addresses(port) == set(), f"port {port} still listens"

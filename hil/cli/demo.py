@@ -6,8 +6,9 @@ import argparse
 from typing import Any
 
 from drivers.bus import close_bus
-from hil.cli import EXIT_INTERRUPTED
+from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
+from hil.cli._view import view_hint
 from hil.cli.run import add_telemetry_options, serve_until_interrupted, telemetry_sink
 from hil.demo import demo_config, emulator_process
 from hil.rt import StopFlag
@@ -63,8 +64,9 @@ def _main(args: argparse.Namespace) -> int:
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
     print_outcome(outcome, as_json=args.json, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
-        print(f"open it with: rerun {outcome.telemetry}")
+        print(view_hint(str(outcome.telemetry)))
     code = exit_code(outcome)
     if code != EXIT_INTERRUPTED:
-        serve_until_interrupted(args, sink)
+        if serve_until_interrupted(args, sink) is not None and code == EXIT_OK:
+            code = EXIT_INTERRUPTED  # Ctrl-C / SIGTERM ended the serving: 130 (README)
     return code

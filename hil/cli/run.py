@@ -15,7 +15,7 @@ from typing import Any
 
 from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
-from hil.cli import EXIT_INTERRUPTED
+from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
 from hil.config import RunConfig, load_config
 from hil.errors import ConfigError
@@ -53,21 +53,23 @@ def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     return sink
 
 
-def serve_until_interrupted(args: argparse.Namespace, sink: Any) -> None:
+def serve_until_interrupted(args: argparse.Namespace, sink: Any) -> int | None:
     """With ``--serve-web``, keep the web viewer up after the run until Ctrl-C / SIGTERM.
 
     The viewer server lives in a child ``rerun`` process that ends with this one, so leaving
-    at once would take the finished run away from the browser.
+    at once would take the finished run away from the browser. Returns the signal that ended
+    the serving (None when there was nothing to serve).
     """
     from hil.telemetry import web_viewer_url
 
     url = web_viewer_url(sink) if args.serve_web else None
     if url is None:
-        return
+        return None
     print(f"web viewer still serving the run at {url}; press Ctrl-C to stop", flush=True)
     with StopFlag() as stop:
         while not stop.is_set:
             time.sleep(0.2)
+    return stop.signal_number
 
 
 def register(subparsers: Any) -> None:
@@ -140,5 +142,6 @@ def _main(args: argparse.Namespace) -> int:
         print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
     code = exit_code(outcome)
     if code != EXIT_INTERRUPTED:  # a Ctrl-C during the run means the user wants out
-        serve_until_interrupted(args, sink)
+        if serve_until_interrupted(args, sink) is not None and code == EXIT_OK:
+            code = EXIT_INTERRUPTED  # stopped by Ctrl-C / SIGTERM: 130, as the README says
     return code
