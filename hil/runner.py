@@ -27,10 +27,11 @@ import itertools
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import can
 
+from drivers.cia402.client import Cia402Client
 from drivers.client import DriveClient
 from drivers.errors import DriveFault
 from drivers.protocol import DriveState
@@ -42,6 +43,7 @@ from hil.controller import Controller
 from hil.errors import ConfigError
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
+from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
 from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
 
 __all__ = ["RunOutcome", "build_firmware", "execute", "lockstep_drive", "prepare_drive"]
@@ -57,7 +59,9 @@ class RunOutcome:
     client_counters: dict[str, int]
 
 
-def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = False) -> None:
+def prepare_drive(
+    client: DriveClient | Cia402Client, cfg: RunConfig, *, reset_fault: bool = False
+) -> None:
     """Heartbeat, state check, configure and enable (steps 1-3 of the module docstring).
 
     Raises
@@ -69,6 +73,9 @@ def prepare_drive(client: DriveClient, cfg: RunConfig, *, reset_fault: bool = Fa
     DriveRefused
         The drive refused the configuration, or its heartbeat does not show it afterwards.
     """
+    if isinstance(client, Cia402Client):  # drivers/CIA402.md, "Bring-up"
+        prepare_cia402(client, cfg, reset_fault=reset_fault)
+        return
     timeout_s = cfg.drive.heartbeat_timeout_s
     hb = client.wait_heartbeat(timeout_s)
     if hb.state == DriveState.FAULT:
@@ -159,7 +166,7 @@ def execute(
         torque_limit_nm=cfg.drive.torque_limit_nm,
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
-        simulated_time=isinstance(bus, LockstepHostBus),
+        simulated_time=isinstance(bus, LockstepHostBus) or getattr(bus, "simulated", False),
         busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
         history_periods=history_periods,
     )
@@ -174,11 +181,11 @@ def execute(
             period_s=cfg.control.period_s,
             config=cfg.to_dict(),
         )
-    client = DriveClient(bus, node_id=cfg.bus.node_id)
+    client = open_client(cfg, bus)  # hil.protocols: DriveClient or Cia402Client
     result: RunResult | None = None
     rows = 0
     try:
-        loop = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop)
+        loop = ControlLoop(cast(DriveClient, client), ctrl, options, telemetry=telemetry, stop=stop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
         with gc_frozen(cfg.timing.gc_freeze):
             prepare_drive(client, cfg, reset_fault=reset_fault)
@@ -225,6 +232,10 @@ def lockstep_drive(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[can.
     the emulator, so a :class:`DriveClient` runs the whole protocol in one thread,
     deterministically and as fast as the host computes.
     """
+    if protocol_of(cfg) == "cia402":
+        with cia402_lockstep(cfg, faults=faults) as pair:
+            yield pair
+        return
     firmware = build_firmware(cfg, faults=faults)
     channel = f"hil-lockstep-{os.getpid()}-{next(_channels)}"
     emulator = Emulator.on_virtual(channel, firmware)

@@ -49,7 +49,13 @@ from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout, Fie
 from drivers.protocol import DriveState, FaultCode, Feedback, FeedbackFlags
 from drivers.units import INT16_MAX, INT16_MIN, RAD_PER_COUNT, Unwrapper
 
-__all__ = ["DEFAULT_HOST_NODE_ID", "Cia402Client", "Cia402Counters", "Cia402Fault"]
+__all__ = [
+    "DEFAULT_HOST_NODE_ID",
+    "Cia402Client",
+    "Cia402Counters",
+    "Cia402Fault",
+    "open_client",
+]
 
 DEFAULT_HOST_NODE_ID = 0x7F
 """Node id of the host's heartbeat (the drive's heartbeat consumer watches 0x700 + this)."""
@@ -184,6 +190,9 @@ class Cia402Client:
         self._first_period = 0
         self._last_answered = -1
         self._held_run = 0
+        self._awaiting = False
+        self._seen = 0
+        self._notifier_owned = False
         self.last_feedback: Feedback | None = None
         self.last_miss_mask = 0
 
@@ -266,8 +275,16 @@ class Cia402Client:
         self.torque_off()
 
     def close(self) -> None:
-        """Stop the host heartbeat and leave the network (the bus stays the caller's)."""
+        """Stop the host heartbeat (and canopen's notifier if :func:`open_client` started it).
+
+        The bus stays the caller's: it is not shut down.
+        """
         self._host.nmt.stop_heartbeat()
+        notifier = self.network.notifier
+        if self._notifier_owned and notifier is not None:
+            notifier.stop(1.0)
+            self.network.notifier = None
+            self._notifier_owned = False
 
     # ------------------------------------------------------------------ callbacks
     def _on_emcy(self, entry: EmcyError) -> None:
@@ -538,6 +555,7 @@ class Cia402Client:
         self._first_period = 1 << 62  # zero torque until the first TPDO's answer
         self._held_run = 0
         self._last_answered = -1
+        self._awaiting = False
         self._unwrapper.reset()
         self._t0 = self._clock.now() - self._syncs * self._cycle_s
 
@@ -689,21 +707,26 @@ class Cia402Client:
         if n is None or self._rpdo is None:
             raise DriveRefused(f"node {self._node_id}: recv_feedback before configure/enable")
         clock = self._clock
-        seen = self._tpdo_count
-        while True:
-            c = self._syncs + 1
-            value = self._slot(c)
-            if value is not None:
-                self._send_rpdo(value)
-            clock.sleep_until(self._t0 + c * self._cycle_s)
-            self._send_sync()
-            self._syncs = c
-            if self._emcy is not None:
-                raise self._fault_error("drive fault")
-            if c % n == 0:
-                break
+        if not self._awaiting:  # (a retry after a timeout only waits: the SYNCs went out)
+            self._seen = self._tpdo_count
+            while True:
+                c = self._syncs + 1
+                value = self._slot(c)
+                if value is not None:
+                    self._send_rpdo(value)
+                clock.sleep_until(self._t0 + c * self._cycle_s)
+                self._send_sync()
+                self._syncs = c
+                if self._emcy is not None:
+                    raise self._fault_error("drive fault")
+                if c % n == 0:
+                    break
+            self._awaiting = True
+        seen = self._seen
+        c = self._syncs
         if not self._wait(lambda: self._tpdo_count > seen, timeout_s):
             raise DriveTimeout(f"node {self._node_id}: no TPDO within {timeout_s} s")
+        self._awaiting = False
         tpdo = self._tpdo
         assert tpdo is not None
         sw, pos, mask = tpdo
@@ -798,3 +821,23 @@ def _obj_name(index: int, subindex: int | None) -> str:
     except ValueError:
         name = "object"
     return f"0x{index:04X}" + (f"sub{subindex}" if subindex is not None else "") + f" ({name})"
+
+
+def open_client(bus: Any, node_id: int = 1, *, eds: str | Path | None = None,
+                **kwargs: Any) -> Cia402Client:
+    """A :class:`Cia402Client` for the drive behind ``bus``.
+
+    ``bus`` is a python-can bus (a canopen network is connected on it, with canopen's notifier
+    thread; :meth:`Cia402Client.close` stops it, the bus stays the caller's) or a lockstep link
+    (anything with ``host_network`` and the :class:`HostClock` methods, e.g.
+    :class:`firmware_sim.cia402_lockstep.Cia402Lockstep`), which paces the client itself.
+    """
+    eds_path = DEFAULT_EDS if eds is None else eds
+    network = getattr(bus, "host_network", None)
+    if network is not None:
+        return Cia402Client(network, node_id, eds=eds_path, clock=bus, **kwargs)
+    network = canopen.Network(bus)
+    client = Cia402Client(network, node_id, eds=eds_path, **kwargs)
+    network.connect()
+    client._notifier_owned = True
+    return client
