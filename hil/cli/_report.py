@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from drivers.units import RAD_PER_COUNT
 from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from hil.loop import StopReason
 from hil.runner import RunOutcome
@@ -12,14 +13,25 @@ from hil.runner import RunOutcome
 __all__ = ["exit_code", "print_outcome", "summary_dict"]
 
 
-def summary_dict(outcome: RunOutcome, **extra: Any) -> dict[str, Any]:
-    """The run's figures; errors in encoder counts, torque in N·m, latencies in µs."""
+def summary_dict(outcome: RunOutcome, *, period_s: float | None = None,
+                 **extra: Any) -> dict[str, Any]:
+    """The run's figures; errors in encoder counts and rad, torque in N·m, latencies in µs.
+
+    The tracking error covers every period of the run: ``error_window_s`` is [0, periods·T)
+    when the period ``period_s`` is given (docs/units.md).
+    """
     out: dict[str, Any] = dict(outcome.result.summary())
+    for key in ("rms_error", "max_abs_error"):
+        counts = out.get(f"{key}_counts")
+        out[f"{key}_rad"] = None if counts is None else counts * RAD_PER_COUNT
+    if period_s is not None:
+        out["error_window_s"] = [0.0, outcome.result.periods * period_s]
     out["telemetry"] = outcome.telemetry
     out["telemetry_rows"] = outcome.telemetry_rows
     out["bus"] = outcome.client_counters
     out["events"] = outcome.result.events
-    out["units"] = {"error": "counts (655,360 per rev)", "torque": "N·m", "latency": "µs"}
+    out["units"] = {"error": "counts (655,360 per rev) and rad", "torque": "N·m",
+                    "latency": "µs", "window": "s"}
     out.update(extra)
     return out
 
@@ -39,9 +51,10 @@ def _fmt(stats: dict[str, float]) -> str:
             f"p99.9 {stats['p999_us']:.0f} / max {stats['max_us']:.0f} µs")
 
 
-def print_outcome(outcome: RunOutcome, *, as_json: bool, **extra: Any) -> None:
+def print_outcome(outcome: RunOutcome, *, as_json: bool, period_s: float | None = None,
+                  **extra: Any) -> None:
     """Print the summary to stdout."""
-    s = summary_dict(outcome, **extra)
+    s = summary_dict(outcome, period_s=period_s, **extra)
     if as_json:
         print(json.dumps(s, indent=2, sort_keys=True, default=str))
         return
@@ -51,8 +64,11 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, **extra: Any) -> None:
     if s["fault_code"] is not None:
         lines.append(f"drive fault code: {s['fault_code']}")
     if s["rms_error_counts"] is not None:
-        lines.append(f"tracking error: RMS {s['rms_error_counts']:.1f} counts, "
-                     f"max {s['max_abs_error_counts']:.1f} counts")
+        window = s.get("error_window_s")
+        over = f" over [{window[0]:g}, {window[1]:g}) s" if window else " over the whole run"
+        lines.append(f"tracking error{over}: RMS {s['rms_error_counts']:.1f} counts "
+                     f"({s['rms_error_rad']:.3g} rad), max {s['max_abs_error_counts']:.1f} "
+                     f"counts ({s['max_abs_error_rad']:.3g} rad)")
     lines.append(f"peak torque: {s['peak_torque_nm']:.3f} N·m")
     lines.append(f"misses: {s['misses']} reported by the drive, {s['overruns']} local overruns")
     if res.periods:

@@ -62,7 +62,7 @@ def _main(args: argparse.Namespace) -> int:
                 finally:
                     close_bus(bus)
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
-    print_outcome(outcome, as_json=args.json, **extra)
+    print_outcome(outcome, as_json=args.json, period_s=cfg.control.period_s, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
         print(view_hint(str(outcome.telemetry)))
     code = exit_code(outcome)

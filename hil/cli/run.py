@@ -65,8 +65,8 @@ def serve_until_interrupted(args: argparse.Namespace, sink: Any) -> int | None:
     url = web_viewer_url(sink) if args.serve_web else None
     if url is None:
         return None
-    print(f"web viewer still serving the run at {url}; press Ctrl-C to stop", flush=True)
-    with StopFlag() as stop:
+    with StopFlag() as stop:  # handlers first: a Ctrl-C right after the line is ours
+        print(f"web viewer still serving the run at {url}; press Ctrl-C to stop", flush=True)
         while not stop.is_set:
             time.sleep(0.2)
     return stop.signal_number
@@ -137,7 +137,7 @@ def _main(args: argparse.Namespace) -> int:
     finally:
         close_bus(bus)
     extra = {"can_trace": args.log_can} if args.log_can else {}
-    print_outcome(outcome, as_json=args.json, **extra)
+    print_outcome(outcome, as_json=args.json, period_s=cfg.control.period_s, **extra)
     if outcome.result.stop_reason.value != "completed":
         print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
     code = exit_code(outcome)

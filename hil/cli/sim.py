@@ -15,6 +15,7 @@ import math
 import sys
 from typing import Any
 
+from drivers.units import RAD_PER_COUNT
 from hil.config import RunConfig, load_config
 from hil.sim import SimResult, simulate
 
@@ -86,6 +87,11 @@ def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
     return tel.description
 
 
+def _has_encoder(result: SimResult, cfg: RunConfig) -> bool:
+    """The plant is a motor preset read in rad by the 655,360 counts/rev encoder."""
+    return cfg.plant.preset is not None and result.error_units == "rad"
+
+
 def _text(result: SimResult, cfg: RunConfig) -> str:
     w0, w1 = result.window_s
     lines = [
@@ -93,7 +99,10 @@ def _text(result: SimResult, cfg: RunConfig) -> str:
         f"{', wire model' if result.wire else ''}, {result.periods} periods of "
         f"{cfg.control.period_s * 1e3:g} ms ({result.periods * cfg.control.period_s:g} s)",
         f"  tracking error e = y - y_m over [{w0:g}, {w1:g}) s ({result.error_units}): "
-        f"rms {result.rms_error:.4g}, max {result.max_abs_error:.4g}",
+        f"rms {result.rms_error:.4g}, max {result.max_abs_error:.4g}" + (
+            f" ({result.rms_error / RAD_PER_COUNT:.1f} and "
+            f"{result.max_abs_error / RAD_PER_COUNT:.1f} encoder counts)"
+            if _has_encoder(result, cfg) else ""),
         f"  input ({result.input_units}): max |u| {result.max_abs_u:.4g}, "
         f"rms sub-period difference {result.du_rms:.4g}, clamped periods "
         f"{result.clamped_periods}",
@@ -112,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     result = simulate(cfg, duration_s=args.duration)
     summary = result.summary()
+    if _has_encoder(result, cfg):  # docs/units.md: counts beside rad where an encoder exists
+        summary["rms_error_counts"] = result.rms_error / RAD_PER_COUNT
+        summary["max_abs_error_counts"] = result.max_abs_error / RAD_PER_COUNT
     rrd_note = None
     if args.rrd:
         try:
