@@ -136,6 +136,9 @@ class Cia402Drive:
         self.counters = Cia402Counters()
         self.state = PowerState.SWITCH_ON_DISABLED
         self.fault_code = FaultCode.NONE
+        self.sync_loss_floor_s = 0.0
+        """Lower bound of the SYNC-loss timeout, s (a lockstep host sends SYNCs on its own
+        time, not every 0x1006 of wall clock)."""
         self._plant_period_s = period_s
         self._plant_n = n
         self._error_code = 0
@@ -513,7 +516,8 @@ class Cia402Drive:
         c.syncs += 1
         enabled = self.state == PowerState.OPERATION_ENABLED
         last = self._last_sync_s
-        if enabled and last is not None and now - last > 1.5 * self._cycle_s:
+        if enabled and last is not None and now - last > 1.5 * self._cycle_s \
+                and not self.sync_loss_floor_s:
             c.late_syncs += 1
         self.tick(now)  # heartbeat consumer and SYNC loss, before the latch
         enabled = self.state == PowerState.OPERATION_ENABLED
@@ -615,9 +619,12 @@ class Cia402Drive:
         if (
             self.state == PowerState.OPERATION_ENABLED
             and last is not None
-            and now - last > self._watchdog_cycles * self._cycle_s + 1e-9
+            and now - last > self._sync_timeout_s() + 1e-9
         ):
             self._fault(FaultCode.WATCHDOG, SYNC_LOSS_EMCY, detail=1)
+
+    def _sync_timeout_s(self) -> float:
+        return max(self._watchdog_cycles * self._cycle_s, self.sync_loss_floor_s)
 
     def next_deadline(self) -> float | None:
         """The drive time at which :meth:`tick` may next act (None: nothing armed)."""
@@ -626,7 +633,7 @@ class Cia402Drive:
                 and not self._hb_reported:
             out.append(self._hb_last_s + self._hb_consumer_s + 2e-9)
         if self.state == PowerState.OPERATION_ENABLED and self._last_sync_s is not None:
-            out.append(self._last_sync_s + self._watchdog_cycles * self._cycle_s + 2e-9)
+            out.append(self._last_sync_s + self._sync_timeout_s() + 2e-9)
         return min(out) if out else None
 
 

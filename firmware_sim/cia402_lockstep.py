@@ -17,7 +17,6 @@ drops a frame on its way to the drive.
 from __future__ import annotations
 
 import collections
-import heapq
 import itertools
 import os
 import threading
@@ -30,45 +29,11 @@ from can.interfaces.virtual import VirtualBus
 
 from drivers.cia402.client import Cia402Client
 from firmware_sim.cia402 import Cia402Drive
+from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
 
 __all__ = ["Cia402Lockstep"]
 
 _channels = itertools.count()
-
-
-class _Periodic:
-    """canopen's PeriodicMessageTask on simulated time (``stop``, ``update``)."""
-
-    def __init__(self, link: Cia402Lockstep, network: canopen.Network, can_id: int,
-                 data: bytes | None, period: float, remote: bool) -> None:
-        self.link, self.network = link, network
-        self.can_id, self.data = can_id, bytes(data or b"")
-        self.period, self.remote = period, remote
-        self.stopped = False
-        self.due = link.now_s
-        link._schedule(self)  # python-can sends the first one at once, so do we
-
-    def fire(self) -> None:
-        if not self.stopped:
-            self.network.send_message(self.can_id, self.data, self.remote)
-            self.due += self.period
-            self.link._schedule(self)
-
-    def stop(self) -> None:
-        self.stopped = True
-
-    def update(self, data: bytes) -> None:
-        self.data = bytes(data)
-
-
-class _Network(canopen.Network):
-    def __init__(self, bus: can.BusABC, link: Cia402Lockstep) -> None:
-        super().__init__(bus)
-        self._link = link
-
-    def send_periodic(self, can_id: int, data: bytes, period: float,  # type: ignore[override]
-                      remote: bool = False) -> _Periodic:
-        return _Periodic(self._link, self, can_id, data, period, remote)
 
 
 class _PumpedBus(can.BusABC):
@@ -116,8 +81,7 @@ class Cia402Lockstep:
     def __init__(self, make_drive: Callable[[Callable[[], float]], Cia402Drive],
                  channel: str | None = None, listeners: Sequence[can.Listener] = ()) -> None:
         self.now_s = 0.0
-        self._timers: list[tuple[float, int, _Periodic]] = []
-        self._tie = itertools.count()
+        self._timers = TimerHeap(self.now)
         self._pumping = False
         self._listeners: list[can.Listener] = list(listeners)
         self.drop: Callable[[can.Message, float], bool] | None = None
@@ -129,8 +93,8 @@ class Cia402Lockstep:
         self._direct: collections.deque[tuple[can.Message, bool]] = collections.deque()
         self._host_bus = _PumpedBus(self._host_raw, self)
         self._drive_bus = _PumpedBus(self._drive_raw, self)
-        self.host_network = _Network(self._host_bus, self)
-        self.drive_network = _Network(self._drive_bus, self)
+        self.host_network = TimedNetwork(self._host_bus, self._timers)
+        self.drive_network = TimedNetwork(self._drive_bus, self._timers)
         self.drive = make_drive(self.now)
         self.drive.attach(self.drive_network)
         self.pump()
@@ -171,14 +135,8 @@ class Cia402Lockstep:
         """Give ``listener`` every frame on the channel, stamped with simulated time."""
         self._listeners.append(listener)
 
-    def _schedule(self, task: _Periodic) -> None:
-        heapq.heappush(self._timers, (task.due, next(self._tie), task))
-
     def _next_event(self) -> float | None:
-        timers = self._timers
-        while timers and timers[0][2].stopped:
-            heapq.heappop(timers)
-        t = timers[0][0] if timers else None
+        t = self._timers.next_due()
         d = self.drive.next_deadline()
         if d is not None and (t is None or d < t):
             t = d
@@ -187,10 +145,7 @@ class Cia402Lockstep:
     def _step_to(self, t_s: float) -> None:
         if t_s > self.now_s:
             self.now_s = t_s
-        timers = self._timers
-        while timers and timers[0][0] <= self.now_s:
-            _, _, task = heapq.heappop(timers)
-            task.fire()
+        self._timers.fire_due(self.now_s)
         self.drive.tick(self.now_s)
 
     def pump(self) -> None:
@@ -243,9 +198,7 @@ class Cia402Lockstep:
     def close(self) -> None:
         """Remove torque on the drive and shut both buses down."""
         self.drive.power_down()
-        for task in [t for _, _, t in self._timers]:
-            task.stop()
-        self._timers.clear()
+        self._timers.stop_all()
         self.host_network.bus.shutdown()  # type: ignore[union-attr]
         self.drive_network.bus.shutdown()  # type: ignore[union-attr]
 

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-__all__ = ["HostClock", "RealtimeClock"]
+__all__ = ["HostClock", "RealtimeClock", "SteppedClock"]
 
 
 class HostClock(Protocol):
@@ -70,3 +70,35 @@ class RealtimeClock:
         """``cond.wait_for(predicate, timeout_s)``."""
         with cond:
             return bool(cond.wait_for(predicate, max(timeout_s, 0.0)))
+
+
+class SteppedClock:
+    """Lockstep across processes: SYNCs as fast as the drive answers, time advanced per SYNC.
+
+    ``now`` is the SYNC schedule's own time (``sleep_until`` jumps to the instant without
+    waiting); replies are still awaited on the wall clock, each wait bounded by
+    ``max(timeout, min_wait_s)`` so a slow transport is not taken for a dead drive. The drive
+    must not judge SYNC loss on the wall clock at the cycle time (``--pace lockstep``).
+    """
+
+    simulated = True
+
+    def __init__(self, min_wait_s: float = 2.0) -> None:
+        self.min_wait_s = min_wait_s
+        self._now = 0.0
+
+    def now(self) -> float:
+        """Schedule time, s."""
+        return self._now
+
+    def sleep_until(self, t_s: float) -> None:
+        """Jump to ``t_s`` (no waiting)."""
+        if t_s > self._now:
+            self._now = t_s
+
+    def run_until(
+        self, predicate: Callable[[], bool], timeout_s: float, cond: threading.Condition
+    ) -> bool:
+        """``cond.wait_for(predicate, max(timeout_s, min_wait_s))`` on the wall clock."""
+        with cond:
+            return bool(cond.wait_for(predicate, max(timeout_s, self.min_wait_s)))

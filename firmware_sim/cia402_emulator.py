@@ -1,0 +1,212 @@
+"""The emulated CiA 402 drive on a real bus, in its own process (``hil emulate --protocol cia402``).
+
+Examples::
+
+    python -m firmware_sim.cia402_emulator --transport pty          # slcan adapter on a pty
+    python -m firmware_sim.cia402_emulator --transport socketcand   # TCP hub on 127.0.0.1
+    python -m firmware_sim.cia402_emulator --transport socketcan -c vcan0
+
+The first stdout line names the endpoint, as ``python -m firmware_sim`` does
+(``ENDPOINT slcan /dev/pts/7``, ``ENDPOINT socketcand 127.0.0.1 40123 vcan0``); SIGINT/SIGTERM
+or ``--duration`` (wall seconds) stop it: torque off, then ``COUNTERS {json}`` and exit 0.
+
+One thread, no notifier: the loop reads the bus with a timeout that ends at the next timer (the
+heartbeat producer canopen starts, the drive's watchdog deadlines), hands each frame to the
+drive's ``canopen.Network.notify`` and fires what is due. The host is the SYNC producer, so
+both paces are the host's: ``--pace realtime`` checks SYNC loss on the wall clock
+(``watchdog cycles × 0x1006``); ``--pace lockstep`` expects SYNCs as fast as the host sends them
+and only faults on SYNC loss after ``--lockstep-timeout-s`` of wall time without one (physics is
+per SYNC in both, so a lockstep run is deterministic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from types import FrameType
+from typing import Any
+
+import can
+
+from drivers.errors import HilError
+from firmware_sim.cia402 import Cia402Drive
+from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
+from firmware_sim.cli import Endpoint, _open_transport, float_list, make_plant_factory
+from firmware_sim.faults import FaultConfig, FaultInjector
+
+__all__ = ["DriveProcess", "main"]
+
+EXIT_OK, EXIT_FAULT, EXIT_CONFIG = 0, 1, 2
+
+
+class DriveProcess:
+    """Run a :class:`Cia402Drive` on ``bus`` in the calling thread (see the module docstring).
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The drive's side of the bus.
+    make_drive : callable
+        ``make_drive(clock) -> Cia402Drive``.
+    pace : {"realtime", "lockstep"}
+    lockstep_timeout_s : float
+        Lockstep: wall time without SYNC before the SYNC-loss watchdog may act.
+    clock : callable
+        Wall clock, s.
+    """
+
+    def __init__(self, bus: can.BusABC, make_drive: Callable[[Callable[[], float]], Cia402Drive],
+                 *, pace: str = "realtime", lockstep_timeout_s: float = 1.0,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        if pace not in ("realtime", "lockstep"):
+            raise ValueError(f"pace must be 'realtime' or 'lockstep', got {pace!r}")
+        self.bus = bus
+        self.clock = clock
+        self.pace = pace
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self._timers = TimerHeap(clock)
+        self.network = TimedNetwork(bus, self._timers)
+        self.drive = make_drive(clock)
+        if pace == "lockstep":
+            self.drive.sync_loss_floor_s = lockstep_timeout_s
+        self.frames_rx = 0
+        self.drive.attach(self.network)
+
+    def _next_event(self) -> float | None:
+        t = self._timers.next_due()
+        d = self.drive.next_deadline()
+        if d is not None and (t is None or d < t):
+            t = d
+        return t
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Serve until ``stop`` is set or ``duration_s`` wall seconds passed; torque off after."""
+        clock, bus, net, drive = self.clock, self.bus, self.network, self.drive
+        end = None if duration_s is None else clock() + duration_s
+        try:
+            while not stop.is_set() and (end is None or clock() < end):
+                now = clock()
+                nxt = self._next_event()
+                timeout = 0.05 if nxt is None else min(max(nxt - now, 0.0), 0.05)
+                msg = bus.recv(timeout)
+                if msg is not None:
+                    self.frames_rx += 1
+                    if not (msg.is_error_frame or msg.is_remote_frame):
+                        net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                now = clock()
+                self._timers.fire_due(now)
+                drive.tick(now)
+        finally:
+            drive.power_down()
+            self._timers.stop_all()
+
+    def report(self) -> dict[str, Any]:
+        """The drive's counters and state."""
+        d = self.drive
+        return {"drive": d.counters.as_dict(), "state": int(d.state),
+                "fault_code": int(d.fault_code), "nmt": d.nmt_state,
+                "encoder_counts": int(d.plant.encoder_counts()), "frames_rx": self.frames_rx}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m firmware_sim.cia402_emulator",
+                                description=(__doc__ or "").splitlines()[0])
+    p.add_argument("--transport", "-i", default="pty",
+                   help="pty, socketcand, virtual or a python-can interface (default pty)")
+    p.add_argument("--channel", "-c", default=None)
+    p.add_argument("--bitrate", "-b", type=int, default=None)
+    p.add_argument("--port", type=int, default=0, help="socketcand TCP port (default: free)")
+    p.add_argument("--node", type=int, default=1, help="CANopen node id, 1..127 (default 1)")
+    p.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--lockstep-timeout-s", type=float, default=1.0, metavar="S")
+    p.add_argument("--period-s", type=float, default=0.002,
+                   help="period T the plant is built for (the host configures it), s")
+    p.add_argument("--n", type=int, default=2, help="setpoints per period the plant is built for")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="wall seconds")
+    p.add_argument("--preset", default="DMB1045")
+    p.add_argument("--no-friction", action="store_true")
+    p.add_argument("--no-current-lag", action="store_true")
+    p.add_argument("--tf-num", type=float_list, default=None)
+    p.add_argument("--tf-den", type=float_list, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fault-at-s", type=float, default=None, metavar="S",
+                   help="plant time at which the drive faults (EMCY 0xFF00)")
+    p.add_argument("--glitch-rate", type=float, default=0.0)
+    p.add_argument("--glitch-counts", type=int, default=1000)
+    p.add_argument("--monitor", action="store_true", help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run; returns the exit code."""
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_CONFIG
+    if not 1 <= args.node <= 127:
+        print(f"cia402_emulator: error: --node must be 1..127, got {args.node}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        factory = make_plant_factory(preset=args.preset, friction=not args.no_friction,
+                                     current_lag=not args.no_current_lag, tf_num=args.tf_num,
+                                     tf_den=args.tf_den, seed=args.seed)
+        plant = factory(args.period_s, args.n)
+        faults = FaultInjector(FaultConfig(seed=args.seed, fault_at_s=args.fault_at_s,
+                                           glitch_rate=args.glitch_rate,
+                                           glitch_counts=args.glitch_counts))
+    except (ValueError, HilError) as err:
+        print(f"cia402_emulator: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    args.monitor = False
+    try:
+        bus, endpoint, extra = _open_transport(args)
+    except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
+        print(f"cia402_emulator: error: cannot open transport {args.transport!r}: {err}",
+              file=sys.stderr)
+        return EXIT_FAULT
+
+    def make(clock: Callable[[], float]) -> Cia402Drive:
+        return Cia402Drive(args.node, plant, clock=clock, plant_factory=factory,
+                           period_s=args.period_s, n=args.n, faults=faults)
+
+    proc = DriveProcess(bus, make, pace=args.pace, lockstep_timeout_s=args.lockstep_timeout_s)
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    print(f"ENDPOINT {Endpoint.text(endpoint)}", flush=True)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    code = EXIT_OK
+    try:
+        proc.run(stop, args.duration)
+    except (OSError, can.CanError, HilError) as err:
+        print(f"cia402_emulator: error: {err}", file=sys.stderr)
+        code = EXIT_FAULT
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        report = proc.report()
+        try:
+            bus.shutdown()
+        finally:
+            for obj in extra:
+                obj.close()
+        print(f"COUNTERS {json.dumps(report, sort_keys=True)}", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,223 @@
+"""The drive contract over CiA 402 (``drivers/CIA402.md``), in lockstep and cross-process.
+
+Backends: ``lockstep`` (host and emulated drive in this process, one ``virtual`` channel,
+simulated time), ``pty`` (``python -m firmware_sim.cia402_emulator --transport pty --pace
+lockstep`` in a subprocess, opened with python-can's ``slcan`` like a USB-CAN adapter) and
+``socketcand`` (the same on a TCP hub on 127.0.0.1). Cross-process the host runs a
+:class:`~drivers.cia402.clock.SteppedClock`: SYNCs as fast as the drive answers, so results
+do not depend on wall-clock timing (the drive's physics is per SYNC).
+
+Each test states the contract item it checks: state machine, playout timing (the exact
+n-delay model), miss handling and watchdog, faults with EMCY, torque off on exit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from drivers.cia402.client import Cia402Client, Cia402Fault, open_client
+from drivers.cia402.clock import SteppedClock
+from drivers.cia402.objects import Index, PowerState
+from drivers.errors import DriveRefused
+from drivers.protocol import FaultCode, FeedbackFlags
+from drivers.units import COUNTS_PER_REV
+from firmware_sim.cia402 import Cia402Drive
+from firmware_sim.cia402_lockstep import Cia402Lockstep
+from firmware_sim.faults import FaultConfig, FaultInjector
+from firmware_sim.motor import DMB1045, MotorPlant
+from hil.design.ndelay import NDelayModel, ndelay_model
+
+BACKENDS = ["lockstep", "pty", "socketcand"]
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@dataclass
+class Cia402Dut:
+    backend: str
+    client: Cia402Client
+    bus: Any = None
+    link: Cia402Lockstep | None = None
+    process: subprocess.Popen[str] | None = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        """The drive's counters: live in-process; cross-process stops the emulator first."""
+        if self.link is not None:
+            d = self.link.drive
+            d.check_counters()
+            return {"drive": d.counters.as_dict(), "state": int(d.state)}
+        proc = self.process
+        assert proc is not None and proc.stdout is not None
+        self.client.close()  # canopen's notifier first: the emulator's end goes away now
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+        line = [x for x in out.splitlines() if x.startswith("COUNTERS ")][-1]
+        return dict(json.loads(line[len("COUNTERS "):]))
+
+    def close(self) -> None:
+        for closer in reversed(self.closers):
+            try:
+                closer()
+            except Exception:
+                pass
+
+
+def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None) -> Cia402Dut:
+    if backend == "lockstep":
+        def make(clock: Any) -> Cia402Drive:
+            plant = MotorPlant(DMB1045, period_s=period_s, n=n, friction=False,
+                               current_lag=False)
+            return Cia402Drive(1, plant, clock=clock, period_s=period_s, n=n,
+                               faults=FaultInjector(FaultConfig(fault_at_s=fault_at_s)))
+
+        link = Cia402Lockstep(make)
+        dut = Cia402Dut(backend, link.client(), link=link)
+        dut.closers.append(link.close)
+        return dut
+    cmd = [sys.executable, "-m", "firmware_sim.cia402_emulator", "--transport", backend,
+           "--pace", "lockstep", "--period-s", repr(period_s), "--n", str(n),
+           "--no-friction", "--no-current-lag"]
+    if fault_at_s is not None:
+        cmd += ["--fault-at-s", repr(fault_at_s)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert proc.stdout is not None
+    first = proc.stdout.readline().split()
+    assert first[:1] == ["ENDPOINT"], first
+    if first[1] == "slcan":
+        bus = can.Bus(interface="slcan", channel=first[2], sleep_after_open=0)
+    else:
+        bus = can.Bus(interface="socketcand", host=first[2], port=int(first[3]),
+                      channel=first[4], tcp_tune=True)
+    client = open_client(bus, 1, clock=SteppedClock())
+    dut = Cia402Dut(backend, client, bus=bus, process=proc)
+
+    def stop() -> None:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+    dut.closers += [stop, bus.shutdown, client.close]
+    return dut
+
+
+@pytest.fixture(params=BACKENDS)
+def start(request: pytest.FixtureRequest) -> Iterator[Callable[..., Cia402Dut]]:
+    """``start(n=2, period_s=0.002, fault_at_s=None) -> Cia402Dut`` on this backend."""
+    started: list[Cia402Dut] = []
+
+    def go(n: int = 2, period_s: float = 0.002, fault_at_s: float | None = None) -> Cia402Dut:
+        dut = _start(str(request.param), n=n, period_s=period_s, fault_at_s=fault_at_s)
+        started.append(dut)
+        return dut
+
+    yield go
+    for dut in started:
+        dut.close()
+
+
+def test_state_machine_and_refusals(start: Callable[..., Cia402Dut]) -> None:
+    """Bring-up to OPERATION ENABLED; comm parameters refused while operational; quick stop
+    removes torque and holds; disable voltage leaves it; fault reset outside FAULT is a no-op."""
+    dut = start()
+    cl = dut.client
+    cl.prepare(0.002, 2, 20.0, 5)
+    assert cl.read_statusword() == PowerState.OPERATION_ENABLED
+    with pytest.raises(DriveRefused, match="0x1006") as err:
+        cl._sdo_write(Index.CYCLE_PERIOD_US, None, 500)
+    assert err.value.result_code == 0x08000022
+    assert cl.quick_stop() == PowerState.QUICK_STOP_ACTIVE
+    assert cl._controlword(0x000F) == PowerState.QUICK_STOP_ACTIVE
+    assert cl._controlword(0x0000) == PowerState.SWITCH_ON_DISABLED
+    assert cl._controlword(0x0080) == PowerState.SWITCH_ON_DISABLED
+    assert cl._sdo_read(Index.MAX_TORQUE) == 20_000
+    assert dut.report()["state"] == int(PowerState.SWITCH_ON_DISABLED)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: int) -> None:
+    """Encoder trajectory == Mizuno 2007 eq. (6) with d = 2, to one count, on every backend."""
+    period_s = 0.002 if n == 2 else 0.0021
+    dut = start(n=n, period_s=period_s)
+    cl = dut.client
+    cl.prepare(period_s, n, 30.0, 5)
+    rng = np.random.default_rng(11 + n)
+    fb = cl.recv_feedback(0.1)
+    origin = cl.position_counts
+    assert origin is not None
+    sent: list[list[int]] = []
+    counts = [0]
+    for _ in range(120):
+        u = [int(v) for v in rng.integers(-3000, 3001, size=n)]
+        cl.send_setpoint(fb.seq, [v * 1e-3 for v in u])
+        sent.append(u)
+        fb = cl.recv_feedback(0.1)
+        assert not fb.flags & FeedbackFlags.MISSED
+        counts.append(cl.position_counts - origin)  # type: ignore[operator]
+    m1 = ndelay_model([1.0 / DMB1045.inertia_kgm2], [1.0, 0.0, 0.0], period_s, n)
+    y = NDelayModel(m1.a, m1.b, 2, period_s, n).simulate(
+        np.array([*sent, [0] * n], dtype=np.float64) * 1e-3)
+    expected = np.floor(y * COUNTS_PER_REV / (2 * math.pi)).astype(np.int64)
+    got = np.array(counts, dtype=np.int64)
+    assert np.max(np.abs(got)) > 1000
+    assert np.max(np.abs(got - expected)) <= 1
+    cl.torque_off()
+    drive = dut.report()["drive"]
+    assert drive["misses"] == 0 and drive["applied"] == drive["expected"] > 120 * n
+
+
+def test_missed_answers_hold_then_watchdog_faults_with_emcy(
+        start: Callable[..., Cia402Dut]) -> None:
+    """A withheld answer: MISSED, the drive holds u_n and reports it in the miss mask;
+    watchdog_periods × n held latches: FAULT, EMCY 0x8250, torque off."""
+    dut = start()
+    cl = dut.client
+    cl.prepare(0.002, 2, 30.0, 2)
+    fb = cl.recv_feedback(0.1)
+    cl.send_setpoint(fb.seq, [0.5, 0.75])
+    fb = cl.recv_feedback(0.1)
+    fb = cl.recv_feedback(0.1)  # not answered
+    assert fb.flags & FeedbackFlags.MISSED and fb.consecutive_misses == 1
+    assert cl.last_miss_mask == 0b1
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(3):
+            cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.WATCHDOG and err.value.emcy_code == 0x8250
+    assert cl.read_statusword() == PowerState.FAULT
+    drive = dut.report()["drive"]
+    assert drive["faults"] == 1 and drive["max_consecutive_misses"] == 4
+
+
+def test_fault_emcy_reset_and_torque_off_on_exit(start: Callable[..., Cia402Dut]) -> None:
+    """A drive fault (EMCY 0xFF00) ends the stream as Cia402Fault; a latched fault is reported
+    by the next bring-up, cleared only on request; leaving the context removes torque."""
+    dut = start(fault_at_s=0.04)
+    cl = dut.client
+    cl.prepare(0.002, 2, 30.0, 5)
+    fb = cl.recv_feedback(0.1)
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(50):
+            cl.send_setpoint(fb.seq, [0.1, 0.1])
+            fb = cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.INJECTED and err.value.emcy_code == 0xFF00
+    with pytest.raises(Cia402Fault, match="latched FAULT"):
+        cl.prepare(0.002, 2, 30.0, 5)
+    cl.prepare(0.002, 2, 30.0, 5, reset_fault=True)
+    with pytest.raises(RuntimeError), cl:
+        fb = cl.recv_feedback(0.1)
+        cl.send_setpoint(fb.seq, [1.0, 1.0])
+        cl.recv_feedback(0.1)
+        raise RuntimeError("the law blew up")
+    assert cl.read_statusword() == PowerState.READY_TO_SWITCH_ON
+    # (an emulator process, stopped, then disables voltage on its own way out)
+    assert dut.report()["state"] in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
