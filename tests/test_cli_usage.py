@@ -38,8 +38,10 @@ def test_bare_hil_through_main(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_version(capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["--version"])
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"hil {metadata.version('hil')}"
+    with pytest.raises(SystemExit) as exc:  # also listed in (and parsed by) the full parser
+        main(["--version", "sim"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"hil {metadata.version('hil')}"
 

@@ -79,8 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``hil`` command line; returns the process exit code."""
+    args_in = sys.argv[1:] if argv is None else list(argv)
+    if args_in == ["--version"]:  # answered without importing every subcommand (scipy...)
+        print(f"hil {_version()}")
+        return EXIT_OK
     parser = build_parser()
-    if not (sys.argv[1:] if argv is None else list(argv)):
+    if not args_in:
         # Bare `hil`: say what it can do (usage and commands), as for any usage error.
         parser.print_help(sys.stderr)
         return EXIT_CONFIG

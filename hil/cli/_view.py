@@ -13,8 +13,6 @@ import shutil
 import sys
 from pathlib import Path
 
-from hil.telemetry.sinks import LOCALHOST, display_available
-
 __all__ = ["rerun_command", "view_hint"]
 
 
@@ -31,6 +29,8 @@ def rerun_command() -> str:
 
 def view_hint(rrd: str, environ: dict[str, str] | None = None) -> str:
     """One line telling the user how to open ``rrd`` on this machine."""
+    from hil.telemetry.sinks import LOCALHOST, display_available  # rerun only when needed
+
     exe, path = rerun_command(), shlex.quote(str(rrd))
     if display_available(environ):
         return f"open it with: {exe} {path}"

@@ -83,6 +83,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
     p.add_argument("-c", "--channel", help="channel (can0, /dev/ttyACM0, ...)")
     p.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
+    p.add_argument("--host", help="socketcand server host (-i socketcand; overrides [bus] host)")
+    p.add_argument("--port", type=int, help="socketcand server TCP port (overrides [bus] port)")
     p.add_argument("--node", type=int, help="drive node id 0..15 (overrides [bus] node_id)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="run length, s (default: until Ctrl-C / SIGTERM)")
@@ -101,6 +103,18 @@ def register(subparsers: Any) -> None:
                     help="what a late period does")
     add_telemetry_options(p)
     p.set_defaults(func=_main)
+
+
+def _server_address(args: argparse.Namespace, b: Any, interface: str | None) -> dict[str, Any]:
+    """``host``/``port`` of a socketcand server: the flags, else ``[bus] host``/``port``."""
+    host = args.host if args.host is not None else getattr(b, "host", None)
+    port = args.port if args.port is not None else getattr(b, "port", None)
+    if port is not None and not 1 <= int(port) <= 65_535:
+        raise ConfigError(f"bus.port: must be 1..65535, got {port}")
+    if interface == "socketcand" and (host is None or port is None):
+        raise ConfigError("bus: socketcand needs the server's host and port "
+                          "(--host/--port or [bus] host/port)")
+    return {k: v for k, v in (("host", host), ("port", port)) if v is not None}
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -124,7 +138,7 @@ def _main(args: argparse.Namespace) -> int:
     if args.log_can:
         check_trace_path(args.log_can)
     sink = telemetry_sink(args, cfg)
-    bus = open_bus(interface, channel, bitrate, fd=b.fd)
+    bus = open_bus(interface, channel, bitrate, fd=b.fd, **_server_address(args, b, interface))
     outcome: RunOutcome | None = None
     try:
         if args.log_can:

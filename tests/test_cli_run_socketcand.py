@@ -1,0 +1,45 @@
+"""``hil run`` over socketcand: the server's address from --host/--port (or [bus] host/port),
+no python-can CAN_CONFIG JSON; missing or bad addresses are one-line errors (exit 2)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hil.cli import EXIT_CONFIG, EXIT_OK, main
+from hil.demo import DEMO_CONFIG, demo_config, emulator_process
+
+
+def test_run_over_socketcand_with_host_and_port_flags(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    with emulator_process(demo_config(), transport="socketcand", pace="lockstep",
+                          extra_args=("--idle-period-s", "0.002")) as emu:
+        host, port = emu.options["host"], emu.options["port"]
+        assert host == "127.0.0.1"
+        code = main(["run", str(DEMO_CONFIG), "-i", "socketcand", "-c", emu.channel,
+                     "--host", str(host), "--port", str(port), "--duration", "0.2",
+                     "--no-telemetry", "--json"])
+    out = capsys.readouterr()
+    assert code == EXIT_OK, out.err
+    doc = json.loads(out.out)
+    assert doc["stop_reason"] == "completed" and doc["periods"] == 100
+    assert "incomplete message" not in out.err.lower()
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--host", "127.0.0.1"], "socketcand needs the server's host and port (--host/--port"),
+    ([], "socketcand needs the server's host and port (--host/--port"),
+    (["--host", "127.0.0.1", "--port", "70000"], "bus.port: must be 1..65535, got 70000"),
+])
+def test_socketcand_address_errors_exit_2(flags: list[str], message: str,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["run", str(DEMO_CONFIG), "-i", "socketcand", "-c", "vcan0", "--no-telemetry",
+                 *flags])
+    err = capsys.readouterr().err
+    assert code == EXIT_CONFIG
+    assert err.startswith("hil run: error: ") and message in err
+    assert "Traceback" not in err
