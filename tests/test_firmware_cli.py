@@ -65,10 +65,11 @@ def test_socketcand_endpoint_serves_python_can_and_sigterm_turns_torque_off() ->
         stdout=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stdout is not None
-        kind, host, port, channel = proc.stdout.readline().split()[1:]
-        assert (kind, host, channel) == ("socketcand", "127.0.0.1", "vcan0")
-        bus = can.Bus(interface="socketcand", host=host, port=int(port), channel=channel,
-                      tcp_tune=True)
+        where = parse_endpoint(proc.stdout.readline())
+        assert (where.interface, where.host, where.channel) == ("socketcand", "127.0.0.1",
+                                                                "vcan0")
+        bus = can.Bus(interface="socketcand", channel=where.channel, tcp_tune=True,
+                      **where.options)
         try:
             client = DriveClient(bus, 1)
             client.wait_heartbeat(timeout_s=10.0)
@@ -113,9 +114,9 @@ def test_realtime_pty_process_sigint_torque_off_exit_0() -> None:
         stdout=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stdout is not None
-        kind, channel = proc.stdout.readline().split()[1:]
-        assert kind == "slcan" and channel.startswith("/dev/")
-        bus = can.Bus(interface="slcan", channel=channel, sleep_after_open=0)
+        where = parse_endpoint(proc.stdout.readline())
+        assert where.interface == "slcan" and where.channel.startswith("/dev/")
+        bus = can.Bus(interface="slcan", channel=where.channel, **where.options)
         try:
             client = DriveClient(bus, 1)
             client.wait_heartbeat(timeout_s=10.0)
@@ -154,10 +155,9 @@ def test_hil_emulate_monitor_line_follows_the_endpoint_line(
     assert args.func(args) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "ENDPOINT virtual cli-monitor"
-    kind, host, port, channel = out[1].split()[1:]
-    assert out[1].startswith("MONITOR ") and (kind, host, channel) == (
-        "socketcand", "127.0.0.1", "vcan0")
-    assert 0 < int(port) < 65536
+    watch = parse_endpoint(out[1], "MONITOR")
+    assert (watch.interface, watch.host, watch.channel) == ("socketcand", "127.0.0.1", "vcan0")
+    assert watch.port is not None and 0 < watch.port < 65536
     assert out[-1].startswith("COUNTERS ")
 
 

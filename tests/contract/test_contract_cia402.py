@@ -34,6 +34,7 @@ from drivers.protocol import FaultCode, FeedbackFlags
 from drivers.units import COUNTS_PER_REV
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_lockstep import Cia402Lockstep
+from firmware_sim.cli import parse_endpoint
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.motor import DMB1045, MotorPlant
 from hil.design.ndelay import NDelayModel, ndelay_model
@@ -92,13 +93,9 @@ def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None) -
         cmd += ["--fault-at-s", repr(fault_at_s)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stdout is not None
-    first = proc.stdout.readline().split()
-    assert first[:1] == ["ENDPOINT"], first
-    if first[1] == "slcan":
-        bus = can.Bus(interface="slcan", channel=first[2], sleep_after_open=0)
-    else:
-        bus = can.Bus(interface="socketcand", host=first[2], port=int(first[3]),
-                      channel=first[4], tcp_tune=True)
+    where = parse_endpoint(proc.stdout.readline())
+    extra = {"tcp_tune": True} if where.interface == "socketcand" else {}
+    bus = can.Bus(interface=where.interface, channel=where.channel, **where.options, **extra)
     client = open_client(bus, 1, clock=SteppedClock())
     dut = Cia402Dut(backend, client, bus=bus, process=proc)
 
