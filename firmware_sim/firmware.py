@@ -66,6 +66,9 @@ from drivers.units import COUNTS_PER_REV, wrap_int32
 
 __all__ = [
     "MAX_N",
+    "MAX_PERIOD_US",
+    "MAX_WATCHDOG_PERIODS",
+    "MIN_PERIOD_US",
     "DriveFirmware",
     "EncoderPlant",
     "FirmwareCounters",
@@ -85,6 +88,12 @@ _FN_COMMAND = int(Function.COMMAND)
 _FN_HEARTBEAT_HOST = int(Function.HEARTBEAT_HOST)
 
 _HEARTBEAT_INTERVAL_S = 0.1
+
+#: The periods (whole µs) and watchdog lengths CONFIGURE accepts; the host checks its
+#: configuration against these before it connects.
+MIN_PERIOD_US = 100
+MAX_PERIOD_US = 65_535
+MAX_WATCHDOG_PERIODS = 255
 # FeedbackFlags as plain ints on the per-period path (IntFlag arithmetic is slow).
 _F_ENABLED = int(FeedbackFlags.ENABLED)
 _F_CLAMPED = int(FeedbackFlags.TORQUE_CLAMPED)
@@ -466,7 +475,11 @@ class DriveFirmware:
     def _configure(self, cmd: Command) -> Result:
         period_us, n = int(cmd.period_us), int(cmd.n)
         wd, limit = int(cmd.watchdog_periods), int(cmd.torque_limit_mnm)
-        if not (100 <= period_us <= 65_535 and 1 <= n <= MAX_N and 1 <= wd <= 255):
+        if not (
+            MIN_PERIOD_US <= period_us <= MAX_PERIOD_US
+            and 1 <= n <= MAX_N
+            and 1 <= wd <= MAX_WATCHDOG_PERIODS
+        ):
             return Result.BAD_ARGUMENT
         if not 1 <= limit <= self.max_torque_limit_mnm:
             return Result.BAD_ARGUMENT

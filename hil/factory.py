@@ -1,7 +1,9 @@
 """Build the plant, the law and the reference of a run from its :class:`~hil.config.RunConfig`.
 
-Used by the offline simulator (:mod:`hil.sim`) and the real-time loop (``hil run``), so both
-run the very same law built from the very same file.
+The factory only translates: the configuration says what, the law classes, the plant models
+and :mod:`hil.reference` know how. It is used by the offline simulator (:mod:`hil.sim`), the
+real-time loop (``hil run``) and the configuration's own validation
+(:func:`check_build`), so all of them run the very same law built from the very same file.
 
 Units: for the DD-motor preset the plant output is the shaft angle in rad and the input the
 torque in N·m; for coefficient plants both are the plant's own units.
@@ -10,33 +12,51 @@ torque in N·m; for coefficient plants both are the plant's own units.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Literal, Protocol, assert_never
 
 import numpy as np
-from scipy.signal import lfilter
 
 from drivers.units import RAD_PER_COUNT
+from firmware_sim.firmware import OutputEncoder
 from firmware_sim.motor import DMB1045, MotorParams, MotorPlant
 from firmware_sim.plant import LtiPlant
 from hil.adaptive.base import ControlLaw, FloatArray
-from hil.adaptive.baselines import NaiveMrac, PidPositionLaw, pid_gains
-from hil.config import RunConfig
 from hil.design.ndelay import NDelayModel, ndelay_model
-from hil.errors import ConfigError, DesignError
+from hil.errors import ConfigError, DesignError, HilError
+
+if TYPE_CHECKING:
+    from hil.config import RunConfig
 
 __all__ = [
+    "MOTOR_RELATIVE_DEGREE",
     "PlantModel",
+    "PlantPreset",
+    "SimPlant",
+    "Theta0Mode",
     "build_law",
     "build_plant",
     "build_reference",
+    "check_build",
     "effective_torque_limit",
+    "fit_b_n",
+    "initial_theta",
     "motor_params",
     "nominal_model",
     "plant_tf",
 ]
 
-_PRESETS: dict[str, MotorParams] = {"DMB1045": DMB1045}
+#: The motor presets of ``[plant] preset``.
+PlantPreset = Literal["DMB1045"]
+_PRESETS: dict[PlantPreset, MotorParams] = {"DMB1045": DMB1045}
+#: Relative degree of a motor preset's rigid-body model (torque -> angle: 1/(J s²)).
+MOTOR_RELATIVE_DEGREE = 2
+
+#: ``[estimator] theta0`` by name: the least-squares limiting-zero fit of the B_jN, the same
+#: fit with each channel's DC gain matched to the plant's, zeros, or the LS fit with every B
+#: coefficient times ``theta0_scale`` (a wrong gain: a wrong inertia J/scale for the motor).
+Theta0Mode = Literal["ls_fit", "dc_matched", "scaled", "zero"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +68,21 @@ class PlantModel:
     dead_time_s: float = 0.0
 
 
+class SimPlant(Protocol):
+    """What the simulator and the emulated drive need from a plant.
+
+    ``advance`` holds ``u[j]`` over the j-th of the n sub-intervals of one period;
+    ``output`` is the exact output now; ``encoder_counts`` the drive's encoder reading of it
+    (floor to whole counts, plus the motor's encoder noise).
+    """
+
+    def advance(self, u: Sequence[float]) -> object: ...
+
+    def output(self) -> float: ...
+
+    def encoder_counts(self) -> int: ...
+
+
 def motor_params(cfg: RunConfig) -> MotorParams:
     """The preset's :class:`~firmware_sim.motor.MotorParams` (ConfigError without a preset)."""
     if cfg.plant.preset is None:
@@ -55,9 +90,7 @@ def motor_params(cfg: RunConfig) -> MotorParams:
     return _PRESETS[cfg.plant.preset]
 
 
-def _relocation_qp(num: tuple[float, ...], den: tuple[float, ...], cfg: RunConfig) -> tuple[
-    float, float
-]:
+def _relocation_qp(den: tuple[float, ...], cfg: RunConfig) -> tuple[float, float]:
     """(q, p) of Sogo's post-filter C(s) = (s − q)/(s − p): eq. (22) from ``tau_s`` or given."""
     rel = cfg.plant.relocation
     assert rel is not None
@@ -65,8 +98,6 @@ def _relocation_qp(num: tuple[float, ...], den: tuple[float, ...], cfg: RunConfi
         assert rel.q is not None and rel.p is not None
         return rel.q, rel.p
     poles = np.roots(np.asarray(den, dtype=float))
-    if len(poles) != 2:
-        raise ConfigError("plant.relocation.tau_s: eq. (22) needs a second-order plant")
     tau = rel.tau_s
     return -1.0 / tau, -4.0 / tau - float(np.real(poles.sum()))
 
@@ -85,14 +116,14 @@ def plant_tf(cfg: RunConfig, *, changed: bool = False) -> PlantModel:
     if changed and pc.change is not None:
         num, den = pc.change.num, pc.change.den
     if pc.relocation is not None:
-        q, p = _relocation_qp(pc.num, pc.den, cfg)
+        q, p = _relocation_qp(pc.den, cfg)
         num = tuple(float(x) for x in np.polymul([1.0, -q], num))
         den = tuple(float(x) for x in np.polymul([1.0, -p], den))
     return PlantModel(num, den, pc.dead_time_s)
 
 
 def nominal_model(cfg: RunConfig) -> NDelayModel:
-    """Exact n-delay model (Mizuno eqs. 5–8) of the initial plant, the law's "true" θ source.
+    """Exact n-delay model (Mizuno eqs. 5–8) of the initial plant, the source of θ(0).
 
     For a motor preset this is the rigid-body model 1/(J s²) (relative degree 2, as Mizuno
     section 7 assumes); the law's delay is ``control.delay_periods``.
@@ -127,20 +158,81 @@ def effective_torque_limit(cfg: RunConfig) -> float | None:
     return None
 
 
-def build_plant(cfg: RunConfig) -> LtiPlant | MotorPlant:
-    """The simulated plant: :class:`MotorPlant` for a preset, :class:`LtiPlant` otherwise.
+# --------------------------------------------------------------------------------------------
+# The plant
+# --------------------------------------------------------------------------------------------
 
-    Motor: friction/current lag as configured, the load-inertia step of ``[disturbance]``
-    and encoder noise ``output_noise_std`` (rad, converted to counts). Coefficient plant:
-    G(s) with the relocation filter in series (the change is applied by the simulator).
+
+class _ScheduledPlant:
+    """A plant with the run's scheduled events, applied before the period they start in.
+
+    ``change``: (period, num, den) switches G(s) (state-continuous); ``torque``: (period,
+    value) adds a torque disturbance to the input from that period on (the motor takes it as
+    its load torque, after its own current loop).
+    """
+
+    def __init__(
+        self,
+        plant: LtiPlant | MotorPlant,
+        *,
+        change: tuple[int, tuple[float, ...], tuple[float, ...]] | None,
+        torque: tuple[int, float] | None,
+    ) -> None:
+        self.plant = plant
+        self._k = 0
+        self._change = change
+        self._torque = torque
+        self._offset = 0.0
+        self._encoder = (
+            plant.encoder_counts if isinstance(plant, MotorPlant)
+            else OutputEncoder(plant).encoder_counts
+        )
+
+    def output(self) -> float:
+        return self.plant.output()
+
+    def encoder_counts(self) -> int:
+        return self._encoder()
+
+    def advance(self, u: Sequence[float]) -> object:
+        k = self._k
+        self._k = k + 1
+        if self._change is not None and k == self._change[0]:
+            assert isinstance(self.plant, LtiPlant)
+            self.plant.set_transfer_function(self._change[1], self._change[2])
+        if self._torque is not None and k == self._torque[0]:
+            if isinstance(self.plant, MotorPlant):
+                self.plant.set_load_torque(self._torque[1])
+            else:
+                self._offset = self._torque[1]
+        if self._offset:
+            u = [v + self._offset for v in u]
+        return self.plant.advance(u)
+
+
+def _period_index(time_s: float, period_s: float) -> int:
+    return math.ceil(time_s / period_s - 1e-9)
+
+
+def build_plant(cfg: RunConfig) -> SimPlant:
+    """The simulated plant with the run's disturbances (the same for ``hil sim`` and the drive).
+
+    Motor preset: :class:`~firmware_sim.motor.MotorPlant` with friction/current lag as
+    configured, the load-inertia step of ``[disturbance]`` and encoder noise
+    ``output_noise_std`` (rad, converted to counts). Coefficient plant: G(s) with the
+    relocation filter in series and an encoder of 655,360 counts per unit. Both: the plant
+    change and the torque disturbance at their periods.
     """
     c = cfg.control
+    d = cfg.disturbance
+    torque = (_period_index(d.torque_at_s, c.period_s), d.torque_nm) if d.torque_nm else None
+    plant: LtiPlant | MotorPlant
+    change = None
     if cfg.plant.preset is not None:
-        d = cfg.disturbance
         steps: tuple[tuple[float, float], ...] = ()
         if d.load_step_at_s is not None:
             steps = ((d.load_step_at_s, d.load_inertia_factor),)
-        return MotorPlant(
+        plant = MotorPlant(
             motor_params(cfg),
             period_s=c.period_s,
             n=c.n,
@@ -150,27 +242,86 @@ def build_plant(cfg: RunConfig) -> LtiPlant | MotorPlant:
             load_steps=steps,
             noise_counts_std=d.output_noise_std / RAD_PER_COUNT,
         )
-    tf = plant_tf(cfg)
-    return LtiPlant(tf.num, tf.den, period_s=c.period_s, n=c.n, dead_time_s=tf.dead_time_s)
+        if torque is None:
+            return plant
+    else:
+        tf = plant_tf(cfg)
+        plant = LtiPlant(tf.num, tf.den, period_s=c.period_s, n=c.n, dead_time_s=tf.dead_time_s)
+        if cfg.plant.change is not None:
+            after = plant_tf(cfg, changed=True)
+            change = (_period_index(cfg.plant.change.at_s, c.period_s), after.num, after.den)
+    return _ScheduledPlant(plant, change=change, torque=torque)
 
 
-def _theta0(cfg: RunConfig, true_theta: list[float], na: int) -> list[float]:
-    """Initial estimates: an explicit list, the nominal ("true") θ, zeros, or "scaled":
-    the nominal A (a_1..a_na) with every B coefficient multiplied by ``theta0_scale``
-    (a wrong gain, e.g. a wrong inertia estimate J/scale for the motor)."""
+# --------------------------------------------------------------------------------------------
+# The initial estimate and the law
+# --------------------------------------------------------------------------------------------
+
+
+def fit_b_n(model: NDelayModel, relative_degree: int, *, dc_matched: bool) -> list[list[float]]:
+    """B_1N..B_nN of the limiting-zero model B_j ≈ B_jN·B_jL (Mizuno eqs. 16-19).
+
+    Least squares ||B_j − B_jN B_jL||_2 over polynomials of degree m = n_c − r; with
+    ``dc_matched`` subject to B_jN(1)·B_jL(1) = B_j(1), so that each channel's DC gain
+    (the plant's B_j(1)/A(1)) is exact.
+    """
+    from hil.design.limiting_zeros import limiting_zero_coefficients, limiting_zero_scale
+
+    r, n = relative_degree, model.n
+    m = model.order - r
+    if m < 0:
+        raise DesignError(f"relative degree {r} exceeds the plant order {model.order}")
+    scale = limiting_zero_scale(r, n, model.period_s)
+    out: list[list[float]] = []
+    for bj, beta in zip(model.b, limiting_zero_coefficients(r, n), strict=True):
+        b = np.asarray(bj, dtype=float)
+        rows = max(b.size, m + r)
+        mat = np.zeros((rows, m + 1))
+        for k in range(m + 1):
+            mat[k : k + r, k] = beta
+        rhs = np.zeros(rows)
+        rhs[: b.size] = b
+        norm = float(np.max(np.abs(rhs))) or 1.0
+        rhs = rhs / norm
+        if dc_matched:
+            g = np.full((1, m + 1), float(sum(beta)))
+            kkt = np.block([[mat.T @ mat, g.T], [g, np.zeros((1, 1))]])
+            sol = np.linalg.solve(kkt, np.concatenate([mat.T @ rhs, [float(b.sum()) / norm]]))
+            coef = sol[: m + 1]
+        else:
+            coef, *_ = np.linalg.lstsq(mat, rhs, rcond=None)
+        out.append([float(x) * norm / scale for x in coef])
+    return out
+
+
+def initial_theta(cfg: RunConfig, fitted: list[float], na: int) -> list[float]:
+    """θ(0) from ``[estimator] theta0``: an explicit list, or built from the fitted θ."""
     est = cfg.estimator
     if isinstance(est.theta0, tuple):
-        if len(est.theta0) != len(true_theta):
+        if len(est.theta0) != len(fitted):
             raise ConfigError(
-                f"estimator.theta0: needs {len(true_theta)} entries for this law/plant "
+                f"estimator.theta0: needs {len(fitted)} entries for this law/plant "
                 f"(got {len(est.theta0)})"
             )
         return list(est.theta0)
-    if est.theta0 == "true":
-        return list(true_theta)
     if est.theta0 == "zero":
-        return [0.0] * len(true_theta)
-    return true_theta[:na] + [est.theta0_scale * t for t in true_theta[na:]]
+        return [0.0] * len(fitted)
+    if est.theta0 == "scaled":
+        return fitted[:na] + [est.theta0_scale * t for t in fitted[na:]]
+    return list(fitted)
+
+
+def _rls_kwargs(cfg: RunConfig) -> dict[str, object]:
+    o = cfg.estimator.options
+    return {
+        "adaptive": o.adaptive,
+        "p0": o.p0,
+        "lambda1": o.lambda1,
+        "lambda2": o.lambda2,
+        "dead_zone": o.dead_zone,
+        "trace_min": o.trace_min,
+        "trace_max": o.trace_max,
+    }
 
 
 def build_law(cfg: RunConfig) -> ControlLaw:
@@ -181,209 +332,197 @@ def build_law(cfg: RunConfig) -> ControlLaw:
     ConfigError
         If the law cannot be built from this configuration (names the field).
     """
-    c = cfg.control
-    est = cfg.estimator
+    law = cfg.control.law
     limit = effective_torque_limit(cfg)
-    if c.law == "pid":
-        pid = c.pid
-        inertia = pid.inertia_kg_m2
-        if inertia is None:
-            inertia = motor_params(cfg).inertia_kgm2
-        kp, kd, ki = pid_gains(inertia, pid.bandwidth_hz, pid.zeta, pid.ki_ratio)
-        return PidPositionLaw(
-            period_s=c.period_s,
-            n=c.n,
-            kp=kp,
-            kd=kd,
-            ki=ki,
-            torque_limit_nm=limit,
-            delay_periods=c.delay_periods,
-            velocity_feedforward=pid.velocity_feedforward,
-            anti_windup=pid.anti_windup,
-        )
-    model = nominal_model(cfg)
-    if c.law == "naive_mrac":
-        a = [float(x) for x in model.a]
-        b = [float(x) for x in np.trim_zeros(np.asarray(model.b[0]), "b")]
-        true_theta = a[1:] + b
-        na = len(a) - 1
-        th = _theta0(cfg, true_theta, na)
-        try:
-            return NaiveMrac(
-                [1.0, *th[:na]],
-                th[na:],
-                delay_periods=c.delay_periods,
-                a_star=c.a_star,
-                adaptive=est.adaptive,
-                p0=est.p0,
-                lambda1=est.lambda1,
-                lambda2=est.lambda2,
-                dead_zone=est.dead_zone,
-                torque_limit_nm=limit,
-            )
-        except DesignError as err:
-            raise ConfigError(f"estimator.theta0: {err}") from err
-    if c.law == "mracs":
-        return _build_mracs(cfg, model, limit)
-    return _build_amf(cfg, model, limit)
+    if law == "pid":
+        return _build_pid(cfg, limit)
+    if law == "naive_mrac":
+        return _build_naive(cfg, limit)
+    if law == "mracs":
+        return _build_mracs(cfg, limit)
+    if law == "amf":
+        return _build_amf(cfg, limit)
+    assert_never(law)
 
 
-def _build_mracs(cfg: RunConfig, model: NDelayModel, limit: float | None) -> ControlLaw:
-    from hil.adaptive.mracs import NDelayMracs
-    from hil.design.limiting_zeros import (
-        limiting_zero_model,
-        limiting_zero_polys,
-        theta_from_polynomials,
+def _build_pid(cfg: RunConfig, limit: float | None) -> ControlLaw:
+    from hil.adaptive.baselines import PidPositionLaw, pid_gains
+
+    c = cfg.control
+    pid = c.pid
+    assert pid is not None
+    inertia = pid.inertia_kg_m2
+    if inertia is None:
+        inertia = motor_params(cfg).inertia_kgm2
+    kp, kd, ki = pid_gains(inertia, pid.bandwidth_hz, pid.zeta, pid.ki_ratio)
+    return PidPositionLaw(
+        period_s=c.period_s,
+        n=c.n,
+        kp=kp,
+        kd=kd,
+        ki=ki,
+        torque_limit_nm=limit,
+        delay_periods=c.delay_periods,
+        velocity_feedforward=pid.velocity_feedforward,
+        anti_windup=pid.anti_windup,
     )
 
+
+def _exact_theta(model: NDelayModel) -> tuple[list[float], int]:
+    """(a_1..a_na, b_0..b_nb) of a single-rate exact model, and na."""
+    a = [float(x) for x in model.a]
+    b = [float(x) for x in np.trim_zeros(np.asarray(model.b[0]), "b")]
+    return a[1:] + b, len(a) - 1
+
+
+def _build_naive(cfg: RunConfig, limit: float | None) -> ControlLaw:
+    from hil.adaptive.baselines import NaiveMrac
+
     c = cfg.control
+    assert c.naive_mrac is not None
+    fitted, na = _exact_theta(nominal_model(cfg))
+    th = initial_theta(cfg, fitted, na)
+    o = cfg.estimator.options
+    if not isinstance(o.p0, float):
+        raise ConfigError("estimator.p0: law = naive_mrac takes a scalar p0")
+    try:
+        return NaiveMrac(
+            [1.0, *th[:na]],
+            th[na:],
+            delay_periods=c.delay_periods,
+            a_star=c.naive_mrac.a_star,
+            adaptive=o.adaptive,
+            p0=o.p0,
+            lambda1=o.lambda1,
+            lambda2=o.lambda2,
+            dead_zone=o.dead_zone,
+            torque_limit_nm=limit,
+        )
+    except DesignError as err:
+        raise ConfigError(f"estimator.theta0: {err}") from err
+
+
+def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
+    from hil.adaptive.mracs import NDelayMracs
+    from hil.design.limiting_zeros import limiting_zero_polys, theta_from_polynomials
+
+    c = cfg.control
+    p = c.mracs
+    assert p is not None
     est = cfg.estimator
     r = cfg.relative_degree
+    model = nominal_model(cfg)
     tf = plant_tf(cfg)
     m = max(len(np.trim_zeros(np.asarray(tf.num), "f")) - 1, 0)
-    nd = len(model.a) - 1
-    if c.model_order is not None:
-        nd = c.model_order
-    b_l = [list(map(float, p)) for p in limiting_zero_polys(r, c.n, c.period_s)]
-    if c.model_order is None and cfg.control.relative_degree in (None, cfg.plant.relative_degree):
-        lzm = limiting_zero_model(model, r)
-        b_n = [[float(x) for x in bj][: m + 1] for bj in lzm.b_n]
-        b_n = [bj + [0.0] * (m + 1 - len(bj)) for bj in b_n]
-        true_theta = theta_from_polynomials([float(x) for x in model.a], b_n)
+    nd = len(model.a) - 1 if p.model_order is None else p.model_order
+    b_l = [list(map(float, poly)) for poly in limiting_zero_polys(r, c.n, c.period_s)]
+    if p.model_order is None and p.relative_degree in (None, cfg.plant.relative_degree):
+        b_n = fit_b_n(model, r, dc_matched=est.theta0 == "dc_matched")
+        b_n = [bj[: m + 1] + [0.0] * (m + 1 - len(bj)) for bj in b_n]
+        fitted = theta_from_polynomials([float(x) for x in model.a], b_n)
     elif isinstance(est.theta0, tuple):
-        true_theta = list(est.theta0)
+        fitted = list(est.theta0)
     else:
         raise ConfigError(
-            "estimator.theta0: give an explicit list when control.model_order or "
-            "control.relative_degree differ from the plant's"
+            "estimator.theta0: give an explicit list when control.mracs.model_order or "
+            "control.mracs.relative_degree differ from the plant's"
         )
-    th = _theta0(cfg, true_theta, nd)
     return NDelayMracs(
         n=c.n,
         delay_periods=c.delay_periods,
         nd=nd,
         b_l=b_l,
-        a_star=c.a_star,
-        theta0=th,
+        a_star=p.a_star,
+        theta0=initial_theta(cfg, fitted, nd),
         m=m,
-        b_star=c.b_star,
-        omega=c.omega if c.input_difference else None,
-        adaptive=est.adaptive,
-        p0=est.p0,
-        lambda1=est.lambda1,
-        lambda2=est.lambda2,
-        dead_zone=est.dead_zone,
-        trace_min=est.trace_min if est.trace_min is not None else 0.0,
-        trace_max=est.trace_max if est.trace_max is not None else math.inf,
+        b_star=p.b_star,
+        omega=p.omega if p.input_difference else None,
         input_limit=limit if limit is not None else math.inf,
-        on_unstable_zero="flag" if c.on_unstable_zero == "flag" else "hold",
+        on_unstable_zero=p.on_unstable_zero,
+        **_rls_kwargs(cfg),  # type: ignore[arg-type]
     )
 
 
-def _build_amf(cfg: RunConfig, model: NDelayModel, limit: float | None) -> ControlLaw:
+def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:
     """Sogo section 4: RLS model following with full zero cancellation on the ZOH model of
-    C(s)G(s) (the relocation filter is part of the plant); feedback poles ``control.poles``."""
+    C(s)G(s) (the relocation filter is part of the plant); feedback poles ``control.amf.poles``."""
     from hil.adaptive.amf import RelocatedZeroAmf
 
     c = cfg.control
-    est = cfg.estimator
-    a = [float(x) for x in model.a]
-    b = [float(x) for x in np.trim_zeros(np.asarray(model.b[0]), "b")]
-    na = len(a) - 1
-    nb = max(len(b), na)
-    b = b + [0.0] * (nb - len(b))
-    th = _theta0(cfg, a[1:] + b, na)
-    law: ControlLaw = RelocatedZeroAmf(
+    p = c.amf
+    assert p is not None
+    fitted, na = _exact_theta(nominal_model(cfg))
+    nb = max(len(fitted) - na, na)
+    fitted = fitted + [0.0] * (na + nb - len(fitted))
+    return RelocatedZeroAmf(
         na=na,
         nb=nb,
-        feedback_poles=c.poles,
-        theta0=th,
+        feedback_poles=p.poles,
+        theta0=initial_theta(cfg, fitted, na),
         delay_periods=c.delay_periods,
-        adaptive=est.adaptive,
-        p0=est.p0,
-        lambda1=est.lambda1,
-        lambda2=est.lambda2,
-        dead_zone=est.dead_zone,
-        trace_min=est.trace_min if est.trace_min is not None else 0.0,
-        trace_max=est.trace_max if est.trace_max is not None else 1e4,
         input_limit=limit if limit is not None else math.inf,
-        on_unstable_zero="flag" if c.on_unstable_zero == "flag" else "hold",
+        on_unstable_zero=p.on_unstable_zero,
+        **_rls_kwargs(cfg),  # type: ignore[arg-type]
     )
-    return law
+
+
+# --------------------------------------------------------------------------------------------
+# The reference, and the check that everything builds
+# --------------------------------------------------------------------------------------------
 
 
 def build_reference(cfg: RunConfig, num_periods: int) -> FloatArray:
-    """y_m(i) at t_i = i·T, i = 0..num_periods−1, output units (``reference.units``).
+    """y_m(i) at t_i = i·T, i = 0..num_periods−1 (:func:`hil.reference.from_config`)."""
+    from hil.reference import from_config
 
-    Delegates to :mod:`hil.reference`: step, sine, step_sine (step ``amplitude`` plus
-    ``sine_amplitude``·sin(2π f (t − start))), pulse_train (Sogo section 5 pulses through the
-    discrete model ``model_num``/``model_den``, ascending z^-1, normalised to DC gain 1 —
-    erratum: eq. 28 as printed has DC gain 980; without a model: the raw pulses), csv
-    (``time_s``,``value`` table, linear interpolation) and move (minimum-jerk moves of
-    ``move_time_s``, back and forth with ``dwell_s`` rests). With ``model_num``/``model_den``
-    every other kind is also filtered through H_m (unit DC gain, starting at rest at y_m(0)).
+    return from_config(
+        cfg.reference,
+        period_s=cfg.control.period_s,
+        num_periods=num_periods,
+        base_dir=cfg.base_dir,
+    )
+
+
+def check_build(cfg: RunConfig) -> list[str]:
+    """Build the law, the plant and (a few periods of) the reference; what went wrong.
+
+    Each problem is one ``dotted.name: message`` line. A message that names a bare argument
+    (``a_star: ...``, ``freq_hz: ...``) is renamed to the configuration field it came from.
     """
-    from hil import reference as refmod
+    errors: list[str] = []
+    for section, build in (
+        ("control", lambda: build_law(cfg)),
+        ("plant", lambda: build_plant(cfg)),
+        ("reference", lambda: build_reference(cfg, 2)),
+    ):
+        try:
+            build()
+        except (HilError, ValueError, ArithmeticError) as err:
+            errors.append(_dotted_error(cfg, section, str(err)))
+    return errors
 
-    r = cfg.reference
-    grid: dict[str, Any] = {"period_s": cfg.control.period_s, "num_periods": num_periods}
-    if r.kind == "step":
-        y = refmod.step(amplitude=r.amplitude, start_s=r.start_s, offset=r.offset, **grid)
-    elif r.kind == "sine":
-        y = refmod.sine(
-            amplitude=r.amplitude, freq_hz=r.frequency_hz, start_s=r.start_s, offset=r.offset,
-            **grid,
-        )
-    elif r.kind == "step_sine":
-        y = refmod.step_sine(
-            step_amplitude=r.amplitude,
-            sine_amplitude=r.sine_amplitude,
-            freq_hz=r.frequency_hz,
-            start_s=r.start_s,
-            offset=r.offset,
-            **grid,
-        )
-    elif r.kind == "pulse_train":
-        if r.model_den:
-            y = refmod.pulse_train_through_model(
-                amplitude=r.amplitude,
-                pulse_period_s=r.pulse_period_s,
-                duty=r.duty,
-                start_s=r.start_s,
-                model_num=r.model_num,
-                model_den=r.model_den,
-                offset=r.offset,
-                **grid,
-            )
-        else:
-            y = refmod.pulse_train(
-                amplitude=r.amplitude,
-                pulse_period_s=r.pulse_period_s,
-                duty=r.duty,
-                start_s=r.start_s,
-                offset=r.offset,
-                **grid,
-            )
-    elif r.kind == "csv":
-        assert r.path is not None
-        y = refmod.from_csv(cfg.resolve_path(r.path), offset=r.offset, **grid)
-    else:
-        y = refmod.min_jerk_move(
-            amplitude=r.amplitude,
-            move_time_s=r.move_time_s,
-            start_s=r.start_s,
-            dwell_s=r.dwell_s,
-            offset=r.offset,
-            **grid,
-        )
-    if r.model_den and r.kind != "pulse_train":
-        # Any other kind through the reference model H_m (unit DC gain): a smooth y_m the
-        # plant can follow (the MRACS makes y follow y_m itself, eq. 22, not A*'s response).
-        gain = refmod.dc_gain(r.model_num, r.model_den)
-        if not math.isfinite(gain) or gain == 0.0:
-            raise ConfigError("reference.model_num: H_m needs a finite, non-zero DC gain")
-        num = np.asarray(r.model_num, dtype=float) / gain
-        den = np.asarray(r.model_den, dtype=float)
-        y0 = float(y[0])
-        y = y0 + lfilter(num, den, np.asarray(y, dtype=float) - y0)
-    return np.ascontiguousarray(y, dtype=float)
+
+def _dotted_error(cfg: RunConfig, section: str, text: str) -> str:
+    """``text`` with its leading argument name replaced by the dotted configuration field."""
+    from dataclasses import fields
+
+    from hil.reference import config_field
+
+    head, sep, rest = text.partition(":")
+    head = head.strip()
+    if sep and head.split(".")[0] in ("control", "estimator", "plant", "reference", "sim"):
+        return text  # already dotted
+    if sep and head.isidentifier():
+        if section == "reference":
+            name = config_field(cfg.reference.kind, head)
+            if name:
+                return f"reference.{name}:{rest}"
+        law = cfg.control.law
+        for prefix, obj in (
+            (f"control.{law}", getattr(cfg.control, law)),
+            ("estimator", cfg.estimator),
+            ("control", cfg.control),
+        ):
+            if head in {f.name for f in fields(obj)}:
+                return f"{prefix}.{head}:{rest}"
+    return f"{section}: {text}"

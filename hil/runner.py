@@ -36,8 +36,7 @@ from drivers.client import DriveClient
 from drivers.errors import DriveFault
 from drivers.protocol import DriveState
 from firmware_sim.emulator import Emulator, LockstepHostBus
-from firmware_sim.firmware import DriveFirmware, OutputEncoder
-from firmware_sim.motor import MotorPlant
+from firmware_sim.firmware import DriveFirmware
 from hil.config import RunConfig
 from hil.controller import Controller
 from hil.errors import ConfigError
@@ -151,8 +150,6 @@ def execute(
     """
     if duration_s is not None:
         cfg = cfg.with_duration(duration_s)
-    if cfg.timing.overrun_policy not in {p.value for p in OverrunPolicy}:
-        raise ConfigError(f"timing.overrun_policy: unknown policy {cfg.timing.overrun_policy!r}")
     num_periods = cfg.num_periods
     ctrl = _controller(cfg, num_periods)
     if cfg.timing.cpu is not None:
@@ -211,11 +208,9 @@ _channels = itertools.count()
 def build_firmware(cfg: RunConfig, *, faults: Any = None) -> DriveFirmware:
     """The drive firmware with the configured plant (the same plant ``hil sim`` builds)."""
     c = cfg.control
-    plant = build_plant(cfg)
-    encoder_plant = plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)
     return DriveFirmware(
         cfg.bus.node_id,
-        encoder_plant,
+        build_plant(cfg),
         period_s=c.period_s,
         n=c.n,
         torque_limit_nm=cfg.drive.torque_limit_nm,

@@ -6,7 +6,9 @@ Direct (``sim.wire = false``)
     y(i) is the exact plant output at t = iT; u(i) = law(y(i), y_m(i + d)) is applied on
     [iT, (i+1)T) (u_j on its T/n sub-interval): zero computation delay, d = 1, as in the
     papers' simulations. If ``control.delay_periods`` exceeds 1 + (plant dead time in whole
-    periods), the extra periods are modelled as a transport delay of the input.
+    periods), the extra periods are modelled as a transport delay of the input. With
+    ``sim.quantize_encoder = true`` y(i) is read through the drive's encoder instead, whole
+    counts as over the wire (Mizuno's DD setup measures the output in counts).
 Wire (``sim.wire = true``, d = 2)
     The drive's double buffer exactly as the emulator plays it (docs/architecture.md): at
     t_i = iT the drive latches the encoder, floor(θ·655,360/2π) counts (plus the plant's
@@ -37,13 +39,11 @@ from typing import Any
 import numpy as np
 
 from drivers.units import RAD_PER_COUNT
-from firmware_sim.firmware import OutputEncoder
-from firmware_sim.motor import MotorPlant
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
 from hil.config import RunConfig
 from hil.controller import Controller
-from hil.factory import build_law, build_plant, build_reference, effective_torque_limit, plant_tf
+from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
 
 __all__ = ["SimResult", "simulate"]
 
@@ -186,7 +186,9 @@ def simulate(
         metric_end=end_i,
     )
     plant = build_plant(cfg)
-    is_motor = isinstance(plant, MotorPlant)
+    motor = cfg.plant.preset is not None
+    # y through the drive's encoder (whole counts): always over the wire, optionally direct.
+    counts = wire or cfg.sim.quantize_encoder
 
     # Transport delay (periods) between the controller and the plant input.
     dead_periods = math.floor(cfg.plant.dead_time_s / period_s + 1e-9)
@@ -194,16 +196,12 @@ def simulate(
     pending: list[list[float]] = [[0.0] * n for _ in range(transport)]
     drive_limit = cfg.drive.torque_limit_nm if wire else math.inf
 
-    # Disturbances and plant change, as period indices.
-    dist = cfg.disturbance
-    torque_i = math.ceil(dist.torque_at_s / period_s - 1e-9) if dist.torque_nm else -1
-    change = cfg.plant.change
-    change_i = math.ceil(change.at_s / period_s - 1e-9) if change is not None else -1
+    # Output noise: the motor's encoder adds its own when y is read in counts.
     rng = np.random.default_rng(cfg.sim.seed)
-    noise_std = dist.output_noise_std
+    noise_std = cfg.disturbance.output_noise_std
     noise = (
         rng.standard_normal(num_periods) * noise_std
-        if noise_std > 0 and not (is_motor and wire)
+        if noise_std > 0 and not (motor and counts)
         else None
     )
 
@@ -227,12 +225,9 @@ def simulate(
     max_y = cfg.sim.max_abs_y
     max_u = cfg.sim.max_abs_u
     diverged = ""
-    torque_dist = 0.0
-    add_torque = False
     step = ctrl.step_list
     advance = plant.advance
-    # The emulator's own encoders: the motor's, or floor(y·655,360/2π) for an LTI plant.
-    encoder = (plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)).encoder_counts
+    encoder = plant.encoder_counts
     output = plant.output
     noise_list = noise.tolist() if noise is not None else None
     clamp_drive = wire and math.isfinite(drive_limit)
@@ -246,12 +241,9 @@ def simulate(
         c0 = time.thread_time()
         for i in range(num_periods):
             # ---- measurement y(i)
-            if wire:
-                y = encoder() * RAD_PER_COUNT
-            else:
-                y = output()
-                if noise_list is not None:
-                    y += noise_list[i]
+            y = encoder() * RAD_PER_COUNT if counts else output()
+            if noise_list is not None:
+                y += noise_list[i]
             if not (-max_y <= y <= max_y):
                 diverged = (
                     f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} "
@@ -281,16 +273,7 @@ def simulate(
                     )
                     periods = i + 1
                     break
-            # ---- plant over [iT, (i+1)T)
-            if i == change_i and change is not None:
-                tf = plant_tf(cfg, changed=True)
-                plant.set_transfer_function(tf.num, tf.den)  # type: ignore[union-attr]
-            if i == torque_i:
-                torque_dist = dist.torque_nm
-                if is_motor:
-                    plant.set_load_torque(torque_dist)  # type: ignore[union-attr]
-                else:
-                    add_torque = bool(torque_dist)
+            # ---- plant over [iT, (i+1)T) (its scheduled disturbances included)
             if transport:
                 pending.append(u_list)
                 applied = pending.pop(0)
@@ -298,8 +281,6 @@ def simulate(
                 applied = u_list
             if clamp_drive and (max(applied) > drive_limit or min(applied) < -drive_limit):
                 applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
-            if add_torque:
-                applied = [v + torque_dist for v in applied]
             advance(applied)
         wall = time.perf_counter() - t0
         cpu = time.thread_time() - c0
@@ -326,7 +307,6 @@ def simulate(
     t = np.arange(periods, dtype=np.float64) * period_s
     m = ctrl.metrics()
     theta_final, _ = _estimates(law)
-    motor = cfg.plant.preset is not None
     units = cfg.reference.units
     return SimResult(
         t=t,

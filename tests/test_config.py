@@ -12,7 +12,7 @@ from hil.errors import ConfigError, HilError
 
 GOOD = {
     "plant": {"num": [1.0, 5.0], "den": [1.0, 10.0, 35.0, 50.0, 24.0]},
-    "control": {"period_s": 0.03, "n": 3, "a_star": [1.0, -0.85]},
+    "control": {"period_s": 0.03, "n": 3, "mracs": {"a_star": [1.0, -0.85]}},
     "sim": {"duration_s": 3.0},
 }
 
@@ -36,7 +36,7 @@ def test_good_config_defaults_and_derived() -> None:
 def test_every_bad_field_is_named_in_one_error() -> None:
     bad = {
         "plant": {"num": [1.0, 2.0, 3.0], "den": [1.0, 1.0], "tpyo": 1},
-        "control": {"period_s": -0.1, "n": 0, "law": "lqr", "a_star": [2.0, 1.0]},
+        "control": {"period_s": -0.1, "n": 0, "law": "lqr", "mracs": {"a_star": [2.0, 1.0]}},
         "estimator": {"lambda1": 1.5, "lambda2": 2.0, "p0": "big"},
         "reference": {"kind": "csv"},
         "sim": {"duration_s": 0, "wire": "yes"},
@@ -52,7 +52,7 @@ def test_every_bad_field_is_named_in_one_error() -> None:
         "control.period_s",
         "control.n",
         "control.law",
-        "control.a_star",
+        "control.mracs.a_star",
         "estimator.lambda1",
         "estimator.lambda2",
         "estimator.p0",
@@ -126,3 +126,105 @@ def test_to_dict_round_trips(tmp_path: Path) -> None:
     c2 = load_config(p)
     assert c2.resolve_path(c2.reference.path or "") == csv
     assert tomllib.loads(p.read_text())["control"]["n"] == 2
+
+
+# ------------------------------------------------------------------ one declaration per field
+
+
+def test_error_lines_name_the_field_bound_and_value() -> None:
+    errs = _errors({"control": {"period_s": -0.1, "tpyo": 1}, "estimator": {"p0": [1.0, -2.0]}})
+    assert "control.period_s: must be > 0 (got -0.1)" in errs
+    assert "control.tpyo: unknown key" in errs
+    assert any(e.startswith("estimator.p0") and "-2.0" in e for e in errs), errs
+
+
+def test_a_sub_table_of_another_law_is_an_error() -> None:
+    errs = _errors({**GOOD, "control": {**GOOD["control"], "pid": {"zeta": 0.7}}})
+    assert errs == ["control.pid: is for law = pid, but control.law = mracs"]
+    errs = _errors({**GOOD, "control": {"period_s": 0.03, "a_star": [1.0, -0.5]}})
+    assert errs == ["control.a_star: unknown key"]  # law fields live in [control.mracs]
+
+
+def test_the_law_sub_table_is_filled_with_its_defaults() -> None:
+    cfg = parse_config({"plant": GOOD["plant"], "control": {"period_s": 0.03, "n": 3}})
+    assert cfg.control.mracs is not None and cfg.control.mracs.a_star == (1.0,)
+    assert cfg.control.pid is None
+    d = cfg.to_dict()
+    d.pop("source")
+    assert parse_config(d) == cfg
+
+
+def test_a_reference_field_the_kind_does_not_use_is_an_error() -> None:
+    errs = _errors({**GOOD, "reference": {"kind": "step", "frequency_hz": 2.0}})
+    assert errs == ["reference.frequency_hz: not used by kind = step"]
+
+
+def test_choice_lists_are_the_owning_modules_literals() -> None:
+    from typing import get_args
+
+    from hil.config import LAWS, ControlConfig, TimingConfig, law_table
+    from hil.loop import OverrunPolicy
+    from hil.reference import REFERENCE_KINDS, ReferenceKind
+
+    assert set(LAWS) == {f for f in ControlConfig.__dataclass_fields__ if f in LAWS}
+    assert all(law_table(law).__name__.lower().startswith(law.replace("_", "")) for law in LAWS)
+    assert REFERENCE_KINDS == get_args(ReferenceKind)
+    assert TimingConfig().overrun_policy is OverrunPolicy.WARN
+    cfg = parse_config({**GOOD, "timing": {"overrun_policy": "torque_off"}})
+    assert cfg.timing.overrun_policy is OverrunPolicy.TORQUE_OFF
+
+
+def test_estimator_options_are_one_object_with_one_default_each() -> None:
+    from hil.adaptive.options import EstimatorOptions
+
+    cfg = parse_config({**GOOD, "estimator": {"p0": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0,
+                                                     9.0, 10.0], "trace_max": 1e3}})
+    opts = cfg.estimator.options
+    assert type(opts) is EstimatorOptions
+    assert opts.p0 == tuple(float(k) for k in range(1, 11)) and opts.trace_max == 1e3
+    assert EstimatorOptions().trace_max == float("inf")  # no hidden cap
+    errs = _errors({**GOOD, "estimator": {"p0": [1.0, 2.0]}})
+    assert len(errs) == 1 and errs[0].startswith("estimator.p0: diagonal has 2 entries"), errs
+
+
+# ------------------------------------------------------------------ validation holes (issue 9)
+
+
+def test_theta0_scale_zero_is_rejected() -> None:
+    errs = _errors({**GOOD, "estimator": {"theta0": "scaled", "theta0_scale": 0.0}})
+    assert errs == ["estimator.theta0_scale: must be > 0 (got 0.0)"]
+
+
+def test_an_unstable_a_star_is_rejected() -> None:
+    """A double pole at z = 1.5: (1 - 1.5 z^-1)^2."""
+    errs = _errors({**GOOD, "control": {"period_s": 0.03, "mracs": {"a_star": [1.0, -3.0, 2.25]}}})
+    assert len(errs) == 1 and errs[0].startswith("control.mracs.a_star: A* must be stable")
+    assert "1.5" in errs[0]
+
+
+@pytest.mark.parametrize("period_s", [1e-9, 50e-6, 0.1, 0.0020005])
+def test_periods_the_drive_refuses_are_rejected(period_s: float) -> None:
+    from firmware_sim.firmware import MAX_PERIOD_US, MIN_PERIOD_US
+
+    errs = _errors({"plant": GOOD["plant"], "control": {"period_s": period_s}})
+    assert len(errs) == 1 and errs[0].startswith("control.period_s: must be "), errs
+    assert f"{MIN_PERIOD_US * 1e-6:g}" in errs[0] or "microseconds" in errs[0]
+    assert MAX_PERIOD_US == 65_535
+
+
+def test_derived_sizes_are_bounded() -> None:
+    from hil.config import MAX_PERIODS
+
+    errs = _errors({**GOOD, "sim": {"duration_s": 1e12}})
+    assert len(errs) == 1 and errs[0].startswith(f"sim.duration_s: at most {MAX_PERIODS:,}")
+    with pytest.raises(ConfigError, match="sim.duration_s: at most"):
+        parse_config(GOOD).with_duration(1e12)
+    errs = _errors({"plant": {**GOOD["plant"], "dead_time_s": 1e9}, "control": GOOD["control"]})
+    assert len(errs) == 1 and errs[0].startswith("plant.dead_time_s: at most 50 periods"), errs
+
+
+def test_checks_made_while_the_law_is_built_are_reported_with_dotted_names() -> None:
+    errs = _errors({**GOOD, "estimator": {"theta0": [1.0, 2.0]}})
+    assert errs == ["estimator.theta0: needs 10 entries for this law/plant (got 2)"]
+    errs = _errors({**GOOD, "reference": {"kind": "sine", "frequency_hz": 30.0}})
+    assert len(errs) == 1 and errs[0].startswith("reference.frequency_hz: must be below"), errs

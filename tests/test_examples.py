@@ -100,8 +100,8 @@ def test_hil_sim_divergence_exit_code(tmp_path: Path, capsys: pytest.CaptureFixt
     cfg.write_text(
         "[plant]\nnum = [1.0, 5.0]\nden = [1.0, 10.0, 35.0, 50.0, 24.0]\n"
         "[control]\nperiod_s = 0.03\nlaw = 'naive_mrac'\n"
-        "a_star = [1.0, -3.4, 4.335, -2.4565, 0.52200625]\n"
-        "[estimator]\ntheta0 = 'true'\nadaptive = false\n[sim]\nduration_s = 3.0\n"
+        "[control.naive_mrac]\na_star = [1.0, -3.4, 4.335, -2.4565, 0.52200625]\n"
+        "[estimator]\ntheta0 = 'ls_fit'\nadaptive = false\n[sim]\nduration_s = 3.0\n"
     )
     code = main(["sim", str(cfg), "--json"])
     doc = json.loads(capsys.readouterr().out)

@@ -24,8 +24,10 @@ def test_naive_mrac_diverges_in_input_with_small_sampled_error() -> None:
     cfg = parse_config(
         {
             "plant": PLANT_49,
-            "control": {"period_s": 0.03, "law": "naive_mrac", "a_star": A_STAR_49},
-            "estimator": {"theta0": "true", "adaptive": False},
+            "control": {
+                "period_s": 0.03, "law": "naive_mrac", "naive_mrac": {"a_star": A_STAR_49}
+            },
+            "estimator": {"theta0": "ls_fit", "adaptive": False},
             "reference": {"kind": "step", "amplitude": 1.0, "start_s": 0.03},
             "sim": {"duration_s": 5.0, "max_abs_u": 1e9},
         }

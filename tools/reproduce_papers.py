@@ -265,12 +265,19 @@ def fidelity_notes(runs: dict[str, Run]) -> str:
                 f"n = 2 {_fmt(n2.res.rms_error)}, n = 3 {_fmt(n3.res.rms_error)} "
                 f"({n2.res.error_units}).")
         try:
-            fixed = [simulate(_variant(EXAMPLES / f"{r.name}.toml", "estimator",
-                                       adaptive=False, theta0="true")).rms_error
-                     for r in (n2, n3)]
-            line += (f" With the nominal parameters fixed (adaptive = false, theta0 = \"true\"):"
-                     f" n = 2 {_fmt(fixed[0])}, n = 3 {_fmt(fixed[1])}; the ordering comes from "
-                     "the adaptation.")
+            fixed = {
+                fit: [simulate(_variant(EXAMPLES / f"{r.name}.toml", "estimator",
+                                        adaptive=False, theta0=fit)).rms_error
+                      for r in (n2, n3)]
+                for fit in ("ls_fit", "dc_matched")
+            }
+            ls, dc = fixed["ls_fit"], fixed["dc_matched"]
+            line += (f" With fixed parameters from the plain least-squares fit of the B_jN "
+                     f"(theta0 = \"ls_fit\"): n = 2 {_fmt(ls[0])}, n = 3 {_fmt(ls[1])}; that "
+                     "fit leaves each channel's DC gain 8-10 % low, which is where this error "
+                     "comes from (not from the neglected B_je). With the DC-matched fit "
+                     f"(theta0 = \"dc_matched\"): n = 2 {_fmt(dc[0])}, n = 3 {_fmt(dc[1])}"
+                     f"{': n = 3 wins, as Fig. 2 says' if dc[1] < dc[0] else ''}.")
         except HilError as err:
             line += f" (fixed-parameter runs not computed: {err})"
         out.append(line)
@@ -300,11 +307,12 @@ def fidelity_notes(runs: dict[str, Run]) -> str:
         est = [float(x) for x in sogo.res.theta_final[:3]]
         err = float(np.max(np.abs(np.subtract(est, truth))))
         out.append(
-            f"- **Sogo Figs. 7-8 (estimates converge): not reproduced.** Final α̂ "
+            f"- **Sogo Figs. 7-8 (estimates converge): "
+            f"{'reproduced' if err < 1e-6 else 'not reproduced'}.** Final α̂ "
             f"[{', '.join(map(_fmt, est))}] vs the changed plant's [{', '.join(map(_fmt, truth))}] "
-            f"(max difference {_fmt(err)}); the estimate fits the data but the pulse train does "
-            "not excite the loop persistently (tests/test_fidelity_sogo.py). Tracking is not "
-            "affected.")
+            f"(max difference {_fmt(err)}), with no cap on trace P "
+            f"(estimator.trace_max = {_fmt(sogo.cfg.estimator.trace_max)}; "
+            "tests/test_fidelity_sogo.py).")
     without = runs.get("sogo_without_filter")
     if sogo is not None and without is not None:
         out.append(

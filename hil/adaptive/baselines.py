@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -26,7 +27,9 @@ from hil.errors import DesignError
 
 __all__ = ["REFERENCE_TIMINGS", "NaiveMrac", "PidPositionLaw", "pid_gains"]
 
-_ANTI_WINDUP = ("clamp", "back_calculation", "none")
+#: How the PID's integrator is kept from winding up at the torque limit.
+AntiWindup = Literal["clamp", "back_calculation", "none"]
+_ANTI_WINDUP = get_args(AntiWindup)
 
 
 def pid_gains(
@@ -126,7 +129,7 @@ class PidPositionLaw(ControlLaw):
         torque_limit_nm: float | None = None,
         delay_periods: int = 1,
         velocity_feedforward: bool = True,
-        anti_windup: str = "clamp",
+        anti_windup: AntiWindup = "clamp",
         tracking_time_s: float | None = None,
         reference_timing: str = "ahead",
         derivative_filter_s: float = 0.0,
