@@ -15,8 +15,6 @@ from typing import Any
 from drivers.cia402.client import Cia402Client
 from drivers.cia402.client import open_client as open_cia402_client
 from drivers.client import DriveClient
-from firmware_sim.firmware import OutputEncoder
-from firmware_sim.motor import MotorPlant
 from hil.config import RunConfig
 from hil.factory import build_plant
 
@@ -66,8 +64,7 @@ def cia402_lockstep(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[Any
     from firmware_sim.cia402_lockstep import Cia402Lockstep
 
     c = cfg.control
-    plant = build_plant(cfg)
-    encoder_plant = plant if isinstance(plant, MotorPlant) else OutputEncoder(plant)
+    encoder_plant = build_plant(cfg)  # a SimPlant: it has its encoder
 
     def make(clock: Any) -> Cia402Drive:
         return Cia402Drive(_cia402_node(cfg), encoder_plant, clock=clock, period_s=c.period_s,

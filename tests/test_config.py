@@ -217,7 +217,7 @@ def test_derived_sizes_are_bounded() -> None:
 
     errs = _errors({**GOOD, "sim": {"duration_s": 1e12}})
     assert len(errs) == 1 and errs[0].startswith(f"sim.duration_s: at most {MAX_PERIODS:,}")
-    with pytest.raises(ConfigError, match="sim.duration_s: at most"):
+    with pytest.raises(ConfigError, match=r"sim\.duration_s: at most"):
         parse_config(GOOD).with_duration(1e12)
     errs = _errors({"plant": {**GOOD["plant"], "dead_time_s": 1e9}, "control": GOOD["control"]})
     assert len(errs) == 1 and errs[0].startswith("plant.dead_time_s: at most 50 periods"), errs
