@@ -311,19 +311,6 @@ def initial_theta(cfg: RunConfig, fitted: list[float], na: int) -> list[float]:
     return list(fitted)
 
 
-def _rls_kwargs(cfg: RunConfig) -> dict[str, object]:
-    o = cfg.estimator.options
-    return {
-        "adaptive": o.adaptive,
-        "p0": o.p0,
-        "lambda1": o.lambda1,
-        "lambda2": o.lambda2,
-        "dead_zone": o.dead_zone,
-        "trace_min": o.trace_min,
-        "trace_max": o.trace_max,
-    }
-
-
 def build_law(cfg: RunConfig) -> ControlLaw:
     """The configured control law, designed from the nominal model of the plant.
 
@@ -382,20 +369,13 @@ def _build_naive(cfg: RunConfig, limit: float | None) -> ControlLaw:
     assert c.naive_mrac is not None
     fitted, na = _exact_theta(nominal_model(cfg))
     th = initial_theta(cfg, fitted, na)
-    o = cfg.estimator.options
-    if not isinstance(o.p0, float):
-        raise ConfigError("estimator.p0: law = naive_mrac takes a scalar p0")
     try:
         return NaiveMrac(
             [1.0, *th[:na]],
             th[na:],
             delay_periods=c.delay_periods,
             a_star=c.naive_mrac.a_star,
-            adaptive=o.adaptive,
-            p0=o.p0,
-            lambda1=o.lambda1,
-            lambda2=o.lambda2,
-            dead_zone=o.dead_zone,
+            estimator=cfg.estimator.options,
             torque_limit_nm=limit,
         )
     except DesignError as err:
@@ -439,7 +419,7 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
         omega=p.omega if p.input_difference else None,
         input_limit=limit if limit is not None else math.inf,
         on_unstable_zero=p.on_unstable_zero,
-        **_rls_kwargs(cfg),  # type: ignore[arg-type]
+        estimator=cfg.estimator.options,
     )
 
 
@@ -462,7 +442,7 @@ def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:
         delay_periods=c.delay_periods,
         input_limit=limit if limit is not None else math.inf,
         on_unstable_zero=p.on_unstable_zero,
-        **_rls_kwargs(cfg),  # type: ignore[arg-type]
+        estimator=cfg.estimator.options,
     )
 
 

@@ -13,6 +13,7 @@ from hil.adaptive.amf import (
     sogo_plant,
     sogo_reference_model,
 )
+from hil.adaptive.options import EstimatorOptions
 from hil.design.poly import max_zero_radius
 from hil.design.relocation import zoh_pulse_tf
 
@@ -79,7 +80,9 @@ def test_exact_model_following_with_true_parameters(with_filter: bool) -> None:
     # rounding level (< 1e-9) with or without the filter; without it the cancelled zero near
     # -1 (eq. 2: -0.973) makes the input ring at the Nyquist frequency (Fig. 1): over the last
     # second rms(Δu)/rms(u) > 1.5 (a pure alternation gives 2), with the filter < 0.5.
-    law = RelocatedZeroAmf.sogo_design(with_filter=with_filter, adaptive=False)
+    law = RelocatedZeroAmf.sogo_design(
+        with_filter=with_filter, estimator=EstimatorOptions(adaptive=False)
+    )
     assert isinstance(law, ControlLaw)
     e, u, _ = run(law, with_filter=with_filter, change=False)
     assert np.max(np.abs(e)) < 1e-9

@@ -14,6 +14,7 @@ from firmware_sim.motor import DMB1045, MotorPlant
 from firmware_sim.plant import LtiPlant
 from hil.adaptive.base import ControlLaw
 from hil.adaptive.baselines import NaiveMrac, PidPositionLaw, pid_gains
+from hil.adaptive.options import EstimatorOptions
 from hil.design.ndelay import ndelay_model
 from hil.errors import DesignError
 
@@ -25,7 +26,10 @@ A_STAR_49 = list(np.poly([0.85] * 4))  # (1 - 0.85 z^-1)^4, Mizuno section 6
 
 def _run_naive(adaptive: bool, periods: int) -> tuple[np.ndarray, np.ndarray, float]:
     model = ndelay_model(NUM_49, DEN_49, T_49, 1)
-    law = NaiveMrac(model.a, model.b[0], delay_periods=1, a_star=A_STAR_49, adaptive=adaptive)
+    law = NaiveMrac(
+        model.a, model.b[0], delay_periods=1, a_star=A_STAR_49,
+        estimator=EstimatorOptions(adaptive=adaptive),
+    )
     plant = LtiPlant(NUM_49, DEN_49, period_s=T_49, n=1)
     ym = 1.0 + 0.5 * np.sin(2 * np.pi * 0.2 * T_49 * np.arange(periods + 2))
     y = 0.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +12,14 @@ from scipy.signal import lfilter
 from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
 from hil.adaptive import ControlLaw, NDelayMracs
-from hil.adaptive.presets import PLANT49_DEN, PLANT49_NUM, dd_motor, mizuno_section6
+from hil.adaptive.options import EstimatorOptions
+from hil.adaptive.presets import (
+    DD_MOTOR_ESTIMATOR,
+    PLANT49_DEN,
+    PLANT49_NUM,
+    dd_motor,
+    mizuno_section6,
+)
 from hil.design.diophantine import solve_diophantine
 from hil.design.limiting_zeros import limiting_zero_design, limiting_zero_polys
 from hil.design.poly import pmul
@@ -19,6 +27,8 @@ from hil.errors import ConfigError, EstimatorError
 
 A_STAR_DD = [1.0, -1.4, 0.49]  # (1 - 0.7 z^-1)^2, section 7
 A_STAR_49 = [float(x) for x in np.polynomial.polynomial.polypow([1.0, -0.85], 4)]  # section 6
+
+FIXED = EstimatorOptions(adaptive=False)  # fixed gains: θ stays θ(0)
 
 
 def closed_loop(
@@ -83,7 +93,7 @@ def test_exact_model_following_on_integrators(r: int, n: int, delay: int) -> Non
         b_l=limiting_zero_polys(r, n, period_s),
         a_star=A_STAR_DD,
         theta0=integrator_theta(r, n),
-        adaptive=False,
+        estimator=FIXED,
     )
     assert isinstance(law, ControlLaw)
     plant = LtiPlant([1.0], [1.0] + [0.0] * r, period_s=period_s, n=n)
@@ -104,7 +114,7 @@ def test_diophantine_and_zero_assignment_identities() -> None:
         theta = list(rng.normal(size=nd)) + list(1.0 + 0.2 * rng.normal(size=n * (m + 1)))
         law = NDelayMracs(
             n=n, delay_periods=d, nd=nd, m=m, b_l=b_l, a_star=A_STAR_49, theta0=theta,
-            adaptive=False, zero_radius_max=math.inf,
+            estimator=FIXED, zero_radius_max=math.inf,
         )
         ell, dd = law.diophantine
         l_ref, d_ref = solve_diophantine([1.0, *theta[:nd]], A_STAR_49, d)
@@ -126,7 +136,7 @@ def test_diophantine_and_zero_assignment_identities() -> None:
 def test_near_exact_following_on_plant_49(n: int) -> None:
     # Section 6 design with the limiting-zero fit of (49) as fixed parameters: B_je (eq. 18)
     # is ignored, so following is near-exact. Tolerance: max|e| < 1 % of max|y_m|.
-    law = mizuno_section6(n, adaptive=False)
+    law = mizuno_section6(n, estimator=FIXED)
     plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=0.03, n=n)
     y_m = smooth_reference(2000, 0.03, A_STAR_49, 0.08)
     ys, _ = closed_loop(law, plant, y_m, 2000)
@@ -140,7 +150,7 @@ def test_input_difference_improvement_for_a_step(n: int) -> None:
     # settle at a non-zero value (above 1 % of |u|). Plant (49), fixed parameters.
     results = {}
     for omega in ((1.0, -1.0), None):
-        law = mizuno_section6(n, adaptive=False, omega=omega)
+        law = mizuno_section6(n, estimator=FIXED, omega=omega)
         plant = LtiPlant(PLANT49_NUM, PLANT49_DEN, period_s=0.03, n=n)
         y_m = smooth_reference(1500, 0.03, A_STAR_49, 0.0)  # pure step through the model
         _, us = closed_loop(law, plant, y_m, 1500)
@@ -181,7 +191,8 @@ def test_adaptive_convergence_on_dd_motor(delay: int, j_factor: float, shared: b
     # and the error over the last 5 s is < 1e-5 rad. ``shared``: one B_N for both inputs.
     j_true = DMB1045.inertia_kgm2
     law = dd_motor(
-        delay_periods=delay, inertia_kg_m2=j_factor * j_true, dead_zone_rad=1e-6,
+        delay_periods=delay, inertia_kg_m2=j_factor * j_true,
+        estimator=dataclasses.replace(DD_MOTOR_ESTIMATOR, dead_zone=1e-6),
         shared_b_n=shared,
     )
     plant = LtiPlant([1.0 / j_true], [1.0, 0.0, 0.0], period_s=0.002, n=2)
@@ -198,7 +209,7 @@ def test_regressor_uses_the_applied_input() -> None:
     # and holds the last sub-period value. With the true parameters and record_applied the
     # prediction error (eq. 40) stays at rounding level (< 1e-12 rad) and the torque never
     # exceeds the limit.
-    law = dd_motor(adaptive=False, torque_limit_nm=5.0)
+    law = dd_motor(estimator=FIXED, torque_limit_nm=5.0)
     plant = LtiPlant([1.0 / DMB1045.inertia_kgm2], [1.0, 0.0, 0.0], period_s=0.002, n=2)
     y_m = smooth_reference(1000, 0.002, A_STAR_DD, 2.0)
     worst = 0.0
@@ -236,14 +247,15 @@ def test_nonfinite_measurement_policies() -> None:
     assert np.isfinite(law.v) and np.all(np.isfinite(law.telemetry()["u"]))
     strict = NDelayMracs(
         n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
-        theta0=[-2.0, 1.0, 40.0, 40.0], on_nonfinite="raise",
+        theta0=[-2.0, 1.0, 40.0, 40.0], estimator=EstimatorOptions(on_nonfinite="raise"),
     )
     strict.step(0.0, 0.0)
     with pytest.raises(EstimatorError):
         strict.step(math.inf, 0.0)
     fixed = NDelayMracs(
         n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
-        theta0=[-2.0, 1.0, 40.0, 40.0], adaptive=False, on_nonfinite="raise",
+        theta0=[-2.0, 1.0, 40.0, 40.0],
+        estimator=EstimatorOptions(adaptive=False, on_nonfinite="raise"),
     )
     with pytest.raises(ArithmeticError):
         fixed.step(0.0, math.nan)
@@ -278,7 +290,7 @@ def test_computational_delay_uses_the_previous_estimate() -> None:
     # Eqs. (42)-(43) with d_c = 1: the law is designed from θ̂(i - 1), not θ̂(i) (exact equality).
     kwargs = dict(
         n=2, delay_periods=1, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
-        theta0=[-2.0, 1.0, 30.0, 30.0], p0=0.1,
+        theta0=[-2.0, 1.0, 30.0, 30.0], estimator=EstimatorOptions(p0=0.1),
     )
     law = NDelayMracs(computational_delay_periods=1, **kwargs)  # type: ignore[arg-type]
     y_m = smooth_reference(60, 0.002, A_STAR_DD, 1.0)
@@ -299,7 +311,7 @@ def test_per_period_omega_design_equals_hil_design(n: int) -> None:
     # same B_jN (plant (49) fit). Tolerance 1e-12 relative to the largest coefficient.
     from hil.design.zero_assignment import input_difference_compensators
 
-    law = mizuno_section6(n, adaptive=False)
+    law = mizuno_section6(n, estimator=FIXED)
     m1 = law.m + 1
     b_n = [law.theta[law.nd + j * m1 : law.nd + (j + 1) * m1] for j in range(n)]
     reference = input_difference_compensators(law.b_l, law.b_star, (1.0, -1.0), b_n)
@@ -316,7 +328,7 @@ def test_error_obeys_the_design_polynomial_from_an_offset_start(delay: int) -> N
     # Tolerance: |A* e| < 1e-12 rad while |e| is still > 1e-4 rad at the start of the window.
     law = NDelayMracs(
         n=2, delay_periods=delay, nd=2, b_l=limiting_zero_polys(2, 2, 0.002), a_star=A_STAR_DD,
-        theta0=integrator_theta(2, 2), adaptive=False,
+        theta0=integrator_theta(2, 2), estimator=FIXED,
     )
     plant = LtiPlant([1.0], [1.0, 0.0, 0.0], period_s=0.002, n=2)
     plant.set_state([0.1, 0.5])

@@ -26,28 +26,31 @@ import pytest
 from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs
-from hil.adaptive.presets import dd_motor, from_transfer_function
+from hil.adaptive.options import EstimatorOptions
+from hil.adaptive.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function
 from hil.adaptive.rls import Rls
 from hil.config import load_config
 from hil.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
+def _est(**options: Any) -> EstimatorOptions:
+    return dataclasses.replace(DD_MOTOR_ESTIMATOR, **options)
+
+
 _CASES: dict[str, dict[str, Any]] = {
-    "dd_d1": {"dead_zone_rad": 0.0},
-    "dd_d2": {"dead_zone_rad": 0.0, "delay_periods": 2},
-    "dd_dead_zone": {"dead_zone_rad": 2e-5},
-    "dd_no_omega": {"dead_zone_rad": 0.0, "omega": None},
-    "dd_shared": {"dead_zone_rad": 0.0, "shared_b_n": True, "delay_periods": 2},
-    "dd_n3_d2": {"dead_zone_rad": 0.0, "n": 3, "delay_periods": 2},
-    "dd_two_zero_omega": {"dead_zone_rad": 0.0, "omega": (1.0, -1.5, 0.5)},
+    "dd_d1": {"estimator": _est(dead_zone=0.0)},
+    "dd_d2": {"estimator": _est(dead_zone=0.0), "delay_periods": 2},
+    "dd_dead_zone": {"estimator": _est(dead_zone=2e-5)},
+    "dd_no_omega": {"estimator": _est(dead_zone=0.0), "omega": None},
+    "dd_shared": {"estimator": _est(dead_zone=0.0), "shared_b_n": True, "delay_periods": 2},
+    "dd_n3_d2": {"estimator": _est(dead_zone=0.0), "n": 3, "delay_periods": 2},
+    "dd_two_zero_omega": {"estimator": _est(dead_zone=0.0), "omega": (1.0, -1.5, 0.5)},
     "dd_forgetting_band": {
-        "dead_zone_rad": 0.0,
-        "lambda1": 0.9,
-        "trace_max": 0.5,
+        "estimator": _est(dead_zone=0.0, lambda1=0.9, trace_max=0.5),
         "delay_periods": 2,
     },
-    "dd_saturating": {"dead_zone_rad": 0.0, "torque_limit_nm": 0.05},
+    "dd_saturating": {"estimator": _est(dead_zone=0.0), "torque_limit_nm": 0.05},
 }
 
 
@@ -146,7 +149,7 @@ def test_generated_step_holds_the_last_safe_design_like_the_reference() -> None:
         "b_l": [[1.0, 3.0], [3.0, 1.0]],
         "a_star": [1.0, -1.4, 0.49],
         "theta0": [-2.0, 1.0, 1.0, 0.5],
-        "p0": 0.1,
+        "estimator": EstimatorOptions(p0=0.1),
     }
     fast = NDelayMracs(**kw)
     ref = NDelayMracs(generated=False, **kw)
@@ -243,8 +246,7 @@ def _amf_nb1(generated: bool) -> NDelayMracs:
         nb=1,
         feedback_poles=[0.5, 0.5],
         theta0=[-1.5, 0.6, 0.4],
-        p0=10.0,
-        lambda1=0.98,
+        estimator=EstimatorOptions(p0=10.0, lambda1=0.98),
         generated=generated,
     )
 
@@ -257,7 +259,7 @@ def _r1_n1(generated: bool) -> NDelayMracs:
         n=1,
         a_star=[1.0, -0.6],
         theta0=[-1.0, 0.005],
-        p0=1.0,
+        estimator=EstimatorOptions(p0=1.0),
         generated=generated,
     )
 
@@ -269,7 +271,7 @@ def _r1_n2_d3(generated: bool) -> NDelayMracs:
         period_s=0.01,
         n=2,
         a_star=[1.0, -0.6],
-        p0=1.0,
+        estimator=EstimatorOptions(p0=1.0),
         delay_periods=3,
         generated=generated,
     )

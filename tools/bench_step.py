@@ -21,6 +21,7 @@ is printed before and after: the figures are only comparable at similar load.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import math
 import os
@@ -32,16 +33,18 @@ import numpy as np
 
 from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw
-from hil.adaptive.presets import dd_motor, mizuno_section6
+from hil.adaptive.presets import DD_MOTOR_ESTIMATOR, dd_motor, mizuno_section6
+
+_NO_DEAD_ZONE = dataclasses.replace(DD_MOTOR_ESTIMATOR, dead_zone=0.0)
 
 
 def _law(case: str) -> tuple[ControlLaw, float]:
     if case == "dd":
-        law = dd_motor(inertia_kg_m2=2 * DMB1045.inertia_kgm2, dead_zone_rad=0.0)
+        law = dd_motor(inertia_kg_m2=2 * DMB1045.inertia_kgm2, estimator=_NO_DEAD_ZONE)
         return law, 0.002
     if case == "dd2":
         law = dd_motor(
-            inertia_kg_m2=2 * DMB1045.inertia_kgm2, dead_zone_rad=0.0, delay_periods=2
+            inertia_kg_m2=2 * DMB1045.inertia_kgm2, estimator=_NO_DEAD_ZONE, delay_periods=2
         )
         return law, 0.002
     if case == "p49n3":

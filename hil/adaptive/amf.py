@@ -44,7 +44,7 @@ from scipy.signal import lfilter
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs, UnstableZeroPolicy
-from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like
+from hil.adaptive.options import EstimatorOptions
 from hil.design.limiting_zeros import Coeffs
 from hil.design.poly import max_zero_radius, pfrom_zeros
 from hil.design.relocation import (
@@ -55,6 +55,7 @@ from hil.design.relocation import (
 from hil.errors import ConfigError
 
 __all__ = [
+    "SOGO_ESTIMATOR",
     "SOGO_GAIN",
     "SOGO_PERIOD_S",
     "SOGO_TIME_CONSTANT_S",
@@ -68,6 +69,9 @@ __all__ = [
 SOGO_GAIN = 65.3
 SOGO_TIME_CONSTANT_S = 0.123
 SOGO_PERIOD_S = 0.01
+#: The estimator of :meth:`RelocatedZeroAmf.sogo_design` (Sogo gives none: our choice, as in
+#: examples/sogo_*.toml): forgetting λ1 = 0.98, P(0) = 100 I, no covariance band.
+SOGO_ESTIMATOR = EstimatorOptions(p0=100.0, lambda1=0.98)
 
 
 def sogo_plant(
@@ -137,11 +141,10 @@ class RelocatedZeroAmf(NDelayMracs):
         Initial (α̂_1..α̂_na, β̂_1..β̂_nb).
     delay_periods : int
         d (1 for the ZOH plant).
-    adaptive : bool
-        False: fixed parameters ``theta0``.
-    p0, lambda1, lambda2, dead_zone, trace_min, trace_max, band_policy, on_nonfinite
-        RLS settings (:class:`hil.adaptive.rls.Rls`; Sogo does not give them). The regressor
-        is (-y(k-1).., u(k-d)..u(k-d-nb+1)), unscaled.
+    estimator : EstimatorOptions, optional
+        The estimator's options, whole (:class:`hil.adaptive.options.EstimatorOptions`; its
+        defaults when None; Sogo gives none). The regressor is
+        (-y(k-1).., u(k-d)..u(k-d-nb+1)), unscaled.
     input_limit : float
         |u| limit inside the law, input units.
     zero_radius_max : float
@@ -160,15 +163,7 @@ class RelocatedZeroAmf(NDelayMracs):
         feedback_poles: Coeffs,
         theta0: Coeffs,
         delay_periods: int = 1,
-        adaptive: bool = True,
-        p0: P0Like = 100.0,
-        lambda1: float = 0.98,
-        lambda2: float = 1.0,
-        dead_zone: float = 0.0,
-        trace_min: float = 0.0,
-        trace_max: float = 1e4,
-        band_policy: BandPolicy = "clamp",
-        on_nonfinite: NonFinitePolicy = "freeze",
+        estimator: EstimatorOptions | None = None,
         input_limit: float = math.inf,
         zero_radius_max: float = 1.0,
         on_unstable_zero: UnstableZeroPolicy = "hold",
@@ -191,15 +186,7 @@ class RelocatedZeroAmf(NDelayMracs):
             theta0=theta0,
             b_star=(1.0,),
             omega=None,
-            adaptive=adaptive,
-            p0=p0,
-            lambda1=lambda1,
-            lambda2=lambda2,
-            dead_zone=dead_zone,
-            trace_min=trace_min,
-            trace_max=trace_max,
-            band_policy=band_policy,
-            on_nonfinite=on_nonfinite,
+            estimator=estimator,
             input_limit=input_limit,
             normalize_regressor=False,
             zero_radius_max=zero_radius_max,
@@ -214,17 +201,15 @@ class RelocatedZeroAmf(NDelayMracs):
         with_filter: bool = True,
         pole: float = 0.01,
         theta0: Coeffs | None = None,
-        adaptive: bool = True,
-        p0: P0Like = 100.0,
-        lambda1: float = 0.98,
+        estimator: EstimatorOptions | None = None,
         input_limit: float = math.inf,
         on_unstable_zero: UnstableZeroPolicy = "hold",
     ) -> RelocatedZeroAmf:
         """Sogo section 5: τ = 0.01 s, π_1 = π_2 (= π_3) = ``pole`` (0.01 or 0.8).
 
         ``theta0`` defaults to the exact pulse transfer function of the nominal plant
-        (T = 0.123 s), with the filter (eq. 24) or without (eq. 2). λ1 = 0.98 and
-        P(0) = 100 I are our choices (the paper gives none).
+        (T = 0.123 s), with the filter (eq. 24) or without (eq. 2). ``estimator`` defaults
+        to :data:`SOGO_ESTIMATOR` (λ1 = 0.98, P(0) = 100 I: our choices, the paper gives none).
         """
         num, den = sogo_plant(with_filter=with_filter)
         h = zoh_pulse_tf(num, den, SOGO_PERIOD_S)
@@ -239,9 +224,7 @@ class RelocatedZeroAmf(NDelayMracs):
             feedback_poles=[pole] * na,
             theta0=nominal if theta0 is None else theta0,
             delay_periods=h.delay_periods,
-            adaptive=adaptive,
-            p0=p0,
-            lambda1=lambda1,
+            estimator=SOGO_ESTIMATOR if estimator is None else estimator,
             input_limit=input_limit,
             on_unstable_zero=on_unstable_zero,
         )

@@ -23,6 +23,8 @@ import numpy as np
 
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.friction import smooth_sign
+from hil.adaptive.options import EstimatorOptions
+from hil.adaptive.rls import Rls
 from hil.errors import DesignError
 
 __all__ = ["REFERENCE_TIMINGS", "NaiveMrac", "PidPositionLaw", "pid_gains"]
@@ -311,10 +313,10 @@ class NaiveMrac(ControlLaw):
         d ≥ 1.
     a_star : sequence of float
         A*(z^-1), monic.
-    adaptive : bool
-        Estimate θ online (True) or keep it fixed.
-    p0, lambda1, lambda2, dead_zone : float
-        RLS settings (P(0) = p0·I, dead zone δ in output units).
+    estimator : EstimatorOptions, optional
+        The estimator's options, whole (:class:`hil.adaptive.options.EstimatorOptions`, its
+        defaults when None); ``adaptive = False`` keeps θ fixed. Inside the dead zone P is
+        not updated either.
     torque_limit_nm : float or None
         Output saturation (input units); None lets the input grow (the point of the baseline).
     """
@@ -326,11 +328,7 @@ class NaiveMrac(ControlLaw):
         *,
         delay_periods: int = 1,
         a_star: Sequence[float] = (1.0,),
-        adaptive: bool = False,
-        p0: float = 100.0,
-        lambda1: float = 1.0,
-        lambda2: float = 1.0,
-        dead_zone: float = 0.0,
+        estimator: EstimatorOptions | None = None,
         torque_limit_nm: float | None = None,
     ) -> None:
         a = [float(x) for x in a]
@@ -350,20 +348,18 @@ class NaiveMrac(ControlLaw):
         self.nb = len(b)
         self._theta0 = [float(x) for x in a[1:]] + [float(x) for x in b]
         self.a_star = [float(x) for x in a_star]
-        self.adaptive = adaptive
-        self.p0 = p0
-        self.lambda1 = lambda1
-        self.lambda2 = lambda2
-        self.dead_zone = dead_zone
+        self.estimator = EstimatorOptions() if estimator is None else estimator
+        self.adaptive = self.estimator.adaptive
         self.torque_limit_nm = torque_limit_nm
         self.reset()
 
     def reset(self) -> None:
         """Back to the initial θ and P(0); clear the signal history."""
         d = self.delay_periods
-        self.theta = list(self._theta0)
-        m = len(self.theta)
-        self.p = [[self.p0 if i == j else 0.0 for j in range(m)] for i in range(m)]
+        self.rls = Rls.from_options(
+            self._theta0, self.estimator, dead_zone_freezes_covariance=True
+        )
+        self.theta = self.rls.theta
         self._y_hist = [0.0] * max(self.na, 1)  # y(i-1), y(i-2), ...
         self._u_hist = [0.0] * (self.nb + d + 8)  # u(i-1), u(i-2), ...
         self._ym_hist = [0.0] * (len(self.a_star) + d + 2)  # y_m(i+d), y_m(i+d-1), ...
@@ -389,24 +385,10 @@ class NaiveMrac(ControlLaw):
         """One RLS update (eqs. 38–41) with ξ(i−1) = (−y(i−1).., u(i−d)..)."""
         d = self.delay_periods
         xi = [-v for v in self._y_hist[: self.na]] + self._u_hist[d - 1 : d - 1 + self.nb]
-        th = self.theta
-        m = len(th)
-        eps = y - sum(t * x for t, x in zip(th, xi, strict=True))
-        self._eps = eps
-        if abs(eps) <= self.dead_zone:
-            return
-        p = self.p
-        px = [sum(p[i][j] * xi[j] for j in range(m)) for i in range(m)]
-        xpx = sum(xi[i] * px[i] for i in range(m))
-        l1, l2 = self.lambda1, self.lambda2
-        gain = 1.0 / (1.0 + xpx)
-        for i in range(m):
-            th[i] += px[i] * gain * eps
-        den = l1 + l2 * xpx
-        for i in range(m):
-            for j in range(m):
-                p[i][j] = (p[i][j] - l2 * px[i] * px[j] / den) / l1
-        self._solve()
+        self._eps = self.rls.update(y, xi)
+        if self.rls.theta is not self.theta:  # moved (outside the dead zone)
+            self.theta = self.rls.theta
+            self._solve()
 
     def step(self, y: float, y_m_ahead: float) -> FloatArray:
         """One period: u(i) from the law above (one value, n = 1)."""
@@ -447,7 +429,7 @@ class NaiveMrac(ControlLaw):
         """θ̂, trace P, u, the model-reference and prediction errors."""
         return {
             "theta": np.array(self.theta),
-            "trace_p": float(sum(self.p[i][i] for i in range(len(self.theta)))),
+            "trace_p": self.rls.trace_p,
             "u": self._u,
             "mr_error": self._mr_error,
             "eps": self._eps,

@@ -49,7 +49,8 @@ import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.adaptive.mracs_codegen import generate_step
-from hil.adaptive.rls import BandPolicy, NonFinitePolicy, P0Like, Rls
+from hil.adaptive.options import EstimatorOptions
+from hil.adaptive.rls import Rls
 from hil.design.diophantine import solve_bezout
 from hil.design.limiting_zeros import Coeffs
 from hil.design.poly import max_zero_radius, pmul_floats
@@ -89,11 +90,11 @@ class NDelayMracs:
     omega : sequence of float or None
         Ω(z^-1) of eq. (32) for the section-4 input-difference improvement (default
         1 - z^-1, step references); ``None`` turns the improvement off (plain eq. 21 G_j).
-    adaptive : bool
-        False: no estimation, θ = ``theta0`` throughout (for tests and fixed-gain runs).
-    p0, lambda1, lambda2, dead_zone, trace_min, trace_max, band_policy, on_nonfinite
-        Passed to :class:`hil.adaptive.rls.Rls` (dead zone in output units; P(0) in
-        normalized parameter units, see module docstring).
+    estimator : EstimatorOptions, optional
+        The estimator's options, whole (:class:`hil.adaptive.options.EstimatorOptions`, its
+        defaults when None): ``adaptive = False`` means no estimation, θ = ``theta0``
+        throughout; the rest go to :class:`hil.adaptive.rls.Rls` (dead zone in output units;
+        P(0) in normalized parameter units, see module docstring).
     b0_min : float or None
         Projection: keep every b̂_j0 >= ``b0_min`` (> 0, eq. 36 units) so (42) never divides by
         ~0. Default: none.
@@ -138,15 +139,7 @@ class NDelayMracs:
         m: int = 0,
         b_star: Coeffs = (1.0,),
         omega: Coeffs | None = (1.0, -1.0),
-        adaptive: bool = True,
-        p0: P0Like = 1.0,
-        lambda1: float = 1.0,
-        lambda2: float = 1.0,
-        dead_zone: float = 0.0,
-        trace_min: float = 0.0,
-        trace_max: float = math.inf,
-        band_policy: BandPolicy = "clamp",
-        on_nonfinite: NonFinitePolicy = "freeze",
+        estimator: EstimatorOptions | None = None,
         b0_min: float | None = None,
         input_limit: float = math.inf,
         normalize_regressor: bool = True,
@@ -199,7 +192,9 @@ class NDelayMracs:
         self.nd = int(nd)
         self.m = int(m)
         self.r = r
-        self.adaptive = bool(adaptive)
+        est = EstimatorOptions() if estimator is None else estimator
+        self.estimator = est
+        self.adaptive = est.adaptive
         self.input_limit = float(input_limit)
         self.zero_radius_max = float(zero_radius_max)
         self.on_unstable_zero: UnstableZeroPolicy = on_unstable_zero
@@ -228,20 +223,9 @@ class NDelayMracs:
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
         self.rls: Rls | None = None
-        self._raise_nonfinite = on_nonfinite == "raise"
+        self._raise_nonfinite = est.on_nonfinite == "raise"
         if self.adaptive:
-            self.rls = Rls(
-                theta0_est,
-                p0,
-                lambda1=lambda1,
-                lambda2=lambda2,
-                dead_zone=dead_zone,
-                trace_min=trace_min,
-                trace_max=trace_max,
-                band_policy=band_policy,
-                theta_min=lo,
-                on_nonfinite=on_nonfinite,
-            )
+            self.rls = Rls.from_options(theta0_est, est, theta_min=lo)
         self._bl_norm = [[x / scale for x in b] for b in bl]
 
         # Eq. (21): a fixed particular solution G_j0.

@@ -13,11 +13,19 @@ import numpy as np
 
 from firmware_sim.motor import DMB1045
 from hil.adaptive.mracs import NDelayMracs
-from hil.adaptive.rls import P0Like
+from hil.adaptive.options import EstimatorOptions
 from hil.design.limiting_zeros import Coeffs, limiting_zero_design
 from hil.errors import ConfigError
 
-__all__ = ["PLANT49_DEN", "PLANT49_NUM", "dd_motor", "from_transfer_function", "mizuno_section6"]
+__all__ = [
+    "DD_MOTOR_ESTIMATOR",
+    "PLANT49_DEN",
+    "PLANT49_NUM",
+    "dd_motor",
+    "from_transfer_function",
+    "mizuno_section6",
+    "mizuno_section6_estimator",
+]
 
 #: Mizuno eq. (49): G(s) = (s + 5) / ((s + 1)(s + 2)(s + 3)(s + 4)), descending powers of s.
 PLANT49_NUM: tuple[float, ...] = (1.0, 5.0)
@@ -62,27 +70,33 @@ def from_transfer_function(
     )
 
 
+def mizuno_section6_estimator(n: int) -> EstimatorOptions:
+    """The estimator of :func:`mizuno_section6`: λ1 = 1, λ2 = 0 (P constant: normalized-gradient
+    adaptation), P(0) = diag(1e4 for the four a_k, 0.1 for the b_jk, normalized regressor).
+    P(0) is not given in the paper: our choice, tuned on the section-6 reference."""
+    return EstimatorOptions(p0=(1e4,) * 4 + (0.1,) * (2 * n), lambda1=1.0, lambda2=0.0)
+
+
+#: The estimator of :func:`dd_motor`: Mizuno section 7's P(0) = 0.1 (normalized regressor),
+#: λ1 = λ2 = 1, δ = 0.001 rad, and trace P held at or below 1e3 (our choice).
+DD_MOTOR_ESTIMATOR = EstimatorOptions(p0=0.1, dead_zone=0.001, trace_max=1e3)
+
+
 def mizuno_section6(
     n: int = 3,
     *,
     theta0: Coeffs | None = None,
-    adaptive: bool = True,
-    p0: P0Like | None = None,
+    estimator: EstimatorOptions | None = None,
     omega: Coeffs | None = (1.0, -1.0),
-    dead_zone: float = 0.0,
     generated: bool = True,
 ) -> NDelayMracs:
     """The simulation design of Mizuno section 6 for plant (49).
 
-    T = 0.03 s, d = 1, n = 2 or 3, A* = (1 - 0.85 z^-1)^4, B* = 1, Ω = 1 - z^-1,
-    λ1 = 1, λ2 = 0 (P constant: normalized-gradient adaptation). P(0) is not given in
-    the paper; the default diag(1e4 for the four a_k, 0.1 for the b_jk, normalized
-    regressor) is our choice (tuned on the section-6 reference). ``theta0`` defaults to
-    the limiting-zero fit of (49) (B_je ignored).
+    T = 0.03 s, d = 1, n = 2 or 3, A* = (1 - 0.85 z^-1)^4, B* = 1, Ω = 1 - z^-1; the
+    estimator :func:`mizuno_section6_estimator` unless given. ``theta0`` defaults to the
+    least-squares limiting-zero fit of (49).
     """
     a_star = [float(x) for x in np.polynomial.polynomial.polypow([1.0, -0.85], 4)]
-    if p0 is None:
-        p0 = [1e4] * 4 + [0.1] * (2 * n)
     return from_transfer_function(
         PLANT49_NUM,
         PLANT49_DEN,
@@ -92,11 +106,7 @@ def mizuno_section6(
         relative_degree=3,
         theta0=theta0,
         omega=omega,
-        adaptive=adaptive,
-        p0=p0,
-        lambda1=1.0,
-        lambda2=0.0,
-        dead_zone=dead_zone,
+        estimator=mizuno_section6_estimator(n) if estimator is None else estimator,
         generated=generated,
     )
 
@@ -108,20 +118,15 @@ def dd_motor(
     delay_periods: int = 1,
     inertia_kg_m2: float = DMB1045.inertia_kgm2,
     torque_limit_nm: float = DMB1045.rated_torque_nm,
-    p0: P0Like = 0.1,
-    lambda1: float = 1.0,
-    lambda2: float = 1.0,
-    dead_zone_rad: float = 0.001,
+    estimator: EstimatorOptions = DD_MOTOR_ESTIMATOR,
     omega: Coeffs | None = (1.0, -1.0),
-    adaptive: bool = True,
-    trace_max: float = 1e3,
     shared_b_n: bool = False,
     generated: bool = True,
 ) -> NDelayMracs:
     """The DD-motor design of Mizuno section 7 (model 1/(J s^2), eq. 51).
 
-    T = 2 ms, n = 2, r = 2, A* = (1 - 0.7 z^-1)^2, B* = 1, P(0) = 0.1 (normalized
-    regressor), λ1 = λ2 = 1, δ = 0.001 rad. Units: y in rad, u in N·m. θ0 from the
+    T = 2 ms, n = 2, r = 2, A* = (1 - 0.7 z^-1)^2, B* = 1, the estimator
+    :data:`DD_MOTOR_ESTIMATOR` unless given. Units: y in rad, u in N·m. θ0 from the
     nominal inertia (``inertia_kg_m2``, default the DMB1045 rotor; pass a wrong value to
     start from wrong estimates); the estimate of b_j0 = 1/J is projected onto
     b_j0 >= 1e-3 / J_nominal. ``delay_periods`` = 2 over the drive's double buffer. The torque
@@ -138,12 +143,7 @@ def dd_motor(
         relative_degree=2,
         delay_periods=delay_periods,
         omega=omega,
-        adaptive=adaptive,
-        p0=p0,
-        lambda1=lambda1,
-        lambda2=lambda2,
-        dead_zone=dead_zone_rad,
-        trace_max=trace_max,
+        estimator=estimator,
         b0_min=1e-3 / inertia_kg_m2,
         input_limit=torque_limit_nm,
         shared_b_n=shared_b_n,

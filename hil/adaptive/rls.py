@@ -44,13 +44,16 @@ import math
 from collections.abc import Mapping, Sequence
 from itertools import repeat
 from operator import add, mul, sub
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.adaptive.rls_codegen import UNROLL_MAX, GeneratedUpdate, generated_update
 from hil.errors import ConfigError, EstimatorError
+
+if TYPE_CHECKING:
+    from hil.adaptive.options import EstimatorOptions
 
 __all__ = ["UNROLL_MAX", "BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
 
@@ -123,6 +126,31 @@ class Rls:
     frozen : bool
         True after a non-finite event until :meth:`reset`.
     """
+
+    @classmethod
+    def from_options(
+        cls,
+        theta0: Sequence[float] | FloatArray,
+        options: EstimatorOptions,
+        *,
+        theta_min: Sequence[float] | FloatArray | None = None,
+        dead_zone_freezes_covariance: bool = False,
+    ) -> Rls:
+        """The estimator with the options of :class:`hil.adaptive.options.EstimatorOptions`
+        (every one of them) and what only the law knows (projection, dead-zone freeze)."""
+        return cls(
+            theta0,
+            options.p0,
+            lambda1=options.lambda1,
+            lambda2=options.lambda2,
+            dead_zone=options.dead_zone,
+            dead_zone_freezes_covariance=dead_zone_freezes_covariance,
+            trace_min=options.trace_min,
+            trace_max=options.trace_max,
+            band_policy=options.band_policy,
+            theta_min=theta_min,
+            on_nonfinite=options.on_nonfinite,
+        )
 
     def __init__(
         self,
