@@ -56,7 +56,9 @@ Sections
     ``quantize_encoder`` (direct simulation reads y through the drive's encoder, whole counts),
     divergence bounds, ``seed``.
 ``[bus]``, ``[drive]``, ``[timing]``, ``[telemetry]``
-    Used by ``hil run`` / ``hil demo`` only.
+    Used by ``hil run`` / ``hil demo`` only. ``[bus]`` is python-can's ``interface``, ``channel``,
+    ``bitrate`` (bit/s), ``fd``, plus ``node_id`` and, for a socketcand server, ``host`` and
+    ``port``.
 """
 
 from __future__ import annotations
@@ -427,6 +429,13 @@ class BusConfig:
     bitrate: Annotated[Int, Field(ge=1)] | None = None
     node_id: Annotated[Int, Field(ge=0, le=15)] = 1
     fd: Bool = False
+    host: Str | None = None  # socketcand server host (interface = "socketcand")
+    port: Annotated[Int, Field(ge=1, le=65_535)] | None = None  # socketcand server TCP port
+
+    def check(self) -> Iterator[tuple[str, str]]:
+        if (self.host is not None or self.port is not None) and self.interface not in (
+            None, "socketcand"):
+            yield "host", f"host/port name a socketcand server, not interface {self.interface!r}"
 
 
 @section

@@ -4,6 +4,7 @@ no python-can CAN_CONFIG JSON; missing or bad addresses are one-line errors (exi
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -28,6 +29,38 @@ def test_run_over_socketcand_with_host_and_port_flags(
     doc = json.loads(out.out)
     assert doc["stop_reason"] == "completed" and doc["periods"] == 100
     assert "incomplete message" not in out.err.lower()
+
+
+def test_run_over_socketcand_from_bus_keys(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The same from the configuration: [bus] interface, channel, host, port; no flags."""
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    with emulator_process(demo_config(), transport="socketcand", pace="lockstep",
+                          extra_args=("--idle-period-s", "0.002")) as emu:
+        text = DEMO_CONFIG.read_text()
+        assert "[bus]\n" in text
+        cfg = tmp_path / "socketcand.toml"
+        cfg.write_text(text.replace("[bus]\n", "[bus]\ninterface = \"socketcand\"\n"
+                                    f"channel = \"{emu.channel}\"\nhost = \"127.0.0.1\"\n"
+                                    f"port = {emu.options['port']}\n", 1))
+        code = main(["run", str(cfg), "--duration", "0.1", "--no-telemetry", "--json"])
+    out = capsys.readouterr()
+    assert code == EXIT_OK, out.err
+    assert json.loads(out.out)["periods"] == 50
+
+
+def test_bus_host_for_another_interface_is_a_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(DEMO_CONFIG.read_text().replace(
+        "[bus]\n", "[bus]\ninterface = \"socketcan\"\nhost = \"127.0.0.1\"\nport = 0\n", 1))
+    assert main(["run", str(cfg), "--no-telemetry"]) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "bus.host: host/port name a socketcand server, not interface 'socketcan'" in err
+    assert "bus.port: must be >= 1" in err  # every bad field at once
 
 
 @pytest.mark.parametrize(("flags", "message"), [

@@ -17,7 +17,7 @@ from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
 from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
-from hil.config import RunConfig, load_config
+from hil.config import BusConfig, RunConfig, load_config
 from hil.errors import ConfigError
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
@@ -105,10 +105,11 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_main)
 
 
-def _server_address(args: argparse.Namespace, b: Any, interface: str | None) -> dict[str, Any]:
+def _server_address(args: argparse.Namespace, b: BusConfig,
+                    interface: str | None) -> dict[str, Any]:
     """``host``/``port`` of a socketcand server: the flags, else ``[bus] host``/``port``."""
-    host = args.host if args.host is not None else getattr(b, "host", None)
-    port = args.port if args.port is not None else getattr(b, "port", None)
+    host = args.host if args.host is not None else b.host
+    port = args.port if args.port is not None else b.port
     if port is not None and not 1 <= int(port) <= 65_535:
         raise ConfigError(f"bus.port: must be 1..65535, got {port}")
     if interface == "socketcand" and (host is None or port is None):
