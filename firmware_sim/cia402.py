@@ -45,6 +45,7 @@ from drivers.cia402.objects import (
     pdo_struct,
     statusword_of,
 )
+from drivers.errors import ParameterError
 from drivers.protocol import FaultCode
 from drivers.units import wrap_int32
 from firmware_sim.firmware import EncoderPlant, FaultInjectorLike, PlantFactory, _carry_state
@@ -126,7 +127,7 @@ class Cia402Drive:
         n: int | None = None,
     ) -> None:
         if not 1 <= node_id <= 127:
-            raise ValueError(f"node_id must be 1..127, got {node_id}")
+            raise ParameterError(f"node_id must be 1..127, got {node_id}")
         self.node = canopen.LocalNode(node_id, str(eds))
         self.node_id = node_id
         self.plant = plant

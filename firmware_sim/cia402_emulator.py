@@ -34,7 +34,7 @@ from typing import Any
 
 import can
 
-from drivers.errors import HilError
+from drivers.errors import HilError, ParameterError
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
 from firmware_sim.cli import Endpoint, _open_transport, float_list, make_plant_factory
@@ -65,7 +65,7 @@ class DriveProcess:
                  *, pace: str = "realtime", lockstep_timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         if pace not in ("realtime", "lockstep"):
-            raise ValueError(f"pace must be 'realtime' or 'lockstep', got {pace!r}")
+            raise ParameterError(f"pace must be 'realtime' or 'lockstep', got {pace!r}")
         self.bus = bus
         self.clock = clock
         self.pace = pace

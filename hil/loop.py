@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.client import DriveClient
-from drivers.errors import DriveFault, DriveTimeout, HilError
+from drivers.errors import DriveFault, DriveTimeout, HilError, ParameterError
 from drivers.protocol import Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
@@ -289,7 +289,7 @@ class ControlLoop:
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if options.num_periods is not None and options.num_periods < 0:
-            raise ValueError("num_periods must be >= 0 or None")
+            raise ParameterError("num_periods must be >= 0 or None")
         self._client = client
         self._controller = controller
         self._options = options

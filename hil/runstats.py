@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.errors import ParameterError
+
 __all__ = ["LogHistogram", "RunningStats"]
 
 
@@ -48,7 +50,7 @@ class LogHistogram:
 
     def __init__(self, lo_s: float = 1e-7, hi_s: float = 100.0, growth: float = 1.01) -> None:
         if not (0.0 < lo_s < hi_s) or not growth > 1.0:
-            raise ValueError("LogHistogram: need 0 < lo_s < hi_s and growth > 1")
+            raise ParameterError("LogHistogram: need 0 < lo_s < hi_s and growth > 1")
         self.lo_s = lo_s
         self.hi_s = hi_s
         self.growth = growth
