@@ -3,11 +3,12 @@
 These are the knobs researchers know from real-time targets. None of them is required for
 correctness; all of them are reported in the run's timing data so their effect is visible.
 
-Notes (measured on the 2-core VMs, ``docs/architecture.md``): ``time.sleep`` to a deadline is
-late by ~140 µs median and 1–5 ms at p99.9; sleeping to shortly before the deadline and then
-spinning brings the median to ~0.2 µs. Spinning under a real-time scheduling class is throttled
-by the kernel (stalls of ~50 ms), so :func:`wait_until` refuses to spin when the process runs
-under ``SCHED_FIFO``/``SCHED_RR``.
+Notes (``docs/architecture.md#real-time-options``): ``time.sleep`` to a deadline wakes late by
+a scheduler tick or more; sleeping to shortly before the deadline and then spinning wakes on
+time, at the price of a busy core (``tools/bench_loop.py --busy-poll`` prints the wake-up
+lateness of both on the machine it runs on). Spinning under a real-time scheduling class is
+throttled by the kernel (stalls of tens of ms), so :func:`wait_until` refuses to spin when the
+process runs under ``SCHED_FIFO``/``SCHED_RR``.
 """
 
 from __future__ import annotations
