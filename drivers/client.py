@@ -57,6 +57,7 @@ from drivers.protocol import (
     HeartbeatDrive,
     HeartbeatHost,
     Message,
+    MissReport,
     Opcode,
     Result,
     Status,
@@ -94,6 +95,8 @@ class ClientCounters:
         Status frames received.
     heartbeats : int
         HeartbeatDrive frames received.
+    miss_reports : int
+        MissReport frames received (the drive's misses by cause: ``last_miss_report``).
     crc_errors : int
         Periodic frames of this node with a bad CRC-8 (dropped).
     bad_frames : int
@@ -130,6 +133,7 @@ class ClientCounters:
     feedback: int = 0
     status: int = 0
     heartbeats: int = 0
+    miss_reports: int = 0
     crc_errors: int = 0
     bad_frames: int = 0
     foreign_node_frames: int = 0
@@ -203,6 +207,9 @@ class DriveClient:
         """The latest HeartbeatDrive received."""
         self.last_feedback: Feedback | None = None
         """The latest Feedback accepted."""
+        self.last_miss_report: MissReport | None = None
+        """The latest MissReport: the drive's misses since boot by cause."""
+        self._miss_base: MissReport | None = None  # the last report before enable()
         self._period_s: float | None = None
         self._n: int | None = None
         self._torque_limit_nm: float | None = None
@@ -267,6 +274,24 @@ class DriveClient:
         self._last_fb_seq = None
         self._jump_seq = None
         self._reject_level = 0.0
+
+    @property
+    def misses_by_cause(self) -> dict[str, int] | None:
+        """The drive's misses by cause since the last :meth:`enable`, from its MissReports
+        (None if the drive sent none: a drive without miss attribution).
+
+        Keys ``host_late``, ``emulator_stall`` (the drive itself was late) and ``transport``.
+        """
+        r = self.last_miss_report
+        if r is None:
+            return None
+        b = self._miss_base
+        if b is None:
+            return {"host_late": r.host_late, "emulator_stall": r.drive_stalled,
+                    "transport": r.transport}
+        return {"host_late": (r.host_late - b.host_late) & 0xFFFF,
+                "emulator_stall": (r.drive_stalled - b.drive_stalled) & 0xFFFF,
+                "transport": (r.transport - b.transport) & 0xFFFF}
 
     @property
     def feedback_rejected(self) -> dict[str, int]:
@@ -399,6 +424,9 @@ class DriveClient:
         elif isinstance(msg, HeartbeatDrive):
             counters.heartbeats += 1
             self.last_heartbeat = msg
+        elif isinstance(msg, MissReport):
+            counters.miss_reports += 1
+            self.last_miss_report = msg
         elif not isinstance(msg, Feedback):
             counters.ignored_frames += 1
             return None
@@ -713,6 +741,9 @@ class DriveClient:
             As for :meth:`configure`.
         """
         command = Command(Opcode.ENABLE, self._next_token())
+        # The drive sends a MissReport with every heartbeat (just before it): the last one
+        # before ENABLE is this run's baseline (a drive misses nothing while disabled).
+        self._miss_base = self.last_miss_report
         status = self._checked(
             Opcode.ENABLE, self._command(command, timeout_s, raise_on_fault=True)
         )

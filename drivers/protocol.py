@@ -49,6 +49,7 @@ __all__ = [
     "HeartbeatDrive",
     "HeartbeatHost",
     "Message",
+    "MissReport",
     "Opcode",
     "Result",
     "Setpoint",
@@ -81,6 +82,7 @@ class Function(IntEnum):
     SETPOINT_FD = 0x5
     HEARTBEAT_HOST = 0x6
     HEARTBEAT_DRIVE = 0x7
+    MISS_REPORT = 0x8
 
 
 PERIODIC_FUNCTIONS: frozenset[Function] = frozenset(
@@ -254,7 +256,36 @@ class HeartbeatDrive:
     torque_limit_mnm: int
 
 
-Message: TypeAlias = Feedback | Setpoint | Command | Status | HeartbeatHost | HeartbeatDrive
+@dataclass(frozen=True, slots=True)
+class MissReport:
+    """Drive → host with every heartbeat and before the Feedback of every missed period.
+
+    The drive's misses since boot by cause, each saturating at 65535 (u16); their sum is
+    ``Status.total_misses``. See ``drivers/PROTOCOL.md`` ("Miss attribution").
+
+    Attributes
+    ----------
+    host_late : int
+        No valid setpoint within the host's budget, measured from when the drive really sent
+        the Feedback it answers.
+    drive_stalled : int
+        The drive itself was late (its Feedback left late, or it woke late at the deadline).
+        These never count toward the watchdog, nor against the host.
+    transport : int
+        The setpoint, or the Feedback it answers, was lost or corrupt on the way.
+    watchdog_count : int
+        Consecutive misses counted toward the watchdog now (u8).
+    """
+
+    host_late: int
+    drive_stalled: int
+    transport: int
+    watchdog_count: int
+
+
+Message: TypeAlias = (
+    Feedback | Setpoint | Command | Status | HeartbeatHost | HeartbeatDrive | MissReport
+)
 """Any decoded protocol message."""
 
 
@@ -268,6 +299,7 @@ class FrameLengths:
     SETPOINT_FD = SETPOINT_FD_LENGTH
     HEARTBEAT_HOST = 2
     HEARTBEAT_DRIVE = 8
+    MISS_REPORT = 8
 
 
 def frame_id(function: int, node_id: int) -> int:
@@ -323,6 +355,7 @@ _COMMAND = struct.Struct("<BBHBBH")
 _STATUS = struct.Struct("<BBBBBBH")
 _HB_HOST = struct.Struct("<BB")
 _HB_DRIVE = struct.Struct("<BBHBBH")
+_MISS_REPORT = struct.Struct("<HHHBB")
 
 _ZEROS_FD = (0,) * SETPOINT_FD_SLOTS
 _FLAGS = tuple(FeedbackFlags(i) for i in range(16))
@@ -369,6 +402,12 @@ _RANGES: dict[type, tuple[tuple[str, tuple[int, int]], ...]] = {
         ("n", _U8),
         ("watchdog_periods", _U8),
         ("torque_limit_mnm", _U16),
+    ),
+    MissReport: (
+        ("host_late", _U16),
+        ("drive_stalled", _U16),
+        ("transport", _U16),
+        ("watchdog_count", _U8),
     ),
 }
 
@@ -517,6 +556,11 @@ _ENCODERS: dict[type, Callable[[Any, int], can.Message]] = {
         Function.HEARTBEAT_DRIVE,
         lambda m: (m.counter, m.state, m.period_us, m.n, m.watchdog_periods, m.torque_limit_mnm),
     ),
+    MissReport: _enc_plain(
+        _MISS_REPORT,
+        Function.MISS_REPORT,
+        lambda m: (m.host_late, m.drive_stalled, m.transport, m.watchdog_count, 0),
+    ),
 }
 
 
@@ -526,7 +570,8 @@ def encode(msg: Message, node_id: int) -> can.Message:
     Parameters
     ----------
     msg : Message
-        Any of Feedback, Setpoint, Command, Status, HeartbeatHost, HeartbeatDrive.
+        Any of Feedback, Setpoint, Command, Status, HeartbeatHost, HeartbeatDrive,
+        MissReport.
     node_id : int
         Drive node, 0..15; the identifier is ``function << 4 | node_id``.
 
@@ -609,6 +654,11 @@ def _dec_hb_drive(arb: int, data: bytearray) -> Message:
     return HeartbeatDrive(counter, _STATES.get(state, state), period_us, n, wd, limit)
 
 
+def _dec_miss_report(arb: int, data: bytearray) -> Message:
+    host, stalled, transport, watchdog, _ = _MISS_REPORT.unpack(data)
+    return MissReport(host, stalled, transport, watchdog)
+
+
 _DecodeFn = Callable[[int, bytearray], Message]
 _DECODERS: dict[int, tuple[int, _DecodeFn]] = {
     Function.COMMAND: (FrameLengths.COMMAND, _dec_command),
@@ -618,6 +668,7 @@ _DECODERS: dict[int, tuple[int, _DecodeFn]] = {
     Function.SETPOINT_FD: (FrameLengths.SETPOINT_FD, _dec_setpoint_fd),
     Function.HEARTBEAT_HOST: (FrameLengths.HEARTBEAT_HOST, _dec_hb_host),
     Function.HEARTBEAT_DRIVE: (FrameLengths.HEARTBEAT_DRIVE, _dec_hb_drive),
+    Function.MISS_REPORT: (FrameLengths.MISS_REPORT, _dec_miss_report),
 }
 
 
@@ -701,6 +752,14 @@ def dbc_signals(msg: Message) -> dict[str, int]:
         }
     if isinstance(msg, HeartbeatHost):
         return {"Counter": msg.counter, "Reserved": 0}
+    if isinstance(msg, MissReport):
+        return {
+            "HostLate": msg.host_late,
+            "DriveStalled": msg.drive_stalled,
+            "Transport": msg.transport,
+            "WatchdogCount": msg.watchdog_count,
+            "Reserved": 0,
+        }
     return {
         "Counter": msg.counter,
         "State": msg.state,

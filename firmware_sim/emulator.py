@@ -56,10 +56,27 @@ Real time (:meth:`Emulator.run` with ``pace="realtime"``): boundaries at ``t0 + 
 ``time.perf_counter``, reached by sleeping to ``spin_s`` before the boundary and then
 spinning; physics is exact at the nominal instants regardless of wake-up lateness. The
 setpoint window closes ``guard_s`` before the boundary: a setpoint after it is late (a miss).
+
+Miss attribution (``drivers/PROTOCOL.md``, "Miss attribution"). The host's budget is
+``T - guard`` measured from the moment the Feedback it answers really left. When the emulator
+sent that Feedback late (its own wake-up was late), the window stays open up to
+``max_extension_s`` longer so the host still gets its budget; if even that does not cover it, a
+miss at that boundary is the emulator's (``drive_stalled``: not counted toward the watchdog, not
+against the host). A wake-up later than ``stall_s`` past its target (this process was not
+running) gives the frames it finds queued the benefit of the doubt: they count as read at the
+intended wake-up. Frames the fault injector drops or corrupts make a miss the transport's.
+
+Arbitration and acceptance filtering, as a drive's CAN controller does: the emulator's bus is
+set to accept only this node's identifiers (``bus.set_filters``; the pty and socketcand
+transports apply it before decoding, so foreign traffic costs almost nothing), anything else
+that still arrives is counted and dropped before it reaches the firmware, and frames read
+together (up to ``max_frames_per_wakeup`` per wake-up, after which the clock and the deadlines
+are checked again) are handled lowest identifier first: Command, then Setpoint, then the rest.
 """
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import queue
@@ -73,7 +90,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from drivers.errors import ParameterError
-from drivers.protocol import DriveState, Status, encode
+from drivers.protocol import DriveState, Function, Status, encode
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
 
@@ -81,7 +98,15 @@ __all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace"]
 
 Pace = Literal["lockstep", "realtime"]
 
-_Entry = tuple[float, int, can.Message]
+# Received: (time, arbitration id, tie, frame), frames with the same time go lowest identifier
+# first. Transmitted: (time, tie, arbitration id, frame), first in, first out.
+_Entry = tuple[float, int, int, can.Message]
+_HOST_TO_DRIVE = frozenset(
+    int(f) for f in (Function.COMMAND, Function.SETPOINT, Function.SETPOINT_FD,
+                     Function.HEARTBEAT_HOST)
+)
+_SETPOINT_FUNCTIONS = frozenset((int(Function.SETPOINT), int(Function.SETPOINT_FD)))
+_FEEDBACK = int(Function.FEEDBACK)
 
 
 @dataclass
@@ -90,6 +115,8 @@ class EmulatorCounters:
 
     rx_frames: int = 0
     """Frames read from the bus."""
+    foreign_frames: int = 0
+    """Frames not for this drive (other nodes, drive-to-host types), dropped on arrival."""
     tx_frames: int = 0
     """Frames written to the bus."""
     tx_errors: int = 0
@@ -104,6 +131,14 @@ class EmulatorCounters:
     """Real time with ``slip_after_s``: stalls of this process cut out of the schedule."""
     slipped_s: float = 0.0
     """Real time with ``slip_after_s``: total wall time cut out, s."""
+    stalled_wakeups: int = 0
+    """Real time: wake-ups more than ``stall_s`` after their target (this process not running)."""
+    max_stall_s: float = 0.0
+    """Real time: the longest of those, s."""
+    extended_windows: int = 0
+    """Real time: periods whose window stayed open longer because the Feedback left late."""
+    max_feedback_lateness_s: float = 0.0
+    """Real time: worst send time of a Feedback after its nominal boundary, s."""
 
     def as_dict(self) -> dict[str, float]:
         """All counters by name."""
@@ -135,9 +170,20 @@ class Emulator:
     slip_after_s : float or None
         Real time: when this process itself wakes up more than this late (a VM stall, the
         emulator starved of CPU), shift the wall-clock schedule by the stall instead of
-        processing the overdue boundaries back to back, so the emulator's own stalls do not
-        turn into host misses (counted in ``slips``/``slipped_s``). None (default): strict,
-        boundaries stay locked to ``t0 + iT``.
+        processing the overdue boundaries back to back (counted in ``slips``/``slipped_s``).
+        None (default): strict, boundaries stay locked to ``t0 + iT`` (the misses of the
+        overdue boundaries are then the emulator's, see "Miss attribution").
+    stall_s : float
+        Real time: a wake-up this much later than its target is a stall of this process.
+    max_extension_s : float or None
+        Real time: how much longer the setpoint window may stay open when the Feedback left
+        late (default T/2).
+    max_frames_per_wakeup : int
+        Frames read per wake-up before the clock and the deadlines are checked again.
+    acceptance_filter : bool
+        Set the bus to accept only this node's identifiers, on a bus that filters before
+        decoding (one that implements ``_apply_filters``); on others the same check happens
+        on arrival (counted in ``foreign_frames``).
     clock : callable
         Wall clock, s (injectable).
     """
@@ -153,6 +199,10 @@ class Emulator:
         idle_period_s: float | None = None,
         spin_s: float = 200e-6,
         slip_after_s: float | None = None,
+        stall_s: float = 200e-6,
+        max_extension_s: float | None = None,
+        max_frames_per_wakeup: int = 32,
+        acceptance_filter: bool = True,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if pace not in ("lockstep", "realtime"):
@@ -168,8 +218,22 @@ class Emulator:
         self.idle_period_s = idle_period_s
         self.spin_s = float(spin_s)
         self.slip_after_s = slip_after_s
+        if not stall_s > 0.0 or max_frames_per_wakeup < 1:
+            raise ParameterError("stall_s must be > 0 and max_frames_per_wakeup >= 1")
+        self.stall_s = float(stall_s)
+        self.max_extension_s = max_extension_s
+        self.max_frames_per_wakeup = int(max_frames_per_wakeup)
         self.clock = clock
         self.counters = EmulatorCounters()
+        self._node = firmware.node_id
+        self._realtime = False
+        self._fb_sent_wall: float | None = None  # when the last Feedback left (real time)
+        # Pushed down only to a bus that filters before decoding (a CAN controller, the pty and
+        # socketcand transports): python-can's software filter would only hide the count.
+        if acceptance_filter and type(bus)._apply_filters is not can.BusABC._apply_filters:
+            with contextlib.suppress(NotImplementedError, can.CanError):
+                bus.set_filters([{"can_id": firmware.node_id, "can_mask": 0x00F,
+                                  "extended": False}])
         self._rx: list[_Entry] = []  # host → drive, by arrival time
         self._tx: list[_Entry] = []  # drive → host, by release time
         self._tie = itertools.count()
@@ -211,27 +275,53 @@ class Emulator:
     # ------------------------------------------------------------------ frame plumbing
     def _ingest(self, frame: can.Message, now_s: float) -> None:
         self.counters.rx_frames += 1
+        arb = frame.arbitration_id
+        if (
+            frame.is_extended_id
+            or arb & 0xF != self._node
+            or (arb >> 4) not in _HOST_TO_DRIVE
+        ):
+            self.counters.foreign_frames += 1  # what the CAN controller's filter drops
+            return
         faults = self.faults
         if faults is None:
-            heapq.heappush(self._rx, (now_s, next(self._tie), frame))
+            heapq.heappush(self._rx, (now_s, arb, next(self._tie), frame))
             return
-        for t, f in faults.filter_rx(frame, now_s):
-            heapq.heappush(self._rx, (t, next(self._tie), f))
+        out = faults.filter_rx(frame, now_s)
+        if (arb >> 4) in _SETPOINT_FUNCTIONS and (
+            not out or any(f is not frame for _, f in out)
+        ):
+            self.firmware.note_transport_loss()  # the injector dropped or corrupted it
+        for t, f in out:
+            heapq.heappush(self._rx, (t, arb, next(self._tie), f))
+
+    def _ingest_batch(self, frames: list[can.Message], now_s: float) -> None:
+        """Frames read together contend like on a bus: lowest identifier first."""
+        if len(frames) > 1:
+            frames.sort(key=_arbitration_id)
+        for frame in frames:
+            self._ingest(frame, now_s)
 
     def _emit(self, frame: can.Message, now_s: float) -> None:
         faults = self.faults
+        arb = frame.arbitration_id
+        # The drive's own transmit queue is first in, first out (a Status before the Feedback
+        # that shows it): (time, tie, id, frame).
         if faults is None:
-            heapq.heappush(self._tx, (now_s, next(self._tie), frame))
+            heapq.heappush(self._tx, (now_s, next(self._tie), arb, frame))
             return
-        for t, f in faults.filter_tx(frame, now_s):
-            heapq.heappush(self._tx, (t, next(self._tie), f))
+        out = faults.filter_tx(frame, now_s)
+        if arb >> 4 == _FEEDBACK and (not out or any(f is not frame for _, f in out)):
+            self.firmware.note_transport_loss()  # the host cannot answer what it never got
+        for t, f in out:
+            heapq.heappush(self._tx, (t, next(self._tie), arb, f))
 
     def _deliver(self, until_s: float) -> int:
         """Hand the firmware every received frame arriving before ``until_s``."""
         rx, fw = self._rx, self.firmware
         delivered = 0
         while rx and rx[0][0] < until_s:
-            t, _, frame = heapq.heappop(rx)
+            t, _, _, frame = heapq.heappop(rx)
             offset = t - self._period_start_s
             for reply in fw.on_frame(frame, offset if offset > 0.0 else 0.0):
                 self._emit(reply, t)
@@ -242,10 +332,12 @@ class Emulator:
         """Write every frame released before ``until_s`` to the bus."""
         tx = self._tx
         while tx and (tx[0][0] < until_s or (inclusive and tx[0][0] <= until_s)):
-            t, _, frame = heapq.heappop(tx)
+            t, _, arb, frame = heapq.heappop(tx)
             self._send(frame)
             if t > self._host_now_s:
                 self._host_now_s = t
+            if self._realtime and arb >> 4 == _FEEDBACK:
+                self._fb_sent_wall = self.clock()
 
     def _send(self, frame: can.Message) -> None:
         sink = self._direct_sink
@@ -265,24 +357,28 @@ class Emulator:
     def _read_all(self, now_s: float) -> int:
         bus = self.bus
         pending = _queue_of(bus)
-        count = 0
+        frames: list[can.Message] = []
         while True:
             if pending is not None and pending.empty():
-                return count  # python-can virtual: skip a blocking get(timeout=0)
+                break  # python-can virtual: skip a blocking get(timeout=0)
             frame = bus.recv(0.0)
             if frame is None:
-                return count
-            self._ingest(frame, now_s)
-            count += 1
+                if pending is not None:
+                    continue  # a frame the acceptance filter refused: the queue may hold more
+                break
+            frames.append(frame)
+        self._ingest_batch(frames, now_s)
+        return len(frames)
 
-    def _boundary(self) -> None:
+    def _boundary(self, *, drive_stalled: bool = False) -> None:
         """Process the next boundary and queue its frames."""
         fw = self.firmware
         self._deliver(self.next_boundary_s)
-        frames = fw.on_period_boundary()
+        frames = fw.on_period_boundary(drive_stalled=drive_stalled)
         self._period_start_s = t = fw.time_s
         if self._host_now_s < t:
             self._host_now_s = t
+        self._fb_sent_wall = None
         for frame in frames:
             self._emit(frame, t)
 
@@ -361,7 +457,7 @@ class Emulator:
                     break
                 frame = bus.recv(min(remaining, 0.05))
                 if frame is not None:
-                    self._ingest(frame, self._host_now_s)
+                    self._ingest_batch([frame], self._host_now_s)
                     self.poll()
                     if not expected and fw.setpoint_expected:
                         # Enabled during an idle period: wait for the setpoint in full.
@@ -376,49 +472,89 @@ class Emulator:
         return self.idle_period_s if self.idle_period_s is not None else self.firmware.period_s
 
     def _run_realtime(self, duration_s: float | None, stop: threading.Event) -> None:
+        self._realtime = True
+        try:
+            self._realtime_loop(duration_s, stop)
+        finally:
+            self._realtime = False
+
+    def _realtime_loop(self, duration_s: float | None, stop: threading.Event) -> None:
         fw, bus, clock = self.firmware, self.bus, self.clock
         wall0 = clock()
         sim0 = self.next_boundary_s  # control time at wall0
         c = self.counters
-        spin = self.spin_s
-        slip = self.slip_after_s
+        spin, slip, tol = self.spin_s, self.slip_after_s, self.stall_s
+        batch_max = self.max_frames_per_wakeup
         while not self._done(duration_s, stop):
+            period = fw.period_s
             nb_sim = self.next_boundary_s
-            guard = self.guard_s if self.guard_s is not None else 0.1 * fw.period_s
+            guard = self.guard_s if self.guard_s is not None else 0.1 * period
+            max_ext = self.max_extension_s if self.max_extension_s is not None else 0.5 * period
             deadline_sim = nb_sim - guard
             window_closed = False
+            extended = budget_cut = False
             while True:
                 nb_wall = wall0 + (nb_sim - sim0)
-                deadline_wall = nb_wall - guard
+                nominal_close = nb_wall - guard
+                # The host's budget runs from when the Feedback it answers really left.
+                close_wall = nominal_close
+                sent = self._fb_sent_wall
+                if sent is not None and sent - (nb_wall - period) > tol and fw.setpoint_expected:
+                    # The Feedback left late (a stall, beyond ordinary jitter, which the guard
+                    # covers): the host's budget runs from when it really left.
+                    budget_end = sent + (period - guard)
+                    if budget_end > nominal_close:
+                        close_wall = min(budget_end, nominal_close + max_ext)
+                        extended = close_wall > nominal_close
+                        budget_cut = budget_end > close_wall
                 now = clock()
                 now_sim = sim0 + (now - wall0)
                 if not window_closed:
-                    if now >= deadline_wall:
+                    if now >= close_wall:
                         self._deliver(deadline_sim)
                         fw.close_window()
                         window_closed = True
                     else:
-                        self._deliver(now_sim + 1e-12)
+                        self._deliver(min(now_sim, deadline_sim - 1e-9) + 1e-12)
                 if window_closed:
                     self._deliver(min(now_sim + 1e-12, nb_sim))
                 self._flush(now_sim, inclusive=True)
-                if now >= nb_wall:
+                settled = window_closed or fw.setpoint_ready or not fw.setpoint_expected
+                if now >= nb_wall and settled:
                     break
-                target = nb_wall if window_closed else deadline_wall
+                target = nb_wall if settled or window_closed else close_wall
                 if self._rx:
                     target = min(target, wall0 + (self._rx[0][0] - sim0))
                 if self._tx:
                     target = min(target, wall0 + (self._tx[0][0] - sim0))
                 timeout = max(target - now - (spin if target == nb_wall else 0.0), 0.0)
+                intended = now + timeout
                 frame = bus.recv(timeout)
-                if frame is not None:
-                    self._ingest(frame, sim0 + (clock() - wall0))
-                elif slip is not None:
-                    over = clock() - (now + timeout)
-                    if over > slip:  # this process was not running: cut the stall out
-                        wall0 += over
+                back = clock()
+                late = back - intended
+                stalled = late > tol
+                if stalled:  # this process was not running when it should have woken
+                    c.stalled_wakeups += 1
+                    if late > c.max_stall_s:
+                        c.max_stall_s = late
+                if frame is None:
+                    if slip is not None and late > slip:  # cut the stall out of the schedule
+                        wall0 += late
                         c.slips += 1
-                        c.slipped_s += over
+                        c.slipped_s += late
+                    continue
+                frames = [frame]
+                while len(frames) < batch_max:  # what is queued now contends: one batch
+                    more = bus.recv(0.0)
+                    if more is None:
+                        break
+                    frames.append(more)
+                # A stalled wake-up gives what it finds the benefit of the doubt: read at the
+                # intended wake-up. While the window is open, frames count as in time.
+                at = intended if stalled else back
+                if not window_closed and at < close_wall:
+                    at = min(at, nominal_close - 1e-9)
+                self._ingest_batch(frames, sim0 + (at - wall0))
             lateness = clock() - (wall0 + (nb_sim - sim0))
             if slip is not None and lateness > slip:
                 wall0 += lateness
@@ -428,8 +564,15 @@ class Emulator:
                 c.max_lateness_s = lateness
             if lateness > fw.period_s:
                 c.late_wakeups += 1
-            self._boundary()
+            if extended:
+                c.extended_windows += 1
+            self._boundary(drive_stalled=budget_cut)
             self._flush(sim0 + (clock() - wall0), inclusive=True)
+            sent = self._fb_sent_wall
+            if sent is not None:
+                fb_late = sent - (wall0 + (nb_sim - sim0))
+                if fb_late > c.max_feedback_lateness_s:
+                    c.max_feedback_lateness_s = fb_late
 
     # ------------------------------------------------------------------ shutdown
     def torque_off(self) -> None:
@@ -457,6 +600,10 @@ class Emulator:
         else:
             self.torque_off()
         self.bus.shutdown()
+
+
+def _arbitration_id(frame: can.Message) -> int:
+    return frame.arbitration_id
 
 
 def _queue_of(bus: can.BusABC) -> queue.Queue[can.Message] | None:

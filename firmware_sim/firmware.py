@@ -15,8 +15,17 @@ the frames to transmit. Timing contract (``docs/architecture.md``, ``drivers/PRO
   over ``[(i+1)T, (i+2)T)``: a delay of ``d = 2`` periods in Mizuno's eq. (6).
 - A setpoint is *expected* for the period starting at boundary ``i`` only if Feedback ``i-1`` was
   sent with the ENABLED flag; only expected periods can miss. ``expected == applied + misses``.
+- Every miss has one cause (``drivers/PROTOCOL.md``, "Miss attribution"): *drive stalled* when
+  the pacing layer says the host did not get its full budget because the drive itself was late
+  (``on_period_boundary(drive_stalled=True)``), else *transport* when a setpoint frame of this
+  node failed its CRC or length in the window, or the pacing layer reported a loss
+  (:meth:`DriveFirmware.note_transport_loss`), else *host late*.
+  ``misses == misses_host_late + misses_drive_stalled + misses_transport``. A MissReport with the
+  three goes out before the Feedback of every missed period and with every heartbeat.
 - After ``watchdog_periods`` consecutive misses the drive faults (WATCHDOG): torque off, latched
-  until FAULT_RESET. DISABLED, FAULT and BOOT play zero torque.
+  until FAULT_RESET. A drive-stalled miss neither counts toward the watchdog nor resets it (the
+  drive's own lateness is not evidence that the host is gone). DISABLED, FAULT and BOOT play
+  zero torque.
 - With ``encoder_jump_limit_counts`` set, two consecutive latched encoder counts that differ by
   more than it (an implausible jump: a glitch, not motion) fault the drive (ENCODER) at that
   boundary; the Feedback still reports the latched count (``drivers/PROTOCOL.md``,
@@ -54,6 +63,7 @@ from drivers.protocol import (
     Function,
     HeartbeatDrive,
     HeartbeatHost,
+    MissReport,
     Opcode,
     Result,
     Setpoint,
@@ -166,6 +176,14 @@ class FirmwareCounters:
     """Expected periods played from a fresh, valid setpoint."""
     misses: int = 0
     """Expected periods without one (the last value held): ``expected == applied + misses``."""
+    misses_host_late: int = 0
+    """Misses with no valid setpoint within the host's budget (measured from the real send)."""
+    misses_drive_stalled: int = 0
+    """Misses because the drive itself was late (not counted toward the watchdog)."""
+    misses_transport: int = 0
+    """Misses with a lost or corrupt frame of this period on the transport."""
+    watchdog_count: int = 0
+    """Consecutive misses counted toward the watchdog (drive-stalled ones excluded)."""
     consecutive_misses: int = 0
     max_consecutive_misses: int = 0
     setpoints_rx: int = 0
@@ -203,6 +221,11 @@ class FirmwareCounters:
     def as_dict(self) -> dict[str, int]:
         """All counters by name."""
         return asdict(self)
+
+    def misses_by_cause(self) -> dict[str, int]:
+        """The misses split by cause (their sum is ``misses``)."""
+        return {"host_late": self.misses_host_late, "emulator_stall": self.misses_drive_stalled,
+                "transport": self.misses_transport}
 
 
 class DriveFirmware:
@@ -298,6 +321,7 @@ class DriveFirmware:
         self._last_applied_seq = 0
         self._prev_applied_seq: int | None = None  # seq latched at the previous boundary
         self._status_dirty = False
+        self._transport_suspect = False  # a bad or lost frame in this period's window
         self._bus_off = False
         self._heartbeat_counter = 0
         self._heartbeat_every = self._heartbeat_periods()
@@ -333,6 +357,7 @@ class DriveFirmware:
         assert c.setpoints_rx == c.accepted + rejected, c
         assert c.accepted == c.applied + c.discarded + (self._pending is not None), c
         assert c.expected == c.applied + c.misses, c
+        assert c.misses == c.misses_host_late + c.misses_drive_stalled + c.misses_transport, c
 
     # ------------------------------------------------------------------ frames in
     def close_window(self) -> None:
@@ -342,6 +367,11 @@ class DriveFirmware:
         boundary.
         """
         self._window_open = False
+
+    def note_transport_loss(self) -> None:
+        """The pacing layer lost a frame of this period (an injected drop or corruption of the
+        setpoint, or of the Feedback it answers): a miss now is the transport's."""
+        self._transport_suspect = True
 
     def on_frame(self, frame: can.Message, offset_s: float = 0.0) -> list[can.Message]:
         """Handle one received frame; return the frames to send (a Status for a Command).
@@ -391,11 +421,13 @@ class DriveFirmware:
         length, slots = layout
         if len(frame.data) != length or slots < self.n:
             c.length_errors += 1
+            self._transport_suspect = True
             return
         try:
             _, msg = decode(frame)
         except FrameError:
             c.crc_errors += 1
+            self._transport_suspect = True
             return
         if not isinstance(msg, Setpoint):  # pragma: no cover - decode maps ids to types
             c.crc_errors += 1
@@ -443,6 +475,7 @@ class DriveFirmware:
         if op == Opcode.ENABLE:
             if state == DriveState.DISABLED:
                 self._host_heartbeat_s = self.time_s
+                c.watchdog_count = 0
                 self._set_state(DriveState.ENABLED)
             elif state != DriveState.ENABLED:
                 result = Result.WRONG_STATE
@@ -455,6 +488,7 @@ class DriveFirmware:
             if state == DriveState.FAULT and not self._bus_off:
                 self.fault_code = FaultCode.NONE
                 c.consecutive_misses = 0
+                c.watchdog_count = 0
                 self._set_state(DriveState.DISABLED)
             else:
                 result = Result.WRONG_STATE
@@ -500,8 +534,15 @@ class DriveFirmware:
         return Result.OK
 
     # ------------------------------------------------------------------ boundary
-    def on_period_boundary(self) -> list[can.Message]:
-        """Process the boundary ``t_i = iT``; return [Status on change], Feedback, [heartbeat].
+    def on_period_boundary(self, *, drive_stalled: bool = False) -> list[can.Message]:
+        """Process the boundary ``t_i = iT``; return [Status on change], [MissReport on a miss],
+        Feedback, [MissReport, heartbeat].
+
+        Parameters
+        ----------
+        drive_stalled : bool
+            The pacing layer was late itself: the host did not get its full budget for the
+            setpoint due now. A miss here is the drive's, not the host's (module docstring).
 
         See the module docstring for the order of events.
         """
@@ -572,6 +613,7 @@ class DriveFirmware:
                 self._prev_applied_seq = seq
                 c.applied += 1
                 c.consecutive_misses = 0
+                c.watchdog_count = 0
                 if clamped:
                     c.clamped += 1
                     flags |= _F_CLAMPED
@@ -582,8 +624,16 @@ class DriveFirmware:
                 c.max_consecutive_misses = max(c.max_consecutive_misses, c.consecutive_misses)
                 self._active_nm = [self._hold_nm] * self.n
                 flags |= _F_MISSED
-                if c.consecutive_misses >= self.watchdog_periods:
-                    self._fault(FaultCode.WATCHDOG)
+                if drive_stalled:
+                    c.misses_drive_stalled += 1
+                else:
+                    if self._transport_suspect:
+                        c.misses_transport += 1
+                    else:
+                        c.misses_host_late += 1
+                    c.watchdog_count += 1
+                    if c.watchdog_count >= self.watchdog_periods:
+                        self._fault(FaultCode.WATCHDOG)
         elif pending is not None:
             c.discarded += 1
         if self.state != DriveState.ENABLED:
@@ -599,6 +649,7 @@ class DriveFirmware:
         seq = k & 0xFF
         self._expect_seq = seq if enabled else None
         self._window_open = True
+        self._transport_suspect = False
         fb = Feedback(
             seq=seq,
             position_counts=wrap_int32(counts),
@@ -612,8 +663,12 @@ class DriveFirmware:
             # the fault code before it sees the FAULT flag.
             self._status_dirty = False
             out.append(self._status())
+        if missed:
+            out.append(self._miss_report())  # the host learns the cause with the MISSED flag
         out.append(encode(fb, self.node_id))
         if k % self._heartbeat_every == 0:
+            # before the heartbeat: a host that waited for the heartbeat has the report too
+            out.append(self._miss_report())
             out.append(self._heartbeat())
         return out
 
@@ -671,6 +726,18 @@ class DriveFirmware:
                 token=token,
                 result=result,
                 total_misses=min(self.counters.misses, 0xFFFF),
+            ),
+            self.node_id,
+        )
+
+    def _miss_report(self) -> can.Message:
+        c = self.counters
+        return encode(
+            MissReport(
+                host_late=min(c.misses_host_late, 0xFFFF),
+                drive_stalled=min(c.misses_drive_stalled, 0xFFFF),
+                transport=min(c.misses_transport, 0xFFFF),
+                watchdog_count=min(c.watchdog_count, 0xFF),
             ),
             self.node_id,
         )

@@ -524,6 +524,14 @@ class ControlLoop:
             "drive/consecutive_misses": float(fb.consecutive_misses),
             "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),
         }
+        report = getattr(self._client, "last_miss_report", None)
+        if report is not None:  # the drive's misses since boot by cause (MissReport)
+            row["timing/misses/host_late"] = float(report.host_late)
+            row["timing/misses/emulator_stall"] = float(report.drive_stalled)
+            row["timing/misses/transport"] = float(report.transport)
+        else:
+            row["timing/misses/host_late"] = row["timing/misses/emulator_stall"] = 0.0
+            row["timing/misses/transport"] = 0.0
         for key, value in zip(self._torque_keys, u, strict=True):
             row[key] = value
         self._law_keys(row)
@@ -572,4 +580,5 @@ _ROW_KEYS = (
     "timing/miss", "timing/overrun",
     "bus/tx", "bus/rx", "bus/crc_errors", "bus/dropped", "bus/lost_feedback",
     "drive/state", "drive/consecutive_misses", "drive/clamped",
+    "timing/misses/host_late", "timing/misses/emulator_stall", "timing/misses/transport",
 )

@@ -56,6 +56,11 @@ class RunOutcome:
     telemetry: str | None
     telemetry_rows: int
     client_counters: dict[str, int]
+    #: The drive's misses by cause (host_late, emulator_stall, transport), None if it has no
+    #: miss attribution (drivers/PROTOCOL.md, MissReport).
+    misses_by_cause: dict[str, int] | None = None
+    #: Rejected Feedback frames by reason (duplicate, older, jump), never applied.
+    feedback_rejected: dict[str, int] | None = None
 
 
 def prepare_drive(
@@ -199,6 +204,8 @@ def execute(
         telemetry=telemetry_sink.description if telemetry_sink is not None else None,
         telemetry_rows=rows,
         client_counters=counters,
+        misses_by_cause=getattr(client, "misses_by_cause", None),
+        feedback_rejected=getattr(client, "feedback_rejected", None),
     )
 
 

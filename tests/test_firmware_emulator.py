@@ -58,7 +58,8 @@ def test_service_api_one_period_per_call() -> None:
     try:
         emu.service()  # boot boundary
         first = [decode(f)[1] for f in iter(lambda: host.recv(0), None)]
-        assert [type(m).__name__ for m in first] == ["Status", "Feedback", "HeartbeatDrive"]
+        assert [type(m).__name__ for m in first] == ["Status", "Feedback", "MissReport",
+                                                  "HeartbeatDrive"]
         host.send(encode(Cmd(Opcode.ENABLE, 9), 1))
         emu.poll()  # command answered, no time passes
         reply = decode(host.recv(0))[1]
@@ -379,3 +380,192 @@ def test_lockstep_latency_plus_jitter_late_setpoints_are_misses_not_applied() ->
     # it was late: it arrives after the last boundary processed, still in flight at the end.
     assert c.late == c.misses - (1 if feedbacks[-1].flags & FeedbackFlags.MISSED else 0)
     assert 0.2 * periods < c.misses < 0.6 * periods  # P(late) = 0.32 for these L, J
+
+
+# ---------------------------------------------------------------- miss attribution (issue 9)
+class LaggingBus(ReactiveBus):
+    """A ReactiveBus on which the emulator's Feedback send costs ``lag_s(seq)`` of the clock
+    (the emulator was late sending it) and foreign traffic arrives every ``flood_every_s``.
+
+    Reading a frame costs ``read_cost_s``; a frame the acceptance filter refuses (set with
+    ``set_filters``, as a CAN controller's hardware filter) costs ``filter_cost_s``.
+    """
+
+    def __init__(self, clock: FakeClock, delay_s: Callable[[int], float | None],
+                 lag_s: Callable[[int], float] = lambda seq: 0.0,
+                 flood_every_s: float | None = None, read_cost_s: float = 0.0,
+                 filter_cost_s: float = 2e-6) -> None:
+        super().__init__(clock, delay_s)
+        self.lag_s = lag_s
+        self.flood_every_s = flood_every_s
+        self.read_cost_s = read_cost_s
+        self.filter_cost_s = filter_cost_s
+        self.next_flood_s = 0.0
+        self.hw_filter: int | None = None
+        self.flood_frames = 0
+
+    def _apply_filters(self, filters: object) -> None:
+        if filters:
+            self.hw_filter = filters[0]["can_id"]  # type: ignore[index]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        m = decode(msg)[1]
+        if isinstance(m, Feedback):
+            self.clock.t += self.lag_s(m.seq)
+        super().send(msg, timeout)
+
+    def _next(self, until: float) -> tuple[float, can.Message] | None:
+        flood = self.next_flood_s if self.flood_every_s is not None else None
+        host = self.queue[0][0] if self.queue else None
+        if flood is not None and flood <= until and (host is None or flood < host):
+            self.next_flood_s += self.flood_every_s  # type: ignore[operator]
+            self.flood_frames += 1
+            node = 2 + self.flood_frames % 14
+            return flood, can.Message(arbitration_id=0x100 | node, is_extended_id=False,
+                                      data=bytes(8))
+        if host is not None and host <= until:
+            t, _, frame = heapq.heappop(self.queue)
+            return t, frame
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        step = max(timeout or 0.0, 1e-6)
+        end = self.clock.t + step
+        while (item := self._next(end)) is not None:
+            t, frame = item
+            self.clock.t = max(self.clock.t, t)
+            if self.hw_filter is not None and frame.arbitration_id & 0xF != self.hw_filter:
+                self.clock.t += self.filter_cost_s
+                continue
+            self.clock.t += self.read_cost_s
+            return frame, True
+        self.clock.t = max(self.clock.t, end)
+        return None, False
+
+
+def run_lagging(delay_s: Callable[[int], float | None], periods: int, watchdog: int = 100,
+                **bus_kwargs: object) -> tuple[DriveFirmware, LaggingBus, Emulator]:
+    clock = FakeClock()
+    bus = LaggingBus(clock, delay_s, **bus_kwargs)  # type: ignore[arg-type]
+    fw = firmware(watchdog=watchdog)
+    fw.on_period_boundary()
+    fw.on_frame(encode(Cmd(Opcode.ENABLE, 1), 1))
+    emu = Emulator(bus, fw, pace="realtime", guard_s=0.1 * T, spin_s=50e-6, clock=clock)
+    emu.run(duration_s=periods * T)
+    bus.shutdown()
+    return fw, bus, emu
+
+
+def test_emulator_stall_misses_are_the_emulators_and_never_fault_the_watchdog() -> None:
+    """Issue 9, item 8: a 50 ms stall of the emulator process (strict pacing) leaves ~25
+    overdue boundaries the host could not answer. They are counted as the emulator's misses,
+    not the host's, and do not count toward the watchdog (10 periods here: the old firmware
+    faulted WATCHDOG)."""
+    clock = FakeClock()
+    bus = ReactiveBus(clock, lambda seq: 0.3 * T, stall=(0.041, 0.050))
+    fw = firmware(watchdog=10)
+    fw.on_period_boundary()
+    fw.on_frame(encode(Cmd(Opcode.ENABLE, 1), 1))
+    emu = Emulator(bus, fw, pace="realtime", guard_s=0.1 * T, spin_s=50e-6, clock=clock)
+    emu.run(duration_s=60 * T)
+    c = fw.counters
+    assert fw.faults is None and c.faults == 0, "an emulator stall faulted the drive"
+    assert c.misses >= 20
+    assert fw.counters.misses_by_cause() == {"host_late": 0, "emulator_stall": c.misses,
+                                             "transport": 0}
+    assert emu.counters.stalled_wakeups >= 1 and emu.counters.max_stall_s >= 0.049
+    fw.check_counters()
+
+
+def test_late_feedback_leaves_the_host_its_full_budget() -> None:
+    """The host's deadline runs from when the Feedback really left: sent 0.4 T late and
+    answered 0.8 T after that (inside the 0.9 T budget, after the nominal deadline), the
+    setpoint is applied. Beyond the extension (T/2) the miss is the emulator's."""
+    lagged = {10, 20, 30}
+    fw, _, emu = run_lagging(lambda seq: 0.8 * T, periods=50,
+                             lag_s=lambda seq: 0.4 * T if seq in lagged else 0.0)
+    assert fw.counters.misses == 0 and fw.counters.applied == 49
+    # each lag opens one longer window; the boundary after it is 0.2 T late, so one more
+    assert emu.counters.extended_windows == 6
+    assert emu.counters.max_feedback_lateness_s == pytest.approx(0.4 * T, abs=1e-5)
+    # 0.7 T late: the window may stay open 0.5 T longer, the host needs 0.8 T: 0.1 T short
+    fw2, _, _ = run_lagging(lambda seq: 0.8 * T, periods=50,
+                            lag_s=lambda seq: 0.7 * T if seq in lagged else 0.0)
+    assert fw2.counters.misses_by_cause() == {"host_late": 0, "emulator_stall": 3,
+                                              "transport": 0}
+    # a host slower than its budget measured from the real send is late, lag or not
+    fw3, _, _ = run_lagging(lambda seq: 0.95 * T if seq in {5, 15} else 0.3 * T, periods=50,
+                            lag_s=lambda seq: 0.2 * T if seq == 15 else 0.0)
+    assert fw3.counters.misses_by_cause() == {"host_late": 2, "emulator_stall": 0,
+                                              "transport": 0}
+
+
+def test_saturated_bus_of_foreign_traffic_costs_the_drive_nothing() -> None:
+    """Issue 9, item 5: a saturated 1 Mbit/s bus of foreign frames (one every 125 µs, 8,000/s)
+    on a transport that costs 150 µs per frame read: more than the emulator can read. The
+    acceptance filter (the emulator sets it; 2 µs per refused frame) keeps the drive's own
+    setpoints flowing: no miss. Without a filter the backlog starves the drive."""
+    fw, bus, _ = run_lagging(lambda seq: 0.3 * T, periods=300, watchdog=10,
+                               flood_every_s=125e-6, read_cost_s=150e-6)
+    assert bus.flood_frames >= 4700
+    assert fw.counters.misses == 0 and fw.state == DriveState.DISABLED
+    assert fw.counters.applied == 299
+
+
+def test_frames_read_together_go_lowest_identifier_first() -> None:
+    """Arbitration: a Command (0x011) queued behind a HeartbeatHost (0x061) and a Setpoint
+    (0x021) reaches the firmware first, then the Setpoint; foreign frames never reach it."""
+    fw = firmware()
+    seen: list[int] = []
+    original = fw.on_frame
+
+    def spy(frame: can.Message, offset_s: float = 0.0) -> list[can.Message]:
+        seen.append(frame.arbitration_id)
+        return original(frame, offset_s)
+
+    fw.on_frame = spy  # type: ignore[method-assign]
+    channel = f"emu-test-{next(_names)}"
+    emu = Emulator.on_virtual(channel, fw)
+    host = can.Bus(interface="virtual", channel=channel)
+    try:
+        emu.service()
+        host.send(encode(Cmd(Opcode.ENABLE, 1), 1))
+        emu.poll()
+        emu.service()
+        fb = [m for m in (decode(f)[1] for f in iter(lambda: host.recv(0), None))
+              if isinstance(m, Feedback)][-1]
+        seen.clear()
+        from drivers.protocol import HeartbeatHost
+        host.send(encode(HeartbeatHost(1), 1))
+        host.send(can.Message(arbitration_id=0x012, is_extended_id=False, data=bytes(8)))
+        host.send(encode_setpoint(1, fb.seq, [100, 100, 100]))
+        host.send(encode(Cmd(Opcode.ENABLE, 2), 1))
+        emu.poll()
+        assert seen == [0x011, 0x021, 0x061]
+        assert emu.counters.foreign_frames == 1
+    finally:
+        host.shutdown()
+        emu.close()
+
+
+def test_transport_losses_are_the_transports_misses_and_reach_the_host() -> None:
+    """Injected drops of setpoints and of Feedback: every miss is the transport's, and the
+    drive's MissReport tells the host the same split."""
+    fw = firmware(watchdog=100, faults=FaultConfig(seed=4, drop_rx=0.1, drop_tx=0.1))
+    emu, bus = lockstep_pair(fw)
+    client = DriveClient(bus, 1)
+    try:
+        client.wait_heartbeat(timeout_s=5.0)
+        client.enable(timeout_s=5.0)
+        fb = client.recv_feedback(timeout_s=5.0)
+        for _ in range(400):
+            client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+            fb = client.recv_feedback(timeout_s=5.0)
+    finally:
+        bus.shutdown()
+        emu.close()
+    c = fw.counters
+    assert c.misses >= 40
+    assert c.misses_by_cause() == {"host_late": 0, "emulator_stall": 0, "transport": c.misses}
+    # the report of the last miss went out before its Feedback, which the host has read
+    assert client.misses_by_cause == c.misses_by_cause()

@@ -24,6 +24,7 @@ from drivers.protocol import (
     HeartbeatDrive,
     HeartbeatHost,
     Message,
+    MissReport,
     Opcode,
     Result,
     Setpoint,
@@ -141,6 +142,8 @@ GOLDEN = [
         "01 01 d0 07 03 05 30 75",
         False,
     ),
+    # MissReport node 1 -> 0x081; host 3 = 03 00 | stalled 258 = 02 01 | transport 0 | wd 2 | 0
+    (MissReport(3, 258, 0, 2), 1, 0x081, "03 00 02 01 00 00 02 00", False),
 ]
 
 
@@ -261,7 +264,7 @@ def test_decode_rejects_length_id_crc() -> None:
     with pytest.raises(FrameError, match="7 data bytes"):
         decode(can.Message(arbitration_id=0x031, is_extended_id=False, data=good.data[:7]))
     with pytest.raises(FrameError, match="unknown identifier"):
-        decode(can.Message(arbitration_id=0x081, is_extended_id=False, data=good.data))
+        decode(can.Message(arbitration_id=0x091, is_extended_id=False, data=good.data))
     with pytest.raises(FrameError, match="unknown identifier"):
         decode(can.Message(arbitration_id=0x001, is_extended_id=False, data=good.data))
     with pytest.raises(FrameError, match="extended"):

@@ -30,6 +30,7 @@ from drivers.protocol import (
     HeartbeatDrive,
     HeartbeatHost,
     Message,
+    MissReport,
     Opcode,
     Result,
     Setpoint,
@@ -70,6 +71,7 @@ GENERATORS: dict[str, Callable[[random.Random], Message]] = {
     "HeartbeatDrive": lambda r: HeartbeatDrive(
         _u(r, 8), _u(r, 8), _u(r, 16), _u(r, 8), _u(r, 8), _u(r, 16)
     ),
+    "MissReport": lambda r: MissReport(_u(r, 16), _u(r, 16), _u(r, 16), _u(r, 8)),
 }
 
 
@@ -83,6 +85,7 @@ def test_dbc_matches_protocol_tables(db: Any) -> None:
         "SetpointFD": (Function.SETPOINT_FD, FrameLengths.SETPOINT_FD),
         "HeartbeatHost": (Function.HEARTBEAT_HOST, FrameLengths.HEARTBEAT_HOST),
         "HeartbeatDrive": (Function.HEARTBEAT_DRIVE, FrameLengths.HEARTBEAT_DRIVE),
+        "MissReport": (Function.MISS_REPORT, FrameLengths.MISS_REPORT),
     }
     assert {m.name for m in db.messages} == set(expected)
     for name, (function, length) in expected.items():

@@ -450,3 +450,17 @@ def test_sub_millisecond_waits_are_not_rounded_up(monkeypatch: pytest.MonkeyPatc
         ep.shutdown()
     assert waits, "recv did not wait in select"
     assert all(w is not None and 0.0 < w <= 0.0003 for w in waits), waits
+
+
+def test_acceptance_filter_refuses_before_decoding(endpoint: SlcanPtyEndpoint,
+                                                   host: can.BusABC) -> None:
+    """A single standard filter (what the emulator sets for its node) is the adapter's
+    acceptance filter: refused frames are acknowledged, counted, never queued."""
+    endpoint.set_filters([{"can_id": 0x001, "can_mask": 0x00F, "extended": False}])
+    host.send(_std(0x122, b"\x01"))  # another node
+    host.send(_ext(0x021, b"\x02"))  # extended: not a protocol id
+    host.send(_std(0x021, b"\x03"))  # ours
+    got = endpoint.recv(RECV_S)
+    assert got is not None and got.arbitration_id == 0x021 and bytes(got.data) == b"\x03"
+    assert endpoint.recv(0.05) is None
+    assert endpoint.counters.rx_filtered == 2

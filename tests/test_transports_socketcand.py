@@ -382,3 +382,20 @@ def test_protocol_setpoint_fd_n14_crosses_the_hub(hub: SocketcandHub) -> None:
     finally:
         client.shutdown()
         local.shutdown()
+
+
+def test_local_acceptance_filter_refuses_before_building_the_frame(hub: SocketcandHub) -> None:
+    drive = hub.local_bus()
+    drive.set_filters([{"can_id": 0x001, "can_mask": 0x00F, "extended": False}])
+    other = hub.local_bus()
+    try:
+        other.send(_std(0x122, b"\x01"))
+        other.send(_ext(0x021, b"\x02"))
+        other.send(_std(0x021, b"\x03"))
+        got = drive.recv(RECV_S)
+        assert got is not None and got.arbitration_id == 0x021 and bytes(got.data) == b"\x03"
+        assert drive.recv(0.0) is None
+        assert hub.counters.filtered_local == 2
+    finally:
+        drive.shutdown()
+        other.shutdown()

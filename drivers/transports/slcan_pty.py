@@ -86,6 +86,8 @@ class SlcanCounters:
     tx_dropped_closed: int = 0
     #: emulator frames not sent because the pty stayed full for the send timeout
     tx_timeouts: int = 0
+    #: host frames the emulator's acceptance filter refused (never decoded, see set_filters)
+    rx_filtered: int = 0
     #: frames dropped (both ways) because the host's ``Sn`` bit rate differs from the bus
     bitrate_drops: int = 0
     #: output bytes the host had not read when shutdown gave up draining (lost on close)
@@ -187,6 +189,7 @@ class SlcanPtyEndpoint(can.BusABC):
         self._timestamps = False
         self._status = 0
 
+        self._accept: tuple[int, int] | None = None  # (can_id, can_mask) of a standard filter
         self._rx_lock = threading.Lock()  # parsing state below
         self._rx_buf = bytearray()
         self._rx_frames: collections.deque[can.Message] = collections.deque()
@@ -295,10 +298,36 @@ class SlcanPtyEndpoint(can.BusABC):
         self.counters.rx_errors += 1
         replies += _BELL
 
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """A single standard-id filter becomes the adapter's acceptance filter: host frames it
+        refuses are acknowledged on the bus but never decoded nor queued (``rx_filtered``), as
+        a CAN controller's hardware filter does. Anything else is left to python-can."""
+        accept = None
+        if filters is not None and len(filters) == 1 and not filters[0].get("extended", False):
+            f = filters[0]
+            accept = (int(f["can_id"]) & 0x7FF, int(f["can_mask"]) & 0x7FF)
+        self._accept = accept
+
+    def _refused(self, line: bytes) -> bool:
+        accept = self._accept
+        if accept is None:
+            return False
+        if line[0] in b"TRDB":  # extended id: a standard-id filter refuses it
+            return True
+        try:
+            arb = int(line[1:4], 16)
+        except ValueError:
+            return False  # malformed: let the decoder report it
+        return arb & accept[1] != accept[0] & accept[1]
+
     def _handle_frame(self, line: bytes, replies: bytearray) -> None:
         if not self._open or self._listen_only:
             self.counters.rx_refused += 1
             replies += _BELL
+            return
+        if self._refused(line):
+            self.counters.rx_filtered += 1
+            replies += _OK if not self.ack_frames else (b"Z\r" if line[0] in b"TRDB" else b"z\r")
             return
         try:
             msg = decode_frame(line, timestamp=time.time(), channel=self.channel)

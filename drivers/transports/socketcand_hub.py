@@ -70,6 +70,8 @@ class HubCounters:
     dropped_slow_client: int = 0
     #: deliveries dropped because a local participant's queue was full
     dropped_local_overrun: int = 0
+    #: frames a local participant's acceptance filter refused (never built nor queued)
+    filtered_local: int = 0
 
 
 def _check_host(host: str, allow_non_loopback: bool) -> str:
@@ -122,10 +124,24 @@ class HubBus(can.BusABC):
         self._hub = hub
         self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self._queue_frames = queue_frames
+        self._accept: tuple[int, int] | None = None  # (can_id, can_mask), standard ids
         self.listen = listen
         self.channel = hub.channel
         self.channel_info = f"socketcand hub {hub.address[0]}:{hub.address[1]} {hub.channel}"
         super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """A single standard-id filter is applied by the hub before it builds the frame (a
+        CAN controller's acceptance filter); anything else is left to python-can."""
+        accept = None
+        if filters is not None and len(filters) == 1 and not filters[0].get("extended", False):
+            f = filters[0]
+            accept = (int(f["can_id"]) & 0x7FF, int(f["can_mask"]) & 0x7FF)
+        self._accept = accept
+
+    def _refuses(self, can_id: int, ext: bool) -> bool:
+        accept = self._accept
+        return accept is not None and (ext or can_id & accept[1] != accept[0] & accept[1])
 
     def _deliver(self, msg: can.Message) -> bool:
         if self._is_shutdown:
@@ -347,6 +363,9 @@ class SocketcandHub:
                     self._client_write(client, line)
         for bus in self._locals:
             if bus is origin or not bus.listen:
+                continue
+            if bus._refuses(can_id, ext):
+                counters.filtered_local += 1
                 continue
             msg = can.Message(
                 timestamp=now,

@@ -29,6 +29,8 @@ def summary_dict(outcome: RunOutcome, *, period_s: float | None = None,
     out["telemetry"] = outcome.telemetry
     out["telemetry_rows"] = outcome.telemetry_rows
     out["bus"] = outcome.client_counters
+    out["misses_by_cause"] = outcome.misses_by_cause
+    out["feedback_rejected"] = outcome.feedback_rejected
     out["events"] = outcome.result.events
     out["units"] = {"error": "counts (655,360 per rev) and rad", "torque": "N·m",
                     "latency": "µs", "window": "s"}
@@ -71,6 +73,15 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, period_s: float | None 
                      f"counts ({s['max_abs_error_rad']:.3g} rad)")
     lines.append(f"peak torque: {s['peak_torque_nm']:.3f} N·m")
     lines.append(f"misses: {s['misses']} reported by the drive, {s['overruns']} local overruns")
+    causes = s["misses_by_cause"]
+    if causes is not None:
+        lines.append(f"misses by cause: {causes['host_late']} host late, "
+                     f"{causes['emulator_stall']} drive/emulator stalled, "
+                     f"{causes['transport']} lost or corrupt on the transport")
+    rejected = s["feedback_rejected"]
+    if rejected and any(rejected.values()):
+        lines.append(f"feedback rejected (never applied): {rejected['duplicate']} duplicate, "
+                     f"{rejected['older']} older, {rejected['jump']} unconfirmed jump")
     if res.periods:
         lines.append(f"reply latency: {_fmt(s['reply_latency'])}")
         lines.append(f"compute: {_fmt(s['compute'])}")

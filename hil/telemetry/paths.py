@@ -28,6 +28,9 @@ __all__ = [
     "TIME_TIMELINE",
     "TIMING_COMPUTE_US",
     "TIMING_MISS",
+    "TIMING_MISSES_EMULATOR_STALL",
+    "TIMING_MISSES_HOST_LATE",
+    "TIMING_MISSES_TRANSPORT",
     "TIMING_REPLY_LATENCY_US",
     "TIMING_SLACK_US",
     "TIMING_WAKE_LATENCY_US",
@@ -55,6 +58,10 @@ TIMING_COMPUTE_US = "timing/compute_us"
 TIMING_REPLY_LATENCY_US = "timing/reply_latency_us"
 TIMING_SLACK_US = "timing/slack_us"
 TIMING_MISS = "timing/miss"
+#: The drive's misses since boot by cause (its MissReport, drivers/PROTOCOL.md), cumulative.
+TIMING_MISSES_HOST_LATE = "timing/misses/host_late"
+TIMING_MISSES_EMULATOR_STALL = "timing/misses/emulator_stall"
+TIMING_MISSES_TRANSPORT = "timing/misses/transport"
 
 BUS_TX = "bus/tx"
 BUS_RX = "bus/rx"
