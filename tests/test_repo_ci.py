@@ -102,11 +102,15 @@ def test_tracker_stops_a_child_and_the_group_it_leads() -> None:
         child.stdout.close()
 
 
-def test_the_suite_tracks_its_children() -> None:
+def test_the_suite_tracks_its_children(request: pytest.FixtureRequest) -> None:
     """conftest.py installed the tracker: a Popen made by any test is recorded."""
-    import conftest
-
-    tracker = conftest._CHILDREN
+    # Found through pytest's plugin manager, not ``import conftest``: with tests/contract/
+    # collected first, the module named "conftest" is that directory's conftest.
+    roots = [
+        p for p in request.config.pluginmanager.get_plugins() if hasattr(p, "_CHILDREN")
+    ]
+    assert len(roots) == 1, roots
+    tracker = roots[0]._CHILDREN
     if not tracker.supported:
         pytest.skip("no pidfds here")
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
