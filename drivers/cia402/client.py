@@ -21,6 +21,7 @@ FAULT or an EMCY) raises :class:`Cia402Fault`; :meth:`Cia402Client.torque_off` n
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,6 +115,8 @@ class Cia402Counters:
     drive_misses: int = 0
     """Latches the drive reported without a fresh RPDO (TPDO miss mask bits)."""
     sdo_transfers: int = 0
+    sync_slips: int = 0
+    """Real time: times the SYNC schedule was moved because the host was over a cycle late."""
 
 
 class Cia402Client:
@@ -193,6 +196,13 @@ class Cia402Client:
         self._awaiting = False
         self._seen = 0
         self._notifier_owned = False
+        self._clock_now = time.perf_counter
+        self.tpdo_rx_s = 0.0
+        """``time.perf_counter()`` when the last TPDO was received (for latency figures)."""
+        self.first_rpdo_tx_s = 0.0
+        """... when the first RPDO after it went out (u_2 of the answer playing)."""
+        self.last_rpdo_tx_s = 0.0
+        """... when the last RPDO so far went out."""
         self.last_feedback: Feedback | None = None
         self.last_miss_mask = 0
 
@@ -308,6 +318,7 @@ class Cia402Client:
             self.counters.bad_frames += 1
             return
         with self._cond:
+            self.tpdo_rx_s = self._clock_now()
             self._tpdo = (sw, pos, mask)
             self._tpdo_count += 1
             self.counters.tpdos += 1
@@ -681,6 +692,10 @@ class Cia402Client:
             raise BusError(f"node {self._node_id}: bus refused the RPDO: {err}") from err
         self.counters.tx += 1
         self.counters.rpdos += 1
+        t = self._clock_now()
+        if self.first_rpdo_tx_s < self.tpdo_rx_s:
+            self.first_rpdo_tx_s = t
+        self.last_rpdo_tx_s = t
 
     def _send_sync(self) -> None:
         try:
@@ -714,7 +729,15 @@ class Cia402Client:
                 value = self._slot(c)
                 if value is not None:
                     self._send_rpdo(value)
-                clock.sleep_until(self._t0 + c * self._cycle_s)
+                due = self._t0 + c * self._cycle_s
+                if not clock.simulated and clock.now() > due + self._cycle_s:
+                    # More than a cycle behind (the host stalled): move the schedule instead
+                    # of bursting SYNCs to catch up (the drive would see them back to back).
+                    late = clock.now() - due
+                    self._t0 += late
+                    due += late
+                    self.counters.sync_slips += 1
+                clock.sleep_until(due)
                 self._send_sync()
                 self._syncs = c
                 if self._emcy is not None:
