@@ -37,10 +37,16 @@ import can
 from drivers.errors import HilError, ParameterError
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
-from firmware_sim.cli import Endpoint, _open_transport, float_list, make_plant_factory
+from firmware_sim.cli import (
+    Endpoint,
+    _add_monitor,
+    _open_transport,
+    float_list,
+    make_plant_factory,
+)
 from firmware_sim.faults import FaultConfig, FaultInjector
 
-__all__ = ["DriveProcess", "main"]
+__all__ = ["DriveProcess", "add_arguments", "main", "run"]
 
 EXIT_OK, EXIT_FAULT, EXIT_CONFIG = 0, 1, 2
 
@@ -114,16 +120,20 @@ class DriveProcess:
                 "encoder_counts": int(d.plant.encoder_counts()), "frames_rx": self.frames_rx}
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m firmware_sim.cia402_emulator",
-                                description=(__doc__ or "").splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options (names and meanings as ``python -m firmware_sim``'s, where they exist)."""
     p.add_argument("--transport", "-i", default="pty",
                    help="pty, socketcand, virtual or a python-can interface (default pty)")
     p.add_argument("--channel", "-c", default=None)
     p.add_argument("--bitrate", "-b", type=int, default=None)
     p.add_argument("--port", type=int, default=0, help="socketcand TCP port (default: free)")
     p.add_argument("--node", type=int, default=1, help="CANopen node id, 1..127 (default 1)")
-    p.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--monitor", action="store_true",
+                   help="copy every frame to a socketcand watch point on 127.0.0.1 (MONITOR line)")
+    p.add_argument("--monitor-port", type=int, default=0, metavar="PORT")
+    p.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: SYNC loss judged on the wall clock; lockstep: the host "
+                        "sends SYNCs as fast as it likes (default realtime)")
     p.add_argument("--lockstep-timeout-s", type=float, default=1.0, metavar="S")
     p.add_argument("--period-s", type=float, default=0.002,
                    help="period T the plant is built for (the host configures it), s")
@@ -139,17 +149,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="plant time at which the drive faults (EMCY 0xFF00)")
     p.add_argument("--glitch-rate", type=float, default=0.0)
     p.add_argument("--glitch-counts", type=int, default=1000)
-    p.add_argument("--monitor", action="store_true", help=argparse.SUPPRESS)
-    return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` and run; returns the exit code."""
-    parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_CONFIG
+def run(args: argparse.Namespace) -> int:
+    """Run from parsed options (ours, or ``hil emulate``'s superset); returns the exit code."""
     if not 1 <= args.node <= 127:
         print(f"cia402_emulator: error: --node must be 1..127, got {args.node}", file=sys.stderr)
         return EXIT_CONFIG
@@ -164,13 +167,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, HilError) as err:
         print(f"cia402_emulator: error: {err}", file=sys.stderr)
         return EXIT_CONFIG
-    args.monitor = False
     try:
         bus, endpoint, extra = _open_transport(args)
     except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
         print(f"cia402_emulator: error: cannot open transport {args.transport!r}: {err}",
               file=sys.stderr)
         return EXIT_FAULT
+    monitor: Endpoint | None = None
+    if args.monitor:
+        try:
+            bus, monitor = _add_monitor(bus, args.monitor_port, extra)
+        except (OSError, can.CanError, HilError) as err:
+            print(f"cia402_emulator: error: cannot serve the monitor: {err}", file=sys.stderr)
+            bus.shutdown()
+            for obj in extra:
+                obj.close()
+            return EXIT_FAULT
 
     def make(clock: Callable[[], float]) -> Cia402Drive:
         return Cia402Drive(args.node, plant, clock=clock, plant_factory=factory,
@@ -183,7 +195,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print(f"ENDPOINT {Endpoint.text(endpoint)}", flush=True)
+    print(f"ENDPOINT {endpoint.text()}", flush=True)
+    if monitor is not None:
+        print(f"MONITOR {monitor.text()}", flush=True)
     gc.collect()
     gc.freeze()
     gc.disable()
@@ -206,6 +220,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 obj.close()
         print(f"COUNTERS {json.dumps(report, sort_keys=True)}", flush=True)
     return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run; returns the exit code (2: bad options)."""
+    parser = argparse.ArgumentParser(prog="python -m firmware_sim.cia402_emulator",
+                                     description=(__doc__ or "").splitlines()[0])
+    add_arguments(parser)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_CONFIG
+    return run(args)
 
 
 if __name__ == "__main__":

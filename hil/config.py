@@ -81,6 +81,7 @@ from hil.adaptive.options import EstimatorOptions
 from hil.errors import ConfigError
 from hil.factory import MOTOR_RELATIVE_DEGREE, PlantPreset, Theta0Mode
 from hil.loop import OverrunPolicy
+from hil.protocols import DriveProtocol, cia402_problems
 from hil.reference import ReferenceConfig
 from hil.schema import (
     Bool,
@@ -445,6 +446,19 @@ class DriveConfig:
     watchdog_periods: Annotated[Int, Field(ge=1, le=MAX_WATCHDOG_PERIODS)] = 5
     torque_limit_nm: Annotated[Float, Field(gt=0.0, le=32.767)] = 30.0
     heartbeat_timeout_s: PosFloat = 1.0
+    #: "hil" (drivers/PROTOCOL.md) or "cia402" (a CiA 402 drive over CANopen, drivers/CIA402.md)
+    protocol: DriveProtocol = "hil"
+    #: CiA 402: the drive's CANopen node id, 1..127 (None: bus.node_id)
+    node_id: Annotated[Int, Field(ge=1, le=127)] | None = None
+    #: CiA 402: the drive's own EDS file (None: the emulated drive's, drivers/cia402_drive.eds)
+    eds: Str | None = None
+
+    def check(self) -> Iterator[tuple[str, str]]:
+        if self.protocol != "cia402":
+            if self.node_id is not None:
+                yield "node_id", 'only for protocol = "cia402" (the hil protocol uses bus.node_id)'
+            if self.eds is not None:
+                yield "eds", 'only for protocol = "cia402"'
 
 
 @section
@@ -542,6 +556,8 @@ class RunConfig:
     def check(self) -> Iterator[tuple[str, str]]:
         """Checks that involve more than one section."""
         c = self.control
+        if self.drive.protocol == "cia402":
+            yield from cia402_problems(self)
         if c.law == "pid":
             pid = c.pid
             if self.plant.preset is None and pid is not None and pid.inertia_kg_m2 is None:

@@ -130,6 +130,11 @@ def emulator_process(
         *(("--monitor",) if monitor else ()),
         *extra_args,
     ]
+    if cfg.drive.protocol == "cia402":  # the emulated CiA 402 drive instead (drivers/CIA402.md)
+        from hil.protocols import cia402_emulator_argv
+
+        argv = cia402_emulator_argv(cfg, transport=transport, pace=pace, monitor=monitor,
+                                    extra_args=extra_args)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=None, bufsize=0, env=env)
     assert proc.stdout is not None

@@ -9,34 +9,95 @@ everything protocol-specific lives in ``drivers/`` (``drivers/client.py`` for th
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
-from typing import Any
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from drivers.cia402.client import Cia402Client
 from drivers.cia402.client import open_client as open_cia402_client
+from drivers.cia402.objects import interpolation_period
 from drivers.client import DriveClient
-from hil.config import RunConfig
-from hil.factory import build_plant
 
-__all__ = ["PROTOCOLS", "cia402_lockstep", "open_client", "prepare_cia402", "protocol_of"]
+if TYPE_CHECKING:
+    from hil.config import RunConfig
 
-PROTOCOLS = ("hil", "cia402")
+__all__ = [
+    "PROTOCOLS",
+    "DriveProtocol",
+    "cia402_emulator_argv",
+    "cia402_lockstep",
+    "cia402_node",
+    "cia402_problems",
+    "open_client",
+    "prepare_cia402",
+    "protocol_of",
+]
+
+#: ``[drive] protocol``: the hil protocol (drivers/PROTOCOL.md) or CiA 402 (drivers/CIA402.md).
+DriveProtocol = Literal["hil", "cia402"]
+PROTOCOLS: tuple[str, ...] = get_args(DriveProtocol)
+_CIA402_MAX_N = 16  # the RPDO miss mask (0x2001) is 16 bits
 
 
 def protocol_of(cfg: RunConfig) -> str:
-    """The configured drive protocol (``"hil"`` when the configuration predates the field)."""
-    return str(getattr(cfg.drive, "protocol", "hil"))
+    """The configured drive protocol."""
+    return str(cfg.drive.protocol)
+
+
+def cia402_problems(cfg: RunConfig) -> Iterator[tuple[str, str]]:
+    """What a CiA 402 drive cannot do with ``cfg`` (``(field, message)``, for RunConfig.check)."""
+    c = cfg.control
+    cycle_us = c.period_s * 1e6 / c.n
+    if abs(cycle_us - round(cycle_us)) > 1e-6:
+        yield ("control.period_s",
+               f"protocol cia402: T/n = {cycle_us:.6g} µs must be a whole number of µs (the "
+               "SYNC cycle 0x1006), e.g. T = 2.1 ms for n = 3 (drivers/CIA402.md)")
+    else:
+        try:
+            interpolation_period(round(cycle_us))
+        except ValueError as err:
+            yield "control.period_s", f"protocol cia402: T/n for 0x60C2: {err}"
+    if c.n > _CIA402_MAX_N:
+        yield "control.n", f"protocol cia402: at most {_CIA402_MAX_N} (RPDO miss mask)"
+    if cfg.drive.node_id is None and cfg.bus.node_id == 0:
+        yield "drive.node_id", "protocol cia402: CANopen node ids are 1..127 (bus.node_id is 0)"
+    if cfg.drive.eds is not None:
+        p = cfg.resolve_path(cfg.drive.eds)
+        if not p.is_file():
+            yield "drive.eds", f"file not found: {p}"
+
+
+def cia402_emulator_argv(cfg: RunConfig, *, transport: str, pace: str, monitor: bool,
+                         extra_args: Sequence[str] = ()) -> list[str]:
+    """``python -m firmware_sim.cia402_emulator`` for the configured plant (``hil demo``)."""
+    c, plant = cfg.control, cfg.plant
+    return [
+        sys.executable, "-m", "firmware_sim.cia402_emulator",
+        "--transport", transport, "--pace", pace, "--node", str(cia402_node(cfg)),
+        "--period-s", repr(c.period_s), "--n", str(c.n),
+        *(["--preset", plant.preset] if plant.preset else []),
+        *(() if plant.friction else ("--no-friction",)),
+        *(() if plant.current_lag else ("--no-current-lag",)),
+        *(("--monitor",) if monitor else ()),
+        *extra_args,
+    ]
+
+
+def _eds(cfg: RunConfig) -> Path | None:
+    return None if cfg.drive.eds is None else cfg.resolve_path(cfg.drive.eds)
 
 
 def open_client(cfg: RunConfig, bus: Any) -> DriveClient | Cia402Client:
     """The client of the configured protocol for the drive behind ``bus``."""
     if protocol_of(cfg) == "cia402":
-        return open_cia402_client(bus, _cia402_node(cfg), eds=getattr(cfg.drive, "eds", None))
+        return open_cia402_client(bus, cia402_node(cfg), eds=_eds(cfg))
     return DriveClient(bus, node_id=cfg.bus.node_id)
 
 
-def _cia402_node(cfg: RunConfig) -> int:
-    node = getattr(cfg.drive, "node_id", None)
+def cia402_node(cfg: RunConfig) -> int:
+    """The CANopen node id of the drive: ``drive.node_id``, else ``bus.node_id``."""
+    node = cfg.drive.node_id
     return int(node if node is not None else cfg.bus.node_id)
 
 
@@ -62,12 +123,13 @@ def cia402_lockstep(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[Any
     """
     from firmware_sim.cia402 import Cia402Drive
     from firmware_sim.cia402_lockstep import Cia402Lockstep
+    from hil.factory import build_plant
 
     c = cfg.control
     encoder_plant = build_plant(cfg)  # a SimPlant: it has its encoder
 
     def make(clock: Any) -> Cia402Drive:
-        return Cia402Drive(_cia402_node(cfg), encoder_plant, clock=clock, period_s=c.period_s,
+        return Cia402Drive(cia402_node(cfg), encoder_plant, clock=clock, period_s=c.period_s,
                            n=c.n, faults=faults)
 
     link = Cia402Lockstep(make)

@@ -195,6 +195,8 @@ def execute(
     finally:
         if result is None:  # the loop did not run (it sends torque-off itself when it does)
             client.torque_off()
+        if isinstance(client, Cia402Client):
+            client.close()  # its heartbeat producer and canopen's notifier; the bus stays
         if telemetry is not None:
             stats = telemetry.close()
             rows = int(getattr(stats, "rows_written", 0))

@@ -8,16 +8,17 @@ delay the mapping costs is zero periods.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import dataclasses
+import re
+import tomllib
 
 import numpy as np
 import pytest
 
-import hil.protocols
-import hil.runner
 from drivers.cia402.objects import PowerState
-from hil.config import RunConfig, load_config
+from hil.config import RunConfig, load_config, parse_config
 from hil.demo import DEMO_CONFIG
+from hil.errors import ConfigError
 from hil.loop import StopReason
 from hil.runner import execute, lockstep_drive
 from hil.sim import simulate
@@ -28,17 +29,14 @@ def demo_cfg() -> RunConfig:
     return load_config(DEMO_CONFIG).with_duration(1.5)
 
 
-@pytest.fixture
-def cia402(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    monkeypatch.setattr(hil.protocols, "protocol_of", lambda cfg: "cia402")
-    monkeypatch.setattr(hil.runner, "protocol_of", lambda cfg: "cia402")
-    yield
+def over_cia402(cfg: RunConfig) -> RunConfig:
+    return dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, protocol="cia402"))
 
 
-def test_demo_over_cia402_lockstep_equals_hil_sim_bit_for_bit(demo_cfg: RunConfig,
-                                                              cia402: None) -> None:
-    with lockstep_drive(demo_cfg) as (link, drive):
-        out = execute(demo_cfg, link, history_periods=demo_cfg.num_periods)
+def test_demo_over_cia402_lockstep_equals_hil_sim_bit_for_bit(demo_cfg: RunConfig) -> None:
+    cfg = over_cia402(demo_cfg)
+    with lockstep_drive(cfg) as (link, drive):
+        out = execute(cfg, link, history_periods=cfg.num_periods)
         assert drive.state == PowerState.READY_TO_SWITCH_ON  # torque off at the end
         drive.check_counters()
         counters = drive.counters
@@ -54,3 +52,22 @@ def test_demo_over_cia402_lockstep_equals_hil_sim_bit_for_bit(demo_cfg: RunConfi
     # one TPDO per period, n SYNCs and n RPDOs before each (2n + 1 frames per period)
     assert out.client_counters["tpdos"] == res.periods
     assert out.client_counters["syncs"] == out.client_counters["rpdos"] == n * res.periods
+
+
+BAD = [
+    ({"control": {"n": 3}}, "control.period_s: protocol cia402: T/n = 666.667 µs"),
+    ({"drive": {"node_id": 0}}, "drive.node_id: must be >= 1"),
+    ({"drive": {"eds": "missing.eds"}}, "drive.eds: file not found"),
+    ({"drive": {"protocol": "canopen"}}, "drive.protocol: must be one of 'hil' or 'cia402'"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), BAD)
+def test_bad_cia402_configuration_names_the_field(change: dict[str, dict[str, object]],
+                                                   message: str) -> None:
+    data = tomllib.loads(DEMO_CONFIG.read_text())
+    data["drive"]["protocol"] = "cia402"
+    for section, fields in change.items():
+        data[section].update(fields)
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        parse_config(data)

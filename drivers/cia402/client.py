@@ -116,7 +116,7 @@ class Cia402Counters:
     """Latches the drive reported without a fresh RPDO (TPDO miss mask bits)."""
     sdo_transfers: int = 0
     sync_slips: int = 0
-    """Real time: times the SYNC schedule was moved because the host was over a cycle late."""
+    """Real time with ``slip_after_s``: times the SYNC schedule was moved after a host stall."""
 
 
 class Cia402Client:
@@ -197,6 +197,10 @@ class Cia402Client:
         self._seen = 0
         self._notifier_owned = False
         self._clock_now = time.perf_counter
+        self.slip_after_s: float | None = None
+        """Real time: when the host is this late for a SYNC, move the SYNC schedule instead of
+        catching up with SYNCs back to back. None (default): strict, the period boundaries stay
+        on their grid, as the loop's slack and overrun figures assume."""
         self.tpdo_rx_s = 0.0
         """``time.perf_counter()`` when the last TPDO was received (for latency figures)."""
         self.first_rpdo_tx_s = 0.0
@@ -730,9 +734,10 @@ class Cia402Client:
                 if value is not None:
                     self._send_rpdo(value)
                 due = self._t0 + c * self._cycle_s
-                if not clock.simulated and clock.now() > due + self._cycle_s:
-                    # More than a cycle behind (the host stalled): move the schedule instead
-                    # of bursting SYNCs to catch up (the drive would see them back to back).
+                slip = self.slip_after_s
+                if slip is not None and not clock.simulated and clock.now() > due + slip:
+                    # The host stalled: move the schedule instead of bursting SYNCs to catch
+                    # up (the drive would see them back to back).
                     late = clock.now() - due
                     self._t0 += late
                     due += late

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any
 
 from drivers.bus import close_bus
@@ -11,6 +12,7 @@ from hil.cli._report import exit_code, print_outcome
 from hil.cli._view import view_hint
 from hil.cli.run import add_telemetry_options, serve_until_interrupted, telemetry_sink
 from hil.demo import demo_config, emulator_process
+from hil.protocols import PROTOCOLS
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute, lockstep_drive
 
@@ -29,6 +31,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--transport", choices=("pty", "socketcand"), default="pty",
                    help="real-time demo: slcan on a pseudo-terminal (default) or socketcand "
                         "on 127.0.0.1")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="hil",
+                   help="drive protocol: hil (drivers/PROTOCOL.md, default) or cia402 (an "
+                        "emulated CiA 402 drive over CANopen, drivers/CIA402.md)")
     p.add_argument("--duration", type=float, metavar="S", help="run length, s (default 5)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_telemetry_options(p)
@@ -37,6 +42,9 @@ def register(subparsers: Any) -> None:
 
 def _main(args: argparse.Namespace) -> int:
     cfg = demo_config()
+    if args.protocol != cfg.drive.protocol:
+        cfg = dataclasses.replace(
+            cfg, drive=dataclasses.replace(cfg.drive, protocol=args.protocol))
     if args.duration is not None:
         cfg = cfg.with_duration(args.duration)
     sink = telemetry_sink(args, cfg)

@@ -26,4 +26,16 @@ def register(subparsers: Any) -> None:
         "can.viewer) on the second.",
     )
     add_arguments(parser)
-    parser.set_defaults(func=run)
+    parser.add_argument("--protocol", choices=("hil", "cia402"), default="hil",
+                        help="hil (default) or cia402: the emulated CiA 402 drive over CANopen "
+                             "(python -m firmware_sim.cia402_emulator; --node 1..127, the host "
+                             "configures T, n, limits and watchdog by SDO; drivers/CIA402.md)")
+    parser.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.protocol == "cia402":
+        from firmware_sim.cia402_emulator import run as run_cia402
+
+        return run_cia402(args)
+    return run(args)
