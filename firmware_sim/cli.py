@@ -46,6 +46,7 @@ from drivers.errors import HilError, ParameterError
 from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware, EncoderPlant, OutputEncoder, PlantFactory
+from firmware_sim.motor import PRESETS as MOTOR_PRESETS
 
 __all__ = [
     "Endpoint", "add_arguments", "float_list", "main", "make_plant_factory", "parse_endpoint",
@@ -56,7 +57,7 @@ EXIT_OK = 0
 EXIT_FAULT = 1
 EXIT_CONFIG = 2
 
-PRESETS = ("DMB1045",)
+PRESETS = tuple(MOTOR_PRESETS)  # the motor presets' names (firmware_sim.motor.PRESETS)
 
 
 _SPLIT = re.compile(r"[\s,]+")
@@ -280,10 +281,12 @@ def make_plant_factory(
         return lti
     if preset not in PRESETS:
         raise ParameterError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-    from firmware_sim.motor import DMB1045, MotorPlant
+    from firmware_sim.motor import MotorPlant
+
+    params = MOTOR_PRESETS[preset]
 
     def motor(period_s: float, n: int) -> EncoderPlant:
-        return MotorPlant(DMB1045, period_s=period_s, n=n, seed=seed, friction=friction,
+        return MotorPlant(params, period_s=period_s, n=n, seed=seed, friction=friction,
                           current_lag=current_lag)
 
     return motor

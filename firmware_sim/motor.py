@@ -34,14 +34,15 @@ conserved).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
 from firmware_sim.plant import PlantError, discretize
 
-__all__ = ["DMB1045", "MotorParams", "MotorPlant"]
+__all__ = ["DMB1045", "PRESETS", "MotorParams", "MotorPlant"]
 
 _TWO_PI = 2.0 * math.pi
 _NOISE_BLOCK = 4096
@@ -130,6 +131,9 @@ DMB1045 = MotorParams(
     current_lag_s=0.25e-3,
     torque_limit_nm=30.0,
 )
+
+#: The motor presets by name (``hil emulate --preset``, ``[plant] preset``).
+PRESETS: Mapping[str, MotorParams] = MappingProxyType({"DMB1045": DMB1045})
 
 # (phi01, phi02, phi11, phi12, phi22, g0u, g1u, g2u, g0f, g1f): exact sub-interval map.
 _Coeffs = tuple[float, float, float, float, float, float, float, float, float, float]

@@ -14,17 +14,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Protocol, assert_never
+from typing import TYPE_CHECKING, Annotated, Literal, Protocol, assert_never
 
 import numpy as np
+from pydantic import AfterValidator
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.firmware import OutputEncoder
-from firmware_sim.motor import DMB1045, MotorParams, MotorPlant
+from firmware_sim.motor import PRESETS, MotorParams, MotorPlant
 from firmware_sim.plant import LtiPlant
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.design.ndelay import NDelayModel, ndelay_model
 from hil.errors import ConfigError, DesignError, HilError
+from hil.schema import Str
 
 if TYPE_CHECKING:
     from hil.config import RunConfig
@@ -47,9 +49,14 @@ __all__ = [
     "plant_tf",
 ]
 
-#: The motor presets of ``[plant] preset``.
-PlantPreset = Literal["DMB1045"]
-_PRESETS: dict[PlantPreset, MotorParams] = {"DMB1045": DMB1045}
+def _known_preset(name: str) -> str:
+    if name not in PRESETS:
+        raise ValueError(f"must be one of {', '.join(map(repr, PRESETS))} (got {name!r})")
+    return name
+
+
+#: A motor preset of ``[plant] preset``: a name in :data:`firmware_sim.motor.PRESETS`.
+PlantPreset = Annotated[Str, AfterValidator(_known_preset)]
 #: Relative degree of a motor preset's rigid-body model (torque -> angle: 1/(J s²)).
 MOTOR_RELATIVE_DEGREE = 2
 
@@ -87,7 +94,7 @@ def motor_params(cfg: RunConfig) -> MotorParams:
     """The preset's :class:`~firmware_sim.motor.MotorParams` (ConfigError without a preset)."""
     if cfg.plant.preset is None:
         raise ConfigError("plant.preset: this needs a motor preset")
-    return _PRESETS[cfg.plant.preset]
+    return PRESETS[cfg.plant.preset]
 
 
 def _relocation_qp(den: tuple[float, ...], cfg: RunConfig) -> tuple[float, float]:

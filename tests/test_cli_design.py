@@ -167,3 +167,26 @@ def test_console_entry_point_never_prints_a_traceback() -> None:
     assert proc.stderr.strip() == (
         "hil design: error: plant is not strictly proper: deg num = 2 >= deg den = 1"
     )
+
+
+def test_every_bad_argument_is_named_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["design", "ndelay", "--num", "1 5", "--den", "1 2 3 4", "--period", "0", "--n", "0",
+            "--dead-time", "-1"]
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1
+    for name in ("--period: must be > 0", "--n: must be an integer in 1..", "--dead-time: must be"):
+        assert name in err, err
+    code, _, err = run(["design", "limiting-zeros", "-r", "two", "--n", "0", "--period", "x"],
+                       capsys)
+    assert code == 2
+    assert "--relative-degree" in err and "--n" in err and "--period" in err
+
+
+def test_a_huge_dead_time_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--dead-time 1e9`` used to build a model of 1e10 periods (hang, then MemoryError)."""
+    argv = ["design", "ndelay", "--num", "1", "--den", "1 2", "--period", "0.1", "--n", "2",
+            "--dead-time", "1e9"]
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == ""
+    assert "--dead-time: at most 50 periods of --period" in err

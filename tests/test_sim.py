@@ -130,3 +130,22 @@ def test_transport_delay_shifts_response_by_one_period() -> None:
     assert r1.y[1] > 0.0
     assert r2.y[2] == pytest.approx(r1.y[1], rel=1e-12)
 
+
+
+def test_direct_simulation_can_read_the_output_through_the_encoder() -> None:
+    """``[sim] quantize_encoder``: y(i) in whole encoder counts without the wire model (Mizuno's
+    DD setup measures the output in counts); off, y is the exact plant output."""
+    import dataclasses
+
+    from drivers.units import RAD_PER_COUNT
+
+    base = load_config(EXAMPLES / "dd_motor_mracs.toml")
+    assert not base.sim.wire
+    counts = dataclasses.replace(base, sim=dataclasses.replace(base.sim, quantize_encoder=True))
+    exact = simulate(base, duration_s=0.4)
+    quant = simulate(counts, duration_s=0.4)
+    k = quant.y / RAD_PER_COUNT
+    assert np.max(np.abs(k - np.round(k))) < 1e-6 and np.max(np.abs(k)) > 1e4
+    k_exact = exact.y / RAD_PER_COUNT
+    assert np.max(np.abs(k_exact - np.round(k_exact))) > 0.1
+    assert quant.delay_periods == exact.delay_periods == 1  # still the direct timing model

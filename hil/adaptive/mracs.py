@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from operator import mul
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -184,7 +184,7 @@ class NDelayMracs:
             computational_delay_periods < 0
         ):
             raise ConfigError("computational_delay_periods: must be an integer >= 0")
-        if on_unstable_zero not in ("hold", "flag"):
+        if on_unstable_zero not in get_args(UnstableZeroPolicy):
             raise ConfigError(f"on_unstable_zero: 'hold' or 'flag', got {on_unstable_zero!r}")
 
         self.n = int(n)

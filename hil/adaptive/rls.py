@@ -44,7 +44,7 @@ import math
 from collections.abc import Mapping, Sequence
 from itertools import repeat
 from operator import add, mul, sub
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 
@@ -184,9 +184,9 @@ class Rls:
             raise ConfigError(
                 f"trace band: need 0 <= trace_min < trace_max, got {trace_min}, {trace_max}"
             )
-        if band_policy not in ("clamp", "reset"):
+        if band_policy not in get_args(BandPolicy):
             raise ConfigError(f"band_policy: 'clamp' or 'reset', got {band_policy!r}")
-        if on_nonfinite not in ("freeze", "raise"):
+        if on_nonfinite not in get_args(NonFinitePolicy):
             raise ConfigError(f"on_nonfinite: 'freeze' or 'raise', got {on_nonfinite!r}")
         self.size = size
         self._theta0 = [float(t) for t in theta0]

@@ -11,7 +11,8 @@ are ascending powers of z^-1, complex numbers are ``[re, im]`` pairs):
   post-filter (eq. 22) and the pulse transfer functions without and with it.
 
 Continuous transfer functions are given in descending powers of s, as scipy takes them.
-Bad input exits with status 2 and one line on stderr.
+Bad input exits with status 2 and one line on stderr naming every bad argument
+(``--period: must be > 0 (got 0); --n: must be an integer in 1..64 (got '0')``).
 """
 
 from __future__ import annotations
@@ -27,11 +28,13 @@ from typing import Any
 import numpy as np
 
 from hil.design.limiting_zeros import (
+    MAX_RELATIVE_DEGREE,
+    MAX_SUB_PERIODS,
     limiting_zero_coefficients,
     limiting_zero_model,
     limiting_zero_scale,
 )
-from hil.design.ndelay import ndelay_model
+from hil.design.ndelay import continuous_tf, ndelay_model
 from hil.design.poly import ComplexArray, FloatArray, pzeros
 from hil.design.relocation import (
     PulseTransferFunction,
@@ -48,18 +51,18 @@ _SPLIT = re.compile(r"[\s,]+")
 
 
 def _coefficients(text: str) -> list[float]:
-    """Parse ``"1 5"`` or ``"1,5"`` into floats (argparse ``type=``)."""
+    """Parse ``"1 5"`` or ``"1,5"`` into floats."""
     parts = [p for p in _SPLIT.split(text.strip()) if p]
     if not parts:
-        raise argparse.ArgumentTypeError("empty coefficient list")
+        raise ValueError("empty coefficient list")
     try:
         values = [float(p) for p in parts]
     except ValueError:
-        raise argparse.ArgumentTypeError(
+        raise ValueError(
             f"cannot parse {text!r} as numbers separated by spaces or commas"
         ) from None
     if not all(np.isfinite(values)):
-        raise argparse.ArgumentTypeError(f"coefficients must be finite, got {text!r}")
+        raise ValueError(f"coefficients must be finite, got {text!r}")
     return values
 
 
@@ -67,10 +70,57 @@ def _finite_float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        raise ValueError(f"not a number: {text!r}") from None
     if not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        raise ValueError(f"must be finite, got {text!r}")
     return value
+
+
+def _positive(text: str) -> float:
+    value = _finite_float(text)
+    if not value > 0.0:
+        raise ValueError(f"must be > 0 (got {text})")
+    return value
+
+
+def _nonnegative(text: str) -> float:
+    value = _finite_float(text)
+    if value < 0.0:
+        raise ValueError(f"must be >= 0 (got {text})")
+    return value
+
+
+def _int_in(lo: int, hi: int) -> Callable[[str], int]:
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = lo - 1
+        if not lo <= value <= hi:
+            raise ValueError(f"must be an integer in {lo}..{hi} (got {text!r})")
+        return value
+
+    return convert
+
+
+def _checked(args: argparse.Namespace, **converters: Callable[[str], Any]) -> list[str]:
+    """Convert every argument named in ``converters`` in place; the problems, one each."""
+    problems = []
+    for name, convert in converters.items():
+        raw = getattr(args, name)
+        if raw is None:
+            continue
+        try:
+            setattr(args, name, convert(raw))
+        except ValueError as err:
+            problems.append(f"--{name.replace('_', '-')}: {err}")
+            setattr(args, name, None)
+    return problems
+
+
+def _refuse(problems: list[str]) -> None:
+    if problems:
+        raise DesignError("; ".join(problems))
 
 
 def _complex_list(values: ComplexArray) -> list[list[float]]:
@@ -129,6 +179,12 @@ def _series_text(r: int) -> str:
 
 
 def _limiting_zeros(args: argparse.Namespace) -> int:
+    _refuse(_checked(
+        args,
+        relative_degree=_int_in(1, MAX_RELATIVE_DEGREE),
+        n=_int_in(1, MAX_SUB_PERIODS),
+        period=_positive,
+    ))
     r, n = args.relative_degree, args.n
     rows = limiting_zero_coefficients(r, n)
     denominator = n**r * factorial(r)
@@ -165,7 +221,29 @@ def _limiting_zeros(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plant_args(args: argparse.Namespace) -> list[str]:
+    """--num, --den (a strictly proper G(s)) and --period."""
+    problems = _checked(args, num=_coefficients, den=_coefficients, period=_positive)
+    if args.num is not None and args.den is not None:
+        try:
+            continuous_tf(args.num, args.den)
+        except DesignError as err:
+            problems.append(str(err))
+    return problems
+
+
 def _ndelay(args: argparse.Namespace) -> int:
+    from hil.config import MAX_DELAY_PERIODS
+
+    problems = _plant_args(args)
+    problems += _checked(args, n=_int_in(1, MAX_SUB_PERIODS), dead_time=_nonnegative)
+    if args.period is not None and args.dead_time is not None:
+        if args.dead_time > MAX_DELAY_PERIODS * args.period:
+            problems.append(
+                f"--dead-time: at most {MAX_DELAY_PERIODS} periods of --period "
+                f"({MAX_DELAY_PERIODS * args.period:g} s; got {args.dead_time:g} s)"
+            )
+    _refuse(problems)
     model = ndelay_model(args.num, args.den, args.period, args.n, dead_time_s=args.dead_time)
     r = model.relative_degree
     if r is None:  # pragma: no cover - ndelay_model always sets it
@@ -213,6 +291,7 @@ def _tf_line(label: str, h: PulseTransferFunction) -> str:
 
 
 def _relocation(args: argparse.Namespace) -> int:
+    _refuse(_plant_args(args))
     q, p = relocation_filter_for_plant(args.num, args.den, args.period)
     fn, fd = filter_tf(q, p)
     plain = zoh_pulse_tf(args.num, args.den, args.period)
@@ -238,20 +317,14 @@ def _relocation(args: argparse.Namespace) -> int:
 
 def _add_plant_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--num",
-        type=_coefficients,
-        required=True,
-        help='numerator of G(s), descending powers of s, e.g. "1 5"',
+        "--num", required=True, help='numerator of G(s), descending powers of s, e.g. "1 5"'
     )
     parser.add_argument(
         "--den",
-        type=_coefficients,
         required=True,
         help='denominator of G(s), descending powers of s, e.g. "1 10 35 50 24"',
     )
-    parser.add_argument(
-        "--period", type=_finite_float, required=True, help="sampling period T, seconds"
-    )
+    parser.add_argument("--period", required=True, help="sampling period T, seconds (> 0)")
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -270,11 +343,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     sub.required = True
 
     lz = sub.add_parser("limiting-zeros", help="n-delay limiting zeros b_ik (Mizuno 2007, eq. 15)")
-    lz.add_argument("--relative-degree", "-r", type=int, required=True, help="r >= 1")
-    lz.add_argument("--n", type=int, required=True, help="sub-period inputs per period, >= 1")
+    lz.add_argument("--relative-degree", "-r", required=True, help="r >= 1")
+    lz.add_argument("--n", required=True, help="sub-period inputs per period, >= 1")
     lz.add_argument(
         "--period",
-        type=_finite_float,
         default=None,
         help="T in seconds; if given, 'scale' is (T/n)^r/r!, else the coefficient of T^r",
     )
@@ -283,10 +355,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     nd = sub.add_parser("ndelay", help="exact n-delay model and its limiting-zero factorization")
     _add_plant_args(nd)
-    nd.add_argument("--n", type=int, required=True, help="sub-period inputs per period, >= 1")
-    nd.add_argument(
-        "--dead-time", type=_finite_float, default=0.0, help="input dead time, seconds (>= 0)"
-    )
+    nd.add_argument("--n", required=True, help="sub-period inputs per period, >= 1")
+    nd.add_argument("--dead-time", default="0", help="input dead time, seconds (>= 0)")
     nd.add_argument("--json", action="store_true", help="machine-readable output")
     nd.set_defaults(func=_guarded(_ndelay))
 

@@ -19,6 +19,7 @@ from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
 from hil.config import BusConfig, RunConfig, load_config
 from hil.errors import ConfigError
+from hil.loop import OverrunPolicy
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
 
@@ -99,7 +100,7 @@ def register(subparsers: Any) -> None:
                     help="leave the garbage collector running during the run")
     rt.add_argument("--busy-wait", action="store_true",
                     help="poll for Feedback instead of blocking (refused under SCHED_FIFO/RR)")
-    rt.add_argument("--overrun-policy", choices=("warn", "hold", "torque_off"),
+    rt.add_argument("--overrun-policy", choices=[p.value for p in OverrunPolicy],
                     help="what a late period does")
     add_telemetry_options(p)
     p.set_defaults(func=_main)
