@@ -36,6 +36,7 @@ _COMMANDS = {
     "emulate": "hil.cli.emulate",
     "run": "hil.cli.run",
     "demo": "hil.cli.demo",
+    "sweep": "hil.cli.sweep",
 }
 
 

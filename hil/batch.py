@@ -1,0 +1,693 @@
+"""Batched simulation: K independent cases of one structure run at once (``hil sweep``).
+
+:func:`simulate_batch` takes validated configurations and returns, per case, the summary
+``hil sim --json`` prints for it (:meth:`hil.sim.SimResult.summary` without
+``realtime_factor``, which is a wall-clock figure). Cases that share a structure (the same law
+kind, n, d, design constants, period, wire model and motor model) run in one vectorised kernel:
+numpy arrays over the case axis, per-case parameters (θ(0), P(0), λ1, λ2, δ, trace band,
+limits, plant inertia and load steps, friction torque disturbance, encoder noise, reference,
+duration, metric window, divergence bounds), and each case stops on its own (divergence or its
+own duration); stopped cases leave the arrays. Every case performs the floating-point
+operations of its scalar ``hil sim`` run in the same order (see :mod:`hil.batch_laws` and
+:mod:`hil.batch_motor`), so a batched summary equals the scalar one bit for bit; the tests hold
+it to 1e-12 relative.
+
+What the kernel covers: the DD-motor preset (friction, current lag, load-inertia step, load
+torque, encoder noise, direct or wire timing model) under the n-delay MRACS (adaptive with RLS,
+dead zone, forgetting and covariance band, or fixed) in the structure of its generated step
+(m = 0, no computational delay, Ω with real zeros or none), or under the PID baseline.
+Everything else - coefficient (LTI) plants, the AMF, the naive MRAC, configuration fields the
+kernel does not know about set away from their defaults - runs through the scalar simulator,
+case by case: still correct, only slower, and counted (``kernel = "scalar"``). So is a batched
+case that reaches a path the kernel does not reproduce (a division by zero, a NaN torque):
+it is rerun by the scalar simulator, which then records what it raises.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.units import RAD_PER_COUNT
+from hil.adaptive.base import FloatArray
+from hil.batch_laws import BatchMracs, BatchPid, MracsCase, uniform
+from hil.batch_motor import BatchMotor
+from hil.config import RunConfig, parse_config
+from hil.factory import build_law, build_reference, effective_torque_limit, motor_params
+
+__all__ = ["CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
+
+
+@dataclass
+class CaseResult:
+    """The outcome of one case: its summary, or the error it raised.
+
+    ``kernel`` is ``"batched"`` or ``"scalar"`` (the scalar simulator ran it, with the reason
+    in ``fallback``).
+    """
+
+    summary: dict[str, Any] | None
+    error: str
+    kernel: str
+    fallback: str = ""
+
+
+def scalar_summary(cfg: RunConfig) -> dict[str, Any]:
+    """The ``hil sim --json`` summary of one case from the scalar simulator (no wall time)."""
+    from hil.sim import simulate
+
+    s = simulate(cfg, record_estimates=False).summary()
+    s.pop("realtime_factor", None)
+    return s
+
+
+def _run_scalar(cfg: RunConfig, why: str) -> CaseResult:
+    try:
+        return CaseResult(scalar_summary(cfg), "", "scalar", why)
+    except Exception as err:  # a case's crash is that case's result, not the sweep's
+        return CaseResult(None, f"{type(err).__name__}: {err}", "scalar", why)
+
+
+# ------------------------------------------------------------------------------ support check
+_KNOWN = {
+    "plant": {"preset", "num", "den", "dead_time_s", "friction", "current_lag"},
+    "control": None,  # every field reaches the kernel through the scalar law built from it
+    "estimator": None,
+    "reference": None,  # through build_reference
+    "disturbance": {
+        "load_inertia_factor", "load_step_at_s", "output_noise_std", "torque_nm", "torque_at_s",
+    },
+    "sim": {
+        "duration_s", "metric_start_s", "metric_end_s", "wire", "max_abs_y", "max_abs_u", "seed",
+    },
+    "bus": None,
+    "drive": None,
+    "timing": None,
+    "telemetry": None,
+}
+_CONTROL_KNOWN = {
+    "period_s", "n", "delay_periods", "law", "a_star", "b_star", "omega", "relative_degree",
+    "input_difference", "poles", "model_order", "torque_limit_nm", "on_unstable_zero",
+    "pid.bandwidth_hz", "pid.zeta", "pid.ki_ratio", "pid.inertia_kg_m2",
+    "pid.velocity_feedforward", "pid.anti_windup",
+}
+_ESTIMATOR_KNOWN = {
+    "lambda1", "lambda2", "p0", "dead_zone", "theta0", "theta0_scale", "trace_min",
+    "trace_max", "adaptive",
+}
+
+
+def _plain(cfg: RunConfig) -> dict[str, Any]:
+    to_dict = getattr(cfg, "to_dict", None)
+    data = to_dict() if to_dict is not None else cfg.model_dump()  # type: ignore[attr-defined]
+    return dict(data)
+
+
+def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if isinstance(data, dict):
+        for k, v in data.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+    else:
+        out[prefix[:-1]] = data
+    return out
+
+
+def _fast_flat(obj: Any, prefix: str, out: dict[str, Any]) -> None:
+    fields = getattr(type(obj), "__dataclass_fields__", None)
+    if fields is None:
+        out[prefix[:-1]] = list(obj) if isinstance(obj, tuple) else obj
+        return
+    for name in fields:
+        v = getattr(obj, name)
+        if v is not None:
+            _fast_flat(v, f"{prefix}{name}.", out)
+
+
+def flat_config(cfg: RunConfig) -> dict[str, Any]:
+    """Dotted name -> value of every set field (None left out, tuples as lists)."""
+    if hasattr(type(cfg), "__dataclass_fields__"):
+        out: dict[str, Any] = {}
+        for name in type(cfg).__dataclass_fields__:
+            if name not in ("source", "base_dir"):
+                v = getattr(cfg, name)
+                if v is not None:
+                    _fast_flat(v, f"{name}.", out)
+        return out
+    flat = _flatten(_plain(cfg))
+    flat.pop("source", None)
+    return flat
+
+
+_DEFAULTS: dict[str, dict[str, Any]] = {}
+
+
+def _defaults(law: str) -> dict[str, Any]:
+    d = _DEFAULTS.get(law)
+    if d is None:
+        base = {"plant": {"preset": "DMB1045"}, "control": {"period_s": 0.002, "law": law}}
+        d = flat_config(parse_config(base))
+        _DEFAULTS[law] = d
+    return d
+
+
+def _unknown_fields(cfg: RunConfig, flat: dict[str, Any]) -> list[str]:
+    """Fields the kernel does not know that are set away from their defaults."""
+    defaults = _defaults(cfg.control.law)
+    odd = []
+    for name, value in flat.items():
+        if "." not in name:
+            continue
+        section, rest = name.split(".", 1)
+        known: set[str] | None
+        if section == "control":
+            known = _CONTROL_KNOWN
+        elif section == "estimator":
+            known = _ESTIMATOR_KNOWN
+        elif section in _KNOWN:
+            known = _KNOWN[section]
+            if known is None:
+                continue
+        else:
+            known = set()
+        if rest in known:
+            continue
+        if name not in defaults or defaults[name] != value:
+            odd.append(name)
+    return odd
+
+
+_LAW_CACHE: OrderedDict[str, Any] = OrderedDict()
+#: Estimator fields that vary per case inside one MRACS group (everything else is structure).
+_CASE_EST = ("theta0", "theta0_scale", "p0", "lambda1", "lambda2", "dead_zone", "trace_min",
+             "trace_max")
+
+
+def _cached(key: str, build: Callable[[], Any]) -> Any:
+    law = _LAW_CACHE.get(key)
+    if law is None:
+        law = build()
+        _LAW_CACHE[key] = law
+        if len(_LAW_CACHE) > 256:
+            _LAW_CACHE.popitem(last=False)
+    return law
+
+
+def _law_key(cfg: RunConfig, flat: dict[str, Any], skip: tuple[str, ...] = ()) -> str:
+    """What build_law depends on (plant, control, estimator, drive, wire), minus ``skip``."""
+    keep = {k: v for k, v in flat.items()
+            if k.split(".", 1)[0] in ("plant", "control", "estimator", "drive")
+            and k not in skip}
+    return json.dumps(keep | {"sim.wire": cfg.sim.wire}, sort_keys=True, default=repr)
+
+
+def _replace(obj: Any, **kw: Any) -> Any:
+    if hasattr(type(obj), "__dataclass_fields__"):
+        return dataclasses.replace(obj, **kw)
+    return obj.model_copy(update=kw)
+
+
+def _mracs_case(cfg: RunConfig, proto: Any) -> MracsCase:
+    """Per-case θ(0), P(0) and RLS options, as hil.factory and NDelayMracs/Rls derive them.
+
+    ``proto`` is the law of the case's structure built with ``theta0 = "true"`` (its θ(0) is
+    the nominal θ). Raises ValueError where the scalar build would raise (the scalar run then
+    records it).
+    """
+    est = cfg.estimator
+    true = [float(x) for x in proto._theta0]
+    nd = proto.nd
+    if isinstance(est.theta0, tuple | list):
+        if len(est.theta0) != len(true):
+            raise ValueError("estimator.theta0: wrong length")
+        th = [float(x) for x in est.theta0]
+    elif est.theta0 == "true":
+        th = list(true)
+    elif est.theta0 == "zero":
+        th = [0.0] * len(true)
+    elif est.theta0 == "scaled":
+        th = true[:nd] + [est.theta0_scale * t for t in true[nd:]]
+    else:
+        raise ValueError(f"estimator.theta0 = {est.theta0!r}")
+    if not all(math.isfinite(x) for x in th):
+        raise ValueError("theta0: must be finite")
+    size = len(th)
+    p0 = float(est.p0)
+    mat = [[p0 * 1.0 if r == c else p0 * 0.0 for c in range(size)] for r in range(size)]
+    trace0 = sum(mat[k][k] for k in range(size))
+    tmin = est.trace_min if est.trace_min is not None else 0.0
+    tmax = est.trace_max if est.trace_max is not None else math.inf
+    if not tmin <= trace0 <= tmax:
+        raise ValueError("p0: trace outside the band")
+    return MracsCase(th, mat, trace0, float(est.lambda1), float(est.lambda2),
+                     float(est.dead_zone), float(tmin), float(tmax))
+
+
+def _mracs_case_from_law(law: Any) -> MracsCase:
+    rls = law.rls
+    th = [float(x) for x in law._theta0]
+    if rls is None:
+        size = len(th)
+        return MracsCase(th, [[0.0] * size for _ in range(size)], 0.0, 1.0, 1.0, 0.0, 0.0,
+                         math.inf)
+    return MracsCase(th, [list(r) for r in rls._p0], sum(rls._p0[k][k] for k in range(rls.size)),
+                     rls.lambda1, rls.lambda2, rls.dead_zone, rls.trace_min, rls.trace_max)
+
+
+def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
+    """(group key, "", (law, per-case settings)) if the kernel runs ``cfg``, else
+    (None, reason, None)."""
+    from hil.adaptive.baselines import PidPositionLaw
+    from hil.adaptive.mracs import NDelayMracs
+
+    if cfg.plant.preset is None:
+        return None, "coefficient (LTI) plant", None
+    flat = flat_config(cfg)
+    odd = _unknown_fields(cfg, flat)
+    if odd:
+        return None, "fields the batched kernel does not know: " + ", ".join(odd), None
+    case: Any = None
+    law: Any = None
+    if cfg.control.law == "mracs" and isinstance(cfg.estimator.p0, float | int):
+        key = _law_key(cfg, flat, tuple(f"estimator.{f}" for f in _CASE_EST))
+        try:
+            proto_cfg = _replace(cfg, estimator=_replace(cfg.estimator, theta0="true"))
+            law = _cached("proto " + key, lambda: build_law(proto_cfg))
+        except Exception:
+            law = None
+        if law is not None and type(law) is NDelayMracs:
+            case = _mracs_case(cfg, law)
+    if law is None:
+        law = _cached(_law_key(cfg, flat), lambda: build_law(cfg))
+    base: tuple[Any, ...] = (
+        cfg.control.period_s, cfg.control.n, law.delay_periods, cfg.sim.wire,
+        cfg.plant.preset, cfg.plant.friction, cfg.plant.current_lag,
+    )
+    if type(law) is PidPositionLaw:
+        return (*base, "pid", law.velocity_feedforward, law.anti_windup,
+                law.torque_limit_nm is None), "", (law, law, flat)
+    if type(law) is not NDelayMracs:
+        return None, f"law {cfg.control.law}", None
+    try:
+        if case is None:
+            case = _mracs_case_from_law(law)
+        if law.m != 0 or law.d_c != 0 or law.shared_b_n or len(law._theta0) != law.nd + law.n:
+            return None, "MRACS structure (m, d_c or shared B_N)", None
+        if law._omega_roots and not law._real_omega:
+            return None, "Ω with complex zeros", None
+        rls = law.rls
+        if rls is not None and (
+            law._fast is None or rls._bounded or rls.dead_zone_freezes_covariance
+            or rls.on_nonfinite != "freeze"
+        ):
+            return None, "RLS options (projection, covariance freeze, raise)", None
+        design = (
+            law.nd, law._len_u, law._len_w, law._len_y, law._len_ym, law._len_v, law._len_d,
+            law._len_g, repr(law._bl_norm), repr(law._from_est), repr(law._to_est),
+            repr(law.a_star), repr(law.b_star), repr(law._g0), repr(law._lb),
+            law.input_limit, law.on_unstable_zero,
+            rls.band_policy if rls is not None else "",
+            repr(getattr(law, "_rq_pad", None)) if law._omega_roots else "",
+            repr(getattr(law, "_rinvp", None)) if law._omega_roots else "",
+            repr(getattr(law, "_rnum", None)) if law._omega_roots else "",
+        )
+    except AttributeError as err:  # the law changed shape: the scalar simulator is safe
+        return None, f"law internals changed ({err})", None
+    return (*base, "mracs", rls is not None, *design), "", (law, case, flat)
+
+
+# ------------------------------------------------------------------------------ the kernel
+def _round_mnm(w: FloatArray) -> FloatArray:
+    """drivers.units.torque_nm_to_mnm_sat(w)[0] * 0.001 for finite w, elementwise."""
+    x = w * 1000.0
+    pos = np.where(x >= 32_767.5, 32_767.0, np.trunc(x + 0.5))
+    neg = np.where(x <= -32_768.5, -32_768.0, -np.trunc(-x + 0.5))
+    return np.where(x >= 0.0, pos, neg) * 0.001 + 0.0  # an int 0 is +0.0
+
+
+class _Group:
+    """One structure's cases: setup, the period loop, per-case stop and summaries."""
+
+    def __init__(self, cfgs: Sequence[RunConfig], infos: Sequence[Any]) -> None:
+        self.cfgs = cfgs
+        laws = [info[0] for info in infos]
+        c0 = cfgs[0]
+        k = len(cfgs)
+        self.k = k
+        self.T = c0.control.period_s
+        self.n = c0.control.n
+        self.wire = c0.sim.wire
+        self.d = laws[0].delay_periods
+        d = self.d
+        self.num = np.array([c.num_periods for c in cfgs])
+        ends = [c.sim.metric_end_s if c.sim.metric_end_s is not None else c.sim.duration_s
+                for c in cfgs]
+        self.start = np.array([math.ceil(c.sim.metric_start_s / self.T - 1e-9) for c in cfgs])
+        self.end = np.array([math.ceil(e / self.T - 1e-9) for e in ends])
+        self.max_y = uniform([c.sim.max_abs_y for c in cfgs])
+        self.max_u = uniform([c.sim.max_abs_u for c in cfgs])
+        # references, shared between cases with the same reference settings
+        refs: dict[str, int] = {}
+        rows: list[FloatArray] = []
+        idx = []
+        width = int(self.num.max()) + d + 1
+        for c, info in zip(cfgs, infos, strict=True):
+            key = json.dumps(
+                [[(f, v) for f, v in info[2].items() if f.startswith("reference.")],
+                 c.num_periods, self.T, c.base_dir],
+                default=repr,
+            )
+            if key not in refs:
+                r = build_reference(c, c.num_periods + d + 1)
+                row = np.full(width, r[-1])
+                row[: len(r)] = r
+                refs[key] = len(rows)
+                rows.append(row)
+            idx.append(refs[key])
+        self.ref = np.array(rows)  # (R, width)
+        self.ref_idx = np.array(idx)
+        self.shared_ref = len(rows) == 1
+        self.ref_list = self.ref[0].tolist() if self.shared_ref else []
+        # limits: the Controller's and the drive's
+        lims = [effective_torque_limit(c) for c in cfgs]
+        self.lim = uniform([x if x is not None else math.inf for x in lims])
+        self.law_lim_same = all(
+            getattr(law, "input_limit", None) == (x if x is not None else math.inf)
+            for law, x in zip(laws, lims, strict=True)
+        )
+        self.drive_lim = uniform([c.drive.torque_limit_nm if self.wire else math.inf
+                                  for c in cfgs])
+        dead = [math.floor(c.plant.dead_time_s / self.T + 1e-9) for c in cfgs]
+        transports = {1 if self.wire else max(0, c.control.delay_periods - 1 - dp)
+                      for c, dp in zip(cfgs, dead, strict=True)}
+        assert len(transports) == 1
+        self.transport = transports.pop()
+        # the plant
+        steps = [(c.disturbance.load_step_at_s, c.disturbance.load_inertia_factor) for c in cfgs]
+        noise = [c.disturbance.output_noise_std / RAD_PER_COUNT for c in cfgs]
+        self.plant = BatchMotor(
+            motor_params(c0), period_s=self.T, n=self.n, friction=c0.plant.friction,
+            current_lag=c0.plant.current_lag, load_steps=steps,
+            noise_counts_std=noise if self.wire else [0.0] * k,
+            seeds=[c.sim.seed for c in cfgs],
+        )
+        self.torque_events: dict[int, list[tuple[int, float]]] = {}
+        for case, c in enumerate(cfgs):
+            dist = c.disturbance
+            if dist.torque_nm:
+                ti = math.ceil(dist.torque_at_s / self.T - 1e-9)
+                self.torque_events.setdefault(ti, []).append((case, dist.torque_nm))
+        self.sim_noise: FloatArray | None = None
+        if not self.wire and any(c.disturbance.output_noise_std > 0 for c in cfgs):
+            nz = np.zeros((k, int(self.num.max())))
+            for case, c in enumerate(cfgs):
+                std = c.disturbance.output_noise_std
+                if std > 0:
+                    rng = np.random.default_rng(c.sim.seed)
+                    nz[case, : c.num_periods] = rng.standard_normal(c.num_periods) * std
+            self.sim_noise = nz.T.copy()
+        if c0.control.law == "pid":
+            self.law: Any = BatchPid([info[1] for info in infos])
+        else:
+            self.law = BatchMracs(laws[0], [info[1] for info in infos])
+        self.is_pid = c0.control.law == "pid"
+        z = np.zeros(k)
+        self.sum_e2, self.max_e, self.max_uabs, self.sum_du2 = z.copy(), z.copy(), z.copy(), z
+        self.clamped = np.zeros(k, dtype=np.int64)
+        self.pos = np.arange(k)  # original case of each position
+        self.pending: list[list[Any]] = []
+
+    # -------------------------------------------------------------- stopping and compaction
+    def _keep(self, keep: Any) -> None:
+        idx = np.flatnonzero(keep)
+        self.pos = self.pos[idx]
+        self.num, self.start, self.end = self.num[idx], self.start[idx], self.end[idx]
+        self.ref_idx = self.ref_idx[idx]
+        for name in ("max_y", "max_u", "lim", "drive_lim"):
+            v = getattr(self, name)
+            if isinstance(v, np.ndarray):
+                setattr(self, name, v[idx])
+        for name in ("sum_e2", "max_e", "max_uabs", "sum_du2", "clamped"):
+            setattr(self, name, getattr(self, name)[idx])
+        if self.sim_noise is not None:
+            self.sim_noise = self.sim_noise[:, idx]
+        self.pending = [[a[idx] for a in p] for p in self.pending]
+        self.plant.keep(idx)
+        self.law.keep(idx)
+        remap = {int(old): new for new, old in enumerate(idx)}
+        self.torque_events = {
+            i: [(remap[c], t) for c, t in ev if c in remap] for i, ev in self.torque_events.items()
+        }
+        self.k = len(idx)
+
+    def _finish(self, at: Any, periods: int, why: Callable[[int], str]) -> None:
+        for p in np.flatnonzero(at):
+            case = int(self.pos[p])
+            cfg = self.cfgs[case]
+            count = max(0, min(int(self.end[p]), periods) - int(self.start[p]))
+            ndu = count * (self.n - 1)
+            msg = why(int(p))
+            self.results[case] = CaseResult(
+                {
+                    "rms_error": math.sqrt(float(self.sum_e2[p]) / count) if count else 0.0,
+                    "max_abs_error": float(self.max_e[p]),
+                    "max_abs_u": float(self.max_uabs[p]),
+                    "du_rms": math.sqrt(float(self.sum_du2[p]) / ndu) if ndu else 0.0,
+                    "diverged": bool(msg),
+                    "divergence": msg,
+                    "theta_final": self.law.theta_final(int(p)),
+                    "error_units": cfg.reference.units,
+                    "input_units": "N·m",
+                    "window_s": [
+                        int(self.start[p]) * self.T, min(int(self.end[p]), periods) * self.T
+                    ],
+                    "periods": periods,
+                    "clamped_periods": int(self.clamped[p]),
+                    "law": cfg.control.law,
+                    "n": self.n,
+                    "delay_periods": self.d,
+                    "wire": self.wire,
+                },
+                "",
+                "batched",
+            )
+
+    # -------------------------------------------------------------- the loop
+    def run(self) -> tuple[dict[int, CaseResult], list[int]]:
+        """Simulate every case; returns (results by case, cases to rerun scalar)."""
+        self.results: dict[int, CaseResult] = {}
+        self.rerun: list[int] = []
+        n, d, T = self.n, self.d, self.T
+        self.pending = [[np.zeros(self.k) for _ in range(n)] for _ in range(self.transport)]
+        nmax = int(self.num.max())
+        uniform_window = bool(
+            np.all(self.start == self.start[0]) and np.all(self.end == self.end[0])
+        )
+        with np.errstate(all="ignore"):
+            for i in range(nmax):
+                if self.k == 0:
+                    break
+                done = self.num == i
+                if done.any():
+                    self._finish(done, i, _no_message)
+                    self._keep(~done)
+                    if self.k == 0:
+                        break
+                plant = self.plant
+                if self.wire:
+                    y = plant.encoder_counts() * RAD_PER_COUNT
+                else:
+                    y = plant.th
+                    if self.sim_noise is not None:
+                        y = y + self.sim_noise[i]
+                ok = np.abs(y) <= self.max_y
+                if not ok.all():
+                    bad = ~ok
+                    self._finish(bad, i, _y_message(y, self.max_y, i * T))
+                    self._keep(ok)
+                    if self.k == 0:
+                        break
+                    y = y[ok]
+                    plant = self.plant
+                if self.shared_ref:
+                    ym = self.ref_list[min(i + d, len(self.ref_list) - 1)] + 0.0
+                    r_now: Any = self.ref_list[i] + 0.0
+                else:
+                    ym = self.ref[self.ref_idx, i + d] + 0.0
+                    r_now = self.ref[self.ref_idx, i] + 0.0
+                ul = self.law.step(y, ym)
+                ul = self._controller(ul)
+                # metrics over the window
+                if uniform_window:
+                    in_win: Any = self.start[0] <= i < self.end[0]
+                else:
+                    in_win = (self.start <= i) & (i < self.end)
+                if in_win is not False:
+                    self._metrics(y, r_now, ul, in_win)
+                # divergence of the input
+                big: Any = 0.0
+                for u in ul:
+                    big = big + np.abs(u)
+                over = ~(big <= self.max_u)
+                if over.any():
+                    big2: Any = None
+                    for u in ul:
+                        a = np.where(u == u, np.abs(u), math.inf)
+                        big2 = a if big2 is None else np.maximum(big2, a)
+                    over &= ~(big2 <= self.max_u)
+                    if over.any():
+                        self._finish(over, i + 1, _u_message(big2, self.max_u, i * T))
+                        keep = ~over
+                        self._keep(keep)
+                        ul = [u[keep] for u in ul]
+                        if self.k == 0:
+                            break
+                ev = self.torque_events.get(i)
+                if ev:
+                    cases = np.array([c for c, _ in ev])
+                    self.plant.set_load_torque(cases, np.array([t for _, t in ev]))
+                if self.transport:
+                    self.pending.append(ul)
+                    applied = self.pending.pop(0)
+                else:
+                    applied = ul
+                dl = self.drive_lim
+                if not (isinstance(dl, float) and math.isinf(dl)):
+                    applied = [np.minimum(np.maximum(v, -dl), dl) for v in applied]
+                nan_cases = self.plant.advance(applied)
+                unsafe = nan_cases | self.law.unsafe
+                if unsafe.any():
+                    self.rerun.extend(int(self.pos[p]) for p in np.flatnonzero(unsafe))
+                    self._keep(~unsafe)
+        if self.k:
+            self._finish(np.ones(self.k, dtype=bool), nmax, _no_message)
+        return self.results, self.rerun
+
+    def _controller(self, ul: list[Any]) -> list[Any]:
+        """hil.controller.Controller.step_list: clamp, mN·m rounding, record_applied."""
+        lim = self.lim
+        if not self.wire and self.law_lim_same and not self.is_pid:
+            return ul  # the law limits to the same value: nothing to clamp
+        if not self.wire and isinstance(lim, float) and math.isinf(lim):
+            return ul
+        trigger: Any = True
+        if not self.wire:
+            trigger = np.zeros(self.k, dtype=bool)
+            for u in ul:
+                trigger |= (u > lim) | (u < -lim)
+            if not trigger.any():
+                return ul
+        out = []
+        changed = np.zeros(self.k, dtype=bool)
+        clamped = np.zeros(self.k, dtype=bool)
+        for u in ul:
+            w = np.minimum(np.maximum(u, -lim), lim)
+            clamped |= (u > lim) | (u < -lim)
+            if self.wire:
+                w = np.where(w - w == 0.0, _round_mnm(w), w)
+            w = np.where(trigger, w, u)
+            changed |= w != u
+            out.append(w)
+        clamped &= trigger
+        self.clamped = self.clamped + clamped
+        res = [np.where(changed, w, u) for w, u in zip(out, ul, strict=True)]
+        if self.is_pid:
+            self.law.record_applied(res, changed)
+        else:
+            self.law.record_applied(res)
+        return res
+
+    def _metrics(self, y: FloatArray, r_now: Any, ul: list[Any], in_win: Any) -> None:
+        e = y - r_now
+        sq = self.sum_e2 + e * e
+        ae = np.abs(e)
+        me = np.where(ae > self.max_e, ae, self.max_e)
+        mu = self.max_uabs
+        for u in ul:
+            mu = np.maximum(mu, np.abs(u))
+        du2: Any = None
+        if self.n == 2:
+            du = ul[0] - ul[1]
+            du2 = self.sum_du2 + du * du
+        elif self.n > 2:
+            acc: Any = 0.0
+            prev = ul[0]
+            for cur in ul[1:]:
+                du = prev - cur
+                acc = acc + du * du
+                prev = cur
+            du2 = self.sum_du2 + acc
+        if in_win is True:
+            self.sum_e2, self.max_e, self.max_uabs = sq, me, mu
+            if du2 is not None:
+                self.sum_du2 = du2
+        else:
+            self.sum_e2 = np.where(in_win, sq, self.sum_e2)
+            self.max_e = np.where(in_win, me, self.max_e)
+            self.max_uabs = np.where(in_win, mu, self.max_uabs)
+            if du2 is not None:
+                self.sum_du2 = np.where(in_win, du2, self.sum_du2)
+
+
+def _at(v: Any, p: int) -> float:
+    return float(v[p]) if isinstance(v, np.ndarray) else float(v)
+
+
+def _no_message(p: int) -> str:
+    return ""
+
+
+def _y_message(y: FloatArray, max_y: Any, t_s: float) -> Callable[[int], str]:
+    """hil.sim's divergence message for the output of the case at position p."""
+    def msg(p: int) -> str:
+        return (f"|y| = {abs(float(y[p])):.3g} exceeds sim.max_abs_y = {_at(max_y, p):g} "
+                f"at t = {t_s:g} s")
+    return msg
+
+
+def _u_message(big: FloatArray, max_u: Any, t_s: float) -> Callable[[int], str]:
+    """hil.sim's divergence message for the input of the case at position p."""
+    def msg(p: int) -> str:
+        return (f"|u| = {float(big[p]):.3g} exceeds sim.max_abs_u = {_at(max_u, p):g} "
+                f"at t = {t_s:g} s")
+    return msg
+
+
+# ------------------------------------------------------------------------------ public entry
+def simulate_batch(cfgs: Iterable[RunConfig]) -> list[CaseResult]:
+    """Simulate every configuration; batched where the kernel covers it, else scalar.
+
+    Returns one :class:`CaseResult` per configuration, in order.
+    """
+    cfg_list = list(cfgs)
+    results: list[CaseResult | None] = [None] * len(cfg_list)
+    groups: dict[tuple[Any, ...], list[tuple[int, Any]]] = {}
+    for i, cfg in enumerate(cfg_list):
+        try:
+            key, why, info = batch_support(cfg)
+        except Exception as err:  # building the law failed: the scalar run reports it
+            key, why, info = None, f"{type(err).__name__}", None
+        if key is None:
+            results[i] = _run_scalar(cfg, why)
+        else:
+            groups.setdefault(key, []).append((i, info))
+    for members in groups.values():
+        idx = [i for i, _ in members]
+        group = _Group([cfg_list[i] for i in idx], [info for _, info in members])
+        done, rerun = group.run()
+        for local, res in done.items():
+            results[idx[local]] = res
+        for local in rerun:
+            results[idx[local]] = _run_scalar(cfg_list[idx[local]], "rare path (rerun)")
+    out: list[CaseResult] = []
+    for r in results:
+        assert r is not None
+        out.append(r)
+    return out

@@ -1,0 +1,230 @@
+"""K direct-drive motors advanced at once: :class:`firmware_sim.motor.MotorPlant` over a case axis.
+
+Every case runs the very floating-point operations of the scalar plant, in the same order
+(``th + c0·ω + c1·τ_m + c5·u + c8·f`` is evaluated left to right, as Python does), on numpy
+arrays of shape (K,): elementwise IEEE-754 arithmetic is the same in numpy as in Python floats,
+so a batched motor equals its scalar twin bit for bit. The branches of the scalar code
+(friction direction, stiction at rest, a zero crossing of ω inside a sub-interval) become
+masks; the rare ones (rest, crossing) are handled on the subset of cases they concern.
+
+The sub-interval coefficients (the exact exponential of the linear part) come from a
+:class:`MotorPlant` of the same structure (``_coeffs``), so the two cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.motor import MotorParams, MotorPlant
+from hil.adaptive.base import FloatArray
+
+__all__ = ["BatchMotor"]
+
+_NOISE_BLOCK = 4096  # firmware_sim.motor draws encoder noise in blocks of this size
+_PLANTS: dict[tuple[MotorParams, float, int, bool, bool], MotorPlant] = {}
+
+
+class BatchMotor:
+    """K motors of one preset and one structure (friction, lag, n, T), per-case load and noise.
+
+    Parameters
+    ----------
+    params : MotorParams
+        The preset.
+    period_s, n : float, int
+        Control period and sub-period inputs (as :class:`MotorPlant`).
+    friction, current_lag : bool
+        As :class:`MotorPlant` (shared by all cases).
+    load_steps : sequence of (time_s or None, factor)
+        Per case: the load-inertia step (None: none).
+    noise_counts_std, seeds : sequences
+        Per case encoder-noise standard deviation (counts) and the plant's seed.
+    """
+
+    def __init__(
+        self,
+        params: MotorParams,
+        *,
+        period_s: float,
+        n: int,
+        friction: bool,
+        current_lag: bool,
+        load_steps: Sequence[tuple[float | None, float]],
+        noise_counts_std: Sequence[float],
+        seeds: Sequence[int],
+    ) -> None:
+        k = len(load_steps)
+        key = (params, float(period_s), int(n), bool(friction), bool(current_lag))
+        ref = _PLANTS.get(key)
+        if ref is None:  # kept per process: its coefficient cache outlives one batch
+            ref = MotorPlant(
+                params, period_s=period_s, n=n, friction=friction, current_lag=current_lag
+            )
+            _PLANTS[key] = ref
+        self._ref = ref
+        self.k = k
+        self.n = n
+        self.sub_s = ref._sub_s
+        self.lag = ref._lag
+        self.friction = ref._friction
+        self.limit = ref._limit
+        self.coulomb = ref._coulomb
+        self.stiction = ref._stiction
+        self.counts_per_rad = ref._counts_per_rad
+        self.inertia = params.inertia_kgm2
+        c1 = ref._coeffs(1.0)
+        self.c = [np.full(k, v) for v in c1]
+        self.inv_j = np.full(k, 1.0 / (params.inertia_kgm2 * 1.0))
+        self.th = np.zeros(k)
+        self.om = np.zeros(k)
+        self.tm = np.zeros(k)
+        self.load = np.zeros(k)
+        self.any_load = False
+        self.sub_index = 0
+        # load steps: sub-interval index at which each applies (the scalar's boundary test)
+        self._events: dict[int, list[tuple[int, float]]] = {}
+        h = self.sub_s
+        for case, (t_s, factor) in enumerate(load_steps):
+            if t_s is None:
+                continue
+            s = max(0, math.floor((t_s - 1e-12) / h) - 1)
+            while not s * h >= t_s - 1e-12:
+                s += 1
+            self._events.setdefault(s, []).append((case, factor))
+        # encoder noise, drawn per case as the scalar plant does (blocks of 4096 in order)
+        self._noise_std = np.asarray(noise_counts_std, dtype=float)
+        self._has_noise = bool(np.any(self._noise_std > 0.0))
+        self._rngs = [np.random.default_rng(s) for s in seeds] if self._has_noise else []
+        self._noise_block: FloatArray = np.zeros((0, k))
+        self._noise_pos = 0
+        self.noise = np.zeros(k)
+        if self._has_noise:
+            self._next_noise()
+
+    # ------------------------------------------------------------------ state management
+    def keep(self, idx: Any) -> None:
+        """Keep only the cases ``idx`` (indices into the current case axis)."""
+        self.c = [a[idx] for a in self.c]
+        for name in ("inv_j", "th", "om", "tm", "load", "noise", "_noise_std"):
+            setattr(self, name, getattr(self, name)[idx])
+        if self._has_noise:
+            self._noise_block = self._noise_block[:, idx]
+            self._rngs = [self._rngs[int(i)] for i in idx]
+        remap = {int(old): new for new, old in enumerate(idx)}
+        self._events = {
+            s: [(remap[c], f) for c, f in ev if c in remap] for s, ev in self._events.items()
+        }
+        self.k = len(idx)
+
+    def _next_noise(self) -> None:
+        if self._noise_pos >= self._noise_block.shape[0]:
+            cols = []
+            for rng, std in zip(self._rngs, self._noise_std, strict=True):
+                if std > 0.0:
+                    cols.append(np.rint(rng.standard_normal(_NOISE_BLOCK) * std))
+                else:
+                    cols.append(np.zeros(_NOISE_BLOCK))
+            self._noise_block = np.stack(cols, axis=1) if cols else np.zeros((_NOISE_BLOCK, 0))
+            self._noise_pos = 0
+        self.noise = self._noise_block[self._noise_pos]
+        self._noise_pos += 1
+
+    def set_load_torque(self, cases: Any, torque_nm: FloatArray) -> None:
+        """External load torque for ``cases`` from the next sub-interval."""
+        self.load[cases] = torque_nm
+        self.any_load = True
+
+    def encoder_counts(self) -> FloatArray:
+        """floor(θ·counts/rad) + the period's noise draw, as floats (exact below 2^53)."""
+        counts = np.floor(self.th * self.counts_per_rad)
+        if self._has_noise:
+            counts = counts + self.noise
+        return counts
+
+    # ------------------------------------------------------------------ stepping
+    def _apply_steps(self, events: list[tuple[int, float]]) -> None:
+        for case, factor in events:
+            cf = self._ref._coeffs(factor)
+            for a, v in zip(self.c, cf, strict=True):
+                a[case] = v
+            self.inv_j[case] = 1.0 / (self.inertia * factor)
+
+    def advance(self, torques: Sequence[FloatArray]) -> Any:
+        """Apply the n sub-period torques (each (K,)); returns the cases with a NaN torque.
+
+        A case with a NaN torque is where the scalar plant raises: the caller reruns it
+        through the scalar simulator (its state here is then meaningless).
+        """
+        lim = self.limit
+        coulomb = self.coulomb
+        stiction = self.stiction
+        lag = self.lag
+        th, om, tm = self.th, self.om, self.tm
+        nan_cases = np.zeros(self.k, dtype=bool)
+        for u_raw in torques:
+            ev = self._events.get(self.sub_index)
+            if ev:
+                self._apply_steps(ev)
+            c0, c1, c2, c3, c4, c5, c6, c7, c8, c9 = self.c
+            u = np.minimum(np.maximum(u_raw, -lim), lim)
+            bad = u != u
+            if bad.any():
+                nan_cases |= bad
+                u = np.where(bad, 0.0, u)
+            load = self.load
+            if not self.friction:
+                f = load if self.any_load else 0.0
+                moving = None
+            else:
+                pos = om > 0.0
+                if self.any_load:
+                    f = np.where(pos, load - coulomb, load + coulomb)
+                else:
+                    f = np.where(pos, 0.0 - coulomb, 0.0 + coulomb)
+                rest = om == 0.0
+                moving = None
+                if rest.any():
+                    drive = (tm if lag else u) + load
+                    up = rest & (drive > stiction)
+                    down = rest & ~up & (drive < -stiction)
+                    f = np.where(up, load - coulomb, np.where(down, load + coulomb, f))
+                    moving = ~(rest & ~up & ~down)
+            th1 = th + c0 * om + c1 * tm + c5 * u + c8 * f
+            om1 = c2 * om + c3 * tm + c6 * u + c9 * f
+            tm1 = c4 * tm + c7 * u if lag else u
+            if self.friction:
+                cand = om * om1 <= 0.0  # superset of the sign changes (see below)
+                if moving is not None:
+                    cand &= moving
+                if cand.any():
+                    idx = np.flatnonzero(cand)
+                    o, o1 = om[idx], om1[idx]
+                    cross = ((o1 <= 0.0) & (0.0 < o)) | ((o1 >= 0.0) & (0.0 > o))
+                    if cross.any():
+                        idx, o, o1 = idx[cross], o[cross], o1[cross]
+                        t_cross = self.sub_s * o / (o - o1)
+                        drive_end = (tm1[idx] if lag else u[idx]) + load[idx]
+                        stick = (-stiction <= drive_end) & (drive_end <= stiction)
+                        rest_s = self.sub_s - t_cross
+                        sgn = np.where(o > 0.0, 1.0, -1.0)
+                        ij = self.inv_j[idx]
+                        om_rev = o1 + sgn * 2.0 * coulomb * rest_s * ij
+                        th_rev = th1[idx] + sgn * coulomb * rest_s * rest_s * ij
+                        om_rev = np.where(sgn * om_rev > 0.0, 0.0, om_rev)
+                        th_stick = th[idx] + 0.5 * o * t_cross
+                        th1[idx] = np.where(stick, th_stick, th_rev)
+                        om1[idx] = np.where(stick, 0.0, om_rev)
+            if moving is not None:
+                # stuck cases: only the current loop moves
+                th1 = np.where(moving, th1, th)
+                om1 = np.where(moving, om1, om)
+            th, om, tm = th1, om1, tm1
+            self.sub_index += 1
+        self.th, self.om, self.tm = th, om, tm
+        if self._has_noise:
+            self._next_noise()
+        return nan_cases

@@ -1,0 +1,70 @@
+"""``hil sweep SWEEP.toml [--out DIR] [--engine local|dask] [--scheduler URL] [--workers N]
+[--json]``: run a sweep of simulated cases (see docs/sweeps.md).
+
+Every case's ``hil sim --json`` summary and parameters become one row of
+``DIR/results.parquet`` (``.csv`` without pyarrow), written batch by batch; rerunning the same
+command resumes (finished cases are skipped). A progress bar (cases, rate, ETA) goes to stderr;
+``--json`` prints the summary (``cases``, ``failures``, ``wall_s``, ``case_periods_per_s``, ...)
+on stdout. Exit codes: 0 done (cases that raised or diverged are rows of the table, not
+failures of the sweep), 2 a bad sweep file (every problem named) or bad options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``sweep`` subcommand to the ``hil`` parser."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="run a sweep of simulations (grids, Monte Carlo) batched, locally or on Dask",
+        description=__doc__.splitlines()[0] if __doc__ else None,
+    )
+    p.add_argument("sweep", metavar="SWEEP.toml", help="sweep file (TOML)")
+    p.add_argument("--out", metavar="DIR", help="results directory (default: out/<sweep name>)")
+    p.add_argument("--engine", choices=("local", "dask"), default="local")
+    p.add_argument("--scheduler", metavar="tcp://host:port",
+                   help="Dask scheduler to use (default: a LocalCluster on 127.0.0.1)")
+    p.add_argument("--workers", metavar="N", type=int,
+                   help="worker processes (default: the machine's cores)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plot", action="store_true", help="do not draw plot.png")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``hil sweep``; returns the exit code."""
+    from hil.sweep import load_sweep, run_sweep
+    from hil.sweep.spec import SweepError
+
+    if args.scheduler is not None and args.engine != "dask":
+        raise SweepError("--scheduler: only with --engine dask")
+    spec = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("out") / Path(args.sweep).stem
+    summary = run_sweep(
+        spec, out, engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+        progress=not args.no_progress and sys.stderr.isatty(), plot=not args.no_plot,
+    )
+    doc = summary.as_dict()
+    if args.json:
+        print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                          for k, v in doc.items()}, indent=2))
+    else:
+        print(
+            f"hil sweep {args.sweep}: {summary.cases} cases ({summary.ran} run, "
+            f"{summary.skipped} already done), {summary.failures} failed, "
+            f"{summary.diverged} diverged, {summary.scalar_fallback} on the scalar simulator\n"
+            f"  {summary.wall_s:.1f} s wall, {summary.case_periods_per_s:.3g} case-periods/s "
+            f"({summary.engine}, {summary.workers} workers)\n"
+            f"  table: {summary.table}\n  plot: {summary.plot or 'none (--no-plot)'}"
+        )
+    return 0

@@ -1,0 +1,260 @@
+"""Run a sweep's batches on an engine and stream the rows into the results table.
+
+Engines
+-------
+``local`` (default)
+    A process pool over the machine's cores (``workers``, default: all); each worker runs
+    whole batches through :func:`hil.batch.simulate_batch`. ``workers = 1`` runs the batches
+    in this process.
+``dask``
+    The same batches as tasks on a Dask cluster: ``scheduler = "tcp://host:port"`` connects
+    to a running one (``dask scheduler`` / ``dask worker``, see docs/sweeps.md); without it a
+    :class:`distributed.LocalCluster` of ``workers`` single-threaded workers is started, bound
+    to 127.0.0.1 with no dashboard. Needs ``pip install hil[dask]``.
+
+Both engines keep at most two batches per worker in flight and write each batch's rows as
+soon as it finishes, so memory does not grow with the number of cases; both give the same
+table for the same sweep (each case's result depends on the sweep file alone).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hil.sweep.spec import SweepError, SweepSpec
+from hil.sweep.table import ResultsTable, make_row
+
+__all__ = ["BatchOutput", "SweepSummary", "run_batch", "run_sweep"]
+
+
+@dataclass
+class BatchOutput:
+    """What one batch sends back: its rows and the periods it simulated."""
+
+    rows: list[dict[str, Any]]
+    case_periods: int
+    cpu_s: float
+
+
+@dataclass
+class SweepSummary:
+    """The ``--json`` summary of a run (plus where things went)."""
+
+    cases: int
+    skipped: int
+    ran: int
+    failures: int
+    diverged: int
+    scalar_fallback: int
+    wall_s: float
+    case_periods: int
+    table: str
+    plot: str
+    engine: str
+    workers: int
+
+    @property
+    def case_periods_per_s(self) -> float:
+        """Periods simulated by this run per wall-clock second."""
+        return self.case_periods / self.wall_s if self.wall_s > 0 else math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready dict with the keys of the issue (``cases``, ``failures``, ...)."""
+        return {
+            "cases": self.cases,
+            "failures": self.failures,
+            "wall_s": self.wall_s,
+            "case_periods_per_s": self.case_periods_per_s,
+            "ran": self.ran,
+            "skipped": self.skipped,
+            "diverged": self.diverged,
+            "scalar_fallback": self.scalar_fallback,
+            "case_periods": self.case_periods,
+            "engine": self.engine,
+            "workers": self.workers,
+            "table": self.table,
+            "plot": self.plot,
+        }
+
+
+def run_batch(spec: SweepSpec, case_ids: list[int]) -> BatchOutput:
+    """Simulate the cases ``case_ids`` of ``spec``; a case that raises becomes its error row.
+
+    This is the task every engine runs (in a worker process or on a Dask worker).
+    """
+    from hil.batch import simulate_batch
+
+    t0 = time.process_time()
+    rows: dict[int, dict[str, Any]] = {}
+    todo: list[tuple[int, dict[str, Any], Any]] = []
+    for case in case_ids:
+        params = spec.params(case)
+        try:
+            _, cfg = spec.config(case)
+        except Exception as err:  # a bad draw is the case's error, not the sweep's
+            rows[case] = make_row(case, params, spec.axes, None, "", f"{type(err).__name__}: "
+                                  f"{err}")
+            continue
+        todo.append((case, params, cfg))
+    periods = 0
+    results = simulate_batch([cfg for _, _, cfg in todo]) if todo else []
+    for (case, params, _), res in zip(todo, results, strict=True):
+        rows[case] = make_row(case, params, spec.axes, res.summary, res.kernel, res.error)
+        if res.summary is not None:
+            periods += int(res.summary["periods"])
+    return BatchOutput([rows[c] for c in case_ids], periods, time.process_time() - t0)
+
+
+def _run_local(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
+               sink: Callable[[BatchOutput], None]) -> None:
+    if workers <= 1:
+        for ids in batches:
+            sink(run_batch(spec, ids))
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending: set[Future[BatchOutput]] = set()
+        for ids in batches:
+            pending.add(pool.submit(run_batch, spec, ids))
+            while len(pending) >= 2 * workers:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    sink(fut.result())
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                sink(fut.result())
+
+
+def _run_dask(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
+              scheduler: str | None, sink: Callable[[BatchOutput], None],
+              processes: bool) -> None:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError as err:
+        raise SweepError(
+            "--engine dask needs dask and distributed: pip install 'hil[dask]'"
+        ) from err
+    cluster = None
+    if scheduler is None:
+        # worker processes talk TCP on 127.0.0.1 only; in-process workers (processes=False,
+        # used by the tests) talk over distributed's in-process transport: no socket at all
+        net = {"host": "127.0.0.1"} if processes else {}
+        cluster = LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=processes,
+            dashboard_address=None, **net,
+        )
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(scheduler, timeout=30)
+        except OSError as err:
+            raise SweepError(f"--scheduler {scheduler}: cannot connect ({err})") from err
+    try:
+        nworkers = max(1, len(client.scheduler_info().get("workers", {})) or workers)
+        spec_f = client.scatter(spec, broadcast=True)
+        ac = as_completed()
+        inflight = 0
+        it = iter(batches)
+        for ids in it:
+            ac.add(client.submit(run_batch, spec_f, ids, pure=False))
+            inflight += 1
+            if inflight >= 2 * nworkers:
+                break
+        for fut in ac:
+            sink(fut.result())
+            fut.release()
+            nxt = next(it, None)
+            if nxt is not None:
+                ac.add(client.submit(run_batch, spec_f, nxt, pure=False))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+class _Progress:
+    def __init__(self, total: int, initial: int, enabled: bool) -> None:
+        self.bar: Any = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+            except ImportError:
+                return
+            self.bar = tqdm(total=total, initial=initial, unit="case", dynamic_ncols=True,
+                            smoothing=0.1, desc="hil sweep")
+
+    def update(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out_dir: str | Path,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = False,
+    dask_processes: bool = True,
+    fmt: str | None = None,
+    plot: bool = True,
+) -> SweepSummary:
+    """Run (or resume) ``spec``, writing the table under ``out_dir``; returns the summary."""
+    if engine not in ("local", "dask"):
+        raise SweepError(f"--engine: 'local' or 'dask', got {engine!r}")
+    nworkers = workers if workers is not None else (os.cpu_count() or 1)
+    if nworkers < 1:
+        raise SweepError(f"--workers: must be >= 1 (got {nworkers})")
+    table = ResultsTable(out_dir, spec, fmt=fmt)
+    done = table.done_cases()
+    total = spec.num_cases
+    stats = {"ran": 0, "periods": 0}
+    bar = _Progress(total, len(done), progress)
+
+    def sink(out: BatchOutput) -> None:
+        table.write_part(out.rows)
+        stats["ran"] += len(out.rows)
+        stats["periods"] += out.case_periods
+        bar.update(len(out.rows))
+
+    t0 = time.perf_counter()
+    try:
+        batches = spec.batches(done)
+        if engine == "local":
+            _run_local(spec, batches, nworkers, sink)
+        else:
+            _run_dask(spec, batches, nworkers, scheduler, sink, dask_processes)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    failures = diverged = scalar = 0
+    for row in table.iter_rows():
+        failures += bool(row["error"])
+        diverged += bool(row["diverged"])
+        scalar += row["kernel"] == "scalar"
+    target = table.merge()
+    plot_path = ""
+    if plot:
+        from hil.sweep.plot import plot_sweep
+
+        plot_path = plot_sweep(spec, target, table.out / "plot.png")
+    return SweepSummary(
+        cases=total, skipped=len(done), ran=stats["ran"], failures=failures, diverged=diverged,
+        scalar_fallback=scalar, wall_s=wall, case_periods=stats["periods"], table=str(target),
+        plot=plot_path, engine=engine, workers=nworkers,
+    )

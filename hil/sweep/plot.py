@@ -1,0 +1,134 @@
+"""The plot of a sweep: the metric (default ``rms_error``) over its axes.
+
+* ``x`` (``[sweep.plot] x``, default the first numeric axis) is the horizontal axis.
+* If ``[sweep.plot] y`` names a second numeric grid axis: a heat map of the median metric over
+  (x, y), one panel per combination of the remaining grid/variant axes.
+* Otherwise one line per combination of the other grid and variant axes (e.g. one line per
+  law), the median over the Monte Carlo draws at each x; a random x axis gives a scatter and,
+  beside it, the empirical distribution (CDF) of the metric per line: the answer as a
+  distribution rather than one run.
+
+Diverged cases keep the metric of their truncated run and are counted in the legend. Needs
+matplotlib (``pip install matplotlib``); without it no plot is written and the summary says so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from hil.sweep.spec import Axis, SweepSpec
+from hil.sweep.table import columns, read_rows
+
+__all__ = ["plot_sweep"]
+
+_MAX_PANELS = 6
+
+
+def _median(xs: list[float]) -> float:
+    v = sorted(x for x in xs if x is not None and math.isfinite(x))
+    if not v:
+        return math.nan
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else 0.5 * (v[m - 1] + v[m])
+
+
+def _choose(spec: SweepSpec) -> tuple[Axis | None, Axis | None, str]:
+    numeric = [a for a in spec.axes if a.column_kind in ("float", "int")]
+    by_name = {a.name: a for a in spec.axes}
+    x = by_name.get(str(spec.plot.get("x", ""))) or (numeric[0] if numeric else None)
+    y = by_name.get(str(spec.plot.get("y", "")))
+    metric = str(spec.plot.get("metric", "rms_error"))
+    return x, y, metric
+
+
+def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
+    """Draw the sweep's plot into ``out`` (PNG); returns its path or why there is none."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return "none (matplotlib is not installed)"
+    x_ax, y_ax, metric = _choose(spec)
+    others = [a for a in spec.axes
+              if a.kind != "random" and a is not x_ax and a is not y_ax]
+    want = {"case", metric, "diverged", "error"} | {a.name for a in spec.axes}
+    cols = columns(spec.axes)
+    groups: dict[tuple[Any, ...], list[tuple[Any, Any, float, bool]]] = defaultdict(list)
+    for row in read_rows(table_path, cols, columns_only=[c for c, _ in cols if c in want]):
+        if row.get("error"):
+            continue
+        key = tuple(row[a.name] for a in others)
+        xv = row[x_ax.name] if x_ax is not None else 0
+        yv = row[y_ax.name] if y_ax is not None else None
+        val = row.get(metric)
+        groups[key].append((xv, yv, math.nan if val is None else float(val),
+                            bool(row.get("diverged"))))
+    if not groups:
+        return "none (no finished case)"
+
+    def label(key: tuple[Any, ...]) -> str:
+        return ", ".join(f"{a.name}={v}" for a, v in zip(others, key, strict=True)) or "all"
+
+    title = spec.name or Path(spec.source).stem
+    if y_ax is not None and x_ax is not None:
+        keys = sorted(groups, key=repr)[:_MAX_PANELS]
+        fig, axs = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4), squeeze=False)
+        for ax, key in zip(axs[0], keys, strict=False):
+            xs = sorted({p[0] for p in groups[key]})
+            ys = sorted({p[1] for p in groups[key]})
+            cells: dict[tuple[Any, Any], list[float]] = defaultdict(list)
+            for xv, yv, val, _ in groups[key]:
+                cells[(xv, yv)].append(val)
+            grid = [[_median(cells[(xv, yv)]) for xv in xs] for yv in ys]
+            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs], rotation=45)
+            ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
+            ax.set_xlabel(x_ax.name)
+            ax.set_ylabel(y_ax.name)
+            ax.set_title(label(key), fontsize=9)
+            fig.colorbar(im, ax=ax, label=f"median {metric}")
+    else:
+        random_x = x_ax is not None and x_ax.kind == "random"
+        ncols = 2 if random_x else 1
+        fig, axs = plt.subplots(1, ncols, figsize=(6 * ncols, 4.5), squeeze=False)
+        ax = axs[0][0]
+        for key in sorted(groups, key=repr):
+            pts = groups[key]
+            ndiv = sum(p[3] for p in pts)
+            lab = label(key) + (f" ({ndiv} diverged)" if ndiv else "")
+            if random_x:
+                ax.scatter([p[0] for p in pts], [p[2] for p in pts], s=8, label=lab)
+                vals = sorted(p[2] for p in pts if math.isfinite(p[2]))
+                if vals:
+                    axs[0][1].step(vals, [(k + 1) / len(vals) for k in range(len(vals))],
+                                   where="post", label=lab)
+            else:
+                by_x: dict[Any, list[float]] = defaultdict(list)
+                for xv, _, val, _ in pts:
+                    by_x[xv].append(val)
+                xs = sorted(by_x)
+                ax.plot(xs, [_median(by_x[v]) for v in xs], marker="o", label=lab)
+        ax.set_xlabel(x_ax.name if x_ax is not None else "")
+        ax.set_ylabel(metric + ("" if random_x else " (median over draws)"))
+        if x_ax is not None and x_ax.distribution == "loguniform":
+            ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        if random_x:
+            cdf = axs[0][1]
+            cdf.set_xscale("log")
+            cdf.set_xlabel(metric)
+            cdf.set_ylabel("fraction of cases ≤")
+            cdf.grid(True, which="both", alpha=0.3)
+            cdf.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return str(out)

@@ -1,0 +1,164 @@
+"""Batched simulation (hil.batch) equals the scalar ``hil sim`` run of every case.
+
+Each case below is run once through :func:`hil.batch.simulate_batch` (all together, so cases
+of one structure share a kernel and stop on their own) and once through the scalar simulator;
+every field of the ``hil sim --json`` summary must agree to 1e-12 relative (the kernel repeats
+the scalar floating-point operations, so in practice they are identical). The cases cover
+every law the kernel supports (adaptive MRACS with RLS, fixed MRACS, PID) in the direct and the
+wire timing models, and the paths that matter: adapting every period, the dead zone, forgetting
+with the covariance band, saturation, divergence of y and of u, load-inertia and torque steps,
+encoder and output noise, and a case whose scalar run raises.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil.batch import _unknown_fields, flat_config, scalar_summary, simulate_batch
+from hil.config import RunConfig, parse_config
+from hil.factory import build_law
+from hil.sim import simulate
+from hil.sweep.spec import set_dotted
+
+EX = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _cfg(name: str, over: dict[str, Any]) -> RunConfig:
+    data = tomllib.loads((EX / name).read_text())
+    data = copy.deepcopy(data)
+    for key, value in over.items():
+        set_dotted(data, key, value)
+    return parse_config(data, source=f"{name} {over}", base_dir=EX)
+
+
+SHORT = {"sim.duration_s": 1.5, "sim.metric_start_s": 0.3}
+MR = "dd_motor_mracs.toml"
+ROB = "dd_motor_robust_adaptive.toml"
+FIX = "dd_motor_robust_mracs_fixed.toml"
+PID = "dd_motor_robust_pid.toml"
+WIRE = "dd_motor_wire.toml"
+ROB_SHORT = {"sim.duration_s": 1.5, "sim.metric_start_s": 0.3, "disturbance.load_step_at_s": 0.6}
+
+CASES: list[tuple[str, str, dict[str, Any]]] = [
+    ("mracs adapting every period", MR, {**SHORT, "estimator.dead_zone": 0.0}),
+    ("mracs dead zone", MR, {**SHORT, "estimator.dead_zone": 2e-5}),
+    ("mracs wide dead zone", MR, {**SHORT, "estimator.dead_zone": 1e-3}),
+    ("mracs forgetting + band, wire", ROB, ROB_SHORT),
+    ("mracs wire, inertia step 3x at 0", WIRE, {**SHORT, "disturbance.load_step_at_s": 0.0,
+                                                "disturbance.load_inertia_factor": 3.0}),
+    ("mracs torque step + encoder noise, wire", WIRE, {
+        **SHORT, "disturbance.torque_nm": 2.0, "disturbance.torque_at_s": 0.7,
+        "disturbance.output_noise_std": 2e-5, "sim.seed": 7}),
+    ("mracs output noise, no friction, no lag", MR, {
+        **SHORT, "disturbance.output_noise_std": 1e-5, "sim.seed": 3, "plant.friction": False,
+        "plant.current_lag": False}),
+    ("mracs saturating", MR, {**SHORT, "control.torque_limit_nm": 0.3,
+                              "estimator.dead_zone": 0.0}),
+    ("mracs y diverges", MR, {**SHORT, "sim.max_abs_y": 0.3}),
+    ("mracs u diverges", MR, {**SHORT, "sim.max_abs_u": 0.5}),
+    ("mracs wrong start, lambda1", MR, {**SHORT, "estimator.theta0_scale": 0.1,
+                                        "estimator.lambda1": 0.98, "estimator.trace_max": 10.0}),
+    ("mracs short run", MR, {"sim.duration_s": 0.7, "sim.metric_start_s": 0.1}),
+    ("fixed mracs, wire", FIX, ROB_SHORT),
+    ("fixed mracs direct", MR, {**SHORT, "estimator.adaptive": False}),
+    ("pid wire", PID, ROB_SHORT),
+    ("pid back-calculation saturating", PID, {
+        **ROB_SHORT, "control.pid.ki_ratio": 0.3, "control.pid.anti_windup": "back_calculation",
+        "control.torque_limit_nm": 1.0}),
+    ("pid clamp anti-windup direct", PID, {
+        **ROB_SHORT, "sim.wire": False, "control.delay_periods": 1, "control.pid.ki_ratio": 0.3,
+        "control.torque_limit_nm": 1.0}),
+    ("pid diverges", PID, {**ROB_SHORT, "sim.max_abs_u": 0.4}),
+]
+
+
+def _close(a: Any, b: Any) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b or abs(a - b) <= 1e-12 * max(abs(a), abs(b))
+    return bool(a == b) and type(a) is type(b)
+
+
+@pytest.fixture(scope="module")
+def batched() -> dict[str, Any]:
+    cfgs = [_cfg(name, over) for _, name, over in CASES]
+    return {label: (cfg, res) for (label, _, _), cfg, res in
+            zip(CASES, cfgs, simulate_batch(cfgs), strict=True)}
+
+
+@pytest.mark.parametrize("label", [c[0] for c in CASES])
+def test_batched_equals_scalar(batched: dict[str, Any], label: str) -> None:
+    cfg, res = batched[label]
+    assert res.kernel == "batched", res.fallback
+    assert res.error == ""
+    scalar = scalar_summary(cfg)
+    assert set(res.summary) == set(scalar)
+    bad = {k: (scalar[k], res.summary[k]) for k in scalar if not _close(scalar[k], res.summary[k])}
+    assert not bad
+
+
+def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
+    """Without this the equality above could be of cases that never diverge, saturate..."""
+    s = {label: res.summary for label, (_, res) in batched.items()}
+    assert s["mracs y diverges"]["diverged"] and "max_abs_y" in s["mracs y diverges"]["divergence"]
+    assert s["mracs u diverges"]["diverged"] and "max_abs_u" in s["mracs u diverges"]["divergence"]
+    assert s["pid diverges"]["diverged"]
+    assert s["mracs saturating"]["max_abs_u"] == 0.3  # the law's limit was reached
+    assert s["pid back-calculation saturating"]["max_abs_u"] == 1.0
+    assert s["mracs short run"]["periods"] == 350
+    assert not s["mracs adapting every period"]["diverged"]
+
+    def rls_counts(label: str) -> Any:
+        cfg, _ = batched[label]
+        law = build_law(cfg)
+        simulate(cfg, law=law, record_estimates=False)
+        return law.rls  # type: ignore[attr-defined]
+
+    every = rls_counts("mracs adapting every period")
+    # δ = 0: only ε = 0 exactly counts as inside, i.e. at rest before the step at 0.1 s
+    assert every.dead_zone_hits <= 50 and every.updates > 700
+    dz = rls_counts("mracs dead zone")
+    assert 0 < dz.dead_zone_hits < dz.updates
+    assert rls_counts("mracs wide dead zone").dead_zone_hits > 0.5 * dz.updates
+    assert rls_counts("mracs forgetting + band, wire").band_events > 0
+
+
+def test_a_case_whose_scalar_run_raises_is_rerun_and_records_it() -> None:
+    """θ(0) = 0 with the zero guard off divides by b̂_0 = 0: Python raises; numpy would not."""
+    cfg = _cfg(MR, {**SHORT, "estimator.theta0": "zero", "control.on_unstable_zero": "flag"})
+    good = _cfg(MR, SHORT)
+    res = simulate_batch([cfg, good])
+    with pytest.raises(ZeroDivisionError) as err:
+        simulate(cfg)
+    assert res[0].summary is None and res[0].kernel == "scalar"
+    assert res[0].error == f"ZeroDivisionError: {err.value}"
+    assert res[1].kernel == "batched" and res[1].summary is not None
+
+
+def test_unsupported_configurations_fall_back_to_the_scalar_simulator() -> None:
+    lti = parse_config(
+        tomllib.loads((EX / "mizuno_sec6_n2.toml").read_text()) | {"sim": {"duration_s": 3.0}},
+        base_dir=EX,
+    )
+    res = simulate_batch([lti])[0]
+    assert res.kernel == "scalar" and "LTI" in res.fallback
+    assert _close(res.summary, scalar_summary(lti)) or res.summary == scalar_summary(lti)
+
+
+def test_fields_the_kernel_does_not_know_must_sit_at_their_defaults() -> None:
+    cfg = _cfg(MR, SHORT)
+    flat = flat_config(cfg)
+    assert _unknown_fields(cfg, flat) == []
+    assert _unknown_fields(cfg, {**flat, "control.friction_comp": 0.5}) == [
+        "control.friction_comp"
+    ]
+    assert _unknown_fields(cfg, {**flat, "plant.new_thing": True}) == ["plant.new_thing"]
