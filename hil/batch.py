@@ -292,7 +292,7 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
     )
     if type(law) is PidPositionLaw:
         return (*base, "pid", law.velocity_feedforward, law.anti_windup,
-                law.torque_limit_nm is None), "", (law, law, flat)
+                law.torque_limit_nm is None, law.reference_timing), "", (law, law, flat)
     if type(law) is not NDelayMracs:
         return None, f"law {cfg.control.law}", None
     try:
@@ -300,7 +300,8 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
             case = _mracs_case_from_law(law)
         if law.m != 0 or law.d_c != 0 or law.shared_b_n or len(law._theta0) != law.nd + law.n:
             return None, "MRACS structure (m, d_c or shared B_N)", None
-        if law._omega_roots and not law._real_omega:
+        od = law.omega_design
+        if od.active and not od.real:
             return None, "Ω with complex zeros", None
         rls = law.rls
         if rls is not None and (
@@ -314,9 +315,7 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
             repr(law.a_star), repr(law.b_star), repr(law._g0), repr(law._lb),
             law.input_limit, law.on_unstable_zero,
             rls.band_policy if rls is not None else "",
-            repr(getattr(law, "_rq_pad", None)) if law._omega_roots else "",
-            repr(getattr(law, "_rinvp", None)) if law._omega_roots else "",
-            repr(getattr(law, "_rnum", None)) if law._omega_roots else "",
+            repr((od.rx, od.rinvp, od.rg0, od.rnum, od.g0_pad, od.rq_pad)) if od.active else "",
         )
     except AttributeError as err:  # the law changed shape: the scalar simulator is safe
         return None, f"law internals changed ({err})", None

@@ -98,14 +98,15 @@ class BatchMracs:
         self.a_pad = list(proto._a_star_pad)
         self.b_star = list(proto.b_star)
         self.g0 = [list(g) for g in proto._g0]
-        self.omega = bool(proto._omega_roots)
+        od = proto.omega_design  # hil.design.zero_assignment.ClosedFormInputDifference
+        self.omega = bool(od.active)
         if self.omega:
-            self.rx = list(proto._rx)
-            self.rinvp = [list(r) for r in proto._rinvp]
-            self.rg0 = [list(r) for r in proto._rg0]
-            self.rnum = list(proto._rnum)
-            self.g0_pad = [list(g) for g in proto._g0_pad]
-            self.rq_pad = [[list(q) for q in qj] for qj in proto._rq_pad]
+            self.rx = list(od.rx)
+            self.rinvp = [list(r) for r in od.rinvp]
+            self.rg0 = [list(r) for r in od.rg0]
+            self.rnum = list(od.rnum)
+            self.g0_pad = [list(g) for g in od.g0_pad]
+            self.rq_pad = [[list(q) for q in qj] for qj in od.rq_pad]
         self.lb_fixed = list(proto._lb)
         self.len_u, self.len_w, self.len_y = proto._len_u, proto._len_w, proto._len_y
         self.len_ym, self.len_v, self.len_d = proto._len_ym, proto._len_v, proto._len_d
@@ -428,15 +429,17 @@ def _dot0_arr(coeffs: Sequence[Arr], values: Sequence[Arr]) -> Arr:
 
 
 class BatchPid:
-    """K :class:`~hil.adaptive.baselines.PidPositionLaw` (per-case gains and limits)."""
+    """K :class:`~hil.adaptive.baselines.PidPositionLaw` (per-case gains, limits, feedforward)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
         self.k = len(laws)
         proto = laws[0]
         self.n = proto.n
+        self.d = proto.delay_periods
         self.t = proto.period_s
         self.vff = proto.velocity_feedforward
         self.anti_windup = proto.anti_windup
+        self.ahead = proto.reference_timing == "ahead"
         self.kp = uniform([law.kp for law in laws])
         self.kd = uniform([law.kd for law in laws])
         self.ki = uniform([law.ki for law in laws])
@@ -444,9 +447,18 @@ class BatchPid:
         self.limited = lims[0] is not None
         self.lim = uniform([x if x is not None else math.inf for x in lims])
         self.tt = uniform([law.tracking_time_s for law in laws])
+        self.alpha = uniform([law._alpha for law in laws])
+        self.j_ff = uniform([law.inertia_ff_kg_m2 for law in laws])
+        self.b_ff = uniform([law.viscous_ff for law in laws])
+        self.f_ff = uniform([law.coulomb_ff_nm for law in laws])
+        self.eps_ff = uniform([law.friction_velocity for law in laws])
+        self.has_ff = np.array([bool(law.inertia_ff_kg_m2 or law.viscous_ff or law.coulomb_ff_nm)
+                                for law in laws])
         z = np.zeros(self.k)
+        self.ym: list[Arr] = []
         self.y_prev: Arr = z.copy()
         self.r_prev: Arr = z.copy()
+        self.dfilt: Arr = z.copy()
         self.integral: Arr = z.copy()
         self.u: Arr = z.copy()
         self.started = False
@@ -455,28 +467,50 @@ class BatchPid:
     def keep(self, idx: Any) -> None:
         """Keep only the cases ``idx``."""
         self.k = len(idx)
-        for name in ("kp", "kd", "ki", "lim", "tt", "y_prev", "r_prev", "integral", "u"):
+        for name in ("kp", "kd", "ki", "lim", "tt", "alpha", "j_ff", "b_ff", "f_ff", "eps_ff",
+                     "has_ff", "y_prev", "r_prev", "dfilt", "integral", "u", "unsafe"):
             setattr(self, name, _take(getattr(self, name), idx))
-        self.unsafe = self.unsafe[idx]
+        self.ym = [_take(v, idx) for v in self.ym]
 
     def theta_final(self, pos: int) -> list[float]:
         """A PID has no estimates."""
         return []
 
-    def step(self, y: FloatArray, ym: Arr) -> list[Arr]:
+    def step(self, y: FloatArray, ym_ahead: Arr) -> list[Arr]:
         """One period: n equal torques."""
         t = self.t
+        d = self.d
+        if not self.started:
+            self.ym = [ym_ahead] * (max(d, 2) + 1)
+        else:
+            self.ym = [ym_ahead, *self.ym[:-1]]
+        ym = self.ym
+        r = ym[0] if self.ahead else ym[d]
         if not self.started:
             self.y_prev = y
-            self.r_prev = ym
-            self.started = True
-        e = ym - y
-        dy = (y - self.y_prev) / t
-        dr = (ym - self.r_prev) / t if self.vff else 0.0
+            self.r_prev = r
+        e = r - y
+        raw = ((r - self.r_prev) if self.vff else 0.0) - (y - self.y_prev)
+        raw = raw / t
+        alpha = self.alpha
+        self.dfilt = alpha * self.dfilt + (1.0 - alpha) * raw
         self.y_prev = y
-        self.r_prev = ym
+        self.r_prev = r
         ki = self.ki
-        u_unsat = self.kp * e + self.kd * (dr - dy) + ki * self.integral
+        u_unsat = self.kp * e + self.kd * self.dfilt + ki * self.integral
+        if self.has_ff.any():
+            y0, y1, y2 = ym[0], ym[1], ym[2]
+            v_ff = (y0 - y1) / t
+            a_ff = (y0 - 2.0 * y1 + y2) / (t * t)
+            eps = self.eps_ff
+            with np.errstate(all="ignore"):
+                s = v_ff / eps
+            ss = np.where(s > 1.0, 1.0, np.where(s < -1.0, -1.0, s))
+            sgn = np.where(v_ff > 0.0, 1.0, np.where(v_ff < 0.0, -1.0, 0.0))
+            ss = np.where(np.asarray(eps) <= 0.0, sgn, ss)
+            ff = self.j_ff * a_ff + self.b_ff * v_ff + self.f_ff * ss
+            u_unsat = np.where(self.has_ff, u_unsat + ff, u_unsat)
+        self.started = True
         u = u_unsat
         sat = np.zeros(np.shape(e), dtype=bool)
         if self.limited:
