@@ -42,7 +42,7 @@ from hil.batch_motor import BatchMotor
 from hil.config import RunConfig, parse_config
 from hil.factory import build_law, build_reference, effective_torque_limit, motor_params
 
-__all__ = ["CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
+__all__ = ["MIN_GROUP", "CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
 
 
 @dataclass
@@ -288,7 +288,7 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
         law = _cached(_law_key(cfg, flat), lambda: build_law(cfg))
     base: tuple[Any, ...] = (
         cfg.control.period_s, cfg.control.n, law.delay_periods, cfg.sim.wire,
-        cfg.plant.preset, cfg.plant.friction, cfg.plant.current_lag,
+        cfg.plant.preset,
     )
     if type(law) is PidPositionLaw:
         return (*base, "pid", law.velocity_feedforward, law.anti_windup,
@@ -392,8 +392,9 @@ class _Group:
         steps = [(c.disturbance.load_step_at_s, c.disturbance.load_inertia_factor) for c in cfgs]
         noise = [c.disturbance.output_noise_std / RAD_PER_COUNT for c in cfgs]
         self.plant = BatchMotor(
-            motor_params(c0), period_s=self.T, n=self.n, friction=c0.plant.friction,
-            current_lag=c0.plant.current_lag, load_steps=steps,
+            motor_params(c0), period_s=self.T, n=self.n,
+            friction=[c.plant.friction for c in cfgs],
+            current_lag=[c.plant.current_lag for c in cfgs], load_steps=steps,
             noise_counts_std=noise if self.wire else [0.0] * k,
             seeds=[c.sim.seed for c in cfgs],
         )
@@ -660,10 +661,17 @@ def _u_message(big: FloatArray, max_u: Any, t_s: float) -> Callable[[int], str]:
 
 
 # ------------------------------------------------------------------------------ public entry
-def simulate_batch(cfgs: Iterable[RunConfig]) -> list[CaseResult]:
+#: Below this many cases of one structure the scalar simulator is faster than the kernel
+#: (whose cost per period is ~200 numpy calls whatever K is).
+MIN_GROUP = 8
+
+
+def simulate_batch(cfgs: Iterable[RunConfig], *, min_group: int = MIN_GROUP) -> list[CaseResult]:
     """Simulate every configuration; batched where the kernel covers it, else scalar.
 
-    Returns one :class:`CaseResult` per configuration, in order.
+    Cases of one structure are batched when there are at least ``min_group`` of them (fewer
+    run on the scalar simulator, counted with that reason). Returns one :class:`CaseResult`
+    per configuration, in order.
     """
     cfg_list = list(cfgs)
     results: list[CaseResult | None] = [None] * len(cfg_list)
@@ -679,6 +687,10 @@ def simulate_batch(cfgs: Iterable[RunConfig]) -> list[CaseResult]:
             groups.setdefault(key, []).append((i, info))
     for members in groups.values():
         idx = [i for i, _ in members]
+        if len(idx) < min_group:
+            for i in idx:
+                results[i] = _run_scalar(cfg_list[i], f"group of {len(idx)} < {min_group} cases")
+            continue
         group = _Group([cfg_list[i] for i in idx], [info for _, info in members])
         done, rerun = group.run()
         for local, res in done.items():

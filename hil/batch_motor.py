@@ -28,8 +28,26 @@ _NOISE_BLOCK = 4096  # firmware_sim.motor draws encoder noise in blocks of this 
 _PLANTS: dict[tuple[MotorParams, float, int, bool, bool], MotorPlant] = {}
 
 
+def _uni(values: Sequence[float]) -> Any:
+    arr = np.asarray(values, dtype=float)
+    return float(arr[0]) if np.all(arr == arr[0]) else arr
+
+
+def _sel(mask: Any, a: Any, b: Any) -> Any:
+    """``a`` where ``mask`` (a Python bool or a per-case array), else ``b``."""
+    if mask is True:
+        return a
+    if mask is False:
+        return b
+    return np.where(mask, a, b)
+
+
+def _at(v: Any, idx: Any) -> Any:
+    return v[idx] if isinstance(v, np.ndarray) else v
+
+
 class BatchMotor:
-    """K motors of one preset and one structure (friction, lag, n, T), per-case load and noise.
+    """K motors of one preset, n and T; per case friction, lag, load steps, torque and noise.
 
     Parameters
     ----------
@@ -37,8 +55,8 @@ class BatchMotor:
         The preset.
     period_s, n : float, int
         Control period and sub-period inputs (as :class:`MotorPlant`).
-    friction, current_lag : bool
-        As :class:`MotorPlant` (shared by all cases).
+    friction, current_lag : sequences of bool
+        Per case, as :class:`MotorPlant`.
     load_steps : sequence of (time_s or None, factor)
         Per case: the load-inertia step (None: none).
     noise_counts_std, seeds : sequences
@@ -51,33 +69,38 @@ class BatchMotor:
         *,
         period_s: float,
         n: int,
-        friction: bool,
-        current_lag: bool,
+        friction: Sequence[bool],
+        current_lag: Sequence[bool],
         load_steps: Sequence[tuple[float | None, float]],
         noise_counts_std: Sequence[float],
         seeds: Sequence[int],
     ) -> None:
         k = len(load_steps)
-        key = (params, float(period_s), int(n), bool(friction), bool(current_lag))
-        ref = _PLANTS.get(key)
-        if ref is None:  # kept per process: its coefficient cache outlives one batch
-            ref = MotorPlant(
-                params, period_s=period_s, n=n, friction=friction, current_lag=current_lag
-            )
-            _PLANTS[key] = ref
-        self._ref = ref
         self.k = k
         self.n = n
-        self.sub_s = ref._sub_s
-        self.lag = ref._lag
-        self.friction = ref._friction
-        self.limit = ref._limit
-        self.coulomb = ref._coulomb
-        self.stiction = ref._stiction
-        self.counts_per_rad = ref._counts_per_rad
         self.inertia = params.inertia_kgm2
-        c1 = ref._coeffs(1.0)
-        self.c = [np.full(k, v) for v in c1]
+        refs = []
+        for fr, lg in zip(friction, current_lag, strict=True):
+            key = (params, float(period_s), int(n), bool(fr), bool(lg))
+            ref = _PLANTS.get(key)
+            if ref is None:  # kept per process: its coefficient cache outlives one batch
+                ref = MotorPlant(params, period_s=period_s, n=n, friction=fr, current_lag=lg)
+                _PLANTS[key] = ref
+            refs.append(ref)
+        self._refs = refs
+        r0 = refs[0]
+        self.sub_s = r0._sub_s
+        self.limit = r0._limit
+        self.counts_per_rad = r0._counts_per_rad
+        fr_arr = np.array([r._friction for r in refs])
+        lag_arr = np.array([r._lag for r in refs])
+        # per-case structure flags: a Python bool when the whole batch agrees (cheaper)
+        self.friction: Any = bool(fr_arr[0]) if np.all(fr_arr == fr_arr[0]) else fr_arr
+        self.lag: Any = bool(lag_arr[0]) if np.all(lag_arr == lag_arr[0]) else lag_arr
+        self.coulomb: Any = _uni([r._coulomb for r in refs])
+        self.stiction: Any = _uni([r._stiction for r in refs])
+        c1 = [r._coeffs(1.0) for r in refs]
+        self.c = [np.array([c[i] for c in c1]) for i in range(10)]
         self.inv_j = np.full(k, 1.0 / (params.inertia_kgm2 * 1.0))
         self.th = np.zeros(k)
         self.om = np.zeros(k)
@@ -111,6 +134,9 @@ class BatchMotor:
         self.c = [a[idx] for a in self.c]
         for name in ("inv_j", "th", "om", "tm", "load", "noise", "_noise_std"):
             setattr(self, name, getattr(self, name)[idx])
+        for name in ("friction", "lag", "coulomb", "stiction"):
+            setattr(self, name, _at(getattr(self, name), idx))
+        self._refs = [self._refs[int(i)] for i in idx]
         if self._has_noise:
             self._noise_block = self._noise_block[:, idx]
             self._rngs = [self._rngs[int(i)] for i in idx]
@@ -148,7 +174,7 @@ class BatchMotor:
     # ------------------------------------------------------------------ stepping
     def _apply_steps(self, events: list[tuple[int, float]]) -> None:
         for case, factor in events:
-            cf = self._ref._coeffs(factor)
+            cf = self._refs[case]._coeffs(factor)
             for a, v in zip(self.c, cf, strict=True):
                 a[case] = v
             self.inv_j[case] = 1.0 / (self.inertia * factor)
@@ -176,9 +202,10 @@ class BatchMotor:
                 nan_cases |= bad
                 u = np.where(bad, 0.0, u)
             load = self.load
-            if not self.friction:
-                f = load if self.any_load else 0.0
-                moving = None
+            fr = self.friction
+            moving = None
+            if fr is False:
+                f: Any = load if self.any_load else 0.0
             else:
                 pos = om > 0.0
                 if self.any_load:
@@ -186,18 +213,22 @@ class BatchMotor:
                 else:
                     f = np.where(pos, 0.0 - coulomb, 0.0 + coulomb)
                 rest = om == 0.0
-                moving = None
+                if fr is not True:
+                    rest &= fr
+                    f = np.where(fr, f, load)
                 if rest.any():
-                    drive = (tm if lag else u) + load
+                    drive = _sel(lag, tm, u) + load
                     up = rest & (drive > stiction)
                     down = rest & ~up & (drive < -stiction)
                     f = np.where(up, load - coulomb, np.where(down, load + coulomb, f))
                     moving = ~(rest & ~up & ~down)
             th1 = th + c0 * om + c1 * tm + c5 * u + c8 * f
             om1 = c2 * om + c3 * tm + c6 * u + c9 * f
-            tm1 = c4 * tm + c7 * u if lag else u
-            if self.friction:
+            tm1 = u if lag is False else _sel(lag, c4 * tm + c7 * u, u)
+            if fr is not False:
                 cand = om * om1 <= 0.0  # superset of the sign changes (see below)
+                if fr is not True:
+                    cand &= fr
                 if moving is not None:
                     cand &= moving
                 if cand.any():
@@ -206,14 +237,15 @@ class BatchMotor:
                     cross = ((o1 <= 0.0) & (0.0 < o)) | ((o1 >= 0.0) & (0.0 > o))
                     if cross.any():
                         idx, o, o1 = idx[cross], o[cross], o1[cross]
+                        cou, sti = _at(coulomb, idx), _at(stiction, idx)
                         t_cross = self.sub_s * o / (o - o1)
-                        drive_end = (tm1[idx] if lag else u[idx]) + load[idx]
-                        stick = (-stiction <= drive_end) & (drive_end <= stiction)
+                        drive_end = _sel(_at(lag, idx), tm1[idx], u[idx]) + load[idx]
+                        stick = (-sti <= drive_end) & (drive_end <= sti)
                         rest_s = self.sub_s - t_cross
                         sgn = np.where(o > 0.0, 1.0, -1.0)
                         ij = self.inv_j[idx]
-                        om_rev = o1 + sgn * 2.0 * coulomb * rest_s * ij
-                        th_rev = th1[idx] + sgn * coulomb * rest_s * rest_s * ij
+                        om_rev = o1 + sgn * 2.0 * cou * rest_s * ij
+                        th_rev = th1[idx] + sgn * cou * rest_s * rest_s * ij
                         om_rev = np.where(sgn * om_rev > 0.0, 0.0, om_rev)
                         th_stick = th[idx] + 0.5 * o * t_cross
                         th1[idx] = np.where(stick, th_stick, th_rev)

@@ -92,7 +92,7 @@ def _close(a: Any, b: Any) -> bool:
 def batched() -> dict[str, Any]:
     cfgs = [_cfg(name, over) for _, name, over in CASES]
     return {label: (cfg, res) for (label, _, _), cfg, res in
-            zip(CASES, cfgs, simulate_batch(cfgs), strict=True)}
+            zip(CASES, cfgs, simulate_batch(cfgs, min_group=1), strict=True)}
 
 
 @pytest.mark.parametrize("label", [c[0] for c in CASES])
@@ -136,7 +136,7 @@ def test_a_case_whose_scalar_run_raises_is_rerun_and_records_it() -> None:
     """θ(0) = 0 with the zero guard off divides by b̂_0 = 0: Python raises; numpy would not."""
     cfg = _cfg(MR, {**SHORT, "estimator.theta0": "zero", "control.on_unstable_zero": "flag"})
     good = _cfg(MR, SHORT)
-    res = simulate_batch([cfg, good])
+    res = simulate_batch([cfg, good], min_group=1)
     with pytest.raises(ZeroDivisionError) as err:
         simulate(cfg)
     assert res[0].summary is None and res[0].kernel == "scalar"
@@ -149,9 +149,16 @@ def test_unsupported_configurations_fall_back_to_the_scalar_simulator() -> None:
         tomllib.loads((EX / "mizuno_sec6_n2.toml").read_text()) | {"sim": {"duration_s": 3.0}},
         base_dir=EX,
     )
-    res = simulate_batch([lti])[0]
+    res = simulate_batch([lti], min_group=1)[0]
     assert res.kernel == "scalar" and "LTI" in res.fallback
     assert _close(res.summary, scalar_summary(lti)) or res.summary == scalar_summary(lti)
+
+
+def test_small_groups_run_on_the_scalar_simulator() -> None:
+    cfgs = [_cfg(MR, {**SHORT, "estimator.theta0_scale": 0.3 + 0.1 * i}) for i in range(3)]
+    res = simulate_batch(cfgs, min_group=4)
+    assert [r.kernel for r in res] == ["scalar"] * 3 and "group of 3" in res[0].fallback
+    assert [r.kernel for r in simulate_batch(cfgs, min_group=3)] == ["batched"] * 3
 
 
 def test_fields_the_kernel_does_not_know_must_sit_at_their_defaults() -> None:

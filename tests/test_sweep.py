@@ -132,7 +132,7 @@ def test_sweep_writes_one_row_per_case_and_resumes(tmp_path: Path,
     sweep = _write(tmp_path, SMALL)
     out = tmp_path / "out"
     assert main(["sweep", str(sweep), "--out", str(out), "--json", "--workers", "1",
-                 "--no-plot"]) == 0
+                 "--no-plot", "--min-group", "1"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["cases"] == 8 and doc["ran"] == 8 and doc["failures"] == 0
     assert doc["case_periods"] == 8 * 300 and doc["case_periods_per_s"] > 0
@@ -153,14 +153,14 @@ def test_sweep_writes_one_row_per_case_and_resumes(tmp_path: Path,
     stamps = {p.name: p.stat().st_mtime_ns for p in parts}
     parts[1].unlink()
     del stamps[parts[1].name]
-    summary = run_sweep(spec, out, workers=1, plot=False)
+    summary = run_sweep(spec, out, workers=1, plot=False, min_group=1)
     assert summary.ran == 3 and summary.skipped == 5 and summary.cases == 8
     for p in table.part_files():
         if p.name in stamps:
             assert p.stat().st_mtime_ns == stamps[p.name]
     assert list(read_rows(summary.table)) == rows
     # a finished sweep runs nothing
-    assert run_sweep(spec, out, workers=1, plot=False).ran == 0
+    assert run_sweep(spec, out, workers=1, plot=False, min_group=1).ran == 0
 
 
 def test_a_case_that_raises_is_a_row_not_the_end_of_the_sweep(tmp_path: Path) -> None:
@@ -179,7 +179,7 @@ samples = 12
 seed = 2
 """
     spec = load_sweep(_write(tmp_path, text))
-    summary = run_sweep(spec, tmp_path / "out", workers=1, plot=False)
+    summary = run_sweep(spec, tmp_path / "out", workers=1, plot=False, min_group=1)
     rows = list(read_rows(summary.table))
     bad = [r for r in rows if r["error"]]
     good = [r for r in rows if not r["error"]]
@@ -194,8 +194,8 @@ seed = 2
 
 def test_csv_output_holds_the_same_rows_as_parquet(tmp_path: Path) -> None:
     spec = load_sweep(_write(tmp_path, SMALL))
-    a = run_sweep(spec, tmp_path / "pq", workers=1, plot=False, fmt="parquet")
-    b = run_sweep(spec, tmp_path / "csv", workers=1, plot=False, fmt="csv")
+    a = run_sweep(spec, tmp_path / "pq", workers=1, plot=False, fmt="parquet", min_group=1)
+    b = run_sweep(spec, tmp_path / "csv", workers=1, plot=False, fmt="csv", min_group=1)
     assert a.table.endswith(".parquet") and b.table.endswith(".csv")
     assert list(read_rows(a.table)) == list(read_rows(b.table, ResultsTable(tmp_path / "csv",
                                                                             spec).cols))
@@ -203,16 +203,26 @@ def test_csv_output_holds_the_same_rows_as_parquet(tmp_path: Path) -> None:
 
 def test_an_out_dir_of_another_sweep_is_refused(tmp_path: Path) -> None:
     spec = load_sweep(_write(tmp_path, SMALL))
-    run_sweep(spec, tmp_path / "out", workers=1, plot=False)
+    run_sweep(spec, tmp_path / "out", workers=1, plot=False, min_group=1)
     other = load_sweep(_write(tmp_path, SMALL.replace("values = [1.0, 2.5]", "values = [1.0]"),
                               "o.toml"))
     with pytest.raises(SweepError, match="another sweep"):
-        run_sweep(other, tmp_path / "out", workers=1, plot=False)
+        run_sweep(other, tmp_path / "out", workers=1, plot=False, min_group=1)
 
 
 def test_the_plot_is_drawn(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     spec = load_sweep(_write(tmp_path, SMALL))
-    summary = run_sweep(spec, tmp_path / "out", workers=1)
+    summary = run_sweep(spec, tmp_path / "out", workers=1, min_group=1)
     assert summary.plot.endswith("plot.png")
     assert Path(summary.plot).stat().st_size > 5000
+
+
+@pytest.mark.parametrize("path", sorted((EX / "sweeps").glob("*.toml")), ids=lambda p: p.name)
+def test_the_example_sweeps_are_valid(path: Path) -> None:
+    spec = load_sweep(path)
+    assert spec.num_cases >= 40
+    for case in (0, spec.num_cases - 1):
+        params, cfg = spec.config(case)
+        assert set(params) == {a.name for a in spec.axes}
+        assert cfg.num_periods > 0

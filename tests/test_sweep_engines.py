@@ -46,9 +46,10 @@ def test_local_pool_and_dask_localcluster_tables_are_equal(tmp_path: Path) -> No
                      '\n[base.control]\ndelay_periods = 2\n')
     spec = load_sweep(sweep)
     assert spec.num_cases == 12
-    local = run_sweep(spec, tmp_path / "local", engine="local", workers=2, plot=False)
+    local = run_sweep(spec, tmp_path / "local", engine="local", workers=2, plot=False,
+                      min_group=1)
     dask = run_sweep(spec, tmp_path / "dask", engine="dask", workers=2, plot=False,
-                     dask_processes=False)
+                     dask_processes=False, min_group=1)
     a = list(read_rows(local.table))
     b = list(read_rows(dask.table))
     assert [r["case"] for r in a] == list(range(12))

@@ -38,6 +38,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="do not draw plot.png")
+    p.add_argument("--min-group", metavar="K", type=int,
+                   help="smallest number of cases of one structure run batched (default 8; "
+                        "fewer run on the scalar simulator, which is then faster)")
     p.set_defaults(func=run)
 
 
@@ -53,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     summary = run_sweep(
         spec, out, engine=args.engine, workers=args.workers, scheduler=args.scheduler,
         progress=not args.no_progress and sys.stderr.isatty(), plot=not args.no_plot,
+        min_group=args.min_group,
     )
     doc = summary.as_dict()
     if args.json:

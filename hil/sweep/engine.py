@@ -84,12 +84,13 @@ class SweepSummary:
         }
 
 
-def run_batch(spec: SweepSpec, case_ids: list[int]) -> BatchOutput:
+def run_batch(spec: SweepSpec, case_ids: list[int], min_group: int | None = None) -> BatchOutput:
     """Simulate the cases ``case_ids`` of ``spec``; a case that raises becomes its error row.
 
     This is the task every engine runs (in a worker process or on a Dask worker).
+    ``min_group``: see :func:`hil.batch.simulate_batch` (default :data:`hil.batch.MIN_GROUP`).
     """
-    from hil.batch import simulate_batch
+    from hil.batch import MIN_GROUP, simulate_batch
 
     t0 = time.process_time()
     rows: dict[int, dict[str, Any]] = {}
@@ -104,7 +105,8 @@ def run_batch(spec: SweepSpec, case_ids: list[int]) -> BatchOutput:
             continue
         todo.append((case, params, cfg))
     periods = 0
-    results = simulate_batch([cfg for _, _, cfg in todo]) if todo else []
+    mg = MIN_GROUP if min_group is None else min_group
+    results = simulate_batch([cfg for _, _, cfg in todo], min_group=mg) if todo else []
     for (case, params, _), res in zip(todo, results, strict=True):
         rows[case] = make_row(case, params, spec.axes, res.summary, res.kernel, res.error)
         if res.summary is not None:
@@ -113,10 +115,10 @@ def run_batch(spec: SweepSpec, case_ids: list[int]) -> BatchOutput:
 
 
 def _run_local(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
-               sink: Callable[[BatchOutput], None]) -> None:
+               sink: Callable[[BatchOutput], None], min_group: int | None) -> None:
     if workers <= 1:
         for ids in batches:
-            sink(run_batch(spec, ids))
+            sink(run_batch(spec, ids, min_group))
         return
     import multiprocessing as mp
 
@@ -124,7 +126,7 @@ def _run_local(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         pending: set[Future[BatchOutput]] = set()
         for ids in batches:
-            pending.add(pool.submit(run_batch, spec, ids))
+            pending.add(pool.submit(run_batch, spec, ids, min_group))
             while len(pending) >= 2 * workers:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
@@ -137,7 +139,7 @@ def _run_local(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
 
 def _run_dask(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
               scheduler: str | None, sink: Callable[[BatchOutput], None],
-              processes: bool) -> None:
+              processes: bool, min_group: int | None) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError as err:
@@ -166,7 +168,7 @@ def _run_dask(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
         inflight = 0
         it = iter(batches)
         for ids in it:
-            ac.add(client.submit(run_batch, spec_f, ids, pure=False))
+            ac.add(client.submit(run_batch, spec_f, ids, min_group, pure=False))
             inflight += 1
             if inflight >= 2 * nworkers:
                 break
@@ -175,7 +177,7 @@ def _run_dask(spec: SweepSpec, batches: Iterator[list[int]], workers: int,
             fut.release()
             nxt = next(it, None)
             if nxt is not None:
-                ac.add(client.submit(run_batch, spec_f, nxt, pure=False))
+                ac.add(client.submit(run_batch, spec_f, nxt, min_group, pure=False))
     finally:
         client.close()
         if cluster is not None:
@@ -213,6 +215,7 @@ def run_sweep(
     dask_processes: bool = True,
     fmt: str | None = None,
     plot: bool = True,
+    min_group: int | None = None,
 ) -> SweepSummary:
     """Run (or resume) ``spec``, writing the table under ``out_dir``; returns the summary."""
     if engine not in ("local", "dask"):
@@ -236,9 +239,9 @@ def run_sweep(
     try:
         batches = spec.batches(done)
         if engine == "local":
-            _run_local(spec, batches, nworkers, sink)
+            _run_local(spec, batches, nworkers, sink, min_group)
         else:
-            _run_dask(spec, batches, nworkers, scheduler, sink, dask_processes)
+            _run_dask(spec, batches, nworkers, scheduler, sink, dask_processes, min_group)
     finally:
         bar.close()
     wall = time.perf_counter() - t0

@@ -3,7 +3,7 @@
 A sweep file (TOML)::
 
     [sweep]
-    base = "../dd_motor_mracs.toml"   # optional: a run configuration, relative to this file
+    base = "examples/dd_motor_mracs.toml"  # optional: a run config, relative to this file
     batch_size = 256                  # optional: cases per batch (the unit of work and output)
 
     [base.estimator]                  # optional: overrides merged over the base file
@@ -24,9 +24,9 @@ A sweep file (TOML)::
     [[axis]]                          # variants: each a set of overrides (and its own base)
     name = "controller"
     [axis.variants.adaptive]
-    base = "../dd_motor_robust_adaptive.toml"
+    base = "examples/dd_motor_robust_adaptive.toml"
     [axis.variants.pid]
-    base = "../dd_motor_robust_pid.toml"
+    base = "examples/dd_motor_robust_pid.toml"
     "control.pid.bandwidth_hz" = 10.0
 
 Cases. Grid and variant axes are dimensions of a product; all random axes together are *one*

@@ -1,11 +1,11 @@
 """The results table of a sweep: one row per case, written batch by batch.
 
-Layout under ``--out DIR``::
+Layout under ``--out DIR`` (``out/NAME`` by default)::
 
-    DIR/sweep.json              what sweep this is (its digest, checked on resume)
-    DIR/parts/cases-F-L.parquet one file per finished batch (F, L: first and last case)
-    DIR/results.parquet         all parts merged, in case order within each part
-    DIR/plot.png                the sweep's plot
+    out/NAME/sweep.json         what sweep this is (its digest, checked on resume)
+    out/NAME/parts/cases-F-L.parquet one file per finished batch (F, L: first and last case)
+    out/NAME/results.parquet    all parts merged, in case order within each part
+    out/NAME/plot.png           the sweep's plot
 
 Parquet through pyarrow; where pyarrow is absent, the same files as ``.csv``. A part is
 written to a temporary name and renamed, so a crash never leaves half a part: on restart the

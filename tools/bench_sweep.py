@@ -1,0 +1,151 @@
+"""Sweep speed: the batched kernel against the scalar simulator, engines, Dask overhead.
+
+All in one run (figures from one run compare; the machine may be shared):
+
+1. **Scalar vs batched**, the DD-motor case adapting every period: ``dd_motor_mracs.toml``
+   (DMB1045 with friction and current lag, MRACS n = 2, d = 1) with ``estimator.dead_zone = 0``,
+   ``--seconds`` of simulated time per case. Scalar: :func:`hil.sim.simulate` per case, end to
+   end (law and reference built, as the sweep's scalar fallback runs a case), median of
+   ``--repeats``. Batched: :func:`hil.batch.simulate_batch` on K cases (θ(0) scaled by a
+   different factor in [0.3, 2] per case: a Monte Carlo over initial estimates), end to end
+   (per-case setup included), for K = 100, 1,000, 10,000. Case-periods per second and their
+   ratio to the scalar figure (target: >= 50x with K >= 1,000).
+2. **Local engine over 1 and 2 workers**: the same case as a sweep of ``--engine-cases`` cases
+   in batches of 1,000 through :func:`hil.sweep.run_sweep` (configs built, table written).
+3. **Dask LocalCluster overhead per batch**: a sweep of ``--dask-batches`` one-case batches of
+   0.05 s on the local engine (2 workers) and on a LocalCluster of 2 worker processes on
+   127.0.0.1: (wall Dask - cluster start-up - wall local) / batches, and the start-up.
+
+Usage: .venv/bin/python tools/bench_sweep.py [--seconds 5] [--repeats 3] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import statistics
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "dd_motor_mracs.toml"
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} ({os.cpu_count()} CPUs)"
+
+
+def _cfgs(k: int, seconds: float) -> list[Any]:
+    from hil.config import parse_config
+    from hil.sweep.spec import set_dotted
+
+    base = tomllib.loads(EXAMPLE.read_text())
+    set_dotted(base, "estimator.dead_zone", 0.0)
+    set_dotted(base, "sim.duration_s", seconds)
+    set_dotted(base, "sim.metric_start_s", min(1.0, seconds / 2))
+    out = []
+    for i in range(k):
+        data = copy.deepcopy(base)
+        set_dotted(data, "estimator.theta0_scale", 0.3 + 1.7 * (i + 0.5) / k)
+        out.append(parse_config(data, source=f"bench case {i}", base_dir=EXAMPLE.parent))
+    return out
+
+
+def _sweep_file(tmp: Path, cases: int, seconds: float, batch: int) -> Path:
+    p = tmp / f"bench_{cases}_{batch}.toml"
+    p.write_text(
+        f'[sweep]\nbase = "{EXAMPLE}"\nbatch_size = {batch}\n'
+        f"[base.estimator]\ndead_zone = 0.0\n"
+        f"[base.sim]\nduration_s = {seconds}\nmetric_start_s = {min(1.0, seconds / 2)}\n"
+        f'[[axis]]\nname = "estimator.theta0_scale"\ndistribution = "uniform"\n'
+        f"low = 0.3\nhigh = 2.0\nsamples = {cases}\nseed = 1\n"
+    )
+    return p
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per case")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--engine-cases", type=int, default=4000)
+    ap.add_argument("--dask-batches", type=int, default=40)
+    ap.add_argument("--quick", action="store_true", help="K up to 1,000 only, fewer repeats")
+    args = ap.parse_args()
+    from hil.batch import simulate_batch
+    from hil.sim import simulate
+
+    print(f"hil sweep speed, DD motor MRACS adapting every period (dead_zone = 0), "
+          f"{args.seconds:g} s simulated per case")
+    print(_load())
+    # ---- 1. scalar vs batched
+    one = _cfgs(1, args.seconds)[0]
+    periods = one.num_periods
+    scalar, loop = [], []
+    for _ in range(max(args.repeats, 3)):
+        t0 = time.perf_counter()
+        res = simulate(one, record_estimates=False)
+        scalar.append(periods / (time.perf_counter() - t0))
+        loop.append(periods / res.wall_time_s)
+    s_med = statistics.median(scalar)
+    print(f"scalar hil sim, end to end: median {s_med:,.0f} case-periods/s "
+          f"(loop alone {statistics.median(loop):,.0f}/s; {periods} periods per case)")
+    ks = (100, 1000) if args.quick else (100, 1000, 10000)
+    for k in ks:
+        cfgs = _cfgs(k, args.seconds)
+        reps = 1 if k >= 10000 else max(1, args.repeats if not args.quick else 1)
+        rates = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            out = simulate_batch(cfgs)
+            wall = time.perf_counter() - t0
+            assert all(r.kernel == "batched" for r in out), {r.fallback for r in out}
+            rates.append(k * periods / wall)
+        b_med = statistics.median(rates)
+        print(f"batched K = {k:6,d}: median {b_med:12,.0f} case-periods/s over {reps} run(s), "
+              f"{b_med / s_med:6.1f}x the scalar simulator")
+    # ---- 2. local engine scaling
+    from hil.sweep import load_sweep, run_sweep
+
+    with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmpdir:
+        tmp = Path(tmpdir)
+        n = args.engine_cases if not args.quick else 1000
+        secs = min(args.seconds, 2.0)
+        spec = load_sweep(_sweep_file(tmp, n, secs, 1000 if not args.quick else 250))
+        walls = {}
+        for workers in (1, 2):
+            s = run_sweep(spec, tmp / f"local{workers}", workers=workers, plot=False)
+            walls[workers] = s.wall_s
+            print(f"local engine, {workers} worker(s): {n} cases in {s.wall_s:6.2f} s, "
+                  f"{s.case_periods_per_s:12,.0f} case-periods/s")
+        print(f"local engine speed-up 1 -> 2 workers: {walls[1] / walls[2]:.2f}x")
+        # ---- 3. Dask overhead per batch
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            print("dask: not installed (pip install 'hil[dask]'), overhead not measured")
+        else:
+            nb = args.dask_batches
+            tiny = load_sweep(_sweep_file(tmp, nb, 0.05, 1))
+            local = run_sweep(tiny, tmp / "tiny_local", workers=2, plot=False)
+            t0 = time.perf_counter()
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+            Client(cluster).close()
+            start = time.perf_counter() - t0
+            cluster.close()
+            dask = run_sweep(tiny, tmp / "tiny_dask", engine="dask", workers=2, plot=False)
+            per = (dask.wall_s - start - local.wall_s) / nb
+            print(f"dask LocalCluster (2 processes, 127.0.0.1): {nb} one-case batches in "
+                  f"{dask.wall_s:.2f} s (cluster start-up {start:.2f} s of it) vs local "
+                  f"{local.wall_s:.2f} s: overhead {per * 1e3:.1f} ms per batch")
+    print(_load())
+    print("target (issue 12): batched >= 50x the scalar case-periods/s with K >= 1,000")
+
+
+if __name__ == "__main__":
+    main()
