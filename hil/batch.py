@@ -85,7 +85,8 @@ _KNOWN = {
         "load_inertia_factor", "load_step_at_s", "output_noise_std", "torque_nm", "torque_at_s",
     },
     "sim": {
-        "duration_s", "metric_start_s", "metric_end_s", "wire", "max_abs_y", "max_abs_u", "seed",
+        "duration_s", "metric_start_s", "metric_end_s", "wire", "quantize_encoder", "max_abs_y",
+        "max_abs_u", "seed",
     },
     "bus": None,
     "drive": None,
@@ -93,14 +94,15 @@ _KNOWN = {
     "telemetry": None,
 }
 _CONTROL_KNOWN = {
-    "period_s", "n", "delay_periods", "law", "a_star", "b_star", "omega", "relative_degree",
-    "input_difference", "poles", "model_order", "torque_limit_nm", "on_unstable_zero",
+    "period_s", "n", "delay_periods", "law", "torque_limit_nm",
+    "mracs.on_unstable_zero", "mracs.a_star", "mracs.b_star", "mracs.omega",
+    "mracs.input_difference", "mracs.relative_degree", "mracs.model_order",
     "pid.bandwidth_hz", "pid.zeta", "pid.ki_ratio", "pid.inertia_kg_m2",
     "pid.velocity_feedforward", "pid.anti_windup",
 }
 _ESTIMATOR_KNOWN = {
-    "lambda1", "lambda2", "p0", "dead_zone", "theta0", "theta0_scale", "trace_min",
-    "trace_max", "adaptive",
+    "adaptive", "p0", "lambda1", "lambda2", "dead_zone", "trace_min", "trace_max",
+    "band_policy", "on_nonfinite", "theta0", "theta0_scale",
 }
 
 
@@ -152,9 +154,16 @@ _DEFAULTS: dict[str, dict[str, Any]] = {}
 def _defaults(law: str) -> dict[str, Any]:
     d = _DEFAULTS.get(law)
     if d is None:
-        base = {"plant": {"preset": "DMB1045"}, "control": {"period_s": 0.002, "law": law}}
-        d = flat_config(parse_config(base))
-        _DEFAULTS[law] = d
+        d = {}
+        for n in (2, 1):  # the MRACS on the motor needs n >= 2; AMF and naive MRAC n = 1
+            base = {"plant": {"preset": "DMB1045"},
+                    "control": {"period_s": 0.002, "law": law, "n": n}}
+            try:
+                d = flat_config(parse_config(base))
+                break
+            except Exception:
+                continue
+        _DEFAULTS[law] = d  # empty: every field the kernel does not know counts as set
     return d
 
 
@@ -217,37 +226,31 @@ def _replace(obj: Any, **kw: Any) -> Any:
 def _mracs_case(cfg: RunConfig, proto: Any) -> MracsCase:
     """Per-case θ(0), P(0) and RLS options, as hil.factory and NDelayMracs/Rls derive them.
 
-    ``proto`` is the law of the case's structure built with ``theta0 = "true"`` (its θ(0) is
-    the nominal θ). Raises ValueError where the scalar build would raise (the scalar run then
-    records it).
+    ``proto`` is the law of the case's structure built with ``theta0 = "ls_fit"`` (or
+    ``"dc_matched"``): its θ(0) is the fitted θ that :func:`hil.factory.initial_theta` starts
+    from. Raises ValueError where the scalar build would raise (the scalar run records it).
     """
+    from hil.factory import initial_theta
+
     est = cfg.estimator
-    true = [float(x) for x in proto._theta0]
-    nd = proto.nd
-    if isinstance(est.theta0, tuple | list):
-        if len(est.theta0) != len(true):
-            raise ValueError("estimator.theta0: wrong length")
-        th = [float(x) for x in est.theta0]
-    elif est.theta0 == "true":
-        th = list(true)
-    elif est.theta0 == "zero":
-        th = [0.0] * len(true)
-    elif est.theta0 == "scaled":
-        th = true[:nd] + [est.theta0_scale * t for t in true[nd:]]
-    else:
-        raise ValueError(f"estimator.theta0 = {est.theta0!r}")
+    th = [float(x) for x in initial_theta(cfg, [float(x) for x in proto._theta0], proto.nd)]
     if not all(math.isfinite(x) for x in th):
         raise ValueError("theta0: must be finite")
     size = len(th)
-    p0 = float(est.p0)
-    mat = [[p0 * 1.0 if r == c else p0 * 0.0 for c in range(size)] for r in range(size)]
+    if isinstance(est.p0, tuple | list):
+        if len(est.p0) != size:
+            raise ValueError("p0: wrong length")
+        diag = [float(x) for x in est.p0]
+        mat = [[diag[r] if r == c else 0.0 for c in range(size)] for r in range(size)]
+    else:
+        p0 = float(est.p0)
+        mat = [[p0 * 1.0 if r == c else p0 * 0.0 for c in range(size)] for r in range(size)]
     trace0 = sum(mat[k][k] for k in range(size))
-    tmin = est.trace_min if est.trace_min is not None else 0.0
-    tmax = est.trace_max if est.trace_max is not None else math.inf
+    tmin, tmax = float(est.trace_min), float(est.trace_max)
     if not tmin <= trace0 <= tmax:
         raise ValueError("p0: trace outside the band")
     return MracsCase(th, mat, trace0, float(est.lambda1), float(est.lambda2),
-                     float(est.dead_zone), float(tmin), float(tmax))
+                     float(est.dead_zone), tmin, tmax)
 
 
 def _mracs_case_from_law(law: Any) -> MracsCase:
@@ -275,10 +278,11 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
         return None, "fields the batched kernel does not know: " + ", ".join(odd), None
     case: Any = None
     law: Any = None
-    if cfg.control.law == "mracs" and isinstance(cfg.estimator.p0, float | int):
-        key = _law_key(cfg, flat, tuple(f"estimator.{f}" for f in _CASE_EST))
+    if cfg.control.law == "mracs":
+        fit = "dc_matched" if cfg.estimator.theta0 == "dc_matched" else "ls_fit"
+        key = fit + _law_key(cfg, flat, tuple(f"estimator.{f}" for f in _CASE_EST))
         try:
-            proto_cfg = _replace(cfg, estimator=_replace(cfg.estimator, theta0="true"))
+            proto_cfg = _replace(cfg, estimator=_replace(cfg.estimator, theta0=fit))
             law = _cached("proto " + key, lambda: build_law(proto_cfg))
         except Exception:
             law = None
@@ -288,7 +292,7 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
         law = _cached(_law_key(cfg, flat), lambda: build_law(cfg))
     base: tuple[Any, ...] = (
         cfg.control.period_s, cfg.control.n, law.delay_periods, cfg.sim.wire,
-        cfg.plant.preset,
+        cfg.sim.wire or getattr(cfg.sim, "quantize_encoder", False), cfg.plant.preset,
     )
     if type(law) is PidPositionLaw:
         return (*base, "pid", law.velocity_feedforward, law.anti_windup,
@@ -343,6 +347,8 @@ class _Group:
         self.T = c0.control.period_s
         self.n = c0.control.n
         self.wire = c0.sim.wire
+        # y through the drive's encoder (whole counts): over the wire, or sim.quantize_encoder
+        self.counts = self.wire or bool(getattr(c0.sim, "quantize_encoder", False))
         self.d = laws[0].delay_periods
         d = self.d
         self.num = np.array([c.num_periods for c in cfgs])
@@ -395,7 +401,7 @@ class _Group:
             motor_params(c0), period_s=self.T, n=self.n,
             friction=[c.plant.friction for c in cfgs],
             current_lag=[c.plant.current_lag for c in cfgs], load_steps=steps,
-            noise_counts_std=noise if self.wire else [0.0] * k,
+            noise_counts_std=noise if self.counts else [0.0] * k,
             seeds=[c.sim.seed for c in cfgs],
         )
         self.torque_events: dict[int, list[tuple[int, float]]] = {}
@@ -405,7 +411,7 @@ class _Group:
                 ti = math.ceil(dist.torque_at_s / self.T - 1e-9)
                 self.torque_events.setdefault(ti, []).append((case, dist.torque_nm))
         self.sim_noise: FloatArray | None = None
-        if not self.wire and any(c.disturbance.output_noise_std > 0 for c in cfgs):
+        if not self.counts and any(c.disturbance.output_noise_std > 0 for c in cfgs):
             nz = np.zeros((k, int(self.num.max())))
             for case, c in enumerate(cfgs):
                 std = c.disturbance.output_noise_std
@@ -501,7 +507,7 @@ class _Group:
                     if self.k == 0:
                         break
                 plant = self.plant
-                if self.wire:
+                if self.counts:
                     y = plant.encoder_counts() * RAD_PER_COUNT
                 else:
                     y = plant.th

@@ -65,6 +65,13 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("mracs wrong start, lambda1", MR, {**SHORT, "estimator.theta0_scale": 0.1,
                                         "estimator.lambda1": 0.98, "estimator.trace_max": 10.0}),
     ("mracs short run", MR, {"sim.duration_s": 0.7, "sim.metric_start_s": 0.1}),
+    ("mracs encoder in the direct model + noise", MR, {
+        **SHORT, "sim.quantize_encoder": True, "disturbance.output_noise_std": 2e-5}),
+    ("mracs diagonal P(0), dc-matched fit", MR, {
+        **SHORT, "estimator.p0": [1.0, 1.0, 0.05, 0.05], "estimator.theta0": "dc_matched"}),
+    ("mracs band reset, explicit theta0", MR, {
+        **SHORT, "estimator.trace_min": 0.3, "estimator.band_policy": "reset",
+        "estimator.theta0": [-2.0, 1.0, 20.0, 20.0]}),
     ("fixed mracs, wire", FIX, ROB_SHORT),
     ("fixed mracs direct", MR, {**SHORT, "estimator.adaptive": False}),
     ("pid wire", PID, ROB_SHORT),
@@ -130,11 +137,12 @@ def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
     assert 0 < dz.dead_zone_hits < dz.updates
     assert rls_counts("mracs wide dead zone").dead_zone_hits > 0.5 * dz.updates
     assert rls_counts("mracs forgetting + band, wire").band_events > 0
+    assert rls_counts("mracs band reset, explicit theta0").band_events > 0
 
 
 def test_a_case_whose_scalar_run_raises_is_rerun_and_records_it() -> None:
     """θ(0) = 0 with the zero guard off divides by b̂_0 = 0: Python raises; numpy would not."""
-    cfg = _cfg(MR, {**SHORT, "estimator.theta0": "zero", "control.on_unstable_zero": "flag"})
+    cfg = _cfg(MR, {**SHORT, "estimator.theta0": "zero", "control.mracs.on_unstable_zero": "flag"})
     good = _cfg(MR, SHORT)
     res = simulate_batch([cfg, good], min_group=1)
     with pytest.raises(ZeroDivisionError) as err:

@@ -9,7 +9,8 @@ All in one run (figures from one run compare; the machine may be shared):
    ``--repeats``. Batched: :func:`hil.batch.simulate_batch` on K cases (θ(0) scaled by a
    different factor in [0.3, 2] per case: a Monte Carlo over initial estimates), end to end
    (per-case setup included), for K = 100, 1,000, 10,000. Case-periods per second and their
-   ratio to the scalar figure (target: >= 50x with K >= 1,000).
+   ratio to the scalar figure (target: >= 50x with K >= 1,000). BLAS runs on one thread for
+   both (as in the sweep's workers: a threaded BLAS only slows the small design matrices).
 2. **Local engine over 1 and 2 workers**: the same case as a sweep of ``--engine-cases`` cases
    in batches of 1,000 through :func:`hil.sweep.run_sweep` (configs built, table written).
 3. **Dask LocalCluster overhead per batch**: a sweep of ``--dask-batches`` one-case batches of
@@ -76,8 +77,13 @@ def main() -> None:
     ap.add_argument("--dask-batches", type=int, default=40)
     ap.add_argument("--quick", action="store_true", help="K up to 1,000 only, fewer repeats")
     args = ap.parse_args()
+    from threadpoolctl import threadpool_limits
+
     from hil.batch import simulate_batch
     from hil.sim import simulate
+
+    # as in the sweep's workers, for the scalar and the batched runs alike (docs/sweeps.md)
+    threadpool_limits(limits=1, user_api="blas")
 
     print(f"hil sweep speed, DD motor MRACS adapting every period (dead_zone = 0), "
           f"{args.seconds:g} s simulated per case")

@@ -84,6 +84,23 @@ class SweepSummary:
         }
 
 
+_BLAS_PINNED = False
+
+
+def _pin_blas() -> None:
+    """One BLAS thread per worker process (the workers are the parallelism; a threaded BLAS
+    on the small matrices of a design only contends for the cores)."""
+    global _BLAS_PINNED
+    if _BLAS_PINNED:
+        return
+    _BLAS_PINNED = True
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(limits=1, user_api="blas")
+
+
 def run_batch(spec: SweepSpec, case_ids: list[int], min_group: int | None = None) -> BatchOutput:
     """Simulate the cases ``case_ids`` of ``spec``; a case that raises becomes its error row.
 
@@ -92,6 +109,7 @@ def run_batch(spec: SweepSpec, case_ids: list[int], min_group: int | None = None
     """
     from hil.batch import MIN_GROUP, simulate_batch
 
+    _pin_blas()
     t0 = time.process_time()
     rows: dict[int, dict[str, Any]] = {}
     todo: list[tuple[int, dict[str, Any], Any]] = []
