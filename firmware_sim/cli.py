@@ -203,6 +203,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="realtime: if the emulator itself stalls longer than this, s, "
                             "shift its schedule instead of bursting overdue periods "
                             "(default: strict)")
+    drive.add_argument("--rt-priority", type=int, default=20, metavar="PRIO",
+                       help="realtime: run the drive's loop thread under SCHED_FIFO at this "
+                            "priority when the system allows it, as a drive's firmware runs "
+                            "its control loop first (0: normal scheduling; default 20)")
     drive.add_argument("--no-gc-freeze", action="store_true",
                        help="keep Python's cyclic garbage collector running during the run")
 
@@ -415,6 +419,7 @@ def run(args: argparse.Namespace) -> int:
         bus, firmware, pace=args.pace, guard_s=args.guard_s,
         lockstep_timeout_s=args.lockstep_timeout_s, idle_period_s=args.idle_period_s,
         slip_after_s=args.slip_after_s,
+        realtime_priority=args.rt_priority or None,
     )
     stop = threading.Event()
 

@@ -79,6 +79,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import itertools
+import os
 import queue
 import threading
 import time
@@ -138,7 +139,10 @@ class EmulatorCounters:
     extended_windows: int = 0
     """Real time: periods whose window stayed open longer because the Feedback left late."""
     max_feedback_lateness_s: float = 0.0
-    """Real time: worst send time of a Feedback after its nominal boundary, s."""
+    """Real time: worst send time of a Feedback after its boundary was due (the nominal
+    instant, or later when the window stayed open for the host), s: the emulator's own."""
+    realtime_priority: int = 0
+    """Real time: the SCHED_FIFO priority the pacing thread got (0: normal scheduling)."""
 
     def as_dict(self) -> dict[str, float]:
         """All counters by name."""
@@ -180,6 +184,11 @@ class Emulator:
         late (default T/2).
     max_frames_per_wakeup : int
         Frames read per wake-up before the clock and the deadlines are checked again.
+    realtime_priority : int or None
+        Real time: run the pacing thread under ``SCHED_FIFO`` at this priority (1..99) when
+        the system permits it (else normal scheduling; ``counters.realtime_priority`` says
+        which), so the drive's periodic work comes before other processes, as a drive
+        firmware's control loop does. The thread spins at most ``spin_s`` per period.
     acceptance_filter : bool
         Set the bus to accept only this node's identifiers, on a bus that filters before
         decoding (one that implements ``_apply_filters``); on others the same check happens
@@ -203,6 +212,7 @@ class Emulator:
         max_extension_s: float | None = None,
         max_frames_per_wakeup: int = 32,
         acceptance_filter: bool = True,
+        realtime_priority: int | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if pace not in ("lockstep", "realtime"):
@@ -223,11 +233,15 @@ class Emulator:
         self.stall_s = float(stall_s)
         self.max_extension_s = max_extension_s
         self.max_frames_per_wakeup = int(max_frames_per_wakeup)
+        if realtime_priority is not None and not 1 <= realtime_priority <= 99:
+            raise ParameterError(f"realtime_priority must be 1..99, got {realtime_priority}")
+        self.realtime_priority = realtime_priority
         self.clock = clock
         self.counters = EmulatorCounters()
         self._node = firmware.node_id
         self._realtime = False
         self._fb_sent_wall: float | None = None  # when the last Feedback left (real time)
+        self._fb_due_wall = 0.0  # when its boundary was due (nominal, or after the host's wait)
         # Pushed down only to a bus that filters before decoding (a CAN controller, the pty and
         # socketcand transports): python-can's software filter would only hide the count.
         if acceptance_filter and type(bus)._apply_filters is not can.BusABC._apply_filters:
@@ -473,10 +487,27 @@ class Emulator:
 
     def _run_realtime(self, duration_s: float | None, stop: threading.Event) -> None:
         self._realtime = True
+        restore = self._raise_priority()
         try:
             self._realtime_loop(duration_s, stop)
         finally:
             self._realtime = False
+            if restore is not None:
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, restore[0], os.sched_param(restore[1]))
+
+    def _raise_priority(self) -> tuple[int, int] | None:
+        """SCHED_FIFO for this thread (pid 0 is the calling thread); the old policy, or None."""
+        prio = self.realtime_priority
+        if prio is None or not hasattr(os, "sched_setscheduler"):
+            return None
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError):
+            return None  # not permitted: normal scheduling
+        self.counters.realtime_priority = prio
+        return old
 
     def _realtime_loop(self, duration_s: float | None, stop: threading.Event) -> None:
         fw, bus, clock = self.firmware, self.bus, self.clock
@@ -493,20 +524,23 @@ class Emulator:
             deadline_sim = nb_sim - guard
             window_closed = False
             extended = budget_cut = False
+            settled_at: float | None = None  # when the boundary could go (setpoint in, or closed)
+            last_at: float | None = None  # read time of the last frames taken
             while True:
                 nb_wall = wall0 + (nb_sim - sim0)
                 nominal_close = nb_wall - guard
-                # The host's budget runs from when the Feedback it answers really left.
                 close_wall = nominal_close
-                sent = self._fb_sent_wall
-                if sent is not None and sent - (nb_wall - period) > tol and fw.setpoint_expected:
-                    # The Feedback left late (a stall, beyond ordinary jitter, which the guard
-                    # covers): the host's budget runs from when it really left.
+                sent, due = self._fb_sent_wall, self._fb_due_wall
+                if sent is not None and fw.setpoint_expected:
+                    # The host's budget runs from when the Feedback it answers really left.
                     budget_end = sent + (period - guard)
-                    if budget_end > nominal_close:
+                    if sent - due > tol and budget_end > nominal_close:
+                        # It left late by the emulator's own doing (a stall beyond the jitter
+                        # the guard covers; not a wait for the host): keep the window open.
                         close_wall = min(budget_end, nominal_close + max_ext)
-                        extended = close_wall > nominal_close
-                        budget_cut = budget_end > close_wall
+                        extended = True
+                    # Less than the budget (by more than the jitter): a miss is not the host's.
+                    budget_cut = budget_end > close_wall + tol
                 now = clock()
                 now_sim = sim0 + (now - wall0)
                 if not window_closed:
@@ -520,6 +554,9 @@ class Emulator:
                     self._deliver(min(now_sim + 1e-12, nb_sim))
                 self._flush(now_sim, inclusive=True)
                 settled = window_closed or fw.setpoint_ready or not fw.setpoint_expected
+                if settled and settled_at is None:
+                    settled_at = (last_at if fw.setpoint_ready and last_at is not None
+                                  else close_wall if window_closed else now)
                 if now >= nb_wall and settled:
                     break
                 target = nb_wall if settled or window_closed else close_wall
@@ -551,7 +588,7 @@ class Emulator:
                     frames.append(more)
                 # A stalled wake-up gives what it finds the benefit of the doubt: read at the
                 # intended wake-up. While the window is open, frames count as in time.
-                at = intended if stalled else back
+                at = last_at = intended if stalled else back
                 if not window_closed and at < close_wall:
                     at = min(at, nominal_close - 1e-9)
                 self._ingest_batch(frames, sim0 + (at - wall0))
@@ -566,13 +603,14 @@ class Emulator:
                 c.late_wakeups += 1
             if extended:
                 c.extended_windows += 1
+            nb_wall = wall0 + (nb_sim - sim0)
+            due = nb_wall if settled_at is None else max(nb_wall, settled_at)
             self._boundary(drive_stalled=budget_cut)
             self._flush(sim0 + (clock() - wall0), inclusive=True)
+            self._fb_due_wall = due
             sent = self._fb_sent_wall
-            if sent is not None:
-                fb_late = sent - (wall0 + (nb_sim - sim0))
-                if fb_late > c.max_feedback_lateness_s:
-                    c.max_feedback_lateness_s = fb_late
+            if sent is not None and sent - due > c.max_feedback_lateness_s:
+                c.max_feedback_lateness_s = sent - due
 
     # ------------------------------------------------------------------ shutdown
     def torque_off(self) -> None:

@@ -482,16 +482,21 @@ def test_late_feedback_leaves_the_host_its_full_budget() -> None:
     answered 0.8 T after that (inside the 0.9 T budget, after the nominal deadline), the
     setpoint is applied. Beyond the extension (T/2) the miss is the emulator's."""
     lagged = {10, 20, 30}
-    fw, _, emu = run_lagging(lambda seq: 0.8 * T, periods=50,
-                             lag_s=lambda seq: 0.4 * T if seq in lagged else 0.0)
-    assert fw.counters.misses == 0 and fw.counters.applied == 49
-    # each lag opens one longer window; the boundary after it is 0.2 T late, so one more
-    assert emu.counters.extended_windows == 6
+    fw, bus, emu = run_lagging(lambda seq: 0.8 * T, periods=50,
+                               lag_s=lambda seq: 0.4 * T if seq in lagged else 0.0)
+    missed = {f.seq for _, f in bus.feedback_times if f.flags & FeedbackFlags.MISSED}
+    # the answers to the late Feedbacks are applied; the boundary after each waited for them
+    # (0.2 T late), so the next Feedback left the host 0.2 T short: not the host's miss
+    assert missed == {12, 22, 32}
+    assert fw.counters.misses_by_cause() == {"host_late": 0, "emulator_stall": 3,
+                                             "transport": 0}
+    assert emu.counters.extended_windows == 3  # waiting for the host is not a stall itself
     assert emu.counters.max_feedback_lateness_s == pytest.approx(0.4 * T, abs=1e-5)
-    # 0.7 T late: the window may stay open 0.5 T longer, the host needs 0.8 T: 0.1 T short
+    # 0.7 T late: the window may stay open 0.5 T longer, the host needs 0.8 T: 0.1 T short.
+    # That boundary goes 0.4 T late, so the next Feedback leaves the host 0.5 T: short again.
     fw2, _, _ = run_lagging(lambda seq: 0.8 * T, periods=50,
                             lag_s=lambda seq: 0.7 * T if seq in lagged else 0.0)
-    assert fw2.counters.misses_by_cause() == {"host_late": 0, "emulator_stall": 3,
+    assert fw2.counters.misses_by_cause() == {"host_late": 0, "emulator_stall": 6,
                                               "transport": 0}
     # a host slower than its budget measured from the real send is late, lag or not
     fw3, _, _ = run_lagging(lambda seq: 0.95 * T if seq in {5, 15} else 0.3 * T, periods=50,

@@ -6,6 +6,9 @@ telemetry to an .rrd file, and prints per run:
 
 - reply latency (Feedback received -> Setpoint sent) median / p99 / p99.9 / max, µs;
 - misses per 10,000 periods (setpoints the drive did not get in time) and local overruns;
+- misses by cause, as the drive counted them (its MissReport): host late (no valid setpoint
+  within the host's budget measured from when the Feedback really left), emulator stalled (its
+  own wake-up was late), lost or corrupt on the transport; and the emulator's stall figures;
 - the components: wake-up lateness (Feedback receive time minus its extrapolated boundary;
   includes the emulator's own wake-up and the transport) and the law's compute time;
 - with telemetry: rows recorded vs written (no sample may be dropped).
@@ -13,6 +16,10 @@ telemetry to an .rrd file, and prints per run:
 Usage::
 
     .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand] [--busy-poll]
+                                         [--load K] [--watchdog-periods N] [--only-telemetry]
+
+``--load K`` runs K CPU-bound processes (``while True: pass``) beside the two processes for the
+whole measurement (stopped afterwards), to show what machine load does to each miss cause.
 
 On an idle dedicated core the reply latency is compute + codec + the transport's send
 (printed as "idle-core estimate": compute p50 + the fastest 1 % of reply latencies).
@@ -21,10 +28,14 @@ On an idle dedicated core the reply latency is compute + codec + the transport's
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
+import subprocess
+import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -34,14 +45,27 @@ from hil.rt import percentiles_us
 from hil.runner import RunOutcome, execute
 
 
+@contextlib.contextmanager
+def background_load(k: int) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """K CPU-bound child processes for the duration of the block (killed and reaped after)."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(k)]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
 def _run(
-    duration_s: float, transport: str, rrd: Path | None, busy_poll: bool
+    duration_s: float, transport: str, rrd: Path | None, busy_poll: bool, watchdog: int
 ) -> tuple[RunOutcome, dict]:
     cfg = demo_config().with_duration(duration_s)
     # The demo's moves repeat; a long run keeps following them.
     cfg = dataclasses.replace(
         cfg,
-        drive=dataclasses.replace(cfg.drive, watchdog_periods=250),  # measure, do not fault
+        drive=dataclasses.replace(cfg.drive, watchdog_periods=watchdog),
         timing=dataclasses.replace(cfg.timing, busy_wait=busy_poll),
     )
     sink = None
@@ -71,19 +95,34 @@ def main() -> None:
     parser.add_argument("--transport", choices=("pty", "socketcand"), default="pty")
     parser.add_argument("--busy-poll", action="store_true",
                         help="also run with the host busy-polling ([timing] busy_wait)")
+    parser.add_argument("--load", type=int, default=0, metavar="K",
+                        help="K background CPU-bound processes during the runs (default 0)")
+    parser.add_argument("--watchdog-periods", type=int, default=250,
+                        help="the drive's watchdog (default 250: measure, do not fault)")
+    parser.add_argument("--only-telemetry", action="store_true",
+                        help="only the run with telemetry (the issue's target configuration)")
     args = parser.parse_args()
+    if args.load < 0 or not 1 <= args.watchdog_periods <= 255:
+        parser.error("--load must be >= 0 and --watchdog-periods 1..255")
+    with background_load(args.load):
+        _bench(args)
 
+
+def _bench(args: argparse.Namespace) -> None:
     print(f"bench_loop: {args.duration:g} s per run, transport {args.transport}, "
-          f"T = 2 ms, n = 2, pid {os.getpid()}, load {os.getloadavg()[0]:.2f}")
+          f"T = 2 ms, n = 2, pid {os.getpid()}, background CPU-bound processes {args.load}, "
+          f"watchdog {args.watchdog_periods} periods, load average {os.getloadavg()[0]:.2f}")
     print(f"{'run':<14} {'figure':<16} {'median':>8} {'p99':>8} {'p99.9':>8} {'max':>9}  (µs)")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         runs: list[tuple[str, Path | None, bool]] = [
             ("no telemetry", None, False), ("telemetry", Path(tmp) / "bench.rrd", False)]
+        if args.only_telemetry:
+            runs = runs[1:]
         if args.busy_poll:
             runs.append(("busy poll", None, True))
         for name, rrd, busy in runs:
-            out, drive = _run(args.duration, args.transport, rrd, busy)
+            out, drive = _run(args.duration, args.transport, rrd, busy, args.watchdog_periods)
             res = out.result
             k = res.periods
             results[name] = res
@@ -96,15 +135,36 @@ def main() -> None:
             print(f"{name:<14} periods {k}, stop {res.stop_reason}, misses {misses} "
                   f"({1e4 * misses / max(k, 1):.1f} per 10,000), local overruns {overruns}, "
                   f"drive late wake-ups {drive.get('emulator', {}).get('late_wakeups')}")
+            _print_causes(name, k, out, drive)
             if rrd is not None:
                 print(f"{name:<14} telemetry rows written {out.telemetry_rows} of {k} periods")
             fast = np.sort(res.reply_latency_s[:k])[: max(1, k // 100)]
             est = np.median(res.compute_s[:k]) + np.median(fast)
             print(f"{name:<14} idle-core estimate of reply latency: {est * 1e6:.1f} µs")
-    a = percentiles_us(results["no telemetry"].reply_latency_s)
-    b = percentiles_us(results["telemetry"].reply_latency_s)
-    print(f"reply latency p99 with/without telemetry: {b['p99_us']:.1f} / {a['p99_us']:.1f} µs "
-          f"= {b['p99_us'] / a['p99_us']:.3f}")
+    if "no telemetry" in results:
+        a = percentiles_us(results["no telemetry"].reply_latency_s)
+        b = percentiles_us(results["telemetry"].reply_latency_s)
+        print(f"reply latency p99 with/without telemetry: {b['p99_us']:.1f} / "
+              f"{a['p99_us']:.1f} µs = {b['p99_us'] / a['p99_us']:.3f}")
+
+
+def _print_causes(name: str, k: int, out: RunOutcome, drive: dict) -> None:
+    """Misses by cause as the host heard them (MissReport) and as the drive counted them."""
+    per = 1e4 / max(k, 1)
+    host_view = out.misses_by_cause or {}
+    fw = drive.get("firmware", {})
+    emu = drive.get("emulator", {})
+    drive_view = {"host_late": fw.get("misses_host_late"),
+                  "emulator_stall": fw.get("misses_drive_stalled"),
+                  "transport": fw.get("misses_transport")}
+    parts = ", ".join(f"{key} {host_view.get(key)} ({per * host_view.get(key, 0):.1f}/10k)"
+                      for key in ("host_late", "emulator_stall", "transport"))
+    print(f"{name:<14} misses by cause (host's summary): {parts}")
+    print(f"{name:<14} misses by cause (drive's counters): {drive_view}; "
+          f"emulator stalled wake-ups {emu.get('stalled_wakeups')}, longest "
+          f"{1e3 * emu.get('max_stall_s', 0.0):.1f} ms, windows kept open for a late Feedback "
+          f"{emu.get('extended_windows')}, worst Feedback send lateness "
+          f"{1e6 * emu.get('max_feedback_lateness_s', 0.0):.0f} µs")
 
 
 if __name__ == "__main__":
