@@ -28,12 +28,8 @@ so a configuration that loads is one that runs: nothing reaches a drive before t
 Sections
 --------
 ``[plant]``
-    Either ``preset = "DMB1045"`` (the DD motor of Mizuno Table 1; options ``friction``,
-    ``current_lag``) or ``num``/``den``: continuous G(s) coefficients in *descending* powers of s
-    (as scipy takes them) plus ``dead_time_s``. Optional ``[plant.change]`` ``{at_s, num, den}``
-    switches G(s) at a time (state-continuous), optional ``[plant.relocation]`` ``{tau_s}`` or
-    ``{q, p}`` puts Sogo's zero-relocation post-filter C(s) = (s − q)/(s − p) (Sogo eqs. 21–22)
-    between the hold and the plant.
+    :class:`hil.plant.PlantConfig`: ``preset = "DMB1045"`` (the DD motor of Mizuno Table 1) or
+    a G(s) ``num``/``den`` (descending powers of s) with its change and relocation filter.
 ``[control]``
     ``period_s`` (T, within what the drive accepts), ``n`` (sub-period inputs),
     ``delay_periods`` (d, Mizuno eq. 6), ``torque_limit_nm`` (plant input units) and
@@ -66,7 +62,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_type_hints
@@ -79,8 +75,9 @@ from hil.adaptive.baselines import AntiWindup
 from hil.adaptive.mracs import UnstableZeroPolicy
 from hil.adaptive.options import EstimatorOptions
 from hil.errors import ConfigError
-from hil.factory import MOTOR_RELATIVE_DEGREE, PlantPreset, Theta0Mode
+from hil.factory import Theta0Mode
 from hil.loop import OverrunPolicy
+from hil.plant import PlantChange, PlantConfig, RelocationConfig
 from hil.protocols import DriveProtocol, cia402_problems
 from hil.reference import ReferenceConfig
 from hil.schema import (
@@ -162,107 +159,6 @@ def _drive_period(period_s: float) -> float:
 StablePoly = Annotated[Floats, AfterValidator(_monic_stable)]
 #: A control period the drive accepts (whole microseconds, firmware_sim's range).
 DrivePeriod = Annotated[PosFloat, AfterValidator(_drive_period)]
-
-
-# --------------------------------------------------------------------------------------------
-# [plant]
-# --------------------------------------------------------------------------------------------
-
-
-def _degree(coeffs: Sequence[float]) -> int:
-    """Degree of a polynomial in descending powers (leading zeros ignored)."""
-    c = list(coeffs)
-    while c and c[0] == 0.0:
-        c.pop(0)
-    return len(c) - 1
-
-
-def _tf_problems(num: Sequence[float], den: Sequence[float]) -> Iterator[tuple[str, str]]:
-    """Strictly proper, non-degenerate G(s) = num/den (descending powers)."""
-    if not num or not den:
-        return
-    if all(x == 0.0 for x in num):
-        yield "num", "must not be all zeros"
-    if all(x == 0.0 for x in den):
-        yield "den", "must not be all zeros"
-    elif _degree(den) < 1:
-        yield "den", "degree must be >= 1"
-    elif _degree(num) >= _degree(den):
-        yield "num", "G(s) must be strictly proper: deg num < deg den"
-
-
-@section
-class PlantChange:
-    """A switch of G(s) at ``at_s`` (state-continuous), e.g. Sogo section 5 (T: 0.123 -> 1.23 s)."""
-
-    at_s: PosFloat
-    num: Annotated[Floats, Field(min_length=1)]
-    den: Annotated[Floats, Field(min_length=1)]
-
-    def check(self) -> Iterator[tuple[str, str]]:
-        yield from _tf_problems(self.num, self.den)
-
-
-@section
-class RelocationConfig:
-    """Sogo's zero-relocation post-filter C(s) = (s − q)/(s − p) (eq. 21).
-
-    Either ``tau_s`` (q = −1/τ, p = −4/τ − (p1 + p2), eq. 22) or explicit ``q``, ``p`` (1/s).
-    """
-
-    tau_s: PosFloat | None = None
-    q: Float | None = None
-    p: Annotated[Float, Field(lt=0.0)] | None = None
-
-    def check(self) -> Iterator[tuple[str, str]]:
-        if self.tau_s is None and (self.q is None or self.p is None):
-            yield "tau_s", "give tau_s, or both q and p"
-        if self.tau_s is not None and (self.q is not None or self.p is not None):
-            yield "tau_s", "give tau_s or q/p, not both"
-
-
-@section
-class PlantConfig:
-    """``[plant]``: the controlled plant; see the module docstring for the two forms."""
-
-    preset: PlantPreset | None = None
-    num: Floats = ()
-    den: Floats = ()
-    dead_time_s: NonNegFloat = 0.0
-    friction: Bool = True
-    current_lag: Bool = True
-    change: PlantChange | None = None
-    relocation: RelocationConfig | None = None
-
-    @property
-    def relative_degree(self) -> int:
-        """Relative degree of G(s) (the rigid-body model 1/(J s²) for a motor preset)."""
-        if self.preset is not None:
-            return MOTOR_RELATIVE_DEGREE
-        return _degree(self.den) - _degree(self.num)
-
-    def check(self) -> Iterator[tuple[str, str]]:
-        has_tf = bool(self.num or self.den)
-        if self.preset is not None:
-            if has_tf:
-                yield "preset", "give either preset or num/den, not both"
-            if self.dead_time_s != 0.0:
-                yield "dead_time_s", "not supported with a preset"
-            if self.change is not None:
-                yield "change", "a transfer-function change needs plant.num/den, not a preset"
-            if self.relocation is not None:
-                yield "relocation", "the relocation filter needs plant.num/den, not a preset"
-            return
-        if not self.num:
-            yield "num", "required (or give plant.preset)"
-        if not self.den:
-            yield "den", "required (or give plant.preset)"
-        yield from _tf_problems(self.num, self.den)
-        if self.change is not None and self.den and _degree(self.change.den) != _degree(self.den):
-            yield "change.den", "must have the same degree as plant.den (state-continuous switch)"
-        rel = self.relocation
-        if rel is not None and rel.tau_s is not None and self.den and _degree(self.den) != 2:
-            yield "relocation.tau_s", "eq. (22) needs a second-order plant (deg plant.den = 2)"
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,32 +1,30 @@
-"""Build the plant, the law and the reference of a run from its :class:`~hil.config.RunConfig`.
+"""Build the law, the plant and the reference of a run from its :class:`~hil.config.RunConfig`.
 
-The factory only translates: the configuration says what, the law classes, the plant models
+The factory only translates: the configuration says what, the law classes, :mod:`hil.plant`
 and :mod:`hil.reference` know how. It is used by the offline simulator (:mod:`hil.sim`), the
 real-time loop (``hil run``) and the configuration's own validation
 (:func:`check_build`), so all of them run the very same law built from the very same file.
-
-Units: for the DD-motor preset the plant output is the shaft angle in rad and the input the
-torque in N·m; for coefficient plants both are the plant's own units.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Literal, Protocol, assert_never
+from typing import TYPE_CHECKING, Literal, assert_never
 
 import numpy as np
-from pydantic import AfterValidator
 
-from drivers.units import RAD_PER_COUNT
-from firmware_sim.firmware import OutputEncoder
-from firmware_sim.motor import PRESETS, MotorParams, MotorPlant
-from firmware_sim.plant import LtiPlant
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.design.ndelay import NDelayModel, ndelay_model
 from hil.errors import ConfigError, DesignError, HilError
-from hil.schema import Str
+from hil.plant import (
+    MOTOR_RELATIVE_DEGREE,
+    PlantModel,
+    PlantPreset,
+    SimPlant,
+    build_plant,
+    motor_params,
+    plant_tf,
+)
 
 if TYPE_CHECKING:
     from hil.config import RunConfig
@@ -49,84 +47,10 @@ __all__ = [
     "plant_tf",
 ]
 
-def _known_preset(name: str) -> str:
-    if name not in PRESETS:
-        raise ValueError(f"must be one of {', '.join(map(repr, PRESETS))} (got {name!r})")
-    return name
-
-
-#: A motor preset of ``[plant] preset``: a name in :data:`firmware_sim.motor.PRESETS`.
-PlantPreset = Annotated[Str, AfterValidator(_known_preset)]
-#: Relative degree of a motor preset's rigid-body model (torque -> angle: 1/(J s²)).
-MOTOR_RELATIVE_DEGREE = 2
-
 #: ``[estimator] theta0`` by name: the least-squares limiting-zero fit of the B_jN, the same
 #: fit with each channel's DC gain matched to the plant's, zeros, or the LS fit with every B
 #: coefficient times ``theta0_scale`` (a wrong gain: a wrong inertia J/scale for the motor).
 Theta0Mode = Literal["ls_fit", "dc_matched", "scaled", "zero"]
-
-
-@dataclass(frozen=True)
-class PlantModel:
-    """Continuous model G(s) = num/den (descending powers of s) the law is designed from."""
-
-    num: tuple[float, ...]
-    den: tuple[float, ...]
-    dead_time_s: float = 0.0
-
-
-class SimPlant(Protocol):
-    """What the simulator and the emulated drive need from a plant.
-
-    ``advance`` holds ``u[j]`` over the j-th of the n sub-intervals of one period;
-    ``output`` is the exact output now; ``encoder_counts`` the drive's encoder reading of it
-    (floor to whole counts, plus the motor's encoder noise).
-    """
-
-    def advance(self, u: Sequence[float]) -> object: ...
-
-    def output(self) -> float: ...
-
-    def encoder_counts(self) -> int: ...
-
-
-def motor_params(cfg: RunConfig) -> MotorParams:
-    """The preset's :class:`~firmware_sim.motor.MotorParams` (ConfigError without a preset)."""
-    if cfg.plant.preset is None:
-        raise ConfigError("plant.preset: this needs a motor preset")
-    return PRESETS[cfg.plant.preset]
-
-
-def _relocation_qp(den: tuple[float, ...], cfg: RunConfig) -> tuple[float, float]:
-    """(q, p) of Sogo's post-filter C(s) = (s − q)/(s − p): eq. (22) from ``tau_s`` or given."""
-    rel = cfg.plant.relocation
-    assert rel is not None
-    if rel.tau_s is None:
-        assert rel.q is not None and rel.p is not None
-        return rel.q, rel.p
-    poles = np.roots(np.asarray(den, dtype=float))
-    tau = rel.tau_s
-    return -1.0 / tau, -4.0 / tau - float(np.real(poles.sum()))
-
-
-def plant_tf(cfg: RunConfig, *, changed: bool = False) -> PlantModel:
-    """The simulated plant's G(s) including the relocation filter (before/after the change).
-
-    The filter is designed once from the *initial* G(s) and kept fixed across the change, as
-    in Sogo section 3 ("we still apply the same filter (23) to the varied one").
-    """
-    pc = cfg.plant
-    if pc.preset is not None:
-        j = motor_params(cfg).inertia_kgm2
-        return PlantModel((1.0,), (j, 0.0, 0.0))
-    num, den = pc.num, pc.den
-    if changed and pc.change is not None:
-        num, den = pc.change.num, pc.change.den
-    if pc.relocation is not None:
-        q, p = _relocation_qp(pc.den, cfg)
-        num = tuple(float(x) for x in np.polymul([1.0, -q], num))
-        den = tuple(float(x) for x in np.polymul([1.0, -p], den))
-    return PlantModel(num, den, pc.dead_time_s)
 
 
 def nominal_model(cfg: RunConfig) -> NDelayModel:
@@ -167,101 +91,6 @@ def effective_torque_limit(cfg: RunConfig) -> float | None:
 
 # --------------------------------------------------------------------------------------------
 # The plant
-# --------------------------------------------------------------------------------------------
-
-
-class _ScheduledPlant:
-    """A plant with the run's scheduled events, applied before the period they start in.
-
-    ``change``: (period, num, den) switches G(s) (state-continuous); ``torque``: (period,
-    value) adds a torque disturbance to the input from that period on (the motor takes it as
-    its load torque, after its own current loop).
-    """
-
-    def __init__(
-        self,
-        plant: LtiPlant | MotorPlant,
-        *,
-        change: tuple[int, tuple[float, ...], tuple[float, ...]] | None,
-        torque: tuple[int, float] | None,
-    ) -> None:
-        self.plant = plant
-        self._k = 0
-        self._change = change
-        self._torque = torque
-        self._offset = 0.0
-        self._encoder = (
-            plant.encoder_counts if isinstance(plant, MotorPlant)
-            else OutputEncoder(plant).encoder_counts
-        )
-
-    def output(self) -> float:
-        return self.plant.output()
-
-    def encoder_counts(self) -> int:
-        return self._encoder()
-
-    def advance(self, u: Sequence[float]) -> object:
-        k = self._k
-        self._k = k + 1
-        if self._change is not None and k == self._change[0]:
-            assert isinstance(self.plant, LtiPlant)
-            self.plant.set_transfer_function(self._change[1], self._change[2])
-        if self._torque is not None and k == self._torque[0]:
-            if isinstance(self.plant, MotorPlant):
-                self.plant.set_load_torque(self._torque[1])
-            else:
-                self._offset = self._torque[1]
-        if self._offset:
-            u = [v + self._offset for v in u]
-        return self.plant.advance(u)
-
-
-def _period_index(time_s: float, period_s: float) -> int:
-    return math.ceil(time_s / period_s - 1e-9)
-
-
-def build_plant(cfg: RunConfig) -> SimPlant:
-    """The simulated plant with the run's disturbances (the same for ``hil sim`` and the drive).
-
-    Motor preset: :class:`~firmware_sim.motor.MotorPlant` with friction/current lag as
-    configured, the load-inertia step of ``[disturbance]`` and encoder noise
-    ``output_noise_std`` (rad, converted to counts). Coefficient plant: G(s) with the
-    relocation filter in series and an encoder of 655,360 counts per unit. Both: the plant
-    change and the torque disturbance at their periods.
-    """
-    c = cfg.control
-    d = cfg.disturbance
-    torque = (_period_index(d.torque_at_s, c.period_s), d.torque_nm) if d.torque_nm else None
-    plant: LtiPlant | MotorPlant
-    change = None
-    if cfg.plant.preset is not None:
-        steps: tuple[tuple[float, float], ...] = ()
-        if d.load_step_at_s is not None:
-            steps = ((d.load_step_at_s, d.load_inertia_factor),)
-        plant = MotorPlant(
-            motor_params(cfg),
-            period_s=c.period_s,
-            n=c.n,
-            seed=cfg.sim.seed,
-            friction=cfg.plant.friction,
-            current_lag=cfg.plant.current_lag,
-            load_steps=steps,
-            noise_counts_std=d.output_noise_std / RAD_PER_COUNT,
-        )
-        if torque is None:
-            return plant
-    else:
-        tf = plant_tf(cfg)
-        plant = LtiPlant(tf.num, tf.den, period_s=c.period_s, n=c.n, dead_time_s=tf.dead_time_s)
-        if cfg.plant.change is not None:
-            after = plant_tf(cfg, changed=True)
-            change = (_period_index(cfg.plant.change.at_s, c.period_s), after.num, after.den)
-    return _ScheduledPlant(plant, change=change, torque=torque)
-
-
-# --------------------------------------------------------------------------------------------
-# The initial estimate and the law
 # --------------------------------------------------------------------------------------------
 
 
