@@ -51,6 +51,7 @@ from drivers.protocol import Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
 from hil.errors import EstimatorError
+from hil.loop_telemetry import DEFAULT_AUX_EVERY, PeriodLogger
 from hil.rt import StopFlag
 from hil.runstats import LogHistogram, RunningStats
 
@@ -137,6 +138,9 @@ class LoopOptions:
     history_periods : int
         Keep the first this many periods as arrays in :attr:`RunResult.history` (0: none).
         Allocated when the loop is built; periods beyond it are in the statistics only.
+    telemetry_every, telemetry_aux_every : int
+        Log the servo signals every this many periods, the timing, bus, drive and adaptive
+        signals every that many (reduced over the window; see :mod:`hil.loop_telemetry`).
     """
 
     period_s: float
@@ -149,6 +153,8 @@ class LoopOptions:
     simulated_time: bool = False
     busy_poll_s: float = 0.0
     history_periods: int = 0
+    telemetry_every: int = 1
+    telemetry_aux_every: int = DEFAULT_AUX_EVERY
 
 
 @dataclass
@@ -296,10 +302,9 @@ class ControlLoop:
         self._telemetry = telemetry
         self._stop = stop if stop is not None else StopFlag()
         self._clock = clock
-        # Telemetry key names, built once (no string formatting per period).
-        self._torque_keys = [f"servo/torque/u{j + 1}" for j in range(controller.n)]
-        self._vector_keys: dict[str, list[str]] = {}
-        self._scalar_keys: dict[str, str] = {}
+        self._logger = PeriodLogger(controller.law, client, controller.n, options.period_s,
+                                    servo_every=options.telemetry_every,
+                                    aux_every=options.telemetry_aux_every)
         history = (PeriodHistory(options.history_periods, controller.n)
                    if options.history_periods > 0 else None)
         self._result = RunResult(stop_reason=StopReason.COMPLETED, message="", periods=0,
@@ -310,12 +315,8 @@ class ControlLoop:
     def _fix_telemetry_columns(self, tel: _Telemetry) -> None:
         """Give the recorder its columns now, so its buffers exist before the drive is enabled."""
         fix = getattr(tel, "fix_columns", None)
-        if fix is None:
-            return
-        row: dict[str, float] = dict.fromkeys(_ROW_KEYS, 0.0)
-        row.update(dict.fromkeys(self._torque_keys, 0.0))
-        self._law_keys(row)
-        fix(tuple(row))
+        if fix is not None:
+            fix(self._logger.columns())
 
     def run(self) -> RunResult:
         """Run until the end, a stop request or a fault. Torque is off when this returns.
@@ -341,6 +342,8 @@ class ControlLoop:
             raise
         finally:
             self._torque_off(res)
+            if self._telemetry is not None:
+                self._logger.finish(self._telemetry)
         return res
 
     # -- internals ------------------------------------------------------------------------
@@ -374,6 +377,7 @@ class ControlLoop:
         rec_reply = st.reply_latency.record
         hist = res.history
         hist_cap = hist.capacity if hist is not None else 0
+        log_period = self._logger.log
         periods = (range(opts.num_periods) if opts.num_periods is not None
                    else itertools.count())
 
@@ -477,8 +481,7 @@ class ControlLoop:
                 hist.overrun[i] = overrun
             res.periods = i + 1
             if tel is not None:
-                self._log_period(tel, i, y_m, y, u, wake, compute, reply, slack, missed,
-                                 overrun, fb)
+                log_period(tel, i, y_m, y, u, wake, compute, reply, slack, missed, overrun, fb)
             if stop_on_overrun and consecutive >= opts.overrun_limit:
                 self._stop_with(res, StopReason.OVERRUN,
                                 f"{consecutive} consecutive late periods (limit "
@@ -500,60 +503,6 @@ class ControlLoop:
                 if clock() > deadline:
                     raise
 
-    def _log_period(self, tel: _Telemetry, i: int, y_m: float, y: float, u: Sequence[float],
-                    wake: float, compute: float, reply: float, slack: float, missed: bool,
-                    overrun: bool, fb: Feedback) -> None:
-        """One telemetry row; after the setpoint is sent, so it never delays the reply."""
-        counters = self._client.counters
-        row: dict[str, float] = {
-            "servo/reference": y_m,
-            "servo/position": y,
-            "servo/error": y - y_m,
-            "timing/wake_latency_us": wake * 1e6,
-            "timing/compute_us": compute * 1e6,
-            "timing/reply_latency_us": reply * 1e6,
-            "timing/slack_us": slack * 1e6,
-            "timing/miss": float(missed),
-            "timing/overrun": float(overrun),
-            "bus/tx": float(counters.tx),
-            "bus/rx": float(counters.rx),
-            "bus/crc_errors": float(counters.crc_errors),
-            "bus/dropped": float(counters.bad_frames + counters.stale_feedback),
-            "bus/lost_feedback": float(counters.lost_feedback),
-            "drive/state": float(self._client.state or 0),
-            "drive/consecutive_misses": float(fb.consecutive_misses),
-            "drive/clamped": float(bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)),
-        }
-        report = getattr(self._client, "last_miss_report", None)
-        if report is not None:  # the drive's misses since boot by cause (MissReport)
-            row["timing/misses/host_late"] = float(report.host_late)
-            row["timing/misses/emulator_stall"] = float(report.drive_stalled)
-            row["timing/misses/transport"] = float(report.transport)
-        else:
-            row["timing/misses/host_late"] = row["timing/misses/emulator_stall"] = 0.0
-            row["timing/misses/transport"] = 0.0
-        for key, value in zip(self._torque_keys, u, strict=True):
-            row[key] = value
-        self._law_keys(row)
-        tel.record(i, i * self._options.period_s, row)
-
-    def _law_keys(self, row: dict[str, float]) -> None:
-        """Add the law's own telemetry (scalars and vectors) to ``row``."""
-        for key, value in self._controller.law.telemetry().items():
-            if isinstance(value, np.ndarray):
-                keys = self._vector_keys.get(key)
-                if keys is None or len(keys) != value.size:
-                    keys = self._vector_keys[key] = [f"adaptive/{key}/{k}"
-                                                     for k in range(value.size)]
-                for name, v in zip(keys, value.tolist(), strict=True):
-                    row[name] = v
-            else:
-                row[self._scalar_keys.get(key) or self._scalar_key(key)] = float(value)
-
-    def _scalar_key(self, key: str) -> str:
-        name = self._scalar_keys[key] = f"adaptive/{key}"
-        return name
-
     def _stop_with(self, res: RunResult, reason: StopReason, message: str) -> None:
         if res.stop_reason is StopReason.COMPLETED:
             res.stop_reason = reason
@@ -572,13 +521,3 @@ class ControlLoop:
             res.events.append(f"torque-off failed: {err}")
         res.events.append("torque off" + (" (acknowledged)" if acked else " (no reply)"))
 
-
-#: The loop's own telemetry keys, in row order (the law's and the torques follow).
-_ROW_KEYS = (
-    "servo/reference", "servo/position", "servo/error",
-    "timing/wake_latency_us", "timing/compute_us", "timing/reply_latency_us", "timing/slack_us",
-    "timing/miss", "timing/overrun",
-    "bus/tx", "bus/rx", "bus/crc_errors", "bus/dropped", "bus/lost_feedback",
-    "drive/state", "drive/consecutive_misses", "drive/clamped",
-    "timing/misses/host_late", "timing/misses/emulator_stall", "timing/misses/transport",
-)

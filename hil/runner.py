@@ -42,6 +42,7 @@ from hil.controller import Controller
 from hil.errors import ConfigError
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
+from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
 from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
 
@@ -61,6 +62,12 @@ class RunOutcome:
     misses_by_cause: dict[str, int] | None = None
     #: Rejected Feedback frames by reason (duplicate, older, jump), never applied.
     feedback_rejected: dict[str, int] | None = None
+    #: The write failure that stopped the recording (a telemetry fault: exit 1), or None.
+    telemetry_error: str | None = None
+    #: Rows recorded but not written (after a write failure, or a flusher far behind).
+    telemetry_rows_dropped: int = 0
+    #: Files written (several with ``--rrd-max-mb`` rotation).
+    telemetry_files: tuple[str, ...] = ()
 
 
 def prepare_drive(
@@ -128,6 +135,8 @@ def execute(
     reset_fault: bool = False,
     recording_name: str = "hil run",
     history_periods: int = 0,
+    telemetry_every: int = 1,
+    telemetry_aux_every: int = DEFAULT_AUX_EVERY,
 ) -> RunOutcome:
     """Run ``cfg`` against the drive on ``bus``. Torque is off when this returns or raises.
 
@@ -152,6 +161,8 @@ def execute(
         Name of the Rerun recording.
     history_periods : int
         Keep the first this many periods as arrays in the result (tests, benchmarks).
+    telemetry_every, telemetry_aux_every : int
+        Telemetry decimation of the servo and the auxiliary signals (:mod:`hil.loop_telemetry`).
     """
     if duration_s is not None:
         cfg = cfg.with_duration(duration_s)
@@ -171,21 +182,31 @@ def execute(
         simulated_time=isinstance(bus, LockstepHostBus) or getattr(bus, "simulated", False),
         busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
         history_periods=history_periods,
+        telemetry_every=telemetry_every,
+        telemetry_aux_every=telemetry_aux_every,
     )
     telemetry = None
     if telemetry_sink is not None:
-        from hil.telemetry import Telemetry
+        from hil.telemetry import RrdSink, Telemetry
 
+        # A file alone is read after the run: batches of 5 s of control time (fewer, larger
+        # chunks: smaller files). A live viewer gets them every second.
+        file_only = isinstance(telemetry_sink, RrdSink)
+        batch_s = 5.0 if file_only else 1.0
         telemetry = Telemetry(
             telemetry_sink,
             recording_name=recording_name,
             n=cfg.control.n,
             period_s=cfg.control.period_s,
             config=cfg.to_dict(),
+            batch_size=max(1, round(batch_s / cfg.control.period_s)),
+            flush_interval_s=batch_s,
+            wait_when_full=isinstance(bus, LockstepHostBus),  # no deadline: drop nothing
         )
     client = open_client(cfg, bus)  # hil.protocols: DriveClient or Cia402Client
     result: RunResult | None = None
     rows = 0
+    stats: Any = None
     try:
         loop = ControlLoop(cast(DriveClient, client), ctrl, options, telemetry=telemetry, stop=stop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
@@ -199,7 +220,7 @@ def execute(
             client.close()  # its heartbeat producer and canopen's notifier; the bus stays
         if telemetry is not None:
             stats = telemetry.close()
-            rows = int(getattr(stats, "rows_written", 0))
+            rows = int(stats.rows_written)
     counters = {k: int(v) for k, v in dataclasses.asdict(client.counters).items()}
     return RunOutcome(
         result=result,
@@ -208,6 +229,9 @@ def execute(
         client_counters=counters,
         misses_by_cause=getattr(client, "misses_by_cause", None),
         feedback_rejected=getattr(client, "feedback_rejected", None),
+        telemetry_error=(stats.write_error or None) if stats is not None else None,
+        telemetry_rows_dropped=stats.rows_dropped if stats is not None else 0,
+        telemetry_files=stats.files if stats is not None else (),
     )
 
 

@@ -20,7 +20,8 @@ from hil.telemetry.readback import read_rrd
 def test_demo_lockstep_saves_telemetry_and_prints_json(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """The README's demo, in lockstep: completes, tracks, and the .rrd has every period."""
+    """The README's demo, in lockstep: completes, tracks, and the .rrd has every period of the
+    servo signals, the auxiliary ones every 50 periods plus the run's last window."""
     monkeypatch.chdir(tmp_path)
     code = main(["demo", "--lockstep", "--duration", "1.0", "--json"])
     out = json.loads(capsys.readouterr().out)
@@ -32,7 +33,8 @@ def test_demo_lockstep_saves_telemetry_and_prints_json(
     assert out["telemetry"] == "demo.rrd"
     counts = read_rrd(tmp_path / "demo.rrd").row_counts()
     assert counts["servo/position"] == 500
-    assert counts["adaptive/theta/0"] == 500
+    assert counts["servo/torque/u2"] == 500
+    assert counts["adaptive/theta/0"] == counts["timing/reply_latency_us"] == 500 // 50 + 1
 
 
 def test_run_with_a_bad_config_names_the_field_and_exits_2(

@@ -127,6 +127,7 @@ def _loop(
     periods: int = 20,
     late: Sequence[int] = (),
     simulated: bool = False,
+    aux_every: int = 1,
     **drive_kw: object,
 ) -> tuple[ControlLoop, FakeDrive, FakeController, Events]:
     clock = Clock()
@@ -135,7 +136,8 @@ def _loop(
     tel = Events()
     opts = LoopOptions(period_s=PERIOD_S, num_periods=periods, torque_limit_nm=5.0,
                        overrun_policy=policy, overrun_limit=3, simulated_time=simulated,
-                       divergence_limit_rad=0.5, history_periods=periods)
+                       divergence_limit_rad=0.5, history_periods=periods,
+                       telemetry_aux_every=aux_every)
     loop = ControlLoop(drive, ctrl, opts, telemetry=tel, clock=clock)  # type: ignore[arg-type]
     return loop, drive, ctrl, tel
 

@@ -37,6 +37,7 @@ from hil.telemetry import (
     web_viewer_url,
 )
 from hil.telemetry.readback import read_rrd
+from hil.telemetry.recorder import MAX_EXTRA_BUFFERS
 
 PERIOD_S = 0.002
 N_SUB = 3
@@ -116,7 +117,10 @@ def test_record_row_matches_record(tmp_path: Path) -> None:
     _check_series(rrd, columns, 300)
 
 
-def test_missing_key_is_nan_and_unknown_key_is_counted_not_fatal(tmp_path: Path) -> None:
+def test_missing_key_writes_no_sample_and_unknown_key_is_counted_not_fatal(
+    tmp_path: Path,
+) -> None:
+    """A key absent from a row (a decimated signal) writes no sample there, not a NaN row."""
     rrd = tmp_path / "keys.rrd"
     tel = Telemetry(RrdSink(rrd), recording_name="keys", n=1, period_s=PERIOD_S)
     tel.record(0, 0.0, {"servo/position": 1.0, "servo/error": 2.0})  # fixes the columns
@@ -127,19 +131,25 @@ def test_missing_key_is_nan_and_unknown_key_is_counted_not_fatal(tmp_path: Path)
     back = read_rrd(rrd)
     assert set(back.row_counts()) == {"servo/position", "servo/error"}
     np.testing.assert_array_equal(back.series("servo/position")[2], [1.0, 3.0, 4.0])
-    error = back.series("servo/error")[2]
-    assert error[0] == 2.0 and math.isnan(error[1]) and error[2] == 5.0
+    periods, _, error = back.series("servo/error")
+    assert periods.tolist() == [0, 2] and error.tolist() == [2.0, 5.0]
     assert [e[3] for e in back.events] == ["telemetry: key 'servo/bogus' is not a column; ignored"]
 
 
-def test_background_stall_grows_buffers_and_drops_nothing(tmp_path: Path) -> None:
+def test_background_stall_grows_buffers_within_a_bound_and_counts_what_it_drops(
+    tmp_path: Path,
+) -> None:
+    """Issue 9: telemetry memory is bounded. With the flusher stuck, the recorder grows its pool
+    by at most MAX_EXTRA_BUFFERS batches (it grew without limit: a stuck disk or viewer took
+    the controller's memory with it); the rows it cannot keep are counted, never silently
+    lost, and what was kept is written in full."""
     rrd = tmp_path / "stall.rrd"
     columns = ("servo/position", "timing/reply_latency_us")
     tel = Telemetry(
         RrdSink(rrd), recording_name="stall", n=1, period_s=PERIOD_S, batch_size=50,
         columns=columns,
     )
-    # Block the background thread inside its first send until 20 batches are queued.
+    # Block the background thread inside its first send until 40 batches were recorded.
     entered, release = threading.Event(), threading.Event()
     real_send = tel.recording.send_columns
 
@@ -151,14 +161,18 @@ def test_background_stall_grows_buffers_and_drops_nothing(tmp_path: Path) -> Non
     tel.recording.send_columns = stalled_send  # type: ignore[method-assign]
     _run(tel, 50, columns)
     assert entered.wait(10.0)
-    _run(tel, 950, columns, start=50)  # control thread keeps going while the flusher is stuck
+    _run(tel, 1950, columns, start=50)  # control thread keeps going while the flusher is stuck
     grown = tel.stats().buffers_allocated
     release.set()
     stats = tel.close()
-    # 20 batches, pool of 1 + 3 spares, the first one in flight: the rest had to be grown
-    assert grown >= 20 - 4
-    assert stats.rows_recorded == stats.rows_written == 1000
-    _check_series(rrd, columns, 1000)
+    assert grown == MAX_EXTRA_BUFFERS
+    # kept: the one in flight, 3 spares and 7 of the 8 grown; the 8th is the one being filled
+    # again and again (its rows dropped) until the flusher frees a buffer
+    kept = (1 + 3 + MAX_EXTRA_BUFFERS - 1) * 50
+    assert stats.rows_recorded == 2000
+    assert stats.rows_written == kept
+    assert stats.rows_dropped == 2000 - kept
+    assert read_rrd(rrd).row_counts() == dict.fromkeys(columns, kept)
 
 
 def test_close_is_idempotent_and_record_after_close_is_ignored(tmp_path: Path) -> None:

@@ -28,6 +28,9 @@ def summary_dict(outcome: RunOutcome, *, period_s: float | None = None,
         out["error_window_s"] = [0.0, outcome.result.periods * period_s]
     out["telemetry"] = outcome.telemetry
     out["telemetry_rows"] = outcome.telemetry_rows
+    out["telemetry_error"] = outcome.telemetry_error
+    out["telemetry_rows_dropped"] = outcome.telemetry_rows_dropped
+    out["telemetry_files"] = list(outcome.telemetry_files)
     out["bus"] = outcome.client_counters
     out["misses_by_cause"] = outcome.misses_by_cause
     out["feedback_rejected"] = outcome.feedback_rejected
@@ -39,7 +42,9 @@ def summary_dict(outcome: RunOutcome, *, period_s: float | None = None,
 
 
 def exit_code(outcome: RunOutcome) -> int:
-    """0 completed, 130 stopped by a signal, 1 any fault."""
+    """0 completed, 130 stopped by a signal, 1 any fault (a telemetry write failure too)."""
+    if outcome.telemetry_error:
+        return EXIT_FAULT
     reason = outcome.result.stop_reason
     if reason is StopReason.COMPLETED:
         return EXIT_OK
@@ -92,4 +97,7 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, period_s: float | None 
         lines.append(f"{key}: {value}")
     if outcome.telemetry:
         lines.append(f"telemetry: {outcome.telemetry} ({outcome.telemetry_rows} periods)")
+    if outcome.telemetry_error:
+        lines.append(f"TELEMETRY FAULT: {outcome.telemetry_error} "
+                     f"({outcome.telemetry_rows_dropped} periods not written)")
     print("\n".join(lines))

@@ -20,6 +20,7 @@ from hil.cli._report import exit_code, print_outcome
 from hil.config import BusConfig, RunConfig, load_config
 from hil.errors import ConfigError
 from hil.loop import OverrunPolicy
+from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
 
@@ -34,6 +35,16 @@ def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--serve-web", action="store_true",
                        help="serve a web viewer on 127.0.0.1 and print its URL")
     group.add_argument("--no-telemetry", action="store_true", help="record nothing")
+    group.add_argument("--rrd-max-mb", type=float, metavar="MB",
+                       help="rotate the .rrd at about MB megabytes (FILE, FILE.001.rrd, ...; "
+                            "each file readable on its own)")
+    group.add_argument("--telemetry-every", type=int, default=1, metavar="K",
+                       help="log the servo signals (reference, position, error, torques) every "
+                            "K periods (default 1)")
+    group.add_argument("--telemetry-aux-every", type=int, default=DEFAULT_AUX_EVERY,
+                       metavar="K",
+                       help="log timing, bus, drive and adaptive signals every K periods, "
+                            "worst case over the window (default %(default)s; 1: all)")
 
 
 def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
@@ -45,8 +56,14 @@ def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     rrd = args.rrd
     if rrd is None and cfg.telemetry.enabled and not (args.spawn or args.serve_web):
         rrd = cfg.telemetry.rrd
+    max_mb = getattr(args, "rrd_max_mb", None)
+    if max_mb is not None and not max_mb > 0:
+        raise ConfigError(f"--rrd-max-mb: must be > 0, got {max_mb:g}")
+    for name in ("telemetry_every", "telemetry_aux_every"):
+        if getattr(args, name, 1) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')}: must be >= 1")
     try:
-        sink = make_sink(rrd, spawn=args.spawn, serve_web=args.serve_web)
+        sink = make_sink(rrd, spawn=args.spawn, serve_web=args.serve_web, rrd_max_mb=max_mb)
     except TelemetryError as err:  # e.g. --spawn without a display: a usage problem
         raise ConfigError(f"telemetry: {err}") from err
     if sink is not None and args.serve_web:
@@ -149,7 +166,9 @@ def _main(args: argparse.Namespace) -> int:
             outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
                               until_stopped=args.duration is None, stop=stop,
                               reset_fault=args.reset_fault,
-                              recording_name=f"hil run {args.config}")
+                              recording_name=f"hil run {args.config}",
+                              telemetry_every=args.telemetry_every,
+                              telemetry_aux_every=args.telemetry_aux_every)
     finally:
         close_bus(bus)
     extra = {"can_trace": args.log_can} if args.log_can else {}

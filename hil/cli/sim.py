@@ -73,6 +73,7 @@ def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
         period_s=cfg.control.period_s,
         config=cfg.to_dict(),
         columns=columns,
+        wait_when_full=True,  # offline: wait for the writer rather than drop rows
     )
     try:
         for i in range(result.periods):
@@ -84,6 +85,7 @@ def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
             tel.record_row(i, float(result.t[i]), row)
     finally:
         tel.close()
+    tel.raise_if_failed()  # a write failure (disk full, I/O error) is a failure: exit 1
     return tel.description
 
 

@@ -10,10 +10,22 @@ on two timelines, control time in seconds (``time``, a duration) and the period 
 thread: ``rr.log`` of one scalar costs ~34 µs median with ms outliers, ``send_columns``
 ~0.3 µs per sample in batches of 500 (docs/architecture.md#telemetry).
 
-Nothing is dropped: if the background thread falls behind and no spare buffer is left,
-a new one is allocated (counted in :attr:`TelemetryStats.buffers_allocated`);
+A key absent from a period's row (the loop decimates its auxiliary signals, see
+:mod:`hil.loop_telemetry`) or whose value is NaN writes no sample: a column's chunk holds
+only the rows where it has a value.
+
+Memory is bounded: if the background thread falls behind and no spare buffer is left, up to
+:data:`MAX_EXTRA_BUFFERS` more are allocated (counted in
+:attr:`TelemetryStats.buffers_allocated`); beyond that the rows of the batch being filled are
+dropped and counted (:attr:`TelemetryStats.rows_dropped`). Otherwise
 :attr:`TelemetryStats.rows_written` equals :attr:`TelemetryStats.rows_recorded` after
 :meth:`Telemetry.close`.
+
+Write failures are loud (docs/telemetry.md): with a file sink the background thread flushes
+after every batch and lets the sink check it (size known good, free-space reserve, rotation
+at ``max_bytes``). A failed write stops the recording, keeps the file readable up to the last
+good batch, counts every later row as dropped and sets :attr:`TelemetryStats.write_error`; the
+servo goes on and the run reports a telemetry fault (exit 1).
 
 Threading contract: one producer thread calls :meth:`record`, :meth:`record_row` and
 :meth:`log_event`; :meth:`close` may be called from that thread, a ``finally``, an
@@ -25,13 +37,11 @@ from __future__ import annotations
 import atexit
 import collections
 import math
-import os
 import sys
 import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,6 +49,9 @@ import rerun as rr
 
 from hil.telemetry import paths
 from hil.telemetry.blueprint import series_lines, servo_blueprint
+from hil.telemetry.buffers import Batch as _Batch
+from hil.telemetry.buffers import TelemetryStats
+from hil.telemetry.buffers import deprioritise_this_thread as _deprioritise_this_thread
 from hil.telemetry.config_text import to_toml
 from hil.telemetry.errors import TelemetryConfigError, TelemetryError
 from hil.telemetry.sinks import TelemetrySink
@@ -49,6 +62,10 @@ __all__ = ["EVENT_LEVELS", "Telemetry", "TelemetryStats"]
 EVENT_LEVELS = ("CRITICAL", "ERROR", "WARN", "INFO", "DEBUG", "TRACE")
 
 _SPARE_BUFFERS = 3
+#: Buffers allocated beyond the spares when the background thread falls behind, at most.
+MAX_EXTRA_BUFFERS = 8
+#: Bound on the flush that checks each batch reached a file sink.
+_WRITE_TIMEOUT_S = 10.0
 #: How often the flusher looks for sealed batches and events. The producer never signals
 #: it: ``Event.set`` takes a non-reentrant lock, and ``close()`` from a signal handler that
 #: interrupted it would deadlock. Plain attribute stores and deque appends cannot.
@@ -60,103 +77,6 @@ _POLL_S = 0.02
 #: (5 ms by default); a real sleep leaves the GIL to it. In an interleaved A/B run this
 #: cut the added wake-latency p99 from ~330 to ~180 µs (tools/bench_telemetry.py --ab).
 _YIELD_S = 50e-6
-
-
-@dataclass(frozen=True, slots=True)
-class TelemetryStats:
-    """Counters of one recorder (a snapshot; see :meth:`Telemetry.stats`).
-
-    Attributes
-    ----------
-    columns : int
-        Number of scalar entity paths per period.
-    rows_recorded, rows_written : int
-        Periods accepted by ``record``/``record_row`` and periods sent to Rerun.
-    samples_recorded, samples_written : int
-        The same in scalar samples (rows x columns).
-    batches_sent : int
-        Buffers sent by the background thread.
-    buffers_allocated : int
-        Buffers allocated beyond the initial pool because the background thread was behind.
-    max_pending_batches : int
-        Largest number of full buffers waiting for the background thread.
-    events_recorded, events_written : int
-        Events accepted by ``log_event`` and sent to Rerun.
-    unknown_keys : int
-        Values ignored because their key was not a column (columns are fixed).
-    rows_after_close : int
-        ``record`` calls after ``close`` (ignored).
-    send_errors : int
-        Rerun calls that raised in the background thread (their rows are not written).
-    last_error : str
-        Message of the last such error, or ``""``.
-    """
-
-    columns: int
-    rows_recorded: int
-    rows_written: int
-    samples_recorded: int
-    samples_written: int
-    batches_sent: int
-    buffers_allocated: int
-    max_pending_batches: int
-    events_recorded: int
-    events_written: int
-    unknown_keys: int
-    rows_after_close: int
-    send_errors: int
-    last_error: str
-
-
-def _deprioritise_this_thread() -> None:
-    """Make the calling (flusher) thread yield the CPU to the control thread (Linux).
-
-    A thread inherits its creator's policy: if the controller already runs under
-    SCHED_FIFO/RR, the flusher would compete at real-time priority. Move it back to
-    SCHED_OTHER and nice it by +10. Best effort: refused changes are ignored.
-    """
-    tid = threading.get_native_id()
-    if hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_OTHER"):
-        try:
-            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
-    if sys.platform.startswith("linux"):
-        try:  # on Linux, setpriority(PRIO_PROCESS, tid) renices this thread only
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + 10))
-        except OSError:
-            pass
-
-
-class _Batch:
-    """Column buffers for up to ``capacity`` periods (``cols[j]`` is column ``j``).
-
-    Plain lists, not numpy arrays: a list store costs about half a numpy scalar store on
-    the control thread (4 vs 8 µs per 28-value row with cold caches); the background
-    thread converts each column to float64 once per batch.
-    """
-
-    __slots__ = (
-        "by_key", "capacity", "cols", "nans", "period", "rows", "sealed", "t0_s", "time_s"
-    )
-
-    def __init__(self, columns: Sequence[str], capacity: int) -> None:
-        self.capacity = capacity
-        self.rows = 0
-        self.sealed = False  # True: full (or closing), owned by the flusher from now on
-        self.t0_s = 0.0
-        self.period: list[int] = [0] * capacity
-        self.time_s: list[float] = [0.0] * capacity
-        self.nans: list[Any] = [math.nan] * capacity
-        self.cols: list[list[Any]] = [list(self.nans) for _ in columns]
-        self.by_key: dict[str, list[Any]] = dict(zip(columns, self.cols, strict=True))
-
-    def reset(self) -> None:
-        for col in self.cols:  # a key missing in a period is NaN, not a stale value
-            col[:] = self.nans
-        self.rows = 0
-        self.sealed = False
 
 
 class Telemetry:
@@ -190,6 +110,9 @@ class Telemetry:
         Rerun recording id; a fresh UUID by default (so runs never merge).
     blueprint : bool
         Send :func:`~hil.telemetry.blueprint.servo_blueprint` with the recording.
+    wait_when_full : bool
+        When the bounded buffer pool is exhausted, wait for the background thread instead
+        of dropping rows: for producers without a deadline (a lockstep run, ``hil sim``).
 
     Raises
     ------
@@ -211,6 +134,7 @@ class Telemetry:
         flush_interval_s: float | None = 1.0,
         recording_id: str | None = None,
         blueprint: bool = True,
+        wait_when_full: bool = False,
     ) -> None:
         if batch_size < 1:
             raise TelemetryConfigError(f"batch_size must be >= 1, got {batch_size}")
@@ -256,6 +180,14 @@ class Telemetry:
         self._last_error = ""
         self._max_pending = 0
         self._styled: set[str] = set()
+        self._rows_dropped = 0
+        self._write_error = ""
+        self._stream_stuck = False  # a failed file write left Rerun's writer unusable
+        self._last_period = -1
+        self._config_text = None if config is None else (
+            config if isinstance(config, str) else to_toml(config))
+        self._send_blueprint = blueprint
+        self._wait_when_full = wait_when_full
 
         self._rec = rr.RecordingStream(
             application_id, recording_id=recording_id or uuid.uuid4().hex
@@ -263,25 +195,18 @@ class Telemetry:
         try:
             rerun_sinks = sink.open()
             self._rec.set_sinks(*rerun_sinks)
-            if blueprint:
-                self._rec.send_blueprint(servo_blueprint(), make_active=True, make_default=True)
-            self._rec.send_recording_name(recording_name)
-            self._rec.send_property(
-                "hil", rr.AnyValues(n=n, period_s=self.period_s, batch_size=batch_size)
-            )
-            if config is not None:
-                text = config if isinstance(config, str) else to_toml(config)
-                self._rec.log(
-                    paths.CONFIG,
-                    rr.TextDocument(text, media_type=rr.MediaType.TEXT),
-                    static=True,
-                )
+            self._send_static()
+            written = getattr(sink, "written", None)
+            if written is not None:  # the file's start is known good: a failure keeps it
+                self._rec.flush(timeout_sec=_WRITE_TIMEOUT_S)
+                written()
         except TelemetryError:
             self._rec.disconnect()
             raise
         except Exception as err:
             self._rec.disconnect()
-            raise TelemetryError(f"could not open telemetry sink {sink!r}: {err}") from err
+            raise TelemetryError(
+                f"could not open telemetry sink {sink.description}: {err}") from err
         if columns is not None:
             self._fix_columns(columns)
 
@@ -290,6 +215,21 @@ class Telemetry:
         )
         self._thread.start()
         atexit.register(self.close)
+
+    def _send_static(self) -> None:
+        """What every file of the recording starts with: blueprint, name, properties, config."""
+        if self._send_blueprint:
+            self._rec.send_blueprint(servo_blueprint(), make_active=True, make_default=True)
+        self._rec.send_recording_name(self.recording_name)
+        self._rec.send_property(
+            "hil", rr.AnyValues(n=self.n, period_s=self.period_s, batch_size=self.batch_size)
+        )
+        if self._config_text is not None:
+            self._rec.log(
+                paths.CONFIG,
+                rr.TextDocument(self._config_text, media_type=rr.MediaType.TEXT),
+                static=True,
+            )
 
     # ------------------------------------------------------------------ hot path
 
@@ -424,13 +364,21 @@ class Telemetry:
             self._fix_columns(columns)
 
     def _hand_off(self, batch: _Batch) -> None:
-        batch.sealed = True
+        if not self._free and self._wait_when_full and self._buffers_allocated >= MAX_EXTRA_BUFFERS:
+            deadline = time.monotonic() + 60.0
+            while not self._free and self._thread.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.001)
         try:
             fresh = self._free.popleft()
-        except IndexError:  # background thread behind: grow, never drop
+        except IndexError:  # background thread behind: grow, within a bound
+            if self._buffers_allocated >= MAX_EXTRA_BUFFERS:
+                self._rows_dropped += batch.rows  # still ours (not sealed): reuse it
+                batch.reset()
+                return
             assert self._columns is not None
             fresh = _Batch(self._columns, self.batch_size)
             self._buffers_allocated += 1
+        batch.sealed = True
         self._queue.append(fresh)
         self._batch = fresh
 
@@ -462,14 +410,15 @@ class Telemetry:
     def _send_batch(self, batch: _Batch) -> None:
         rows = batch.rows
         assert self._columns is not None
+        if self._write_error:
+            self._rows_dropped += rows
+            return
         try:
+            times = np.array(batch.time_s[:rows], dtype=np.float64)
+            periods = np.array(batch.period[:rows], dtype=np.int64)
             indexes = [
-                rr.TimeColumn(
-                    paths.TIME_TIMELINE, duration=np.array(batch.time_s[:rows], dtype=np.float64)
-                ),
-                rr.TimeColumn(
-                    paths.PERIOD_TIMELINE, sequence=np.array(batch.period[:rows], dtype=np.int64)
-                ),
+                rr.TimeColumn(paths.TIME_TIMELINE, duration=times),
+                rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=periods),
             ]
         except Exception as err:  # counted, the run goes on
             self._send_errors += 1
@@ -485,22 +434,74 @@ class Telemetry:
                     scalars = np.fromiter(batch.cols[j], dtype=np.float64, count=rows)
                 except (TypeError, ValueError):  # None -> NaN; a bad value still raises
                     scalars = np.array(batch.cols[j][:rows], dtype=np.float64)
+                present = ~np.isnan(scalars)
+                written += 1
+                if not present.any():
+                    continue  # no value of this column in the batch: no chunk
+                index = indexes
+                if not present.all():
+                    index = [rr.TimeColumn(paths.TIME_TIMELINE, duration=times[present]),
+                             rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=periods[present])]
+                    scalars = scalars[present]
                 time.sleep(_YIELD_S)
                 self._rec.send_columns(
                     path,
-                    indexes=indexes,
+                    indexes=index,
                     columns=rr.Scalars.columns(scalars=scalars),
                     strict=True,
                 )
-                written += 1
             except Exception as err:  # counted, the run goes on
                 self._send_errors += 1
                 self._last_error = repr(err)
             time.sleep(_YIELD_S)
-        if written == len(self._columns):
-            self._rows_written += rows
-        self._samples_written += written * rows
-        self._batches_sent += 1
+        if self._check_written(int(periods[-1])):
+            if written == len(self._columns):
+                self._rows_written += rows
+            self._samples_written += written * rows
+            self._batches_sent += 1
+        else:
+            self._rows_dropped += rows
+
+    def _check_written(self, last_period: int) -> bool:
+        """After a batch: flush it to a file sink, check it got there, rotate if due.
+
+        Returns whether the batch is known written (always true for sinks without a file).
+        """
+        sink: Any = self.sink
+        check = getattr(sink, "written", None)
+        if check is None:
+            return True
+        try:
+            self._rec.flush(timeout_sec=_WRITE_TIMEOUT_S)
+        except Exception as err:  # Rerun's file writer failed (ENOSPC, EIO) or hung
+            self._stream_stuck = True
+            recovered = sink.recover()
+            self._fail(f"{err}; the file holds at least periods up to {self._last_period}"
+                       + (f" ({recovered})" if recovered else ""))
+            return False
+        try:
+            problem = check()
+        except OSError as err:  # the sink's own look at the file failed
+            problem = f"{err.strerror or err}"
+        self._last_period = last_period
+        if problem:
+            self._fail(f"{problem}; stopped at period {last_period}, the file is complete")
+            self._rec.disconnect()  # finalised while the reserve leaves room for its footer
+            return True
+        if sink.should_rotate():
+            finished = getattr(sink, "current", None)
+            self._rec.set_sinks(*sink.rotate())  # finalises the finished file
+            self._styled.clear()
+            self._send_static()
+            problem = sink.verify(finished) if finished is not None else None
+            if problem:
+                self._fail(problem)
+        return True
+
+    def _fail(self, message: str) -> None:
+        self._write_error = message
+        print(f"telemetry: writing {self.sink.description} failed: {message}; nothing more "
+              "is recorded, the run will exit 1", file=sys.stderr, flush=True)
 
     def _send_events(self) -> None:
         events: list[tuple[int, float, str, str]] = []
@@ -565,7 +566,16 @@ class Telemetry:
             rows_after_close=self._rows_after_close,
             send_errors=self._send_errors,
             last_error=self._last_error,
+            rows_dropped=self._rows_dropped,
+            write_error=self._write_error,
+            files=tuple(str(f) for f in getattr(self.sink, "files", ())),
         )
+
+    def raise_if_failed(self) -> None:
+        """Raise :class:`TelemetryError` if a write failure stopped the recording."""
+        if self._write_error:
+            raise TelemetryError(f"telemetry to {self.sink.description} failed: "
+                                 f"{self._write_error}")
 
     def close(self, timeout_s: float = 30.0) -> TelemetryStats:
         """Flush everything and finalise the sink (the ``.rrd`` is complete on return).
@@ -589,6 +599,13 @@ class Telemetry:
         if self._thread.is_alive():
             self._send_errors += 1
             self._last_error = f"background flush did not finish within {timeout_s:g} s"
+        if self._stream_stuck:
+            # Rerun's file writer died mid-write: its flush, disconnect and even its atexit
+            # shutdown would block for ever. The file was cut back to what is known good.
+            atexit.unregister(rr.rerun_shutdown)
+            self.sink.close()
+            atexit.unregister(self.close)
+            return self.stats()
         try:
             self._rec.flush(timeout_sec=max(0.0, deadline - time.monotonic()))
         except Exception as err:  # still disconnect, still report
@@ -596,6 +613,10 @@ class Telemetry:
             self._last_error = repr(err)
         try:
             self._rec.disconnect()  # finalises file sinks: footer written, file closed
+            verify = getattr(self.sink, "verify", None)
+            problem = verify() if verify is not None else None
+            if problem and not self._write_error:  # the writer failed after the last check
+                self._fail(problem)
         finally:
             self.sink.close()
             atexit.unregister(self.close)

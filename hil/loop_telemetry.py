@@ -1,0 +1,179 @@
+"""The loop's telemetry row per period: servo signals at full rate, the rest decimated.
+
+A run of hours at T = 2 ms is 1.8 million periods an hour. Every signal at full rate costs
+about 740 bytes per period in a ``.rrd`` (1.3 GB an hour: each entity path stores its own
+row id and both timelines next to every float64 value). So, by default:
+
+- the **servo signals** (``servo/reference``, ``servo/position``, ``servo/error``,
+  ``servo/torque/u1..un``) are logged every period (``servo_every = 1``);
+- the **auxiliary signals** (``timing/*``, ``bus/*``, ``drive/*``, ``adaptive/*``) are logged
+  every ``aux_every`` periods (default :data:`DEFAULT_AUX_EVERY`), reduced so that nothing a
+  servo engineer looks for is lost: latencies and compute time are the *maximum* over the
+  window, slack its *minimum*, miss / overrun / clamped / consecutive misses the maximum (a
+  1 if any period of the window had one), the drive state, the bus counters (cumulative) and
+  the adaptive signals (slow) and the drive's misses by cause (cumulative) the value at the
+  window's last period.
+
+A row holds only the keys logged in that period; :class:`hil.telemetry.Telemetry` writes no
+sample for an absent key. ``aux_every = servo_every = 1`` logs everything at full rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Protocol
+
+import numpy as np
+
+from drivers.client import DriveClient
+from drivers.protocol import Feedback, FeedbackFlags
+from hil.adaptive.base import ControlLaw
+
+__all__ = ["AUX_KEYS", "DEFAULT_AUX_EVERY", "SERVO_KEYS", "PeriodLogger"]
+
+#: Auxiliary signals every 50 periods by default (10 Hz at T = 2 ms).
+DEFAULT_AUX_EVERY = 50
+
+SERVO_KEYS = ("servo/reference", "servo/position", "servo/error")
+#: The loop's own auxiliary keys (the law's ``adaptive/*`` keys come on top).
+AUX_KEYS = (
+    "timing/wake_latency_us", "timing/compute_us", "timing/reply_latency_us", "timing/slack_us",
+    "timing/miss", "timing/overrun",
+    "bus/tx", "bus/rx", "bus/crc_errors", "bus/dropped", "bus/lost_feedback",
+    "drive/state", "drive/consecutive_misses", "drive/clamped",
+    "timing/misses/host_late", "timing/misses/emulator_stall", "timing/misses/transport",
+)
+
+
+class _Recorder(Protocol):
+    def record(self, period: int, time_s: float, values: Mapping[str, float]) -> None: ...
+
+
+class PeriodLogger:
+    """Builds the per-period rows; one per loop (it keeps the window's reductions).
+
+    Parameters
+    ----------
+    law : ControlLaw
+        Its ``telemetry()`` gives the ``adaptive/*`` signals.
+    client : drivers.client.DriveClient
+        Its counters and state give ``bus/*`` and ``drive/state``.
+    n : int
+        Sub-period inputs (``servo/torque/u1..un``).
+    period_s : float
+        T, s (the ``time`` timeline is ``i T``).
+    servo_every, aux_every : int
+        Decimation of the servo and auxiliary signals (>= 1).
+    """
+
+    def __init__(self, law: ControlLaw, client: DriveClient, n: int, period_s: float, *,
+                 servo_every: int = 1, aux_every: int = DEFAULT_AUX_EVERY) -> None:
+        if servo_every < 1 or aux_every < 1:
+            raise ValueError("telemetry decimation must be >= 1")
+        self._law = law
+        self._client = client
+        self._period_s = period_s
+        self.servo_every = servo_every
+        self.aux_every = aux_every
+        self._torque_keys = [f"servo/torque/u{j + 1}" for j in range(n)]
+        self._vector_keys: dict[str, list[str]] = {}
+        self._scalar_keys: dict[str, str] = {}
+        self._reset_window()
+        self._pending = -1  # last period folded into the open window, -1: none
+
+    def columns(self) -> tuple[str, ...]:
+        """Every key a row can hold (fixed before the run: the law's shapes are fixed)."""
+        row: dict[str, float] = dict.fromkeys(SERVO_KEYS, 0.0)
+        row.update(dict.fromkeys(self._torque_keys, 0.0))
+        row.update(dict.fromkeys(AUX_KEYS, 0.0))
+        self._law_values(row)
+        return tuple(row)
+
+    def _reset_window(self) -> None:
+        self._wake = self._compute = self._reply = -math.inf
+        self._slack = math.inf
+        self._miss = self._overrun = self._clamped = False
+        self._consecutive = 0
+
+    def log(self, tel: _Recorder, i: int, y_m: float, y: float, u: Sequence[float],
+            wake: float, compute: float, reply: float, slack: float, missed: bool,
+            overrun: bool, fb: Feedback) -> None:
+        """Fold period ``i`` in and record what is due (after the setpoint was sent)."""
+        if wake > self._wake:
+            self._wake = wake
+        if compute > self._compute:
+            self._compute = compute
+        if reply > self._reply:
+            self._reply = reply
+        if slack < self._slack:
+            self._slack = slack
+        self._miss = self._miss or missed
+        self._overrun = self._overrun or overrun
+        self._clamped = self._clamped or bool(fb.flags & FeedbackFlags.TORQUE_CLAMPED)
+        if fb.consecutive_misses > self._consecutive:
+            self._consecutive = fb.consecutive_misses
+        self._pending = i
+        row: dict[str, float] = {}
+        if i % self.servo_every == 0:
+            row["servo/reference"] = y_m
+            row["servo/position"] = y
+            row["servo/error"] = y - y_m
+            for key, value in zip(self._torque_keys, u, strict=True):
+                row[key] = value
+        if i % self.aux_every == 0:
+            self._aux(row)
+        if row:
+            tel.record(i, i * self._period_s, row)
+
+    def finish(self, tel: _Recorder) -> None:
+        """Record the last, partly filled window of the auxiliary signals (end of a run)."""
+        i = self._pending
+        if i >= 0:
+            row: dict[str, float] = {}
+            self._aux(row)
+            tel.record(i, i * self._period_s, row)
+
+    def _aux(self, row: dict[str, float]) -> None:
+        counters = self._client.counters
+        row["timing/wake_latency_us"] = self._wake * 1e6
+        row["timing/compute_us"] = self._compute * 1e6
+        row["timing/reply_latency_us"] = self._reply * 1e6
+        row["timing/slack_us"] = self._slack * 1e6
+        row["timing/miss"] = float(self._miss)
+        row["timing/overrun"] = float(self._overrun)
+        row["bus/tx"] = float(counters.tx)
+        row["bus/rx"] = float(counters.rx)
+        row["bus/crc_errors"] = float(counters.crc_errors)
+        row["bus/dropped"] = float(counters.bad_frames + counters.stale_feedback)
+        row["bus/lost_feedback"] = float(counters.lost_feedback)
+        row["drive/state"] = float(self._client.state or 0)
+        row["drive/consecutive_misses"] = float(self._consecutive)
+        row["drive/clamped"] = float(self._clamped)
+        report = getattr(self._client, "last_miss_report", None)
+        if report is not None:  # the drive's misses since boot by cause (MissReport)
+            row["timing/misses/host_late"] = float(report.host_late)
+            row["timing/misses/emulator_stall"] = float(report.drive_stalled)
+            row["timing/misses/transport"] = float(report.transport)
+        else:
+            row["timing/misses/host_late"] = row["timing/misses/emulator_stall"] = 0.0
+            row["timing/misses/transport"] = 0.0
+        self._law_values(row)
+        self._reset_window()
+        self._pending = -1
+
+    def _law_values(self, row: dict[str, float]) -> None:
+        """Add the law's own telemetry (scalars and vectors) to ``row``."""
+        for key, value in self._law.telemetry().items():
+            if isinstance(value, np.ndarray):
+                keys = self._vector_keys.get(key)
+                if keys is None or len(keys) != value.size:
+                    keys = self._vector_keys[key] = [f"adaptive/{key}/{k}"
+                                                     for k in range(value.size)]
+                for name, v in zip(keys, value.tolist(), strict=True):
+                    row[name] = v
+            else:
+                scalar = self._scalar_keys.get(key)
+                if scalar is None:
+                    scalar = self._scalar_keys[key] = f"adaptive/{key}"
+                row[scalar] = float(value)
