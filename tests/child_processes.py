@@ -21,7 +21,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ChildTracker"]
+__all__ = ["SUITE", "ChildTracker"]
 
 
 @dataclass
@@ -121,3 +121,7 @@ class ChildTracker:
                     os.killpg(child.pid, signal.SIGKILL)
             os.close(child.pidfd)
         return stopped
+
+
+#: The suite's tracker: installed by ``tests/conftest.py``, stopped at the end of the session.
+SUITE = ChildTracker()

@@ -18,13 +18,12 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 # Stop, at the end of the session, every child process the suite started and still runs, with
 # the process group it leads (tests/child_processes.py); .ci/run then stops the rest of the
 # suite's own process group.
-from child_processes import ChildTracker  # noqa: E402  (tests/ is on sys.path for conftest)
+from child_processes import SUITE  # noqa: E402  (tests/ is on sys.path for conftest)
 
-_CHILDREN = ChildTracker()
-_CHILDREN.install()
+SUITE.install()
 
 
 def pytest_sessionfinish(session: object, exitstatus: int) -> None:
-    left = _CHILDREN.stop_all()
+    left = SUITE.stop_all()
     if left:
         print(f"\nconftest: stopped {len(left)} child process(es) left running: {left}")

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from child_processes import ChildTracker
+from child_processes import SUITE, ChildTracker
 
 ROOT = Path(__file__).resolve().parents[1]
 CI_RUN = ROOT / ".ci" / "run"
@@ -102,15 +102,9 @@ def test_tracker_stops_a_child_and_the_group_it_leads() -> None:
         child.stdout.close()
 
 
-def test_the_suite_tracks_its_children(request: pytest.FixtureRequest) -> None:
+def test_the_suite_tracks_its_children() -> None:
     """conftest.py installed the tracker: a Popen made by any test is recorded."""
-    # Found through pytest's plugin manager, not ``import conftest``: with tests/contract/
-    # collected first, the module named "conftest" is that directory's conftest.
-    roots = [
-        p for p in request.config.pluginmanager.get_plugins() if hasattr(p, "_CHILDREN")
-    ]
-    assert len(roots) == 1, roots
-    tracker = roots[0]._CHILDREN
+    tracker = SUITE
     if not tracker.supported:
         pytest.skip("no pidfds here")
     proc = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -141,8 +141,8 @@ def _theta_panel(ax: Any, res: SimResult) -> None:
         ax.set_ylim(lo - pad, hi + pad)
     ax.set_ylabel("estimate / initial value")
     ax.set_title("estimates $\\hat\\theta_k(t)/\\hat\\theta_k(0)$", fontsize=9, loc="left")
-    if th.shape[1] <= 8:
-        ax.legend(loc="best", fontsize=7, ncol=min(4, th.shape[1]))
+    if th.shape[1] <= 12:
+        ax.legend(loc="best", fontsize=7, ncol=min(6, th.shape[1]))
 
 
 def _adapts(res: SimResult) -> bool:
