@@ -1,15 +1,14 @@
 """The reference y_m of a run: its ``[reference]`` section and the one dispatch by kind.
 
-The generators themselves are in :mod:`hil.trajectories` (re-exported here). The kinds
+The generators themselves are in :mod:`hil.trajectories`. The kinds
 (:data:`ReferenceKind`; :func:`from_config` builds one from a ``[reference]`` section):
 
-- ``step``: :func:`step`; ``sine``: :func:`sine`; ``step_sine``: :func:`step_sine`
-  (Mizuno section 6 uses a step plus a sinusoid);
-- ``pulse_train``: :func:`pulse_train_through_model`, Sogo section 5: unit pulses of period
-  4 s, duty 50 %, through :math:`H_m(z) = (z-0.01)^2/(z-0.9)^3` (Sogo eq. (28)), whose DC
-  gain as printed is :math:`0.99^2/0.1^3 = 980.1`; it is normalised to 1 (docs/papers.md, errata);
-- ``csv``: :func:`from_csv`, a (time, value) table linearly interpolated;
-- ``move``: :func:`min_jerk_move`, a smooth point-to-point move for the DD motor demo.
+- ``step``, ``sine``, ``step_sine`` (Mizuno section 6 uses a step plus a sinusoid);
+- ``pulse_train``: Sogo section 5: unit pulses of period 4 s, duty 50 %, through
+  :math:`H_m(z) = (z-0.01)^2/(z-0.9)^3` (Sogo eq. (28)), whose DC gain as printed is
+  :math:`0.99^2/0.1^3 = 980.1`; it is normalised to 1 (docs/papers.md, errata);
+- ``csv``: a (time, value) table linearly interpolated;
+- ``move``: a smooth point-to-point move for the DD motor demo.
 """
 
 from __future__ import annotations
@@ -28,39 +27,23 @@ from pydantic import Field
 from hil.errors import ConfigError
 from hil.schema import Float, Floats, NonNegFloat, PosFloat, Str, check_stable, section
 from hil.trajectories import (
-    SOGO_HM_DEN,
-    SOGO_HM_NUM,
     FloatArray,
     dc_gain,
     from_csv,
     min_jerk_move,
-    pulse_train,
     pulse_train_through_model,
     sine,
     step,
     step_sine,
-    time_grid,
 )
 
 __all__ = [
     "REFERENCE_KINDS",
-    "SOGO_HM_DEN",
-    "SOGO_HM_NUM",
-    "FloatArray",
     "ReferenceConfig",
     "ReferenceKind",
     "build_reference",
     "config_field",
-    "dc_gain",
     "from_config",
-    "from_csv",
-    "min_jerk_move",
-    "pulse_train",
-    "pulse_train_through_model",
-    "sine",
-    "step",
-    "step_sine",
-    "time_grid",
 ]
 
 #: The kinds of reference (``[reference] kind``); :data:`_KINDS` gives each its generator.

@@ -1,4 +1,4 @@
-"""Tests for hil.reference: precomputed reference trajectories."""
+"""Tests for hil.trajectories (precomputed reference trajectories) and hil.reference (by kind)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import reference as ref
+from hil import reference
+from hil import trajectories as ref
 from hil.errors import ConfigError
 
 T_S = 0.002
@@ -158,19 +159,20 @@ def test_min_jerk_back_and_forth() -> None:
 def test_build_reference_dispatch_and_errors(tmp_path: Path) -> None:
     kw = {"period_s": T_S, "num_periods": 50}
     np.testing.assert_array_equal(
-        ref.build_reference("step", amplitude=1.0, start_s=0.01, **kw),
+        reference.build_reference("step", amplitude=1.0, start_s=0.01, **kw),
         ref.step(amplitude=1.0, start_s=0.01, **kw),
     )
-    assert set(ref.REFERENCE_KINDS) == {"step", "sine", "step_sine", "pulse_train", "csv", "move"}
+    kinds = {"step", "sine", "step_sine", "pulse_train", "csv", "move"}
+    assert set(reference.REFERENCE_KINDS) == kinds
     p = tmp_path / "r.csv"
     p.write_text("0,0\n1,1\n")
-    assert ref.build_reference("csv", path=p, **kw)[10] == pytest.approx(10 * T_S)
+    assert reference.build_reference("csv", path=p, **kw)[10] == pytest.approx(10 * T_S)
     with pytest.raises(ConfigError, match=r"^kind:"):
-        ref.build_reference("ramp", **kw)
+        reference.build_reference("ramp", **kw)
     with pytest.raises(ConfigError, match=r"^frequency_hz: not a parameter"):
-        ref.build_reference("sine", amplitude=1.0, frequency_hz=1.0, **kw)
+        reference.build_reference("sine", amplitude=1.0, frequency_hz=1.0, **kw)
     with pytest.raises(ConfigError, match=r"^freq_hz: required"):
-        ref.build_reference("sine", amplitude=1.0, **kw)
+        reference.build_reference("sine", amplitude=1.0, **kw)
 
 
 @pytest.mark.parametrize(
