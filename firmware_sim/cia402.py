@@ -24,6 +24,7 @@ moves only when SYNCs come (a drive without SYNC is stopped or faulted anyway).
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -452,7 +453,7 @@ class Cia402Drive:
         self._slots = [0.0] * n
         self._max_torque = self._raw(Index.MAX_TORQUE)
         self._nm_per_unit = self._rated_mnm() * 1e-6  # 0x6071 per mille of 0x6076 mN·m -> N·m
-        self._watchdog_cycles = max(1, self._raw(Index.WATCHDOG_CYCLES))
+        self._watchdog_cycles = self._configured_watchdog_cycles()
         self._sync_count = 0
         self._miss_history = 0
         self._clamp_history = 0
@@ -556,7 +557,8 @@ class Cia402Drive:
             self._advance_plant()
             self._slots = [0.0] * n
         self._slots[r] = torque_nm
-        if enabled and missed and c.consecutive_misses >= self._watchdog_cycles:
+        wd = self._watchdog_cycles
+        if enabled and missed and wd and c.consecutive_misses >= wd:
             self._fault(FaultCode.WATCHDOG)
         if r == 0:
             self._send_tpdo()
@@ -620,12 +622,32 @@ class Cia402Drive:
         if (
             self.state == PowerState.OPERATION_ENABLED
             and last is not None
+            and self._sync_timeout_s() > 0.0
             and now - last > self._sync_timeout_s() + 1e-9
         ):
             self._fault(FaultCode.WATCHDOG, SYNC_LOSS_EMCY, detail=1)
 
     def _sync_timeout_s(self) -> float:
+        """0: no SYNC-loss watchdog (nothing configured it)."""
+        if not self._watchdog_cycles:
+            return 0.0
         return max(self._watchdog_cycles * self._cycle_s, self.sync_loss_floor_s)
+
+    def _has(self, index: int, subindex: int = 0) -> bool:
+        return self.node.object_dictionary.get_variable(index, subindex) is not None
+
+    def _configured_watchdog_cycles(self) -> int:
+        """SYNC cycles without a fresh RPDO that fault the drive (0: no watchdog).
+
+        The vendor object 0x2000 if the EDS has it, else the CiA 301 RPDO deadline monitoring
+        (event timer of RPDO1, 0x1400 sub 5, ms) in whole cycles, else none.
+        """
+        if self._has(Index.WATCHDOG_CYCLES):
+            return max(1, self._raw(Index.WATCHDOG_CYCLES))
+        if self._has(Index.RPDO1_COMM, 5):
+            ms = self._raw(Index.RPDO1_COMM, 5)
+            return max(1, math.ceil(ms * 1e-3 / self._cycle_s - 1e-9)) if ms else 0
+        return 0
 
     def next_deadline(self) -> float | None:
         """The drive time at which :meth:`tick` may next act (None: nothing armed)."""
@@ -633,7 +655,8 @@ class Cia402Drive:
         if self._hb_consumer_id is not None and self._hb_last_s is not None \
                 and not self._hb_reported:
             out.append(self._hb_last_s + self._hb_consumer_s + 2e-9)
-        if self.state == PowerState.OPERATION_ENABLED and self._last_sync_s is not None:
+        if self.state == PowerState.OPERATION_ENABLED and self._last_sync_s is not None \
+                and self._sync_timeout_s() > 0.0:
             out.append(self._last_sync_s + self._sync_timeout_s() + 2e-9)
         return min(out) if out else None
 

@@ -9,8 +9,10 @@ miss handling; EMCY faults; torque off on every exit. See drivers/CIA402.md.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 import numpy as np
@@ -18,6 +20,7 @@ import pytest
 
 from drivers.cia402.client import Cia402Client, Cia402Fault
 from drivers.cia402.objects import (
+    DEFAULT_EDS,
     Controlword,
     Index,
     PowerState,
@@ -436,3 +439,54 @@ def test_torque_off_on_exit_and_on_a_dead_bus() -> None:
 def rig_frames_end_with_nmt(r: Rig) -> bool:
     ids = [i for _, i, _ in r.rec.frames if i not in (0x701, 0x77F)]
     return ids[-1] == 0x000
+
+
+# ---------------------------------------------------------------------------- another EDS
+
+
+def _plain_eds(tmp: Path) -> Path:
+    """Our EDS without the vendor objects and 0x60C2, with the RPDO1 event timer (sub 5):
+    what a drive from another maker may offer."""
+    text = DEFAULT_EDS.read_text()
+    sections = re.split(r"(?m)^(?=\[)", text)
+    keep = [s for s in sections if not re.match(r"\[(2000|2001|60C2)", s)]
+    out = "".join(keep)
+    out = out.replace("[1400]\nParameterName=RPDO1 communication parameter\nObjectType=0x9\n"
+                      "SubNumber=3", "[1400]\nParameterName=RPDO1 communication parameter\n"
+                      "ObjectType=0x9\nSubNumber=4")
+    out = out.replace("[1400sub2]", "[1400sub5]\nParameterName=Event timer\nObjectType=0x7\n"
+                      "DataType=0x0006\nAccessType=rw\nDefaultValue=0\nPDOMapping=0\n\n[1400sub2]")
+    out = out.replace("0x20010010", "0x00000000").replace("Number of mapped objects\n"
+                      "ObjectType=0x7\nDataType=0x0005\nAccessType=rw\nDefaultValue=3",
+                      "Number of mapped objects\nObjectType=0x7\nDataType=0x0005\n"
+                      "AccessType=rw\nDefaultValue=2")
+    path = tmp / "plain_drive.eds"
+    path.write_text(out)
+    return path
+
+
+def test_a_drive_without_the_vendor_objects(tmp_path: Path) -> None:
+    """The driver maps what the EDS has: no miss mask, no 0x60C2, and the RPDO deadline
+    monitoring of CiA 301 (0x1400 sub 5) as the watchdog instead of vendor 0x2000."""
+    eds = _plain_eds(tmp_path)
+
+    def make(clock: object) -> Cia402Drive:
+        plant = MotorPlant(DMB1045, period_s=0.002, n=2, friction=False, current_lag=False)
+        return Cia402Drive(1, plant, clock=clock, eds=eds)  # type: ignore[arg-type]
+
+    rec = Recorder()
+    link = Cia402Lockstep(make, listeners=[rec])
+    cl = link.client(eds=eds)
+    cl.prepare(0.002, 2, 30.0, 3)
+    assert cl._sdo_read(Index.RPDO1_COMM, 5) == 6  # 3 periods of 2 ms
+    fb = cl.recv_feedback(0.1)
+    tpdo = [d for _, i, d in rec.frames if i == 0x181]
+    assert len(tpdo[-1]) == 6  # statusword + position only
+    cl.send_setpoint(fb.seq, [0.5, 0.5])
+    cl.recv_feedback(0.1)
+    with pytest.raises(Cia402Fault) as err:  # answers withheld: 6 ms = 6 cycles of 1 ms
+        for _ in range(4):
+            cl.recv_feedback(0.1)
+    assert err.value.fault_code == FaultCode.WATCHDOG
+    assert link.drive.counters.max_consecutive_misses == 6
+    link.close()

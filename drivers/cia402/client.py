@@ -317,7 +317,9 @@ class Cia402Client:
 
     def _on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         try:
-            sw, pos, mask = self._tpdo_unpack(bytes(data))
+            values = self._tpdo_unpack(bytes(data))
+            sw, pos = values[0], values[1]
+            mask = values[2] if len(values) > 2 else 0
         except Exception:
             self.counters.bad_frames += 1
             return
@@ -433,9 +435,10 @@ class Cia402Client:
         writes: list[tuple[int, int | None, int]] = [
             (Index.MODES_OF_OPERATION, None, MODE_CST),
             (Index.CYCLE_PERIOD_US, None, cycle_us),
-            (Index.INTERPOLATION_PERIOD, 1, ip_value),
-            (Index.INTERPOLATION_PERIOD, 2, ip_index),
         ]
+        if self._has(Index.INTERPOLATION_PERIOD, 1):  # optional in CST (CiA 402)
+            writes += [(Index.INTERPOLATION_PERIOD, 1, ip_value),
+                       (Index.INTERPOLATION_PERIOD, 2, ip_index)]
         for index, sub, value in writes:
             self._sdo_write(index, sub, value)
         rated = self._sdo_read(Index.RATED_TORQUE)
@@ -452,15 +455,20 @@ class Cia402Client:
             raise FieldRangeError(
                 "torque_limit_nm",
                 f"{torque_limit_nm!r} N·m is {limit_pm} per mille of {rated} mN·m")
-        rest: list[tuple[int, int | None, int]] = [
-            (Index.MAX_TORQUE, None, limit_pm),
-            (Index.WATCHDOG_CYCLES, None, watchdog_periods * n),
-            (Index.PRODUCER_HEARTBEAT_MS, None, DRIVE_HEARTBEAT_MS),
-            (Index.CONSUMER_HEARTBEAT, 1, (self.host_node_id << 16) | hb_ms),
-        ]
+        rest: list[tuple[int, int | None, int]] = [(Index.MAX_TORQUE, None, limit_pm)]
+        if self._has(Index.WATCHDOG_CYCLES):  # the emulated drive's vendor object
+            rest.append((Index.WATCHDOG_CYCLES, None, watchdog_periods * n))
+        rest.append((Index.PRODUCER_HEARTBEAT_MS, None, DRIVE_HEARTBEAT_MS))
+        if self._has(Index.CONSUMER_HEARTBEAT, 1):
+            rest.append((Index.CONSUMER_HEARTBEAT, 1, (self.host_node_id << 16) | hb_ms))
         for index, sub, value in rest:
             self._sdo_write(index, sub, value)
-        self._map_pdos(n)
+        # A drive without the vendor watchdog: RPDO deadline monitoring (CiA 301 event timer
+        # of RPDO1, 0x1400 sub 5) where the EDS has it, at watchdog_periods periods.
+        rpdo_timer_ms = None
+        if not self._has(Index.WATCHDOG_CYCLES) and self._has(Index.RPDO1_COMM, 5):
+            rpdo_timer_ms = max(1, round(watchdog_periods * period_s * 1000))
+        self._map_pdos(n, rpdo_timer_ms)
         # Read back and verify every value written (a drive may accept and ignore).
         for index, sub, value in writes + rest:
             got = self._sdo_read(index, sub)
@@ -479,7 +487,18 @@ class Cia402Client:
             nmt.state = "OPERATIONAL"
             nmt.start_heartbeat(HOST_HEARTBEAT_MS)
 
-    def _map_pdos(self, n: int) -> None:
+    def _has(self, index: int, subindex: int = 0) -> bool:
+        """Whether the drive's EDS has the object."""
+        return self.node.object_dictionary.get_variable(index, subindex) is not None
+
+    def _tpdo_objects(self) -> list[tuple[int, int, int]]:
+        """TPDO1 content: statusword, position, and the miss mask if the drive has it."""
+        want = [(int(Index.STATUSWORD), 0, 16), (int(Index.POSITION_ACTUAL), 0, 32)]
+        if self._has(Index.RPDO_MISS_MASK):
+            want.append((int(Index.RPDO_MISS_MASK), 0, 16))
+        return want
+
+    def _map_pdos(self, n: int, rpdo_timer_ms: int | None = None) -> None:
         node = self.node
         try:
             node.rpdo.read()
@@ -490,9 +509,10 @@ class Cia402Client:
             rpdo.trans_type = 1
             rpdo.enabled = True
             tpdo.clear()
-            tpdo.add_variable(Index.STATUSWORD)
-            tpdo.add_variable(Index.POSITION_ACTUAL)
-            tpdo.add_variable(Index.RPDO_MISS_MASK)
+            if rpdo_timer_ms is not None:
+                rpdo.event_timer = rpdo_timer_ms
+            for index, _, _ in self._tpdo_objects():
+                tpdo.add_variable(index)
             tpdo.trans_type = n
             tpdo.enabled = True
             node.rpdo.save()
@@ -515,8 +535,7 @@ class Cia402Client:
         got_r = [(v.index, v.subindex, v.length) for v in rpdo.map]
         got_t = [(v.index, v.subindex, v.length) for v in tpdo.map]
         want_r = [(Index.TARGET_TORQUE, 0, 16)]
-        want_t = [(Index.STATUSWORD, 0, 16), (Index.POSITION_ACTUAL, 0, 32),
-                  (Index.RPDO_MISS_MASK, 0, 16)]
+        want_t = self._tpdo_objects()
         if (got_r, rpdo.trans_type, rpdo.enabled) != (want_r, 1, True):
             raise DriveRefused(f"node {self._node_id}: RPDO1 reads {got_r} type "
                                f"{rpdo.trans_type} after mapping {want_r} type 1")
