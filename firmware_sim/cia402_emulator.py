@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import gc
+import heapq
+import itertools
 import json
 import signal
 import sys
@@ -77,15 +79,63 @@ class DriveProcess:
         self.pace = pace
         self.lockstep_timeout_s = lockstep_timeout_s
         self._timers = TimerHeap(clock)
-        self.network = TimedNetwork(bus, self._timers)
+        self._delayed: list[tuple[float, int, can.Message, bool]] = []  # (t, tie, frame, rx)
+        self._tie = itertools.count()
+        self._last = {True: 0.0, False: 0.0}
+        self.faults: FaultInjector | None = None
+        self.network = TimedNetwork(_FaultyBus(bus, self), self._timers)
         self.drive = make_drive(clock)
+        if isinstance(self.drive.faults, FaultInjector) and self.drive.faults.config.active:
+            self.faults = self.drive.faults
         if pace == "lockstep":
             self.drive.sync_loss_floor_s = lockstep_timeout_s
         self.frames_rx = 0
+        self.tx_errors = 0
+        self.delayed_frames = 0
         self.drive.attach(self.network)
+
+    def _filtered(self, msg: can.Message, rx: bool) -> list[can.Message]:
+        """Fault injection: the frames to hand over now; delayed ones go to the heap (FIFO
+        per direction, as on one CAN bus)."""
+        faults = self.faults
+        if faults is None:
+            return [msg]
+        now = self.clock()
+        out = []
+        for t, frame in (faults.filter_rx(msg, now) if rx else faults.filter_tx(msg, now)):
+            if t <= now and not self._delayed:
+                out.append(frame)
+            else:
+                t = max(t, self._last[rx])
+                self._last[rx] = t
+                heapq.heappush(self._delayed, (t, next(self._tie), frame, rx))
+                self.delayed_frames += 1
+        return out
+
+    def _release(self, now: float) -> None:
+        delayed = self._delayed
+        while delayed and delayed[0][0] <= now:
+            _, _, frame, rx = heapq.heappop(delayed)
+            if rx:
+                self._notify(frame)
+            else:
+                self.send_now(frame)
+
+    def send_now(self, frame: can.Message) -> None:
+        """Write a frame; a bus that refuses it (a host not reading) costs the frame only."""
+        try:
+            self.bus.send(frame)
+        except (can.CanError, OSError):
+            self.tx_errors += 1
+
+    def _notify(self, msg: can.Message) -> None:
+        if not (msg.is_error_frame or msg.is_remote_frame):
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
 
     def _next_event(self) -> float | None:
         t = self._timers.next_due()
+        if self._delayed and (t is None or self._delayed[0][0] < t):
+            t = self._delayed[0][0]
         d = self.drive.next_deadline()
         if d is not None and (t is None or d < t):
             t = d
@@ -93,7 +143,7 @@ class DriveProcess:
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Serve until ``stop`` is set or ``duration_s`` wall seconds passed; torque off after."""
-        clock, bus, net, drive = self.clock, self.bus, self.network, self.drive
+        clock, bus, drive = self.clock, self.bus, self.drive
         end = None if duration_s is None else clock() + duration_s
         try:
             while not stop.is_set() and (end is None or clock() < end):
@@ -103,9 +153,10 @@ class DriveProcess:
                 msg = bus.recv(timeout)
                 if msg is not None:
                     self.frames_rx += 1
-                    if not (msg.is_error_frame or msg.is_remote_frame):
-                        net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                    for frame in self._filtered(msg, rx=True):
+                        self._notify(frame)
                 now = clock()
+                self._release(now)
                 self._timers.fire_due(now)
                 drive.tick(now)
         finally:
@@ -117,7 +168,28 @@ class DriveProcess:
         d = self.drive
         return {"drive": d.counters.as_dict(), "state": int(d.state),
                 "fault_code": int(d.fault_code), "nmt": d.nmt_state,
-                "encoder_counts": int(d.plant.encoder_counts()), "frames_rx": self.frames_rx}
+                "encoder_counts": int(d.plant.encoder_counts()), "frames_rx": self.frames_rx,
+                "tx_errors": self.tx_errors, "delayed_frames": self.delayed_frames,
+                "faults": self.faults.counters.as_dict() if self.faults is not None else {}}
+
+
+class _FaultyBus(can.BusABC):
+    """The drive's sends through the fault injection (drop, duplicate, latency, bus-off)."""
+
+    def __init__(self, inner: can.BusABC, owner: DriveProcess) -> None:
+        self.inner, self.owner = inner, owner
+        self.channel_info = getattr(inner, "channel_info", "?")
+        super().__init__(channel="faulty")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        for frame in self.owner._filtered(msg, rx=False):
+            self.owner.send_now(frame)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -149,6 +221,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="plant time at which the drive faults (EMCY 0xFF00)")
     p.add_argument("--glitch-rate", type=float, default=0.0)
     p.add_argument("--glitch-counts", type=int, default=1000)
+    p.add_argument("--drop-rx", type=float, default=0.0, metavar="P",
+                   help="drop probability of host -> drive frames (a lost SYNC shifts the "
+                        "TPDO: see drivers/CIA402.md)")
+    p.add_argument("--drop-tx", type=float, default=0.0, metavar="P")
+    p.add_argument("--latency-s", type=float, default=0.0, metavar="S")
+    p.add_argument("--jitter-s", type=float, default=0.0, metavar="S")
+    p.add_argument("--duplicate-rate", type=float, default=0.0, metavar="P")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -161,9 +240,15 @@ def run(args: argparse.Namespace) -> int:
                                      current_lag=not args.no_current_lag, tf_num=args.tf_num,
                                      tf_den=args.tf_den, seed=args.seed)
         plant = factory(args.period_s, args.n)
-        faults = FaultInjector(FaultConfig(seed=args.seed, fault_at_s=args.fault_at_s,
-                                           glitch_rate=args.glitch_rate,
-                                           glitch_counts=args.glitch_counts))
+        drop = getattr(args, "drop_rate", 0.0) or 0.0  # hil emulate's --drop-rate
+        faults = FaultInjector(FaultConfig(
+            seed=args.seed, fault_at_s=args.fault_at_s, glitch_rate=args.glitch_rate,
+            glitch_counts=args.glitch_counts,
+            drop_rx=args.drop_rx if args.drop_rx is not None else drop,
+            drop_tx=args.drop_tx if args.drop_tx is not None else drop,
+            latency_s=args.latency_s, jitter_s=args.jitter_s,
+            duplicate_rate=args.duplicate_rate,
+            bus_off=tuple(getattr(args, "bus_off", ()) or ())))
     except (ValueError, HilError) as err:
         print(f"cia402_emulator: error: {err}", file=sys.stderr)
         return EXIT_CONFIG

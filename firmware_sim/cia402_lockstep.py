@@ -11,12 +11,15 @@ the drive's clock. ``send_periodic`` (canopen's heartbeat producers) runs on tha
 Any other participant on the channel (a ``can.Logger`` on a third ``virtual`` bus) sees every
 frame; :meth:`Cia402Lockstep.add_listener` gets them with simulated timestamps instead (what
 ``--log-can`` writes). ``drop`` is a fault-injection hook: a predicate on (frame, time) that
-drops a frame on its way to the drive.
+drops a frame on its way to the drive; the drive's :class:`~firmware_sim.faults.FaultInjector`
+(if it has one) filters every frame both ways as the hil emulator does (drop, duplicate,
+latency and jitter on simulated time, bus-off).
 """
 
 from __future__ import annotations
 
 import collections
+import heapq
 import itertools
 import os
 import threading
@@ -30,10 +33,17 @@ from can.interfaces.virtual import VirtualBus
 from drivers.cia402.client import Cia402Client
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
+from firmware_sim.faults import FaultInjector
 
 __all__ = ["Cia402Lockstep"]
 
 _channels = itertools.count()
+
+
+def _is_service(cob_id: int) -> bool:
+    """NMT and SDO: canopen's SDO client waits on the wall clock, so in lockstep these are
+    never delayed (dropped and duplicated, yes)."""
+    return cob_id == 0 or 0x580 <= cob_id <= 0x67F
 
 
 class _PumpedBus(can.BusABC):
@@ -82,6 +92,9 @@ class Cia402Lockstep:
                  channel: str | None = None, listeners: Sequence[can.Listener] = ()) -> None:
         self.now_s = 0.0
         self._timers = TimerHeap(self.now)
+        self._delayed: list[tuple[float, int, can.Message, canopen.Network, bool]] = []
+        self._tie = itertools.count()
+        self._last_arrival = {True: 0.0, False: 0.0}  # per direction (to the drive or not)
         self._pumping = False
         self._listeners: list[can.Listener] = list(listeners)
         self.drop: Callable[[can.Message, float], bool] | None = None
@@ -96,6 +109,9 @@ class Cia402Lockstep:
         self.host_network = TimedNetwork(self._host_bus, self._timers)
         self.drive_network = TimedNetwork(self._drive_bus, self._timers)
         self.drive = make_drive(self.now)
+        faults = self.drive.faults
+        self.faults: FaultInjector | None = faults if isinstance(faults, FaultInjector) else None
+        """The drive's fault injector, applied to every frame on the link (both ways)."""
         self.drive.attach(self.drive_network)
         self.pump()
 
@@ -137,6 +153,8 @@ class Cia402Lockstep:
 
     def _next_event(self) -> float | None:
         t = self._timers.next_due()
+        if self._delayed and (t is None or self._delayed[0][0] < t):
+            t = self._delayed[0][0]
         d = self.drive.next_deadline()
         if d is not None and (t is None or d < t):
             t = d
@@ -146,6 +164,11 @@ class Cia402Lockstep:
         if t_s > self.now_s:
             self.now_s = t_s
         self._timers.fire_due(self.now_s)
+        delayed = self._delayed
+        while delayed and delayed[0][0] <= self.now_s:
+            _, _, frame, net, _ = heapq.heappop(delayed)
+            self._arrive(frame, net)
+        self.pump()
         self.drive.tick(self.now_s)
 
     def pump(self) -> None:
@@ -181,6 +204,23 @@ class Cia402Lockstep:
         if to_drive and self.drop is not None and self.drop(msg, now):
             self.dropped += 1
             return
+        faults = self.faults
+        if faults is not None:
+            # the emulator's fault injection: drop, duplicate, latency + jitter, bus-off
+            out = faults.filter_rx(msg, now) if to_drive else faults.filter_tx(msg, now)
+            for t, frame in out:
+                if t > now and not _is_service(frame.arbitration_id):
+                    # one CAN bus: frames of one sender never overtake each other
+                    t = max(t, self._last_arrival[to_drive])
+                    self._last_arrival[to_drive] = t
+                    heapq.heappush(self._delayed, (t, next(self._tie), frame, net, to_drive))
+                else:
+                    self._arrive(frame, net)
+            return
+        self._arrive(msg, net)
+
+    def _arrive(self, msg: can.Message, net: canopen.Network) -> None:
+        now = self.now_s
         self.frames += 1
         msg.timestamp = now
         for listener in self._listeners:

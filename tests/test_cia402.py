@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -490,3 +490,37 @@ def test_a_drive_without_the_vendor_objects(tmp_path: Path) -> None:
     assert err.value.fault_code == FaultCode.WATCHDOG
     assert link.drive.counters.max_consecutive_misses == 6
     link.close()
+
+
+def _every_7th_rpdo() -> Callable[[can.Message, float], bool]:
+    count = iter(range(10**6))
+    return lambda msg, t: msg.arbitration_id == 0x201 and next(count) % 7 == 3
+
+
+def test_fault_injection_latency_keeps_the_playout_exact_lost_rpdos_are_reported() -> None:
+    """Latency + jitter on every frame, both ways, on simulated time (the link keeps each
+    sender's frames in order, as one CAN bus does): the host orders RPDO before SYNC, so
+    nothing misses and the trajectory is the fault-free one (late SYNCs only delay the
+    emulated motor, which moves on SYNC time). Lost RPDOs are held by the drive, reported in
+    the TPDO miss mask and counted by the host, one for one."""
+    trajectories = []
+    cases = [(FaultConfig(), False), (FaultConfig(seed=3, latency_s=3e-4, jitter_s=5e-4), False),
+             (FaultConfig(), True)]
+    for faults, lose in cases:
+        r = make_rig(2, faults=faults)
+        if lose:
+            r.link.drop = _every_7th_rpdo()
+        cl = r.client
+        cl.prepare(0.002, 2, 30.0, 5)
+        fb = cl.recv_feedback(0.1)
+        counts = []
+        for i in range(100):
+            cl.send_setpoint(fb.seq, [0.8 * math.sin(i / 9.0), -0.3])
+            fb = cl.recv_feedback(0.1)
+            counts.append(cl.position_counts)
+        assert (r.drive.counters.misses > 0) == lose
+        assert cl.counters.drive_misses == r.drive.counters.misses
+        trajectories.append(counts)
+        r.link.close()
+    assert trajectories[0] == trajectories[1] != trajectories[2]
+    assert max(abs(c) for c in trajectories[0]) > 100  # type: ignore[arg-type]

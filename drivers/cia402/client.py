@@ -116,6 +116,8 @@ class Cia402Counters:
     """Latches the drive reported without a fresh RPDO (TPDO miss mask bits)."""
     sdo_transfers: int = 0
     sync_slips: int = 0
+    tpdo_out_of_phase: int = 0
+    """TPDOs that came after another SYNC than the period boundary (a SYNC lost/duplicated)."""
     """Real time with ``slip_after_s``: times the SYNC schedule was moved after a host stall."""
 
 
@@ -195,6 +197,7 @@ class Cia402Client:
         self._held_run = 0
         self._awaiting = False
         self._seen = 0
+        self._tpdo_at_sync = 0
         self._notifier_owned = False
         self._clock_now = time.perf_counter
         self.slip_after_s: float | None = None
@@ -325,6 +328,7 @@ class Cia402Client:
             return
         with self._cond:
             self.tpdo_rx_s = self._clock_now()
+            self._tpdo_at_sync = self._syncs
             self._tpdo = (sw, pos, mask)
             self._tpdo_count += 1
             self.counters.tpdos += 1
@@ -762,8 +766,8 @@ class Cia402Client:
                     due += late
                     self.counters.sync_slips += 1
                 clock.sleep_until(due)
+                self._syncs = c  # before the send: in lockstep its TPDO arrives inside it
                 self._send_sync()
-                self._syncs = c
                 if self._emcy is not None:
                     raise self._fault_error("drive fault")
                 if c % n == 0:
@@ -774,6 +778,13 @@ class Cia402Client:
         if not self._wait(lambda: self._tpdo_count > seen, timeout_s):
             raise DriveTimeout(f"node {self._node_id}: no TPDO within {timeout_s} s")
         self._awaiting = False
+        if self._tpdo_at_sync != c:
+            # The drive sent it after another SYNC than the period boundary: it counts SYNCs
+            # differently (one lost or duplicated on the bus). Its samples are off the grid.
+            self.counters.tpdo_out_of_phase += 1
+            raise DriveTimeout(
+                f"node {self._node_id}: TPDO after SYNC {self._tpdo_at_sync}, expected after "
+                f"SYNC {c} (a SYNC was lost or duplicated; drivers/CIA402.md)")
         tpdo = self._tpdo
         assert tpdo is not None
         sw, pos, mask = tpdo
@@ -820,8 +831,8 @@ class Cia402Client:
         for _ in range(syncs):
             c = self._syncs + 1
             self._clock.sleep_until(self._t0 + c * self._cycle_s)
-            self._send_sync()
             self._syncs = c
+            self._send_sync()
 
     # ------------------------------------------------------------------ torque off
     def torque_off(self, timeout_s: float = 0.05, attempts: int = 2) -> bool:

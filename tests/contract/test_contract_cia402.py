@@ -74,13 +74,16 @@ class Cia402Dut:
                 pass
 
 
-def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None) -> Cia402Dut:
+def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None,
+           latency_s: float = 0.0) -> Cia402Dut:
     if backend == "lockstep":
         def make(clock: Any) -> Cia402Drive:
             plant = MotorPlant(DMB1045, period_s=period_s, n=n, friction=False,
                                current_lag=False)
+            config = FaultConfig(seed=1, fault_at_s=fault_at_s, latency_s=latency_s,
+                                 jitter_s=latency_s)
             return Cia402Drive(1, plant, clock=clock, period_s=period_s, n=n,
-                               faults=FaultInjector(FaultConfig(fault_at_s=fault_at_s)))
+                               faults=FaultInjector(config))
 
         link = Cia402Lockstep(make)
         dut = Cia402Dut(backend, link.client(), link=link)
@@ -91,6 +94,8 @@ def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None) -
            "--no-friction", "--no-current-lag"]
     if fault_at_s is not None:
         cmd += ["--fault-at-s", repr(fault_at_s)]
+    if latency_s:
+        cmd += ["--seed", "1", "--latency-s", repr(latency_s), "--jitter-s", repr(latency_s)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stdout is not None
     where = parse_endpoint(proc.stdout.readline())
@@ -110,11 +115,13 @@ def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None) -
 
 @pytest.fixture(params=BACKENDS)
 def start(request: pytest.FixtureRequest) -> Iterator[Callable[..., Cia402Dut]]:
-    """``start(n=2, period_s=0.002, fault_at_s=None) -> Cia402Dut`` on this backend."""
+    """``start(n=2, period_s=0.002, fault_at_s=None, latency_s=0) -> Cia402Dut``."""
     started: list[Cia402Dut] = []
 
-    def go(n: int = 2, period_s: float = 0.002, fault_at_s: float | None = None) -> Cia402Dut:
-        dut = _start(str(request.param), n=n, period_s=period_s, fault_at_s=fault_at_s)
+    def go(n: int = 2, period_s: float = 0.002, fault_at_s: float | None = None,
+           latency_s: float = 0.0) -> Cia402Dut:
+        dut = _start(str(request.param), n=n, period_s=period_s, fault_at_s=fault_at_s,
+                     latency_s=latency_s)
         started.append(dut)
         return dut
 
@@ -141,11 +148,13 @@ def test_state_machine_and_refusals(start: Callable[..., Cia402Dut]) -> None:
     assert dut.report()["state"] == int(PowerState.SWITCH_ON_DISABLED)
 
 
-@pytest.mark.parametrize("n", [2, 3])
-def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: int) -> None:
-    """Encoder trajectory == Mizuno 2007 eq. (6) with d = 2, to one count, on every backend."""
+@pytest.mark.parametrize(("n", "latency_s"), [(2, 0.0), (3, 0.0), (2, 2e-4)])
+def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: int,
+                                           latency_s: float) -> None:
+    """Encoder trajectory == Mizuno 2007 eq. (6) with d = 2, to one count, on every backend,
+    also with injected latency + jitter (0.2 + 0.2 ms, every frame, both ways)."""
     period_s = 0.002 if n == 2 else 0.0021
-    dut = start(n=n, period_s=period_s)
+    dut = start(n=n, period_s=period_s, latency_s=latency_s)
     cl = dut.client
     cl.prepare(period_s, n, 30.0, 5)
     rng = np.random.default_rng(11 + n)
@@ -169,8 +178,12 @@ def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: i
     assert np.max(np.abs(got)) > 1000
     assert np.max(np.abs(got - expected)) <= 1
     cl.torque_off()
-    drive = dut.report()["drive"]
+    report = dut.report()
+    drive = report["drive"]
     assert drive["misses"] == 0 and drive["applied"] == drive["expected"] > 120 * n
+    if latency_s and dut.link is None:
+        assert report["delayed_frames"] > 120 * n  # the injector delayed (and only delayed)
+        assert report["faults"]["dropped_rx"] == report["faults"]["dropped_tx"] == 0
 
 
 def test_missed_answers_hold_then_watchdog_faults_with_emcy(
