@@ -312,6 +312,16 @@ class ControlLoop:
         if telemetry is not None:
             self._fix_telemetry_columns(telemetry)
 
+    @property
+    def result(self) -> RunResult:
+        """The run's result, updated every period (read it from another thread for a live
+        view: plain attribute reads, never torn beyond one period)."""
+        return self._result
+
+    @property
+    def client(self) -> DriveClient:
+        return self._client
+
     def _fix_telemetry_columns(self, tel: _Telemetry) -> None:
         """Give the recorder its columns now, so its buffers exist before the drive is enabled."""
         fix = getattr(tel, "fix_columns", None)

@@ -25,7 +25,7 @@ import contextlib
 import dataclasses
 import itertools
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -137,6 +137,7 @@ def execute(
     history_periods: int = 0,
     telemetry_every: int = 1,
     telemetry_aux_every: int = DEFAULT_AUX_EVERY,
+    observe: Callable[[ControlLoop], None] | None = None,
 ) -> RunOutcome:
     """Run ``cfg`` against the drive on ``bus``. Torque is off when this returns or raises.
 
@@ -163,6 +164,9 @@ def execute(
         Keep the first this many periods as arrays in the result (tests, benchmarks).
     telemetry_every, telemetry_aux_every : int
         Telemetry decimation of the servo and the auxiliary signals (:mod:`hil.loop_telemetry`).
+    observe : callable, optional
+        Called with the built loop before the drive is enabled (monitors such as
+        ``tools/soak.py`` read :attr:`ControlLoop.result` from another thread).
     """
     if duration_s is not None:
         cfg = cfg.with_duration(duration_s)
@@ -209,6 +213,8 @@ def execute(
     stats: Any = None
     try:
         loop = ControlLoop(cast(DriveClient, client), ctrl, options, telemetry=telemetry, stop=stop)
+        if observe is not None:
+            observe(loop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
         with gc_frozen(cfg.timing.gc_freeze):
             prepare_drive(client, cfg, reset_fault=reset_fault)
