@@ -35,7 +35,7 @@ def test_run_over_socketcand_from_bus_keys(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The same from the configuration: [bus] interface, channel, host, port; no flags."""
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG", "DISPLAY", "WAYLAND_DISPLAY"):
         monkeypatch.delenv(var, raising=False)
     with emulator_process(demo_config(), transport="socketcand", pace="lockstep",
                           extra_args=("--idle-period-s", "0.002")) as emu:
@@ -45,10 +45,14 @@ def test_run_over_socketcand_from_bus_keys(
         cfg.write_text(text.replace("[bus]\n", "[bus]\ninterface = \"socketcand\"\n"
                                     f"channel = \"{emu.channel}\"\nhost = \"127.0.0.1\"\n"
                                     f"port = {emu.options['port']}\n", 1))
-        code = main(["run", str(cfg), "--duration", "0.1", "--no-telemetry", "--json"])
+        code = main(["run", str(cfg), "--duration", "0.1", "--rrd", str(tmp_path / "r.rrd")])
     out = capsys.readouterr()
     assert code == EXIT_OK, out.err
-    assert json.loads(out.out)["periods"] == 50
+    assert "run: completed after 50 periods" in out.out
+    # no display here (DISPLAY unset): the headless way to look at the recording
+    assert out.out.strip().splitlines()[-1].startswith(
+        "no display here: serve it to a browser with: ")
+    assert f"--serve-web --bind 127.0.0.1 {tmp_path / 'r.rrd'}" in out.out
 
 
 def test_bus_host_for_another_interface_is_a_config_error(

@@ -17,6 +17,7 @@ from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
 from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
+from hil.cli._view import view_hint
 from hil.config import BusConfig, RunConfig, load_config
 from hil.errors import ConfigError
 from hil.loop import OverrunPolicy
@@ -173,6 +174,8 @@ def _main(args: argparse.Namespace) -> int:
         close_bus(bus)
     extra = {"can_trace": args.log_can} if args.log_can else {}
     print_outcome(outcome, as_json=args.json, period_s=cfg.control.period_s, **extra)
+    if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
+        print(view_hint(str(outcome.telemetry)))  # the native viewer, or the headless way
     if outcome.result.stop_reason.value != "completed":
         print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
     code = exit_code(outcome)
