@@ -70,6 +70,7 @@ from typing import Annotated, Any, Literal, get_args, get_type_hints
 from pydantic import AfterValidator, Field
 
 from drivers.protocol import MAX_N
+from drivers.units import INT16_MAX
 from firmware_sim.firmware import MAX_PERIOD_US, MAX_WATCHDOG_PERIODS, MIN_PERIOD_US
 from hil.adaptive.baselines import AntiWindup
 from hil.adaptive.mracs import UnstableZeroPolicy
@@ -340,7 +341,7 @@ class DriveConfig:
     """``[drive]``: drive configuration sent with CONFIGURE."""
 
     watchdog_periods: Annotated[Int, Field(ge=1, le=MAX_WATCHDOG_PERIODS)] = 5
-    torque_limit_nm: Annotated[Float, Field(gt=0.0, le=32.767)] = 30.0
+    torque_limit_nm: Annotated[Float, Field(gt=0.0, le=INT16_MAX / 1000.0)] = 30.0  # int16 mN·m
     heartbeat_timeout_s: PosFloat = 1.0
     #: "hil" (drivers/PROTOCOL.md) or "cia402" (a CiA 402 drive over CANopen, drivers/CIA402.md)
     protocol: DriveProtocol = "hil"
@@ -470,6 +471,12 @@ class RunConfig:
                     "control.torque_limit_nm",
                     f"must be <= drive.torque_limit_nm ({self.drive.torque_limit_nm:g})",
                 )
+        if c.law == "mracs" and c.n == 1 and self.relative_degree >= 2:
+            yield (
+                "control.n",
+                f"law = mracs needs n >= 2 for relative degree {self.relative_degree}: with one "
+                "input per period the limiting zeros cannot be assigned (Mizuno eq. 21)",
+            )
         if self.plant.preset is None and self.disturbance.load_step_at_s is not None:
             yield "disturbance.load_step_at_s", "a load-inertia step needs a motor preset"
         if self.plant.change is not None and self.plant.change.at_s >= self.sim.duration_s:

@@ -182,6 +182,10 @@ def errors_of(err: pydantic.ValidationError, prefix: str = "") -> list[str]:
         m = _message(e)
         if m not in msgs:
             msgs.append(m)
+    for name in [n for n in merged if n]:
+        deeper = any(o.startswith((name + "[", name + ".")) for o in merged)
+        if deeper and all(m.startswith("must be a") for m in merged[name]):
+            del merged[name]  # a union: the list member's own errors say more
     return [f"{name}: {_either(m)}" if name else _either(m) for name, m in merged.items()]
 
 
@@ -200,12 +204,17 @@ def _either(messages: list[str]) -> str:
 _ADAPTERS: dict[type, TypeAdapter[Any]] = {}
 
 
+def _known(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
+
+
 def validate(cls: type[_T], data: Any, prefix: str = "") -> tuple[_T | None, list[str], set[str]]:
     """Validate ``data`` as ``cls``: (the object or None, the error lines, the bad keys).
 
-    When some keys are bad (unknown, or a bad value), the object is built without them (their
-    defaults instead) if that works, so that the caller can still run the section's checks
-    on the rest; the errors are returned all the same, and the bad keys to skip.
+    When the only bad keys are unknown ones or sub-tables, the object is also built without
+    them (their defaults instead), so that the caller can still run the section's checks on
+    the rest; the errors are returned all the same, and the bad keys, whose checks to skip. A
+    bad scalar value gives no object: the section's checks would judge its default instead.
     """
     adapter = _ADAPTERS.get(cls)
     if adapter is None:
@@ -216,6 +225,8 @@ def validate(cls: type[_T], data: Any, prefix: str = "") -> tuple[_T | None, lis
         lines = errors_of(err, prefix)
         bad = {e["loc"][0] for e in err.errors() if e["loc"] and isinstance(e["loc"][0], str)}
     if not isinstance(data, Mapping) or not bad:
+        return None, lines, bad
+    if any(k in data and not isinstance(data[k], Mapping) for k in bad if k in _known(cls)):
         return None, lines, bad
     try:
         return adapter.validate_python({k: v for k, v in data.items() if k not in bad}), lines, bad

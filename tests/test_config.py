@@ -228,3 +228,20 @@ def test_checks_made_while_the_law_is_built_are_reported_with_dotted_names() -> 
     assert errs == ["estimator.theta0: needs 10 entries for this law/plant (got 2)"]
     errs = _errors({**GOOD, "reference": {"kind": "sine", "frequency_hz": 30.0}})
     assert len(errs) == 1 and errs[0].startswith("reference.frequency_hz: must be below"), errs
+
+
+def test_one_line_per_cause_not_its_echoes() -> None:
+    """A bad scalar is reported once (no checks on the default that replaced it); a bad entry of
+    a list that could also be a number is named by its index."""
+    errs = _errors({"plant": {"preset": "DMB1046"}, "control": {"period_s": 0.002, "n": 2}})
+    assert errs == ["plant.preset: must be one of 'DMB1045' (got 'DMB1046')"]
+    errs = _errors({**GOOD, "reference": {"kind": "ramp", "frequency_hz": 2.0}})
+    assert errs == ["reference.kind: must be one of 'step', 'sine', 'step_sine', 'pulse_train', "
+                    "'csv' or 'move' (got 'ramp')"]
+    errs = _errors({**GOOD, "estimator": {"p0": [1.0] * 9 + [0.0]}})
+    assert errs == ["estimator.p0[9]: must be > 0 (got 0.0)"]
+
+
+def test_mracs_with_one_input_per_period_is_refused_for_relative_degree_two_and_up() -> None:
+    errs = _errors({**GOOD, "control": {"period_s": 0.03, "n": 1}})
+    assert len(errs) == 1 and errs[0].startswith("control.n: law = mracs needs n >= 2"), errs
