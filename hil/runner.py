@@ -46,7 +46,14 @@ from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
 from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
 
-__all__ = ["RunOutcome", "build_firmware", "execute", "lockstep_drive", "prepare_drive"]
+__all__ = [
+    "RunOutcome",
+    "build_controller",
+    "build_firmware",
+    "execute",
+    "lockstep_drive",
+    "prepare_drive",
+]
 
 
 @dataclass
@@ -112,7 +119,7 @@ def prepare_drive(
     client.enable()
 
 
-def _controller(cfg: RunConfig, num_periods: int) -> Controller:
+def build_controller(cfg: RunConfig, num_periods: int) -> Controller:
     """The law and its reference over ``num_periods`` (held at its last value after that)."""
     law = build_law(cfg)
     reference = build_reference(cfg, num_periods + law.delay_periods + 1)
@@ -171,7 +178,7 @@ def execute(
     if duration_s is not None:
         cfg = cfg.with_duration(duration_s)
     num_periods = cfg.num_periods
-    ctrl = _controller(cfg, num_periods)
+    ctrl = build_controller(cfg, num_periods)
     if cfg.timing.cpu is not None:
         try:
             pin_to_cpu(cfg.timing.cpu)

@@ -37,6 +37,7 @@ _COMMANDS = {
     "run": "hil.cli.run",
     "demo": "hil.cli.demo",
     "sweep": "hil.cli.sweep",
+    "replay": "hil.cli.replay",
 }
 
 
