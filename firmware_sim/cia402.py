@@ -363,7 +363,7 @@ class Cia402Drive:
             self._hold = 0
             self._fresh = False
             self.counters.consecutive_misses = 0
-            self._last_sync_s = self.clock()
+            self._last_sync_s = None  # SYNC-loss monitoring starts at the first SYNC
         elif was_enabled:
             self._remove_torque()
 

@@ -299,6 +299,7 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
         report = proc.report()
         try:
+            proc.network.bus.shutdown()  # type: ignore[union-attr]  # the fault-injection wrapper
             bus.shutdown()
         finally:
             for obj in extra:

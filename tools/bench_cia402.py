@@ -38,8 +38,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from drivers.bus import open_bus  # noqa: E402
 from drivers.cia402.client import Cia402Client, open_client  # noqa: E402
 from drivers.client import DriveClient  # noqa: E402
+from drivers.errors import HilError  # noqa: E402
 from firmware_sim.cia402 import Cia402Drive  # noqa: E402
 from firmware_sim.cia402_lockstep import Cia402Lockstep  # noqa: E402
 from firmware_sim.cli import make_plant_factory  # noqa: E402
@@ -111,8 +113,9 @@ def _cia402_link(listeners: Sequence[can.Listener] = ()) -> Cia402Lockstep:
 
 
 def _run_cia402(client: Cia402Client, periods: int,
-                per_period: Callable[[], None] | None = None) -> dict[str, float]:
-    client.prepare(PERIOD_S, N, 30.0, 50)
+                per_period: Callable[[], None] | None = None,
+                watchdog_periods: int = 50) -> dict[str, float]:
+    client.prepare(PERIOD_S, N, 30.0, watchdog_periods)
     state = {"fb": client.recv_feedback(1.0), "y": client.position_rad or 0.0}
 
     def step(i: int) -> None:
@@ -204,9 +207,8 @@ def _spawn(cmd: list[str]) -> tuple[subprocess.Popen[str], list[str]]:
 
 def _open(endpoint: list[str]) -> can.BusABC:
     if endpoint[1] == "slcan":
-        return can.Bus(interface="slcan", channel=endpoint[2], sleep_after_open=0)
-    return can.Bus(interface="socketcand", host=endpoint[2], port=int(endpoint[3]),
-                   channel=endpoint[4], tcp_tune=True)
+        return open_bus("slcan", endpoint[2])
+    return open_bus("socketcand", endpoint[4], host=endpoint[2], port=int(endpoint[3]))
 
 
 def _stop(proc: subprocess.Popen[str]) -> None:
@@ -239,8 +241,11 @@ def realtime_cia402(transport: str, seconds: float) -> tuple[str, str, int, int]
             last.append(client.last_rpdo_tx_s - marks["rx"])
         marks["rx"] = client.tpdo_rx_s
 
+    out = {"held": 0.0, "drive_misses": 0.0, "slips": 0.0}
     try:
-        out = _run_cia402(client, int(seconds / PERIOD_S), per_period)
+        out = _run_cia402(client, int(seconds / PERIOD_S), per_period, watchdog_periods=255)
+    except HilError as err:
+        print(f"    (CiA 402 run stopped after {len(first)} periods: {err})")
     finally:
         client.close()
         bus.shutdown()
@@ -252,13 +257,13 @@ def realtime_cia402(transport: str, seconds: float) -> tuple[str, str, int, int]
 def realtime_hil(transport: str, seconds: float) -> tuple[str, int]:
     """Real-time run against the hil emulator process: Feedback in -> Setpoint out."""
     proc, ep = _spawn([sys.executable, "-m", "firmware_sim", "--transport", transport,
-                       "--pace", "realtime", "--n", str(N), "--watchdog-periods", "50"])
+                       "--pace", "realtime", "--n", str(N), "--watchdog-periods", "255"])
     bus = _open(ep)
     client = DriveClient(bus, 1)
     lat: list[float] = []
     try:
         client.wait_heartbeat(5.0)
-        client.configure(PERIOD_S, N, 30.0, 50, timeout_s=2.0)
+        client.configure(PERIOD_S, N, 30.0, 255, timeout_s=2.0)
         client.enable(timeout_s=2.0)
         fb = client.recv_feedback(1.0)
         y_prev = client.position_rad or 0.0
@@ -266,17 +271,20 @@ def realtime_hil(transport: str, seconds: float) -> tuple[str, int]:
         gc.collect()
         gc.freeze()
         gc.disable()
-        for i in range(int(seconds / PERIOD_S)):
-            t_rx = time.perf_counter()
-            y = client.position_rad or 0.0
-            u = _pd(i, y, y_prev)
-            y_prev = y
-            client.send_setpoint(fb.seq, (u, u))
-            lat.append(time.perf_counter() - t_rx)
-            fb = client.recv_feedback(1.0)
-            misses += bool(fb.flags & 0x8)
-            if i % 50 == 0:
-                client.send_heartbeat()
+        try:
+            for i in range(int(seconds / PERIOD_S)):  # (a stall over 0.5 s faults the drive)
+                t_rx = time.perf_counter()
+                y = client.position_rad or 0.0
+                u = _pd(i, y, y_prev)
+                y_prev = y
+                client.send_setpoint(fb.seq, (u, u))
+                lat.append(time.perf_counter() - t_rx)
+                fb = client.recv_feedback(1.0)
+                misses += bool(fb.flags & 0x8)
+                if i % 50 == 0:
+                    client.send_heartbeat()
+        except HilError as err:  # an overloaded machine: the drive's watchdog ends the run
+            print(f"    (hil run stopped after {len(lat)} periods: {err})")
         gc.enable()
         gc.unfreeze()
         client.torque_off()

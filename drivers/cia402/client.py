@@ -28,6 +28,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import can
 import canopen
 from canopen.emcy import EmcyError
 from canopen.objectdictionary import ObjectDictionary, ODVariable
@@ -198,6 +199,8 @@ class Cia402Client:
         self._awaiting = False
         self._seen = 0
         self._tpdo_at_sync = 0
+        self._poll_bus: can.BusABC | None = None
+        self._polling = False
         self._notifier_owned = False
         self._clock_now = time.perf_counter
         self.slip_after_s: float | None = None
@@ -297,6 +300,7 @@ class Cia402Client:
         The bus stays the caller's: it is not shut down.
         """
         self._host.nmt.stop_heartbeat()
+        self._polling = False
         notifier = self.network.notifier
         if self._notifier_owned and notifier is not None:
             notifier.stop(1.0)
@@ -336,10 +340,49 @@ class Cia402Client:
             self._cond.notify_all()
 
     def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        if self._polling:
+            return self._poll_until(predicate, timeout_s)
         return self._clock.run_until(predicate, timeout_s, self._cond)
+
+    def _poll_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Streaming on a real bus: read it in this thread (no notifier hand-over)."""
+        bus = self._poll_bus
+        assert bus is not None
+        listeners = self.network.listeners
+        deadline = time.perf_counter() + timeout_s
+        while not predicate():
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0.0:
+                return predicate()
+            try:
+                msg = bus.recv(remaining)
+            except (can.CanError, OSError) as err:
+                raise BusError(f"node {self._node_id}: receive failed: {err}") from err
+            if msg is not None:
+                for listener in listeners:
+                    listener.on_message_received(msg)
+        return True
+
+    def _streaming(self) -> None:
+        """After enable: stop canopen's notifier and read the bus in the loop's thread."""
+        notifier = self.network.notifier
+        if self._poll_bus is not None and self._notifier_owned and notifier is not None:
+            notifier.stop(1.0)
+            self.network.notifier = None
+            self._polling = True
+
+    def _servicing(self) -> None:
+        """Before an SDO transfer: canopen's notifier again (its client waits on a queue)."""
+        if self._polling:
+            self._polling = False
+            bus = self._poll_bus
+            assert bus is not None
+            self.network.notifier = can.Notifier(bus, self.network.listeners,
+                                                 self.network.NOTIFIER_CYCLE)
 
     # ------------------------------------------------------------------ SDO helpers
     def _sdo_write(self, index: int, subindex: int | None, value: int) -> None:
+        self._servicing()
         obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
         try:
             obj.raw = value
@@ -354,6 +397,7 @@ class Cia402Client:
         self.counters.sdo_transfers += 1
 
     def _sdo_read(self, index: int, subindex: int | None = None) -> int:
+        self._servicing()
         obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
         try:
             value = int(obj.raw)
@@ -595,6 +639,7 @@ class Cia402Client:
         self._last_answered = -1
         self._awaiting = False
         self._unwrapper.reset()
+        self._streaming()
         self._t0 = self._clock.now() - self._syncs * self._cycle_s
 
     def reset_fault(self) -> None:
@@ -895,7 +940,11 @@ def open_client(bus: Any, node_id: int = 1, *, eds: str | Path | None = None,
     if network is not None:
         return Cia402Client(network, node_id, eds=eds_path, clock=bus, **kwargs)
     network = canopen.Network(bus)
+    # A short notifier cycle: it is stopped when streaming starts (the loop then reads the bus
+    # itself) and restarted for SDO, and each stop waits for its current read to end.
+    network.NOTIFIER_CYCLE = 0.002
     client = Cia402Client(network, node_id, eds=eds_path, **kwargs)
     network.connect()
     client._notifier_owned = True
+    client._poll_bus = bus
     return client

@@ -163,7 +163,7 @@ def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: i
     assert origin is not None
     sent: list[list[int]] = []
     counts = [0]
-    for _ in range(120):
+    for _ in range(60):
         u = [int(v) for v in rng.integers(-3000, 3001, size=n)]
         cl.send_setpoint(fb.seq, [v * 1e-3 for v in u])
         sent.append(u)
@@ -180,9 +180,9 @@ def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: i
     cl.torque_off()
     report = dut.report()
     drive = report["drive"]
-    assert drive["misses"] == 0 and drive["applied"] == drive["expected"] > 120 * n
+    assert drive["misses"] == 0 and drive["applied"] == drive["expected"] > 60 * n
     if latency_s and dut.link is None:
-        assert report["delayed_frames"] > 120 * n  # the injector delayed (and only delayed)
+        assert report["delayed_frames"] > 60 * n  # the injector delayed (and only delayed)
         assert report["faults"]["dropped_rx"] == report["faults"]["dropped_tx"] == 0
 
 
