@@ -29,6 +29,8 @@ import pydantic
 from pydantic import AfterValidator, ConfigDict, Field, Strict, TypeAdapter
 from pydantic.dataclasses import dataclass as _pydantic_dataclass
 
+from hil.errors import ConfigError
+
 __all__ = [
     "Bool",
     "Float",
@@ -73,8 +75,24 @@ def _not_nan(v: float) -> float:
 
 @dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, Field))
 def section(cls: type[_T]) -> type[_T]:
-    """Declare a configuration section: a frozen dataclass, validated, unknown keys refused."""
-    return cast("type[_T]", _pydantic_dataclass(frozen=True, config=_SECTION_CONFIG)(cls))
+    """Declare a configuration section: a frozen dataclass, validated, unknown keys refused.
+
+    Built directly (``EstimatorOptions(p0=-1.0)``, ``dataclasses.replace``) a bad field raises
+    :class:`hil.errors.ConfigError` naming every bad field, like a file does.
+    """
+    out = _pydantic_dataclass(frozen=True, config=_SECTION_CONFIG)(cls)
+    validated_init = out.__init__
+
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        try:
+            validated_init(self, *args, **kwargs)
+        except pydantic.ValidationError as err:
+            lines = errors_of(err, cls.__name__)
+            raise ConfigError("; ".join(lines)) from None
+
+    __init__.__doc__ = validated_init.__doc__
+    out.__init__ = __init__  # type: ignore[method-assign]
+    return cast("type[_T]", out)
 
 
 def check_stable(name: str, coeffs: tuple[float, ...]) -> str | None:

@@ -245,3 +245,17 @@ def test_one_line_per_cause_not_its_echoes() -> None:
 def test_mracs_with_one_input_per_period_is_refused_for_relative_degree_two_and_up() -> None:
     errs = _errors({**GOOD, "control": {"period_s": 0.03, "n": 1}})
     assert len(errs) == 1 and errs[0].startswith("control.n: law = mracs needs n >= 2"), errs
+
+
+def test_a_section_built_directly_raises_config_error_naming_every_field() -> None:
+    import dataclasses
+
+    from hil.adaptive.options import EstimatorOptions
+
+    with pytest.raises(ConfigError) as info:
+        EstimatorOptions(lambda1=2.0, dead_zone=-1.0)
+    assert "EstimatorOptions.lambda1: must be <= 1" in str(info.value)
+    assert "EstimatorOptions.dead_zone: must be >= 0" in str(info.value)
+    cfg = parse_config(GOOD)
+    with pytest.raises(ConfigError, match=r"SimConfig\.duration_s: must be > 0"):
+        dataclasses.replace(cfg.sim, duration_s=-1.0)
