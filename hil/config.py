@@ -533,7 +533,11 @@ _SECTIONS: dict[str, type] = {
 
 
 def parse_config(
-    mapping: Mapping[str, Any], *, source: str = "<mapping>", base_dir: str | Path = "."
+    mapping: Mapping[str, Any],
+    *,
+    source: str = "<mapping>",
+    base_dir: str | Path = ".",
+    build: bool = True,
 ) -> RunConfig:
     """Validate a parsed TOML mapping into a :class:`RunConfig`.
 
@@ -545,6 +549,10 @@ def parse_config(
         Where it came from (used in messages and stored in :meth:`RunConfig.to_dict`).
     base_dir : str or Path
         Directory that relative paths (``reference.path``) resolve against.
+    build : bool
+        Also build the law, the plant and the reference (:func:`hil.factory.check_build`,
+        about 50 ms) so that their errors are reported here. False only for a caller that
+        builds them itself right after (a batch of many cases) and reports its own errors.
 
     Raises
     ------
@@ -564,7 +572,7 @@ def parse_config(
         raise _error(source, errors)
     cfg = RunConfig(**sections, source=source, base_dir=str(base_dir))
     errors.extend(f"{key}: {msg}" for key, msg in cfg.check())
-    if not errors:
+    if not errors and build:
         from hil.factory import check_build
 
         errors.extend(check_build(cfg))
