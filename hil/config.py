@@ -471,11 +471,14 @@ class RunConfig:
                     "control.torque_limit_nm",
                     f"must be <= drive.torque_limit_nm ({self.drive.torque_limit_nm:g})",
                 )
-        if c.law == "mracs" and c.n == 1 and self.relative_degree >= 2:
+        mracs = c.mracs
+        if (c.law == "mracs" and mracs is not None and c.n == 1
+                and len(mracs.b_star) < self.relative_degree):  # B_1L cannot divide B*
             yield (
                 "control.n",
                 f"law = mracs needs n >= 2 for relative degree {self.relative_degree}: with one "
-                "input per period the limiting zeros cannot be assigned (Mizuno eq. 21)",
+                "input per period the limiting zeros cannot be assigned (Mizuno eq. 21; or a "
+                "control.mracs.b_star that B_1L divides)",
             )
         if self.plant.preset is None and self.disturbance.load_step_at_s is not None:
             yield "disturbance.load_step_at_s", "a load-inertia step needs a motor preset"
