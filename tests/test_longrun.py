@@ -7,22 +7,30 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
 import textwrap
 import tracemalloc
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
 from drivers.client import DriveClient
+from drivers.protocol import DriveState
+from firmware_sim.emulator import Emulator
+from hil.cli import EXIT_INTERRUPTED, main
 from hil.config import RunConfig, load_config
 from hil.demo import DEMO_CONFIG
 from hil.loop import StopReason
 from hil.rt import StopFlag, percentiles_us
-from hil.runner import execute, lockstep_drive
+from hil.runner import build_firmware, execute, lockstep_drive
 from hil.runstats import LogHistogram, RunningStats
+from hil.telemetry.readback import read_rrd
+from hil.telemetry.sinks import RrdFrames
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +98,9 @@ def test_a_one_hour_run_allocates_at_enable_what_a_one_second_run_does(
 _RSS_SCRIPT = textwrap.dedent("""
     import json, resource, sys
     from drivers.client import DriveClient
+from drivers.protocol import DriveState
+from firmware_sim.emulator import Emulator
+from hil.cli import EXIT_INTERRUPTED, main
     from hil.config import load_config
     from hil.demo import DEMO_CONFIG
     from hil.rt import StopFlag
@@ -171,3 +182,40 @@ def test_running_stats_against_numpy() -> None:
     assert s.std == pytest.approx(x.std(), rel=1e-12)
     assert s.rms == pytest.approx(math.sqrt(np.mean(x**2)), rel=1e-12)
     assert s.max_abs == np.max(np.abs(x))
+
+
+def test_hil_run_without_duration_runs_until_ctrl_c_then_exits_130_with_the_data_flushed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``hil run`` without ``--duration`` runs until Ctrl-C (it ran the configured 5 s): here
+    a real SIGINT after 300 periods (the configured reference covers 2500, it never ends by
+    itself). Exit 130, torque off, and the .rrd is complete with every period run."""
+    channel = "longrun-ctrl-c"
+    emulator = Emulator.on_virtual(channel, build_firmware(load_config(DEMO_CONFIG)))
+    emulator.start()
+    send = DriveClient.send_setpoint
+    sent = [0]
+
+    def ctrl_c_after_300(self: DriveClient, *args: Any, **kwargs: Any) -> Any:
+        out = send(self, *args, **kwargs)
+        sent[0] += 1
+        if sent[0] == 300:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(DriveClient, "send_setpoint", ctrl_c_after_300)
+    rrd = tmp_path / "until.rrd"
+    try:
+        code = main(["run", str(DEMO_CONFIG), "-i", "virtual", "-c", channel, "--rrd", str(rrd),
+                     "--json"])
+        state = emulator.firmware.state
+    finally:
+        emulator.stop()
+        emulator.close()
+    out = json.loads(capsys.readouterr().out)
+    assert code == EXIT_INTERRUPTED
+    assert out["stop_reason"] == "interrupted" and out["periods"] == 300
+    assert "torque off (acknowledged)" in out["events"]
+    assert state == DriveState.DISABLED
+    assert RrdFrames(rrd).complete()
+    assert len(read_rrd(rrd).scalars["servo/position"]) == 300

@@ -10,7 +10,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Batch", "TelemetryStats", "deprioritise_this_thread"]
+import rerun as rr
+
+from hil.telemetry import paths
+from hil.telemetry.blueprint import servo_blueprint
+
+__all__ = ["Batch", "TelemetryStats", "deprioritise_this_thread", "send_events", "send_static"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,3 +124,28 @@ class Batch:
             col[:] = self.nans
         self.rows = 0
         self.sealed = False
+
+
+def send_events(rec: rr.RecordingStream, events: Sequence[tuple[int, float, str, str]]) -> None:
+    """Send ``(period, time_s, text, level)`` events as one ``TextLog`` column batch."""
+    rec.send_columns(
+        paths.EVENTS,
+        indexes=[
+            rr.TimeColumn(paths.TIME_TIMELINE, duration=[e[1] for e in events]),
+            rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=[e[0] for e in events]),
+        ],
+        columns=rr.TextLog.columns(text=[e[2] for e in events], level=[e[3] for e in events]),
+        strict=True,
+    )
+
+
+def send_static(rec: rr.RecordingStream, name: str, config_text: str | None,
+                properties: dict[str, Any], *, blueprint: bool) -> None:
+    """The static start of every file of a recording: blueprint, name, properties, config."""
+    if blueprint:
+        rec.send_blueprint(servo_blueprint(), make_active=True, make_default=True)
+    rec.send_recording_name(name)
+    rec.send_property("hil", rr.AnyValues(**properties))
+    if config_text is not None:
+        rec.log(paths.CONFIG, rr.TextDocument(config_text, media_type=rr.MediaType.TEXT),
+                static=True)

@@ -14,18 +14,12 @@ A key absent from a period's row (the loop decimates its auxiliary signals, see
 :mod:`hil.loop_telemetry`) or whose value is NaN writes no sample: a column's chunk holds
 only the rows where it has a value.
 
-Memory is bounded: if the background thread falls behind and no spare buffer is left, up to
-:data:`MAX_EXTRA_BUFFERS` more are allocated (counted in
-:attr:`TelemetryStats.buffers_allocated`); beyond that the rows of the batch being filled are
-dropped and counted (:attr:`TelemetryStats.rows_dropped`). Otherwise
-:attr:`TelemetryStats.rows_written` equals :attr:`TelemetryStats.rows_recorded` after
-:meth:`Telemetry.close`.
-
-Write failures are loud (docs/telemetry.md): with a file sink the background thread flushes
-after every batch and lets the sink check it (size known good, free-space reserve, rotation
-at ``max_bytes``). A failed write stops the recording, keeps the file readable up to the last
-good batch, counts every later row as dropped and sets :attr:`TelemetryStats.write_error`; the
-servo goes on and the run reports a telemetry fault (exit 1).
+Memory is bounded: beyond the spares, at most :data:`MAX_EXTRA_BUFFERS` more buffers are
+allocated; past that the rows of the batch being filled are dropped and counted
+(:attr:`TelemetryStats.rows_dropped`). Write failures are loud (docs/telemetry.md): a file
+sink is flushed and checked after every batch (complete frames, free-space reserve, rotation);
+a failed write stops the recording, keeps the file readable, counts the later rows as dropped
+and sets :attr:`TelemetryStats.write_error`; the servo goes on, the run exits 1.
 
 Threading contract: one producer thread calls :meth:`record`, :meth:`record_row` and
 :meth:`log_event`; :meth:`close` may be called from that thread, a ``finally``, an
@@ -48,9 +42,9 @@ import numpy as np
 import rerun as rr
 
 from hil.telemetry import paths
-from hil.telemetry.blueprint import series_lines, servo_blueprint
+from hil.telemetry.blueprint import series_lines
 from hil.telemetry.buffers import Batch as _Batch
-from hil.telemetry.buffers import TelemetryStats
+from hil.telemetry.buffers import TelemetryStats, send_events, send_static
 from hil.telemetry.buffers import deprioritise_this_thread as _deprioritise_this_thread
 from hil.telemetry.config_text import to_toml
 from hil.telemetry.errors import TelemetryConfigError, TelemetryError
@@ -218,18 +212,9 @@ class Telemetry:
 
     def _send_static(self) -> None:
         """What every file of the recording starts with: blueprint, name, properties, config."""
-        if self._send_blueprint:
-            self._rec.send_blueprint(servo_blueprint(), make_active=True, make_default=True)
-        self._rec.send_recording_name(self.recording_name)
-        self._rec.send_property(
-            "hil", rr.AnyValues(n=self.n, period_s=self.period_s, batch_size=self.batch_size)
-        )
-        if self._config_text is not None:
-            self._rec.log(
-                paths.CONFIG,
-                rr.TextDocument(self._config_text, media_type=rr.MediaType.TEXT),
-                static=True,
-            )
+        send_static(self._rec, self.recording_name, self._config_text,
+                    {"n": self.n, "period_s": self.period_s, "batch_size": self.batch_size},
+                    blueprint=self._send_blueprint)
 
     # ------------------------------------------------------------------ hot path
 
@@ -505,23 +490,10 @@ class Telemetry:
 
     def _send_events(self) -> None:
         events: list[tuple[int, float, str, str]] = []
-        while True:
-            try:
-                events.append(self._events.popleft())
-            except IndexError:
-                break
+        while self._events:
+            events.append(self._events.popleft())
         try:
-            self._rec.send_columns(
-                paths.EVENTS,
-                indexes=[
-                    rr.TimeColumn(paths.TIME_TIMELINE, duration=[e[1] for e in events]),
-                    rr.TimeColumn(paths.PERIOD_TIMELINE, sequence=[e[0] for e in events]),
-                ],
-                columns=rr.TextLog.columns(
-                    text=[e[2] for e in events], level=[e[3] for e in events]
-                ),
-                strict=True,
-            )
+            send_events(self._rec, events)
             self._events_written += len(events)
         except Exception as err:  # counted, the run goes on
             self._send_errors += 1
