@@ -137,7 +137,9 @@ def main() -> int:
     if not args.minutes > 0 or not args.every > 0:
         parser.error("--minutes and --every must be > 0")
 
-    cfg = demo_config()
+    # The reference covers the whole soak (the demo's moves go back and forth all along); the
+    # run ends by a stop request after --minutes, like a Ctrl-C.
+    cfg = demo_config().with_duration(args.minutes * 60.0 + 60.0)
     if args.watchdog_periods is not None:
         cfg = dataclasses.replace(
             cfg, drive=dataclasses.replace(cfg.drive, watchdog_periods=args.watchdog_periods))

@@ -10,7 +10,12 @@ from drivers.bus import close_bus
 from hil.cli import EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
 from hil.cli._view import view_hint
-from hil.cli.run import add_telemetry_options, serve_until_interrupted, telemetry_sink
+from hil.cli.run import (
+    add_telemetry_options,
+    serve_until_interrupted,
+    telemetry_rates,
+    telemetry_sink,
+)
 from hil.demo import demo_config, emulator_process
 from hil.protocols import PROTOCOLS
 from hil.rt import StopFlag
@@ -54,7 +59,7 @@ def _main(args: argparse.Namespace) -> int:
         if args.lockstep:
             with lockstep_drive(cfg) as (bus, _emulator):
                 outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
-                                  recording_name="hil demo (lockstep)")
+                                  recording_name="hil demo (lockstep)", **telemetry_rates(args))
             extra["mode"] = "lockstep, in-process virtual bus"
         else:
             with emulator_process(cfg, transport=args.transport,
@@ -66,7 +71,8 @@ def _main(args: argparse.Namespace) -> int:
                 bus = emu.open_bus()
                 try:
                     outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
-                                      recording_name="hil demo (real time)")
+                                      recording_name="hil demo (real time)",
+                                      **telemetry_rates(args))
                 finally:
                     close_bus(bus)
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"

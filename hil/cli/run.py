@@ -11,7 +11,7 @@ import argparse
 import dataclasses
 import sys
 import time
-from typing import Any
+from typing import Any, TypedDict
 
 from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
@@ -25,7 +25,13 @@ from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.rt import StopFlag
 from hil.runner import RunOutcome, execute
 
-__all__ = ["add_telemetry_options", "register", "serve_until_interrupted", "telemetry_sink"]
+__all__ = [
+    "add_telemetry_options",
+    "register",
+    "serve_until_interrupted",
+    "telemetry_rates",
+    "telemetry_sink",
+]
 
 
 def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +76,17 @@ def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     if sink is not None and args.serve_web:
         print(f"telemetry: {sink.description}", flush=True)
     return sink
+
+
+class TelemetryRates(TypedDict):
+    telemetry_every: int
+    telemetry_aux_every: int
+
+
+def telemetry_rates(args: argparse.Namespace) -> TelemetryRates:
+    """``execute`` keywords for ``--telemetry-every`` / ``--telemetry-aux-every``."""
+    return {"telemetry_every": getattr(args, "telemetry_every", 1),
+            "telemetry_aux_every": getattr(args, "telemetry_aux_every", DEFAULT_AUX_EVERY)}
 
 
 def serve_until_interrupted(args: argparse.Namespace, sink: Any) -> int | None:
@@ -168,8 +185,7 @@ def _main(args: argparse.Namespace) -> int:
                               until_stopped=args.duration is None, stop=stop,
                               reset_fault=args.reset_fault,
                               recording_name=f"hil run {args.config}",
-                              telemetry_every=args.telemetry_every,
-                              telemetry_aux_every=args.telemetry_aux_every)
+                              **telemetry_rates(args))
     finally:
         close_bus(bus)
     extra = {"can_trace": args.log_can} if args.log_can else {}
