@@ -132,6 +132,10 @@ def main() -> int:
     parser.add_argument("--rrd-max-mb", type=float, help="rotate the recording at MB")
     parser.add_argument("--watchdog-periods", type=int,
                         help="the drive's watchdog (default: the demo's)")
+    parser.add_argument("--host-rt-priority", type=int, default=0, metavar="PRIO",
+                        help="run the control thread under SCHED_FIFO at PRIO (1..99; needs the "
+                             "privilege), as a controller on a real-time target runs; set once the "
+                             "loop is built, so the telemetry and Rerun threads stay normal")
     parser.add_argument("--json", action="store_true", help="print the samples as JSON at the end")
     args = parser.parse_args()
     if not args.minutes > 0 or not args.every > 0:
@@ -155,6 +159,17 @@ def main() -> int:
               flush=True)
         stop = StopFlag()
         box: list[ControlLoop] = []
+
+        def observe(loop: ControlLoop) -> None:
+            box.append(loop)
+            if args.host_rt_priority:
+                try:  # this thread only: pid 0 is the calling thread on Linux
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.host_rt_priority))
+                    print(f"soak: control thread under SCHED_FIFO {args.host_rt_priority}",
+                          flush=True)
+                except OSError as err:
+                    print(f"soak: SCHED_FIFO refused ({err}); normal scheduling", flush=True)
+
         with emulator_process(cfg, transport=args.transport) as emu:
             sampler = Sampler(box, emu.process.pid, sink, stop, args.minutes * 60.0, args.every,
                               quiet=False)
@@ -162,7 +177,7 @@ def main() -> int:
             bus = emu.open_bus()
             try:
                 out = execute(cfg, bus, telemetry_sink=sink, until_stopped=True, stop=stop,
-                              recording_name="soak", observe=box.append)
+                              recording_name="soak", observe=observe)
             finally:
                 sampler.done.set()
                 bus.shutdown()
