@@ -98,9 +98,6 @@ def test_a_one_hour_run_allocates_at_enable_what_a_one_second_run_does(
 _RSS_SCRIPT = textwrap.dedent("""
     import json, resource, sys
     from drivers.client import DriveClient
-from drivers.protocol import DriveState
-from firmware_sim.emulator import Emulator
-from hil.cli import EXIT_INTERRUPTED, main
     from hil.config import load_config
     from hil.demo import DEMO_CONFIG
     from hil.rt import StopFlag
@@ -124,13 +121,18 @@ from hil.cli import EXIT_INTERRUPTED, main
 """)
 
 
-def _peak_rss_kb(periods: int) -> int:
-    proc = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(periods)],
-                          capture_output=True, text=True, timeout=240, check=False)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out == {**out, "periods": periods, "stop": "interrupted"}
-    return int(out["maxrss_kb"])
+def _peak_rss_kb(*periods: int) -> list[int]:
+    """Peak RSS of one subprocess per entry of ``periods`` (run side by side)."""
+    procs = [subprocess.Popen([sys.executable, "-c", _RSS_SCRIPT, str(p)], text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for p in periods]
+    peaks = []
+    for p, proc in zip(periods, procs, strict=True):
+        stdout, stderr = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stderr[-2000:]
+        out = json.loads(stdout.strip().splitlines()[-1])
+        assert out == {**out, "periods": p, "stop": "interrupted"}
+        peaks.append(int(out["maxrss_kb"]))
+    return peaks
 
 
 @pytest.mark.slow
@@ -139,8 +141,7 @@ def test_peak_rss_of_300k_lockstep_periods_equals_that_of_30k() -> None:
     of 30,000, within 5 %. Both are ``hil run`` without ``--duration`` (until Ctrl-C, here a
     stop request after exactly that many periods; the reference is the configured 5 s, then
     held). Before, the loop allocated 9 figures per period of the run at its start."""
-    small = _peak_rss_kb(30_000)
-    large = _peak_rss_kb(300_000)
+    small, large = _peak_rss_kb(30_000, 300_000)
     assert large <= 1.05 * small, (small, large)
 
 
