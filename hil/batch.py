@@ -26,8 +26,8 @@ it is rerun by the scalar simulator, which then records what it raises.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -167,28 +167,83 @@ def _defaults(law: str) -> dict[str, Any]:
     return d
 
 
-def _unknown_fields(cfg: RunConfig, flat: dict[str, Any]) -> list[str]:
-    """Fields the kernel does not know that are set away from their defaults."""
+def _known_names() -> set[str]:
+    out = {f"control.{k}" for k in _CONTROL_KNOWN} | {f"estimator.{k}" for k in _ESTIMATOR_KNOWN}
+    for section, names in _KNOWN.items():
+        if names is not None:
+            out |= {f"{section}.{k}" for k in names}
+    return out
+
+
+_KNOWN_FULL = _known_names()
+_CHECKED = ("plant", "control", "estimator", "disturbance", "sim")  # the others: not simulated
+_CLASS_FIELDS: dict[tuple[str, type], tuple[list[str], list[str]]] = {}
+
+
+def _plain_value(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _odd(obj: Any, prefix: str, defaults: dict[str, Any], out: list[str]) -> None:
+    cls = type(obj)
+    entry = _CLASS_FIELDS.get((prefix, cls))
+    if entry is None:  # per class, once: which fields the kernel does not know
+        names = list(cls.__dataclass_fields__)
+        nested = [n for n in names if any(k.startswith(f"{prefix}{n}.") for k in _KNOWN_FULL)]
+        unknown = [n for n in names if n not in nested and f"{prefix}{n}" not in _KNOWN_FULL]
+        entry = (unknown, nested)
+        _CLASS_FIELDS[(prefix, cls)] = entry
+    unknown, nested = entry
+    for n in unknown:
+        v = getattr(obj, n)
+        name = f"{prefix}{n}"
+        if hasattr(type(v), "__dataclass_fields__"):
+            leaves: dict[str, Any] = {}
+            _fast_flat(v, f"{name}.", leaves)
+            out.extend(k for k, x in leaves.items() if defaults.get(k, _MISSING) != x)
+        elif v is None:
+            if name in _prefixes(defaults):
+                out.append(name)
+        elif defaults.get(name, _MISSING) != _plain_value(v):
+            out.append(name)
+    for n in nested:
+        v = getattr(obj, n)
+        if v is not None and hasattr(type(v), "__dataclass_fields__"):
+            _odd(v, f"{prefix}{n}.", defaults, out)
+
+
+_MISSING = object()
+_PREFIXES: dict[int, set[str]] = {}
+
+
+def _prefixes(defaults: dict[str, Any]) -> set[str]:
+    """Every dotted name and dotted prefix that the defaults set (cached per defaults dict)."""
+    got = _PREFIXES.get(id(defaults))
+    if got is None:
+        got = set()
+        for k in defaults:
+            parts = k.split(".")
+            got |= {".".join(parts[: i + 1]) for i in range(len(parts))}
+        _PREFIXES[id(defaults)] = got
+    return got
+
+
+def _unknown_fields(cfg: RunConfig, flat: dict[str, Any] | None = None) -> list[str]:
+    """Fields the kernel does not know that are set away from their defaults.
+
+    With ``flat`` (:func:`flat_config` of ``cfg``, or a variant of it) the check runs on that
+    mapping; otherwise on ``cfg`` itself, field by field (what a sweep does per case).
+    """
     defaults = _defaults(cfg.control.law)
-    odd = []
+    odd: list[str] = []
+    if flat is None:
+        for section in _CHECKED:
+            _odd(getattr(cfg, section), f"{section}.", defaults, odd)
+        return odd
     for name, value in flat.items():
-        if "." not in name:
+        if name.split(".", 1)[0] not in _CHECKED or name in _KNOWN_FULL:
             continue
-        section, rest = name.split(".", 1)
-        known: set[str] | None
-        if section == "control":
-            known = _CONTROL_KNOWN
-        elif section == "estimator":
-            known = _ESTIMATOR_KNOWN
-        elif section in _KNOWN:
-            known = _KNOWN[section]
-            if known is None:
-                continue
-        else:
-            known = set()
-        if rest in known:
-            continue
-        if name not in defaults or defaults[name] != value:
+        if defaults.get(name, _MISSING) != value:
             odd.append(name)
     return odd
 
@@ -209,12 +264,12 @@ def _cached(key: str, build: Callable[[], Any]) -> Any:
     return law
 
 
-def _law_key(cfg: RunConfig, flat: dict[str, Any], skip: tuple[str, ...] = ()) -> str:
-    """What build_law depends on (plant, control, estimator, drive, wire), minus ``skip``."""
-    keep = {k: v for k, v in flat.items()
-            if k.split(".", 1)[0] in ("plant", "control", "estimator", "drive")
-            and k not in skip}
-    return json.dumps(keep | {"sim.wire": cfg.sim.wire}, sort_keys=True, default=repr)
+def _law_key(cfg: RunConfig, skip: tuple[str, ...] = ()) -> str:
+    """What build_law depends on (plant, control, estimator, the drive's limit, wire), without
+    the estimator fields ``skip``."""
+    est = cfg.estimator
+    est_key = tuple((f, getattr(est, f)) for f in type(est).__dataclass_fields__ if f not in skip)
+    return repr((cfg.plant, cfg.control, est_key, cfg.drive.torque_limit_nm, cfg.sim.wire))
 
 
 def _replace(obj: Any, **kw: Any) -> Any:
@@ -264,6 +319,10 @@ def _mracs_case_from_law(law: Any) -> MracsCase:
                      rls.lambda1, rls.lambda2, rls.dead_zone, rls.trace_min, rls.trace_max)
 
 
+#: The design signature of a (cached, never stepped) scalar law: what makes a group.
+_DESIGN: weakref.WeakKeyDictionary[Any, tuple[Any, ...]] = weakref.WeakKeyDictionary()
+
+
 def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
     """(group key, "", (law, per-case settings)) if the kernel runs ``cfg``, else
     (None, reason, None)."""
@@ -272,31 +331,30 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
 
     if cfg.plant.preset is None:
         return None, "coefficient (LTI) plant", None
-    flat = flat_config(cfg)
-    odd = _unknown_fields(cfg, flat)
+    odd = _unknown_fields(cfg)
     if odd:
         return None, "fields the batched kernel does not know: " + ", ".join(odd), None
     case: Any = None
     law: Any = None
     if cfg.control.law == "mracs":
         fit = "dc_matched" if cfg.estimator.theta0 == "dc_matched" else "ls_fit"
-        key = fit + _law_key(cfg, flat, tuple(f"estimator.{f}" for f in _CASE_EST))
+        key = fit + _law_key(cfg, _CASE_EST)
         try:
-            proto_cfg = _replace(cfg, estimator=_replace(cfg.estimator, theta0=fit))
-            law = _cached("proto " + key, lambda: build_law(proto_cfg))
+            law = _cached("proto " + key, lambda: build_law(
+                _replace(cfg, estimator=_replace(cfg.estimator, theta0=fit))))
         except Exception:
             law = None
         if law is not None and type(law) is NDelayMracs:
             case = _mracs_case(cfg, law)
     if law is None:
-        law = _cached(_law_key(cfg, flat), lambda: build_law(cfg))
+        law = _cached(_law_key(cfg), lambda: build_law(cfg))
     base: tuple[Any, ...] = (
         cfg.control.period_s, cfg.control.n, law.delay_periods, cfg.sim.wire,
         cfg.sim.wire or getattr(cfg.sim, "quantize_encoder", False), cfg.plant.preset,
     )
     if type(law) is PidPositionLaw:
         return (*base, "pid", law.velocity_feedforward, law.anti_windup,
-                law.torque_limit_nm is None, law.reference_timing), "", (law, law, flat)
+                law.torque_limit_nm is None, law.reference_timing), "", (law, law)
     if type(law) is not NDelayMracs:
         return None, f"law {cfg.control.law}", None
     try:
@@ -313,17 +371,21 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
             or rls.on_nonfinite != "freeze"
         ):
             return None, "RLS options (projection, covariance freeze, raise)", None
-        design = (
-            law.nd, law._len_u, law._len_w, law._len_y, law._len_ym, law._len_v, law._len_d,
-            law._len_g, repr(law._bl_norm), repr(law._from_est), repr(law._to_est),
-            repr(law.a_star), repr(law.b_star), repr(law._g0), repr(law._lb),
-            law.input_limit, law.on_unstable_zero,
-            rls.band_policy if rls is not None else "",
-            repr((od.rx, od.rinvp, od.rg0, od.rnum, od.g0_pad, od.rq_pad)) if od.active else "",
-        )
+        design = _DESIGN.get(law)
+        if design is None:
+            design = (
+                law.nd, law._len_u, law._len_w, law._len_y, law._len_ym, law._len_v,
+                law._len_d, law._len_g, repr(law._bl_norm), repr(law._from_est),
+                repr(law._to_est), repr(law.a_star), repr(law.b_star), repr(law._g0),
+                repr(law._lb), law.input_limit, law.on_unstable_zero,
+                rls.band_policy if rls is not None else "",
+                repr((od.rx, od.rinvp, od.rg0, od.rnum, od.g0_pad, od.rq_pad))
+                if od.active else "",
+            )
+            _DESIGN[law] = design
     except AttributeError as err:  # the law changed shape: the scalar simulator is safe
         return None, f"law internals changed ({err})", None
-    return (*base, "mracs", rls is not None, *design), "", (law, case, flat)
+    return (*base, "mracs", rls is not None, *design), "", (law, case)
 
 
 # ------------------------------------------------------------------------------ the kernel
@@ -363,12 +425,8 @@ class _Group:
         rows: list[FloatArray] = []
         idx = []
         width = int(self.num.max()) + d + 1
-        for c, info in zip(cfgs, infos, strict=True):
-            key = json.dumps(
-                [[(f, v) for f, v in info[2].items() if f.startswith("reference.")],
-                 c.num_periods, self.T, c.base_dir],
-                default=repr,
-            )
+        for c in cfgs:
+            key = repr((c.reference, c.num_periods, self.T, c.base_dir))
             if key not in refs:
                 r = build_reference(c, c.num_periods + d + 1)
                 row = np.full(width, r[-1])
