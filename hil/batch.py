@@ -42,7 +42,7 @@ from hil.batch_motor import BatchMotor
 from hil.config import RunConfig, parse_config
 from hil.factory import build_law, build_reference, effective_torque_limit, motor_params
 
-__all__ = ["MIN_GROUP", "CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
+__all__ = ["CHUNK", "MIN_GROUP", "CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
 
 
 @dataclass
@@ -481,6 +481,13 @@ class _Group:
             self.law: Any = BatchPid([info[1] for info in infos])
         else:
             self.law = BatchMracs(laws[0], [info[1] for info in infos])
+            # The MRACS limits its own inputs (NaN -> 0) to the Controller's limit; with the
+            # mN·m rounding (at most half a unit up) and the drive's clamp, every torque the
+            # motor gets is finite and within this bound: its own clamp is then the identity.
+            bound = float(np.max(self.lim)) + (0.0005 if self.wire else 0.0)
+            if self.wire:
+                bound = min(bound, float(np.max(self.drive_lim)))
+            self.plant.bounded = bound <= self.plant.limit
         self.is_pid = c0.control.law == "pid"
         z = np.zeros(k)
         self.sum_e2, self.max_e, self.max_uabs, self.sum_du2 = z.copy(), z.copy(), z.copy(), z
@@ -671,8 +678,7 @@ class _Group:
     def _metrics(self, y: FloatArray, r_now: Any, ul: list[Any], in_win: Any) -> None:
         e = y - r_now
         sq = self.sum_e2 + e * e
-        ae = np.abs(e)
-        me = np.where(ae > self.max_e, ae, self.max_e)
+        me = np.maximum(self.max_e, np.abs(e))  # y and y_m are finite: no NaN to propagate
         mu = self.max_uabs
         for u in ul:
             mu = np.maximum(mu, np.abs(u))
@@ -728,6 +734,9 @@ def _u_message(big: FloatArray, max_u: Any, t_s: float) -> Callable[[int], str]:
 #: Below this many cases of one structure the scalar simulator is faster than the kernel
 #: (whose cost per period is ~200 numpy calls whatever K is).
 MIN_GROUP = 8
+#: Largest number of cases in one kernel: more, and the working set leaves the CPU caches
+#: (per case ~40 arrays of 8 bytes, P is 16 of them).
+CHUNK = 2048
 
 
 def simulate_batch(cfgs: Iterable[RunConfig], *, min_group: int = MIN_GROUP) -> list[CaseResult]:
@@ -750,17 +759,29 @@ def simulate_batch(cfgs: Iterable[RunConfig], *, min_group: int = MIN_GROUP) -> 
         else:
             groups.setdefault(key, []).append((i, info))
     for members in groups.values():
-        idx = [i for i, _ in members]
-        if len(idx) < min_group:
-            for i in idx:
-                results[i] = _run_scalar(cfg_list[i], f"group of {len(idx)} < {min_group} cases")
+        if len(members) < min_group:
+            why = f"group of {len(members)} < {min_group} cases"
+            for i, _ in members:
+                results[i] = _run_scalar(cfg_list[i], why)
             continue
-        group = _Group([cfg_list[i] for i in idx], [info for _, info in members])
-        done, rerun = group.run()
-        for local, res in done.items():
-            results[idx[local]] = res
-        for local in rerun:
-            results[idx[local]] = _run_scalar(cfg_list[idx[local]], "rare path (rerun)")
+        # chunks of at most CHUNK cases: beyond that the arrays leave the caches
+        nchunks = -(-len(members) // CHUNK)
+        size = -(-len(members) // nchunks)
+        for start in range(0, len(members), size):
+            chunk = members[start : start + size]
+            idx = [i for i, _ in chunk]
+            try:
+                group = _Group([cfg_list[i] for i in idx], [info for _, info in chunk])
+                done, rerun = group.run()
+            except Exception as err:  # e.g. a reference that does not build: case by case
+                done, rerun = {}, list(range(len(idx)))
+                why = f"batch setup failed ({type(err).__name__})"
+            else:
+                why = "rare path (rerun)"
+            for local, res in done.items():
+                results[idx[local]] = res
+            for local in rerun:
+                results[idx[local]] = _run_scalar(cfg_list[idx[local]], why)
     out: list[CaseResult] = []
     for r in results:
         assert r is not None

@@ -128,6 +128,7 @@ class BatchMracs:
             self.theta = theta0 * to_est  # the estimator's coordinates
             self.p0 = np.array([c.p0 for c in cases], dtype=float).transpose(1, 2, 0)
             self.p = self.p0.copy()
+            self._p_next = np.empty_like(self.p)  # the next P is written here, then swapped
             self.trace0 = np.array([c.trace0 for c in cases], dtype=float)
             self.trace = self.trace0.copy()
             self.frozen = np.zeros(k, dtype=bool)
@@ -163,6 +164,8 @@ class BatchMracs:
             names += ["theta", "p", "p0", "trace0", "trace", "frozen", "lam1", "lam2", "inv1"]
             names += ["p_moves", "dz", "tmin", "tmax", "theta_cur"]
             self.any_frozen = bool(self.frozen[idx].any())
+        if self.adaptive:
+            self._p_next = np.empty_like(self.p[..., idx])
         for name in names:
             val = getattr(self, name)
             if isinstance(val, list):
@@ -262,26 +265,39 @@ class BatchMracs:
         if not self.any_frozen and isinstance(pm, float) and pm != 0.0:
             # the common case: every case updates (no freeze, outside the dead zone, all
             # finite, no division by zero); anything else takes the general path below
+            # (reductions: NaN makes every comparison below False, so it takes the slow path)
             ae = np.abs(eps)
             den_g = 1.0 + xpx
-            ok = (ae > self.dz) & (ae < math.inf) & (den_g != 0.0) & np.isfinite(xpx)
-            if ok.all():
+            dz = self.dz
+            if (
+                (ae.min() > dz if isinstance(dz, float) else bool((ae > dz).all()))
+                and ae.max() < math.inf and xpx.min() > -1.0 and xpx.max() < math.inf
+            ):
                 t_new = th + q * (eps / den_g)
                 s = t_new[0]
                 for k in range(1, size):
                     s = s + t_new[k]
                 den_c = self.lam1 + self.lam2 * xpx
                 cq = (self.lam2 / den_c) * q
-                new_p = p - cq[:, None, :] * q[None, :, :]
+                new_p = self._p_next
+                for r in range(size):  # row r of P − c (Pξ)(Pξ)ᵀ: row_r − (c q_r) q
+                    np.multiply(q, cq[r], out=new_p[r])
+                np.subtract(p, new_p, out=new_p)
                 if not (isinstance(self.inv1, float) and self.inv1 == 1.0):
-                    new_p = new_p * self.inv1
+                    new_p *= self.inv1
                 trace = new_p[0, 0]
                 for k in range(1, size):
                     trace = trace + new_p[k, k]
-                if (np.isfinite(s + trace) & (den_c != 0.0)).all():
-                    out = (trace > self.tmax) | (trace < self.tmin)
-                    if out.any():
-                        new_p, trace = self._band(out, new_p, trace)
+                chk = s + trace
+                if (abs(chk.max()) < math.inf and abs(chk.min()) < math.inf
+                        and bool((den_c != 0.0).all())):
+                    tmax, tmin = self.tmax, self.tmin
+                    if (not (isinstance(tmax, float) and isinstance(tmin, float))
+                            or trace.max() > tmax or trace.min() < tmin):
+                        out = (trace > tmax) | (trace < tmin)
+                        if out.any():
+                            new_p, trace = self._band(out, new_p, trace)
+                    self._p_next = p if new_p is self._p_next else self._p_next
                     self.theta, self.p, self.trace = t_new, new_p, trace
                     return True
         return self._rls_general(y, th, p, q, eps, xpx)
@@ -410,7 +426,13 @@ class BatchMracs:
                 if zero.any():
                     self.unsafe |= zero
                 u = s / bn
-                u = np.where(u != u, 0.0, np.minimum(np.maximum(u, -lim), lim))
+                if isinstance(u, np.ndarray):
+                    np.maximum(u, -lim, out=u)
+                    np.minimum(u, lim, out=u)
+                else:
+                    u = np.minimum(np.maximum(u, -lim), lim)
+                if not u.max() <= lim:  # a NaN (max propagates it): apply nothing there
+                    u = np.where(u != u, 0.0, u)
                 out.append(u)
         self.pending = out
         return out

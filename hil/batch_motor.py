@@ -102,6 +102,8 @@ class BatchMotor:
         c1 = [r._coeffs(1.0) for r in refs]
         self.c = [np.array([c[i] for c in c1]) for i in range(10)]
         self.inv_j = np.full(k, 1.0 / (params.inertia_kgm2 * 1.0))
+        #: Set by the caller when every torque it passes is finite and within the limit.
+        self.bounded = False
         self.th = np.zeros(k)
         self.om = np.zeros(k)
         self.tm = np.zeros(k)
@@ -196,27 +198,31 @@ class BatchMotor:
             if ev:
                 self._apply_steps(ev)
             c0, c1, c2, c3, c4, c5, c6, c7, c8, c9 = self.c
-            u = np.minimum(np.maximum(u_raw, -lim), lim)
-            bad = u != u
-            if bad.any():
-                nan_cases |= bad
-                u = np.where(bad, 0.0, u)
+            if self.bounded:
+                u = u_raw  # the caller guarantees finite |u| <= the limit: clamping is identity
+            else:
+                u = np.minimum(np.maximum(u_raw, -lim), lim)
+                bad = u != u
+                if bad.any():
+                    nan_cases |= bad
+                    u = np.where(bad, 0.0, u)
             load = self.load
             fr = self.friction
             moving = None
             if fr is False:
                 f: Any = load if self.any_load else 0.0
             else:
-                pos = om > 0.0
+                # f = load - τ_c (ω > 0), load + τ_c (ω < 0): sign(ω)·(−τ_c) is exactly ∓τ_c
+                # and x + (−τ_c) is x − τ_c; ω = 0 is decided below (rest)
+                f = np.sign(om) * (-coulomb)
                 if self.any_load:
-                    f = np.where(pos, load - coulomb, load + coulomb)
-                else:
-                    f = np.where(pos, 0.0 - coulomb, 0.0 + coulomb)
-                rest = om == 0.0
+                    f = load + f
+                any_rest = np.count_nonzero(om) != om.size
+                rest = om == 0.0 if any_rest or fr is not True else None
                 if fr is not True:
                     rest &= fr
                     f = np.where(fr, f, load)
-                if rest.any():
+                if rest is not None and rest.any():
                     drive = _sel(lag, tm, u) + load
                     up = rest & (drive > stiction)
                     down = rest & ~up & (drive < -stiction)

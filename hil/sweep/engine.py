@@ -116,7 +116,7 @@ def run_batch(spec: SweepSpec, case_ids: list[int], min_group: int | None = None
     for case in case_ids:
         params = spec.params(case)
         try:
-            _, cfg = spec.config(case)
+            _, cfg = spec.config(case, build=False)
         except Exception as err:  # a bad draw is the case's error, not the sweep's
             rows[case] = make_row(case, params, spec.axes, None, "", f"{type(err).__name__}: "
                                   f"{err}")

@@ -4,7 +4,7 @@ A sweep file (TOML)::
 
     [sweep]
     base = "examples/dd_motor_mracs.toml"  # optional: a run config, relative to this file
-    batch_size = 256                  # optional: cases per batch (the unit of work and output)
+    batch_size = 1024                 # optional: cases per batch (the unit of work and output)
 
     [base.estimator]                  # optional: overrides merged over the base file
     dead_zone = 0.0
@@ -125,7 +125,7 @@ class SweepSpec:
     base: Mapping[str, Any]
     base_dir: str
     axes: tuple[Axis, ...]
-    batch_size: int = 256
+    batch_size: int = 1024
     name: str = ""
     plot: Mapping[str, Any] = field(default_factory=dict)
     #: Variant label -> (base mapping, base_dir) for variants that name their own base file.
@@ -224,11 +224,18 @@ class SweepSpec:
                 set_dotted(data, ax.name, params[ax.name])
         return data, base_dir
 
-    def config(self, case: int) -> tuple[dict[str, Any], RunConfig]:
-        """(parameters, validated configuration) of case ``case`` (ConfigError if bad)."""
+    def config(self, case: int, *, build: bool = True) -> tuple[dict[str, Any], RunConfig]:
+        """(parameters, validated configuration) of case ``case`` (ConfigError if bad).
+
+        ``build=False`` skips building the law, plant and reference in the validation (the
+        engines' workers: the simulation builds them right after, and a case that does not
+        build becomes that case's error there).
+        """
         params = self.params(case)
         data, base_dir = self.mapping(params)
-        return params, parse_config(data, source=f"{self.source}#case{case}", base_dir=base_dir)
+        cfg = parse_config(data, source=f"{self.source}#case{case}", base_dir=base_dir,
+                           build=build)
+        return params, cfg
 
     def batches(self, done: set[int] | None = None) -> Iterator[list[int]]:
         """The cases to run, in batches of ``batch_size`` (cases in ``done`` left out)."""
@@ -401,10 +408,10 @@ def parse_sweep(data: Mapping[str, Any], *, source: str = "<sweep>",
     if not isinstance(inline, Mapping):
         errors.append("base: must be a table of run-configuration sections")
         inline = {}
-    batch_size = sw.get("batch_size", 256)
+    batch_size = sw.get("batch_size", 1024)
     if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         errors.append(f"sweep.batch_size: must be an integer >= 1 (got {batch_size!r})")
-        batch_size = 256
+        batch_size = 1024
     plot = sw.get("plot", {})
     if not isinstance(plot, Mapping):
         errors.append("sweep.plot: must be a table")
