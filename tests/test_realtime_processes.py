@@ -223,5 +223,8 @@ def test_stop_signal_sends_torque_off_and_keeps_a_complete_rrd(
     assert periods >= 200
     counts = read_rrd(rrd).row_counts()
     for path in ("servo/position", "servo/reference", "servo/error", "servo/torque/u1",
-                 "servo/torque/u2", "timing/reply_latency_us"):
+                 "servo/torque/u2"):
         assert counts.get(path) == periods, (path, counts.get(path), periods)
+    # timing every 50 periods (the worst of each window) and the last, partial window
+    windows = len(range(0, periods, 50)) + ((periods - 1) % 50 != 0)
+    assert counts.get("timing/reply_latency_us") == windows, (counts, periods)

@@ -12,12 +12,18 @@ prints, and at the end it summarises:
   emulator stalled, transport) where the client has them;
 - the ``.rrd`` size on disk (all rotated files) and its bytes per period.
 
+With ``--restart``, a run that ends early (a drive fault or a divergence after a long stall of
+a loaded machine) is followed by the next one on the same emulator (fault reset), in the same
+process, until the time is up: the RSS and descriptor columns then also show whether anything
+leaks from one run to the next. The summary gives every run's end and the longest run.
+
 A run with bounded memory shows flat RSS and descriptor columns after the first minute.
 
 Usage::
 
     .venv/bin/python tools/soak.py --minutes 30 [--every 60] [--transport pty|socketcand]
-        [--rrd out/soak.rrd] [--rrd-max-mb 100] [--watchdog-periods N] [--json]
+        [--rrd out/soak.rrd] [--rrd-max-mb 100] [--watchdog-periods N] [--host-rt-priority P]
+        [--restart] [--json]
 
 Linux only (reads ``/proc``).
 """
@@ -58,62 +64,70 @@ def _rrd_bytes(sink: RrdSink) -> int:
     return sum(f.stat().st_size for f in (sink.files or [sink.path]) if f.exists())
 
 
-class Sampler(threading.Thread):
-    """Samples the run every ``every_s`` and requests the stop after ``duration_s``."""
+class SoakState:
+    """What the sampler reads: the loop running now and the totals of the runs before it."""
 
-    def __init__(self, loop_box: list[ControlLoop], emulator_pid: int, sink: RrdSink,
-                 stop: StopFlag, duration_s: float, every_s: float, quiet: bool) -> None:
+    def __init__(self) -> None:
+        self.loop: ControlLoop | None = None
+        self.sinks: list[RrdSink] = []
+        self.done_periods = 0
+        self.done_misses = 0
+
+    def totals(self) -> tuple[int, int, Any, int]:
+        loop = self.loop
+        res = loop.result if loop is not None else None
+        periods = self.done_periods + (res.periods if res is not None else 0)
+        misses = self.done_misses + (res.stats.misses if res is not None else 0)
+        cause = getattr(loop.client, "misses_by_cause", None) if loop is not None else None
+        return periods, misses, cause, sum(_rrd_bytes(s) for s in self.sinks)
+
+
+class Sampler(threading.Thread):
+    """Samples the soak every ``every_s`` and requests the stop after ``duration_s``."""
+
+    def __init__(self, state: SoakState, emulator_pid: int, stop: StopFlag, duration_s: float,
+                 every_s: float) -> None:
         super().__init__(name="soak-sampler", daemon=True)
-        self.loop_box = loop_box
+        self.state = state
         self.emulator_pid = emulator_pid
-        self.sink = sink
         self.stop = stop
         self.duration_s = duration_s
         self.every_s = every_s
-        self.quiet = quiet
         self.samples: list[dict[str, Any]] = []
         self.done = threading.Event()
+        self.t0 = time.monotonic()
 
-    def sample(self, t0: float) -> dict[str, Any]:
-        loop = self.loop_box[0] if self.loop_box else None
-        res = loop.result if loop is not None else None
-        periods = res.periods if res is not None else 0
-        rrd = _rrd_bytes(self.sink)
+    def sample(self) -> dict[str, Any]:
+        periods, misses, cause, rrd = self.state.totals()
         row = {
-            "t_s": round(time.monotonic() - t0, 1),
+            "t_s": round(time.monotonic() - self.t0, 1),
             "periods": periods,
             "rss_host_mb": round(_rss_mb(os.getpid()), 1),
             "rss_emulator_mb": round(_rss_mb(self.emulator_pid), 1),
             "fds_host": _fds(os.getpid()),
             "fds_emulator": _fds(self.emulator_pid),
-            "misses": res.stats.misses if res is not None else 0,
-            "misses_by_cause": (getattr(loop.client, "misses_by_cause", None)
-                                if loop is not None else None),
+            "misses": misses,
+            "misses_by_cause": cause,
             "rrd_mb": round(rrd / 1e6, 2),
             "rrd_bytes_per_period": round(rrd / periods, 1) if periods else None,
         }
         self.samples.append(row)
-        if not self.quiet:
-            cause = row["misses_by_cause"]
-            print(f"{row['t_s']:8.0f} {periods:9d} {row['rss_host_mb']:8.1f} "
-                  f"{row['rss_emulator_mb']:8.1f} {row['fds_host']:5d} {row['fds_emulator']:5d} "
-                  f"{row['misses']:7d} {json.dumps(cause) if cause else '-':>40} "
-                  f"{row['rrd_mb']:8.2f} {row['rrd_bytes_per_period'] or 0:7.1f}", flush=True)
+        print(f"{row['t_s']:8.0f} {periods:9d} {row['rss_host_mb']:8.1f} "
+              f"{row['rss_emulator_mb']:8.1f} {row['fds_host']:5d} {row['fds_emulator']:5d} "
+              f"{misses:7d} {json.dumps(cause) if cause else '-':>40} "
+              f"{row['rrd_mb']:8.2f} {row['rrd_bytes_per_period'] or 0:7.1f}", flush=True)
         return row
 
     def run(self) -> None:
-        while not self.loop_box:
-            time.sleep(0.05)
-        t0 = time.monotonic()
-        next_at = t0
+        next_at = self.t0
         try:
             while not self.done.is_set():
                 now = time.monotonic()
                 if now >= next_at:
-                    self.sample(t0)
+                    self.sample()
                     next_at += self.every_s
-                if now - t0 >= self.duration_s:
-                    self.sample(t0)
+                if now - self.t0 >= self.duration_s:
+                    self.sample()
                     self.stop.request()
                     return
                 self.done.wait(min(1.0, max(0.0, next_at - now)))
@@ -136,6 +150,10 @@ def main() -> int:
                         help="run the control thread under SCHED_FIFO at PRIO (1..99; needs the "
                              "privilege), as a controller on a real-time target runs; set once the "
                              "loop is built, so the telemetry and Rerun threads stay normal")
+    parser.add_argument("--restart", action="store_true",
+                        help="when a run ends early (a fault on a loaded machine), reset the "
+                             "drive and start the next run, until --minutes are up (each run "
+                             "its own .rrd; the samples cover the whole soak)")
     parser.add_argument("--json", action="store_true", help="print the samples as JSON at the end")
     args = parser.parse_args()
     if not args.minutes > 0 or not args.every > 0:
@@ -150,7 +168,6 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         rrd = args.rrd or Path(tmp) / "soak.rrd"
         max_bytes = None if args.rrd_max_mb is None else int(args.rrd_max_mb * 1e6)
-        sink = RrdSink(rrd, max_bytes=max_bytes)
         print(f"soak: {args.minutes:g} min real time, transport {args.transport}, T = "
               f"{cfg.control.period_s * 1e3:g} ms, watchdog {cfg.drive.watchdog_periods} periods, "
               f"rrd {rrd}, pid {os.getpid()}, load average {os.getloadavg()[0]:.2f}", flush=True)
@@ -158,38 +175,56 @@ def main() -> int:
               f"{'fd e':>5} {'misses':>7} {'misses by cause':>40} {'rrd MB':>8} {'B/per':>7}",
               flush=True)
         stop = StopFlag()
-        box: list[ControlLoop] = []
+        state = SoakState()
 
         def observe(loop: ControlLoop) -> None:
-            box.append(loop)
+            state.loop = loop
             if args.host_rt_priority:
                 try:  # this thread only: pid 0 is the calling thread on Linux
                     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.host_rt_priority))
-                    print(f"soak: control thread under SCHED_FIFO {args.host_rt_priority}",
-                          flush=True)
                 except OSError as err:
                     print(f"soak: SCHED_FIFO refused ({err}); normal scheduling", flush=True)
 
+        runs: list[Any] = []
         with emulator_process(cfg, transport=args.transport) as emu:
-            sampler = Sampler(box, emu.process.pid, sink, stop, args.minutes * 60.0, args.every,
-                              quiet=False)
-            sampler.start()
+            sampler = Sampler(state, emu.process.pid, stop, args.minutes * 60.0, args.every)
             bus = emu.open_bus()
+            sampler.start()
             try:
-                out = execute(cfg, bus, telemetry_sink=sink, until_stopped=True, stop=stop,
-                              recording_name="soak", observe=observe)
+                while True:
+                    k = len(runs)
+                    path = rrd if k == 0 else rrd.with_name(f"{rrd.stem}.run{k + 1}{rrd.suffix}")
+                    sink = RrdSink(path, max_bytes=max_bytes)
+                    state.sinks.append(sink)
+                    out = execute(cfg, bus, telemetry_sink=sink, until_stopped=True, stop=stop,
+                                  recording_name=f"soak run {k + 1}", observe=observe,
+                                  reset_fault=True)
+                    runs.append(out)
+                    res = out.result
+                    state.loop = None
+                    state.done_periods += res.periods
+                    state.done_misses += res.stats.misses
+                    print(f"soak: run {k + 1} ended: {res.stop_reason} after {res.periods} "
+                          f"periods ({res.message})", flush=True)
+                    if stop.is_set or not args.restart:
+                        break
             finally:
                 sampler.done.set()
                 bus.shutdown()
-        res = out.result
-        summary = res.summary()
         first = next((s for s in sampler.samples if s["t_s"] >= 60.0), sampler.samples[0])
         last = sampler.samples[-1]
-        print(f"soak: {res.stop_reason} after {res.periods} periods ({res.message})")
-        print(f"  misses {summary['misses']} ({1e4 * summary['misses'] / max(res.periods, 1):.2f}"
-              f" per 10,000), by cause {out.misses_by_cause}, local overruns "
-              f"{summary['overruns']}")
-        print(f"  reply latency p50/p99/p99.9/max {summary['reply_latency']['median_us']:.0f}/"
+        total = sum(o.result.periods for o in runs)
+        misses = sum(o.result.stats.misses for o in runs)
+        longest = max(runs, key=lambda o: o.result.periods)
+        summary = longest.result.summary()
+        print(f"soak: {len(runs)} run(s), {total} periods ({total * cfg.control.period_s / 60:.1f}"
+              f" min); longest run {longest.result.periods} periods "
+              f"({longest.result.periods * cfg.control.period_s / 60:.1f} min), ended "
+              f"{longest.result.stop_reason}")
+        print(f"  misses {misses} ({1e4 * misses / max(total, 1):.2f} per 10,000), by cause "
+              f"{runs[-1].misses_by_cause} (the drive's count since boot)")
+        print(f"  longest run: reply latency p50/p99/p99.9/max "
+              f"{summary['reply_latency']['median_us']:.0f}/"
               f"{summary['reply_latency']['p99_us']:.0f}/{summary['reply_latency']['p999_us']:.0f}/"
               f"{summary['reply_latency']['max_us']:.0f} µs; tracking RMS "
               f"{summary['rms_error_counts']:.1f} counts")
@@ -197,18 +232,23 @@ def main() -> int:
               f"{first['rss_emulator_mb']} -> {last['rss_emulator_mb']} MB (from t = "
               f"{first['t_s']:.0f} s to the end); fds host {first['fds_host']} -> "
               f"{last['fds_host']}, emulator {first['fds_emulator']} -> {last['fds_emulator']}")
-        size = sum(Path(f).stat().st_size for f in out.telemetry_files)
-        print(f"  rrd {size / 1e6:.1f} MB in {len(out.telemetry_files)} file(s), "
-              f"{size / max(res.periods, 1):.1f} B per period "
-              f"({size / max(res.periods, 1) * 3600 / cfg.control.period_s / 1e6:.0f} MB per hour)"
-              f"; telemetry rows {out.telemetry_rows}, dropped {out.telemetry_rows_dropped}, "
-              f"error {out.telemetry_error}")
+        files = [Path(f) for o in runs for f in o.telemetry_files]
+        size = sum(f.stat().st_size for f in files)
+        print(f"  rrd {size / 1e6:.1f} MB in {len(files)} file(s), "
+              f"{size / max(total, 1):.1f} B per period "
+              f"({size / max(total, 1) * 3600 / cfg.control.period_s / 1e6:.0f} MB per hour); "
+              f"telemetry rows {sum(o.telemetry_rows for o in runs)}, dropped "
+              f"{sum(o.telemetry_rows_dropped for o in runs)}, errors "
+              f"{[o.telemetry_error for o in runs if o.telemetry_error]}")
         if args.json:
-            print(json.dumps({"summary": summary, "samples": sampler.samples,
-                              "misses_by_cause": out.misses_by_cause,
-                              "telemetry_files": list(out.telemetry_files)}, default=str))
-    ok = res.stop_reason.value in ("completed", "interrupted") and not out.telemetry_error
-    return 0 if ok else 1
+            print(json.dumps({"runs": [{"stop": str(o.result.stop_reason),
+                                        "message": o.result.message,
+                                        "periods": o.result.periods} for o in runs],
+                              "longest_summary": summary, "samples": sampler.samples,
+                              "misses_by_cause": runs[-1].misses_by_cause,
+                              "telemetry_files": [str(f) for f in files]}, default=str))
+    ok = len(runs) == 1 and runs[0].result.stop_reason.value == "interrupted"
+    return 0 if ok and not any(o.telemetry_error for o in runs) else 1
 
 
 if __name__ == "__main__":
