@@ -568,8 +568,10 @@ def parse_config(
         obj, errs, bad = validate(cls, mapping.get(name, {}), name)
         errors.extend(errs)
         if obj is not None:
-            skip = tuple(f"{name}.{key}" for key in bad)
-            errors.extend(e for e in section_checks(obj, name) if not e.startswith(skip))
+            skip = [f"{name}.{key}" for key in bad]
+            errors.extend(
+                e for e in section_checks(obj, name) if not any(s in e for s in skip)
+            )  # a check naming a bad field judged its default
             sections[name] = obj
     if errors:
         raise _error(source, errors)

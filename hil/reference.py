@@ -136,7 +136,7 @@ class ReferenceConfig:
         defaults = type(self)()
         for f in dataclasses.fields(self):
             if f.name not in used and getattr(self, f.name) != getattr(defaults, f.name):
-                yield f.name, f"not used by kind = {self.kind}"
+                yield f.name, f"not used by reference.kind = {self.kind}"
 
 
 def config_field(kind: str, argument: str) -> str | None:

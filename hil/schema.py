@@ -222,17 +222,13 @@ def _either(messages: list[str]) -> str:
 _ADAPTERS: dict[type, TypeAdapter[Any]] = {}
 
 
-def _known(cls: type) -> set[str]:
-    return {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
-
-
 def validate(cls: type[_T], data: Any, prefix: str = "") -> tuple[_T | None, list[str], set[str]]:
     """Validate ``data`` as ``cls``: (the object or None, the error lines, the bad keys).
 
-    When the only bad keys are unknown ones or sub-tables, the object is also built without
-    them (their defaults instead), so that the caller can still run the section's checks on
-    the rest; the errors are returned all the same, and the bad keys, whose checks to skip. A
-    bad scalar value gives no object: the section's checks would judge its default instead.
+    When some keys are bad (unknown, or a bad value), the object is also built without them
+    (their defaults instead), so that the caller can still run the section's checks on the
+    rest; the errors are returned all the same, and the bad keys: a check message that names
+    one of them judged its default, not the file, and is to be dropped.
     """
     adapter = _ADAPTERS.get(cls)
     if adapter is None:
@@ -243,8 +239,6 @@ def validate(cls: type[_T], data: Any, prefix: str = "") -> tuple[_T | None, lis
         lines = errors_of(err, prefix)
         bad = {e["loc"][0] for e in err.errors() if e["loc"] and isinstance(e["loc"][0], str)}
     if not isinstance(data, Mapping) or not bad:
-        return None, lines, bad
-    if any(k in data and not isinstance(data[k], Mapping) for k in bad if k in _known(cls)):
         return None, lines, bad
     try:
         return adapter.validate_python({k: v for k, v in data.items() if k not in bad}), lines, bad

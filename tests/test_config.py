@@ -156,7 +156,7 @@ def test_the_law_sub_table_is_filled_with_its_defaults() -> None:
 
 def test_a_reference_field_the_kind_does_not_use_is_an_error() -> None:
     errs = _errors({**GOOD, "reference": {"kind": "step", "frequency_hz": 2.0}})
-    assert errs == ["reference.frequency_hz: not used by kind = step"]
+    assert errs == ["reference.frequency_hz: not used by reference.kind = step"]
 
 
 def test_choice_lists_are_the_owning_modules_literals() -> None:
@@ -231,8 +231,8 @@ def test_checks_made_while_the_law_is_built_are_reported_with_dotted_names() -> 
 
 
 def test_one_line_per_cause_not_its_echoes() -> None:
-    """A bad scalar is reported once (no checks on the default that replaced it); a bad entry of
-    a list that could also be a number is named by its index."""
+    """A bad value is reported once (no check that names it judges the default in its place); a
+    bad entry of a list that could also be a number is named by its index."""
     errs = _errors({"plant": {"preset": "DMB1046"}, "control": {"period_s": 0.002, "n": 2}})
     assert errs == ["plant.preset: must be one of 'DMB1045' (got 'DMB1046')"]
     errs = _errors({**GOOD, "reference": {"kind": "ramp", "frequency_hz": 2.0}})
