@@ -27,6 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from drivers.client import DriveClient
+from drivers.errors import ParameterError
 from drivers.protocol import Feedback, FeedbackFlags
 from hil.adaptive.base import ControlLaw
 
@@ -70,7 +71,7 @@ class PeriodLogger:
     def __init__(self, law: ControlLaw, client: DriveClient, n: int, period_s: float, *,
                  servo_every: int = 1, aux_every: int = DEFAULT_AUX_EVERY) -> None:
         if servo_every < 1 or aux_every < 1:
-            raise ValueError("telemetry decimation must be >= 1")
+            raise ParameterError("telemetry decimation must be >= 1")
         self._law = law
         self._client = client
         self._period_s = period_s
