@@ -72,7 +72,8 @@ from pydantic import AfterValidator, Field
 from drivers.protocol import MAX_N
 from drivers.units import INT16_MAX
 from firmware_sim.firmware import MAX_PERIOD_US, MAX_WATCHDOG_PERIODS, MIN_PERIOD_US
-from hil.adaptive.baselines import AntiWindup
+from hil.adaptive.baselines import PidConfig
+from hil.adaptive.friction import LoadTerm, LoadTheta0Mode
 from hil.adaptive.mracs import UnstableZeroPolicy
 from hil.adaptive.options import EstimatorOptions
 from hil.errors import ConfigError
@@ -189,6 +190,12 @@ class MracsConfig(_ModelFollowing, _ZeroCancelling):
     input_difference: Bool = True
     relative_degree: Annotated[Int, Field(ge=1, le=10)] | None = None
     model_order: Annotated[Int, Field(ge=1, le=10)] | None = None
+    shared_b_n: Bool = False
+    """One B_N for every sub-period input (exact for 1/(J s^r); θ = (a.., b_0..b_m, ...))."""
+    load_terms: tuple[LoadTerm, ...] = ()
+    """Torques the regressor models (:mod:`hil.adaptive.friction`): bias, coulomb, viscous."""
+    friction_velocity: PosFloat = 0.01
+    """Width ε of the smooth sign of the reference velocity, output units per second."""
 
     def check(self) -> Iterator[tuple[str, str]]:
         if self.b_star and self.b_star[0] == 0.0:
@@ -215,22 +222,6 @@ class AmfConfig(_ZeroCancelling):
 @section
 class NaiveMracConfig(_ModelFollowing):
     """``[control.naive_mrac]``: the single-rate MRAC that cancels every zero (the baseline)."""
-
-
-@section
-class PidConfig:
-    """``[control.pid]``: the fixed-gain PD/PID baseline (``baselines.PidPositionLaw``).
-
-    ``bandwidth_hz`` is the closed-loop natural frequency ω_c/2π; ``inertia_kg_m2`` defaults to
-    the preset's rotor inertia. ``ki_ratio`` = K_i / (K_p ω_c) (0 gives PD).
-    """
-
-    bandwidth_hz: PosFloat = 20.0
-    zeta: PosFloat = 1.0
-    ki_ratio: NonNegFloat = 0.0
-    inertia_kg_m2: PosFloat | None = None
-    velocity_feedforward: Bool = True
-    anti_windup: AntiWindup = "clamp"
 
 
 @section
@@ -277,6 +268,9 @@ class EstimatorConfig(EstimatorOptions):
 
     theta0: Floats | Theta0Mode = "scaled"
     theta0_scale: PosFloat = 0.5
+    load_theta0: Floats | LoadTheta0Mode = "nominal"
+    """Initial load torques (control.mracs.load_terms, in their order; N·m, N·m·s/rad), or
+    ``"nominal"`` (the preset's friction, no bias) or ``"zero"``."""
 
     @property
     def options(self) -> EstimatorOptions:

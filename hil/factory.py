@@ -178,6 +178,8 @@ def _build_pid(cfg: RunConfig, limit: float | None) -> ControlLaw:
     if inertia is None:
         inertia = motor_params(cfg).inertia_kgm2
     kp, kd, ki = pid_gains(inertia, pid.bandwidth_hz, pid.zeta, pid.ki_ratio)
+    if pid.kp is not None and pid.kd is not None:  # explicit gains (hil tune pid)
+        kp, kd, ki = pid.kp, pid.kd, pid.ki if pid.ki is not None else 0.0
     return PidPositionLaw(
         period_s=c.period_s,
         n=c.n,
@@ -188,6 +190,12 @@ def _build_pid(cfg: RunConfig, limit: float | None) -> ControlLaw:
         delay_periods=c.delay_periods,
         velocity_feedforward=pid.velocity_feedforward,
         anti_windup=pid.anti_windup,
+        reference_timing=pid.reference_timing,
+        derivative_filter_s=pid.derivative_filter_s,
+        inertia_ff_kg_m2=pid.inertia_ff_kg_m2,
+        viscous_ff=pid.viscous_ff,
+        coulomb_ff_nm=pid.coulomb_ff_nm,
+        friction_velocity=pid.friction_velocity,
     )
 
 
@@ -243,6 +251,10 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
             "estimator.theta0: give an explicit list when control.mracs.model_order or "
             "control.mracs.relative_degree differ from the plant's"
         )
+    if p.shared_b_n:  # one B_N: the mean of the fitted B_jN
+        fitted = fitted[:nd] + [
+            sum(fitted[nd + k :: m + 1][: c.n]) / c.n for k in range(m + 1)
+        ]
     return NDelayMracs(
         n=c.n,
         delay_periods=c.delay_periods,
@@ -250,6 +262,11 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
         b_l=b_l,
         a_star=p.a_star,
         theta0=initial_theta(cfg, fitted, nd),
+        shared_b_n=p.shared_b_n,
+        load_terms=p.load_terms,
+        load_theta0=_load_theta0(cfg, p.load_terms),
+        period_s=c.period_s,
+        friction_velocity=p.friction_velocity,
         m=m,
         b_star=p.b_star,
         omega=p.omega if p.input_difference else None,
@@ -257,6 +274,23 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
         on_unstable_zero=p.on_unstable_zero,
         estimator=cfg.estimator.options,
     )
+
+
+def _load_theta0(cfg: RunConfig, terms: tuple[str, ...]) -> tuple[float, ...]:
+    """``[estimator] load_theta0``: a list, or the preset's nominal friction / zeros."""
+    given = cfg.estimator.load_theta0
+    if isinstance(given, tuple):
+        if len(given) != len(terms):
+            raise ConfigError(
+                f"estimator.load_theta0: needs {len(terms)} entries "
+                f"({', '.join(terms) or 'no control.mracs.load_terms'}), got {len(given)}"
+            )
+        return given
+    nominal = {"bias": 0.0, "coulomb": 0.0, "viscous": 0.0}
+    if given == "nominal" and cfg.plant.preset is not None and cfg.plant.friction:
+        prm = motor_params(cfg)
+        nominal.update(coulomb=prm.coulomb_nm, viscous=prm.viscous_nm_s_per_rad)
+    return tuple(nominal[t] for t in terms)
 
 
 def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:

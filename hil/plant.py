@@ -14,6 +14,7 @@ in N·m; for coefficient plants both are the plant's own units.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -119,6 +120,11 @@ class PlantConfig:
     dead_time_s: NonNegFloat = 0.0
     friction: Bool = True
     current_lag: Bool = True
+    inertia_factor: PosFloat = 1.0
+    """Motor preset: the plant's inertia is the preset's times this (the law is designed
+    from the preset's: a plant-set member, see :mod:`hil.tune`)."""
+    friction_factor: NonNegFloat = 1.0
+    """Motor preset: viscous, Coulomb and static friction are the preset's times this."""
     change: PlantChange | None = None
     relocation: RelocationConfig | None = None
 
@@ -131,6 +137,10 @@ class PlantConfig:
 
     def check(self) -> Iterator[tuple[str, str]]:
         has_tf = bool(self.num or self.den)
+        if self.preset is None:
+            for name in ("inertia_factor", "friction_factor"):
+                if getattr(self, name) != 1.0:
+                    yield name, "scales a motor preset (give plant.preset)"
         if self.preset is not None:
             if has_tf:
                 yield "preset", "give either preset or num/den, not both"
@@ -285,8 +295,19 @@ def build_plant(cfg: RunConfig) -> SimPlant:
         steps: tuple[tuple[float, float], ...] = ()
         if d.load_step_at_s is not None:
             steps = ((d.load_step_at_s, d.load_inertia_factor),)
+        prm = motor_params(cfg)
+        pc = cfg.plant
+        if pc.inertia_factor != 1.0 or pc.friction_factor != 1.0:  # a plant-set member
+            f = pc.friction_factor
+            prm = dataclasses.replace(
+                prm,
+                inertia_kgm2=prm.inertia_kgm2 * pc.inertia_factor,
+                viscous_nm_s_per_rad=prm.viscous_nm_s_per_rad * f,
+                coulomb_nm=prm.coulomb_nm * f,
+                stiction_nm=prm.stiction_nm * f,
+            )
         plant = MotorPlant(
-            motor_params(cfg),
+            prm,
             period_s=c.period_s,
             n=c.n,
             seed=cfg.sim.seed,

@@ -44,6 +44,7 @@ from hil.adaptive.mracs import NDelayMracs
 from hil.config import RunConfig
 from hil.controller import Controller
 from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
+from hil.servo_metrics import servo_summary
 
 __all__ = ["SimResult", "simulate"]
 
@@ -308,6 +309,7 @@ def simulate(
     m = ctrl.metrics()
     theta_final, _ = _estimates(law)
     units = cfg.reference.units
+    window = (start_i * period_s, min(end_i, periods) * period_s)
     return SimResult(
         t=t,
         y=y_arr,
@@ -325,7 +327,7 @@ def simulate(
         theta_final=theta_final,
         error_units=units,
         input_units="N·m" if motor else "plant input units",
-        window_s=(start_i * period_s, min(end_i, periods) * period_s),
+        window_s=window,
         periods=periods,
         clamped_periods=m.clamped_periods,
         law=c.law,
@@ -334,4 +336,5 @@ def simulate(
         wire=wire,
         wall_time_s=wall,
         cpu_time_s=cpu,
+        extra=servo_summary(cfg, law, theta0, t, y_arr - ym, window),
     )

@@ -35,8 +35,8 @@ EXTENSIONS = "py|md|toml|dbc|eds|txt|csv|json|sh|cfg|ini|yml|yaml"
 PATH_RE = re.compile(
     rf"(?<![\w/.:~$-])((?:\.\.?/)*(?:[\w.-]+/)+[\w.-]+\.(?:{EXTENSIONS}))(?:#([\w%-]+))?(?![\w/])"
 )
-#: Files that tools write into the git-ignored ``out/`` (``tools/reproduce_papers.py``).
-GENERATED = {"results.md"}
+#: Files that tools write into the git-ignored ``out/``.
+GENERATED = {"results.md", "robustness.md"}  # tools/reproduce_papers.py, tools/robustness.py
 #: A bare markdown file name (optionally with an anchor).
 BARE_MD_RE = re.compile(r"(?<![\w/.:~$-])([\w-]+\.md)(?:#([\w%-]+))?(?![\w/])")
 #: Names of files outside the repository that must never be cited.

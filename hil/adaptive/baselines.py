@@ -16,7 +16,7 @@ Both implement :class:`hil.adaptive.base.ControlLaw` in plain Python floats (che
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Literal, get_args
 
 import numpy as np
@@ -26,12 +26,62 @@ from hil.adaptive.friction import smooth_sign
 from hil.adaptive.options import EstimatorOptions
 from hil.adaptive.rls import Rls
 from hil.errors import DesignError
+from hil.schema import Bool, NonNegFloat, PosFloat, section
 
-__all__ = ["REFERENCE_TIMINGS", "NaiveMrac", "PidPositionLaw", "pid_gains"]
+__all__ = [
+    "REFERENCE_TIMINGS",
+    "AntiWindup",
+    "NaiveMrac",
+    "PidConfig",
+    "PidPositionLaw",
+    "ReferenceTiming",
+    "pid_gains",
+]
 
 #: How the PID's integrator is kept from winding up at the torque limit.
 AntiWindup = Literal["clamp", "back_calculation", "none"]
 _ANTI_WINDUP = get_args(AntiWindup)
+
+
+#: Which reference the PID compares y(i) with: y_m(i) ("current") or y_m(i + d) ("ahead").
+ReferenceTiming = Literal["current", "ahead"]
+REFERENCE_TIMINGS: tuple[str, ...] = get_args(ReferenceTiming)
+
+
+@section
+class PidConfig:
+    """``[control.pid]`` of a run configuration: the settings of :class:`PidPositionLaw`.
+
+    ``bandwidth_hz`` is the closed-loop natural frequency ω_c/2π; ``inertia_kg_m2`` defaults to
+    the preset's rotor inertia. ``ki_ratio`` = K_i / (K_p ω_c) (0 gives PD).
+    """
+
+    bandwidth_hz: PosFloat = 20.0
+    zeta: PosFloat = 1.0
+    ki_ratio: NonNegFloat = 0.0
+    inertia_kg_m2: PosFloat | None = None
+    velocity_feedforward: Bool = True
+    anti_windup: AntiWindup = "clamp"
+    kp: NonNegFloat | None = None
+    """Explicit gains (``hil tune pid`` writes them): kp, kd, ki replace the bandwidth design."""
+    kd: NonNegFloat | None = None
+    ki: NonNegFloat | None = None
+    reference_timing: ReferenceTiming = "ahead"
+    """Compare y(i) with y_m(i) ("current") or with y_m(i + d) ("ahead")."""
+    derivative_filter_s: NonNegFloat = 0.0
+    inertia_ff_kg_m2: NonNegFloat = 0.0
+    """Acceleration feedforward J ÿ_m (0: off); the nominal inertia in a drive's cascade."""
+    viscous_ff: NonNegFloat = 0.0
+    coulomb_ff_nm: NonNegFloat = 0.0
+    friction_velocity: PosFloat = 0.01
+    """Width of the smooth sign of ẏ_m in the Coulomb feedforward, output units per second."""
+
+    def check(self) -> Iterator[tuple[str, str]]:
+        if (self.kp is None) != (self.kd is None):
+            yield "kp", "give kp and kd together (explicit gains), or neither (bandwidth_hz)"
+        if self.ki is not None and self.kp is None:
+            yield "ki", "explicit ki needs explicit kp and kd"
+
 
 
 def pid_gains(
@@ -61,7 +111,6 @@ def pid_gains(
     return kp, kd, ki_ratio * kp * w
 
 
-REFERENCE_TIMINGS = ("current", "ahead")
 
 
 class PidPositionLaw(ControlLaw):
@@ -133,7 +182,7 @@ class PidPositionLaw(ControlLaw):
         velocity_feedforward: bool = True,
         anti_windup: AntiWindup = "clamp",
         tracking_time_s: float | None = None,
-        reference_timing: str = "ahead",
+        reference_timing: ReferenceTiming = "ahead",
         derivative_filter_s: float = 0.0,
         inertia_ff_kg_m2: float = 0.0,
         viscous_ff: float = 0.0,

@@ -32,12 +32,15 @@ term, the entry Σ_j (B_jL/s)(z^-1) φ_k(i − d) (the inputs' own filtering, se
 (normalized coordinates, mean over j weighted by B_jL(1)). The same RLS estimates the
 coefficients, and the law adds the cancelling torque −Σ_k ĉ_k φ_k(i) to every u_j(i).
 
-Sliding gate: Coulomb friction describes a sliding contact. While the shaft sticks
-(static friction above the Coulomb level) the prediction error says nothing about B or F_c,
-and one update there can move b̂ by tens of percent (the estimator sees torque but no
-motion). With the coulomb term on, updates are skipped while any of the last two measured
-displacements |y(i) − y(i−1)|, |y(i−1) − y(i−2)| is below ε·T (the shaft slower than the
-smooth sign's width): the estimator learns only from sliding motion.
+Sliding gate: Coulomb friction describes a sliding contact. When the reference moves but
+the shaft still sticks (breakaway: static friction above the Coulomb level) the prediction
+error says nothing about B or F_c, and one update there can move b̂ by tens of percent (the
+estimator sees torque but no motion). With the coulomb term on, an update is skipped when
+the reference moved during the regressor's window (its Coulomb entry is non-zero) while one
+of the last two measured displacements |y(i) − y(i−1)|, |y(i−1) − y(i−2)| is below ε·T
+(with ε·T below one encoder count: the encoder did not change). With the reference at rest
+the estimator keeps learning, so a shaft held off target tells the bias term which torque
+holds it there (the integral action a wrong bias estimate would otherwise lack).
 """
 
 from __future__ import annotations
@@ -45,13 +48,24 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from operator import mul
+from typing import Literal, get_args
 
 from hil.errors import ConfigError
 
-__all__ = ["LOAD_TERMS", "LoadTerms", "smooth_sign"]
+__all__ = [
+    "LOAD_TERMS",
+    "LoadTerm",
+    "LoadTerms",
+    "LoadTheta0Mode",
+    "implied_inertia",
+    "smooth_sign",
+]
 
-#: Known term names, in their order in θ.
-LOAD_TERMS: tuple[str, ...] = ("bias", "coulomb", "viscous")
+#: A load term, and all of them in their order in θ.
+LoadTerm = Literal["bias", "coulomb", "viscous"]
+LOAD_TERMS: tuple[str, ...] = get_args(LoadTerm)
+#: Initial load torques by name: the preset's nominal friction (no bias), or none at all.
+LoadTheta0Mode = Literal["nominal", "zero"]
 
 
 def smooth_sign(v: float, width: float) -> float:
@@ -115,13 +129,12 @@ class LoadTerms:
         self._phi = [[0.0] * self._len_phi for _ in range(k)]  # φ_k(i-1), φ_k(i-2), ...
         self._reg = [[0.0] * self.delay_periods for _ in range(k)]  # filtered, (i-1).. (i-d)
         self._pending = [0.0] * k
-        self.phi = [0.0] * k
 
-    def beta(self, b_est: Sequence[float], shared: bool) -> float:
-        """β: the b-entries' gain (normalized coordinates), weighted by B_jL(1)."""
+    def beta(self, b_part: Sequence[float], shared: bool) -> float:
+        """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""
         if shared:
-            return float(b_est[0])
-        return sum(map(mul, b_est, self._weights)) / self._kappa
+            return float(b_part[0])
+        return sum(map(mul, b_part, self._weights)) / self._kappa
 
     def commit(self) -> None:
         """Enter the features of the period just applied into the regressor histories."""
@@ -146,12 +159,18 @@ class LoadTerms:
         if not self.sliding_gate:
             return True
         step = self.friction_velocity * self.period_s
-        if len(y_hist) < 2:
-            return abs(y - y_hist[0]) >= step if y_hist else True
-        return abs(y - y_hist[0]) >= step and abs(y_hist[0] - y_hist[1]) >= step
+        if abs(y - y_hist[0]) >= step and abs(y_hist[0] - y_hist[1]) >= step:
+            return True
+        # stuck: learn only if the reference was at rest over the regressor's window
+        return self._reg[self.terms.index("coulomb")][self.delay_periods - 1] == 0.0
 
-    def compensation(self, coeffs_est: Sequence[float], beta: float, v_ref: float) -> float:
-        """−Σ_k ĉ_k φ_k(i), N·m, for the reference velocity ``v_ref``; remembers φ(i)."""
+    def torque(
+        self, theta: Sequence[float], nd: int, n_base: int, shared: bool, ym: Sequence[float]
+    ) -> float:
+        """The cancelling torque −Σ_k ĉ_k φ_k(i), N·m, from θ (eq. 36 units, load entries
+        after the first ``n_base``) and y_m(i + d), y_m(i + d − 1) (``ym[0]``, ``ym[1]``);
+        remembers φ(i) for the regressor."""
+        v_ref = (ym[0] - ym[1]) / self.period_s
         phi = self._pending
         for k, term in enumerate(self.terms):
             if term == "bias":
@@ -160,25 +179,36 @@ class LoadTerms:
                 phi[k] = smooth_sign(v_ref, self.friction_velocity)
             else:
                 phi[k] = v_ref
-        self.phi = list(phi)
+        beta = self.beta(theta[nd:n_base], shared)
         if beta == 0.0 or not math.isfinite(beta):
             return 0.0
-        return -sum(map(mul, coeffs_est, phi)) / beta
+        return -sum(map(mul, theta[n_base:], phi)) / beta
 
-    def coefficients_est(self, values: Sequence[float], beta: float) -> list[float]:
-        """Estimator coordinates β c_k of physical values (τ_b, F_c, b_v as the table names)."""
+    def coefficients(
+        self, values: Sequence[float], b_part: Sequence[float], shared: bool
+    ) -> list[float]:
+        """θ entries β c_k (units of the b-entries) of physical values τ_b, F_c, b_v."""
         if len(values) != self.size:
             raise ConfigError(f"load_theta0: need {self.size} values ({', '.join(self.terms)})")
-        out = []
-        for term, v in zip(self.terms, values, strict=True):
-            out.append(beta * (float(v) if term == "bias" else -float(v)))
-        return out
+        beta = self.beta(b_part, shared)
+        return [beta * (float(v) if t == "bias" else -float(v)) for t, v in
+                zip(self.terms, values, strict=True)]
 
-    def physical(self, coeffs_est: Sequence[float], beta: float) -> dict[str, float]:
-        """τ_b (N·m), F_c (N·m), b_v (N·m·s/rad) from the estimator's coefficients."""
+    def physical(self, theta: Sequence[float], nd: int, n_base: int, shared: bool) -> dict[
+        str, float
+    ]:
+        """τ_b (N·m), F_c (N·m), b_v (N·m·s/rad) as θ (eq. 36 units) says."""
         names = {"bias": "bias_nm", "coulomb": "coulomb_nm", "viscous": "viscous_nm_s_per_rad"}
+        beta = self.beta(theta[nd:n_base], shared)
         out: dict[str, float] = {}
-        for term, c in zip(self.terms, coeffs_est, strict=True):
+        for term, c in zip(self.terms, theta[n_base:], strict=True):
             val = c / beta if beta != 0.0 else math.nan
             out[names[term]] = val if term == "bias" else -val
         return out
+
+
+def implied_inertia(theta: Sequence[float], nd: int, n_b: int) -> float:
+    """J = 1 / mean(b̂_j0) for the rigid-body model 1/(J s²) (m = 0: b_j0 = 1/J, eq. 36)."""
+    b = list(theta[nd : nd + n_b])
+    mean = sum(b) / len(b) if b else math.nan
+    return 1.0 / mean if mean > 0.0 else math.nan

@@ -48,6 +48,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.adaptive.friction import LoadTerms
 from hil.adaptive.mracs_codegen import generate_step
 from hil.adaptive.options import EstimatorOptions
 from hil.adaptive.rls import Rls
@@ -120,6 +121,10 @@ class NDelayMracs:
         Run the generated straight-line step of :mod:`hil.adaptive.mracs_codegen` where this
         structure has one (default True; identical floats, about twice as fast). False runs
         the generic code only; :attr:`generated` says which one runs.
+    load_terms, load_theta0, period_s, friction_velocity
+        Load torques in the regressor (:mod:`hil.adaptive.friction`: any of ``"bias"``,
+        ``"coulomb"``, ``"viscous"``; m = 0), their initial values (N·m, N·m, N·m·s/rad),
+        T in s and the smooth sign's width (output units/s). θ gains one entry per term.
 
     Notes
     -----
@@ -148,6 +153,10 @@ class NDelayMracs:
         on_unstable_zero: UnstableZeroPolicy = "hold",
         shared_b_n: bool = False,
         generated: bool = True,
+        load_terms: Sequence[str] = (),
+        load_theta0: Sequence[float] = (),
+        period_s: float | None = None,
+        friction_velocity: float = 0.01,
     ) -> None:
         if int(n) != n or n < 1:
             raise ConfigError(f"n: must be an integer >= 1, got {n}")
@@ -222,6 +231,19 @@ class NDelayMracs:
             for j in range(n_b):
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
+        self._n_base = n_theta
+        self.load: LoadTerms | None = None
+        if load_terms:  # bias/friction torques (hil.adaptive.friction), scaled like the b_jk
+            if m != 0 or period_s is None:
+                raise ConfigError("load_terms: need m = 0 and period_s")
+            self.load = LoadTerms(load_terms, period_s=period_s, delay_periods=delay_periods,
+                                  bl_norm=[[x / scale for x in b] for b in bl],
+                                  friction_velocity=friction_velocity)
+            extra = self.load.coefficients(load_theta0, self._theta0[nd:], self.shared_b_n)
+            self._theta0 += extra
+            self._to_est += [scale] * len(extra)
+            theta0_est += [t * scale for t in extra]
+            lo = None if lo is None else lo + [-math.inf] * len(extra)
         self.rls: Rls | None = None
         self._raise_nonfinite = est.on_nonfinite == "raise"
         if self.adaptive:
@@ -271,6 +293,8 @@ class NDelayMracs:
         self._u = [[0.0] * self._len_u for _ in range(n)]
         self._w = [[0.0] * self._len_w for _ in range(n)]
         self._pending: list[float] | None = None
+        if self.load is not None:
+            self.load.reset()
         self._started = False
         self._ctrl_theta = list(self._theta0)
         self._est_seen: list[float] | None = self.rls.theta if self.rls is not None else None
@@ -336,7 +360,7 @@ class NDelayMracs:
         nd = self.nd
         m1 = self.m + 1
         if m1 == 1:
-            bs = theta[nd:]
+            bs = theta[nd : self._n_base]
             return 0.0 not in bs and math.isfinite(sum(bs))
         for bn in self._split_b(theta):
             if bn[0] == 0.0 or not math.isfinite(bn[0]):
@@ -349,17 +373,8 @@ class NDelayMracs:
     def step(self, y: float, y_m_ahead: float) -> FloatArray:
         """One period: estimate (38)-(41), redesign (44), then (43) and (42).
 
-        Parameters
-        ----------
-        y : float
-            y(i), output units.
-        y_m_ahead : float
-            y_m(i + d), output units.
-
-        Returns
-        -------
-        ndarray, shape (n,)
-            u_1(i)..u_n(i), limited to ``input_limit``.
+        Takes y(i) and y_m(i + d) (output units); returns u_1(i)..u_n(i), limited to
+        ``input_limit``, as an array of shape (n,).
         """
         return np.array(self.step_list(y, y_m_ahead))
 
@@ -397,6 +412,8 @@ class NDelayMracs:
                 wh = self._w[j]
                 wh.insert(0, sum(map(mul, self._bl_norm[j], uh)))
                 wh.pop()
+            if self.load is not None:
+                self.load.commit()
         # 2. regressor ξ(i-1) (eq. 37 with -y) and prediction error
         yh = self._y
         xi = [-x for x in yh[:nd]]
@@ -406,11 +423,16 @@ class NDelayMracs:
         else:
             for wh in self._w:
                 xi += wh[d - 1 : d - 1 + m1]
+        load = self.load
+        if load is not None:
+            xi += load.regressor()
         rls = self.rls
         redesign = False
         if rls is not None:
-            if self._started:
+            if self._started and (load is None or load.sliding(y, yh)):
                 self.prediction_error = rls.update(y, xi)
+            elif self._started:  # sticking: the friction model does not hold, no update
+                self.prediction_error = y - rls.predict(xi)
             est = rls.theta
             if est is not self._est_seen:  # a new estimate (none inside the dead zone)
                 self._est_seen = est
@@ -456,12 +478,13 @@ class NDelayMracs:
         lim = self.input_limit
         u = [0.0] * n
         sat = False
+        comp = 0.0 if load is None else load.torque(theta, nd, self._n_base, self.shared_b_n, ymh)
         for j in range(n):
             s = sum(map(mul, self._g[j], vh))
             bn = self._bn[j]
             if m1 > 1:
                 s -= sum(map(mul, bn[1:], self._u[j]))
-            uj = s / bn[0]
+            uj = s / bn[0] + comp
             if uj > lim:
                 uj = lim
                 sat = True

@@ -58,7 +58,7 @@ def step_source(law: NDelayMracs) -> str | None:
     attributes only when they are read (``_design_stale``).
     """
     rls = law.rls
-    if rls is None or not rls.generated or law.m != 0 or law.d_c != 0:
+    if rls is None or not rls.generated or law.m != 0 or law.d_c != 0 or law.load is not None:
         return None
     od = law.omega_design
     if od.active and not od.real:

@@ -38,6 +38,7 @@ _COMMANDS = {
     "demo": "hil.cli.demo",
     "sweep": "hil.cli.sweep",
     "replay": "hil.cli.replay",
+    "tune": "hil.cli.tune",
 }
 
 
