@@ -41,6 +41,7 @@ from hil.batch_laws import BatchMracs, BatchPid, MracsCase, uniform
 from hil.batch_motor import BatchMotor
 from hil.config import RunConfig, parse_config
 from hil.factory import build_law, build_reference, effective_torque_limit, motor_params
+from hil.servo_metrics import in_rest, rest_schedule, theta_extras
 
 __all__ = ["CHUNK", "MIN_GROUP", "CaseResult", "batch_support", "scalar_summary", "simulate_batch"]
 
@@ -491,6 +492,12 @@ class _Group:
         self.is_pid = c0.control.law == "pid"
         z = np.zeros(k)
         self.sum_e2, self.max_e, self.max_uabs, self.sum_du2 = z.copy(), z.copy(), z.copy(), z
+        # error at rest after moves (hil.servo_metrics), -1: no rest period seen yet
+        sched = [rest_schedule(c) for c in cfgs]
+        self.rest_on = np.array([s is not None for s in sched])
+        self.rest_sched = [np.array([s[j] if s else math.inf for s in sched]) for j in range(3)]
+        self.rest_max = np.full(k, -1.0)
+        self.t_now = 0.0
         self.clamped = np.zeros(k, dtype=np.int64)
         self.pos = np.arange(k)  # original case of each position
         self.pending: list[list[Any]] = []
@@ -505,8 +512,9 @@ class _Group:
             v = getattr(self, name)
             if isinstance(v, np.ndarray):
                 setattr(self, name, v[idx])
-        for name in ("sum_e2", "max_e", "max_uabs", "sum_du2", "clamped"):
+        for name in ("sum_e2", "max_e", "max_uabs", "sum_du2", "clamped", "rest_on", "rest_max"):
             setattr(self, name, getattr(self, name)[idx])
+        self.rest_sched = [a[idx] for a in self.rest_sched]
         if self.sim_noise is not None:
             self.sim_noise = self.sim_noise[:, idx]
         self.pending = [[a[idx] for a in p] for p in self.pending]
@@ -545,6 +553,10 @@ class _Group:
                     "n": self.n,
                     "delay_periods": self.d,
                     "wire": self.wire,
+                    **theta_extras(cfg, self.law.theta_initial(int(p)),
+                                   self.law.theta_final(int(p)), (periods - 1) * self.T),
+                    **({"rest_max_abs_error_counts": float(self.rest_max[p]) / RAD_PER_COUNT
+                        if self.rest_max[p] >= 0.0 else None} if self.rest_on[p] else {}),
                 },
                 "",
                 "batched",
@@ -601,6 +613,7 @@ class _Group:
                 else:
                     in_win = (self.start <= i) & (i < self.end)
                 if in_win is not False:
+                    self.t_now = i * T
                     self._metrics(y, r_now, ul, in_win)
                 # divergence of the input
                 big: Any = 0.0
@@ -694,6 +707,10 @@ class _Group:
                 acc = acc + du * du
                 prev = cur
             du2 = self.sum_du2 + acc
+        if self.rest_on.any():
+            rest = in_rest(self.t_now, *self.rest_sched) & self.rest_on & in_win
+            ae = np.abs(e)
+            self.rest_max = np.where(rest & (ae > self.rest_max), ae, self.rest_max)
         if in_win is True:
             self.sum_e2, self.max_e, self.max_uabs = sq, me, mu
             if du2 is not None:

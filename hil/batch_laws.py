@@ -174,6 +174,10 @@ class BatchMracs:
                 setattr(self, name, _take(val, idx))
         self._design()  # a function of ctrl alone
 
+    def theta_initial(self, pos: int) -> list[float]:
+        """θ(0) of the case at position ``pos`` in eq. (36) units."""
+        return [float(x) for x in self.theta0[:, pos]]
+
     def theta_final(self, pos: int) -> list[float]:
         """θ̂ of the case at position ``pos`` in eq. (36) units (the law's telemetry θ)."""
         if not self.adaptive:
@@ -493,6 +497,10 @@ class BatchPid:
                      "has_ff", "y_prev", "r_prev", "dfilt", "integral", "u", "unsafe"):
             setattr(self, name, _take(getattr(self, name), idx))
         self.ym = [_take(v, idx) for v in self.ym]
+
+    def theta_initial(self, pos: int) -> list[float]:
+        """A PID has no estimates."""
+        return []
 
     def theta_final(self, pos: int) -> list[float]:
         """A PID has no estimates."""

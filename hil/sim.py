@@ -336,5 +336,7 @@ def simulate(
         wire=wire,
         wall_time_s=wall,
         cpu_time_s=cpu,
-        extra=servo_summary(cfg, law, theta0, t, y_arr - ym, window),
+        extra=servo_summary(
+            cfg, theta0, theta_final, t, y_arr - ym, (start_i, min(end_i, periods))
+        ),
     )

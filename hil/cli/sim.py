@@ -109,8 +109,27 @@ def _text(result: SimResult, cfg: RunConfig) -> str:
         f"rms sub-period difference {result.du_rms:.4g}, clamped periods "
         f"{result.clamped_periods}",
     ]
+    extra = result.extra
     if result.theta_final:
+        if extra.get("theta_initial"):
+            lines.append(
+                "  theta_initial: " + ", ".join(f"{v:.6g}" for v in extra["theta_initial"])
+            )
         lines.append("  theta_final: " + ", ".join(f"{v:.6g}" for v in result.theta_final))
+    if "inertia_implied_kg_m2" in extra:
+        lines.append(
+            f"  inertia implied by theta: {extra['inertia_initial_kg_m2']:.5g} at the start, "
+            f"{extra['inertia_implied_kg_m2']:.5g} at the end; the plant's "
+            f"{extra['inertia_true_kg_m2']:.5g} kg·m²"
+        )
+    if extra.get("load_final"):
+        lines.append("  load terms at the end: " + ", ".join(
+            f"{k} {v:.4g}" for k, v in extra["load_final"].items()))
+    if extra.get("rest_max_abs_error_counts") is not None:
+        lines.append(
+            f"  error at rest (from 0.2 s after each move's end): max "
+            f"{extra['rest_max_abs_error_counts']:.2f} encoder counts"
+        )
     lines.append(
         "  DIVERGED: " + result.divergence if result.diverged else "  bounded (no divergence)"
     )
