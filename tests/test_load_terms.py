@@ -149,3 +149,21 @@ def test_without_the_load_terms_friction_leaves_tens_of_counts_at_rest() -> None
     assert math.isfinite(s["rms_error"]) and s["rms_error"] > 3 * simulate(
         load_config(DEMO)).rms_error
     assert RAD_PER_COUNT == pytest.approx(2 * math.pi / 655_360)
+
+
+def test_hil_demo_summary_shows_the_estimates_at_start_and_end(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`hil demo --lockstep --json` (2 s): θ at start and end and the inertia they imply; the
+    lockstep run over the full protocol ends where `hil sim` of the same file does."""
+    import json
+
+    from hil.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the demo writes demo.rrd here
+    assert main(["demo", "--lockstep", "--json", "--duration", "2"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["theta_initial"][2] == pytest.approx(0.8 / J, rel=1e-12)
+    assert doc["inertia_implied_kg_m2"] == pytest.approx(J, rel=0.2)
+    sim = simulate(load_config(DEMO), duration_s=2.0).summary()
+    assert doc["theta_final"] == pytest.approx(sim["theta_final"], rel=1e-9, abs=1e-12)

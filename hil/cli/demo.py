@@ -55,10 +55,18 @@ def _main(args: argparse.Namespace) -> int:
     sink = telemetry_sink(args, cfg)
     outcome: RunOutcome
     extra: dict[str, Any] = {}
+    laws: list[Any] = []
+    theta0: list[float] = []
+
+    def observe(loop: Any) -> None:  # before enable: the law with its initial estimates
+        law = loop._controller.law
+        laws.append(law)
+        theta0.extend(getattr(law, "theta", []))
+
     with StopFlag() as stop:
         if args.lockstep:
             with lockstep_drive(cfg) as (bus, _emulator):
-                outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
+                outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop, observe=observe,
                                   recording_name="hil demo (lockstep)", **telemetry_rates(args))
             extra["mode"] = "lockstep, in-process virtual bus"
         else:
@@ -71,11 +79,18 @@ def _main(args: argparse.Namespace) -> int:
                 bus = emu.open_bus()
                 try:
                     outcome = execute(cfg, bus, telemetry_sink=sink, stop=stop,
-                                      recording_name="hil demo (real time)",
+                                      observe=observe, recording_name="hil demo (real time)",
                                       **telemetry_rates(args))
                 finally:
                     close_bus(bus)
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
+    if laws and theta0:  # what the estimates did (hil.servo_metrics)
+        from hil.servo_metrics import theta_extras
+
+        periods = outcome.result.periods
+        extra.update(theta_extras(cfg, theta0, list(getattr(laws[0], "theta", [])),
+                                  max(periods - 1, 0) * cfg.control.period_s))
+        extra["theta_final"] = list(getattr(laws[0], "theta", []))
     print_outcome(outcome, as_json=args.json, period_s=cfg.control.period_s, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
         print(view_hint(str(outcome.telemetry)))
