@@ -93,8 +93,9 @@ def enabled_rig(n: int = 2, watchdog_periods: int = 5, **kw: object) -> Rig:
 # The whole bring-up of `prepare(0.002, 2, 30.0, 5)` on node 1 (heartbeats 0x701/0x77F left
 # out: they come on their own schedule), one "request response" pair per line, id:data hex.
 # CiA 301 SDO: 0x2F/0x2B/0x23 = expedited download of 1/2/4 bytes, 0x60 its response;
-# 0x40 = upload request, 0x4F/0x4B/0x43 = upload response of 1/2/4 bytes. In order: statusword
-# read (a latched fault?), NMT enter pre-operational (80 01), 0x6060 = 10 (CST), 0x1006 =
+# 0x40 = upload request, 0x4F/0x4B/0x43 = upload response of 1/2/4 bytes. In order: device type
+# (is it there, is it CiA 402?), statusword read (a latched fault?), NMT enter
+# pre-operational (80 01), 0x6060 = 10 (CST), 0x1006 =
 # 1000 µs (T/n), 0x60C2 = 100 × 10^-5 s, 0x6076 read (1000 mN·m: kept), 0x6072 = 30000 per
 # mille (30 N·m), 0x2000 = 10 cycles (5 periods × n), 0x1017 = 100 ms, 0x1016.1 = host 0x7F
 # 350 ms; canopen's PdoMap.read of RPDO1/TPDO1, then PdoMap.save (invalidate COB-ID with bit
@@ -103,6 +104,7 @@ def enabled_rig(n: int = 2, watchdog_periods: int = 5, **kw: object) -> Rig:
 # start (01 01); controlword 0x06, 0x07, 0x0F each followed by a statusword read (0x0240
 # switch on disabled, 0x0221 ready, 0x0233 switched on, 0x1237 operation enabled).
 GOLDEN_BRING_UP = [
+    "601:4000100000000000 581:4300100092010200",  # device type 0x00020192: CiA 402, servo
     "601:4041600000000000 581:4b41600040020000",
     "000:8001",
     "601:2f6060000a000000 581:6060600000000000",

@@ -432,6 +432,31 @@ class Cia402Client:
         assert self._heartbeat_state is not None
         return self._heartbeat_state
 
+    def identify(self, timeout_s: float = 1.0) -> int:
+        """Find the drive: SDO read of the device type (0x1000), retried until ``timeout_s``
+        (a drive may still be booting; one that sends no heartbeat is found too); check it
+        is a CiA 402 device. Returns the device type.
+
+        Raises
+        ------
+        DriveTimeout
+            No SDO answer within ``timeout_s``.
+        DriveRefused
+            The device type is not CiA 402 (profile number in its low 16 bits).
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                device = self._sdo_read(Index.DEVICE_TYPE)
+                break
+            except DriveTimeout:
+                if time.monotonic() >= deadline:
+                    raise
+        if device & 0xFFFF != 402:
+            raise DriveRefused(f"node {self._node_id}: device type 0x{device:08X} is profile "
+                               f"{device & 0xFFFF}, not a CiA 402 drive")
+        return device
+
     def configure(
         self,
         period_s: float,
@@ -606,6 +631,19 @@ class Cia402Client:
         self._sdo_write(Index.CONTROLWORD, None, word)
         return self.read_statusword()
 
+    def _transition(self, word: int, want: PowerState, timeout_s: float) -> None:
+        """Write ``word``, then read the statusword until it shows ``want`` (a real drive may
+        take a few ms, e.g. to close its power stage), at most ``timeout_s`` of wall time."""
+        got = self._controlword(word)
+        deadline = time.monotonic() + timeout_s
+        while got != want and time.monotonic() < deadline:
+            if got in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+                raise self._fault_error(f"FAULT after controlword 0x{word:04X}")
+            got = self.read_statusword()
+        if got != want:
+            raise DriveRefused(f"node {self._node_id}: controlword 0x{word:04X} left the "
+                               f"drive in {got.name}, not {want.name}")
+
     def enable(self, timeout_s: float = 0.5) -> None:
         """NMT start, then shutdown → switch on → enable operation, each checked.
 
@@ -627,10 +665,7 @@ class Cia402Client:
                  (Controlword.SWITCH_ON, PowerState.SWITCHED_ON),
                  (Controlword.ENABLE_OPERATION, PowerState.OPERATION_ENABLED))
         for word, want in steps:
-            got = self._controlword(word)
-            if got != want:
-                raise DriveRefused(f"node {self._node_id}: controlword 0x{word:04X} left the "
-                                   f"drive in {got.name}, not {want.name}")
+            self._transition(word, want, timeout_s)
         self._emcy = None
         self._answers.clear()
         self._period = -1
@@ -671,7 +706,7 @@ class Cia402Client:
         DriveTimeout, DriveRefused
             As for :meth:`configure` and :meth:`enable`.
         """
-        self.wait_heartbeat(heartbeat_timeout_s)
+        self.identify(heartbeat_timeout_s)
         state = self.read_statusword()
         if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
             if not reset_fault:

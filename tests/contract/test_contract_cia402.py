@@ -228,6 +228,8 @@ def test_fault_emcy_reset_and_torque_off_on_exit(start: Callable[..., Cia402Dut]
         cl.send_setpoint(fb.seq, [1.0, 1.0])
         cl.recv_feedback(0.1)
         raise RuntimeError("the law blew up")
-    assert cl.read_statusword() == PowerState.READY_TO_SWITCH_ON
+    # shutdown by SDO; on a loaded machine a slow SDO answer makes torque_off fall back to
+    # NMT pre-operational, which disables voltage: torque is off either way
+    assert cl.read_statusword() in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
     # (an emulator process, stopped, then disables voltage on its own way out)
     assert dut.report()["state"] in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
