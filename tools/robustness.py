@@ -172,6 +172,16 @@ def _gains(summary: dict[str, Any]) -> PidGains:
     )
 
 
+def pid_summary_from(path: Path) -> dict[str, Any]:
+    """The tuning summary a PID configuration written by this tool stands for (its gains; the
+    objective and bounds from its header comment are not re-read)."""
+    import tomllib
+
+    doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    return {"gains": doc["control"]["pid"], "objective_rms": math.nan, "worst_plant": "(given)",
+            "at_bound": [], "source": str(path)}
+
+
 def _fmt(x: float | None) -> str:
     if x is None or not math.isfinite(x):
         return "—"
@@ -214,10 +224,16 @@ def compare(
                 "pid_robust": pid_doc(ref, duration_s, _gains(tuned[(ref, "robust")])),
             }
             for ctrl, doc in docs.items():
+                header = [f"tools/robustness.py: {LABELS[ctrl]}, reference {ref}, nominal plant"]
+                if ctrl.startswith("pid_"):
+                    t = tuned[(ref, ctrl[4:])]
+                    header.append(
+                        f"tuned by hil.tune.tune_pid --plants {ctrl[4:]}: worst RMS "
+                        f"{t['objective_rms']:.4g} rad at {t['worst_plant']}; at a search bound: "
+                        f"{', '.join(t['at_bound']) or 'none'}"
+                    )
                 (cfg_dir / f"{ctrl}_{ref}.toml").write_text(
-                    dump_toml(doc, [f"tools/robustness.py: {LABELS[ctrl]}, reference {ref}, "
-                                    "nominal plant"]),
-                    encoding="utf-8",
+                    dump_toml(doc, header), encoding="utf-8"
                 )
                 for case in plants:
                     name = f"{ctrl}_{ref}_J{case.inertia_factor:g}_f{case.friction_factor:g}"
@@ -403,14 +419,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--pid-evaluations", type=int, default=400,
                     help="Nelder-Mead evaluations per PID tuning round (default 400)")
+    ap.add_argument("--pid-configs", metavar="DIR",
+                    help="take the PID gains from DIR/pid_{nominal,robust}_<reference>.toml "
+                         "(e.g. examples/compare or an earlier run's configs/) instead of tuning")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     args = ap.parse_args(argv)
     if not (args.duration > 0 and args.jobs >= 1 and args.pid_evaluations >= 1):
         print("robustness: --duration, --jobs and --pid-evaluations must be positive",
               file=sys.stderr)
         return 2
+    tuned = None
+    if args.pid_configs:
+        tuned = {(ref, kind): pid_summary_from(Path(args.pid_configs) / f"pid_{kind}_{ref}.toml")
+                 for ref in REFERENCES for kind in ("nominal", "robust")}
     doc = compare(Path(args.out), duration_s=args.duration, jobs=args.jobs,
-                  pid_evaluations=args.pid_evaluations)
+                  pid_evaluations=args.pid_evaluations, tuned=tuned)
     if args.json:
         print(json.dumps(_finite(doc), indent=1))
     else:
