@@ -93,6 +93,7 @@ class BatchMracs:
         self.adaptive = proto.rls is not None
         self.bl = [list(b) for b in proto._bl_norm]
         self.fe = list(proto._from_est)
+        self.to_est = list(proto._to_est)
         self._fe_col = np.array(self.fe)[:, None]
         self.a_star = list(proto.a_star)
         self.a_pad = list(proto._a_star_pad)

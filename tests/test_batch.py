@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from hil import batch_jit
 from hil.batch import _unknown_fields, flat_config, scalar_summary, simulate_batch
 from hil.config import RunConfig, parse_config
 from hil.factory import build_law
@@ -82,6 +84,15 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
         **ROB_SHORT, "sim.wire": False, "control.delay_periods": 1, "control.pid.ki_ratio": 0.3,
         "control.torque_limit_nm": 1.0}),
     ("pid diverges", PID, {**ROB_SHORT, "sim.max_abs_u": 0.4}),
+    ("pid feedforward, filtered derivative, current timing", PID, {
+        **ROB_SHORT, "control.pid.reference_timing": "current",
+        "control.pid.derivative_filter_s": 0.004, "control.pid.inertia_ff_kg_m2": 0.023,
+        "control.pid.viscous_ff": 0.01, "control.pid.coulomb_ff_nm": 0.3}),
+    ("pid explicit gains with integral", PID, {
+        **ROB_SHORT, "control.pid.kp": 60.0, "control.pid.kd": 2.0, "control.pid.ki": 300.0}),
+    ("mracs move reference (error at rest)", MR, {
+        **SHORT, "reference.kind": "move", "reference.move_time_s": 0.3,
+        "reference.dwell_s": 0.3, "reference.amplitude": 0.5}),
 ]
 
 
@@ -95,22 +106,51 @@ def _close(a: Any, b: Any) -> bool:
     return bool(a == b) and type(a) is type(b)
 
 
+def _run_all(jit: bool) -> dict[str, Any]:
+    cfgs = [_cfg(name, over) for _, name, over in CASES]
+    old = os.environ.get("HIL_BATCH_JIT")
+    os.environ["HIL_BATCH_JIT"] = "1" if jit else "0"
+    try:
+        res = simulate_batch(cfgs, min_group=1)
+    finally:
+        if old is None:
+            del os.environ["HIL_BATCH_JIT"]
+        else:
+            os.environ["HIL_BATCH_JIT"] = old
+    return {label: (cfg, r) for (label, _, _), cfg, r in zip(CASES, cfgs, res, strict=True)}
+
+
 @pytest.fixture(scope="module")
 def batched() -> dict[str, Any]:
-    cfgs = [_cfg(name, over) for _, name, over in CASES]
-    return {label: (cfg, res) for (label, _, _), cfg, res in
-            zip(CASES, cfgs, simulate_batch(cfgs, min_group=1), strict=True)}
+    """Every case through the numpy kernel."""
+    return _run_all(jit=False)
 
 
-@pytest.mark.parametrize("label", [c[0] for c in CASES])
-def test_batched_equals_scalar(batched: dict[str, Any], label: str) -> None:
-    cfg, res = batched[label]
+@pytest.fixture(scope="module")
+def batched_jit() -> dict[str, Any]:
+    """Every case through the compiled kernel where it applies (numba installed)."""
+    if not batch_jit.available() and "HIL_BATCH_JIT" not in os.environ:
+        pytest.skip("numba is not installed (pip install 'hil[fast]')")
+    return _run_all(jit=True)
+
+
+def _check_equal(cfg: RunConfig, res: Any) -> None:
     assert res.kernel == "batched", res.fallback
     assert res.error == ""
     scalar = scalar_summary(cfg)
     assert set(res.summary) == set(scalar)
     bad = {k: (scalar[k], res.summary[k]) for k in scalar if not _close(scalar[k], res.summary[k])}
     assert not bad
+
+
+@pytest.mark.parametrize("label", [c[0] for c in CASES])
+def test_batched_equals_scalar(batched: dict[str, Any], label: str) -> None:
+    _check_equal(*batched[label])
+
+
+@pytest.mark.parametrize("label", [c[0] for c in CASES])
+def test_compiled_batch_equals_scalar(batched_jit: dict[str, Any], label: str) -> None:
+    _check_equal(*batched_jit[label])
 
 
 def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:

@@ -2,14 +2,16 @@
 
 All in one run (figures from one run compare; the machine may be shared):
 
-1. **Scalar vs batched**, the DD-motor case adapting every period: ``dd_motor_mracs.toml``
+1. **Scalar vs batched** (the compiled kernel where numba is installed, and the numpy one),
+   the DD-motor case adapting every period: ``dd_motor_mracs.toml``
    (DMB1045 with friction and current lag, MRACS n = 2, d = 1) with ``estimator.dead_zone = 0``,
    ``--seconds`` of simulated time per case. Scalar: :func:`hil.sim.simulate` per case, end to
    end (law and reference built, as the sweep's scalar fallback runs a case), median of
    ``--repeats``. Batched: :func:`hil.batch.simulate_batch` on K cases (θ(0) scaled by a
    different factor in [0.3, 2] per case: a Monte Carlo over initial estimates), end to end
    (per-case setup included), for K = 100, 1,000, 10,000. Case-periods per second and their
-   ratio to the scalar figure (target: >= 50x with K >= 1,000). BLAS runs on one thread for
+   ratio to the scalar figure (target: >= 50x with K >= 1,000), by wall clock and by CPU
+   time (the latter robust to a machine shared with other work). BLAS runs on one thread for
    both (as in the sweep's workers: a threaded BLAS only slows the small design matrices).
 2. **Local engine over 1 and 2 workers**: the same case as a sweep of ``--engine-cases`` cases
    in batches of 1,000 through :func:`hil.sweep.run_sweep` (configs built, table written).
@@ -89,31 +91,42 @@ def main() -> None:
           f"{args.seconds:g} s simulated per case")
     print(_load())
     # ---- 1. scalar vs batched
+    from hil import batch_jit
+
     one = _cfgs(1, args.seconds)[0]
     periods = one.num_periods
-    scalar, loop = [], []
+    scalar, loop, scalar_cpu = [], [], []
     for _ in range(max(args.repeats, 3)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = simulate(one, record_estimates=False)
         scalar.append(periods / (time.perf_counter() - t0))
+        scalar_cpu.append(periods / (time.process_time() - c0))
         loop.append(periods / res.wall_time_s)
-    s_med = statistics.median(scalar)
-    print(f"scalar hil sim, end to end: median {s_med:,.0f} case-periods/s "
-          f"(loop alone {statistics.median(loop):,.0f}/s; {periods} periods per case)")
+    s_med, s_cpu = statistics.median(scalar), statistics.median(scalar_cpu)
+    print(f"scalar hil sim, end to end: median {s_med:,.0f} case-periods/s wall, "
+          f"{s_cpu:,.0f}/s CPU time (loop alone {statistics.median(loop):,.0f}/s wall; "
+          f"{periods} periods per case)")
+    kernels = [("compiled", "1"), ("numpy", "0")] if batch_jit.available() else [("numpy", "0")]
+    simulate_batch(_cfgs(16, 0.05))  # compile (or load the cached compilation) first
     ks = (100, 1000) if args.quick else (100, 1000, 10000)
-    for k in ks:
-        cfgs = _cfgs(k, args.seconds)
-        reps = 1 if k >= 10000 else max(1, args.repeats if not args.quick else 1)
-        rates = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            out = simulate_batch(cfgs)
-            wall = time.perf_counter() - t0
-            assert all(r.kernel == "batched" for r in out), {r.fallback for r in out}
-            rates.append(k * periods / wall)
-        b_med = statistics.median(rates)
-        print(f"batched K = {k:6,d}: median {b_med:12,.0f} case-periods/s over {reps} run(s), "
-              f"{b_med / s_med:6.1f}x the scalar simulator")
+    for name, flag in kernels:
+        os.environ["HIL_BATCH_JIT"] = flag
+        for k in ks:
+            cfgs = _cfgs(k, args.seconds)
+            reps = 1 if k >= 10000 or name == "numpy" else max(1, args.repeats)
+            rates, cpus = [], []
+            for _ in range(1 if args.quick else reps):
+                t0, c0 = time.perf_counter(), time.process_time()
+                out = simulate_batch(cfgs)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                assert all(r.kernel == "batched" for r in out), {r.fallback for r in out}
+                rates.append(k * periods / wall)
+                cpus.append(k * periods / cpu)
+            b_med, b_cpu = statistics.median(rates), statistics.median(cpus)
+            print(f"batched ({name:8s}) K = {k:6,d}: median {b_med:12,.0f} case-periods/s "
+                  f"wall ({b_med / s_med:6.1f}x), {b_cpu:12,.0f}/s CPU ({b_cpu / s_cpu:6.1f}x) "
+                  f"over {len(rates)} run(s)")
+    os.environ.pop("HIL_BATCH_JIT", None)
     # ---- 2. local engine scaling
     from hil.sweep import load_sweep, run_sweep
 
