@@ -14,8 +14,8 @@ raises) is flagged and rerun by the scalar simulator, as are NaN torques.
 
 Used for MRACS groups without encoder/output noise (noise draws stay with numpy's generator
 in the numpy kernel) and without a ``move`` reference (its error-at-rest figure,
-:mod:`hil.servo_metrics`, is the numpy kernel's); ``HIL_BATCH_JIT=0`` switches it off. Compiled once per process (cached
-on disk by numba next to this file when it can write there).
+:mod:`hil.servo_metrics`, is the numpy kernel's); ``HIL_BATCH_JIT=0`` switches it off.
+Compiled once per process (cached on disk by numba next to this file when it can write there).
 """
 
 from __future__ import annotations

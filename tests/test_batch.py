@@ -91,8 +91,8 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("pid explicit gains with integral", PID, {
         **ROB_SHORT, "control.pid.kp": 60.0, "control.pid.kd": 2.0, "control.pid.ki": 300.0}),
     ("mracs move reference (error at rest)", MR, {
-        **SHORT, "reference.kind": "move", "reference.move_time_s": 0.3,
-        "reference.dwell_s": 0.3, "reference.amplitude": 0.5}),
+        **SHORT, "reference": {"kind": "move", "move_time_s": 0.3, "dwell_s": 0.3,
+                               "amplitude": 0.5, "units": "rad"}}),
 ]
 
 
