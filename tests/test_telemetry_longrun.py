@@ -77,11 +77,13 @@ def test_rotation_gives_files_each_readable_on_its_own_holding_every_period_once
     files = [Path(f) for f in out.telemetry_files]
     assert files[0] == rrd and files[1] == tmp_path / "rot.001.rrd" and len(files) >= 3
     seen: list[int] = []
-    for f in files:
+    for k, f in enumerate(files):
         assert RrdFrames(f).complete(), f  # finalised: footer written
         back = read_rrd(f)  # on its own
         assert back.num_recordings == 1 and "config" in back.documents
-        assert "Position vs reference" in back.blueprint_strings
+        assert set(back.row_counts()) >= {"servo/position", "timing/reply_latency_us"}
+        # the blueprint in the first file only (Rerun keeps ~1.4 MB per blueprint sent)
+        assert ("Position vs reference" in back.blueprint_strings) == (k == 0)
         seen.extend(back.series("servo/position")[0].tolist())
         # the limit, passed by one batch at most (5 s of control time, ~0.4 MB)
         assert f.stat().st_size < 400_000 + 600_000
@@ -134,12 +136,12 @@ def test_a_write_failure_mid_run_is_a_fault_and_keeps_the_file_readable(tmp_path
 def test_hil_sim_rrd_write_failure_exits_1_and_keeps_the_file_readable(tmp_path: Path) -> None:
     rrd = tmp_path / "sim.rrd"
     proc = subprocess.run(
-        [sys.executable, "-m", "hil", "sim", str(DEMO_CONFIG), "--duration", "60", "--rrd",
+        [sys.executable, "-m", "hil", "sim", str(DEMO_CONFIG), "--duration", "20", "--rrd",
          str(rrd)], capture_output=True, text=True, timeout=120,
         preexec_fn=_limited(300_000), check=False)
     assert proc.returncode == EXIT_FAULT, proc.stdout[-1000:] + proc.stderr[-1000:]
     assert "hil sim: error: telemetry to" in proc.stderr and "Traceback" not in proc.stderr
-    assert 0 < _readable_servo_rows(rrd) < 30_000
+    assert 0 < _readable_servo_rows(rrd) < 10_000
 
 
 class _ShrinkingDisk:

@@ -210,11 +210,13 @@ class Telemetry:
         self._thread.start()
         atexit.register(self.close)
 
-    def _send_static(self) -> None:
-        """What every file of the recording starts with: blueprint, name, properties, config."""
+    def _send_static(self, *, rotated: bool = False) -> None:
+        """What every file of the recording starts with: name, properties, config (and in the
+        first file the blueprint: Rerun 0.41 keeps about 1.4 MB per blueprint sent, which
+        would grow with every rotated file)."""
         send_static(self._rec, self.recording_name, self._config_text,
                     {"n": self.n, "period_s": self.period_s, "batch_size": self.batch_size},
-                    blueprint=self._send_blueprint)
+                    blueprint=self._send_blueprint and not rotated)
 
     # ------------------------------------------------------------------ hot path
 
@@ -395,6 +397,8 @@ class Telemetry:
     def _send_batch(self, batch: _Batch) -> None:
         rows = batch.rows
         assert self._columns is not None
+        if not self._write_error:
+            self._rotate_if_due()
         if self._write_error:
             self._rows_dropped += rows
             return
@@ -473,15 +477,21 @@ class Telemetry:
             self._fail(f"{problem}; stopped at period {last_period}, the file is complete")
             self._rec.disconnect()  # finalised while the reserve leaves room for its footer
             return True
-        if sink.should_rotate():
-            finished = getattr(sink, "current", None)
-            self._rec.set_sinks(*sink.rotate())  # finalises the finished file
-            self._styled.clear()
-            self._send_static()
-            problem = sink.verify(finished) if finished is not None else None
-            if problem:
-                self._fail(problem)
         return True
+
+    def _rotate_if_due(self) -> None:
+        """Before a batch: start the next file if the current one is full (so none is empty)."""
+        sink: Any = self.sink
+        due = getattr(sink, "should_rotate", None)
+        if due is None or not due():
+            return
+        finished = getattr(sink, "current", None)
+        self._rec.set_sinks(*sink.rotate())  # finalises the finished file
+        self._styled.clear()
+        self._send_static(rotated=True)
+        problem = sink.verify(finished) if finished is not None else None
+        if problem:
+            self._fail(problem)
 
     def _fail(self, message: str) -> None:
         self._write_error = message
