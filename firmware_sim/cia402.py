@@ -25,7 +25,6 @@ moves only when SYNCs come (a drive without SYNC is stopped or faulted anyway).
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -79,6 +78,10 @@ class Cia402Counters:
     consecutive_misses: int = 0
     max_consecutive_misses: int = 0
     clamped: int = 0
+    lost_syncs: int = 0
+    """SYNCs the counter (0x1019) showed missing; each still latched (the slot went by)."""
+    duplicate_syncs: int = 0
+    """SYNCs with the last counter again (ignored)."""
     late_syncs: int = 0
     """SYNCs more than half a cycle late on the drive clock (real-time pacing only)."""
     emcy: int = 0
@@ -154,6 +157,8 @@ class Cia402Drive:
         self._nm_per_unit = 1e-3
         self._watchdog_cycles = 1
         self._sync_count = 0
+        self._sync_overflow = 0
+        self._last_counter = 0
         self._slots: list[float] = [0.0]
         self._hold = 0
         self._target = 0
@@ -455,6 +460,9 @@ class Cia402Drive:
         self._nm_per_unit = self._rated_mnm() * 1e-6  # 0x6071 per mille of 0x6076 mN·m -> N·m
         self._watchdog_cycles = self._configured_watchdog_cycles()
         self._sync_count = 0
+        self._last_counter = 0
+        self._sync_overflow = self._raw(Index.SYNC_OVERFLOW) if self._has(Index.SYNC_OVERFLOW) \
+            else 0
         self._miss_history = 0
         self._clamp_history = 0
         try:
@@ -516,6 +524,24 @@ class Cia402Drive:
         now = self.clock()
         c = self.counters
         c.syncs += 1
+        overflow = self._sync_overflow
+        if overflow and data:
+            # SYNC counter (0x1019): a gap means lost SYNCs. Their slots went by with the last
+            # torque held (the drive learns of them only now; a fresh RPDO waits for this
+            # SYNC), so the slot phase and the TPDO stay on the grid.
+            delta = (data[0] - self._last_counter) % overflow
+            if delta == 0:
+                c.duplicate_syncs += 1
+                return
+            self._last_counter = data[0]
+            for _ in range(delta - 1):
+                c.lost_syncs += 1
+                self._latch(now, lost=True)
+        self._latch(now)
+
+    def _latch(self, now: float, *, lost: bool = False) -> None:
+        """One SYNC: watchdogs, the torque latch, the plant at a boundary, the TPDO."""
+        c = self.counters
         enabled = self.state == PowerState.OPERATION_ENABLED
         last = self._last_sync_s
         if enabled and last is not None and now - last > 1.5 * self._cycle_s \
@@ -531,7 +557,7 @@ class Cia402Drive:
         torque_nm = 0.0
         if enabled:
             c.expected += 1
-            if self._fresh:
+            if self._fresh and not lost:
                 value = self._target
                 self._fresh = False
                 c.applied += 1
@@ -659,10 +685,3 @@ class Cia402Drive:
                 and self._sync_timeout_s() > 0.0:
             out.append(self._last_sync_s + self._sync_timeout_s() + 2e-9)
         return min(out) if out else None
-
-
-def unpack_emcy(data: bytes) -> tuple[int, int, bytes]:
-    """(error code, error register, vendor bytes) of an EMCY payload (for tests and tools)."""
-    code, reg = struct.unpack_from("<HB", data)
-    return code, reg, bytes(data[3:8])
-

@@ -28,7 +28,7 @@ from drivers.cia402.objects import (
     power_state,
     statusword_of,
 )
-from drivers.errors import DriveRefused, FieldRangeError
+from drivers.errors import DriveRefused, DriveTimeout, FieldRangeError
 from drivers.protocol import FaultCode, FeedbackFlags
 from drivers.units import COUNTS_PER_REV
 from firmware_sim.cia402 import Cia402Drive
@@ -95,7 +95,8 @@ def enabled_rig(n: int = 2, watchdog_periods: int = 5, **kw: object) -> Rig:
 # CiA 301 SDO: 0x2F/0x2B/0x23 = expedited download of 1/2/4 bytes, 0x60 its response;
 # 0x40 = upload request, 0x4F/0x4B/0x43 = upload response of 1/2/4 bytes. In order: device type
 # (is it there, is it CiA 402?), statusword read (a latched fault?), NMT enter
-# pre-operational (80 01), 0x6060 = 10 (CST), 0x1006 =
+# pre-operational (80 01), 0x6060 = 10 (CST), 0x1006 = 0 then 0x1019 = 240 (the SYNC counter
+# overflow, a multiple of n; CiA 301 changes it only while 0x1006 is 0), 0x1006 =
 # 1000 µs (T/n), 0x60C2 = 100 × 10^-5 s, 0x6076 read (1000 mN·m: kept), 0x6072 = 30000 per
 # mille (30 N·m), 0x2000 = 10 cycles (5 periods × n), 0x1017 = 100 ms, 0x1016.1 = host 0x7F
 # 350 ms; canopen's PdoMap.read of RPDO1/TPDO1, then PdoMap.save (invalidate COB-ID with bit
@@ -108,6 +109,8 @@ GOLDEN_BRING_UP = [
     "601:4041600000000000 581:4b41600040020000",
     "000:8001",
     "601:2f6060000a000000 581:6060600000000000",
+    "601:2306100000000000 581:6006100000000000",
+    "601:2f191000f0000000 581:6019100000000000",
     "601:23061000e8030000 581:6006100000000000",
     "601:2fc2600164000000 581:60c2600100000000",
     "601:2fc26002fb000000 581:60c2600200000000",
@@ -142,6 +145,7 @@ GOLDEN_BRING_UP = [
     "601:2300180181010000 581:6000180100000000",
     "601:4060600000000000 581:4f6060000a000000",
     "601:4006100000000000 581:43061000e8030000",
+    "601:4019100000000000 581:4f191000f0000000",
     "601:40c2600100000000 581:4fc2600164000000",
     "601:40c2600200000000 581:4fc26002fb000000",
     "601:4072600000000000 581:4b72600030750000",
@@ -189,9 +193,9 @@ def test_golden_bytes_of_bring_up_sync_rpdo_tpdo(rig: Rig) -> None:
     assert pos > 0
     assert period == [
         "201 06ff",  # RPDO1: 0x6071 = -250 per mille = -0.25 N·m (u_2 of the last answer)
-        "080 ",  # SYNC: no counter byte
+        "080 05",  # SYNC 5: counter byte (0x1019 = 240)
         "201 e803",  # u_1 = 1.0 N·m of this answer
-        "080 ",
+        "080 06",
         "181 3712" + pos.to_bytes(4, "little", signed=True).hex() + "0000",  # TPDO1
     ]
     # the next period starts with u_2 = -32.768 N·m: int16 min, which the drive clamps
@@ -307,8 +311,8 @@ def test_each_sync_latches_the_rpdo_sent_before_it() -> None:
         c = cl._syncs + 1
         cl._send_rpdo(cl._slot(c))  # type: ignore[arg-type]
         r.link.sleep_until(cl._t0 + c * cl._cycle_s)
-        cl._send_sync()
         cl._syncs = c
+        cl._send_sync()
         played.append(drive.torque_nm_now)
     assert played == [2.0, 3.0]
     r.link.close()
@@ -447,11 +451,11 @@ def rig_frames_end_with_nmt(r: Rig) -> bool:
 
 
 def _plain_eds(tmp: Path) -> Path:
-    """Our EDS without the vendor objects and 0x60C2, with the RPDO1 event timer (sub 5):
+    """Our EDS without the vendor objects, 0x60C2 and 0x1019, with the RPDO1 event timer (sub 5):
     what a drive from another maker may offer."""
     text = DEFAULT_EDS.read_text()
     sections = re.split(r"(?m)^(?=\[)", text)
-    keep = [s for s in sections if not re.match(r"\[(2000|2001|60C2)", s)]
+    keep = [s for s in sections if not re.match(r"\[(1019|2000|2001|60C2)", s)]
     out = "".join(keep)
     out = out.replace("[1400]\nParameterName=RPDO1 communication parameter\nObjectType=0x9\n"
                       "SubNumber=3", "[1400]\nParameterName=RPDO1 communication parameter\n"
@@ -526,3 +530,44 @@ def test_fault_injection_latency_keeps_the_playout_exact_lost_rpdos_are_reported
         r.link.close()
     assert trajectories[0] == trajectories[1] != trajectories[2]
     assert max(abs(c) for c in trajectories[0]) > 100  # type: ignore[arg-type]
+
+
+def test_a_lost_sync_keeps_the_phase_with_the_counter_and_is_caught_without(
+        tmp_path: Path) -> None:
+    """SYNC carries a counter 1..0x1019 (240 for n = 2): the drive sees the gap, holds the
+    lost slot at the last torque (a miss, in the TPDO's mask) and stays on the grid. A drive
+    without 0x1019 counts the lost SYNC out: its TPDO comes after another SYNC, which the
+    host refuses (DriveTimeout: the loop ends with torque off)."""
+    misses: list[int] = []
+
+    def run(drop_sync: int | None, eds: Path = DEFAULT_EDS) -> list[int | None]:
+        def make(clock: object) -> Cia402Drive:
+            plant = MotorPlant(DMB1045, period_s=0.002, n=2, friction=False, current_lag=False)
+            return Cia402Drive(1, plant, clock=clock, eds=eds)  # type: ignore[arg-type]
+
+        link = Cia402Lockstep(make)
+        syncs = iter(range(1, 10**6))
+        if drop_sync is not None:
+            link.drop = lambda msg, t: msg.arbitration_id == 0x080 and next(syncs) == drop_sync
+        cl = link.client(eds=eds)
+        cl.prepare(0.002, 2, 30.0, 5)
+        fb = cl.recv_feedback(0.1)
+        out = []
+        try:
+            for i in range(60):
+                cl.send_setpoint(fb.seq, [0.5 * math.cos(i / 5.0), 0.2])
+                fb = cl.recv_feedback(0.1)
+                out.append(cl.position_counts)
+        finally:
+            assert link.drive.counters.lost_syncs == (drop_sync is not None and eds == DEFAULT_EDS)
+            misses.append(cl.counters.drive_misses)
+            link.close()
+        return out
+
+    clean, lossy = run(None), run(41)
+    assert misses == [0, 1]  # the held slot, reported by the drive
+    diff = [abs(a - b) for a, b in zip(clean, lossy, strict=True)]  # type: ignore[operator]
+    first = next(i for i, d in enumerate(diff) if d)  # one slot (SYNC 41, period 20) differs
+    assert 18 <= first <= 21 and diff[-1] > 0
+    with pytest.raises(DriveTimeout, match="lost or duplicated"):
+        run(41, _plain_eds(tmp_path))

@@ -46,6 +46,7 @@ from drivers.cia402.objects import (
     interpolation_period,
     pdo_struct,
     power_state,
+    sync_overflow,
 )
 from drivers.errors import BusError, DriveFault, DriveRefused, DriveTimeout, FieldRangeError
 from drivers.protocol import DriveState, FaultCode, Feedback, FeedbackFlags
@@ -199,6 +200,7 @@ class Cia402Client:
         self._awaiting = False
         self._seen = 0
         self._tpdo_at_sync = 0
+        self._sync_overflow = 0
         self._poll_bus: can.BusABC | None = None
         self._polling = False
         self._notifier_owned = False
@@ -505,10 +507,14 @@ class Cia402Client:
         node = self.node
         node.nmt.state = "PRE-OPERATIONAL"
         self._start_host_heartbeat()
-        writes: list[tuple[int, int | None, int]] = [
-            (Index.MODES_OF_OPERATION, None, MODE_CST),
-            (Index.CYCLE_PERIOD_US, None, cycle_us),
-        ]
+        writes: list[tuple[int, int | None, int]] = [(Index.MODES_OF_OPERATION, None, MODE_CST)]
+        overflow = 0
+        if self._has(Index.SYNC_OVERFLOW):
+            # SYNCs with a counter: a drive keeps its slot phase across a lost SYNC. CiA 301
+            # allows changing 0x1019 only while 0x1006 is 0.
+            overflow = sync_overflow(n)
+            writes += [(Index.CYCLE_PERIOD_US, None, 0), (Index.SYNC_OVERFLOW, None, overflow)]
+        writes.append((Index.CYCLE_PERIOD_US, None, cycle_us))
         if self._has(Index.INTERPOLATION_PERIOD, 1):  # optional in CST (CiA 402)
             writes += [(Index.INTERPOLATION_PERIOD, 1, ip_value),
                        (Index.INTERPOLATION_PERIOD, 2, ip_index)]
@@ -543,13 +549,15 @@ class Cia402Client:
             rpdo_timer_ms = max(1, round(watchdog_periods * period_s * 1000))
         self._map_pdos(n, rpdo_timer_ms)
         # Read back and verify every value written (a drive may accept and ignore).
-        for index, sub, value in writes + rest:
+        final = {(index, sub): value for index, sub, value in writes + rest}
+        for (index, sub), value in final.items():
             got = self._sdo_read(index, sub)
             if got != value:
                 raise DriveRefused(f"node {self._node_id}: {_obj_name(index, sub)} reads "
                                    f"{got} after writing {value}")
         self._verify_pdos(n)
         self._n, self._period_s, self._cycle_s = n, cycle_us * n * 1e-6, cycle_us * 1e-6
+        self._sync_overflow = overflow
         self._limit_pm = limit_pm
         self._torque_limit_nm = limit_pm * rated * 1e-6
         self._watchdog_periods = watchdog_periods
@@ -805,8 +813,12 @@ class Cia402Client:
         self.last_rpdo_tx_s = t
 
     def _send_sync(self) -> None:
+        overflow = self._sync_overflow
         try:
-            self.network.sync.transmit()
+            if overflow:  # counter 1..overflow; SYNC c (from 1 after NMT start) carries c
+                self.network.sync.transmit((self._syncs - 1) % overflow + 1)
+            else:
+                self.network.sync.transmit()
         except Exception as err:
             self.counters.tx_errors += 1
             raise BusError(f"node {self._node_id}: bus refused SYNC: {err}") from err
@@ -856,7 +868,9 @@ class Cia402Client:
         seen = self._seen
         c = self._syncs
         if not self._wait(lambda: self._tpdo_count > seen, timeout_s):
-            raise DriveTimeout(f"node {self._node_id}: no TPDO within {timeout_s} s")
+            raise DriveTimeout(f"node {self._node_id}: no TPDO within {timeout_s} s after "
+                               f"SYNC {c} (the drive is gone, or counts SYNCs differently: "
+                               "one lost or duplicated; drivers/CIA402.md)")
         self._awaiting = False
         if self._tpdo_at_sync != c:
             # The drive sent it after another SYNC than the period boundary: it counts SYNCs

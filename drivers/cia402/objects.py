@@ -30,6 +30,7 @@ __all__ = [
     "pdo_struct",
     "power_state",
     "statusword_of",
+    "sync_overflow",
 ]
 
 DEFAULT_EDS = Path(str(resources.files("drivers") / "cia402_drive.eds"))
@@ -50,6 +51,8 @@ class Index(IntEnum):
     COB_ID_EMCY = 0x1014
     CONSUMER_HEARTBEAT = 0x1016
     PRODUCER_HEARTBEAT_MS = 0x1017
+    SYNC_OVERFLOW = 0x1019
+    """Synchronous counter overflow value: SYNCs carry a counter 1..this (0: no counter)."""
     IDENTITY = 0x1018
     RPDO1_COMM = 0x1400
     RPDO1_MAP = 0x1600
@@ -247,3 +250,9 @@ _STRUCT_CODES: dict[tuple[int, int], str] = {
     (datatypes.INTEGER16, 16): "h", (datatypes.UNSIGNED16, 16): "H",
     (datatypes.INTEGER32, 32): "i", (datatypes.UNSIGNED32, 32): "I",
 }
+
+
+def sync_overflow(n: int) -> int:
+    """The SYNC counter overflow (0x1019) for n slots per period: the largest multiple of n in
+    2..240, so the counter alone tells a SYNC's slot (counter mod n) across a lost SYNC."""
+    return max(2 * n, 240 - 240 % n) if n > 1 else 240
