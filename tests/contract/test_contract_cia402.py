@@ -3,7 +3,11 @@
 Backends: ``lockstep`` (host and emulated drive in this process, one ``virtual`` channel,
 simulated time), ``pty`` (``python -m firmware_sim.cia402_emulator --transport pty --pace
 lockstep`` in a subprocess, opened with python-can's ``slcan`` like a USB-CAN adapter) and
-``socketcand`` (the same on a TCP hub on 127.0.0.1). Cross-process the host runs a
+``socketcand`` (the same on a TCP hub on 127.0.0.1), and ``env``: a real CiA 402 drive (or an
+emulator started by hand) on ``HIL_CONTRACT_CIA402_INTERFACE`` / ``_CHANNEL`` / ``_NODE``
+(default node 1; ``_EDS`` its EDS), skipped unless set, where only the tests that need no
+emulator knob run (no fault injection, no linear plant, no drive-side counters). Cross-process
+the host runs a
 :class:`~drivers.cia402.clock.SteppedClock`: SYNCs as fast as the drive answers, so results
 do not depend on wall-clock timing (the drive's physics is per SYNC).
 
@@ -39,7 +43,7 @@ from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.motor import DMB1045, MotorPlant
 from hil.design.ndelay import NDelayModel, ndelay_model
 
-BACKENDS = ["lockstep", "pty", "socketcand"]
+BACKENDS = ["lockstep", "pty", "socketcand", "env"]
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
@@ -52,8 +56,11 @@ class Cia402Dut:
     process: subprocess.Popen[str] | None = None
     closers: list[Callable[[], None]] = field(default_factory=list)
 
-    def report(self) -> dict[str, Any]:
-        """The drive's counters: live in-process; cross-process stops the emulator first."""
+    def report(self) -> dict[str, Any] | None:
+        """The drive's counters: live in-process; cross-process stops the emulator first;
+        None for a real drive (env)."""
+        if self.backend == "env":
+            return None
         if self.link is not None:
             d = self.link.drive
             d.check_counters()
@@ -76,6 +83,19 @@ class Cia402Dut:
 
 def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None,
            latency_s: float = 0.0) -> Cia402Dut:
+    if backend == "env":
+        interface = os.environ.get("HIL_CONTRACT_CIA402_INTERFACE")
+        if not interface:
+            pytest.skip("set HIL_CONTRACT_CIA402_INTERFACE (and _CHANNEL, _NODE, _EDS) to run "
+                        "the CiA 402 contract against a real drive")
+        from drivers.bus import open_bus
+
+        bus = open_bus(interface, os.environ.get("HIL_CONTRACT_CIA402_CHANNEL"))
+        client = open_client(bus, int(os.environ.get("HIL_CONTRACT_CIA402_NODE", "1")),
+                             eds=os.environ.get("HIL_CONTRACT_CIA402_EDS"))
+        dut = Cia402Dut(backend, client, bus=bus)
+        dut.closers += [bus.shutdown, client.close, client.torque_off]
+        return dut
     if backend == "lockstep":
         def make(clock: Any) -> Cia402Drive:
             plant = MotorPlant(DMB1045, period_s=period_s, n=n, friction=False,
@@ -119,7 +139,9 @@ def start(request: pytest.FixtureRequest) -> Iterator[Callable[..., Cia402Dut]]:
     started: list[Cia402Dut] = []
 
     def go(n: int = 2, period_s: float = 0.002, fault_at_s: float | None = None,
-           latency_s: float = 0.0) -> Cia402Dut:
+           latency_s: float = 0.0, emulator_only: bool = False) -> Cia402Dut:
+        if emulator_only and request.param == "env":
+            pytest.skip("needs the emulated drive (linear plant or fault injection)")
         dut = _start(str(request.param), n=n, period_s=period_s, fault_at_s=fault_at_s,
                      latency_s=latency_s)
         started.append(dut)
@@ -144,8 +166,10 @@ def test_state_machine_and_refusals(start: Callable[..., Cia402Dut]) -> None:
     assert cl._controlword(0x000F) == PowerState.QUICK_STOP_ACTIVE
     assert cl._controlword(0x0000) == PowerState.SWITCH_ON_DISABLED
     assert cl._controlword(0x0080) == PowerState.SWITCH_ON_DISABLED
-    assert cl._sdo_read(Index.MAX_TORQUE) == 20_000
-    assert dut.report()["state"] == int(PowerState.SWITCH_ON_DISABLED)
+    assert cl._sdo_read(Index.MAX_TORQUE) == round(20e6 / cl._rated_mnm)
+    report = dut.report()
+    if report is not None:
+        assert report["state"] == int(PowerState.SWITCH_ON_DISABLED)
 
 
 @pytest.mark.parametrize(("n", "latency_s"), [(2, 0.0), (3, 0.0), (2, 2e-4)])
@@ -154,7 +178,7 @@ def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: i
     """Encoder trajectory == Mizuno 2007 eq. (6) with d = 2, to one count, on every backend,
     also with injected latency + jitter (0.2 + 0.2 ms, every frame, both ways)."""
     period_s = 0.002 if n == 2 else 0.0021
-    dut = start(n=n, period_s=period_s, latency_s=latency_s)
+    dut = start(n=n, period_s=period_s, latency_s=latency_s, emulator_only=True)
     cl = dut.client
     cl.prepare(period_s, n, 30.0, 5)
     rng = np.random.default_rng(11 + n)
@@ -179,6 +203,7 @@ def test_playout_equals_exact_ndelay_model(start: Callable[..., Cia402Dut], n: i
     assert np.max(np.abs(got - expected)) <= 1
     cl.torque_off()
     report = dut.report()
+    assert report is not None
     drive = report["drive"]
     assert drive["misses"] == 0 and drive["applied"] == drive["expected"] > 60 * n
     if latency_s and dut.link is None:
@@ -204,14 +229,16 @@ def test_missed_answers_hold_then_watchdog_faults_with_emcy(
             cl.recv_feedback(0.1)
     assert err.value.fault_code == FaultCode.WATCHDOG and err.value.emcy_code == 0x8250
     assert cl.read_statusword() == PowerState.FAULT
-    drive = dut.report()["drive"]
-    assert drive["faults"] == 1 and drive["max_consecutive_misses"] == 4
+    cl.reset_fault()
+    report = dut.report()
+    if report is not None:
+        assert report["drive"]["faults"] == 1 and report["drive"]["max_consecutive_misses"] == 4
 
 
 def test_fault_emcy_reset_and_torque_off_on_exit(start: Callable[..., Cia402Dut]) -> None:
     """A drive fault (EMCY 0xFF00) ends the stream as Cia402Fault; a latched fault is reported
     by the next bring-up, cleared only on request; leaving the context removes torque."""
-    dut = start(fault_at_s=0.04)
+    dut = start(fault_at_s=0.04, emulator_only=True)
     cl = dut.client
     cl.prepare(0.002, 2, 30.0, 5)
     fb = cl.recv_feedback(0.1)
@@ -232,4 +259,6 @@ def test_fault_emcy_reset_and_torque_off_on_exit(start: Callable[..., Cia402Dut]
     # NMT pre-operational, which disables voltage: torque is off either way
     assert cl.read_statusword() in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
     # (an emulator process, stopped, then disables voltage on its own way out)
-    assert dut.report()["state"] in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
+    report = dut.report()
+    assert report is not None
+    assert report["state"] in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED)
