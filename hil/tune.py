@@ -49,7 +49,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from hil.adaptive.baselines import PidPositionLaw, ReferenceTiming, pid_gains
-from hil.config import PidConfig, RunConfig
+from hil.config import LAWS, PidConfig, RunConfig
 from hil.errors import ConfigError
 from hil.factory import effective_torque_limit, motor_params
 from hil.sim import SimResult, simulate
@@ -437,6 +437,8 @@ def tuned_config_text(source: dict[str, Any], result: TuneResult, source_name: s
     for key in ("bandwidth_hz", "zeta", "ki_ratio"):
         pid.pop(key, None)
     pid.update(result.gains.as_config())
+    for law in LAWS:  # another law's sub-table would be an error with law = "pid"
+        control.pop(law, None)
     control["law"] = "pid"
     control["pid"] = pid
     doc["control"] = control

@@ -83,6 +83,21 @@ def test_cli_tune_pid_writes_config(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert np.isfinite(simulate(load_config(out)).rms_error)
 
 
+def test_written_config_of_another_law_runs(tmp_path: Path) -> None:
+    """Tuning the demo's (MRACS) file writes a PID file without the MRACS sub-table."""
+    from hil.tune import TuneResult, tuned_config_text
+
+    demo = Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml"
+    source = tomllib.loads(demo.read_text(encoding="utf-8"))
+    cfg = load_config(demo)
+    res = tune_pid(cfg.with_duration(0.3), "nominal", max_evaluations=1)
+    assert isinstance(res, TuneResult)
+    out = tmp_path / "pid.toml"
+    out.write_text(tuned_config_text(source, res, str(demo)), encoding="utf-8")
+    tuned = load_config(out)
+    assert tuned.control.law == "pid" and tuned.control.mracs is None
+
+
 def test_cli_tune_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('[plant]\nnum = [1.0]\nden = [1.0, 1.0]\n[control]\nperiod_s = 0.01\n',
