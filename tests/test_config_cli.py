@@ -43,7 +43,7 @@ def _on_channel(cfg: Path, channel: str) -> None:
         # used to pass validation, send CONFIGURE and ENABLE, then divide by zero in the law
         ("theta0_scale = 0.8", "theta0_scale = 0.0", "estimator.theta0_scale: must be > 0"),
         # found only when the law is built
-        ('theta0 = "scaled"', "theta0 = [1.0, 2.0]", "estimator.theta0: needs 4 entries"),
+        ('theta0 = "scaled"', "theta0 = [1.0, 2.0]", "estimator.theta0: needs 3 entries"),
         # the drive refuses it (firmware_sim.firmware.MIN_PERIOD_US)
         ("period_s = 0.002", "period_s = 0.00005",
          "control.period_s: must be within what the drive accepts, 0.0001"),
