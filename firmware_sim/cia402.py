@@ -677,11 +677,15 @@ class Cia402Drive:
 
     def next_deadline(self) -> float | None:
         """The drive time at which :meth:`tick` may next act (None: nothing armed)."""
-        out: list[float] = []
-        if self._hb_consumer_id is not None and self._hb_last_s is not None \
-                and not self._hb_reported:
-            out.append(self._hb_last_s + self._hb_consumer_s + 2e-9)
-        if self.state == PowerState.OPERATION_ENABLED and self._last_sync_s is not None \
-                and self._sync_timeout_s() > 0.0:
-            out.append(self._last_sync_s + self._sync_timeout_s() + 2e-9)
-        return min(out) if out else None
+        out = None
+        hb = self._hb_last_s
+        if hb is not None and self._hb_consumer_id is not None and not self._hb_reported:
+            out = hb + self._hb_consumer_s + 2e-9
+        last = self._last_sync_s
+        if last is not None and self.state == PowerState.OPERATION_ENABLED:
+            timeout = self._sync_timeout_s()
+            if timeout > 0.0:
+                t = last + timeout + 2e-9
+                if out is None or t < out:
+                    out = t
+        return out

@@ -843,9 +843,15 @@ class Cia402Client:
         clock = self._clock
         if not self._awaiting:  # (a retry after a timeout only waits: the SYNCs went out)
             self._seen = self._tpdo_count
+            answers, first = self._answers, self._first_period
             while True:
                 c = self._syncs + 1
-                value = self._slot(c)
+                q, r = divmod(c, n)  # inline _slot(c): the hot path
+                if q - 1 < first:
+                    value: int | None = 0
+                else:
+                    answer = answers.get(q - 1)
+                    value = None if answer is None else answer[r]
                 if value is not None:
                     self._send_rpdo(value)
                 due = self._t0 + c * self._cycle_s
