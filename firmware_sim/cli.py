@@ -321,7 +321,11 @@ def _open_transport(args: argparse.Namespace) -> tuple[can.BusABC, Endpoint, lis
         from drivers.transports.socketcand_hub import SocketcandHub
 
         channel = args.channel or "vcan0"
-        hub = SocketcandHub(host="127.0.0.1", port=args.port, channel=channel)
+        # The hub's thread carries the host's setpoints: real-time too, one below the drive's
+        # loop so the drive's periodic work comes first (its CPU budget bounds it).
+        prio = getattr(args, "rt_priority", 0)
+        hub = SocketcandHub(host="127.0.0.1", port=args.port, channel=channel,
+                            thread_priority=prio - 1 if prio > 1 else None)
         port = hub.address[1]
         where = Endpoint("socketcand", channel, {"host": "127.0.0.1", "port": port})
         return hub.local_bus(), where, [hub]

@@ -13,6 +13,7 @@ drive and the controller put on the wire.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -34,6 +35,7 @@ from drivers.protocol import (
     FaultCode,
     Feedback,
     FeedbackFlags,
+    MissReport,
     Opcode,
     Setpoint,
     Status,
@@ -120,33 +122,69 @@ def _wait_for_setpoints(
     pytest.fail(f"saw only {seen} setpoints within {timeout_s} s; controller: {out} {err}")
 
 
-def test_realtime_run_across_processes_has_no_fault_and_tracks() -> None:
-    """2 s in real time over slcan on a pty to the emulator process (issue 5).
+@contextlib.contextmanager
+def _realtime_thread(priority: int) -> Iterator[bool]:
+    """This thread under SCHED_FIFO ``priority`` while the block runs, when the system allows
+    it (as ``chrt -f`` would run a controller); yields whether it did."""
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
 
-    Tolerances: zero faults; misses allowed but at most 25 % of periods, and all of them
-    counted by the drive too; tracking RMS below 400 counts (the lockstep run of this
-    configuration, with no misses, has 79 counts RMS; 400 counts = 3.8 mrad). The miss bound is
-    loose on purpose: on an idle VM this run misses a handful of periods, but with other work on
-    the two cores (measured: load average 4) 12-16 % of the periods miss, and a test must not
-    fail on machine load. ``tools/bench_loop.py`` measures the miss rate.
+
+@pytest.mark.parametrize("transport", ["pty", "socketcand"])
+def test_realtime_run_across_processes_has_no_fault_and_tracks(transport: str) -> None:
+    """2 s in real time to the emulator process, over slcan on a pty and over socketcand
+    (issues 5 and 9).
+
+    What is asserted is what the host causes, so machine load does not decide the verdict:
+
+    - zero faults; every miss has exactly one cause, and the host heard the drive's split
+      (MissReport); the emulator's own stalls never count toward the watchdog nor as the
+      host's; nothing is lost on the transport;
+    - the old bounds hold: at most 25 % of the periods miss, tracking RMS below 400 counts
+      (the lockstep run has 79; 400 counts = 3.8 mrad);
+    - where the system grants real-time scheduling (the emulator's loop asks for SCHED_FIFO 20,
+      its socketcand thread 19, and this controller thread runs at 10, as a deployment with
+      ``chrt`` would), CPU-bound processes beside the test cannot delay the host: over
+      socketcand at most 1 % of the periods are host-caused misses. (Over the pty, the kernel
+      worker that moves the bytes runs at normal priority: its delays under load count as
+      the host's, host plus transport latency, and are only bounded by the 25 %.)
+    ``tools/bench_loop.py --load K`` measures the miss rates by cause.
     """
     cfg = _config().with_duration(2.0)
-    with emulator_process(cfg, transport="pty") as emu:
+    with emulator_process(cfg, transport=transport) as emu:
         bus = emu.open_bus()
         try:
-            out = execute(cfg, bus)
+            with _realtime_thread(10) as realtime:
+                out = execute(cfg, bus)
         finally:
             bus.shutdown()
     res = out.result
     assert res.stop_reason is StopReason.COMPLETED, res.message
     assert res.periods == 1000
     summary = res.summary()
-    assert summary["misses"] <= 250, summary
-    assert summary["rms_error_counts"] < 400, summary
     assert out.client_counters["crc_errors"] == 0
     counters = json.loads(emu.counters_line or "{}")
-    # The drive counted at least the misses the controller was told about.
-    assert counters["firmware"]["misses"] >= summary["misses"]
+    fw = counters["firmware"]
+    # The drive counted at least the misses the controller was told about, each with one
+    # cause, and the host's summary carries the drive's split.
+    assert fw["misses"] >= summary["misses"]
+    assert fw["misses"] == (fw["misses_host_late"] + fw["misses_drive_stalled"]
+                            + fw["misses_transport"])
+    causes = out.misses_by_cause
+    assert causes is not None and sum(causes.values()) >= summary["misses"]
+    assert causes["transport"] == 0
+    assert summary["misses"] <= 250, (causes, summary)
+    assert summary["rms_error_counts"] < 400, (causes, summary)
+    if transport == "socketcand" and realtime and counters["emulator"]["realtime_priority"]:
+        assert causes["host_late"] <= 10, (causes, summary)
 
 
 def test_sigkill_controller_watchdog_removes_torque(
@@ -163,18 +201,25 @@ def test_sigkill_controller_watchdog_removes_torque(
         ctrl.wait(timeout=10.0)
         feedback_after = 0
         fault: Status | None = None
+        reports: list[MissReport] = []
         for msg in _frames(watcher, time.monotonic() + 10.0):
             if isinstance(msg, Setpoint):
                 feedback_after = 0  # frames already on the wire when the kill landed
+                reports.clear()
             elif isinstance(msg, Feedback):
                 feedback_after += 1
+            elif isinstance(msg, MissReport):
+                reports.append(msg)
             elif isinstance(msg, Status) and msg.state == DriveState.FAULT:
                 fault = msg
                 break
         assert fault is not None, "the drive never faulted after the controller died"
         assert fault.fault_code == FaultCode.WATCHDOG
-        # The fault comes with the Feedback of the watchdog_periods-th missed period.
-        assert feedback_after <= WATCHDOG_PERIODS + 1
+        # The fault comes with the Feedback of the watchdog_periods-th missed period that
+        # counts: the emulator's own stalls meanwhile (its MissReports say how many) do not.
+        stalls = reports[-1].drive_stalled - reports[0].drive_stalled if reports else 0
+        assert reports and reports[-1].watchdog_count == WATCHDOG_PERIODS - 1
+        assert feedback_after <= WATCHDOG_PERIODS + 1 + stalls
         # From then on the drive reports FAULT and not ENABLED: no torque.
         for msg in _frames(watcher, time.monotonic() + 5.0):
             if isinstance(msg, Feedback):

@@ -312,7 +312,12 @@ def test_shutdown_drains_unread_output_before_closing() -> None:
     try:
         for msg in frames:
             ep.send(msg)
-        assert ep.unread_bytes > 0  # the host has not read anything yet
+        # the host has not read anything yet (bytes reach the slave's queue through the
+        # kernel's flip buffer, later under load: a bounded wait for the first of them)
+        deadline = time.monotonic() + RECV_S
+        while ep.unread_bytes == 0 and time.monotonic() < deadline:
+            select.select([], [], [], 0.001)
+        assert ep.unread_bytes > 0
         closer.start()  # shutdown now blocks in drain() until the host has read it all
         got = [host.recv(RECV_S) for _ in frames]
         assert all(_same_frame(a, b) for a, b in zip(got, frames, strict=True))

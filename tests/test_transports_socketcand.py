@@ -7,14 +7,18 @@ unpadded lowercase hex bytes, reads ``< frame ID SECS.USECS HEXDATA >``). Every 
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import select
 import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -399,3 +403,118 @@ def test_local_acceptance_filter_refuses_before_building_the_frame(hub: Socketca
     finally:
         drive.shutdown()
         other.shutdown()
+
+
+# ---------------------------------------------------------------- hardening (issue 9, item 4)
+def _wait(condition: Callable[[], bool], what: str, timeout_s: float = RECV_S) -> None:
+    """Bounded wait for a condition the hub's thread makes true."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        select.select([], [], [], 0.001)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _poke(hub: SocketcandHub) -> None:
+    """Wake the selector thread so it looks at the (fake) clock again."""
+    hub._wake_w.send(b"t")
+
+
+def test_accept_pauses_while_descriptors_are_exhausted() -> None:
+    """EMFILE on accept: the waiting connection keeps the listener readable. The hub stops
+    watching it for accept_pause_s instead of spinning, then accepts once descriptors free."""
+    with SocketcandHub(accept_pause_s=0.02) as hub:
+        calls = [0]
+        real_accept = hub._accept_fn
+
+        def exhausted() -> tuple[socket.socket, Any]:
+            calls[0] += 1
+            raise OSError(errno.EMFILE, "Too many open files")
+
+        hub._accept_fn = exhausted
+        sock = socket.create_connection(hub.address, timeout=RECV_S)
+        try:
+            _wait(lambda: hub.counters.accept_paused >= 5, "five accept pauses")
+            assert calls[0] <= hub.counters.accept_paused + 1  # one attempt per pause: no spin
+            hub._accept_fn = real_accept
+            assert sock.recv(64) == b"< hi >"  # served once descriptors are back
+        finally:
+            sock.close()
+
+
+def test_a_client_that_asks_and_never_reads_is_dropped() -> None:
+    """``< x >`` over and over before the handshake, never reading: each gets an error reply;
+    once the unread replies pass client_buffer_bytes the client is dropped (it took the
+    emulator from 116 to 240 MB at 100 % CPU before)."""
+    with SocketcandHub(client_buffer_bytes=4096) as hub:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.settimeout(RECV_S)
+        sock.connect(hub.address)
+        try:
+            with contextlib.suppress(OSError):  # the hub hangs up while we still send
+                for _ in range(2000):
+                    sock.sendall(b"< x >" * 100)
+                    if hub.counters.dropped_flooding:
+                        break
+            _wait(lambda: hub.counters.dropped_flooding == 1, "the flooding client dropped")
+            _wait(lambda: not hub._all_clients, "the client gone")
+        finally:
+            sock.close()
+
+
+def test_handshake_and_idle_timeouts_on_an_injected_clock() -> None:
+    clock = _Clock()
+    with SocketcandHub(handshake_timeout_s=5.0, idle_timeout_s=60.0, clock=clock,
+                       handshake_grace_s=0.0) as hub:
+        silent = socket.create_connection(hub.address, timeout=RECV_S)
+        raw = _raw_handshake(hub)
+        local = hub.local_bus()
+        try:
+            assert silent.recv(64) == b"< hi >"
+            clock.t += 5.5  # the silent one never opened a bus; the raw one is in raw mode
+            _poke(hub)
+            _wait(lambda: hub.counters.dropped_handshake_timeout == 1, "handshake timeout")
+            assert silent.recv(64) == b""  # closed by the hub
+            clock.t += 40.0
+            local.send(_std(0x31, b"\x01"))  # traffic to it: not idle
+            assert b"frame" in raw.recv(256)
+            clock.t += 40.0
+            _poke(hub)
+            assert hub.client_count == 1 and hub.counters.dropped_idle == 0
+            clock.t += 30.0  # 70 s since anything moved
+            _poke(hub)
+            _wait(lambda: hub.counters.dropped_idle == 1, "idle timeout")
+            _wait(lambda: hub.client_count == 0, "the idle client detached")
+        finally:
+            silent.close()
+            raw.close()
+            local.shutdown()
+
+
+def test_one_flooding_client_gets_its_turn_and_a_cpu_budget() -> None:
+    """A client pouring ``< echo >`` is handled elements_per_round at a time, in turn with
+    the others, and the hub's thread keeps within its CPU budget: a frame from another
+    client still crosses the bus."""
+    with SocketcandHub(elements_per_round=16, cpu_budget=0.05) as hub:
+        flood = _raw_handshake(hub)
+        other = _client(hub)
+        local = hub.local_bus()
+        try:
+            assert hub.wait_clients(2, RECV_S)
+            flood.sendall(b"< echo >" * 20000)
+            other.send(_std(0x21, b"\x05"))
+            got = local.recv(RECV_S)
+            assert got is not None and got.arbitration_id == 0x21
+            _wait(lambda: hub.counters.cpu_budget_pauses >= 1, "a CPU budget pause")
+        finally:
+            flood.close()
+            other.shutdown()
+            local.shutdown()

@@ -62,6 +62,10 @@ _FRAME_LETTERS = frozenset(b"tTrRdDbB")
 _MAX_LINE = 256  # longest legal line: "B" + 8 + 1 + 128 + 4 = 142 bytes
 _READ_CHUNK = 65536
 _FLIP_SETTLE_S = 0.001  # written bytes reach the slave's input queue within this (flip buffer)
+# ... on an idle machine. Under load the kernel worker that moves them runs later: bytes just
+# written may be invisible to FIONREAD for a while. Drain waits this long after the last write
+# unless it saw them arrive (test_shutdown_drains_unread_output_before_closing, issue 9).
+_FLIP_WAIT_S = 0.05
 
 # Lawicel "F" status bits.
 _F_DATA_OVERRUN = 0x08
@@ -195,6 +199,7 @@ class SlcanPtyEndpoint(can.BusABC):
         self._rx_frames: collections.deque[can.Message] = collections.deque()
         self._tx_lock = threading.Lock()  # writes to the master
         self._tx_backlog = bytearray()  # the unwritten tail of a frame already started
+        self._last_write_s = 0.0  # time.monotonic() of the last write to the master
 
         self.channel_info = f"slcan pty endpoint {self.channel}"
         self._can_protocol = can.CanProtocol.CAN_FD
@@ -479,6 +484,7 @@ class SlcanPtyEndpoint(can.BusABC):
             while done < total:
                 try:
                     done += os.write(self._master, buf[done:])
+                    self._last_write_s = time.monotonic()
                     continue
                 except BlockingIOError:
                     pass
@@ -578,6 +584,7 @@ class SlcanPtyEndpoint(can.BusABC):
         """
         deadline = time.monotonic() + max(timeout_s, 0.0)
         empty_since: float | None = None
+        seen_write = -1.0  # the last write whose bytes were seen queued
         while not self._closed:
             self._flush_backlog()
             self._poll_drain()
@@ -587,10 +594,15 @@ class SlcanPtyEndpoint(can.BusABC):
             if self.unread_bytes == 0:
                 if empty_since is None:
                     empty_since = now
-                elif now - empty_since >= _FLIP_SETTLE_S:
+                # empty, and still a moment later; bytes of the last write were seen queued
+                # (then read), or long enough ago to have reached the queue
+                elif now - empty_since >= _FLIP_SETTLE_S and (
+                    seen_write >= self._last_write_s or now - self._last_write_s >= _FLIP_WAIT_S
+                ):
                     return True
             else:
                 empty_since = None
+                seen_write = self._last_write_s
             left = deadline - now
             if left <= 0.0:
                 return False

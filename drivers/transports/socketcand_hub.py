@@ -15,6 +15,16 @@ thread (no hand-off), so a local ``send`` costs one non-blocking ``send()`` per 
 client that does not keep up gets its frames buffered up to a bound, then dropped and
 counted: a slow listener never stalls the bus.
 
+Hardening (any local process can connect): while file descriptors are exhausted (EMFILE,
+ENFILE) the hub stops accepting for ``accept_pause_s`` instead of spinning on a listener that
+stays readable; a client that has not finished its handshake within ``handshake_timeout_s``,
+or on which nothing has moved either way for ``idle_timeout_s``, is dropped; a client whose
+queued replies (``< x >`` sent repeatedly and never read) pass ``client_buffer_bytes`` is
+dropped; each client's input is handled at most ``elements_per_round`` elements per round, in
+turn; and the selector thread keeps within ``cpu_budget`` of a core (it pauses for the rest of
+a 50 ms window when over). With ``thread_priority`` it runs under SCHED_FIFO at that priority:
+the emulator gives it one below its own loop, so the drive's periodic work comes first.
+
 Handshake detail: python-can's client checks each handshake reply with one ``recv`` and an
 exact comparison, so ``< ok >`` must arrive alone. After a client enters raw mode the hub
 therefore holds frames for it for ``handshake_grace_s`` (or until the client sends its first
@@ -23,14 +33,19 @@ element, which proves it read the ``< ok >``), then flushes them in order.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import errno
 import ipaddress
 import logging
+import os
 import queue
+import select
 import selectors
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +66,9 @@ _LOG = logging.getLogger(__name__)
 _HI = b"< hi >"
 _OK = b"< ok >"
 _RECV_CHUNK = 65536
+_FD_EXHAUSTED = frozenset((errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM))
+_CPU_WINDOW_S = 0.05
+_MAX_SNDBUF = 256 * 1024
 _STATE_GREETED, _STATE_OPEN, _STATE_RAW = 0, 1, 2
 
 
@@ -72,6 +90,16 @@ class HubCounters:
     dropped_local_overrun: int = 0
     #: frames a local participant's acceptance filter refused (never built nor queued)
     filtered_local: int = 0
+    #: times accepting paused because file descriptors were exhausted (EMFILE, ENFILE)
+    accept_paused: int = 0
+    #: clients dropped for not finishing the handshake in time
+    dropped_handshake_timeout: int = 0
+    #: clients dropped because nothing moved either way for idle_timeout_s
+    dropped_idle: int = 0
+    #: clients dropped because their unread replies passed client_buffer_bytes
+    dropped_flooding: int = 0
+    #: times the selector thread paused to keep within its CPU budget
+    cpu_budget_pauses: int = 0
 
 
 def _check_host(host: str, allow_non_loopback: bool) -> str:
@@ -92,9 +120,11 @@ def _check_host(host: str, allow_non_loopback: bool) -> str:
 class _Client:
     """One TCP client: handshake state, input buffer, bounded output buffer."""
 
-    def __init__(self, sock: socket.socket, peer: tuple[str, int]) -> None:
+    def __init__(self, sock: socket.socket, peer: tuple[str, int], now: float) -> None:
         self.sock = sock
         self.peer = peer
+        self.accepted_at = now
+        self.last_activity = now  # bytes received from it, or sent to it
         self.state = _STATE_GREETED
         self.inbuf = bytearray()
         self.lock = threading.Lock()  # out, pending, live, dead
@@ -103,6 +133,8 @@ class _Client:
         self.live = False  # in raw mode and past the grace period
         self.grace_until = 0.0
         self.dead = False
+        self.backlog = False  # elements left for the next round
+        self.elements: collections.deque[bytes] = collections.deque()  # parsed, not handled
 
 
 class HubBus(can.BusABC):
@@ -217,6 +249,21 @@ class SocketcandHub:
     handshake_grace_s : float
         How long frames for a client that just entered raw mode are held back (see module
         docstring).
+    handshake_timeout_s : float
+        A client not in raw mode this long after connecting is dropped.
+    idle_timeout_s : float or None
+        A client on which no byte moved either way for this long is dropped (None: never).
+    accept_pause_s : float
+        How long accepting pauses when file descriptors are exhausted.
+    elements_per_round : int
+        Most elements handled per client per round of the selector thread (the rest waits
+        for its next turn, after the other clients').
+    cpu_budget : float
+        Largest share of a core the selector thread uses, over 50 ms windows.
+    thread_priority : int or None
+        Run the selector thread under SCHED_FIFO at this priority when permitted.
+    clock : callable
+        Monotonic clock for the timeouts, s (injectable).
 
     Raises
     ------
@@ -234,6 +281,13 @@ class SocketcandHub:
         client_buffer_bytes: int = 1 << 20,
         local_queue_frames: int = 65536,
         handshake_grace_s: float = 0.25,
+        handshake_timeout_s: float = 5.0,
+        idle_timeout_s: float | None = 300.0,
+        accept_pause_s: float = 0.1,
+        elements_per_round: int = 256,
+        cpu_budget: float = 0.5,
+        thread_priority: int | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not channel or any(c.isspace() or c in "<>" for c in channel):
             raise TransportConfigError(f"bad channel name {channel!r}")
@@ -243,6 +297,15 @@ class SocketcandHub:
         self._client_buffer_bytes = client_buffer_bytes
         self._local_queue_frames = local_queue_frames
         self._grace_s = handshake_grace_s
+        self._handshake_timeout_s = handshake_timeout_s
+        self._idle_timeout_s = idle_timeout_s
+        self._accept_pause_s = accept_pause_s
+        self._elements_per_round = max(1, int(elements_per_round))
+        self._cpu_budget = cpu_budget
+        self._thread_priority = thread_priority
+        self._clock = clock
+        self._accept_resume: float | None = None  # accepting paused until then
+        self._cpu_window = (0.0, 0.0)  # (clock, thread CPU time) at the window's start
         self._lock = threading.Lock()  # the participant tuples below
         self._attached = threading.Condition(self._lock)  # notified when a client attaches
         self._clients: tuple[_Client, ...] = ()  # clients in raw mode
@@ -267,6 +330,7 @@ class SocketcandHub:
         self._selector.register(self._listener, selectors.EVENT_READ, None)
         self._selector.register(self._wake_r, selectors.EVENT_READ, None)
         self._all_clients: dict[int, _Client] = {}  # selector thread only
+        self._accept_fn: Callable[[], tuple[socket.socket, Any]] = self._listener.accept
         self._thread = threading.Thread(
             target=self._serve, name=f"socketcand-hub-{self._address[1]}", daemon=True
         )
@@ -422,9 +486,13 @@ class SocketcandHub:
 
     # ------------------------------------------------------------------ selector thread
     def _serve(self) -> None:
+        if self._thread_priority is not None:
+            with contextlib.suppress(OSError, AttributeError):  # not permitted: normal
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._thread_priority))
         sel = self._selector
+        self._cpu_window = (self._clock(), time.thread_time())
         while not self._closed:
-            timeout = self._grace_timeout()
+            timeout = self._next_timeout()
             for key, events in sel.select(timeout):
                 obj = key.fileobj
                 if obj is self._listener:
@@ -442,17 +510,66 @@ class SocketcandHub:
                     except Exception:  # one bad client must not stop the bus
                         _LOG.exception("socketcand hub: dropping client %s", client.peer)
                         client.dead = True
+            self._work_backlogs()
             self._end_graces()
+            self._check_timeouts()
             self._update_interest()
+            self._keep_cpu_budget()
+
+    def _next_timeout(self) -> float | None:
+        """Until the next grace end, timeout check or accept resume (0 with input waiting)."""
+        now = self._clock()
+        waits: list[float] = []
+        for c in self._all_clients.values():
+            if c.backlog:
+                return 0.0  # elements left over from the last round
+            if c.state == _STATE_RAW and not c.live:
+                waits.append(c.grace_until - now)
+            if c.state != _STATE_RAW:
+                waits.append(c.accepted_at + self._handshake_timeout_s - now)
+            elif self._idle_timeout_s is not None:
+                waits.append(c.last_activity + self._idle_timeout_s - now)
+        if self._accept_resume is not None:
+            waits.append(self._accept_resume - now)
+        return max(0.0, min(waits)) if waits else None
+
+    def _keep_cpu_budget(self) -> None:
+        """Pause for the rest of the window when this thread used more than its share."""
+        start, cpu0 = self._cpu_window
+        now = self._clock()
+        elapsed = now - start
+        if elapsed < _CPU_WINDOW_S:
+            used = time.thread_time() - cpu0
+            if used > self._cpu_budget * _CPU_WINDOW_S:
+                self.counters.cpu_budget_pauses += 1
+                # rest until the share is back within budget; close() still wakes it
+                rest_s = max(0.0, start + used / self._cpu_budget - now)
+                with contextlib.suppress(OSError, ValueError):
+                    select.select([self._wake_r], [], [], rest_s)
+                self._cpu_window = (self._clock(), time.thread_time())
+            return
+        self._cpu_window = (now, time.thread_time())
+
+    def _check_timeouts(self) -> None:
+        now = self._clock()
+        for client in list(self._all_clients.values()):
+            if client.dead:
+                continue
+            if client.state != _STATE_RAW:
+                if now - client.accepted_at > self._handshake_timeout_s:
+                    self.counters.dropped_handshake_timeout += 1
+                    client.dead = True
+            elif (self._idle_timeout_s is not None
+                  and now - client.last_activity > self._idle_timeout_s):
+                self.counters.dropped_idle += 1
+                client.dead = True
+        if self._accept_resume is not None and now >= self._accept_resume:
+            self._accept_resume = None
+            with contextlib.suppress(KeyError, ValueError):
+                self._selector.register(self._listener, selectors.EVENT_READ, None)
 
     def _grace_timeout(self) -> float | None:
-        now = time.monotonic()
-        waits = [
-            c.grace_until - now
-            for c in self._all_clients.values()
-            if c.state == _STATE_RAW and not c.live
-        ]
-        return max(0.0, min(waits)) if waits else None
+        return self._next_timeout()
 
     def _end_graces(self) -> None:
         now = time.monotonic()
@@ -480,22 +597,43 @@ class SocketcandHub:
     def _accept(self) -> None:
         while True:
             try:
-                sock, peer = self._listener.accept()
+                sock, peer = self._accept_fn()
             except BlockingIOError:
                 return
-            except OSError:
+            except OSError as err:
+                if err.errno in _FD_EXHAUSTED:
+                    # The listener stays readable while the connection waits: stop watching
+                    # it for a while instead of spinning (the running drive must not starve).
+                    self.counters.accept_paused += 1
+                    self._accept_resume = self._clock() + self._accept_pause_s
+                    with contextlib.suppress(KeyError, ValueError):
+                        self._selector.unregister(self._listener)
                 return
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client = _Client(sock, (str(peer[0]), int(peer[1])))
+            # The kernel's send buffer is part of what a client that never reads holds:
+            # bounded too (autotuning would let it grow to megabytes).
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF,
+                                min(self._client_buffer_bytes, _MAX_SNDBUF))
+            client = _Client(sock, (str(peer[0]), int(peer[1])), self._clock())
             self.counters.clients_accepted += 1
             self._all_clients[sock.fileno()] = client
             self._selector.register(sock, selectors.EVENT_READ, client)
             self._reply(client, _HI)
 
     def _reply(self, client: _Client, element: bytes) -> None:
-        """A handshake reply: its own write, so the client reads it alone."""
+        """A handshake reply: its own write, so the client reads it alone.
+
+        A client whose unread replies pass ``client_buffer_bytes`` (it keeps asking and never
+        reads) is dropped.
+        """
         with client.lock:
+            if len(client.out) + len(element) > self._client_buffer_bytes:
+                if not client.dead:
+                    self.counters.dropped_flooding += 1
+                client.dead = True
+                return
             client.out += element
         self._flush(client)
 
@@ -510,8 +648,11 @@ class SocketcandHub:
                     client.dead = True
                     return
                 del client.out[:sent]
+                client.last_activity = self._clock()
 
     def _read(self, client: _Client) -> None:
+        if client.backlog:
+            return  # its last chunk is not handled yet: it waits for its turn
         try:
             chunk = client.sock.recv(_RECV_CHUNK)
         except BlockingIOError:
@@ -521,14 +662,29 @@ class SocketcandHub:
         if not chunk:
             client.dead = True
             return
+        client.last_activity = self._clock()
         client.inbuf += chunk
-        elements, garbage = split_elements(client.inbuf)
-        if garbage:
-            self.counters.client_errors += 1
-        for element in elements:
-            self._handle(client, element.split())
+        self._handle_some(client)
+
+    def _handle_some(self, client: _Client) -> None:
+        """Handle at most ``elements_per_round`` elements; the rest waits for the next round."""
+        todo = client.elements
+        if not todo:
+            elements, garbage = split_elements(client.inbuf)
+            if garbage:
+                self.counters.client_errors += 1
+            todo.extend(elements)
+        for _ in range(min(self._elements_per_round, len(todo))):
+            self._handle(client, todo.popleft().split())
             if client.dead:
-                return
+                todo.clear()
+                break
+        client.backlog = bool(todo) or (bool(client.inbuf) and b">" in client.inbuf)
+
+    def _work_backlogs(self) -> None:
+        for client in list(self._all_clients.values()):
+            if client.backlog and not client.dead:
+                self._handle_some(client)
 
     def _handle(self, client: _Client, tokens: list[bytes]) -> None:
         cmd = tokens[0] if tokens else b""
