@@ -574,3 +574,30 @@ def test_transport_losses_are_the_transports_misses_and_reach_the_host() -> None
     assert c.misses_by_cause() == {"host_late": 0, "emulator_stall": 0, "transport": c.misses}
     # the report of the last miss went out before its Feedback, which the host has read
     assert client.misses_by_cause == c.misses_by_cause()
+
+
+def test_realtime_priority_for_the_drive_loop_and_back() -> None:
+    """realtime_priority: the pacing thread runs SCHED_FIFO while it paces (where permitted:
+    the counter says which), and gets its old policy back afterwards."""
+    import os
+
+    before = os.sched_getscheduler(0)
+    clock = FakeClock()
+    bus = ReactiveBus(clock, lambda seq: 0.3 * T)
+    fw = firmware()
+    seen: list[int] = []
+    original = fw.on_period_boundary
+
+    def spy(**kw: bool) -> list[can.Message]:
+        seen.append(os.sched_getscheduler(0))
+        return original(**kw)
+
+    fw.on_period_boundary = spy  # type: ignore[method-assign]
+    emu = Emulator(bus, fw, pace="realtime", spin_s=50e-6, clock=clock, realtime_priority=5)
+    emu.run(duration_s=5 * T)
+    granted = emu.counters.realtime_priority
+    assert granted in (0, 5)
+    assert set(seen) == ({os.SCHED_FIFO} if granted else {before})
+    assert os.sched_getscheduler(0) == before
+    with pytest.raises(ValueError, match="realtime_priority"):
+        Emulator(bus, fw, realtime_priority=100)

@@ -78,8 +78,18 @@ def socketcand_emulator() -> Iterator[EmulatorProcess]:
         yield emu
 
 
+def _as_realtime_controller() -> None:
+    """In the child before exec: SCHED_FIFO 10 where permitted, as ``chrt -f 10 hil run``."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+
+
 def _controller(emu: EmulatorProcess, config: Path, *args: str) -> subprocess.Popen[str]:
-    """``hil run`` in its own process, finding the bus the python-can way (environment)."""
+    """``hil run`` in its own process, finding the bus the python-can way (environment).
+
+    It runs at real-time priority where the system permits it, as a controller is deployed:
+    CPU-bound processes beside the test must not decide whether it keeps its periods.
+    """
     env = dict(
         os.environ,
         CAN_INTERFACE="socketcand",
@@ -92,6 +102,7 @@ def _controller(emu: EmulatorProcess, config: Path, *args: str) -> subprocess.Po
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_as_realtime_controller,
     )
 
 
@@ -244,7 +255,9 @@ def test_stop_signal_sends_torque_off_and_keeps_a_complete_rrd(
     emu = socketcand_emulator
     rrd = tmp_path / "run.rrd"
     watcher = open_bus("socketcand", emu.channel, **emu.options)  # type: ignore[arg-type]
+    # every signal every period (the default decimates the auxiliary ones, docs/telemetry.md)
     ctrl = _controller(emu, _config_file(tmp_path), "--duration", "60", "--rrd", str(rrd),
+                       "--telemetry-aux-every", "1",
                        "--json")
     try:
         _wait_for_setpoints(watcher, ctrl, 200, timeout_s=30.0)

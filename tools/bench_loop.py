@@ -17,9 +17,13 @@ Usage::
 
     .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand] [--busy-poll]
                                          [--load K] [--watchdog-periods N] [--only-telemetry]
+                                         [--host-rt-priority P]
 
 ``--load K`` runs K CPU-bound processes (``while True: pass``) beside the two processes for the
 whole measurement (stopped afterwards), to show what machine load does to each miss cause.
+The emulator's loop asks for SCHED_FIFO 20 (``python -m firmware_sim --rt-priority``);
+``--host-rt-priority P`` runs the controller thread under SCHED_FIFO P too (as
+``chrt -f P hil run`` would), default 0: normal scheduling.
 
 On an idle dedicated core the reply latency is compute + codec + the transport's send
 (printed as "idle-core estimate": compute p50 + the fastest 1 % of reply latencies).
@@ -56,6 +60,24 @@ def background_load(k: int) -> Iterator[list[subprocess.Popen[bytes]]]:
             p.kill()
         for p in procs:
             p.wait()
+
+
+@contextlib.contextmanager
+def host_priority(priority: int) -> Iterator[bool]:
+    """This thread under SCHED_FIFO ``priority`` for the block (0: unchanged); yields whether."""
+    if priority <= 0:
+        yield False
+        return
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
 
 
 def _run(
@@ -101,16 +123,21 @@ def main() -> None:
                         help="the drive's watchdog (default 250: measure, do not fault)")
     parser.add_argument("--only-telemetry", action="store_true",
                         help="only the run with telemetry (the issue's target configuration)")
+    parser.add_argument("--host-rt-priority", type=int, default=0, metavar="P",
+                        help="run the controller thread under SCHED_FIFO P (0: normal)")
     args = parser.parse_args()
     if args.load < 0 or not 1 <= args.watchdog_periods <= 255:
         parser.error("--load must be >= 0 and --watchdog-periods 1..255")
-    with background_load(args.load):
+    with background_load(args.load), host_priority(args.host_rt_priority) as granted:
+        if args.host_rt_priority and not granted:
+            print(f"bench_loop: SCHED_FIFO {args.host_rt_priority} refused; normal scheduling")
         _bench(args)
 
 
 def _bench(args: argparse.Namespace) -> None:
     print(f"bench_loop: {args.duration:g} s per run, transport {args.transport}, "
           f"T = 2 ms, n = 2, pid {os.getpid()}, background CPU-bound processes {args.load}, "
+          f"host SCHED_FIFO {args.host_rt_priority or 'off'}, "
           f"watchdog {args.watchdog_periods} periods, load average {os.getloadavg()[0]:.2f}")
     print(f"{'run':<14} {'figure':<16} {'median':>8} {'p99':>8} {'p99.9':>8} {'max':>9}  (µs)")
     results = {}
