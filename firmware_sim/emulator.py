@@ -239,7 +239,6 @@ class Emulator:
         self.clock = clock
         self.counters = EmulatorCounters()
         self._node = firmware.node_id
-        self._realtime = False
         self._fb_sent_wall: float | None = None  # when the last Feedback left (real time)
         self._fb_due_wall = 0.0  # when its boundary was due (nominal, or after the host's wait)
         # Pushed down only to a bus that filters before decoding (a CAN controller, the pty and
@@ -346,12 +345,10 @@ class Emulator:
         """Write every frame released before ``until_s`` to the bus."""
         tx = self._tx
         while tx and (tx[0][0] < until_s or (inclusive and tx[0][0] <= until_s)):
-            t, _, arb, frame = heapq.heappop(tx)
+            t, _, _, frame = heapq.heappop(tx)
             self._send(frame)
             if t > self._host_now_s:
                 self._host_now_s = t
-            if self._realtime and arb >> 4 == _FEEDBACK:
-                self._fb_sent_wall = self.clock()
 
     def _send(self, frame: can.Message) -> None:
         sink = self._direct_sink
@@ -486,12 +483,10 @@ class Emulator:
         return self.idle_period_s if self.idle_period_s is not None else self.firmware.period_s
 
     def _run_realtime(self, duration_s: float | None, stop: threading.Event) -> None:
-        self._realtime = True
         restore = self._raise_priority()
         try:
             self._realtime_loop(duration_s, stop)
         finally:
-            self._realtime = False
             if restore is not None:
                 with contextlib.suppress(OSError):
                     os.sched_setscheduler(0, restore[0], os.sched_param(restore[1]))
@@ -607,6 +602,9 @@ class Emulator:
             due = nb_wall if settled_at is None else max(nb_wall, settled_at)
             self._boundary(drive_stalled=budget_cut)
             self._flush(sim0 + (clock() - wall0), inclusive=True)
+            # The drive sent its Feedback now (an injected latency delays it on the transport,
+            # which is not the drive's lateness).
+            self._fb_sent_wall = clock()
             self._fb_due_wall = due
             sent = self._fb_sent_wall
             if sent is not None and sent - due > c.max_feedback_lateness_s:

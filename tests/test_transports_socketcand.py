@@ -518,3 +518,41 @@ def test_one_flooding_client_gets_its_turn_and_a_cpu_budget() -> None:
             flood.close()
             other.shutdown()
             local.shutdown()
+
+
+_EMFILE_CHILD = r"""
+import json, os, resource, socket, time
+from drivers.transports.socketcand_hub import SocketcandHub
+hub = SocketcandHub(accept_pause_s=0.05)
+top = max(int(fd) for fd in os.listdir("/proc/self/fd"))
+hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+resource.setrlimit(resource.RLIMIT_NOFILE, (top + 16, hard))
+held = []
+try:
+    while True:  # take every descriptor left
+        held.append(os.open(os.devnull, os.O_RDONLY))
+except OSError:
+    pass
+os.close(held.pop())  # one for the client's socket
+client = socket.create_connection(hub.address, timeout=2.0)  # the hub cannot accept it
+deadline = time.monotonic() + 2.0
+while hub.counters.accept_paused == 0 and time.monotonic() < deadline:
+    time.sleep(0.001)
+t0 = time.process_time()
+time.sleep(0.5)  # the measuring window: a spinning accept loop burns its CPU share in it
+used = time.process_time() - t0
+print(json.dumps({"cpu_s": used, "paused": hub.counters.accept_paused}), flush=True)
+os._exit(0)  # no descriptor is left for the interpreter's own teardown
+"""
+
+
+def test_exhausted_descriptors_do_not_spin_the_hub() -> None:
+    """With RLIMIT_NOFILE lowered so the hub cannot accept (EMFILE), it uses no CPU to speak
+    of (it spun at 100 % and the running drive faulted WATCHDOG)."""
+    out = subprocess.run([sys.executable, "-c", _EMFILE_CHILD], capture_output=True, text=True,
+                         timeout=60, cwd=REPO, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["paused"] >= 1
+    # 0.5 s of a spinning thread is 0.5 s of CPU on a quiet core, ~0.07 s on this loaded VM
+    # (load average 12 on 2 cores); pausing costs ~0.002 s
+    assert result["cpu_s"] < 0.02, result

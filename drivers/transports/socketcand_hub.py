@@ -477,6 +477,8 @@ class SocketcandHub:
                 sent = len(line)
             if not client.dead:
                 self.counters.deliveries += 1
+                if sent:
+                    client.last_activity = self._clock()
             if sent < len(line):
                 client.out += line[sent:]
                 wake = True  # the selector thread must watch for writability
