@@ -25,6 +25,7 @@ it is rerun by the scalar simulator, which then records what it raises.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -152,7 +153,7 @@ class _Group:
         steps = [(c.disturbance.load_step_at_s, c.disturbance.load_inertia_factor) for c in cfgs]
         noise = [c.disturbance.output_noise_std / RAD_PER_COUNT for c in cfgs]
         self.plant = BatchMotor(
-            motor_params(c0), period_s=self.T, n=self.n,
+            [_scaled_motor(c) for c in cfgs], period_s=self.T, n=self.n,
             friction=[c.plant.friction for c in cfgs],
             current_lag=[c.plant.current_lag for c in cfgs], load_steps=steps,
             noise_counts_std=noise if self.counts else [0.0] * k,
@@ -248,7 +249,7 @@ class _Group:
                     "n": self.n,
                     "delay_periods": self.d,
                     "wire": self.wire,
-                    **theta_extras(cfg, self.law.theta_initial(int(p)),
+                    **theta_extras(self._extras_cfg(cfg), self.law.theta_initial(int(p)),
                                    self.law.theta_final(int(p)), (periods - 1) * self.T),
                     **({"rest_max_abs_error_counts": float(self.rest_max[p]) / RAD_PER_COUNT
                         if self.rest_max[p] >= 0.0 else None} if self.rest_on[p] else {}),
@@ -256,6 +257,21 @@ class _Group:
                 "",
                 "batched",
             )
+
+    def _extras_cfg(self, cfg: RunConfig) -> RunConfig:
+        """``cfg`` with ``control.mracs.model_order`` = the law's nd, its value anyway: then
+        :func:`hil.servo_metrics.theta_extras` reads nd instead of designing the nominal model
+        again (two matrix exponentials per case)."""
+        nd = getattr(self.law, "nd", None)
+        p = cfg.control.mracs
+        if nd is None or p is None or p.model_order is not None:
+            return cfg
+        ctl = getattr(self, "_extras_control", None)
+        if ctl is None:  # the structural fields it reads are the same for the whole group
+            mracs = dataclasses.replace(p, model_order=nd)
+            ctl = dataclasses.replace(cfg.control, mracs=mracs)
+            self._extras_control = ctl
+        return dataclasses.replace(cfg, control=ctl)
 
     # -------------------------------------------------------------- the loop
     def run(self) -> tuple[dict[int, CaseResult], list[int]]:
@@ -447,6 +463,23 @@ class _Group:
             self.max_uabs = np.where(in_win, mu, self.max_uabs)
             if du2 is not None:
                 self.sum_du2 = np.where(in_win, du2, self.sum_du2)
+
+
+def _scaled_motor(cfg: RunConfig) -> Any:
+    """The case's motor parameters as hil.plant.build_plant scales them (a plant-set member:
+    ``plant.inertia_factor``, ``plant.friction_factor``)."""
+    prm = motor_params(cfg)
+    fi = getattr(cfg.plant, "inertia_factor", 1.0)
+    ff = getattr(cfg.plant, "friction_factor", 1.0)
+    if fi != 1.0 or ff != 1.0:
+        prm = dataclasses.replace(
+            prm,
+            inertia_kgm2=prm.inertia_kgm2 * fi,
+            viscous_nm_s_per_rad=prm.viscous_nm_s_per_rad * ff,
+            coulomb_nm=prm.coulomb_nm * ff,
+            stiction_nm=prm.stiction_nm * ff,
+        )
+    return prm
 
 
 def _at(v: Any, p: int) -> float:

@@ -536,7 +536,7 @@ def prepare(group: Any) -> dict[str, Any] | None:
         for case, factor in ev:
             step_sub[case] = s
             c_step[:, case] = plant._refs[case]._coeffs(factor)
-            inv_j1[case] = 1.0 / (plant.inertia * factor)
+            inv_j1[case] = 1.0 / (plant.inertia[case] * factor)
     n, size = law.n, law.size
     glen = np.array([len(g) for g in law.g0], dtype=np.int64)
     g0 = np.zeros((n, int(glen.max())))

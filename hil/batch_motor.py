@@ -51,8 +51,8 @@ class BatchMotor:
 
     Parameters
     ----------
-    params : MotorParams
-        The preset.
+    params : sequence of MotorParams
+        Per case: the preset, scaled as the case's plant is (``plant.inertia_factor``...).
     period_s, n : float, int
         Control period and sub-period inputs (as :class:`MotorPlant`).
     friction, current_lag : sequences of bool
@@ -65,7 +65,7 @@ class BatchMotor:
 
     def __init__(
         self,
-        params: MotorParams,
+        params: Sequence[MotorParams],
         *,
         period_s: float,
         n: int,
@@ -78,13 +78,15 @@ class BatchMotor:
         k = len(load_steps)
         self.k = k
         self.n = n
-        self.inertia = params.inertia_kgm2
+        self.inertia = np.array([p.inertia_kgm2 for p in params], dtype=float)
         refs = []
-        for fr, lg in zip(friction, current_lag, strict=True):
-            key = (params, float(period_s), int(n), bool(fr), bool(lg))
+        for prm, fr, lg in zip(params, friction, current_lag, strict=True):
+            key = (prm, float(period_s), int(n), bool(fr), bool(lg))
             ref = _PLANTS.get(key)
             if ref is None:  # kept per process: its coefficient cache outlives one batch
-                ref = MotorPlant(params, period_s=period_s, n=n, friction=fr, current_lag=lg)
+                ref = MotorPlant(prm, period_s=period_s, n=n, friction=fr, current_lag=lg)
+                if len(_PLANTS) > 4096:
+                    _PLANTS.clear()
                 _PLANTS[key] = ref
             refs.append(ref)
         self._refs = refs
@@ -101,7 +103,7 @@ class BatchMotor:
         self.stiction: Any = _uni([r._stiction for r in refs])
         c1 = [r._coeffs(1.0) for r in refs]
         self.c = [np.array([c[i] for c in c1]) for i in range(10)]
-        self.inv_j = np.full(k, 1.0 / (params.inertia_kgm2 * 1.0))
+        self.inv_j = 1.0 / (self.inertia * 1.0)
         #: Set by the caller when every torque it passes is finite and within the limit.
         self.bounded = False
         self.th = np.zeros(k)
@@ -134,7 +136,7 @@ class BatchMotor:
     def keep(self, idx: Any) -> None:
         """Keep only the cases ``idx`` (indices into the current case axis)."""
         self.c = [a[idx] for a in self.c]
-        for name in ("inv_j", "th", "om", "tm", "load", "noise", "_noise_std"):
+        for name in ("inv_j", "inertia", "th", "om", "tm", "load", "noise", "_noise_std"):
             setattr(self, name, getattr(self, name)[idx])
         for name in ("friction", "lag", "coulomb", "stiction"):
             setattr(self, name, _at(getattr(self, name), idx))
@@ -179,7 +181,7 @@ class BatchMotor:
             cf = self._refs[case]._coeffs(factor)
             for a, v in zip(self.c, cf, strict=True):
                 a[case] = v
-            self.inv_j[case] = 1.0 / (self.inertia * factor)
+            self.inv_j[case] = 1.0 / (self.inertia[case] * factor)
 
     def advance(self, torques: Sequence[FloatArray]) -> Any:
         """Apply the n sub-period torques (each (K,)); returns the cases with a NaN torque.

@@ -26,7 +26,8 @@ __all__ = ["batch_support", "flat_config", "unknown_fields"]
 
 
 _KNOWN = {
-    "plant": {"preset", "num", "den", "dead_time_s", "friction", "current_lag"},
+    "plant": {"preset", "num", "den", "dead_time_s", "friction", "current_lag",
+              "inertia_factor", "friction_factor"},
     "control": None,  # every field reaches the kernel through the scalar law built from it
     "estimator": None,
     "reference": None,  # through build_reference

@@ -60,6 +60,10 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("mracs output noise, no friction, no lag", MR, {
         **SHORT, "disturbance.output_noise_std": 1e-5, "sim.seed": 3, "plant.friction": False,
         "plant.current_lag": False}),
+    ("mracs plant set: inertia 3x, friction 2x", MR, {
+        **SHORT, "plant.inertia_factor": 3.0, "plant.friction_factor": 2.0}),
+    ("mracs plant set: inertia 0.5x, no friction, wire", WIRE, {
+        **SHORT, "plant.inertia_factor": 0.5, "plant.friction_factor": 0.0}),
     ("mracs saturating", MR, {**SHORT, "control.torque_limit_nm": 0.3,
                               "estimator.dead_zone": 0.0}),
     ("mracs y diverges", MR, {**SHORT, "sim.max_abs_y": 0.3}),
