@@ -102,6 +102,10 @@ samples = 10
 [[axis]]
 name = "estimator.lambda2"
 values = [0.5, 3.0]
+[[axis]]
+name = "law"
+[axis.variants.a]
+"estimator.p0" = 1.0
 """
 
 
@@ -109,7 +113,8 @@ def test_a_bad_sweep_file_names_every_problem_in_one_error(tmp_path: Path) -> No
     with pytest.raises(SweepError) as err:
         load_sweep(_write(tmp_path, BAD))
     text = str(err.value)
-    assert "5 problem(s)" in text
+    assert "6 problem(s)" in text
+    assert "axis law: is a column of the results table" in text
     assert "estimator.no_such_field" in text and "unknown" in text
     assert "estimator.p0: values: empty axis" in text
     assert "'gaussian' is not one of uniform, loguniform, normal" in text

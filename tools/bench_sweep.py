@@ -16,8 +16,9 @@ All in one run (figures from one run compare; the machine may be shared):
 2. **Local engine over 1 and 2 workers**: the same case as a sweep of ``--engine-cases`` cases
    in batches of 1,000 through :func:`hil.sweep.run_sweep` (configs built, table written).
 3. **Dask LocalCluster overhead per batch**: a sweep of ``--dask-batches`` one-case batches of
-   0.05 s on the local engine (2 workers) and on a LocalCluster of 2 worker processes on
-   127.0.0.1: (wall Dask - cluster start-up - wall local) / batches, and the start-up.
+   0.05 s on the local engine (2 workers) and on a started, warmed-up LocalCluster of 2 worker
+   processes on 127.0.0.1 (through ``--scheduler``): (wall Dask - wall local) / batches, and
+   the cluster's start-up time.
 
 Usage: .venv/bin/python tools/bench_sweep.py [--seconds 5] [--repeats 3] [--quick]
 """
@@ -142,9 +143,9 @@ def main() -> None:
             print(f"local engine, {workers} worker(s): {n} cases in {s.wall_s:6.2f} s, "
                   f"{s.case_periods_per_s:12,.0f} case-periods/s")
         print(f"local engine speed-up 1 -> 2 workers: {walls[1] / walls[2]:.2f}x")
-        # ---- 3. Dask overhead per batch
+        # ---- 3. Dask overhead per batch (a started, warmed-up cluster: the steady state)
         try:
-            from distributed import Client, LocalCluster
+            from distributed import LocalCluster
         except ImportError:
             print("dask: not installed (pip install 'hil[dask]'), overhead not measured")
         else:
@@ -154,14 +155,20 @@ def main() -> None:
             t0 = time.perf_counter()
             cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address=None)
-            Client(cluster).close()
             start = time.perf_counter() - t0
-            cluster.close()
-            dask = run_sweep(tiny, tmp / "tiny_dask", engine="dask", workers=2, plot=False)
-            per = (dask.wall_s - start - local.wall_s) / nb
-            print(f"dask LocalCluster (2 processes, 127.0.0.1): {nb} one-case batches in "
-                  f"{dask.wall_s:.2f} s (cluster start-up {start:.2f} s of it) vs local "
-                  f"{local.wall_s:.2f} s: overhead {per * 1e3:.1f} ms per batch")
+            try:
+                addr = cluster.scheduler_address
+                warm = load_sweep(_sweep_file(tmp, 4, 0.05, 1))
+                run_sweep(warm, tmp / "warm", engine="dask", scheduler=addr, plot=False)
+                dask = run_sweep(tiny, tmp / "tiny_dask", engine="dask", scheduler=addr,
+                                 plot=False)
+            finally:
+                cluster.close()
+            per = (dask.wall_s - local.wall_s) / nb
+            print(f"dask LocalCluster (2 worker processes, 127.0.0.1, warmed up): {nb} one-case "
+                  f"batches in {dask.wall_s:.2f} s vs the local engine (2 workers) "
+                  f"{local.wall_s:.2f} s: overhead {per * 1e3:.1f} ms per batch; cluster "
+                  f"start-up {start:.2f} s")
     print(_load())
     print("target (issue 12): batched >= 50x the scalar case-periods/s with K >= 1,000")
 

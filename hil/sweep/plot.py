@@ -76,22 +76,33 @@ def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
 
     title = spec.name or Path(spec.source).stem
     if y_ax is not None and x_ax is not None:
+        from matplotlib.colors import LogNorm, Normalize
+
         keys = sorted(groups, key=repr)[:_MAX_PANELS]
-        fig, axs = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4), squeeze=False)
-        for ax, key in zip(axs[0], keys, strict=False):
+        panels = []
+        for key in keys:
             xs = sorted({p[0] for p in groups[key]})
             ys = sorted({p[1] for p in groups[key]})
             cells: dict[tuple[Any, Any], list[float]] = defaultdict(list)
             for xv, yv, val, _ in groups[key]:
                 cells[(xv, yv)].append(val)
-            grid = [[_median(cells[(xv, yv)]) for xv in xs] for yv in ys]
-            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            panels.append((key, xs, ys, [[_median(cells[(xv, yv)]) for xv in xs] for yv in ys]))
+        # one colour scale for every panel (log when the values allow), so panels compare
+        vals = [v for *_, g in panels for row in g for v in row if math.isfinite(v)]
+        lo, hi = (min(vals), max(vals)) if vals else (0.0, 1.0)
+        norm = LogNorm(lo, hi) if vals and lo > 0.0 and hi > lo else Normalize(lo, hi)
+        fig, axs = plt.subplots(1, len(keys), figsize=(4.5 * len(keys) + 1.5, 4),
+                                squeeze=False, constrained_layout=True)
+        im = None
+        for ax, (key, xs, ys, grid) in zip(axs[0], panels, strict=False):
+            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", norm=norm)
             ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs], rotation=45)
             ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
             ax.set_xlabel(x_ax.name)
             ax.set_ylabel(y_ax.name)
             ax.set_title(label(key), fontsize=9)
-            fig.colorbar(im, ax=ax, label=f"median {metric}")
+        if im is not None:
+            fig.colorbar(im, ax=list(axs[0]), label=f"median {metric}")
     else:
         random_x = x_ax is not None and x_ax.kind == "random"
         ncols = 2 if random_x else 1
@@ -128,7 +139,8 @@ def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
             cdf.grid(True, which="both", alpha=0.3)
             cdf.legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    if not fig.get_constrained_layout():
+        fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return str(out)

@@ -48,6 +48,7 @@ and loguniform: ``low`` and ``high``; normal: ``mean``); a draw the configuratio
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -166,7 +167,7 @@ class SweepSpec:
         """Number of cases (the product of the dimensions; 1 without axes)."""
         return math.prod(self._dim_sizes())
 
-    @property
+    @functools.cached_property
     def digest(self) -> str:
         """A short hash of the sweep's content (stored with the results, checked on resume)."""
         blob = json.dumps(
@@ -216,12 +217,13 @@ class SweepSpec:
                 if label in self.variant_bases:
                     base, base_dir = self.variant_bases[label]
                 overrides += [(k, v) for k, v in dict(ax.variants)[label].items() if k != "base"]
-        data = copy.deepcopy(dict(base))
+        data = dict(base)  # copy-on-write: only the tables on an override's path are copied
+        copied: set[int] = {id(data)}
         for key, value in overrides:
-            set_dotted(data, key, value)
+            set_dotted(data, key, value, copied)
         for ax in self.axes:
             if ax.kind != "variants":
-                set_dotted(data, ax.name, params[ax.name])
+                set_dotted(data, ax.name, params[ax.name], copied)
         return data, base_dir
 
     def config(self, case: int, *, build: bool = True) -> tuple[dict[str, Any], RunConfig]:
@@ -250,8 +252,13 @@ class SweepSpec:
 _DRAWS: dict[str, dict[int, np.ndarray]] = {}
 
 
-def set_dotted(data: dict[str, Any], name: str, value: Any) -> None:
-    """``data[a][b][c] = value`` for ``name = "a.b.c"`` (tables created as needed)."""
+def set_dotted(data: dict[str, Any], name: str, value: Any,
+               copied: set[int] | None = None) -> None:
+    """``data[a][b][c] = value`` for ``name = "a.b.c"`` (tables created as needed).
+
+    With ``copied`` (ids of the tables this mapping owns), every table on the path that is
+    not in it is copied first (copy-on-write), so a shared base mapping is never modified.
+    """
     parts = name.split(".")
     node = data
     for k, part in enumerate(parts[:-1]):
@@ -261,6 +268,11 @@ def set_dotted(data: dict[str, Any], name: str, value: Any) -> None:
             node[part] = nxt
         elif not isinstance(nxt, dict):
             raise SweepError(f"{'.'.join(parts[: k + 1])} is not a table (setting {name})")
+        elif copied is not None and id(nxt) not in copied:
+            nxt = dict(nxt)
+            node[part] = nxt
+        if copied is not None:
+            copied.add(id(nxt))
         node = nxt
     node[parts[-1]] = copy.deepcopy(value)
 
@@ -432,6 +444,11 @@ def parse_sweep(data: Mapping[str, Any], *, source: str = "<sweep>",
     names = [a.name for a in axes]
     for name in sorted({n for n in names if names.count(n) > 1}):
         errors.append(f"axis {name}: given more than once")
+    from hil.sweep.table import SUMMARY_COLUMNS
+
+    reserved = {"case"} | {c for c, _ in SUMMARY_COLUMNS}
+    for name in sorted(set(names) & reserved):
+        errors.append(f"axis {name}: is a column of the results table; name the axis otherwise")
     samples = {a.samples for a in axes if a.kind == "random"}
     if len(samples) > 1:
         errors.append(
