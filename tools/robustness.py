@@ -93,7 +93,7 @@ def base_doc(ref: str, duration_s: float) -> dict[str, Any]:
     import tomllib
 
     doc = tomllib.loads(DEMO.read_text(encoding="utf-8"))
-    for section in ("bus", "timing", "telemetry"):
+    for section in ("bus", "drive", "timing", "telemetry"):  # hil run only
         doc.pop(section, None)
     doc["reference"] = dict(REFERENCES[ref])
     doc["sim"] = {"duration_s": duration_s, "metric_start_s": 0.0, "wire": True}
