@@ -131,7 +131,7 @@ def test_demo_adapts_toward_the_plant(demo: dict[str, object]) -> None:
 
 
 def test_demo_error_at_rest_is_at_the_encoder_resolution(demo: dict[str, object]) -> None:
-    """Every rest, from 0.2 s after its move's end: |e| <= 2 counts (measured 1.0)."""
+    """Every rest, from 0.2 s after its move's end: |e| <= 2 counts (measured 1.78)."""
     rest = demo["rest_max_abs_error_counts"]
     assert isinstance(rest, float) and rest <= 2.0
 
