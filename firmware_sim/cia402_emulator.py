@@ -40,11 +40,9 @@ from drivers.errors import HilError, ParameterError
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
 from firmware_sim.cli import (
-    Endpoint,
-    _add_monitor,
-    _open_transport,
     float_list,
     make_plant_factory,
+    open_endpoints,
 )
 from firmware_sim.faults import FaultConfig, FaultInjector
 
@@ -252,22 +250,10 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, HilError) as err:
         print(f"cia402_emulator: error: {err}", file=sys.stderr)
         return EXIT_CONFIG
-    try:
-        bus, endpoint, extra = _open_transport(args)
-    except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
-        print(f"cia402_emulator: error: cannot open transport {args.transport!r}: {err}",
-              file=sys.stderr)
+    opened = open_endpoints(args, "cia402_emulator")
+    if opened is None:
         return EXIT_FAULT
-    monitor: Endpoint | None = None
-    if args.monitor:
-        try:
-            bus, monitor = _add_monitor(bus, args.monitor_port, extra)
-        except (OSError, can.CanError, HilError) as err:
-            print(f"cia402_emulator: error: cannot serve the monitor: {err}", file=sys.stderr)
-            bus.shutdown()
-            for obj in extra:
-                obj.close()
-            return EXIT_FAULT
+    bus, endpoint, monitor, extra = opened
 
     def make(clock: Callable[[], float]) -> Cia402Drive:
         return Cia402Drive(args.node, plant, clock=clock, plant_factory=factory,

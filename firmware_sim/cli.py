@@ -49,8 +49,8 @@ from firmware_sim.firmware import DriveFirmware, EncoderPlant, OutputEncoder, Pl
 from firmware_sim.motor import PRESETS as MOTOR_PRESETS
 
 __all__ = [
-    "Endpoint", "add_arguments", "float_list", "main", "make_plant_factory", "parse_endpoint",
-    "run",
+    "Endpoint", "add_arguments", "float_list", "main", "make_plant_factory", "open_endpoints",
+    "parse_endpoint", "run",
 ]
 
 EXIT_OK = 0
@@ -379,6 +379,33 @@ def _add_monitor(
     return tapped, Endpoint("socketcand", MONITOR_CHANNEL, {"host": host, "port": bound})
 
 
+def open_endpoints(
+    args: argparse.Namespace, prog: str
+) -> tuple[can.BusABC, Endpoint, Endpoint | None, list[Any]] | None:
+    """Open the drive's bus (and, with ``--monitor``, its watch point) from the options.
+
+    Returns the bus, its endpoint, the monitor's endpoint (or None) and the objects to close
+    after the bus; None after printing one ``prog: error: ...`` line when either fails.
+    Shared by every emulator command line (this one, :mod:`firmware_sim.cia402_emulator`).
+    """
+    try:
+        bus, endpoint, extra = _open_transport(args)
+    except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
+        print(f"{prog}: error: cannot open transport {args.transport!r}: {err}", file=sys.stderr)
+        return None
+    monitor: Endpoint | None = None
+    if getattr(args, "monitor", False):
+        try:
+            bus, monitor = _add_monitor(bus, args.monitor_port, extra)
+        except (OSError, can.CanError, HilError) as err:
+            print(f"{prog}: error: cannot serve the monitor: {err}", file=sys.stderr)
+            bus.shutdown()
+            for obj in extra:
+                obj.close()
+            return None
+    return bus, endpoint, monitor, extra
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the emulator from parsed options; returns the exit code."""
     problem = _validate(args)
@@ -403,22 +430,10 @@ def run(args: argparse.Namespace) -> int:
         host_heartbeat_timeout_s=args.host_heartbeat_timeout_s,
         encoder_jump_limit_counts=args.encoder_jump_limit_counts,
     )
-    try:
-        bus, endpoint, extra = _open_transport(args)
-    except (OSError, can.CanError, HilError, ImportError, ValueError) as err:
-        print(f"firmware_sim: error: cannot open transport {args.transport!r}: {err}",
-              file=sys.stderr)
+    opened = open_endpoints(args, "firmware_sim")
+    if opened is None:
         return EXIT_FAULT
-    monitor: Endpoint | None = None
-    if args.monitor:
-        try:
-            bus, monitor = _add_monitor(bus, args.monitor_port, extra)
-        except (OSError, can.CanError, HilError) as err:
-            print(f"firmware_sim: error: cannot serve the monitor: {err}", file=sys.stderr)
-            bus.shutdown()
-            for obj in extra:
-                obj.close()
-            return EXIT_FAULT
+    bus, endpoint, monitor, extra = opened
     emulator = Emulator(
         bus, firmware, pace=args.pace, guard_s=args.guard_s,
         lockstep_timeout_s=args.lockstep_timeout_s, idle_period_s=args.idle_period_s,
