@@ -222,7 +222,7 @@ def main() -> int:
               f"({longest.result.periods * cfg.control.period_s / 60:.1f} min), ended "
               f"{longest.result.stop_reason}")
         print(f"  misses {misses} ({1e4 * misses / max(total, 1):.2f} per 10,000), by cause "
-              f"{runs[-1].misses_by_cause} (the drive's count since boot)")
+              f"{runs[-1].misses_by_cause} (the last run)")
         print(f"  longest run: reply latency p50/p99/p99.9/max "
               f"{summary['reply_latency']['median_us']:.0f}/"
               f"{summary['reply_latency']['p99_us']:.0f}/{summary['reply_latency']['p999_us']:.0f}/"

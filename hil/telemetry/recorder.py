@@ -452,7 +452,7 @@ class Telemetry:
             self._rows_dropped += rows
 
     def _check_written(self, last_period: int) -> bool:
-        """After a batch: flush it to a file sink, check it got there, rotate if due.
+        """After a batch: flush it to a file sink and check it got there (frames, reserve).
 
         Returns whether the batch is known written (always true for sinks without a file).
         """
