@@ -82,10 +82,10 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("fixed mracs direct", MR, {**SHORT, "estimator.adaptive": False}),
     ("pid wire", PID, ROB_SHORT),
     ("pid back-calculation saturating", PID, {
-        **ROB_SHORT, "control.pid.ki_ratio": 0.3, "control.pid.anti_windup": "back_calculation",
-        "control.torque_limit_nm": 1.0}),
+        **ROB_SHORT, "control.pid.ki": 300.0, "control.pid.anti_windup": "back_calculation",
+        "control.torque_limit_nm": 0.5}),
     ("pid clamp anti-windup direct", PID, {
-        **ROB_SHORT, "sim.wire": False, "control.delay_periods": 1, "control.pid.ki_ratio": 0.3,
+        **ROB_SHORT, "sim.wire": False, "control.delay_periods": 1, "control.pid.ki": 300.0,
         "control.torque_limit_nm": 1.0}),
     ("pid diverges", PID, {**ROB_SHORT, "sim.max_abs_u": 0.4}),
     ("pid feedforward, filtered derivative, current timing", PID, {
@@ -164,7 +164,7 @@ def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
     assert s["mracs u diverges"]["diverged"] and "max_abs_u" in s["mracs u diverges"]["divergence"]
     assert s["pid diverges"]["diverged"]
     assert s["mracs saturating"]["max_abs_u"] == 0.3  # the law's limit was reached
-    assert s["pid back-calculation saturating"]["max_abs_u"] == 1.0
+    assert s["pid back-calculation saturating"]["max_abs_u"] == 0.5
     assert s["mracs short run"]["periods"] == 350
     assert not s["mracs adapting every period"]["diverged"]
 

@@ -51,15 +51,19 @@ def test_mracs_on_same_plant_stays_bounded() -> None:
     assert res.max_abs_error < 0.05
 
 
-def test_robustness_adaptive_beats_pid_after_inertia_step() -> None:
+def test_robustness_after_inertia_step_against_fixed_mracs_and_tuned_pid() -> None:
     """DD motor over the wire, load inertia 5x at t = 5 s (examples/dd_motor_robust_*.toml).
     All three loops stay bounded (|e| < 0.05 rad, |u| < 30 N·m). After the step the adaptive
     MRACS's RMS error is below half the same MRACS with adaptive = false from the same
-    (rotor-only) estimates — adaptation, not the MRACS structure alone, is what helps — and
-    that fixed-gain MRACS is itself below the fixed-gain PD (measured: 3.0e-4 adaptive,
-    1.33e-3 fixed MRACS, 4.1e-3 rad PD). The identifiable gain b̂_10 + b̂_20 (the section-4
-    design makes u_1 ≈ u_2, so only the sum is excited) moves from 2/J to within 30 % of
-    2/(5J) (measured 19.8 vs 17.4; friction biases it, see tests/test_fidelity_dd_motor.py)."""
+    (rotor-only) estimates: adaptation, not the MRACS structure alone, is what helps. The PID
+    is the one tuned for its best worst case over inertia 0.5-10x and friction 0-2x (the gains
+    of examples/compare/pid_robust_step_sine.toml); it too is below half the fixed MRACS, and
+    this older adaptive setup (no load terms, forgetting) is only level with it: measured
+    3.0e-4 adaptive, 1.33e-3 fixed MRACS, 2.6e-4 rad tuned PID. The load-term law of the demo
+    is what beats the tuned PID (tests/test_robustness.py). The identifiable gain b̂_10 + b̂_20
+    (the section-4 design makes u_1 ≈ u_2, so only the sum is excited) moves from 2/J to within
+    30 % of 2/(5J) (measured 19.8 vs 17.4; friction biases it, see
+    tests/test_fidelity_dd_motor.py)."""
     ada = simulate(load_config(EXAMPLES / "dd_motor_robust_adaptive.toml"))
     fixed = simulate(load_config(EXAMPLES / "dd_motor_robust_mracs_fixed.toml"))
     pid = simulate(load_config(EXAMPLES / "dd_motor_robust_pid.toml"))
@@ -70,7 +74,8 @@ def test_robustness_adaptive_beats_pid_after_inertia_step() -> None:
         assert res.max_abs_u < 30.0
     assert fixed.theta_final == list(fixed.theta[0])  # really not adapting
     assert ada.rms_error < 0.5 * fixed.rms_error
-    assert fixed.rms_error < 0.5 * pid.rms_error
+    assert pid.rms_error < 0.5 * fixed.rms_error
+    assert ada.rms_error < 1.5 * pid.rms_error  # level with the tuned PID, not better
     inv_j = 1.0 / DMB1045.inertia_kgm2
     b_sum_0 = sum(ada.theta[0][2:])
     b_sum = sum(ada.theta_final[2:])

@@ -43,7 +43,7 @@ SOURCES = {
     "dd_motor_mracs": "Mizuno 2007 sec. 7: DD motor, n-delay MRACS (d = 1, no bus)",
     "dd_motor_wire": "Mizuno 2007 sec. 7 design over the wire model (d = 2)",
     "dd_motor_robust_adaptive": "Robustness: 5x load inertia at 5 s, adaptive MRACS",
-    "dd_motor_robust_pid": "Robustness: 5x load inertia at 5 s, fixed-gain PD",
+    "dd_motor_robust_pid": "Robustness: 5x load inertia at 5 s, robust-tuned PID",
     "dd_motor_robust_mracs_fixed": "Robustness: 5x load inertia at 5 s, MRACS with fixed gains",
     "sogo_with_filter": "Sogo sec. 5, Figs. 5-8: DC motor with the relocation filter",
     "sogo_without_filter": "Sogo sec. 5, Fig. 9: DC motor without the relocation filter",

@@ -195,7 +195,6 @@ class NDelayMracs:
             raise ConfigError("computational_delay_periods: must be an integer >= 0")
         if on_unstable_zero not in get_args(UnstableZeroPolicy):
             raise ConfigError(f"on_unstable_zero: 'hold' or 'flag', got {on_unstable_zero!r}")
-
         self.n = int(n)
         self.delay_periods = int(delay_periods)
         self.nd = int(nd)
@@ -228,7 +227,6 @@ class NDelayMracs:
             lo = [-math.inf] * n_theta
             for j in range(n_b):
                 lo[nd + j * (m + 1)] = b0_min * scale
-            for j in range(n_b):
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
         self._n_base = n_theta
@@ -259,7 +257,6 @@ class NDelayMracs:
         # Section 4 (eqs. 29-34): the T_j of eq. (33), re-solved every period in closed form.
         self.omega_design = ClosedFormInputDifference(bl, self._g0, omega)
         self.omega = self.omega_design.omega
-
         # History lengths.
         len_g = self.omega_design.len_g
         self._len_g = len_g
@@ -392,8 +389,7 @@ class NDelayMracs:
 
     def _step_generic(self, y: float, y_m_ahead: float) -> list[float]:
         """The reference implementation of :meth:`step_list` (any structure)."""
-        if self._design_stale:
-            self._update_controller(self._ctrl_theta)
+        self._sync_design()
         n = self.n
         nd = self.nd
         m1 = self.m + 1

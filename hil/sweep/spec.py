@@ -27,7 +27,7 @@ A sweep file (TOML)::
     base = "examples/dd_motor_robust_adaptive.toml"
     [axis.variants.pid]
     base = "examples/dd_motor_robust_pid.toml"
-    "control.pid.bandwidth_hz" = 10.0
+    "control.pid.kp" = 300.0
 
 Cases. Grid and variant axes are dimensions of a product; all random axes together are *one*
 dimension of ``samples`` Monte Carlo draws (every random axis must give the same ``samples``;
