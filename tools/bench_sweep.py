@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import copy
 import os
+import resource
 import statistics
 import tempfile
 import time
@@ -138,11 +139,18 @@ def main() -> None:
         spec = load_sweep(_sweep_file(tmp, n, secs, 1000 if not args.quick else 250))
         walls = {}
         for workers in (1, 2):
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
+            c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             s = run_sweep(spec, tmp / f"local{workers}", workers=workers, plot=False)
+            r1 = resource.getrusage(resource.RUSAGE_SELF)
+            c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = sum(b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime
+                      for a, b in ((r0, r1), (c0, c1)))
             walls[workers] = s.wall_s
             print(f"local engine, {workers} worker(s): {n} cases in {s.wall_s:6.2f} s, "
-                  f"{s.case_periods_per_s:12,.0f} case-periods/s")
-        print(f"local engine speed-up 1 -> 2 workers: {walls[1] / walls[2]:.2f}x")
+                  f"{s.case_periods_per_s:12,.0f} case-periods/s wall; CPU {cpu:6.2f} s "
+                  f"({cpu / s.wall_s:.2f} cores busy on average)")
+        print(f"local engine speed-up 1 -> 2 workers: {walls[1] / walls[2]:.2f}x (wall clock)")
         # ---- 3. Dask overhead per batch (a started, warmed-up cluster: the steady state)
         try:
             from distributed import LocalCluster
