@@ -1,5 +1,7 @@
-"""``hil sweep SWEEP.toml [--out DIR] [--engine local|dask] [--scheduler URL] [--workers N]
-[--json]``: run a sweep of simulated cases (see docs/sweeps.md).
+"""Run a sweep of simulated cases (grids, Monte Carlo, variants), batched, locally or on Dask.
+
+``hil sweep SWEEP.toml [--out DIR] [--engine local|dask] [--scheduler URL] [--workers N]
+[--json]`` (see docs/sweeps.md).
 
 Every case's ``hil sim --json`` summary and parameters become one row of
 ``DIR/results.parquet`` (``.csv`` without pyarrow), written batch by batch; rerunning the same
@@ -30,7 +32,8 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("sweep", metavar="SWEEP.toml", help="sweep file (TOML)")
     p.add_argument("--out", metavar="DIR", help="results directory (default: out/<sweep name>)")
-    p.add_argument("--engine", choices=("local", "dask"), default="local")
+    p.add_argument("--engine", choices=("local", "dask"), default="local",
+                   help="local: a process pool on this machine (default); dask: a Dask cluster")
     p.add_argument("--scheduler", metavar="tcp://host:port",
                    help="Dask scheduler to use (default: a LocalCluster on 127.0.0.1)")
     p.add_argument("--workers", metavar="N", type=int,
