@@ -30,20 +30,21 @@ from drivers.client import DriveClient
 from drivers.errors import ParameterError
 from drivers.protocol import Feedback, FeedbackFlags
 from hil.adaptive.base import ControlLaw
+from hil.telemetry import paths as P
 
 __all__ = ["AUX_KEYS", "DEFAULT_AUX_EVERY", "SERVO_KEYS", "PeriodLogger"]
 
 #: Auxiliary signals every 50 periods by default (10 Hz at T = 2 ms).
 DEFAULT_AUX_EVERY = 50
 
-SERVO_KEYS = ("servo/reference", "servo/position", "servo/error")
+SERVO_KEYS = (P.SERVO_REFERENCE, P.SERVO_POSITION, P.SERVO_ERROR)
 #: The loop's own auxiliary keys (the law's ``adaptive/*`` keys come on top).
 AUX_KEYS = (
-    "timing/wake_latency_us", "timing/compute_us", "timing/reply_latency_us", "timing/slack_us",
-    "timing/miss", "timing/overrun",
-    "bus/tx", "bus/rx", "bus/crc_errors", "bus/dropped", "bus/lost_feedback",
-    "drive/state", "drive/consecutive_misses", "drive/clamped",
-    "timing/misses/host_late", "timing/misses/emulator_stall", "timing/misses/transport",
+    P.TIMING_WAKE_LATENCY_US, P.TIMING_COMPUTE_US, P.TIMING_REPLY_LATENCY_US, P.TIMING_SLACK_US,
+    P.TIMING_MISS, P.TIMING_OVERRUN,
+    P.BUS_TX, P.BUS_RX, P.BUS_CRC_ERRORS, P.BUS_DROPPED, P.BUS_LOST_FEEDBACK,
+    P.DRIVE_STATE, P.DRIVE_CONSECUTIVE_MISSES, P.DRIVE_CLAMPED,
+    P.TIMING_MISSES_HOST_LATE, P.TIMING_MISSES_EMULATOR_STALL, P.TIMING_MISSES_TRANSPORT,
 )
 
 
@@ -77,7 +78,7 @@ class PeriodLogger:
         self._period_s = period_s
         self.servo_every = servo_every
         self.aux_every = aux_every
-        self._torque_keys = [f"servo/torque/u{j + 1}" for j in range(n)]
+        self._torque_keys = [P.torque_path(j + 1) for j in range(n)]
         self._vector_keys: dict[str, list[str]] = {}
         self._scalar_keys: dict[str, str] = {}
         self._reset_window()
@@ -117,9 +118,9 @@ class PeriodLogger:
         self._pending = i
         row: dict[str, float] = {}
         if i % self.servo_every == 0:
-            row["servo/reference"] = y_m
-            row["servo/position"] = y
-            row["servo/error"] = y - y_m
+            row[P.SERVO_REFERENCE] = y_m
+            row[P.SERVO_POSITION] = y
+            row[P.SERVO_ERROR] = y - y_m
             for key, value in zip(self._torque_keys, u, strict=True):
                 row[key] = value
         if i % self.aux_every == 0:
@@ -137,28 +138,28 @@ class PeriodLogger:
 
     def _aux(self, row: dict[str, float]) -> None:
         counters = self._client.counters
-        row["timing/wake_latency_us"] = self._wake * 1e6
-        row["timing/compute_us"] = self._compute * 1e6
-        row["timing/reply_latency_us"] = self._reply * 1e6
-        row["timing/slack_us"] = self._slack * 1e6
-        row["timing/miss"] = float(self._miss)
-        row["timing/overrun"] = float(self._overrun)
-        row["bus/tx"] = float(counters.tx)
-        row["bus/rx"] = float(counters.rx)
-        row["bus/crc_errors"] = float(counters.crc_errors)
-        row["bus/dropped"] = float(counters.bad_frames + counters.stale_feedback)
-        row["bus/lost_feedback"] = float(counters.lost_feedback)
-        row["drive/state"] = float(self._client.state or 0)
-        row["drive/consecutive_misses"] = float(self._consecutive)
-        row["drive/clamped"] = float(self._clamped)
+        row[P.TIMING_WAKE_LATENCY_US] = self._wake * 1e6
+        row[P.TIMING_COMPUTE_US] = self._compute * 1e6
+        row[P.TIMING_REPLY_LATENCY_US] = self._reply * 1e6
+        row[P.TIMING_SLACK_US] = self._slack * 1e6
+        row[P.TIMING_MISS] = float(self._miss)
+        row[P.TIMING_OVERRUN] = float(self._overrun)
+        row[P.BUS_TX] = float(counters.tx)
+        row[P.BUS_RX] = float(counters.rx)
+        row[P.BUS_CRC_ERRORS] = float(counters.crc_errors)
+        row[P.BUS_DROPPED] = float(counters.bad_frames + counters.stale_feedback)
+        row[P.BUS_LOST_FEEDBACK] = float(counters.lost_feedback)
+        row[P.DRIVE_STATE] = float(self._client.state or 0)
+        row[P.DRIVE_CONSECUTIVE_MISSES] = float(self._consecutive)
+        row[P.DRIVE_CLAMPED] = float(self._clamped)
         report = getattr(self._client, "last_miss_report", None)
         if report is not None:  # the drive's misses since boot by cause (MissReport)
-            row["timing/misses/host_late"] = float(report.host_late)
-            row["timing/misses/emulator_stall"] = float(report.drive_stalled)
-            row["timing/misses/transport"] = float(report.transport)
+            row[P.TIMING_MISSES_HOST_LATE] = float(report.host_late)
+            row[P.TIMING_MISSES_EMULATOR_STALL] = float(report.drive_stalled)
+            row[P.TIMING_MISSES_TRANSPORT] = float(report.transport)
         else:
-            row["timing/misses/host_late"] = row["timing/misses/emulator_stall"] = 0.0
-            row["timing/misses/transport"] = 0.0
+            row[P.TIMING_MISSES_HOST_LATE] = row[P.TIMING_MISSES_EMULATOR_STALL] = 0.0
+            row[P.TIMING_MISSES_TRANSPORT] = 0.0
         self._law_values(row)
         self._reset_window()
         self._pending = -1

@@ -18,22 +18,59 @@ See docs/architecture.md#telemetry.
 
 from __future__ import annotations
 
-from hil.telemetry import paths
-from hil.telemetry.blueprint import VIEW_NAMES, servo_blueprint
-from hil.telemetry.config_text import to_toml
-from hil.telemetry.errors import TelemetryError
-from hil.telemetry.recorder import EVENT_LEVELS, Telemetry, TelemetryStats
-from hil.telemetry.sinks import (
-    LOCALHOST,
-    MultiSink,
-    RrdSink,
-    SpawnViewerSink,
-    TelemetrySink,
-    WebViewerSink,
-    display_available,
-    make_sink,
-    web_viewer_url,
-)
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from hil.telemetry import paths  # pure names: no rerun import
+
+if TYPE_CHECKING:
+    from hil.telemetry.blueprint import VIEW_NAMES, servo_blueprint
+    from hil.telemetry.config_text import to_toml
+    from hil.telemetry.errors import TelemetryError
+    from hil.telemetry.recorder import EVENT_LEVELS, Telemetry, TelemetryStats
+    from hil.telemetry.sinks import (
+        LOCALHOST,
+        MultiSink,
+        RrdSink,
+        SpawnViewerSink,
+        TelemetrySink,
+        WebViewerSink,
+        display_available,
+        make_sink,
+        web_viewer_url,
+    )
+
+#: Where each public name lives. Importing :mod:`hil.telemetry` (or its entity ``paths``) does
+#: not import rerun: the loop and the batch simulator use the paths without paying for the SDK;
+#: the first use of a name below imports its module (PEP 562).
+_LAZY = {
+    "VIEW_NAMES": "blueprint",
+    "servo_blueprint": "blueprint",
+    "to_toml": "config_text",
+    "TelemetryError": "errors",
+    "EVENT_LEVELS": "recorder",
+    "Telemetry": "recorder",
+    "TelemetryStats": "recorder",
+    "LOCALHOST": "sinks",
+    "MultiSink": "sinks",
+    "RrdSink": "sinks",
+    "SpawnViewerSink": "sinks",
+    "TelemetrySink": "sinks",
+    "WebViewerSink": "sinks",
+    "display_available": "sinks",
+    "make_sink": "sinks",
+    "web_viewer_url": "sinks",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'hil.telemetry' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"hil.telemetry.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "EVENT_LEVELS",

@@ -14,6 +14,7 @@ __all__ = [
     "ADAPTIVE_V",
     "BUS_CRC_ERRORS",
     "BUS_DROPPED",
+    "BUS_LOST_FEEDBACK",
     "BUS_RX",
     "BUS_TX",
     "CONFIG",
@@ -31,6 +32,7 @@ __all__ = [
     "TIMING_MISSES_EMULATOR_STALL",
     "TIMING_MISSES_HOST_LATE",
     "TIMING_MISSES_TRANSPORT",
+    "TIMING_OVERRUN",
     "TIMING_REPLY_LATENCY_US",
     "TIMING_SLACK_US",
     "TIMING_WAKE_LATENCY_US",
@@ -58,6 +60,7 @@ TIMING_COMPUTE_US = "timing/compute_us"
 TIMING_REPLY_LATENCY_US = "timing/reply_latency_us"
 TIMING_SLACK_US = "timing/slack_us"
 TIMING_MISS = "timing/miss"
+TIMING_OVERRUN = "timing/overrun"
 #: The drive's misses since boot by cause (its MissReport, drivers/PROTOCOL.md), cumulative.
 TIMING_MISSES_HOST_LATE = "timing/misses/host_late"
 TIMING_MISSES_EMULATOR_STALL = "timing/misses/emulator_stall"
@@ -67,6 +70,7 @@ BUS_TX = "bus/tx"
 BUS_RX = "bus/rx"
 BUS_CRC_ERRORS = "bus/crc_errors"
 BUS_DROPPED = "bus/dropped"
+BUS_LOST_FEEDBACK = "bus/lost_feedback"
 
 DRIVE_STATE = "drive/state"
 DRIVE_CONSECUTIVE_MISSES = "drive/consecutive_misses"

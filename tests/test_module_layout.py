@@ -1,0 +1,46 @@
+"""Layout rules: hil.telemetry imports rerun lazily; no module in hil/ is past ~600 lines."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+#: "About 600 lines": a module past this is split by concept, as hil/adaptive/mracs.py was.
+MAX_LINES = 620
+
+
+def test_loop_and_telemetry_paths_do_not_import_rerun() -> None:
+    code = (
+        "import sys\n"
+        "import hil.loop, hil.loop_telemetry, hil.telemetry\n"
+        "from hil.telemetry import paths\n"
+        "assert paths.SERVO_POSITION == 'servo/position'\n"
+        "print('rerun' in sys.modules)\n"
+        "from hil.telemetry import Telemetry\n"
+        "print('rerun' in sys.modules, Telemetry.__module__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True, cwd=ROOT).stdout.split()
+    assert out == ["False", "True", "hil.telemetry.recorder"], out
+
+
+def test_an_unknown_telemetry_name_is_an_attribute_error() -> None:
+    import hil.telemetry
+
+    try:
+        hil.telemetry.NoSuchThing  # type: ignore[attr-defined]  # noqa: B018
+    except AttributeError as err:
+        assert "NoSuchThing" in str(err)
+    else:
+        raise AssertionError("hil.telemetry.NoSuchThing resolved")
+
+
+def test_no_module_in_hil_is_above_about_600_lines() -> None:
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in sorted((ROOT / "hil").rglob("*.py"))
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES
+    }
+    assert not long, f"split these by concept (limit {MAX_LINES} lines): {long}"
