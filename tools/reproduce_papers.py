@@ -61,7 +61,7 @@ COMPARISONS: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "robust_adaptive_vs_pid": (
         "Robustness: 5x load inertia at 5 s",
         ("dd_motor_robust_adaptive", "dd_motor_robust_mracs_fixed", "dd_motor_robust_pid"),
-        ("adaptive MRACS", "MRACS, fixed gains", "PD")),
+        ("adaptive MRACS", "MRACS, fixed gains", "PID, robust-tuned")),
     "sogo_with_vs_without_filter": (
         "Sogo sec. 5: with vs without the relocation filter",
         ("sogo_with_filter", "sogo_without_filter"), ("with filter", "without filter")),
@@ -299,8 +299,9 @@ def fidelity_notes(runs: dict[str, Run]) -> str:
             f"- **Robustness (5x inertia at 5 s), RMS e over [{a.window_s[0]:g}, "
             f"{a.window_s[1]:g}) s:** adaptive MRACS {_fmt(a.rms_error)} rad "
             f"({_fmt(a.rms_error / RAD_PER_COUNT)} counts), same MRACS with fixed gains "
-            f"{_fmt(f.rms_error)} rad ({_fmt(f.rms_error / RAD_PER_COUNT)} counts), PD "
-            f"{_fmt(p.rms_error)} rad ({_fmt(p.rms_error / RAD_PER_COUNT)} counts).")
+            f"{_fmt(f.rms_error)} rad ({_fmt(f.rms_error / RAD_PER_COUNT)} counts), "
+            f"robust-tuned PID {_fmt(p.rms_error)} rad "
+            f"({_fmt(p.rms_error / RAD_PER_COUNT)} counts).")
     sogo = runs.get("sogo_with_filter")
     if sogo is not None and len(sogo.res.theta):
         truth = _sogo_truth_after_change(sogo.cfg)
