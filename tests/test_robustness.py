@@ -135,7 +135,9 @@ def test_comparison_table_agrees_with_the_hil_sim_runs(
 def test_robust_pid_is_a_local_optimum_of_its_family(ref: str) -> None:
     """The shipped robust gains are not a weak PID: changing the stiffness kp or the
     feedforward inertia by ±10 % does not lower the worst RMS over the plant set by more than
-    1 % (measured: ±20 % of any of the six tuned parameters gains at most 0.2 %)."""
+    1 % (measured: ±10 % and ±20 % of any of the seven continuous parameters gain at most
+    0.04 %; the gains come from a global search, differential evolution over log-gains, both
+    reference timings, both derivative modes and every anti-windup, from tune_pid's optimum)."""
     import dataclasses
 
     from hil.tune import evaluate_pid

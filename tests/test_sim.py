@@ -59,7 +59,7 @@ def test_robustness_after_inertia_step_against_fixed_mracs_and_tuned_pid() -> No
     is the one tuned for its best worst case over inertia 0.5-10x and friction 0-2x (the gains
     of examples/compare/pid_robust_step_sine.toml); it too is below half the fixed MRACS, and
     this older adaptive setup (no load terms, forgetting) is only level with it: measured
-    3.0e-4 adaptive, 1.33e-3 fixed MRACS, 2.6e-4 rad tuned PID. The load-term law of the demo
+    3.0e-4 adaptive, 1.33e-3 fixed MRACS, 2.5e-4 rad tuned PID. The load-term law of the demo
     is what beats the tuned PID (tests/test_robustness.py). The identifiable gain b̂_10 + b̂_20
     (the section-4 design makes u_1 ≈ u_2, so only the sum is excited) moves from 2/J to within
     30 % of 2/(5J) (measured 19.8 vs 17.4; friction biases it, see
