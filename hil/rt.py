@@ -32,6 +32,7 @@ __all__ = [
     "percentiles_us",
     "pin_to_cpu",
     "realtime_priority_active",
+    "realtime_thread",
     "wait_until",
 ]
 
@@ -57,6 +58,29 @@ def realtime_priority_active() -> bool:
     except OSError:  # pragma: no cover - platform without the call
         return False
     return policy in (os.SCHED_FIFO, os.SCHED_RR)
+
+
+@contextlib.contextmanager
+def realtime_thread(priority: int) -> Iterator[bool]:
+    """Run the calling thread under ``SCHED_FIFO`` ``priority`` for the block, as ``chrt -f``
+    would run a controller; yields whether the system allowed it (0: unchanged, False).
+
+    The previous policy is restored on exit. Only this thread changes (pid 0 is the calling
+    thread on Linux), so threads started inside the block inherit the priority.
+    """
+    if priority <= 0:
+        yield False
+        return
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
 
 
 @contextlib.contextmanager

@@ -44,6 +44,7 @@ from drivers.protocol import (
 from hil.config import RunConfig
 from hil.demo import DEMO_CONFIG, EmulatorProcess, demo_config, emulator_process
 from hil.loop import StopReason
+from hil.rt import realtime_thread
 from hil.runner import execute
 from hil.telemetry.readback import read_rrd
 
@@ -133,22 +134,6 @@ def _wait_for_setpoints(
     pytest.fail(f"saw only {seen} setpoints within {timeout_s} s; controller: {out} {err}")
 
 
-@contextlib.contextmanager
-def _realtime_thread(priority: int) -> Iterator[bool]:
-    """This thread under SCHED_FIFO ``priority`` while the block runs, when the system allows
-    it (as ``chrt -f`` would run a controller); yields whether it did."""
-    try:
-        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError):
-        yield False
-        return
-    try:
-        yield True
-    finally:
-        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
-
-
 @pytest.mark.parametrize("transport", ["pty", "socketcand"])
 def test_realtime_run_across_processes_has_no_fault_and_tracks(transport: str) -> None:
     """2 s in real time to the emulator process, over slcan on a pty and over socketcand
@@ -173,7 +158,7 @@ def test_realtime_run_across_processes_has_no_fault_and_tracks(transport: str) -
     with emulator_process(cfg, transport=transport) as emu:
         bus = emu.open_bus()
         try:
-            with _realtime_thread(10) as realtime:
+            with realtime_thread(10) as realtime:
                 out = execute(cfg, bus)
         finally:
             bus.shutdown()

@@ -77,3 +77,18 @@ def test_percentiles_ignore_nan_and_convert_to_microseconds() -> None:
 def test_pin_to_unavailable_cpu_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="not available"):
         rt.pin_to_cpu(10_000)
+
+
+def test_realtime_thread_restores_the_policy_and_zero_changes_nothing() -> None:
+    import os
+
+    from hil.rt import realtime_priority_active, realtime_thread
+
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    with realtime_thread(0) as granted:
+        assert granted is False
+        assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    with realtime_thread(10) as granted:
+        # granted only where the system permits SCHED_FIFO; then this thread really runs under it
+        assert realtime_priority_active() is granted or before[0] != os.SCHED_OTHER
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before

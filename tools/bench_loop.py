@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.demo import demo_config, emulator_process
-from hil.rt import percentiles_us
+from hil.rt import percentiles_us, realtime_thread
 from hil.runner import RunOutcome, execute
 
 
@@ -60,24 +60,6 @@ def background_load(k: int) -> Iterator[list[subprocess.Popen[bytes]]]:
             p.kill()
         for p in procs:
             p.wait()
-
-
-@contextlib.contextmanager
-def host_priority(priority: int) -> Iterator[bool]:
-    """This thread under SCHED_FIFO ``priority`` for the block (0: unchanged); yields whether."""
-    if priority <= 0:
-        yield False
-        return
-    try:
-        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError):
-        yield False
-        return
-    try:
-        yield True
-    finally:
-        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
 
 
 def _run(
@@ -128,7 +110,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.load < 0 or not 1 <= args.watchdog_periods <= 255:
         parser.error("--load must be >= 0 and --watchdog-periods 1..255")
-    with background_load(args.load), host_priority(args.host_rt_priority) as granted:
+    with background_load(args.load), realtime_thread(args.host_rt_priority) as granted:
         if args.host_rt_priority and not granted:
             print(f"bench_loop: SCHED_FIFO {args.host_rt_priority} refused; normal scheduling")
         _bench(args)
