@@ -38,7 +38,7 @@ import can
 
 from drivers.errors import HilError, ParameterError
 from firmware_sim.cia402 import Cia402Drive
-from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
+from firmware_sim.cia402_timers import TimedNetwork, TimerHeap, earliest
 from firmware_sim.cli import (
     float_list,
     make_plant_factory,
@@ -131,13 +131,8 @@ class DriveProcess:
             self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
 
     def _next_event(self) -> float | None:
-        t = self._timers.next_due()
-        if self._delayed and (t is None or self._delayed[0][0] < t):
-            t = self._delayed[0][0]
-        d = self.drive.next_deadline()
-        if d is not None and (t is None or d < t):
-            t = d
-        return t
+        delayed = self._delayed[0][0] if self._delayed else None
+        return earliest(self._timers.next_due(), delayed, self.drive.next_deadline())
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Serve until ``stop`` is set or ``duration_s`` wall seconds passed; torque off after."""

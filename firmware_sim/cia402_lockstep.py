@@ -32,7 +32,7 @@ from can.interfaces.virtual import VirtualBus
 
 from drivers.cia402.client import Cia402Client
 from firmware_sim.cia402 import Cia402Drive
-from firmware_sim.cia402_timers import TimedNetwork, TimerHeap
+from firmware_sim.cia402_timers import TimedNetwork, TimerHeap, earliest
 from firmware_sim.faults import FaultInjector
 
 __all__ = ["Cia402Lockstep"]
@@ -152,13 +152,8 @@ class Cia402Lockstep:
         self._listeners.append(listener)
 
     def _next_event(self) -> float | None:
-        t = self._timers.next_due()
-        if self._delayed and (t is None or self._delayed[0][0] < t):
-            t = self._delayed[0][0]
-        d = self.drive.next_deadline()
-        if d is not None and (t is None or d < t):
-            t = d
-        return t
+        delayed = self._delayed[0][0] if self._delayed else None
+        return earliest(self._timers.next_due(), delayed, self.drive.next_deadline())
 
     def _step_to(self, t_s: float) -> None:
         if t_s > self.now_s:

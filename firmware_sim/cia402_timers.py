@@ -16,7 +16,14 @@ from collections.abc import Callable
 import can
 import canopen
 
-__all__ = ["TimedNetwork", "TimerHeap"]
+__all__ = [
+    "TimedNetwork", "TimerHeap", "earliest"]
+
+
+def earliest(*times: float | None) -> float | None:
+    """The earliest of the given event times, ignoring None (None when all are None)."""
+    due = [t for t in times if t is not None]
+    return min(due) if due else None
 
 
 class _Periodic:
