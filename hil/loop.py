@@ -45,8 +45,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.client import DriveClient
 from drivers.errors import DriveFault, DriveTimeout, HilError, ParameterError
+from drivers.link import DriveLink
 from drivers.protocol import Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
@@ -270,7 +270,7 @@ class ControlLoop:
 
     Parameters
     ----------
-    client : drivers.client.DriveClient
+    client : drivers.link.DriveLink
         A connected drive client (configured and enabled by the time :meth:`run` is called).
     controller : hil.controller.Controller
         The law with its reference and torque limits.
@@ -286,7 +286,7 @@ class ControlLoop:
 
     def __init__(
         self,
-        client: DriveClient,
+        client: DriveLink,
         controller: _Controller,
         options: LoopOptions,
         *,
@@ -319,7 +319,7 @@ class ControlLoop:
         return self._result
 
     @property
-    def client(self) -> DriveClient:
+    def client(self) -> DriveLink:
         return self._client
 
     def _fix_telemetry_columns(self, tel: _Telemetry) -> None:

@@ -26,8 +26,8 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers.client import DriveClient
 from drivers.errors import ParameterError
+from drivers.link import DriveLink
 from drivers.protocol import Feedback, FeedbackFlags
 from hil.adaptive.base import ControlLaw
 from hil.telemetry import paths as P
@@ -59,7 +59,7 @@ class PeriodLogger:
     ----------
     law : ControlLaw
         Its ``telemetry()`` gives the ``adaptive/*`` signals.
-    client : drivers.client.DriveClient
+    client : drivers.link.DriveLink
         Its counters and state give ``bus/*`` and ``drive/state``.
     n : int
         Sub-period inputs (``servo/torque/u1..un``).
@@ -69,7 +69,7 @@ class PeriodLogger:
         Decimation of the servo and auxiliary signals (>= 1).
     """
 
-    def __init__(self, law: ControlLaw, client: DriveClient, n: int, period_s: float, *,
+    def __init__(self, law: ControlLaw, client: DriveLink, n: int, period_s: float, *,
                  servo_every: int = 1, aux_every: int = DEFAULT_AUX_EVERY) -> None:
         if servo_every < 1 or aux_every < 1:
             raise ParameterError("telemetry decimation must be >= 1")

@@ -27,7 +27,7 @@ import itertools
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import can
 
@@ -219,7 +219,7 @@ def execute(
     rows = 0
     stats: Any = None
     try:
-        loop = ControlLoop(cast(DriveClient, client), ctrl, options, telemetry=telemetry, stop=stop)
+        loop = ControlLoop(client, ctrl, options, telemetry=telemetry, stop=stop)
         if observe is not None:
             observe(loop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
