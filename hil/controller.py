@@ -1,7 +1,8 @@
 """The per-period controller wrapper shared by the offline simulator and the real-time loop.
 
 :class:`Controller` turns a clock-free :class:`~hil.adaptive.base.ControlLaw` and a
-precomputed reference array into "measurement in, torques out" for period i:
+reference (an array, or a :class:`hil.reference.ReferenceStream` computed a chunk at a time
+so that a long run holds a fixed-size window) into "measurement in, torques out" for period i:
 
 1. look up y_m(i + d) (d = the law's ``delay_periods``; the reference holds its last value
    past its end) and call ``law.step_list(y, y_m(i + d))``;
@@ -27,6 +28,7 @@ import numpy as np
 from drivers.units import torque_nm_to_mnm_sat
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.errors import ConfigError
+from hil.reference import ArrayReference, ReferenceSource
 
 __all__ = ["Controller", "ControllerMetrics"]
 
@@ -73,8 +75,10 @@ class Controller:
     ----------
     law : ControlLaw
         The law (its ``n`` and ``delay_periods`` are used).
-    reference : array_like, shape (N,)
-        y_m(0..N−1), output units. Past the end the last value is held.
+    reference : array_like, shape (N,), or ReferenceSource
+        y_m(0..N−1), output units. Past the end the last value is held. A
+        :class:`hil.reference.ReferenceStream` is read through its window (the real-time
+        loop: memory independent of N).
     torque_limit_nm : float or None
         Symmetric clamp on every sub-period input (input units; N·m for the motor).
     quantize_mnm : bool
@@ -88,26 +92,26 @@ class Controller:
     def __init__(
         self,
         law: ControlLaw,
-        reference: Sequence[float] | FloatArray,
+        reference: Sequence[float] | FloatArray | ReferenceSource,
         *,
         torque_limit_nm: float | None = None,
         quantize_mnm: bool = False,
         metric_start: int = 0,
         metric_end: int | None = None,
     ) -> None:
-        ref = np.asarray(reference, dtype=float).ravel()
-        if ref.size == 0:
-            raise ConfigError("reference: must have at least one sample")
+        src = reference if isinstance(reference, ReferenceSource) else ArrayReference(reference)
         if torque_limit_nm is not None and not torque_limit_nm > 0:
             raise ConfigError("torque_limit_nm: must be > 0")
         self.law = law
         self.n = int(law.n)
         self.delay_periods = int(law.delay_periods)
-        self._ref = ref
-        # Indexed per period: a memoryview of the float64 array gives Python floats like a
-        # list, at 8 bytes per sample instead of a list's 32 (a long run's reference is long).
-        self._ref_list: memoryview = np.ascontiguousarray(ref).data
-        self._last = len(self._ref_list) - 1
+        # Period i reads y_m(i + d) and (metrics, the loop) y_m(i): the window keeps d + 1.
+        src.retain(self.delay_periods + 1)
+        self._src = src
+        # The source's window, cached: buf[k - lo] is y_m(k) for 0 <= k - lo < size.
+        self._lo = src.lo
+        self._size = src.size
+        self._buf: memoryview = src.buf
         self.torque_limit_nm = torque_limit_nm
         self.quantize_mnm = quantize_mnm
         self.metric_start = metric_start
@@ -130,22 +134,23 @@ class Controller:
         return np.array(self.last_u_list, dtype=float)
 
     # ---------------------------------------------------------------- reference
-    @property
-    def reference(self) -> FloatArray:
-        """The reference as used (after :meth:`rebase`), output units."""
-        return self._ref + self._offset
-
     def rebase(self, y0: float) -> None:
         """Shift the reference so it starts at the measured ``y0`` (bumpless start)."""
-        self._offset = y0 - self._ref_list[0]
+        self._offset = y0 - self._src.first_value
+
+    def _fetch(self, k: int) -> float:
+        """y_m(k) outside the cached window (the source may move it: re-cache)."""
+        src = self._src
+        v = src.value(k)
+        self._lo, self._size, self._buf = src.lo, src.size, src.buf
+        return v
 
     def y_m(self, i: int) -> float:
         """y_m(i) (held at the last sample past the end; y_m(i < 0) = y_m(0))."""
-        if i > self._last:
-            i = self._last
-        elif i < 0:
-            i = 0
-        return self._ref_list[i] + self._offset
+        j = i - self._lo
+        if 0 <= j < self._size:
+            return self._buf[j] + self._offset
+        return self._fetch(i) + self._offset
 
     # ---------------------------------------------------------------- the step
     def step(self, i: int, y: float) -> FloatArray:
@@ -165,10 +170,9 @@ class Controller:
         Do not mutate the returned list.
         """
         k = i + self.delay_periods
-        ref = self._ref_list
-        last = self._last
         offset = self._offset
-        y_m_ahead = (ref[k] if k <= last else ref[-1]) + offset
+        j = k - self._lo
+        y_m_ahead = (self._buf[j] if 0 <= j < self._size else self._fetch(k)) + offset
         ul = self._law_step_list(y, y_m_ahead)
         lim = self.torque_limit_nm
         quant = self.quantize_mnm
@@ -197,7 +201,8 @@ class Controller:
         self.last_u_list = ul
         # ------------------------------------------------------------ metrics
         if i >= self.metric_start and (self.metric_end is None or i < self.metric_end):
-            e = y - ((ref[i] if i <= last else ref[-1]) + offset)
+            j = i - self._lo
+            e = y - ((self._buf[j] if 0 <= j < self._size else self._fetch(i)) + offset)
             self._sum_e2 += e * e
             if abs(e) > self._max_e:
                 self._max_e = abs(e)

@@ -28,6 +28,7 @@ from hil.plant import (
 
 if TYPE_CHECKING:
     from hil.config import RunConfig
+    from hil.reference import ReferenceStream
 
 __all__ = [
     "MOTOR_RELATIVE_DEGREE",
@@ -38,6 +39,7 @@ __all__ = [
     "build_law",
     "build_plant",
     "build_reference",
+    "build_reference_stream",
     "check_build",
     "effective_torque_limit",
     "fit_b_n",
@@ -326,6 +328,21 @@ def build_reference(cfg: RunConfig, num_periods: int) -> FloatArray:
     from hil.reference import from_config
 
     return from_config(
+        cfg.reference,
+        period_s=cfg.control.period_s,
+        num_periods=num_periods,
+        base_dir=cfg.base_dir,
+    )
+
+
+def build_reference_stream(cfg: RunConfig, num_periods: int) -> ReferenceStream:
+    """:func:`build_reference`'s values a chunk at a time (:class:`hil.reference.ReferenceStream`).
+
+    What a real-time run reads: its memory does not depend on ``num_periods``.
+    """
+    from hil.reference import ReferenceStream
+
+    return ReferenceStream(
         cfg.reference,
         period_s=cfg.control.period_s,
         num_periods=num_periods,

@@ -40,7 +40,7 @@ from firmware_sim.firmware import DriveFirmware
 from hil.config import RunConfig
 from hil.controller import Controller
 from hil.errors import ConfigError
-from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
+from hil.factory import build_law, build_plant, build_reference_stream, effective_torque_limit
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
 from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
@@ -120,9 +120,13 @@ def prepare_drive(
 
 
 def build_controller(cfg: RunConfig, num_periods: int) -> Controller:
-    """The law and its reference over ``num_periods`` (held at its last value after that)."""
+    """The law and its reference over ``num_periods`` (held at its last value after that).
+
+    The reference is computed a chunk at a time (the memory of a run does not grow with
+    its length), with the same bits as ``hil sim``'s array.
+    """
     law = build_law(cfg)
-    reference = build_reference(cfg, num_periods + law.delay_periods + 1)
+    reference = build_reference_stream(cfg, num_periods + law.delay_periods + 1)
     return Controller(
         law,
         reference,

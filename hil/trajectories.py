@@ -1,8 +1,13 @@
-"""Reference trajectories y_m as precomputed arrays (the control loop only indexes them).
+"""Reference trajectories y_m as float64 arrays over a range of periods.
 
 Every generator returns a float64 array of length ``num_periods`` whose entry i is the
-reference at :math:`t_i = i\\,T` (``T = period_s``), in the plant's output units (rad for the
-DD motor). Arguments are keyword-only and carry their units in the name; a bad value raises
+reference at :math:`t_{first+i} = (first + i)\\,T` (``T = period_s``, ``first`` = 0 unless
+given), in the plant's output units (rad for the DD motor). The values are elementwise in t,
+so a run's reference can be generated a chunk at a time (:class:`hil.reference.ReferenceStream`)
+with the same bits as one array; only the reference model H_m (:func:`reference_model`, a
+filter with state) is not, and the stream carries its state across chunks.
+
+Arguments are keyword-only and carry their units in the name; a bad value raises
 :class:`hil.errors.ConfigError` whose message starts with the argument's name.
 
 Boundaries (``start_s``, pulse edges) are compared with a tolerance of 1e-9·T so that a
@@ -29,11 +34,14 @@ __all__ = [
     "SOGO_HM_DEN",
     "SOGO_HM_NUM",
     "FloatArray",
+    "check_grid",
     "dc_gain",
     "from_csv",
     "min_jerk_move",
     "pulse_train",
     "pulse_train_through_model",
+    "read_table",
+    "reference_model",
     "sine",
     "step",
     "step_sine",
@@ -77,20 +85,34 @@ def _nonneg(name: str, value: Any) -> float:
     return v
 
 
-def time_grid(*, period_s: float, num_periods: int) -> FloatArray:
-    """Sample instants :math:`t_i = i T`, i = 0 .. num_periods-1, s.
+def _count(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ConfigError(f"{name}: must be an integer, got {value!r}")
+    if value < low:
+        raise ConfigError(f"{name}: must be >= {low}, got {value!r}")
+    return int(value)
+
+
+def time_grid(*, period_s: float, num_periods: int, first: int = 0) -> FloatArray:
+    """Sample instants :math:`t_i = i T`, i = first .. first+num_periods-1, s.
+
+    ``np.arange`` of whole numbers is exact, so a grid from ``first`` holds the same bits as
+    the tail of the grid from 0.
 
     Raises
     ------
     ConfigError
-        If ``period_s`` is not finite and > 0 or ``num_periods`` is not an int >= 1.
+        If ``period_s`` is not finite and > 0, ``num_periods`` is not an int >= 1 or
+        ``first`` not an int >= 0.
     """
-    t_s = _positive("period_s", period_s)
-    if isinstance(num_periods, bool) or not isinstance(num_periods, int | np.integer):
-        raise ConfigError(f"num_periods: must be an integer, got {num_periods!r}")
-    if num_periods < 1:
-        raise ConfigError(f"num_periods: must be >= 1, got {num_periods!r}")
-    return np.arange(int(num_periods), dtype=float) * t_s
+    t_s, count, start = check_grid(period_s=period_s, num_periods=num_periods, first=first)
+    return np.arange(start, start + count, dtype=float) * t_s
+
+
+def check_grid(*, period_s: float, num_periods: int, first: int = 0) -> tuple[float, int, int]:
+    """(T, num_periods, first) of :func:`time_grid`, checked, without building the grid."""
+    return (_positive("period_s", period_s), _count("num_periods", num_periods, 1),
+            _count("first", first, 0))
 
 
 def _active(t: FloatArray, start_s: float, period_s: float) -> NDArray[np.bool_]:
@@ -105,6 +127,7 @@ def step(
     num_periods: int,
     start_s: float = 0.0,
     offset: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Step: ``offset`` before ``start_s``, ``offset + amplitude`` from it on.
 
@@ -120,12 +143,14 @@ def step(
         Step time, s (>= 0).
     offset : float, optional
         Value before the step, output units.
+    first : int, optional
+        Period of the first sample (every generator takes it).
 
     Returns
     -------
     ndarray, shape (num_periods,)
     """
-    t = time_grid(period_s=period_s, num_periods=num_periods)
+    t = time_grid(period_s=period_s, num_periods=num_periods, first=first)
     a = _finite("amplitude", amplitude)
     t0 = _nonneg("start_s", start_s)
     off = _finite("offset", offset)
@@ -141,6 +166,7 @@ def sine(
     phase_rad: float = 0.0,
     offset: float = 0.0,
     start_s: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Sinusoid :math:`offset + A \\sin(2\\pi f (t - t_0) + \\varphi)` for t >= t_0, else offset.
 
@@ -159,7 +185,7 @@ def sine(
     start_s : float, optional
         t_0, s.
     """
-    t = time_grid(period_s=period_s, num_periods=num_periods)
+    t = time_grid(period_s=period_s, num_periods=num_periods, first=first)
     a = _finite("amplitude", amplitude)
     f = _positive("freq_hz", freq_hz)
     if f >= 0.5 / float(period_s):
@@ -182,6 +208,7 @@ def step_sine(
     sine_start_s: float | None = None,
     phase_rad: float = 0.0,
     offset: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Step plus sinusoid (Mizuno section 6): :func:`step` + :func:`sine`.
 
@@ -205,6 +232,7 @@ def step_sine(
         num_periods=num_periods,
         start_s=start_s,
         offset=offset,
+        first=first,
     ) + sine(
         amplitude=sine_amplitude,
         freq_hz=freq_hz,
@@ -212,6 +240,7 @@ def step_sine(
         num_periods=num_periods,
         phase_rad=phase_rad,
         start_s=_nonneg("sine_start_s", s0),
+        first=first,
     )
 
 
@@ -224,13 +253,14 @@ def pulse_train(
     num_periods: int,
     start_s: float = 0.0,
     offset: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Rectangular pulses: ``amplitude`` for the first ``duty`` fraction of each pulse period.
 
     Sogo section 5: r = 1 for :math:`4(k-1) \\le t < 4k-2`, r = 0 for :math:`4k-2 \\le t < 4k`
     (``pulse_period_s = 4``, ``duty = 0.5``).
     """
-    t = time_grid(period_s=period_s, num_periods=num_periods)
+    t = time_grid(period_s=period_s, num_periods=num_periods, first=first)
     a = _finite("amplitude", amplitude)
     pp = _positive("pulse_period_s", pulse_period_s)
     d = _finite("duty", duty)
@@ -297,6 +327,34 @@ def pulse_train_through_model(
     normalize_dc_gain : bool, optional
         Scale H_m to unit DC gain (eq. (28) as printed has DC gain 980.1).
     """
+    b, a = reference_model(model_num, model_den, normalize_dc_gain=normalize_dc_gain)
+    r = pulse_train(
+        amplitude=amplitude,
+        pulse_period_s=pulse_period_s,
+        duty=duty,
+        period_s=period_s,
+        num_periods=num_periods,
+        start_s=start_s,
+    )
+    off = _finite("offset", offset)
+    y = np.asarray(scipy.signal.lfilter(b, a, r), dtype=float)
+    return off + y
+
+
+def reference_model(
+    model_num: Sequence[float] | FloatArray,
+    model_den: Sequence[float] | FloatArray,
+    *,
+    normalize_dc_gain: bool = True,
+) -> tuple[FloatArray, FloatArray]:
+    """(g·b, a) of a stable reference model H_m = b/a (ascending z^-1), g = 1/H_m(1) or 1.
+
+    Raises
+    ------
+    ConfigError
+        A zero leading denominator coefficient, an unstable model, or (normalising) a zero DC
+        gain.
+    """
     b = _poly("model_num", model_num)
     a = _poly("model_den", model_den)
     if a[0] == 0.0:
@@ -312,17 +370,7 @@ def pulse_train_through_model(
         if g == 0.0:
             raise ConfigError("model_num: the DC gain is zero and cannot be normalised")
         gain = 1.0 / g
-    r = pulse_train(
-        amplitude=amplitude,
-        pulse_period_s=pulse_period_s,
-        duty=duty,
-        period_s=period_s,
-        num_periods=num_periods,
-        start_s=start_s,
-    )
-    off = _finite("offset", offset)
-    y = np.asarray(scipy.signal.lfilter(b * gain, a, r), dtype=float)
-    return off + y
+    return b * gain, a
 
 
 def from_csv(
@@ -333,6 +381,7 @@ def from_csv(
     time_column: str = "time_s",
     value_column: str = "value",
     offset: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Reference from a CSV table of (time, value), linearly interpolated onto i·T.
 
@@ -348,8 +397,16 @@ def from_csv(
         column is missing, a field is not a finite number, there are fewer than two rows, or
         the times are not strictly increasing.
     """
-    t = time_grid(period_s=period_s, num_periods=num_periods)
+    t = time_grid(period_s=period_s, num_periods=num_periods, first=first)
     off = _finite("offset", offset)
+    times, values = read_table(path, time_column=time_column, value_column=value_column)
+    return off + np.interp(t, times, values)
+
+
+def read_table(
+    path: str | Path, *, time_column: str = "time_s", value_column: str = "value"
+) -> tuple[FloatArray, FloatArray]:
+    """The (times, values) of a reference CSV (the format and the errors of :func:`from_csv`)."""
     p = Path(path)
     try:
         with p.open(newline="", encoding="utf-8") as fh:
@@ -402,7 +459,7 @@ def from_csv(
         values.append(vv)
     if len(times) < 2:
         raise ConfigError(f"path: {p} needs at least two data rows, got {len(times)}")
-    return off + np.interp(t, np.asarray(times), np.asarray(values))
+    return np.asarray(times), np.asarray(values)
 
 
 def min_jerk_move(
@@ -414,6 +471,7 @@ def min_jerk_move(
     start_s: float = 0.0,
     dwell_s: float | None = None,
     offset: float = 0.0,
+    first: int = 0,
 ) -> FloatArray:
     """Minimum-jerk point-to-point move :math:`\\Delta (10 s^3 - 15 s^4 + 6 s^5)`, s = (t-t_0)/t_m.
 
@@ -434,7 +492,7 @@ def min_jerk_move(
     offset : float, optional
         Starting position, output units.
     """
-    t = time_grid(period_s=period_s, num_periods=num_periods)
+    t = time_grid(period_s=period_s, num_periods=num_periods, first=first)
     a = _finite("amplitude", amplitude)
     tm = _positive("move_time_s", move_time_s)
     t0 = _nonneg("start_s", start_s)
