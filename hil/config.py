@@ -361,6 +361,12 @@ class TimingConfig:
     cpu: Annotated[Int, Field(ge=0)] | None = None
     gc_freeze: Bool = True
     busy_wait: Bool = False
+    realtime_priority: Annotated[Int, Field(ge=0, le=99)] = 10
+    """SCHED_FIFO priority of the control thread in real time when allowed (0: normal)."""
+
+    def check(self) -> Iterator[tuple[str, str]]:
+        if self.busy_wait and self.realtime_priority:
+            yield "busy_wait", "spinning under SCHED_FIFO starves the kernel: needs priority 0"
 
 
 @section
@@ -369,6 +375,8 @@ class TelemetryConfig:
 
     enabled: Bool = True
     rrd: Str | None = None
+    separate_process: Bool = True
+    """Real time: record an ``.rrd`` in a child process (hil/telemetry/process.py)."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from hil.factory import build_law, build_plant, build_reference_stream, effectiv
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
 from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
-from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active
+from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active, realtime_thread
 
 __all__ = [
     "RunOutcome",
@@ -75,6 +75,11 @@ class RunOutcome:
     telemetry_rows_dropped: int = 0
     #: Files written (several with ``--rrd-max-mb`` rotation).
     telemetry_files: tuple[str, ...] = ()
+    #: The SCHED_FIFO priority the control thread ran at (0: normal scheduling, because the
+    #: run was in lockstep, ``timing.realtime_priority = 0``, or the system refused it).
+    realtime_priority: int = 0
+    #: Whether the telemetry was recorded by a child process (hil/telemetry/process.py).
+    telemetry_process: bool = False
 
 
 def prepare_drive(
@@ -200,26 +205,13 @@ def execute(
         telemetry_every=telemetry_every,
         telemetry_aux_every=telemetry_aux_every,
     )
-    telemetry = None
+    telemetry: Any = None
     if telemetry_sink is not None:
-        from hil.telemetry import RrdSink, Telemetry
-
-        # A file alone is read after the run: batches of 5 s of control time (fewer, larger
-        # chunks: smaller files). A live viewer gets them every second.
-        file_only = isinstance(telemetry_sink, RrdSink)
-        batch_s = 5.0 if file_only else 1.0
-        telemetry = Telemetry(
-            telemetry_sink,
-            recording_name=recording_name,
-            n=cfg.control.n,
-            period_s=cfg.control.period_s,
-            config=cfg.to_dict(),
-            batch_size=max(1, round(batch_s / cfg.control.period_s)),
-            flush_interval_s=batch_s,
-            wait_when_full=isinstance(bus, LockstepHostBus),  # no deadline: drop nothing
-        )
+        telemetry = _open_telemetry(cfg, telemetry_sink, recording_name,
+                                    realtime=not options.simulated_time)
     client = open_client(cfg, bus)  # hil.protocols: DriveClient or Cia402Client
     result: RunResult | None = None
+    granted = False
     rows = 0
     stats: Any = None
     try:
@@ -227,7 +219,9 @@ def execute(
         if observe is not None:
             observe(loop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
-        with gc_frozen(cfg.timing.gc_freeze):
+        # The control thread alone goes real-time (threads started before stay normal).
+        priority = 0 if options.simulated_time else cfg.timing.realtime_priority
+        with gc_frozen(cfg.timing.gc_freeze), realtime_thread(priority) as granted:
             prepare_drive(client, cfg, reset_fault=reset_fault)
             result = loop.run()
     finally:
@@ -249,7 +243,28 @@ def execute(
         telemetry_error=(stats.write_error or None) if stats is not None else None,
         telemetry_rows_dropped=stats.rows_dropped if stats is not None else 0,
         telemetry_files=stats.files if stats is not None else (),
+        realtime_priority=cfg.timing.realtime_priority if granted else 0,
+        telemetry_process=type(telemetry).__name__ == "ProcessTelemetry",
     )
+
+
+def _open_telemetry(cfg: RunConfig, sink: Any, name: str, *, realtime: bool) -> Any:
+    """The run's recorder: in a child process for an ``.rrd`` in real time
+    (``telemetry.separate_process``; no Rerun call then shares the control process's GIL),
+    else in this process (a live viewer; lockstep, which waits rather than drops)."""
+    from hil.telemetry import RrdSink, Telemetry
+    from hil.telemetry.process import ProcessTelemetry, supports
+
+    # A file alone is read after the run: batches of 5 s of control time (fewer, larger
+    # chunks: smaller files). A live viewer gets them every second.
+    batch_s = 5.0 if isinstance(sink, RrdSink) else 1.0
+    common: dict[str, Any] = {
+        "recording_name": name, "n": cfg.control.n, "period_s": cfg.control.period_s,
+        "config": cfg.to_dict(), "batch_size": max(1, round(batch_s / cfg.control.period_s)),
+        "flush_interval_s": batch_s}
+    if realtime and cfg.telemetry.separate_process and supports(sink):
+        return ProcessTelemetry(sink, **common)
+    return Telemetry(sink, wait_when_full=not realtime, **common)  # lockstep: drop nothing
 
 
 _channels = itertools.count()

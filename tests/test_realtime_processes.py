@@ -267,6 +267,7 @@ def test_stop_signal_sends_torque_off_and_keeps_a_complete_rrd(
     assert summary["stop_reason"] == ("interrupted" if signum == signal.SIGINT else "terminated")
     periods = summary["periods"]
     assert periods >= 200
+    assert summary["telemetry_process"] is True  # real time: no Rerun call in the controller
     counts = read_rrd(rrd).row_counts()
     for path in ("servo/position", "servo/reference", "servo/error", "servo/torque/u1",
                  "servo/torque/u2"):

@@ -17,13 +17,15 @@ Usage::
 
     .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand] [--busy-poll]
                                          [--load K] [--watchdog-periods N] [--only-telemetry]
-                                         [--host-rt-priority P]
+                                         [--host-rt-priority P] [--in-process-telemetry]
 
 ``--load K`` runs K CPU-bound processes (``while True: pass``) beside the two processes for the
 whole measurement (stopped afterwards), to show what machine load does to each miss cause.
 The emulator's loop asks for SCHED_FIFO 20 (``python -m firmware_sim --rt-priority``);
-``--host-rt-priority P`` runs the controller thread under SCHED_FIFO P too (as
-``chrt -f P hil run`` would), default 0: normal scheduling.
+the controller's thread runs under SCHED_FIFO ``[timing] realtime_priority`` (10 by default;
+``--host-rt-priority P`` overrides it, 0: normal scheduling). The ``.rrd`` is recorded by a
+child process (hil/telemetry/process.py); ``--in-process-telemetry`` records it in the
+controller's process instead, to compare.
 
 On an idle dedicated core the reply latency is compute + codec + the transport's send
 (printed as "idle-core estimate": compute p50 + the fastest 1 % of reply latencies).
@@ -45,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.demo import demo_config, emulator_process
-from hil.rt import percentiles_us, realtime_thread
+from hil.rt import percentiles_us
 from hil.runner import RunOutcome, execute
 
 
@@ -63,15 +65,23 @@ def background_load(k: int) -> Iterator[list[subprocess.Popen[bytes]]]:
 
 
 def _run(
-    duration_s: float, transport: str, rrd: Path | None, busy_poll: bool, watchdog: int
+    args: argparse.Namespace, rrd: Path | None, busy_poll: bool
 ) -> tuple[RunOutcome, dict]:
-    cfg = demo_config().with_duration(duration_s)
+    cfg = demo_config().with_duration(args.duration)
     # The demo's moves repeat; a long run keeps following them.
+    timing = cfg.timing
+    if args.host_rt_priority is not None:
+        timing = dataclasses.replace(timing, realtime_priority=args.host_rt_priority)
+    if busy_poll:  # spinning is only allowed under normal scheduling
+        timing = dataclasses.replace(timing, busy_wait=True, realtime_priority=0)
     cfg = dataclasses.replace(
         cfg,
-        drive=dataclasses.replace(cfg.drive, watchdog_periods=watchdog),
-        timing=dataclasses.replace(cfg.timing, busy_wait=busy_poll),
+        drive=dataclasses.replace(cfg.drive, watchdog_periods=args.watchdog_periods),
+        timing=timing,
+        telemetry=dataclasses.replace(cfg.telemetry,
+                                      separate_process=not args.in_process_telemetry),
     )
+    transport = args.transport
     sink = None
     if rrd is not None:
         from hil.telemetry import RrdSink
@@ -105,21 +115,23 @@ def main() -> None:
                         help="the drive's watchdog (default 250: measure, do not fault)")
     parser.add_argument("--only-telemetry", action="store_true",
                         help="only the run with telemetry (the issue's target configuration)")
-    parser.add_argument("--host-rt-priority", type=int, default=0, metavar="P",
-                        help="run the controller thread under SCHED_FIFO P (0: normal)")
+    parser.add_argument("--host-rt-priority", type=int, default=None, metavar="P",
+                        help="[timing] realtime_priority of the control thread (0: normal; "
+                             "default: the config's, 10)")
+    parser.add_argument("--in-process-telemetry", action="store_true",
+                        help="record the .rrd in the controller's process "
+                             "([telemetry] separate_process = false), for an A/B")
     args = parser.parse_args()
     if args.load < 0 or not 1 <= args.watchdog_periods <= 255:
         parser.error("--load must be >= 0 and --watchdog-periods 1..255")
-    with background_load(args.load), realtime_thread(args.host_rt_priority) as granted:
-        if args.host_rt_priority and not granted:
-            print(f"bench_loop: SCHED_FIFO {args.host_rt_priority} refused; normal scheduling")
+    with background_load(args.load):
         _bench(args)
 
 
 def _bench(args: argparse.Namespace) -> None:
     print(f"bench_loop: {args.duration:g} s per run, transport {args.transport}, "
           f"T = 2 ms, n = 2, pid {os.getpid()}, background CPU-bound processes {args.load}, "
-          f"host SCHED_FIFO {args.host_rt_priority or 'off'}, "
+          f"host priority {'config' if args.host_rt_priority is None else args.host_rt_priority}, "
           f"watchdog {args.watchdog_periods} periods, load average {os.getloadavg()[0]:.2f}")
     print(f"{'run':<14} {'figure':<16} {'median':>8} {'p99':>8} {'p99.9':>8} {'max':>9}  (µs)")
     results = {}
@@ -131,7 +143,7 @@ def _bench(args: argparse.Namespace) -> None:
         if args.busy_poll:
             runs.append(("busy poll", None, True))
         for name, rrd, busy in runs:
-            out, drive = _run(args.duration, args.transport, rrd, busy, args.watchdog_periods)
+            out, drive = _run(args, rrd, busy)
             res = out.result
             k = res.periods
             results[name] = res
@@ -145,6 +157,11 @@ def _bench(args: argparse.Namespace) -> None:
                   f"({1e4 * misses / max(k, 1):.1f} per 10,000), local overruns {overruns}, "
                   f"drive late wake-ups {drive.get('emulator', {}).get('late_wakeups')}")
             _print_causes(name, k, out, drive)
+            print(f"{name:<14} control thread "
+                  + (f"SCHED_FIFO {out.realtime_priority}" if out.realtime_priority
+                     else "normal scheduling")
+                  + (", telemetry in a child process" if out.telemetry_process else
+                     ", telemetry in this process" if rrd is not None else ""))
             if rrd is not None:
                 print(f"{name:<14} telemetry rows written {out.telemetry_rows} of {k} periods")
             fast = np.sort(res.reply_latency_s[:k])[: max(1, k // 100)]

@@ -34,6 +34,8 @@ def summary_dict(outcome: RunOutcome, *, period_s: float | None = None,
     out["bus"] = outcome.client_counters
     out["misses_by_cause"] = outcome.misses_by_cause
     out["feedback_rejected"] = outcome.feedback_rejected
+    out["realtime_priority"] = outcome.realtime_priority
+    out["telemetry_process"] = outcome.telemetry_process
     out["events"] = outcome.result.events
     out["units"] = {"error": "counts (655,360 per rev) and rad", "torque": "N·m",
                     "latency": "µs", "window": "s"}
@@ -90,6 +92,9 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, period_s: float | None 
     if res.periods:
         lines.append(f"reply latency: {_fmt(s['reply_latency'])}")
         lines.append(f"compute: {_fmt(s['compute'])}")
+        lines.append("control thread: " + (f"SCHED_FIFO {outcome.realtime_priority}"
+                                           if outcome.realtime_priority else
+                                           "normal scheduling (timing.realtime_priority)"))
     bus = s["bus"]
     lines.append(f"bus: {bus['tx']} frames sent, {bus['rx']} received, "
                  f"{bus['crc_errors']} CRC errors, {bus['lost_feedback']} feedback lost")

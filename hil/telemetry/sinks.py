@@ -126,6 +126,8 @@ class RrdSink:
         self.max_bytes = max_bytes
         self.reserve_bytes = reserve_bytes
         self._free_bytes = free_bytes or (lambda d: shutil.disk_usage(d).free)
+        #: Whether ``free_bytes`` was given (a test's filesystem: only this process sees it).
+        self.free_bytes_injected = free_bytes is not None
         self.files: list[Path] = []
         self._good_bytes = 0
         self._frames: RrdFrames | None = None
