@@ -15,7 +15,7 @@ from typing import Any, TypedDict
 
 from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
-from hil.cli import EXIT_INTERRUPTED, EXIT_OK
+from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from hil.cli._report import exit_code, print_outcome
 from hil.cli._view import view_hint
 from hil.config import BusConfig, RunConfig, load_config
@@ -126,6 +126,9 @@ def register(subparsers: Any) -> None:
                    help="run length, s (default: until Ctrl-C / SIGTERM)")
     p.add_argument("--log-can", metavar="FILE",
                    help="write the CAN trace (.blf, .asc, .log candump) with python-can's writers")
+    p.add_argument("--log-can-max-mb", type=float, metavar="MB",
+                   help="rotate the CAN trace at about MB megabytes (FILE, FILE.001.blf, ...; "
+                        "each file readable on its own)")
     p.add_argument("--reset-fault", action="store_true",
                    help="clear a latched drive fault before configuring")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -172,14 +175,22 @@ def _main(args: argparse.Namespace) -> int:
     interface = args.interface or b.interface
     channel = args.channel or b.channel
     bitrate = args.bitrate or b.bitrate
+    trace_max = getattr(args, "log_can_max_mb", None)
+    if trace_max is not None:
+        if not trace_max > 0:
+            raise ConfigError(f"--log-can-max-mb: must be > 0, got {trace_max:g}")
+        if not args.log_can:
+            raise ConfigError("--log-can-max-mb: needs --log-can FILE")
+        trace_max = int(trace_max * 1e6)
     if args.log_can:
-        check_trace_path(args.log_can)
+        check_trace_path(args.log_can, max_bytes=trace_max)
     sink = telemetry_sink(args, cfg)
     bus = open_bus(interface, channel, bitrate, fd=b.fd, **_server_address(args, b, interface))
     outcome: RunOutcome | None = None
+    tracer: TracingBus | None = None
     try:
         if args.log_can:
-            bus = TracingBus(bus, args.log_can)
+            bus = tracer = TracingBus(bus, args.log_can, max_bytes=trace_max)
         with StopFlag() as stop:
             outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
                               until_stopped=args.duration is None, stop=stop,
@@ -188,13 +199,19 @@ def _main(args: argparse.Namespace) -> int:
                               **telemetry_rates(args))
     finally:
         close_bus(bus)
-    extra = {"can_trace": args.log_can} if args.log_can else {}
+    extra = {"can_trace": args.log_can, **tracer.report()} if tracer is not None else {}
     print_outcome(outcome, as_json=args.json, period_s=cfg.control.period_s, **extra)
     if outcome.telemetry and not args.json and str(outcome.telemetry).endswith(".rrd"):
         print(view_hint(str(outcome.telemetry)))  # the native viewer, or the headless way
     if outcome.result.stop_reason.value != "completed":
         print(f"hil run: {outcome.result.stop_reason}: {outcome.result.message}", file=sys.stderr)
     code = exit_code(outcome)
+    if tracer is not None and (tracer.error or tracer.frames_dropped):
+        print(f"hil run: CAN trace: {tracer.frames_dropped} frames not written"
+              + (f" ({tracer.error})" if tracer.error else " (the writer fell behind)"),
+              file=sys.stderr)
+        if tracer.error and code == EXIT_OK:
+            code = EXIT_FAULT  # a write failure is loud, as for the telemetry
     if code != EXIT_INTERRUPTED:  # a Ctrl-C during the run means the user wants out
         if serve_until_interrupted(args, sink) is not None and code == EXIT_OK:
             code = EXIT_INTERRUPTED  # stopped by Ctrl-C / SIGTERM: 130, as the README says
