@@ -54,9 +54,12 @@ class EmulatorProcess:
 
     def watch_command(self) -> str | None:
         """A python-can command that shows the live bus, when there is a watch point."""
-        if self.monitor is None:
+        if self.monitor is not None:
+            host, port, channel = self.monitor
+        elif self.interface == "socketcand":  # the hub itself takes more clients
+            host, port, channel = self.options["host"], self.options["port"], self.channel
+        else:
             return None
-        host, port, channel = self.monitor
         return (f"python -m can.viewer -i socketcand -c {channel} "
                 f"--bus-kwargs host={host} port={port} tcp_tune=True")
 

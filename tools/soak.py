@@ -1,12 +1,13 @@
 """Soak benchmark: a long real-time run against the emulator process, sampled over time.
 
-Runs the demo configuration (DMB1045, n-delay MRACS, T = 2 ms) in real time over slcan on a
-pty (or socketcand) to the emulator in its own process, with telemetry to an ``.rrd`` (as
-``hil run`` records it by default), until ``--minutes`` have passed (a stop request, like a
-Ctrl-C: the run ends with torque off and the data flushed). Every ``--every`` seconds it
-prints, and at the end it summarises:
+Runs the demo configuration (DMB1045, n-delay MRACS, T = 2 ms) in real time over socketcand
+on 127.0.0.1 (or slcan on a pty) to the emulator in its own process, with telemetry to an
+``.rrd`` (as ``hil run`` records it by default), until ``--minutes`` have passed (a stop
+request, like a Ctrl-C: the run ends with torque off and the data flushed). Every ``--every``
+seconds it prints, and at the end it summarises:
 
-- RSS of the controller (this process) and of the emulator process, MB;
+- RSS of the controller (this process), of the emulator process and of the telemetry
+  recorder's child process (hil/telemetry/process.py), MB;
 - open file descriptors of both;
 - periods run, misses reported by the drive, and the drive's misses by cause (host late,
   emulator stalled, transport) where the client has them;
@@ -21,7 +22,7 @@ A run with bounded memory shows flat RSS and descriptor columns after the first 
 
 Usage::
 
-    .venv/bin/python tools/soak.py --minutes 30 [--every 60] [--transport pty|socketcand]
+    .venv/bin/python tools/soak.py --minutes 30 [--every 60] [--transport socketcand|pty]
         [--rrd out/soak.rrd] [--rrd-max-mb 100] [--watchdog-periods N] [--host-rt-priority P]
         [--restart] [--json]
 
@@ -99,11 +100,14 @@ class Sampler(threading.Thread):
 
     def sample(self) -> dict[str, Any]:
         periods, misses, cause, rrd = self.state.totals()
+        # The recorder's child process (hil/telemetry/process.py), where Rerun runs.
+        rec = getattr(getattr(self.state.loop, "_telemetry", None), "pid", None)
         row = {
             "t_s": round(time.monotonic() - self.t0, 1),
             "periods": periods,
             "rss_host_mb": round(_rss_mb(os.getpid()), 1),
             "rss_emulator_mb": round(_rss_mb(self.emulator_pid), 1),
+            "rss_recorder_mb": round(_rss_mb(rec), 1) if rec else None,
             "fds_host": _fds(os.getpid()),
             "fds_emulator": _fds(self.emulator_pid),
             "misses": misses,
@@ -113,7 +117,8 @@ class Sampler(threading.Thread):
         }
         self.samples.append(row)
         print(f"{row['t_s']:8.0f} {periods:9d} {row['rss_host_mb']:8.1f} "
-              f"{row['rss_emulator_mb']:8.1f} {row['fds_host']:5d} {row['fds_emulator']:5d} "
+              f"{row['rss_emulator_mb']:8.1f} {row['rss_recorder_mb'] or 0:8.1f} "
+              f"{row['fds_host']:5d} {row['fds_emulator']:5d} "
               f"{misses:7d} {json.dumps(cause) if cause else '-':>40} "
               f"{row['rrd_mb']:8.2f} {row['rrd_bytes_per_period'] or 0:7.1f}", flush=True)
         return row
@@ -141,15 +146,14 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=5.0)
     parser.add_argument("--every", type=float, default=60.0, metavar="S",
                         help="sampling interval, s (default 60)")
-    parser.add_argument("--transport", choices=("pty", "socketcand"), default="pty")
+    parser.add_argument("--transport", choices=("socketcand", "pty"), default="socketcand")
     parser.add_argument("--rrd", type=Path, help="recording (default: a temporary file)")
     parser.add_argument("--rrd-max-mb", type=float, help="rotate the recording at MB")
     parser.add_argument("--watchdog-periods", type=int,
                         help="the drive's watchdog (default: the demo's)")
-    parser.add_argument("--host-rt-priority", type=int, default=0, metavar="PRIO",
-                        help="run the control thread under SCHED_FIFO at PRIO (1..99; needs the "
-                             "privilege), as a controller on a real-time target runs; set once the "
-                             "loop is built, so the telemetry and Rerun threads stay normal")
+    parser.add_argument("--host-rt-priority", type=int, default=None, metavar="PRIO",
+                        help="[timing] realtime_priority of the control thread (0: normal; "
+                             "default: the config's, 10)")
     parser.add_argument("--restart", action="store_true",
                         help="when a run ends early (a fault on a loaded machine), reset the "
                              "drive and start the next run, until --minutes are up (each run "
@@ -162,6 +166,9 @@ def main() -> int:
     # The reference covers the whole soak (the demo's moves go back and forth all along); the
     # run ends by a stop request after --minutes, like a Ctrl-C.
     cfg = demo_config().with_duration(args.minutes * 60.0 + 60.0)
+    if args.host_rt_priority is not None:
+        cfg = dataclasses.replace(cfg, timing=dataclasses.replace(
+            cfg.timing, realtime_priority=args.host_rt_priority))
     if args.watchdog_periods is not None:
         cfg = dataclasses.replace(
             cfg, drive=dataclasses.replace(cfg.drive, watchdog_periods=args.watchdog_periods))
@@ -171,7 +178,8 @@ def main() -> int:
         print(f"soak: {args.minutes:g} min real time, transport {args.transport}, T = "
               f"{cfg.control.period_s * 1e3:g} ms, watchdog {cfg.drive.watchdog_periods} periods, "
               f"rrd {rrd}, pid {os.getpid()}, load average {os.getloadavg()[0]:.2f}", flush=True)
-        print(f"{'t (s)':>8} {'periods':>9} {'RSS host':>8} {'RSS emu':>8} {'fd h':>5} "
+        print(f"{'t (s)':>8} {'periods':>9} {'RSS host':>8} {'RSS emu':>8} {'RSS rec':>8} "
+              f"{'fd h':>5} "
               f"{'fd e':>5} {'misses':>7} {'misses by cause':>40} {'rrd MB':>8} {'B/per':>7}",
               flush=True)
         stop = StopFlag()
@@ -179,11 +187,6 @@ def main() -> int:
 
         def observe(loop: ControlLoop) -> None:
             state.loop = loop
-            if args.host_rt_priority:
-                try:  # this thread only: pid 0 is the calling thread on Linux
-                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.host_rt_priority))
-                except OSError as err:
-                    print(f"soak: SCHED_FIFO refused ({err}); normal scheduling", flush=True)
 
         runs: list[Any] = []
         with emulator_process(cfg, transport=args.transport) as emu:
@@ -229,7 +232,8 @@ def main() -> int:
               f"{summary['reply_latency']['max_us']:.0f} µs; tracking RMS "
               f"{summary['rms_error_counts']:.1f} counts")
         print(f"  RSS host {first['rss_host_mb']} -> {last['rss_host_mb']} MB, emulator "
-              f"{first['rss_emulator_mb']} -> {last['rss_emulator_mb']} MB (from t = "
+              f"{first['rss_emulator_mb']} -> {last['rss_emulator_mb']} MB, recorder "
+              f"{first['rss_recorder_mb']} -> {last['rss_recorder_mb']} MB (from t = "
               f"{first['t_s']:.0f} s to the end); fds host {first['fds_host']} -> "
               f"{last['fds_host']}, emulator {first['fds_emulator']} -> {last['fds_emulator']}")
         files = [Path(f) for o in runs for f in o.telemetry_files]

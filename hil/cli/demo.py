@@ -33,9 +33,10 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--lockstep", action="store_true",
                    help="in-process lockstep emulator: deterministic, faster than real time")
-    p.add_argument("--transport", choices=("pty", "socketcand"), default="pty",
-                   help="real-time demo: slcan on a pseudo-terminal (default) or socketcand "
-                        "on 127.0.0.1")
+    p.add_argument("--transport", choices=("socketcand", "pty"), default="socketcand",
+                   help="real-time demo: socketcand on 127.0.0.1 (default) or slcan on a "
+                        "pseudo-terminal, as a USB-CAN adapter (its kernel delivery adds ms "
+                        "delays: docs/architecture.md#transports-and-latency)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="hil",
                    help="drive protocol: hil (drivers/PROTOCOL.md, default) or cia402 (an "
                         "emulated CiA 402 drive over CANopen, drivers/CIA402.md)")
