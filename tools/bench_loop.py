@@ -1,8 +1,8 @@
 """Benchmark: the real-time loop against the emulator in another process, telemetry on and off.
 
 Runs the demo configuration (DMB1045, n-delay MRACS, T = 2 ms) in real time over a
-cross-process transport (slcan on a pty by default) twice, once without and once with Rerun
-telemetry to an .rrd file, and prints per run:
+cross-process transport (socketcand on 127.0.0.1 by default, as ``hil demo``; or slcan on a
+pty) twice, once without and once with Rerun telemetry to an .rrd file, and prints per run:
 
 - reply latency (Feedback received -> Setpoint sent) median / p99 / p99.9 / max, µs;
 - misses per 10,000 periods (setpoints the drive did not get in time) and local overruns;
@@ -15,7 +15,7 @@ telemetry to an .rrd file, and prints per run:
 
 Usage::
 
-    .venv/bin/python tools/bench_loop.py [--duration 60] [--transport pty|socketcand] [--busy-poll]
+    .venv/bin/python tools/bench_loop.py [--duration 60] [--transport socketcand|pty] [--busy-poll]
                                          [--load K] [--watchdog-periods N] [--only-telemetry]
                                          [--host-rt-priority P] [--in-process-telemetry]
 
@@ -106,7 +106,8 @@ def _fmt(stats: dict[str, float]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds per run")
-    parser.add_argument("--transport", choices=("pty", "socketcand"), default="pty")
+    parser.add_argument("--transport", choices=("socketcand", "pty"), default="socketcand",
+                        help="socketcand on 127.0.0.1 (default, as hil demo) or slcan on a pty")
     parser.add_argument("--busy-poll", action="store_true",
                         help="also run with the host busy-polling ([timing] busy_wait)")
     parser.add_argument("--load", type=int, default=0, metavar="K",

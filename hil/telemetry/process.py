@@ -1,15 +1,15 @@
 """Telemetry recorded by a child process: the control process only stores rows in shared memory.
 
 Why a process and not the recorder's background thread. In one process, every Rerun call
-holds the GIL: ``send_columns`` of a 500-row column holds it for about 0.3 ms, and the
-flusher thread, niced so that it yields the CPU, can be preempted while it holds the GIL by
-Rerun's own native threads. The control thread then waits for the GIL after its Feedback has
-arrived. Measured with ``tools/bench_loop.py --host-rt-priority 10`` on this project's 2-core
-VM (30 s runs, T = 2 ms): 0 host-late misses without telemetry, 37 per 10,000 with the
-in-process recorder, the host's wake-up lateness p99.9 going from 0.3 ms to 11 ms. The control
-process of a :class:`ProcessTelemetry` makes no Rerun call at all; the child process runs the
-ordinary :class:`~hil.telemetry.recorder.Telemetry` (batches, rotation, write checks) on its
-own interpreter and GIL.
+holds the GIL the control thread needs to read its Feedback: ``send_columns`` of a 500-row
+column takes about 0.3 ms, and a probe thread sleeping 0.2 ms at a time overslept by up to
+0.8 ms while 30 such calls ran. Measured with ``tools/bench_loop.py --host-rt-priority 10`` on
+this project's 2-core VM (30 s runs over the pty, T = 2 ms): 0 host-late misses without
+telemetry, 37 per 10,000 with the in-process recorder (the host's wake-up lateness p99.9 from
+0.3 ms to 11 ms), 1.3 per 10,000 with this one. The control process of a
+:class:`ProcessTelemetry` makes no Rerun call at all; the child process runs the ordinary
+:class:`~hil.telemetry.recorder.Telemetry` (batches, rotation, write checks) on its own
+interpreter and GIL.
 
 The hand-over, per period, is a store of one row into a ring in shared memory (an anonymous
 ``memfd`` on Linux, an unlinked temporary file elsewhere), followed by a store of the row
@@ -290,23 +290,31 @@ class ProcessTelemetry:
                 raise TelemetryError(f"telemetry process is gone: {err}") from err
 
     def _reply(self, timeout_s: float) -> dict[str, Any]:
+        """The child's next answer (a line that is not one of ours, e.g. a library's print,
+        is skipped)."""
         fd = self._stdout.fileno()
         deadline = time.monotonic() + timeout_s
-        while b"\n" not in self._out_buf:
-            left = deadline - time.monotonic()
-            if left <= 0.0:
-                raise TelemetryError(f"telemetry process did not answer within {timeout_s:g} s")
-            ready, _, _ = select.select([fd], [], [], left)
-            if not ready:
+        while True:
+            while b"\n" not in self._out_buf:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    raise TelemetryError(
+                        f"telemetry process did not answer within {timeout_s:g} s")
+                ready, _, _ = select.select([fd], [], [], left)
+                if not ready:
+                    continue
+                chunk = os.read(fd, 65536)
+                if not chunk:
+                    code = self._proc.poll()
+                    raise TelemetryError(f"telemetry process exited (code {code})")
+                self._out_buf += chunk
+            line, self._out_buf = self._out_buf.split(b"\n", 1)
+            try:
+                reply = json.loads(line)
+            except ValueError:
                 continue
-            chunk = os.read(fd, 65536)
-            if not chunk:
-                code = self._proc.poll()
-                raise TelemetryError(f"telemetry process exited (code {code})")
-            self._out_buf += chunk
-        line, self._out_buf = self._out_buf.split(b"\n", 1)
-        reply: dict[str, Any] = json.loads(line)
-        return reply
+            if isinstance(reply, dict) and ("ok" in reply or "stats" in reply):
+                return reply
 
     def _kill(self) -> None:
         with contextlib.suppress(OSError):
