@@ -235,3 +235,25 @@ def test_decimated_auxiliary_signals_keep_the_worst_case_of_their_window() -> No
     assert by_p[10]["drive/clamped"] == 1.0 and by_p[10]["timing/miss"] == 0.0
     assert by_p[11]["timing/wake_latency_us"] == pytest.approx(100.0)
     assert sum("servo/position" in r for _, r in tel.rows) == 12  # servo: every period
+
+
+def test_hil_run_rotates_the_rrd_by_default_so_rerun_memory_is_bounded(tmp_path: Path) -> None:
+    """Rerun keeps memory for every chunk of the file it is writing until the file is finished
+    (about 13 B per period measured over an hour): only rotation bounds it. ``hil run`` and
+    ``hil demo`` rotate at 256 MB unless told otherwise; ``--rrd-max-mb 0`` is one file; a
+    negative size is a usage error naming the option."""
+    import argparse
+
+    from hil.cli.run import DEFAULT_RRD_MAX_MB, add_telemetry_options, telemetry_sink
+    from hil.errors import ConfigError
+
+    parser = argparse.ArgumentParser()
+    add_telemetry_options(parser)
+    cfg = load_config(DEMO_CONFIG)
+    rrd = str(tmp_path / "r.rrd")
+    sink = telemetry_sink(parser.parse_args(["--rrd", rrd]), cfg)
+    assert isinstance(sink, RrdSink) and sink.max_bytes == int(DEFAULT_RRD_MAX_MB * 1e6)
+    one = telemetry_sink(parser.parse_args(["--rrd", rrd, "--rrd-max-mb", "0"]), cfg)
+    assert isinstance(one, RrdSink) and one.max_bytes is None
+    with pytest.raises(ConfigError, match="--rrd-max-mb: must be >= 0"):
+        telemetry_sink(parser.parse_args(["--rrd", rrd, "--rrd-max-mb", "-1"]), cfg)

@@ -33,6 +33,10 @@ __all__ = [
     "telemetry_sink",
 ]
 
+#: Default ``--rrd-max-mb``: Rerun keeps about 13 B of memory per period for the file being
+#: written (its footer index), so an unrotated recording's memory grows with the run.
+DEFAULT_RRD_MAX_MB = 256.0
+
 
 def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
     """``--rrd FILE`` / ``--spawn`` / ``--serve-web`` (web viewer on 127.0.0.1 only)."""
@@ -42,9 +46,12 @@ def add_telemetry_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--serve-web", action="store_true",
                        help="serve a web viewer on 127.0.0.1 and print its URL")
     group.add_argument("--no-telemetry", action="store_true", help="record nothing")
-    group.add_argument("--rrd-max-mb", type=float, metavar="MB",
+    group.add_argument("--rrd-max-mb", type=float, metavar="MB", default=DEFAULT_RRD_MAX_MB,
                        help="rotate the .rrd at about MB megabytes (FILE, FILE.001.rrd, ...; "
-                            "each file readable on its own)")
+                            f"each file readable on its own; default {DEFAULT_RRD_MAX_MB:g}, "
+                            "about an hour at T = 2 ms; 0: one file). Rerun holds memory for "
+                            "every chunk of the open file until it is finished "
+                            "(docs/telemetry.md#rotation)")
     group.add_argument("--telemetry-every", type=int, default=1, metavar="K",
                        help="log the servo signals (reference, position, error, torques) every "
                             "K periods (default 1)")
@@ -64,8 +71,9 @@ def telemetry_sink(args: argparse.Namespace, cfg: RunConfig) -> Any:
     if rrd is None and cfg.telemetry.enabled and not (args.spawn or args.serve_web):
         rrd = cfg.telemetry.rrd
     max_mb = getattr(args, "rrd_max_mb", None)
-    if max_mb is not None and not max_mb > 0:
-        raise ConfigError(f"--rrd-max-mb: must be > 0, got {max_mb:g}")
+    if max_mb is not None and not max_mb >= 0:
+        raise ConfigError(f"--rrd-max-mb: must be >= 0 (0: one file), got {max_mb:g}")
+    max_mb = max_mb or None
     for name in ("telemetry_every", "telemetry_aux_every"):
         if getattr(args, name, 1) < 1:
             raise ConfigError(f"--{name.replace('_', '-')}: must be >= 1")
