@@ -36,7 +36,8 @@ def register(subparsers: Any) -> None:
         description=__doc__,
     )
     p.add_argument("trace", help="CAN trace written by `hil run --log-can`; if it rotated "
-                   "(--log-can-max-mb), its first part, e.g. run.blf (run.001.blf, run.002.blf... follow)")
+                   "(--log-can-max-mb), its first part, e.g. run.blf (run.001.blf, "
+                   "run.002.blf... follow)")
     p.add_argument("config", help="the run configuration (TOML)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="the run's --duration, if it had one (the reference depends on it)")
