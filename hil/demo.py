@@ -57,7 +57,8 @@ class EmulatorProcess:
         if self.monitor is not None:
             host, port, channel = self.monitor
         elif self.interface == "socketcand":  # the hub itself takes more clients
-            host, port, channel = self.options["host"], self.options["port"], self.channel
+            host, port, channel = (str(self.options["host"]), int(str(self.options["port"])),
+                                   self.channel)
         else:
             return None
         return (f"python -m can.viewer -i socketcand -c {channel} "
