@@ -120,6 +120,10 @@ class TracingBus(can.BusABC):
         Write to this instead of opening ``path`` (tests inject a stalled writer).
     drain_timeout_s : float
         How long :meth:`shutdown` waits for the writer to finish the queue.
+    wait_when_full : bool
+        When the queue is full, wait for the writer (at most ``drain_timeout_s`` per frame)
+        instead of dropping: for a bus without a deadline (a lockstep drive runs faster than
+        the writer and would otherwise lose frames). A real-time bus must not wait.
     """
 
     def __init__(
@@ -131,6 +135,7 @@ class TracingBus(can.BusABC):
         max_queued: int = DEFAULT_MAX_QUEUED,
         writer: can.Listener | None = None,
         drain_timeout_s: float = 10.0,
+        wait_when_full: bool = False,
         **kwargs: Any,
     ) -> None:
         if max_queued < 1:
@@ -150,6 +155,7 @@ class TracingBus(can.BusABC):
         self._writer: can.Listener = writer
         self._max_queued = int(max_queued)
         self._drain_timeout_s = drain_timeout_s
+        self._wait_when_full = wait_when_full
         # The bound: frames put (_queued, under the lock: several threads send or receive)
         # minus frames the writer thread has taken (_taken, written by that thread only).
         self._lock = threading.Lock()
@@ -193,6 +199,11 @@ class TracingBus(can.BusABC):
 
     # ------------------------------------------------------------------ the bus
     def _record(self, msg: can.Message) -> None:
+        if self._wait_when_full and self._queued - self._taken >= self._max_queued:
+            deadline = time.monotonic() + self._drain_timeout_s
+            while (self._queued - self._taken >= self._max_queued and self._thread.is_alive()
+                   and self.error is None and time.monotonic() < deadline):
+                time.sleep(0.001)  # lockstep only: no deadline to keep
         with self._lock:
             if self._queued - self._taken >= self._max_queued:
                 self._dropped_full += 1

@@ -92,6 +92,30 @@ def test_a_stalled_writer_bounds_the_queue_and_counts_the_dropped_frames(tmp_pat
                             "trace_frames_written": 11, "trace_frames_dropped": 14}
 
 
+def test_a_lockstep_trace_waits_for_its_writer_and_loses_nothing(tmp_path: Path) -> None:
+    """``wait_when_full`` (a bus without a deadline, such as a lockstep drive, which runs
+    faster than the writer): the sender waits at the bound instead of dropping, and every
+    frame is written once, in order."""
+    import threading
+
+    writer = _GatedWriter()
+    bus = TracingBus(can.Bus(interface="virtual", channel="trace-wait"), tmp_path / "t.log",
+                     max_queued=10, writer=writer, wait_when_full=True)
+    sender = threading.Thread(target=lambda: [bus.send(_frame(k)) for k in range(25)])
+    try:
+        sender.start()
+        assert writer.entered.wait(timeout=10.0)  # the writer holds frame 0 and is stalled
+        sender.join(timeout=0.2)
+        assert sender.is_alive() and bus.frames_dropped == 0  # waiting at the bound
+    finally:
+        writer.gate.set()
+        sender.join(timeout=30.0)
+        bus.shutdown()
+    assert not sender.is_alive()
+    assert [int.from_bytes(f.data, "big") for f in writer.frames] == list(range(25))
+    assert bus.frames_dropped == 0 and bus.frames_written == 25
+
+
 def test_a_write_error_stops_the_trace_not_the_run_and_is_reported(tmp_path: Path) -> None:
     writer = _GatedWriter(fail_at=4)
     writer.gate.set()

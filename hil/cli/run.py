@@ -198,7 +198,9 @@ def _main(args: argparse.Namespace) -> int:
     tracer: TracingBus | None = None
     try:
         if args.log_can:
-            bus = tracer = TracingBus(bus, args.log_can, max_bytes=trace_max)
+            # A lockstep drive has no deadline: the trace waits for its writer, loses nothing.
+            bus = tracer = TracingBus(bus, args.log_can, max_bytes=trace_max,
+                                      wait_when_full=bool(getattr(bus, "simulated", False)))
         with StopFlag() as stop:
             outcome = execute(cfg, bus, telemetry_sink=sink, duration_s=args.duration,
                               until_stopped=args.duration is None, stop=stop,
