@@ -133,6 +133,8 @@ _ENVIRONMENT_FAILURES = (
     "could not open telemetry sink",
     "could not start the rerun viewer",
     "cannot spawn a native Rerun viewer",
+    "cannot allocate the telemetry ring",  # hil.telemetry.process: no memory for the ring
+    "telemetry process failed to start",  # ... or the child's own report (sink open error)
 )
 
 
