@@ -61,7 +61,7 @@ class EmulatorProcess:
                                    self.channel)
         else:
             return None
-        return (f"python -m can.viewer -i socketcand -c {channel} "
+        return (f"{sys.executable} -m can.viewer -i socketcand -c {channel} "
                 f"--bus-kwargs host={host} port={port} tcp_tune=True")
 
     def open_bus(self) -> can.BusABC:

@@ -28,6 +28,7 @@ from drivers.errors import ParameterError
 
 __all__ = [
     "StopFlag",
+    "current_realtime_priority",
     "gc_frozen",
     "percentiles_us",
     "pin_to_cpu",
@@ -49,6 +50,16 @@ def pin_to_cpu(cpu: int) -> None:
     if cpu not in allowed:
         raise ParameterError(f"cpu {cpu} is not available (allowed: {sorted(allowed)})")
     os.sched_setaffinity(0, {cpu})
+
+
+def current_realtime_priority() -> int:
+    """The calling thread's real-time priority (FIFO or RR), 0 under normal scheduling."""
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            return int(os.sched_getparam(0).sched_priority)
+    except (OSError, AttributeError):  # pragma: no cover - platform without the calls
+        pass
+    return 0
 
 
 def realtime_priority_active() -> bool:
@@ -73,9 +84,15 @@ def realtime_thread(priority: int) -> Iterator[bool]:
         return
     try:
         old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        # Already real-time at least this high (``chrt -f 50``): never lower it.
+        keep = old[0] in (os.SCHED_FIFO, os.SCHED_RR) and old[1] >= priority
+        if not keep:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError):
         yield False
+        return
+    if keep:
+        yield True
         return
     try:
         yield True

@@ -25,6 +25,7 @@ import contextlib
 import dataclasses
 import itertools
 import os
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -44,7 +45,14 @@ from hil.factory import build_law, build_plant, build_reference_stream, effectiv
 from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
 from hil.loop_telemetry import DEFAULT_AUX_EVERY
 from hil.protocols import cia402_lockstep, open_client, prepare_cia402, protocol_of
-from hil.rt import StopFlag, gc_frozen, pin_to_cpu, realtime_priority_active, realtime_thread
+from hil.rt import (
+    StopFlag,
+    current_realtime_priority,
+    gc_frozen,
+    pin_to_cpu,
+    realtime_priority_active,
+    realtime_thread,
+)
 
 __all__ = [
     "RunOutcome",
@@ -75,8 +83,9 @@ class RunOutcome:
     telemetry_rows_dropped: int = 0
     #: Files written (several with ``--rrd-max-mb`` rotation).
     telemetry_files: tuple[str, ...] = ()
-    #: The SCHED_FIFO priority the control thread ran at (0: normal scheduling, because the
-    #: run was in lockstep, ``timing.realtime_priority = 0``, or the system refused it).
+    #: The real-time priority the control thread really ran at (0: normal scheduling, because
+    #: the run was in lockstep, ``timing.realtime_priority = 0`` or the system refused it; a
+    #: thread already real-time, e.g. under ``chrt -f``, keeps and reports its own).
     realtime_priority: int = 0
     #: Whether the telemetry was recorded by a child process (hil/telemetry/process.py).
     telemetry_process: bool = False
@@ -200,7 +209,9 @@ def execute(
         overrun_policy=OverrunPolicy(cfg.timing.overrun_policy),
         overrun_limit=cfg.timing.overrun_k,
         simulated_time=isinstance(bus, LockstepHostBus) or getattr(bus, "simulated", False),
-        busy_poll_s=300e-6 if cfg.timing.busy_wait and not realtime_priority_active() else 0.0,
+        # Spinning only under normal scheduling (the run's own priority included).
+        busy_poll_s=(300e-6 if cfg.timing.busy_wait and not cfg.timing.realtime_priority
+                     and not realtime_priority_active() else 0.0),
         history_periods=history_periods,
         telemetry_every=telemetry_every,
         telemetry_aux_every=telemetry_aux_every,
@@ -209,9 +220,14 @@ def execute(
     if telemetry_sink is not None:
         telemetry = _open_telemetry(cfg, telemetry_sink, recording_name,
                                     realtime=not options.simulated_time)
-    client = open_client(cfg, bus)  # hil.protocols: DriveClient or Cia402Client
+    try:
+        client = open_client(cfg, bus)  # hil.protocols: DriveClient or Cia402Client
+    except BaseException:
+        if telemetry is not None:  # its child process must not outlive a run that never ran
+            telemetry.close()
+        raise
     result: RunResult | None = None
-    granted = False
+    running_at = 0
     rows = 0
     stats: Any = None
     try:
@@ -222,6 +238,11 @@ def execute(
         # The control thread alone goes real-time (threads started before stay normal).
         priority = 0 if options.simulated_time else cfg.timing.realtime_priority
         with gc_frozen(cfg.timing.gc_freeze), realtime_thread(priority) as granted:
+            running_at = current_realtime_priority()  # what the run really gets
+            if priority and not granted:
+                print(f"hil: SCHED_FIFO {priority} for the control thread was refused (it needs "
+                      "root, CAP_SYS_NICE or `ulimit -r`); running under normal scheduling",
+                      file=sys.stderr, flush=True)
             prepare_drive(client, cfg, reset_fault=reset_fault)
             result = loop.run()
     finally:
@@ -243,7 +264,7 @@ def execute(
         telemetry_error=(stats.write_error or None) if stats is not None else None,
         telemetry_rows_dropped=stats.rows_dropped if stats is not None else 0,
         telemetry_files=stats.files if stats is not None else (),
-        realtime_priority=cfg.timing.realtime_priority if granted else 0,
+        realtime_priority=running_at,
         telemetry_process=type(telemetry).__name__ == "ProcessTelemetry",
     )
 

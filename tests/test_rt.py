@@ -92,3 +92,17 @@ def test_realtime_thread_restores_the_policy_and_zero_changes_nothing() -> None:
         # granted only where the system permits SCHED_FIFO; then this thread really runs under it
         assert realtime_priority_active() is granted or before[0] != os.SCHED_OTHER
     assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+
+
+def test_realtime_thread_never_lowers_a_priority_the_thread_already_has() -> None:
+    """``chrt -f 50 hil run``: the run asks for 10 and must keep 50 (and report 50)."""
+    from hil.rt import current_realtime_priority, realtime_thread
+
+    with realtime_thread(20) as outer:
+        if not outer:
+            pytest.skip("SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)")
+        assert current_realtime_priority() == 20
+        with realtime_thread(10) as inner:
+            assert inner and current_realtime_priority() == 20
+        assert current_realtime_priority() == 20
+    assert current_realtime_priority() == 0

@@ -225,3 +225,109 @@ def test_the_runner_records_real_time_files_in_a_child_and_everything_else_in_pr
             assert type(tel) is kind
         finally:
             tel.close()
+
+
+def test_the_child_leaves_the_controllers_priority_and_cpu(tmp_path: Path) -> None:
+    """A controller started under ``chrt -f`` or pinned with ``[timing] cpu``: the child (and
+    Rerun's threads, which it starts later) must not compete with the control thread at its
+    priority on its CPU. The child moves itself to normal scheduling on every CPU."""
+    from hil.rt import realtime_thread
+
+    before = os.sched_getaffinity(0)
+    if len(before) < 2:
+        pytest.skip("needs two CPUs to show the affinity")
+    with realtime_thread(10) as granted:
+        if not granted:
+            pytest.skip("SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)")
+        os.sched_setaffinity(0, {min(before)})
+        try:
+            tel = ProcessTelemetry(RrdSink(tmp_path / "r.rrd"), recording_name="t", n=2,
+                                   period_s=T)
+        finally:
+            os.sched_setaffinity(0, before)
+    try:
+        assert os.sched_getscheduler(tel.pid) == os.SCHED_OTHER
+        assert os.sched_getaffinity(tel.pid) == before
+        assert os.getpgid(tel.pid) != os.getpgid(0)  # a terminal's Ctrl-C is the parent's
+    finally:
+        tel.close()
+
+
+def test_closing_a_child_that_does_not_answer_is_bounded_and_a_fault(tmp_path: Path) -> None:
+    tel = ProcessTelemetry(RrdSink(tmp_path / "r.rrd"), recording_name="t", n=2, period_s=T)
+    tel.fix_columns(COLS)
+    _record(tel, _rows(10))
+    os.kill(tel.pid, signal.SIGSTOP)
+    import time
+
+    t0 = time.monotonic()
+    stats = tel.close(timeout_s=1.0)
+    assert time.monotonic() - t0 < 10.0  # one deadline for the answer and the exit
+    assert stats.write_error and "did not answer" in stats.write_error
+    assert _wait_exit(tel.pid, 10.0)  # killed, not left stopped
+
+
+def test_files_the_child_started_are_listed_even_when_it_dies(tmp_path: Path) -> None:
+    import time
+
+    rrd = tmp_path / "rot.rrd"
+    tel = ProcessTelemetry(RrdSink(rrd, max_bytes=40_000), recording_name="t", n=2,
+                           period_s=T, batch_size=200, ring_seconds=60.0)
+    tel.fix_columns(COLS)
+    _record(tel, _rows(6000))
+    deadline = time.monotonic() + 60.0
+    while len(tel.stats().files) < 3 and time.monotonic() < deadline:  # bounded
+        time.sleep(0.02)
+    os.kill(tel.pid, signal.SIGKILL)
+    stats = tel.close()
+    assert stats.write_error
+    assert len(stats.files) >= 3 and stats.files[0] == str(rrd)
+    assert stats.files[1] == str(tmp_path / "rot.001.rrd")
+    assert all(Path(f).exists() for f in stats.files)
+    assert RrdFrames(Path(stats.files[0])).complete()  # finished before the next began
+
+
+def test_a_long_non_ascii_event_is_cut_not_replaced(tmp_path: Path) -> None:
+    tel = ProcessTelemetry(RrdSink(tmp_path / "e.rrd"), recording_name="t", n=2, period_s=T)
+    tel.fix_columns(COLS)
+    _record(tel, _rows(5))
+    tel.log_event(3, 3 * T, "é" * 900 + "\n∆", "WARN")
+    stats = tel.close()
+    assert stats.events_written == 1 and stats.send_errors == 0
+    (text,) = [e[3] for e in read_rrd(tmp_path / "e.rrd").events]
+    assert text.startswith("éééé") and set(text) <= {"é", "\n", "∆"}
+
+
+def test_a_client_that_cannot_open_leaves_no_recorder_behind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The recorder starts before the drive client; if the client cannot be made (a bad EDS,
+    say) the recorder's child is closed with it."""
+    import can
+
+    import hil.runner as runner
+    from hil.config import load_config
+    from hil.demo import DEMO_CONFIG
+
+    made: list[object] = []
+    real = runner._open_telemetry
+
+    def spy(*args: object, **kw: object) -> object:
+        made.append(real(*args, **kw))  # type: ignore[arg-type]
+        return made[-1]
+
+    def refuse(*_a: object) -> object:
+        raise runner.ConfigError("drive.eds: not an EDS file")
+
+    monkeypatch.setattr(runner, "_open_telemetry", spy)
+    monkeypatch.setattr(runner, "open_client", refuse)
+    cfg = load_config(DEMO_CONFIG).with_duration(0.1)
+    bus = can.Bus(interface="virtual", channel="no-client")  # real time: a child recorder
+    try:
+        with pytest.raises(runner.ConfigError, match=r"drive\.eds"):
+            runner.execute(cfg, bus, telemetry_sink=RrdSink(tmp_path / "x.rrd"))
+    finally:
+        bus.shutdown()
+    (tel,) = made
+    assert isinstance(tel, ProcessTelemetry) and tel.closed
+    assert _wait_exit(tel.pid, 10.0)

@@ -154,7 +154,10 @@ class HubBus(can.BusABC):
         **kwargs: Any,
     ) -> None:
         self._hub = hub
-        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: on CPython 3.11/3.12 a SimpleQueue.get(timeout) that a
+        # signal interrupts can compute a negative wait and block for ever (seen as an
+        # emulator that outlived its SIGTERM); Queue's Condition-based wait does not.
+        self._queue: queue.Queue[can.Message | None] = queue.Queue()
         self._queue_frames = queue_frames
         self._accept: tuple[int, int] | None = None  # (can_id, can_mask), standard ids
         self.listen = listen

@@ -145,7 +145,9 @@ def register(subparsers: Any) -> None:
     rt.add_argument("--no-gc-freeze", action="store_true",
                     help="leave the garbage collector running during the run")
     rt.add_argument("--busy-wait", action="store_true",
-                    help="poll for Feedback instead of blocking (refused under SCHED_FIFO/RR)")
+                    help="poll for Feedback instead of blocking; runs the control thread under "
+                         "normal scheduling (realtime_priority 0: spinning under FIFO starves "
+                         "the kernel)")
     rt.add_argument("--overrun-policy", choices=[p.value for p in OverrunPolicy],
                     help="what a late period does")
     add_telemetry_options(p)
@@ -174,8 +176,8 @@ def _main(args: argparse.Namespace) -> int:
         timing = dataclasses.replace(timing, cpu=args.cpu)
     if args.no_gc_freeze:
         timing = dataclasses.replace(timing, gc_freeze=False)
-    if args.busy_wait:
-        timing = dataclasses.replace(timing, busy_wait=True)
+    if args.busy_wait:  # spinning needs normal scheduling (TimingConfig.check)
+        timing = dataclasses.replace(timing, busy_wait=True, realtime_priority=0)
     if args.overrun_policy:
         timing = dataclasses.replace(timing, overrun_policy=args.overrun_policy)
     cfg = dataclasses.replace(cfg, timing=timing)

@@ -63,10 +63,10 @@ POLL_S = 0.01
 #: Control time the ring holds before rows are dropped, s.
 RING_SECONDS = 10.0
 #: Bound on the child's start (importing numpy and Rerun, opening the file), s.
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 30.0
 
 # Header words (int64) before the rows.
-_H_WIDTH, _H_WRITTEN, _H_READ, _H_CHILD_ROWS, _H_CHILD_FAILED = range(5)
+_H_WIDTH, _H_WRITTEN, _H_READ, _H_CHILD_ROWS, _H_CHILD_FAILED, _H_FILES = range(6)
 _HEADER_WORDS = 8
 #: Events are truncated to fit one atomic pipe write.
 _EVENT_MAX_BYTES = 3800
@@ -169,7 +169,7 @@ class ProcessTelemetry:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "hil.telemetry.process"],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,),
-                start_new_session=False)
+                process_group=0)  # a terminal's Ctrl-C is the parent's (it closes the child)
         finally:
             os.close(fd)  # the mapping and the child keep the memory
         assert self._proc.stdin is not None and self._proc.stdout is not None
@@ -181,7 +181,7 @@ class ProcessTelemetry:
         try:
             self._send_blocking(spec, START_TIMEOUT_S)
             reply = self._reply(START_TIMEOUT_S)
-        except TelemetryError:
+        except BaseException:  # a timeout, a dead child, or Ctrl-C while it starts
             self._kill()
             raise
         if not reply.get("ok"):
@@ -257,11 +257,13 @@ class ProcessTelemetry:
         if self._closed:
             return
         self._events_recorded += 1
-        data = (json.dumps({"event": [int(period), float(time_s), str(text)[:1000],
-                                      str(level)]}) + "\n").encode()
-        if len(data) > _EVENT_MAX_BYTES:
-            data = (json.dumps({"event": [int(period), float(time_s), "(event too long)",
-                                          str(level)]}) + "\n").encode()
+        body = str(text)[:1000]
+        while True:  # one atomic pipe write: cut the text, never the line
+            data = (json.dumps({"event": [int(period), float(time_s), body, str(level)]},
+                               ensure_ascii=False) + "\n").encode()
+            if len(data) <= _EVENT_MAX_BYTES:
+                break
+            body = body[: len(body) * 3 // 4]
         try:
             if os.write(self._stdin.fileno(), data) != len(data):  # pragma: no cover
                 self._events_dropped += 1
@@ -361,7 +363,12 @@ class ProcessTelemetry:
             unknown_keys=self._unknown_keys, rows_after_close=self._rows_after_close,
             send_errors=0, last_error="", rows_dropped=self._ring_dropped,
             write_error="writing failed (see the telemetry process's message)" if failed else "",
-            files=tuple(str(f) for f in getattr(self.sink, "files", ())))
+            files=self._files_so_far())
+
+    def _files_so_far(self) -> tuple[str, ...]:
+        """The files the child has started, named as the sink names them (known even when
+        the child died before it could say)."""
+        return tuple(str(self.sink.part(k)) for k in range(int(self._header[_H_FILES])))
 
     def raise_if_failed(self) -> None:
         """Raise :class:`TelemetryError` if the recording failed."""
@@ -382,22 +389,23 @@ class ProcessTelemetry:
         self._closed = True
         child: dict[str, Any] = {}
         problem = ""
+        deadline = time.monotonic() + timeout_s
         try:
             os.set_blocking(self._stdin.fileno(), True)
             self._send_blocking({"close": True}, timeout_s)
-            child = self._reply(timeout_s).get("stats", {})
-        except (TelemetryError, OSError, ValueError) as err:
+            child = self._reply(max(0.0, deadline - time.monotonic())).get("stats", {})
+            self._proc.wait(max(0.1, deadline - time.monotonic()))
+        except (TelemetryError, OSError, ValueError, subprocess.TimeoutExpired) as err:
             problem = f"telemetry process: {err}"
-        try:
-            self._proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            problem = problem or f"telemetry process did not exit within {timeout_s:g} s"
+        except BaseException:  # Ctrl-C while the child finishes: do not wait any longer
+            self._kill()
+            raise
         self._kill()
         if self._proc.returncode not in (0, None) and not problem and not child:
             problem = f"telemetry process exited with code {self._proc.returncode}"
         published = self._written
         written = int(child.get("rows_written", self._header[_H_CHILD_ROWS]))
-        files = tuple(child.get("files", ()))
+        files = tuple(child.get("files", ())) or self._files_so_far()
         if files and hasattr(self.sink, "files"):
             self.sink.files = [Path(f) for f in files]
         write_error = str(child.get("write_error", "")) or problem
@@ -482,6 +490,7 @@ class _Child:
             r = end
         st = self.tel.stats()
         header[_H_CHILD_ROWS] = st.rows_written
+        header[_H_FILES] = len(st.files)
         if st.write_error:
             header[_H_CHILD_FAILED] = 1
 
@@ -489,15 +498,32 @@ class _Child:
         return os.getppid() == self.parent_pid
 
 
+def _leave_the_control_cpu() -> None:
+    """Normal scheduling on every CPU, before Rerun starts its threads (they inherit it).
+
+    A child inherits its parent's policy and affinity: started from a controller under
+    ``chrt -f`` or pinned with ``[timing] cpu``, the recorder and Rerun's threads would compete
+    with the control thread at its own priority on its own CPU (a FIFO-10 thread on that CPU
+    woke up to 21 ms late while a recorder at FIFO 10 wrote a backlog, 0.3 ms otherwise).
+    """
+    with contextlib.suppress(OSError, AttributeError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    with contextlib.suppress(OSError):
+        os.nice(10)
+
+
 def _child_main() -> int:
+    _leave_the_control_cpu()
     # The terminal's Ctrl-C and a group SIGTERM are the parent's to handle: it closes this
-    # recorder after torque-off, so the file gets every period it ran.
+    # recorder after torque-off, so the file gets every period it ran. (The child also has
+    # its own process group, so a terminal's Ctrl-C does not reach it before this line.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # A file-size limit is a write error (EFBIG, reported and the file cut back), not death.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    with contextlib.suppress(OSError):
-        os.nice(10)
     out = sys.stdout.buffer
     fd_in = sys.stdin.fileno()
 

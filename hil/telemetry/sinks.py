@@ -178,9 +178,14 @@ class RrdSink:
     def should_rotate(self) -> bool:
         return self.max_bytes is not None and self._good_bytes >= self.max_bytes
 
+    def part(self, k: int) -> Path:
+        """The path of file ``k`` of the recording (0: ``path``; then ``stem.001.rrd``...)."""
+        return self.path if k == 0 else self.path.with_name(
+            f"{self.path.stem}.{k:03d}{self.path.suffix}")
+
     def rotate(self) -> list[RerunSink]:
         """The Rerun sink of the next file (setting it finalises the current one)."""
-        nxt = self.path.with_name(f"{self.path.stem}.{len(self.files):03d}{self.path.suffix}")
+        nxt = self.part(len(self.files))
         self.files.append(nxt)
         self._good_bytes = 0
         self._frames = RrdFrames(nxt)
