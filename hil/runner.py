@@ -235,16 +235,18 @@ def execute(
         if observe is not None:
             observe(loop)
         # Collect and freeze before enabling: a collection inside the run would be a stall.
-        # The control thread alone goes real-time (threads started before stay normal).
+        # The control thread alone goes real-time, for the loop only: threads the bring-up
+        # starts (canopen's heartbeat producer for CiA 402) stay at normal priority.
         priority = 0 if options.simulated_time else cfg.timing.realtime_priority
-        with gc_frozen(cfg.timing.gc_freeze), realtime_thread(priority) as granted:
-            running_at = current_realtime_priority()  # what the run really gets
-            if priority and not granted:
-                print(f"hil: SCHED_FIFO {priority} for the control thread was refused (it needs "
-                      "root, CAP_SYS_NICE or `ulimit -r`); running under normal scheduling",
-                      file=sys.stderr, flush=True)
+        with gc_frozen(cfg.timing.gc_freeze):
             prepare_drive(client, cfg, reset_fault=reset_fault)
-            result = loop.run()
+            with realtime_thread(priority) as granted:
+                running_at = current_realtime_priority()  # what the run really gets
+                if priority and not granted:
+                    print(f"hil: SCHED_FIFO {priority} for the control thread was refused (it "
+                          "needs root, CAP_SYS_NICE or `ulimit -r`); running under normal "
+                          "scheduling", file=sys.stderr, flush=True)
+                result = loop.run()
     finally:
         if result is None:  # the loop did not run (it sends torque-off itself when it does)
             client.torque_off()
