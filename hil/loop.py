@@ -322,6 +322,11 @@ class ControlLoop:
     def client(self) -> DriveLink:
         return self._client
 
+    @property
+    def telemetry(self) -> _Telemetry | None:
+        """The run's recorder (monitors read its child's pid, for instance), or None."""
+        return self._telemetry
+
     def _fix_telemetry_columns(self, tel: _Telemetry) -> None:
         """Give the recorder its columns now, so its buffers exist before the drive is enabled."""
         fix = getattr(tel, "fix_columns", None)

@@ -267,8 +267,14 @@ def execute(
         telemetry_rows_dropped=stats.rows_dropped if stats is not None else 0,
         telemetry_files=stats.files if stats is not None else (),
         realtime_priority=running_at,
-        telemetry_process=type(telemetry).__name__ == "ProcessTelemetry",
+        telemetry_process=_is_process_telemetry(telemetry),
     )
+
+
+def _is_process_telemetry(telemetry: Any) -> bool:
+    from hil.telemetry.process import ProcessTelemetry  # no rerun import
+
+    return isinstance(telemetry, ProcessTelemetry)
 
 
 def _open_telemetry(cfg: RunConfig, sink: Any, name: str, *, realtime: bool) -> Any:

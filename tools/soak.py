@@ -101,7 +101,8 @@ class Sampler(threading.Thread):
     def sample(self) -> dict[str, Any]:
         periods, misses, cause, rrd = self.state.totals()
         # The recorder's child process (hil/telemetry/process.py), where Rerun runs.
-        rec = getattr(getattr(self.state.loop, "_telemetry", None), "pid", None)
+        loop = self.state.loop
+        rec = getattr(loop.telemetry if loop is not None else None, "pid", None)
         row = {
             "t_s": round(time.monotonic() - self.t0, 1),
             "periods": periods,

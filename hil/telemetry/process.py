@@ -350,25 +350,43 @@ class ProcessTelemetry:
         """A snapshot of the counters (final after :meth:`close`)."""
         if self._final is not None:
             return self._final
+        failed = bool(self._header[_H_CHILD_FAILED]) or self._proc.poll() is not None
+        rows = int(self._header[_H_CHILD_ROWS])
+        return self._stats({"rows_written": rows, "rows_recorded": self._written},
+                           "writing failed (see the telemetry process's message)" if failed
+                           else "")
+
+    def _stats(self, child: Mapping[str, Any], write_error: str) -> Any:
+        """The counters: this process's, and the child's (its final ones, or what the ring's
+        header says). Rows published but never taken by the child count as dropped."""
         from hil.telemetry.buffers import TelemetryStats
 
-        failed = bool(self._header[_H_CHILD_FAILED]) or self._proc.poll() is not None
+        ncols = len(self._columns)
+        written = int(child["rows_written"])
         return TelemetryStats(
-            columns=len(self._columns), rows_recorded=self._rows_recorded,
-            rows_written=int(self._header[_H_CHILD_ROWS]),
-            samples_recorded=self._rows_recorded * len(self._columns),
-            samples_written=int(self._header[_H_CHILD_ROWS]) * len(self._columns),
-            batches_sent=0, buffers_allocated=0, max_pending_batches=0,
-            events_recorded=self._events_recorded, events_written=0,
+            columns=ncols, rows_recorded=self._rows_recorded, rows_written=written,
+            samples_recorded=self._rows_recorded * ncols,
+            samples_written=int(child.get("samples_written", written * ncols)),
+            batches_sent=int(child.get("batches_sent", 0)),
+            buffers_allocated=int(child.get("buffers_allocated", 0)),
+            max_pending_batches=int(child.get("max_pending_batches", 0)),
+            events_recorded=self._events_recorded,
+            events_written=int(child.get("events_written", 0)),
             unknown_keys=self._unknown_keys, rows_after_close=self._rows_after_close,
-            send_errors=0, last_error="", rows_dropped=self._ring_dropped,
-            write_error="writing failed (see the telemetry process's message)" if failed else "",
-            files=self._files_so_far())
+            send_errors=int(child.get("send_errors", 0)) + self._events_dropped,
+            last_error=str(child.get("last_error", ""))
+            or (f"{self._events_dropped} events dropped (pipe full)" if self._events_dropped
+                else ""),
+            rows_dropped=self._ring_dropped + int(child.get("rows_dropped", 0))
+            + max(0, self._written - int(child["rows_recorded"])),
+            write_error=write_error,
+            files=tuple(child.get("files", ())) or self._files_so_far())
 
     def _files_so_far(self) -> tuple[str, ...]:
         """The files the child has started, named as the sink names them (known even when
         the child died before it could say)."""
-        return tuple(str(self.sink.part(k)) for k in range(int(self._header[_H_FILES])))
+        # The first file is open before the constructor returns.
+        return tuple(str(self.sink.part(k)) for k in range(max(1, int(self._header[_H_FILES]))))
 
     def raise_if_failed(self) -> None:
         """Raise :class:`TelemetryError` if the recording failed."""
@@ -384,8 +402,6 @@ class ProcessTelemetry:
         if self._closed or self._closing:
             return self.stats()
         self._closing = True
-        from hil.telemetry.buffers import TelemetryStats
-
         self._closed = True
         child: dict[str, Any] = {}
         problem = ""
@@ -403,30 +419,11 @@ class ProcessTelemetry:
         self._kill()
         if self._proc.returncode not in (0, None) and not problem and not child:
             problem = f"telemetry process exited with code {self._proc.returncode}"
-        published = self._written
-        written = int(child.get("rows_written", self._header[_H_CHILD_ROWS]))
-        files = tuple(child.get("files", ())) or self._files_so_far()
-        if files and hasattr(self.sink, "files"):
-            self.sink.files = [Path(f) for f in files]
-        write_error = str(child.get("write_error", "")) or problem
-        self._final = TelemetryStats(
-            columns=len(self._columns), rows_recorded=self._rows_recorded,
-            rows_written=written, samples_recorded=self._rows_recorded * len(self._columns),
-            samples_written=int(child.get("samples_written", 0)),
-            batches_sent=int(child.get("batches_sent", 0)),
-            buffers_allocated=int(child.get("buffers_allocated", 0)),
-            max_pending_batches=int(child.get("max_pending_batches", 0)),
-            events_recorded=self._events_recorded,
-            events_written=int(child.get("events_written", 0)),
-            unknown_keys=self._unknown_keys, rows_after_close=self._rows_after_close,
-            send_errors=int(child.get("send_errors", 0)) + self._events_dropped,
-            last_error=str(child.get("last_error", ""))
-            or (f"{self._events_dropped} events dropped (pipe full)" if self._events_dropped
-                else ""),
-            rows_dropped=self._ring_dropped + int(child.get("rows_dropped", 0))
-            + max(0, published - int(child.get("rows_recorded", written))),
-            write_error=write_error,
-            files=files or tuple(str(f) for f in getattr(self.sink, "files", ())))
+        if not child:  # the child died or hung: what it wrote is what the header says
+            rows = int(self._header[_H_CHILD_ROWS])
+            child = {"rows_written": rows, "rows_recorded": rows}
+        self._final = self._stats(child, str(child.get("write_error", "")) or problem)
+        self.sink.files = [Path(f) for f in self._final.files]  # its description names them
         with contextlib.suppress(Exception):
             self._header.release()
             self._data.release()
