@@ -1,7 +1,8 @@
 """What the real-time loop needs from a drive client, whatever protocol is under it.
 
 :class:`drivers.client.DriveClient` (our protocol) and :class:`drivers.cia402.Cia402Client`
-(CiA 402 over CANopen) both satisfy :class:`DriveLink`; :class:`hil.loop.ControlLoop` and its
+(CiA 402 over CANopen) both satisfy :class:`DriveLink`; :class:`hil.realtime.loop.ControlLoop` and
+its
 telemetry are typed against it, so mypy checks each client against what the loop calls.
 """
 
@@ -48,7 +49,8 @@ class DriveLink(Protocol):
     def periods_elapsed(self) -> int:
         """Drive periods from the previously accepted Feedback to the last one: 1 normally,
         k + 1 after k lost (or rejected) Feedbacks. The loop steps the law through the
-        missing periods without a measurement (:meth:`hil.controller.Controller.step_missing`)
+        missing periods without a measurement
+        (:meth:`hil.realtime.controller.Controller.step_missing`)
         so the reference and the delay bookkeeping stay on the drive's period grid."""
         ...
 

@@ -1,6 +1,7 @@
-"""Batched simulation (hil.batch) equals the scalar ``hil sim`` run of every case.
+"""Batched simulation (hil.batch.simulate) equals the scalar ``hil sim`` run of every case.
 
-Each case below is run once through :func:`hil.batch.simulate_batch` (all together, so cases
+Each case below is run once through :func:`hil.batch.simulate.simulate_batch` (all together, so
+cases
 of one structure share a kernel and stop on their own) and once through the scalar simulator;
 every field of the ``hil sim --json`` summary must agree to 1e-12 relative (the kernel repeats
 the scalar floating-point operations, so in practice they are identical). The cases cover
@@ -21,12 +22,12 @@ from typing import Any
 
 import pytest
 
-from hil import batch_jit
-from hil.batch import flat_config, scalar_summary, simulate_batch
-from hil.batch_support import unknown_fields
-from hil.config import RunConfig, parse_config
-from hil.factory import build_law
-from hil.sim import simulate
+from hil.batch import jit as batch_jit
+from hil.batch.simulate import flat_config, scalar_summary, simulate_batch
+from hil.batch.support import unknown_fields
+from hil.build.law import build_law
+from hil.config.run import RunConfig, parse_config
+from hil.offline.sim import simulate
 from hil.sweep.spec import set_dotted
 
 EX = Path(__file__).resolve().parent.parent / "examples"

@@ -1,4 +1,4 @@
-"""Tests for hil.busload: frame lengths, frames per period and the bus-load refusal.
+"""Tests for hil.realtime.busload: frame lengths, frames per period and the bus-load refusal.
 
 Golden figures, worked out by hand (classic frame of d bytes: 47 + 8d bits plus at most
 ⌊(34 + 8d − 1)/4⌋ stuff bits; CAN FD, 11-bit id, no BRS: 22 + 8d + 4 + CRC + fixed stuff bits
@@ -44,7 +44,8 @@ import pytest
 
 from drivers.cia402.objects import DEFAULT_EDS, Index
 from drivers.protocol import FrameLengths
-from hil.busload import (
+from hil.errors import ParameterError
+from hil.realtime.busload import (
     LOAD_LIMIT,
     BusLoadError,
     bus_load,
@@ -54,7 +55,6 @@ from hil.busload import (
     frame_rates,
     max_axes,
 )
-from hil.errors import ParameterError
 
 ROOT = Path(__file__).resolve().parent.parent
 T = 0.002

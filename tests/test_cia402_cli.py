@@ -13,7 +13,7 @@ import can
 import pytest
 
 from hil.cli import main
-from hil.demo import DEMO_CONFIG
+from hil.realtime.demo import DEMO_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from drivers.cia402.objects import PowerState
-from hil.config import RunConfig, load_config, parse_config
-from hil.demo import DEMO_CONFIG
+from hil.config.run import RunConfig, load_config, parse_config
 from hil.errors import ConfigError
-from hil.loop import StopReason
-from hil.runner import execute, lockstep_drive
-from hil.sim import simulate
+from hil.offline.sim import simulate
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import execute, lockstep_drive
 
 
 @pytest.fixture(scope="module")

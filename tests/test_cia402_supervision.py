@@ -28,10 +28,10 @@ from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_lockstep import Cia402Lockstep
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.motor import DMB1045, MotorPlant
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG
-from hil.loop import ControlLoop, StopReason
-from hil.runner import execute, lockstep_drive
+from hil.config.run import RunConfig, load_config
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.loop import ControlLoop, StopReason
+from hil.realtime.runner import execute, lockstep_drive
 
 INJECT_S = 0.5  # into the demo's first move
 

@@ -10,7 +10,7 @@ import pytest
 
 import hil.cli.sim
 from hil.cli import _COMMANDS, EXIT_INTERRUPTED, main, plain_text
-from hil.demo import DEMO_CONFIG
+from hil.realtime.demo import DEMO_CONFIG
 
 
 def test_top_level_help_imports_no_subcommand() -> None:
@@ -24,7 +24,7 @@ def test_top_level_help_imports_no_subcommand() -> None:
             "    except SystemExit as e:\n"
             "        assert e.code == 0, e.code\n"
             "assert 'sim ' in out.getvalue() and 'replay' in out.getvalue()\n"
-            "heavy = [m for m in ('scipy', 'hil.design', 'hil.cli.sim', 'hil.config', 'can')\n"
+            "heavy = [m for m in ('scipy', 'hil.design', 'hil.cli.sim', 'hil.config.run', 'can')\n"
             "         if m in sys.modules]\n"
             "print(heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -45,7 +45,7 @@ def test_every_command_help_is_plain_text(command: str,
 
 
 def test_plain_text_rules() -> None:
-    assert plain_text("see :mod:`hil.replay` and ``hil sim X``") == "see hil.replay and hil sim X"
+    assert plain_text("see :mod:`hil.offline.replay` and ``hil sim X``") == "see hil.offline.replay and hil sim X"
     assert plain_text(":class:`~drivers.client.DriveClient`") == "DriveClient"
     assert plain_text(":ref:`the timing <timing-model>`") == "the timing"
 
@@ -67,7 +67,7 @@ def test_status_line_stages_and_live_line() -> None:
     import io
 
     from hil.cli._status import StatusLine
-    from hil.loop import RunResult, StopReason
+    from hil.realtime.loop import RunResult, StopReason
 
     class Loop:
         result = RunResult(stop_reason=StopReason.COMPLETED, message="", periods=0,

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import EXIT_CONFIG, EXIT_OK, main
-from hil.demo import DEMO_CONFIG, demo_config, emulator_process
+from hil.realtime.demo import DEMO_CONFIG, demo_config, emulator_process
 
 
 def test_run_over_socketcand_with_host_and_port_flags(

@@ -22,8 +22,8 @@ import pytest
 
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.mracs_codegen import step_source
-from hil.adaptive.presets import dd_motor, mizuno_section6
 from hil.adaptive.rls_codegen import update_source
+from hil.build.presets import dd_motor, mizuno_section6
 
 SNAPSHOTS = Path(__file__).resolve().parent / "snapshots"
 UPDATE = os.environ.get("UPDATE_SNAPSHOTS") == "1"

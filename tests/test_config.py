@@ -1,4 +1,4 @@
-"""hil.config: up-front validation naming every bad field; unknown keys; round trip."""
+"""hil.config.run: up-front validation naming every bad field; unknown keys; round trip."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.config import load_config, parse_config
+from hil.config.run import load_config, parse_config
 from hil.errors import ConfigError, HilError
 
 GOOD = {
@@ -162,9 +162,9 @@ def test_a_reference_field_the_kind_does_not_use_is_an_error() -> None:
 def test_choice_lists_are_the_owning_modules_literals() -> None:
     from typing import get_args
 
-    from hil.config import LAWS, ControlConfig, TimingConfig, law_table
-    from hil.loop import OverrunPolicy
-    from hil.reference import REFERENCE_KINDS, ReferenceKind
+    from hil.config.run import LAWS, ControlConfig, TimingConfig, law_table
+    from hil.realtime.loop import OverrunPolicy
+    from hil.reference.dispatch import REFERENCE_KINDS, ReferenceKind
 
     assert set(LAWS) == {f for f in ControlConfig.__dataclass_fields__ if f in LAWS}
     assert all(law_table(law).__name__.lower().startswith(law.replace("_", "")) for law in LAWS)
@@ -213,7 +213,7 @@ def test_periods_the_drive_refuses_are_rejected(period_s: float) -> None:
 
 
 def test_derived_sizes_are_bounded() -> None:
-    from hil.config import MAX_PERIODS
+    from hil.config.run import MAX_PERIODS
 
     errs = _errors({**GOOD, "sim": {"duration_s": 1e12}})
     assert len(errs) == 1 and errs[0].startswith(f"sim.duration_s: at most {MAX_PERIODS:,}")

@@ -1,9 +1,10 @@
 """Every law satisfies the ControlLaw protocol, which holds what the loop really calls.
 
-The loop, the simulator and the runner (hil/controller.py, hil/loop.py, hil/sim.py,
-hil/runner.py) use ``n``, ``delay_periods``, ``step_list`` (the per-period call),
+The loop, the simulator and the runner (hil/realtime/controller.py, hil/realtime/loop.py,
+hil/offline/sim.py,
+hil/realtime/runner.py) use ``n``, ``delay_periods``, ``step_list`` (the per-period call),
 ``record_applied`` and ``telemetry``; ``step`` and ``reset`` complete the protocol. mypy
-checks the same statically where :func:`hil.factory.build_law` returns each law as a
+checks the same statically where :func:`hil.build.law.build_law` returns each law as a
 ``ControlLaw``.
 """
 
@@ -17,8 +18,8 @@ import numpy as np
 import pytest
 
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
-from hil.config import load_config
-from hil.factory import build_law
+from hil.build.law import build_law
+from hil.config.run import load_config
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

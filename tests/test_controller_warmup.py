@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config import load_config
-from hil.controller import Controller
-from hil.demo import DEMO_CONFIG
-from hil.factory import build_law
+from hil.build.law import build_law
+from hil.config.run import load_config
+from hil.realtime.controller import Controller
+from hil.realtime.demo import DEMO_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted([DEMO_CONFIG, *(ROOT / "examples").glob("*.toml"),

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import EXIT_INTERRUPTED
-from hil.demo import DEMO_CONFIG
+from hil.realtime.demo import DEMO_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"

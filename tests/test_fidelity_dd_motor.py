@@ -1,5 +1,5 @@
 """Mizuno section 7 on the DMB1045 model (friction + current lag): the dead zone's units, and
-convergence of the adaptive MRACS from wrong inertia estimates, through ``hil.sim``."""
+convergence of the adaptive MRACS from wrong inertia estimates, through ``hil.offline.sim``."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045
-from hil.config import RunConfig, parse_config
-from hil.sim import SimResult, simulate
+from hil.config.run import RunConfig, parse_config
+from hil.offline.sim import SimResult, simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 INV_J = 1.0 / DMB1045.inertia_kgm2  # 1/J of the rotor (Mizuno Table 1), true b_j0 of eq. (51)

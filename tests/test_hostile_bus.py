@@ -20,10 +20,10 @@ import pytest
 
 from drivers.protocol import Function
 from firmware_sim.emulator import Emulator, LockstepHostBus
-from hil.config import RunConfig
-from hil.demo import demo_config
-from hil.loop import StopReason
-from hil.runner import RunOutcome, build_firmware, execute
+from hil.config.run import RunConfig
+from hil.realtime.demo import demo_config
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import RunOutcome, build_firmware, execute
 
 _channels = itertools.count()
 FEEDBACK_ID = (Function.FEEDBACK << 4) | 1

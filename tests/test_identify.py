@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 
 from drivers.trace import TracingBus
+from hil.build.plant import plant_params
 from hil.cli import main
-from hil.config import RunConfig, load_config, parse_config
+from hil.config.run import RunConfig, load_config, parse_config
 from hil.errors import HilError
-from hil.identify import (
+from hil.offline.identify import (
     IdentData,
     Identification,
     commission,
@@ -31,8 +32,7 @@ from hil.identify import (
     identified_config,
     identify,
 )
-from hil.plant import plant_params
-from hil.sim import simulate
+from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 ADAPTIVE = EXAMPLES / "compare" / "adaptive_move.toml"
@@ -141,7 +141,7 @@ def test_a_run_that_does_not_move_is_refused() -> None:
 def test_trace_of_a_lockstep_commissioning_run(tmp_path: Path) -> None:
     """The commissioning run over the full protocol (hil run's loop against the lockstep
     emulator) traced with --log-can: the trace gives the very samples ``hil sim`` gives."""
-    from hil.runner import execute, lockstep_drive
+    from hil.realtime.runner import execute, lockstep_drive
 
     cfg = _cfg(ADAPTIVE, sim={"encoder_noise_counts": 1.0, "seed": 4})
     run_cfg = commissioning_config(cfg, tmp_path / "exc.csv", duration_s=3.0)
@@ -209,7 +209,7 @@ def test_cli_excite_json_and_write(tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 def _identification_from(doc: dict[str, Any]) -> Identification:
-    from hil.identify import Estimate
+    from hil.offline.identify import Estimate
 
     def est(key: str) -> Estimate:
         d = doc[key]
@@ -239,7 +239,7 @@ def test_trace_with_dropped_setpoints_gives_the_applied_torques(tmp_path: Path) 
     Setpoints the host sent, but Feedback's MISSED flag says the drive held its last
     sub-period torque instead; the torques read from the trace are the ones the motor got."""
     from firmware_sim.faults import FaultConfig, FaultInjector
-    from hil.runner import execute, lockstep_drive
+    from hil.realtime.runner import execute, lockstep_drive
 
     cfg = _cfg(ADAPTIVE)
     run_cfg = commissioning_config(cfg, tmp_path / "exc.csv", duration_s=2.0)

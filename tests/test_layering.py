@@ -18,9 +18,9 @@ PACKAGES = ("hil", "firmware_sim", "drivers")
 
 #: Modules that run things (config, the loop, telemetry, sweeps, the command line...): the
 #: math layers below them must not import them.
-RUN_WINGS = ("hil.config", "hil.factory", "hil.plant", "hil.protocols", "hil.loop",
-             "hil.loop_telemetry", "hil.runner", "hil.sim", "hil.replay", "hil.demo",
-             "hil.tune", "hil.live", "hil.telemetry", "hil.sweep", "hil.batch", "hil.cli")
+RUN_WINGS = ("hil.config.run", "hil.build.law", "hil.build.plant", "hil.realtime.drives", "hil.realtime.loop",
+             "hil.realtime.period_log", "hil.realtime.runner", "hil.offline.sim", "hil.offline.replay", "hil.realtime.demo",
+             "hil.offline.tune", "hil.realtime.live", "hil.telemetry", "hil.sweep", "hil.batch.simulate", "hil.cli")
 
 #: (importer prefix, banned prefixes, why)
 RULES: list[tuple[str, tuple[str, ...], str]] = [
@@ -30,8 +30,8 @@ RULES: list[tuple[str, tuple[str, ...], str]] = [
      "a control law knows no bus, no run and no configuration file"),
     ("drivers", ("hil", "firmware_sim"), "the drive protocols are a library of their own"),
     ("firmware_sim", ("hil",), "the emulated drive knows nothing of the host"),
-    ("hil.telemetry", ("hil.loop", "hil.runner", "hil.sim", "hil.cli", "hil.sweep",
-                       "hil.config", "hil.factory"),
+    ("hil.telemetry", ("hil.realtime.loop", "hil.realtime.runner", "hil.offline.sim", "hil.cli", "hil.sweep",
+                       "hil.config.run", "hil.build.law"),
      "telemetry records what it is given"),
 ]
 
@@ -90,13 +90,13 @@ def test_the_packages_follow_the_layering_rules() -> None:
 
 
 @pytest.mark.parametrize("importer, source, expected", [
-    (("hil", "design", "x.py"), "from hil.config import RunConfig\n",
-     "hil.design.x imports hil.config.RunConfig"),
-    (("hil", "adaptive", "x.py"), "if TYPE_CHECKING:\n    from hil.loop import ControlLoop\n",
-     "hil.adaptive.x imports hil.loop.ControlLoop"),
-    (("drivers", "x.py"), "def f():\n    import hil.sim\n", "drivers.x imports hil.sim"),
-    (("firmware_sim", "x.py"), "from hil import runner\n", "firmware_sim.x imports hil.runner"),
-    (("hil", "loop.py"), "from hil.runner import _private\n", "private name hil.runner._private"),
+    (("hil", "design", "x.py"), "from hil.config.run import RunConfig\n",
+     "hil.design.x imports hil.config.run.RunConfig"),
+    (("hil", "adaptive", "x.py"), "if TYPE_CHECKING:\n    from hil.realtime.loop import ControlLoop\n",
+     "hil.adaptive.x imports hil.realtime.loop.ControlLoop"),
+    (("drivers", "x.py"), "def f():\n    import hil.offline.sim\n", "drivers.x imports hil.offline.sim"),
+    (("firmware_sim", "x.py"), "from hil import runner\n", "firmware_sim.x imports hil.realtime.runner"),
+    (("hil", "loop.py"), "from hil.realtime.runner import _private\n", "private name hil.realtime.runner._private"),
     (("hil", "adaptive", "x.py"), "from ..cli import main\n",
      "hil.adaptive.x imports hil.cli.main"),
 ])

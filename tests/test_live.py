@@ -1,4 +1,5 @@
-"""Live operation (hil.live, hil ctl): changes validated before they are queued, applied at a
+"""Live operation (hil.realtime.live, hil ctl): changes validated before they are queued, applied at
+a
 period boundary (in lockstep exactly at the requested period), recorded, replayed identically;
 the control socket against bad values, unknown names, disconnects, many clients and a run
 that ended (issue 20)."""
@@ -18,13 +19,13 @@ import numpy as np
 import pytest
 
 from drivers.trace import TracingBus
+from hil.build.law import build_law
 from hil.cli import EXIT_OK, main
-from hil.config import RunConfig, load_config
-from hil.controller import Controller
-from hil.demo import DEMO_CONFIG
+from hil.config.run import RunConfig, load_config
 from hil.errors import ConfigError
-from hil.factory import build_law
-from hil.live import (
+from hil.realtime.controller import Controller
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.live import (
     ControlServer,
     LiveControl,
     changes_path,
@@ -32,8 +33,8 @@ from hil.live import (
     request,
     write_changes,
 )
-from hil.loop import StopReason
-from hil.runner import execute, lockstep_drive
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import execute, lockstep_drive
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -203,7 +204,7 @@ def test_no_allocation_in_the_period_while_a_change_is_pending() -> None:
     finally:
         tracemalloc.stop()
     grown = [d for d in diff if d.size_diff > 0
-             and d.traceback[0].filename.endswith(("hil/live.py", "hil/loop.py"))]
+             and d.traceback[0].filename.endswith(("hil/realtime/live.py", "hil/realtime/loop.py"))]
     assert grown == [] and live.pending and not live.applied
 
 

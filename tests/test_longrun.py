@@ -23,12 +23,12 @@ from drivers.client import DriveClient
 from drivers.protocol import DriveState
 from firmware_sim.emulator import Emulator
 from hil.cli import EXIT_INTERRUPTED, main
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG
-from hil.loop import StopReason
-from hil.rt import StopFlag, percentiles_us
-from hil.runner import build_firmware, execute, lockstep_drive
-from hil.runstats import LogHistogram, RunningStats
+from hil.config.run import RunConfig, load_config
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import build_firmware, execute, lockstep_drive
+from hil.realtime.scheduling import StopFlag, percentiles_us
+from hil.realtime.stats import LogHistogram, RunningStats
 from hil.telemetry.readback import read_rrd
 from hil.telemetry.sinks import RrdFrames
 
@@ -98,10 +98,10 @@ def test_a_one_hour_run_allocates_at_enable_what_a_one_second_run_does(
 _RSS_SCRIPT = textwrap.dedent("""
     import json, resource, sys
     from drivers.client import DriveClient
-    from hil.config import load_config
-    from hil.demo import DEMO_CONFIG
-    from hil.rt import StopFlag
-    from hil.runner import execute, lockstep_drive
+    from hil.config.run import load_config
+    from hil.realtime.demo import DEMO_CONFIG
+    from hil.realtime.scheduling import StopFlag
+    from hil.realtime.runner import execute, lockstep_drive
     periods = int(sys.argv[1])
     cfg = load_config(DEMO_CONFIG)
     stop = StopFlag()

@@ -11,12 +11,12 @@ import pytest
 
 from drivers.protocol import DriveState, FaultCode
 from firmware_sim.faults import FaultConfig, FaultInjector
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG
-from hil.loop import StopReason
-from hil.rt import StopFlag
-from hil.runner import execute, lockstep_drive
-from hil.sim import simulate
+from hil.config.run import RunConfig, load_config
+from hil.offline.sim import simulate
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import execute, lockstep_drive
+from hil.realtime.scheduling import StopFlag
 
 
 @pytest.fixture(scope="module")

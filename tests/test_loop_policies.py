@@ -15,7 +15,7 @@ import pytest
 from drivers.client import ClientCounters
 from drivers.errors import DriveTimeout
 from drivers.protocol import Feedback, FeedbackFlags
-from hil.loop import ControlLoop, LoopOptions, OverrunPolicy, StopReason
+from hil.realtime.loop import ControlLoop, LoopOptions, OverrunPolicy, StopReason
 
 PERIOD_S = 0.002
 N = 2

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_loop_and_telemetry_paths_do_not_import_rerun() -> None:
     code = (
         "import sys\n"
-        "import hil.loop, hil.loop_telemetry, hil.telemetry\n"
+        "import hil.realtime.loop, hil.realtime.period_log, hil.telemetry\n"
         "from hil.telemetry import paths\n"
         "assert paths.SERVO_POSITION == 'servo/position'\n"
         "print('rerun' in sys.modules)\n"

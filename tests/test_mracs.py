@@ -13,7 +13,7 @@ from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
 from hil.adaptive import ControlLaw, NDelayMracs
 from hil.adaptive.options import EstimatorOptions
-from hil.adaptive.presets import (
+from hil.build.presets import (
     DD_MOTOR_ESTIMATOR,
     PLANT49_DEN,
     PLANT49_NUM,

@@ -20,13 +20,13 @@ import pytest
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.cli import make_plant_factory
 from firmware_sim.motor import DMB1045, MotorPlant
+from hil.build.law import build_plant
+from hil.build.plant import plant_params
 from hil.cli import main
-from hil.config import RunConfig, load_config, parse_config
-from hil.demo import DEMO_CONFIG
+from hil.config.run import RunConfig, load_config, parse_config
 from hil.errors import ConfigError
-from hil.factory import build_plant
-from hil.plant import plant_params
-from hil.sim import simulate
+from hil.offline.sim import simulate
+from hil.realtime.demo import DEMO_CONFIG
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 MOVE = EXAMPLES / "compare" / "adaptive_move.toml"
@@ -120,7 +120,7 @@ def test_lag_needs_a_preset() -> None:
 
 def test_emulator_plant_reads_what_the_simulator_reads() -> None:
     """``python -m firmware_sim --encoder-noise-counts 1 --current-lag-s 1e-3 --seed 9``
-    builds the motor hil.plant builds from the same TOML values: same readings."""
+    builds the motor hil.build.plant builds from the same TOML values: same readings."""
     cfg = _with(PID, sim={"encoder_noise_counts": 1.0, "seed": 9},
                 plant={"current_lag_s": 1e-3})
     emu = make_plant_factory(seed=9, encoder_noise_counts=1.0, current_lag_s=1e-3)(0.002, 2)
@@ -167,7 +167,7 @@ def test_lockstep_run_with_encoder_noise_matches_hil_sim_bit_for_bit(seed: int) 
     """The demo with σ = 1 count over the full protocol equals ``hil sim`` exactly: the
     emulated encoder restarts its seeded noise stream at enable with an exact first reading
     (the host's origin), so the host's relative positions are the simulator's."""
-    from hil.runner import execute, lockstep_drive
+    from hil.realtime.runner import execute, lockstep_drive
 
     cfg = _with(DEMO_CONFIG, 1.0, sim={"encoder_noise_counts": 1.0, "seed": seed})
     with lockstep_drive(cfg) as (bus, _emulator):
@@ -185,7 +185,7 @@ def test_cia402_lockstep_with_noise_equals_hil_sim_bit_for_bit() -> None:
     protocol's drive does at ENABLE: its lockstep run sees the noise hil sim gives."""
     import dataclasses
 
-    from hil.runner import execute, lockstep_drive
+    from hil.realtime.runner import execute, lockstep_drive
 
     cfg = _with(DEMO_CONFIG, 1.0, sim={"encoder_noise_counts": 1.0, "seed": 3})
     cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, protocol="cia402"))
@@ -198,7 +198,7 @@ def test_cia402_lockstep_with_noise_equals_hil_sim_bit_for_bit() -> None:
 
 
 def test_the_cia402_emulator_process_takes_the_noise_and_the_lag() -> None:
-    from hil.protocols import cia402_emulator_argv
+    from hil.realtime.drives import cia402_emulator_argv
 
     cfg = _with(DEMO_CONFIG, 1.0, sim={"encoder_noise_counts": 1.5, "seed": 7})
     argv = cia402_emulator_argv(cfg, transport="pty", pace="realtime", monitor=False)

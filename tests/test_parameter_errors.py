@@ -30,10 +30,10 @@ def _bad_calls() -> dict[str, tuple[Callable[[], object], str]]:
     from hil.adaptive.amf import RelocatedZeroAmf
     from hil.adaptive.baselines import NaiveMrac, PidPositionLaw
     from hil.adaptive.mracs import NDelayMracs
-    from hil.adaptive.presets import dd_motor
     from hil.adaptive.rls import Rls
-    from hil.controller import Controller
+    from hil.build.presets import dd_motor
     from hil.design.zero_assignment import ClosedFormInputDifference
+    from hil.realtime.controller import Controller
     from hil.telemetry.sinks import MultiSink
 
     def plant() -> OutputEncoder:

@@ -5,7 +5,7 @@
   reference implementation of eqs. 37-44, 33, 42);
 * the generated RLS update (:mod:`hil.adaptive.rls_codegen`, ``Rls(unroll=True)``) against
   the generic list code (eqs. 38-41);
-* :func:`hil.sim.simulate` with its direct θ record and :meth:`Controller.step_list` against
+* :func:`hil.offline.sim.simulate` with its direct θ record and :meth:`Controller.step_list` against
   the same run through the ControlLaw protocol only (``step`` -> ndarray, ``telemetry()``).
 
 Tolerance: none. Every comparison is ``==`` on Python floats or ``np.array_equal``, because
@@ -27,10 +27,10 @@ from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.options import EstimatorOptions
-from hil.adaptive.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function
 from hil.adaptive.rls import Rls
-from hil.config import load_config
-from hil.sim import simulate
+from hil.build.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function
+from hil.config.run import load_config
+from hil.offline.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -222,7 +222,7 @@ class _ProtocolOnly(ControlLaw):
 
 @pytest.mark.parametrize("example", ["dd_motor_mracs.toml", "dd_motor_wire.toml"])
 def test_simulator_fast_paths_equal_the_protocol_path(example: str) -> None:
-    from hil.factory import build_law
+    from hil.build.law import build_law
 
     cfg = load_config(ROOT / "examples" / example)
     cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, dead_zone=0.0))

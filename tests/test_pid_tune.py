@@ -1,4 +1,4 @@
-"""The PID tuner (hil.tune, ``hil tune pid``) on short runs.
+"""The PID tuner (hil.offline.tune, ``hil tune pid``) on short runs.
 
 It never ends worse than its grid start, the gains it writes reproduce its objective through
 the ``hil sim`` path, the plant set scales the motor, and the command works end to end.
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from hil.config import load_config, parse_config
-from hil.sim import simulate
-from hil.tune import PlantCase, evaluate_pid, plant_set, plant_variant, tune_pid
+from hil.config.run import load_config, parse_config
+from hil.offline.sim import simulate
+from hil.offline.tune import PlantCase, evaluate_pid, plant_set, plant_variant, tune_pid
 
 T = 0.002
 
@@ -37,7 +37,7 @@ def test_plant_variant_scales_inertia_and_friction() -> None:
     """plant_set("robust") is the 5 x 3 grid; a variant's motor has J and friction scaled
     (a constant torque accelerates a 5x inertia 5x slower, no friction at 0x)."""
     assert len(plant_set("robust")) == 15 and plant_set("nominal") == (PlantCase(),)
-    from hil.factory import build_plant
+    from hil.build.law import build_plant
 
     cfg = parse_config(_cfg())
     plant = build_plant(plant_variant(cfg, PlantCase(5.0, 0.0)))
@@ -52,7 +52,7 @@ def test_tune_nominal_improves_on_grid_and_written_config_reproduces(tmp_path: P
     """Short runs (1 s, 20 Nelder-Mead evaluations): the tuned objective is <= the grid
     start's, and the configuration ``tuned_config_text`` writes gives the same RMS through
     load_config + simulate (the `hil sim` path) to 1e-12."""
-    from hil.tune import max_tune_evaluations, tuned_config_text
+    from hil.offline.tune import max_tune_evaluations, tuned_config_text
 
     cfg = parse_config(_cfg())
     counted: list[int] = []
@@ -71,7 +71,7 @@ def test_tune_nominal_improves_on_grid_and_written_config_reproduces(tmp_path: P
 
 def test_cli_tune_pid_writes_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     src = tmp_path / "in.toml"
-    from hil.tune import dump_toml
+    from hil.offline.tune import dump_toml
 
     src.write_text(dump_toml(_cfg(0.5)), encoding="utf-8")
     out = tmp_path / "out.toml"
@@ -89,7 +89,7 @@ def test_cli_tune_pid_writes_config(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_written_config_of_another_law_runs(tmp_path: Path) -> None:
     """Tuning the demo's (MRACS) file writes a PID file without the MRACS sub-table."""
-    from hil.tune import TuneResult, tuned_config_text
+    from hil.offline.tune import TuneResult, tuned_config_text
 
     demo = Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml"
     source = tomllib.loads(demo.read_text(encoding="utf-8"))
@@ -122,7 +122,7 @@ def _loop_checks(model: object, kp: float, kd: float, ki: float, tf: float) -> N
     of PM / ω_c does the same (the phase margin is the phase a delay can eat at crossover)."""
     import dataclasses as dc
 
-    from hil.margins import LoopModel, closed_loop_poles, pid_margins
+    from hil.offline.margins import LoopModel, closed_loop_poles, pid_margins
 
     assert isinstance(model, LoopModel)
     m = pid_margins(model, kp, kd, ki, tf)
@@ -144,8 +144,8 @@ def test_shipped_pid_margins_are_printed_and_true(
     """`hil tune pid X --check` prints the shipped PID's margins on its plant (the issue:
     a gain margin of about 1.3, i.e. 2-2.5 dB, for the nominal ones) and says the 6 dB / 45°
     requirement is not met (exit 1); the figures survive the pole and delay checks."""
-    from hil.factory import build_law
-    from hil.margins import loop_model
+    from hil.build.law import build_law
+    from hil.offline.margins import loop_model
 
     code = main(["tune", "pid", str(path), "--check", "--json"])
     doc = json.loads(capsys.readouterr().out)
@@ -168,7 +168,7 @@ def test_shipped_pid_margins_are_printed_and_true(
 
 def test_margins_with_dead_time_and_lag_are_consistent() -> None:
     """A fractional dead time and a 1 ms lag: the same pole and delay checks hold."""
-    from hil.margins import LoopModel
+    from hil.offline.margins import LoopModel
 
     model = LoopModel(period_s=T, inertia_kg_m2=0.05, viscous_nm_s_per_rad=0.02,
                       current_lag_s=1e-3, dead_time_s=0.7e-3, transport_periods=1)
@@ -203,9 +203,9 @@ def test_auto_tuned_pid_meets_its_margins_and_they_bind(ident_json: Path, tmp_pa
     identification; at least one margin is active (the search went to the edge of what the
     margins allow, it did not stop at a timid design); the written configuration loads, its
     PID has the printed margins, and its RMS on the identified plant is the one reported."""
-    from hil.autotune import auto_tune_pid, config_margins, identified_loop
-    from hil.identify import Identification, identified_config
-    from hil.tune import pid_law
+    from hil.offline.autotune import auto_tune_pid, config_margins, identified_loop
+    from hil.offline.identify import Identification, identified_config
+    from hil.offline.tune import pid_law
 
     src = EXAMPLES / "compare" / "pid_nominal_move.toml"
     out = tmp_path / "auto.toml"
@@ -237,7 +237,7 @@ def test_auto_tuned_pid_meets_its_margins_and_they_bind(ident_json: Path, tmp_pa
 
 def test_tune_prints_margins_of_what_it_writes(capsys: pytest.CaptureFixture[str],
                                                tmp_path: Path) -> None:
-    from hil.tune import dump_toml
+    from hil.offline.tune import dump_toml
 
     src = tmp_path / "in.toml"
     src.write_text(dump_toml(_cfg(0.5)), encoding="utf-8")
@@ -270,9 +270,9 @@ def test_auto_tuned_pid_is_a_local_optimum_within_its_margins(ident_json: Path) 
     more)."""
     import dataclasses as dc
 
-    from hil.autotune import _violation, auto_tune_pid, identified_loop
-    from hil.identify import Identification, identified_config
-    from hil.margins import pid_margins
+    from hil.offline.autotune import _violation, auto_tune_pid, identified_loop
+    from hil.offline.identify import Identification, identified_config
+    from hil.offline.margins import pid_margins
 
     ident = Identification.from_summary(json.loads(ident_json.read_text(encoding="utf-8")))
     cfg = load_config(EXAMPLES / "compare" / "pid_nominal_move.toml").with_duration(2.0)

@@ -41,11 +41,11 @@ from drivers.protocol import (
     Status,
     decode,
 )
-from hil.config import RunConfig
-from hil.demo import DEMO_CONFIG, EmulatorProcess, demo_config, emulator_process
-from hil.loop import StopReason
-from hil.rt import realtime_thread
-from hil.runner import execute
+from hil.config.run import RunConfig
+from hil.realtime.demo import DEMO_CONFIG, EmulatorProcess, demo_config, emulator_process
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import execute
+from hil.realtime.scheduling import realtime_thread
 from hil.telemetry.readback import read_rrd
 
 pytestmark = pytest.mark.slow

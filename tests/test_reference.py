@@ -1,4 +1,5 @@
-"""Tests for hil.trajectories (precomputed reference trajectories) and hil.reference (by kind)."""
+"""Tests for hil.reference.trajectories (precomputed reference trajectories) and
+hil.reference.dispatch (by kind)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import reference
-from hil import trajectories as ref
 from hil.errors import ConfigError
+from hil.reference import dispatch as reference
+from hil.reference import trajectories as ref
 
 T_S = 0.002
 

@@ -1,6 +1,6 @@
 """The reference of a real-time run is computed a chunk at a time (issue 9: long runs are
 normal runs): its memory does not depend on the run's length, and its values are the bits
-of the one array ``hil sim`` computes (:func:`hil.reference.from_config`).
+of the one array ``hil sim`` computes (:func:`hil.reference.dispatch.from_config`).
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config import RunConfig, load_config
-from hil.controller import Controller
-from hil.demo import DEMO_CONFIG
+from hil.config.run import RunConfig, load_config
 from hil.errors import ConfigError
-from hil.reference import DEFAULT_CHUNK, ReferenceConfig, ReferenceStream, from_config
-from hil.runner import build_controller
+from hil.realtime.controller import Controller
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.runner import build_controller
+from hil.reference.dispatch import DEFAULT_CHUNK, ReferenceConfig, ReferenceStream, from_config
 
 T_S = 0.002
 N = 3001  # periods before the hold: about a dozen default chunks, not a multiple of any

@@ -16,10 +16,10 @@ import pytest
 
 from drivers.trace import TracingBus
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config import load_config
-from hil.demo import DEMO_CONFIG, emulator_process
-from hil.replay import read_trace, replay
-from hil.runner import execute, lockstep_drive
+from hil.config.run import load_config
+from hil.offline.replay import read_trace, replay
+from hil.realtime.demo import DEMO_CONFIG, emulator_process
+from hil.realtime.runner import execute, lockstep_drive
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,10 @@ import pytest
 from drivers.trace import TracingBus
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG, emulator_process
-from hil.replay import read_trace, replay, replay_trace
-from hil.runner import execute, lockstep_drive
+from hil.config.run import RunConfig, load_config
+from hil.offline.replay import read_trace, replay, replay_trace
+from hil.realtime.demo import DEMO_CONFIG, emulator_process
+from hil.realtime.runner import execute, lockstep_drive
 
 DURATION = 0.4
 PERIODS = 200

@@ -21,11 +21,11 @@ from drivers.protocol import Command, Function, Opcode, decode, split_id
 from drivers.trace import TracingBus
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config import load_config
-from hil.demo import DEMO_CONFIG
+from hil.config.run import load_config
 from hil.errors import ConfigError
-from hil.replay import read_trace, replay, replay_trace
-from hil.runner import execute, lockstep_drive
+from hil.offline.replay import read_trace, replay, replay_trace
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.runner import execute, lockstep_drive
 
 PERIODS = 500
 

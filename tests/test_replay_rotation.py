@@ -18,11 +18,11 @@ import pytest
 from drivers.protocol import Setpoint, decode
 from drivers.trace import TracingBus
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config import load_config
-from hil.demo import DEMO_CONFIG
+from hil.config.run import load_config
 from hil.errors import ConfigError
-from hil.replay import iter_trace, replay, replay_trace, trace_parts
-from hil.runner import execute, lockstep_drive
+from hil.offline.replay import iter_trace, replay, replay_trace, trace_parts
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.runner import execute, lockstep_drive
 
 PERIODS = 500
 

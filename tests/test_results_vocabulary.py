@@ -8,7 +8,7 @@ import json
 import pytest
 
 from hil.cli import EXIT_OK, main
-from hil.demo import DEMO_CONFIG
+from hil.realtime.demo import DEMO_CONFIG
 from hil.results import RESULT_FIELDS, shared_keys
 
 EXPECTED = {"periods", "error_window_s", "rms_error_rad", "max_abs_error_rad",

@@ -26,11 +26,11 @@ import numpy as np
 import pytest
 
 from hil.adaptive.options import ROBUST_FEEDBACK, ROBUST_OPTIONS, EstimatorOptions
-from hil.batch import scalar_summary, simulate_batch
-from hil.batch_support import batch_support
-from hil.config import RunConfig, load_config
+from hil.batch.simulate import scalar_summary, simulate_batch
+from hil.batch.support import batch_support
+from hil.build.law import build_law
+from hil.config.run import RunConfig, load_config
 from hil.errors import ConfigError
-from hil.factory import build_law
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -126,8 +126,8 @@ def test_long_rest_leaves_the_covariance_as_it_was() -> None:
     """No windup: λ1 < 1 forgets only on exciting data; a 6 s rest changes neither P nor b̂."""
     import tempfile
 
-    from hil.factory import build_law
-    from hil.sim import simulate
+    from hil.build.law import build_law
+    from hil.offline.sim import simulate
 
     sc = dataclasses.replace(TOOL.BY_NAME["moves"], overrides={
         "reference": {"dwell_s": 6.0}, "sim": {"duration_s": 7.0}})
@@ -246,7 +246,7 @@ def test_feedback_options_are_checked(fields: dict[str, Any], words: str | None)
 def test_rolloff_out_of_range_is_a_config_error() -> None:
     import tomllib
 
-    from hil.config import parse_config
+    from hil.config.run import parse_config
 
     doc = tomllib.loads((ROOT / "examples" / "compare" / "adaptive_move.toml").read_text())
     doc["control"]["mracs"]["rolloff"] = 3
@@ -287,7 +287,7 @@ def test_lost_measurement_with_the_robust_feedback_predicts_and_skips() -> None:
     updates are skipped, and the torques stay within 0.03 N·m of the clean run's."""
     cfg = _law_config(**ROBUST_FEEDBACK)
     clean, lossy = build_law(cfg), build_law(cfg)
-    from hil.sim import simulate
+    from hil.offline.sim import simulate
 
     res = simulate(cfg.with_duration(0.3))  # a measured trajectory to replay
     worst = 0.0
@@ -377,7 +377,7 @@ def test_robust_law_over_a_long_rest_changes_no_estimate() -> None:
     6 s rest at σ = 1 (no load-only updates that would learn the stiction as a bias)."""
     import tempfile
 
-    from hil.sim import simulate
+    from hil.offline.sim import simulate
 
     sc = dataclasses.replace(TOOL.BY_NAME["moves"], overrides={
         "reference": {"dwell_s": 6.0}, "sim": {"duration_s": 7.0}})
@@ -401,7 +401,7 @@ def test_the_shipped_robust_example_is_the_robust_law() -> None:
     built = TOOL.scenario_config(TOOL.BY_NAME["moves"], estimator=TOOL.ROBUST_LAW_ESTIMATOR,
                                  feedback=ROBUST_FEEDBACK)
     assert shipped.to_dict() | {"source": ""} == built.to_dict() | {"source": ""}
-    from hil.sim import simulate
+    from hil.offline.sim import simulate
 
     f = TOOL.figures(shipped, simulate(shipped))
     assert f == fig("moves", law="robust")

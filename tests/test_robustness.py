@@ -20,9 +20,9 @@ from types import ModuleType
 import pytest
 
 from hil.cli import main
-from hil.config import RunConfig, load_config, parse_config
-from hil.sim import simulate
-from hil.tune import PlantCase, plant_set, plant_variant
+from hil.config.run import RunConfig, load_config, parse_config
+from hil.offline.sim import simulate
+from hil.offline.tune import PlantCase, plant_set, plant_variant
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPARE = ROOT / "examples" / "compare"
@@ -140,7 +140,7 @@ def test_robust_pid_is_a_local_optimum_of_its_family(ref: str) -> None:
     reference timings, both derivative modes and every anti-windup, from tune_pid's optimum)."""
     import dataclasses
 
-    from hil.tune import evaluate_pid
+    from hil.offline.tune import evaluate_pid
 
     tool = _tool()
     cfg = _cfg("pid_robust", ref)

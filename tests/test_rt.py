@@ -9,7 +9,7 @@ import signal
 import numpy as np
 import pytest
 
-from hil import rt
+from hil.realtime import scheduling as rt
 
 
 class FakeClock:
@@ -82,7 +82,7 @@ def test_pin_to_unavailable_cpu_is_a_clear_error() -> None:
 def test_realtime_thread_restores_the_policy_and_zero_changes_nothing() -> None:
     import os
 
-    from hil.rt import realtime_priority_active, realtime_thread
+    from hil.realtime.scheduling import realtime_priority_active, realtime_thread
 
     before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
     with realtime_thread(0) as granted:
@@ -96,7 +96,7 @@ def test_realtime_thread_restores_the_policy_and_zero_changes_nothing() -> None:
 
 def test_realtime_thread_never_lowers_a_priority_the_thread_already_has() -> None:
     """``chrt -f 50 hil run``: the run asks for 10 and must keep 50 (and report 50)."""
-    from hil.rt import current_realtime_priority, realtime_thread
+    from hil.realtime.scheduling import current_realtime_priority, realtime_thread
 
     with realtime_thread(20) as outer:
         if not outer:

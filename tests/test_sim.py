@@ -1,4 +1,5 @@
-"""hil.sim closed loops: naive MRAC failure, robustness adaptive vs PID, metrics, divergence."""
+"""hil.offline.sim closed loops: naive MRAC failure, robustness adaptive vs PID, metrics,
+divergence."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.motor import DMB1045
-from hil.config import load_config, parse_config
-from hil.sim import simulate
+from hil.config.run import load_config, parse_config
+from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -1,4 +1,4 @@
-"""hil.controller.Controller: reference look-ahead, clamp, mN·m quantisation, metrics."""
+"""hil.realtime.controller.Controller: reference look-ahead, clamp, mN·m quantisation, metrics."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
-from hil.controller import Controller
 from hil.errors import ConfigError
+from hil.realtime.controller import Controller
 
 
 class _Echo(ControlLaw):

@@ -1,4 +1,4 @@
-"""Sogo section 5 through hil.sim: with the relocation filter the adaptive model-following
+"""Sogo section 5 through hil.offline.sim: with the relocation filter the adaptive model-following
 loop stays bounded and tracks across the time-constant change; without it the input rings."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.config import load_config
-from hil.sim import simulate
+from hil.config.run import load_config
+from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -4,7 +4,7 @@ docs/architecture.md: the setpoint answering Feedback i is applied over [(i+1)T,
 torques are int16 mN·m clamped to the drive limit, position is floor(θ·655,360/2π) counts.
 Here the real :class:`firmware_sim.firmware.DriveFirmware` (the emulator's state machine and
 playout) is driven frame by frame through the real codec with the same law and reference;
-the measured positions must equal ``hil.sim.simulate`` exactly (tolerance: 0 counts), which
+the measured positions must equal ``hil.offline.sim.simulate`` exactly (tolerance: 0 counts), which
 is what the lead's lockstep end-to-end test relies on ("matches hil sim to rounding").
 """
 
@@ -20,10 +20,10 @@ from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm
 from firmware_sim.firmware import DriveFirmware, OutputEncoder
 from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
-from hil.config import RunConfig, load_config, parse_config
-from hil.controller import Controller
-from hil.factory import build_law, build_plant, build_reference, effective_torque_limit
-from hil.sim import simulate
+from hil.build.law import build_law, build_plant, build_reference, effective_torque_limit
+from hil.config.run import RunConfig, load_config, parse_config
+from hil.offline.sim import simulate
+from hil.realtime.controller import Controller
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -15,11 +15,11 @@ import pytest
 from drivers.protocol import DriveState
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.adaptive.mracs import NDelayMracs
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG
-from hil.factory import build_law
-from hil.loop import StopReason
-from hil.runner import execute, lockstep_drive
+from hil.build.law import build_law
+from hil.config.run import RunConfig, load_config
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import execute, lockstep_drive
 
 PERIOD_S = 0.002
 

@@ -23,10 +23,10 @@ import pytest
 from drivers.protocol import Feedback, FeedbackFlags
 from hil.cli import EXIT_FAULT, main
 from hil.cli._report import exit_code
-from hil.config import RunConfig, load_config
-from hil.demo import DEMO_CONFIG
-from hil.loop_telemetry import PeriodLogger
-from hil.runner import execute, lockstep_drive
+from hil.config.run import RunConfig, load_config
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.period_log import PeriodLogger
+from hil.realtime.runner import execute, lockstep_drive
 from hil.telemetry import RrdSink
 from hil.telemetry.blueprint import VIEW_NAMES
 from hil.telemetry.readback import read_rrd
@@ -99,9 +99,9 @@ def test_rotation_gives_files_each_readable_on_its_own_holding_every_period_once
 _FSIZE_SCRIPT = textwrap.dedent("""
     import json, sys
     from hil.cli._report import exit_code
-    from hil.config import load_config
-    from hil.demo import DEMO_CONFIG
-    from hil.runner import execute, lockstep_drive
+    from hil.config.run import load_config
+    from hil.realtime.demo import DEMO_CONFIG
+    from hil.realtime.runner import execute, lockstep_drive
     from hil.telemetry import RrdSink
     cfg = load_config(DEMO_CONFIG).with_duration(10.0)
     with lockstep_drive(cfg) as (bus, _):

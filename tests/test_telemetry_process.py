@@ -206,9 +206,9 @@ def test_the_runner_records_real_time_files_in_a_child_and_everything_else_in_pr
     whole real-time run recorded by the child."""
     import dataclasses
 
-    from hil.config import load_config
-    from hil.demo import DEMO_CONFIG
-    from hil.runner import _open_telemetry, execute, lockstep_drive
+    from hil.config.run import load_config
+    from hil.realtime.demo import DEMO_CONFIG
+    from hil.realtime.runner import _open_telemetry, execute, lockstep_drive
 
     cfg = load_config(DEMO_CONFIG).with_duration(0.2)
     with lockstep_drive(cfg) as (bus, _):
@@ -231,7 +231,7 @@ def test_the_child_leaves_the_controllers_priority_and_cpu(tmp_path: Path) -> No
     """A controller started under ``chrt -f`` or pinned with ``[timing] cpu``: the child (and
     Rerun's threads, which it starts later) must not compete with the control thread at its
     priority on its CPU. The child moves itself to normal scheduling on every CPU."""
-    from hil.rt import realtime_thread
+    from hil.realtime.scheduling import realtime_thread
 
     before = os.sched_getaffinity(0)
     if len(before) < 2:
@@ -305,9 +305,9 @@ def test_a_client_that_cannot_open_leaves_no_recorder_behind(
     say) the recorder's child is closed with it."""
     import can
 
-    import hil.runner as runner
-    from hil.config import load_config
-    from hil.demo import DEMO_CONFIG
+    import hil.realtime.runner as runner
+    from hil.config.run import load_config
+    from hil.realtime.demo import DEMO_CONFIG
 
     made: list[object] = []
     real = runner._open_telemetry

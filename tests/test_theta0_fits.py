@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config import RunConfig, load_config
+from hil.build.law import fit_b_n, nominal_model
+from hil.config.run import RunConfig, load_config
 from hil.design.limiting_zeros import limiting_zero_polys
-from hil.factory import fit_b_n, nominal_model
-from hil.sim import simulate
+from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 R = 3  # plant (49): (s + 5)/((s+1)(s+2)(s+3)(s+4))

@@ -11,9 +11,9 @@ import pytest
 from drivers.protocol import Setpoint, decode
 from firmware_sim.emulator import Emulator
 from hil.cli import EXIT_CONFIG, EXIT_OK, main
-from hil.config import load_config
-from hil.demo import DEMO_CONFIG
-from hil.runner import build_firmware
+from hil.config.run import load_config
+from hil.realtime.demo import DEMO_CONFIG
+from hil.realtime.runner import build_firmware
 
 
 def test_run_rotates_the_can_trace_and_reports_the_files_and_drops(

@@ -47,8 +47,8 @@ from firmware_sim.cia402_lockstep import Cia402Lockstep  # noqa: E402
 from firmware_sim.cli import make_plant_factory  # noqa: E402
 from firmware_sim.emulator import Emulator, LockstepHostBus  # noqa: E402
 from firmware_sim.firmware import DriveFirmware  # noqa: E402
-from hil import busload  # noqa: E402
-from hil.busload import classic_frame_bits  # noqa: E402
+from hil.realtime import busload  # noqa: E402
+from hil.realtime.busload import classic_frame_bits  # noqa: E402
 
 PERIOD_S = 0.002
 N = 2
@@ -177,7 +177,7 @@ def bus_load(periods: int = 5000) -> tuple[list[str], float, float]:
     rows, bits, stuffed = [], 0.0, 0.0
     for (cob, dlc), count in sorted(counter.frames.items()):
         per = count / periods
-        b, s = classic_frame_bits(dlc)  # the one formula (hil.busload)
+        b, s = classic_frame_bits(dlc)  # the one formula (hil.realtime.busload)
         bits += per * b
         stuffed += per * (b + s)
         rows.append(f"    0x{cob:03X} {names.get(cob, '?'):16s} DLC {dlc}: {per:6.3f} per period")
@@ -186,7 +186,8 @@ def bus_load(periods: int = 5000) -> tuple[list[str], float, float]:
 
 
 def hil_bus_load() -> tuple[float, float, float]:
-    """hil protocol frames per period and load at 1 Mbit/s (hil.busload, drivers/PROTOCOL.md)."""
+    """hil protocol frames per period and load at 1 Mbit/s (hil.realtime.busload,
+    drivers/PROTOCOL.md)."""
     b = busload.bus_load(1, "hil", N, PERIOD_S, 1_000_000)
     return float(b.frames_per_period), float(b.nominal_load), float(b.load)
 

@@ -46,9 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.demo import demo_config, emulator_process
-from hil.rt import percentiles_us
-from hil.runner import RunOutcome, execute
+from hil.realtime.demo import demo_config, emulator_process
+from hil.realtime.runner import RunOutcome, execute
+from hil.realtime.scheduling import percentiles_us
 
 
 @contextlib.contextmanager

@@ -10,7 +10,7 @@ with d = 2 (over the drive's double buffer), ``p49n3`` the section-6 design for 
 with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following.
 
 Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
-law has it, around ``law.step_list`` (what :class:`hil.controller.Controller` calls); the
+law has it, around ``law.step_list`` (what :class:`hil.realtime.controller.Controller` calls); the
 "plant" is a cheap precomputed output sequence with noise so the estimator keeps adapting.
 Two passes per case on fresh laws: one timed with ``perf_counter_ns`` (wall clock: includes
 being descheduled on a loaded machine), one with ``thread_time_ns`` (this thread's CPU time).
@@ -33,7 +33,7 @@ import numpy as np
 
 from firmware_sim.motor import DMB1045
 from hil.adaptive.base import ControlLaw
-from hil.adaptive.presets import DD_MOTOR_ESTIMATOR, dd_motor, mizuno_section6
+from hil.build.presets import DD_MOTOR_ESTIMATOR, dd_motor, mizuno_section6
 
 _NO_DEAD_ZONE = dataclasses.replace(DD_MOTOR_ESTIMATOR, dead_zone=0.0)
 

@@ -5,9 +5,10 @@ All in one run (figures from one run compare; the machine may be shared):
 1. **Scalar vs batched** (the compiled kernel where numba is installed, and the numpy one),
    the DD-motor case adapting every period: ``dd_motor_mracs.toml``
    (DMB1045 with friction and current lag, MRACS n = 2, d = 1) with ``estimator.dead_zone = 0``,
-   ``--seconds`` of simulated time per case. Scalar: :func:`hil.sim.simulate` per case, end to
+   ``--seconds`` of simulated time per case. Scalar: :func:`hil.offline.sim.simulate` per case, end
+   to
    end (law and reference built, as the sweep's scalar fallback runs a case), median of
-   ``--repeats``. Batched: :func:`hil.batch.simulate_batch` on K cases (θ(0) scaled by a
+   ``--repeats``. Batched: :func:`hil.batch.simulate.simulate_batch` on K cases (θ(0) scaled by a
    different factor in [0.3, 2] per case: a Monte Carlo over initial estimates), end to end
    (per-case setup included), for K = 100, 1,000, 10,000. Case-periods per second and their
    ratio to the scalar figure (target: >= 50x with K >= 1,000), by wall clock and by CPU
@@ -46,7 +47,7 @@ def _load() -> str:
 
 
 def _cfgs(k: int, seconds: float) -> list[Any]:
-    from hil.config import parse_config
+    from hil.config.run import parse_config
     from hil.sweep.spec import set_dotted
 
     base = tomllib.loads(EXAMPLE.read_text())
@@ -83,8 +84,8 @@ def main() -> None:
     args = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
-    from hil.batch import simulate_batch
-    from hil.sim import simulate
+    from hil.batch.simulate import simulate_batch
+    from hil.offline.sim import simulate
 
     # as in the sweep's workers, for the scalar and the batched runs alike (docs/sweeps.md)
     threadpool_limits(limits=1, user_api="blas")
@@ -93,7 +94,7 @@ def main() -> None:
           f"{args.seconds:g} s simulated per case")
     print(_load())
     # ---- 1. scalar vs batched
-    from hil import batch_jit
+    from hil.batch import jit as batch_jit
 
     one = _cfgs(1, args.seconds)[0]
     periods = one.num_periods

@@ -2,7 +2,7 @@
 
 A loop paced at 1/T (500 Hz by default, sleeping to each deadline like the control loop
 waits for Feedback) builds the period's telemetry row (the standard paths for n
-sub-period torques and a few estimates, as ``hil.loop`` does) and times only the
+sub-period torques and a few estimates, as ``hil.realtime.loop`` does) and times only the
 ``record()`` call, while the background flusher sends batches to an ``.rrd`` file.
 After ``close()`` the file is read back and the rows per entity path are counted.
 

@@ -1,6 +1,6 @@
 """Print how many axes fit on one bus for each protocol and n (the table of docs/multi_axis.md).
 
-Every figure comes from :mod:`hil.busload` (worst-case bit stuffing, the 80 % limit).
+Every figure comes from :mod:`hil.realtime.busload` (worst-case bit stuffing, the 80 % limit).
 
 Usage::
 
@@ -17,8 +17,8 @@ import sys
 from dataclasses import asdict, dataclass
 
 from drivers.cia402.objects import interpolation_period
-from hil.busload import LOAD_LIMIT, PROTOCOLS, bus_load, max_axes
 from hil.errors import ParameterError
+from hil.realtime.busload import LOAD_LIMIT, PROTOCOLS, bus_load, max_axes
 
 
 def cia402_cycle_problem(period_s: float, n: int) -> str | None:

@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT))
 def timing_contract(out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from hil.config import load_config
-    from hil.demo import DEMO_CONFIG
+    from hil.config.run import load_config
+    from hil.realtime.demo import DEMO_CONFIG
 
     cfg = load_config(DEMO_CONFIG)
     n, t_ms = cfg.control.n, cfg.control.period_s * 1e3

@@ -25,11 +25,11 @@ import numpy as np
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045
-from hil.config import RunConfig, load_config, parse_config
+from hil.build.law import plant_tf
+from hil.config.run import RunConfig, load_config, parse_config
 from hil.design.ndelay import ndelay_model
 from hil.errors import HilError
-from hil.factory import plant_tf
-from hil.sim import SimResult, simulate
+from hil.offline.sim import SimResult, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"

@@ -7,7 +7,8 @@ Controllers (each keeps its settings fixed across the whole plant set):
   started from the nominal model (rotor inertia, the preset's nominal friction), the settings of
   ``hil/data/demo.toml``;
 * ``mracs_fixed`` — the same law with adaptation off (θ fixed at that nominal start);
-* ``pid_nominal`` — the PID with feedforward tuned by :func:`hil.tune.tune_pid` at the nominal
+* ``pid_nominal`` — the PID with feedforward tuned by :func:`hil.offline.tune.tune_pid` at the
+  nominal
   plant;
 * ``pid_robust``  — the same PID family tuned for the best worst case over the plant set.
 
@@ -61,9 +62,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from drivers.units import RAD_PER_COUNT  # noqa: E402
-from hil.config import load_config, parse_config  # noqa: E402
-from hil.sim import simulate  # noqa: E402
-from hil.tune import (  # noqa: E402
+from hil.config.run import load_config, parse_config  # noqa: E402
+from hil.offline.sim import simulate  # noqa: E402
+from hil.offline.tune import (  # noqa: E402
     FRICTION_FACTORS,
     INERTIA_FACTORS,
     PidGains,
@@ -221,7 +222,8 @@ def compare(
 ) -> dict[str, Any]:
     """Tune the PIDs, run every cell, write the table, CSV and plot; return the results.
 
-    ``tuned`` maps (reference, "nominal" | "robust") to a :meth:`hil.tune.TuneResult.summary`
+    ``tuned`` maps (reference, "nominal" | "robust") to a
+    :meth:`hil.offline.tune.TuneResult.summary`
     to use instead of tuning (tests). Each controller's configuration at the nominal plant is
     also written as ``configs/<controller>_<reference>.toml`` in ``out``.
     """
@@ -248,7 +250,7 @@ def compare(
                 if ctrl.startswith("pid_"):
                     t = tuned[(ref, ctrl[4:])]
                     header.append(
-                        f"tuned by hil.tune.tune_pid --plants {ctrl[4:]}: worst RMS "
+                        f"tuned by hil.offline.tune.tune_pid --plants {ctrl[4:]}: worst RMS "
                         f"{t['objective_rms']:.4g} rad at {t['worst_plant']}; at a search bound: "
                         f"{', '.join(t['at_bound']) or 'none'}"
                     )
@@ -338,7 +340,7 @@ def _write(
         "DMB1045 preset (friction and 0.25 ms current lag), over the wire (d = 2), T = 2 ms, "
         f"n = 2, {doc['duration_s']:g} s per run; RMS of e = y − y_m over the whole run, rad. "
         "Each controller keeps its settings across the plant set; the PIDs are tuned per "
-        "reference (`hil.tune`). Produced by `tools/robustness.py`.",
+        "reference (`hil.offline.tune`). Produced by `tools/robustness.py`.",
     ]
     by = {(r["controller"], r["reference"], r["inertia_factor"], r["friction_factor"]): r
           for r in rows}
@@ -368,7 +370,7 @@ def _write(
             f"Nominal: PID tuned at nominal / adaptive = "
             f"**{s['nominal_ratio_pid_nominal_over_adaptive']:.3g}×**.",
         ]
-    lines += ["", "PID gains (tuned by `hil.tune.tune_pid`):", ""]
+    lines += ["", "PID gains (tuned by `hil.offline.tune.tune_pid`):", ""]
     for key, t in doc["pid_tuning"].items():
         g = t["gains"]
         lines.append(
@@ -506,8 +508,8 @@ def _commission(args: tuple[dict[str, Any], str, float, int]) -> dict[str, Any]:
     """One scenario's commissioning: identify, then auto-tune the PID (picklable)."""
     import tempfile
 
-    from hil.autotune import auto_tune_pid
-    from hil.identify import commission, identify
+    from hil.offline.autotune import auto_tune_pid
+    from hil.offline.identify import commission, identify
 
     scen, out_dir, duration_s, evaluations = args
     base = Path(out_dir)
@@ -533,7 +535,7 @@ def run_cell(path: str) -> dict[str, Any]:
     rest = s.get("rest_max_abs_error_true_counts", s.get("rest_max_abs_error_counts"))
     j_true = s.get("inertia_true_kg_m2")
     if j_true is None:  # a PID: its inertia is the feedforward's, the plant's from the config
-        from hil.plant import plant_params
+        from hil.build.plant import plant_params
 
         j_true = plant_params(cfg).inertia_kgm2
         dist = cfg.disturbance
@@ -575,8 +577,8 @@ def compare_commissioned(out: Path, *, duration_s: float = 4.0, jobs: int = 2,
         comm = {c["name"]: c for c in pool.map(
             _commission, [(s, str(cdir), duration_s, pid_evaluations) for s in scens])}
         cells: list[tuple[dict[str, Any], str, str]] = []
-        from hil.factory import motor_params
-        from hil.identify import Identification, commissioned_law
+        from hil.build.law import motor_params
+        from hil.offline.identify import Identification, commissioned_law
 
         for k, scen in enumerate(scens):
             ref = scen["ref"]

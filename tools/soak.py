@@ -42,10 +42,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.demo import demo_config, emulator_process
-from hil.loop import ControlLoop
-from hil.rt import StopFlag
-from hil.runner import execute
+from hil.realtime.demo import demo_config, emulator_process
+from hil.realtime.loop import ControlLoop
+from hil.realtime.runner import execute
+from hil.realtime.scheduling import StopFlag
 from hil.telemetry import RrdSink
 
 

@@ -2,7 +2,8 @@
 
 :class:`Cia402Client` presents the interface of :class:`drivers.client.DriveClient` that the
 controller loop uses (``recv_feedback``, ``send_setpoint``, ``send_heartbeat``, ``torque_off``,
-``counters``, ``position_counts``, ``state``), so ``hil.loop.ControlLoop`` runs unchanged on
+``counters``, ``position_counts``, ``state``), so ``hil.realtime.loop.ControlLoop`` runs unchanged
+on
 either protocol. SDO, PDO, NMT, EMCY and the heartbeat are canopen's (``RemoteNode`` for the
 drive, a ``LocalNode`` for the host's own heartbeat producer); this module decides what to send
 when. The timing contract and the decisions behind it are in ``drivers/CIA402.md``:

@@ -25,7 +25,7 @@ poles — hence the need for relocation, and the guard below.
 The desired output y_d is the response of the reference model H_m (eq. 28) to the command;
 as printed H_m has DC gain 980.1, so :func:`sogo_reference_model` divides it out (erratum).
 The law takes y_d(k + d) directly (ControlLaw protocol): filter the command through H_m
-outside the law (:func:`sogo_desired_output`, or ``hil.reference``).
+outside the law (:func:`sogo_desired_output`, or ``hil.reference.dispatch``).
 
 Guard: before every redesign the zeros of B̂ are checked (closed forms up to degree 2);
 estimates with a zero at |z| >= ``zero_radius_max`` are flagged in telemetry

@@ -2,7 +2,7 @@
 
 A law is a clock-free object: the period and the number of sub-period inputs are fixed
 at construction, and one call to :meth:`ControlLaw.step` is one control period. Timing,
-I/O and unit conversion live in the loop (:mod:`hil.controller`, :mod:`hil.loop`).
+I/O and unit conversion live in the loop (:mod:`hil.realtime.controller`, :mod:`hil.realtime.loop`).
 
 Units: a law works in the plant's *output units* and *input units* as given to it (for the
 DD motor presets: position in rad, torque in N·m). Conversions to encoder counts and mN·m
@@ -28,8 +28,9 @@ TelemetryValue = float | FloatArray
 class ControlLaw(Protocol):
     """One control period in, n sub-period inputs out.
 
-    This is everything the loop, the simulator and the runner call (:mod:`hil.controller`,
-    :mod:`hil.loop`, :mod:`hil.sim`, :mod:`hil.runner`): ``n``, ``delay_periods``,
+    This is everything the loop, the simulator and the runner call (:mod:`hil.realtime.controller`,
+    :mod:`hil.realtime.loop`, :mod:`hil.offline.sim`, :mod:`hil.realtime.runner`): ``n``,
+    ``delay_periods``,
     :meth:`step_list` (or :meth:`step`), :meth:`step_missing`, :meth:`record_applied`,
     :meth:`telemetry`, and :meth:`reset`. A law may implement it structurally; one that
     subclasses it explicitly inherits :meth:`step_list` as :meth:`step` converted to a list,

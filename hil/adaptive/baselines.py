@@ -298,7 +298,8 @@ class PidPositionLaw(ControlLaw):
         return self._out.copy()
 
     def set_gain(self, name: str, value: float) -> None:
-        """Change ``kp``, ``ki`` or ``kd`` between periods (a live change, :mod:`hil.live`).
+        """Change ``kp``, ``ki`` or ``kd`` between periods (a live change,
+        :mod:`hil.realtime.live`).
 
         A change of ``ki`` is bumpless: the integral is rescaled so that ki·∫e, the
         integral action in the torque, is the same before and after.

@@ -29,7 +29,7 @@ Because B̂_jN is estimated, the T_j are re-solved every period, in closed form
 The Diophantine (44) is re-solved every period by power-series division (deg L = d - 1,
 a handful of flops for d = 1, 2). All of the hot path uses plain Python floats; for the
 common structures it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`).
-Ready-made designs (Mizuno sections 6 and 7) are in :mod:`hil.adaptive.presets`.
+Ready-made designs (Mizuno sections 6 and 7) are in :mod:`hil.build.presets`.
 
 Units: the law works in the plant's output and input units (DD motor factories: y in rad,
 u in N·m). The dead zone δ is in output units; P(0) applies to the *normalized* parameters
@@ -747,7 +747,7 @@ class NDelayMracs:
         """Factors from the estimator's coordinates to eq. (36): θ = rls.theta ⊙ scale, a copy.
 
         ``rls.theta`` is replaced (never mutated) on every update, so a recorder may keep a
-        reference per period and scale after the run (what :func:`hil.sim.simulate` does).
+        reference per period and scale after the run (what :func:`hil.offline.sim.simulate` does).
         """
         return list(self._from_est)
 

@@ -1,7 +1,7 @@
 """The estimator's options: one object, one default each, passed whole to every RLS law.
 
 ``[estimator]`` of a run configuration is this object plus the initial estimate (see
-:class:`hil.config.EstimatorConfig`); :class:`~hil.adaptive.mracs.NDelayMracs`,
+:class:`hil.config.run.EstimatorConfig`); :class:`~hil.adaptive.mracs.NDelayMracs`,
 :class:`~hil.adaptive.amf.RelocatedZeroAmf` and :class:`~hil.adaptive.baselines.NaiveMrac`
 take it as ``estimator=`` and hand it to :meth:`hil.adaptive.rls.Rls.from_options`.
 

@@ -49,7 +49,7 @@ unchanged bit for bit and runs as generated code)
 * **Covariance resetting** ``reset_error``: P back to P(0) when the running RMS of ε over
   about ``reset_periods`` full updates exceeds it (``covariance_resets`` counts).
 
-None of them is mirrored by the batched kernels (hil/batch_laws.py): an estimator with one
+None of them is mirrored by the batched kernels (hil/batch/laws.py): an estimator with one
 of them on has no generated update, so its law has no fast path and a batch runs it on the
 scalar law.
 """

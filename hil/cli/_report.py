@@ -8,8 +8,8 @@ from typing import Any
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import unit_label
 from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
-from hil.loop import StopReason
-from hil.runner import RunOutcome
+from hil.realtime.loop import StopReason
+from hil.realtime.runner import RunOutcome
 
 __all__ = ["exit_code", "print_outcome", "summary_dict"]
 
@@ -140,7 +140,7 @@ def print_outcome(outcome: RunOutcome, *, as_json: bool, period_s: float | None 
             continue
         lines.append(f"{key}: {value}")
     if outcome.telemetry:
-        # Rows are periods plus the run's last auxiliary window (hil.loop_telemetry): say
+        # Rows are periods plus the run's last auxiliary window (hil.realtime.period_log): say
         # what the user asks, whether every period is in the file.
         if not outcome.telemetry_rows_dropped and outcome.telemetry_rows >= res.periods:
             recorded = f"all {res.periods} periods"

@@ -2,7 +2,8 @@
 
 Stages are one line each (``stage("starting the drive emulator")``), so a slow start is
 never silent; while the loop runs, a terminal gets one line rewritten twice a second with the
-period, the time and the figures so far (read from :attr:`hil.loop.ControlLoop.result`, which
+period, the time and the figures so far (read from :attr:`hil.realtime.loop.ControlLoop.result`,
+which
 is safe to read from another thread). Not a terminal (a pipe, CI, ``--json`` captured):
 stages only, no rewritten line.
 """

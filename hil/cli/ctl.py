@@ -39,7 +39,7 @@ def register(subparsers: Any) -> None:
 
 
 def _find_socket() -> Path | None:
-    from hil.live import default_socket_path
+    from hil.realtime.live import default_socket_path
 
     root = default_socket_path(0).parent
     best: tuple[float, Path] | None = None
@@ -58,7 +58,7 @@ def _find_socket() -> Path | None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from hil.live import request
+    from hil.realtime.live import request
 
     path = Path(args.socket) if args.socket else _find_socket()
     if path is None:

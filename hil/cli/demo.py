@@ -20,10 +20,10 @@ from hil.cli.run import (
     telemetry_rates,
     telemetry_sink,
 )
-from hil.demo import demo_config, emulator_process
-from hil.protocols import PROTOCOLS
-from hil.rt import StopFlag
-from hil.runner import RunOutcome, execute, lockstep_drive
+from hil.realtime.demo import demo_config, emulator_process
+from hil.realtime.drives import PROTOCOLS
+from hil.realtime.runner import RunOutcome, execute, lockstep_drive
+from hil.realtime.scheduling import StopFlag
 
 __all__ = ["register"]
 
@@ -101,8 +101,8 @@ def _main(args: argparse.Namespace) -> int:
                 finally:
                     close_bus(bus)
                 extra["mode"] = f"real time, emulator process on {emu.interface} {emu.channel}"
-    if laws and theta0:  # what the estimates did (hil.servo_metrics)
-        from hil.servo_metrics import theta_extras
+    if laws and theta0:  # what the estimates did (hil.offline.servo_metrics)
+        from hil.offline.servo_metrics import theta_extras
 
         periods = outcome.result.periods
         extra.update(theta_extras(cfg, theta0, list(getattr(laws[0], "theta", [])),

@@ -234,7 +234,7 @@ def _plant_args(args: argparse.Namespace) -> list[str]:
 
 
 def _ndelay(args: argparse.Namespace) -> int:
-    from hil.config import MAX_DELAY_PERIODS
+    from hil.config.run import MAX_DELAY_PERIODS
 
     problems = _plant_args(args)
     problems += _checked(args, n=_int_in(1, MAX_SUB_PERIODS), dead_time=_nonnegative)

@@ -1,6 +1,6 @@
 """``hil identify CONFIG.toml (--excite | --log-can TRACE | --rrd FILE) [--write OUT] [--json]``.
 
-Identifies the DD motor (:mod:`hil.identify`): inertia, viscous and Coulomb friction, a
+Identifies the DD motor (:mod:`hil.offline.identify`): inertia, viscous and Coulomb friction, a
 constant load torque, the current lag or dead time, each with its 95 % interval.
 
 * ``--excite`` runs the commissioning excitation (a sum of three sines, ``--duration`` s,
@@ -12,7 +12,7 @@ constant load torque, the current lag or dead time, each with its 95 % interval.
   recording of ``hil run`` or ``hil sim --rrd``.
 
 ``--write OUT.toml`` writes the configuration with the identified ``[plant]`` and the law's
-nominal model from it (:func:`hil.identify.identified_config`); ``--json`` prints the
+nominal model from it (:func:`hil.offline.identify.identified_config`); ``--json`` prints the
 identification (what ``hil tune pid --from`` reads). Exit codes: 0 ok, 1 the data do not
 allow an identification (the run did not move in both directions), 2 bad input.
 """
@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli import command_help
-from hil.config import RunConfig, load_config
+from hil.config.run import RunConfig, load_config
 from hil.errors import ConfigError
 
 __all__ = ["register", "run"]
@@ -65,7 +65,7 @@ def register(subparsers: Any) -> None:
 
 def _true_plant(cfg: RunConfig) -> dict[str, float]:
     """The simulated plant's parameters (what ``--excite`` should find)."""
-    from hil.plant import plant_params
+    from hil.build.plant import plant_params
 
     prm = plant_params(cfg)
     lag = prm.current_lag_s if cfg.plant.current_lag else 0.0
@@ -80,8 +80,8 @@ def _true_plant(cfg: RunConfig) -> dict[str, float]:
 
 
 def _write_excitation(cfg: RunConfig, out: Path, duration_s: float, amplitude: float) -> int:
-    from hil.identify import commissioning_config
-    from hil.tune import dump_toml
+    from hil.offline.identify import commissioning_config
+    from hil.offline.tune import dump_toml
 
     csv = out.with_suffix(".csv")
     run_cfg = commissioning_config(cfg, csv, duration_s=duration_s, amplitude=amplitude)
@@ -108,12 +108,7 @@ def _fmt(name: str, est: Any, true: float | None, scale: float = 1.0, unit: str 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``hil identify``; returns the exit code."""
-    from hil.identify import (
-        data_from_rrd,
-        data_from_trace,
-        identified_config,
-        identify,
-    )
+    from hil.offline.identify import data_from_rrd, data_from_trace, identified_config, identify
 
     cfg = load_config(args.config)
     if cfg.plant.preset is None:
@@ -128,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{time.monotonic() - t0:5.1f} s] {text}", file=sys.stderr, flush=True)
 
     if args.excite:
-        from hil.identify import commission
+        from hil.offline.identify import commission
 
         stage(f"commissioning run: {args.duration:g} s of excitation in hil sim")
         with tempfile.TemporaryDirectory(prefix="hil-identify-") as tmp:
@@ -146,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     if true is not None:
         out["simulated_plant"] = true
     if args.write:
-        from hil.tune import dump_toml
+        from hil.offline.tune import dump_toml
 
         doc = identified_config(cfg, ident)
         j = ident.inertia_kg_m2

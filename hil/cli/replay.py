@@ -4,7 +4,7 @@ Feeds the drive's frames of the trace (``.blf``, ``.asc``, ``.log``...) through 
 CONFIG offline and compares everything it sends with what was recorded: every Setpoint over
 the hil protocol, every RPDO (target torque) over CiA 402 (``[drive] protocol = "cia402"``).
 Pass the run's own ``--duration`` (and ``--node``) so the reference is the one the run
-followed. See :mod:`hil.replay` and docs/replay.md.
+followed. See :mod:`hil.offline.replay` and docs/replay.md.
 
 Before any comparison the trace's configuration (CONFIGURE; CiA 402: its SDO writes) is checked
 against CONFIG: a T, n, torque limit or watchdog that differs is bad input, every mismatch
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli import EXIT_FAULT, EXIT_OK
-from hil.config import load_config
+from hil.config.run import load_config
 
 __all__ = ["register"]
 
@@ -62,7 +62,7 @@ def register(subparsers: Any) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from hil.replay import replay_trace
+    from hil.offline.replay import replay_trace
 
     cfg = load_config(args.config)
     if args.duration is not None:

@@ -18,12 +18,12 @@ from drivers.trace import TracingBus, check_trace_path
 from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, command_help
 from hil.cli._report import exit_code, print_outcome
 from hil.cli._view import view_hint
-from hil.config import BusConfig, RunConfig, load_config
+from hil.config.run import BusConfig, RunConfig, load_config
 from hil.errors import ConfigError
-from hil.loop import OverrunPolicy
-from hil.loop_telemetry import DEFAULT_AUX_EVERY
-from hil.rt import StopFlag
-from hil.runner import RunOutcome, execute
+from hil.realtime.loop import OverrunPolicy
+from hil.realtime.period_log import DEFAULT_AUX_EVERY
+from hil.realtime.runner import RunOutcome, execute
+from hil.realtime.scheduling import StopFlag
 
 __all__ = [
     "add_telemetry_options",
@@ -106,7 +106,7 @@ def control_socket(args: argparse.Namespace) -> str | None:
     stderr once it listens."""
     if getattr(args, "no_ctl", False):
         return None
-    from hil.live import default_socket_path
+    from hil.realtime.live import default_socket_path
 
     return args.ctl_socket if getattr(args, "ctl_socket", None) else str(default_socket_path())
 
@@ -234,7 +234,7 @@ def _main(args: argparse.Namespace) -> int:
     finally:
         close_bus(bus)
     if args.log_can and outcome is not None:
-        from hil.live import write_changes
+        from hil.realtime.live import write_changes
 
         write_changes(args.log_can, outcome.live_changes)  # hil replay applies them again
     extra = {"can_trace": args.log_can, **tracer.report()} if tracer is not None else {}

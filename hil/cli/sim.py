@@ -17,11 +17,11 @@ from typing import Any
 
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import estimate_names, format_estimates
+from hil.build.law import build_law
 from hil.cli import command_help
-from hil.config import RunConfig, load_config
-from hil.factory import build_law
+from hil.config.run import RunConfig, load_config
+from hil.offline.sim import SimResult, simulate
 from hil.results import tracking_figures
-from hil.sim import SimResult, simulate
 
 __all__ = ["register", "run", "sim_figures", "write_rrd"]
 

@@ -1,12 +1,12 @@
 """``hil tune pid CONFIG.toml [--plants nominal|robust | --from IDENT.json | --check] ...``.
 
-Tunes the PID baseline (:mod:`hil.tune`) for the configuration's plant, reference, period,
+Tunes the PID baseline (:mod:`hil.offline.tune`) for the configuration's plant, reference, period,
 delay and torque limit: at the nominal plant, or for the best worst case over the robust
 plant set (inertia 0.5-10x, friction 0-2x), or, with ``--from IDENT.json`` (``hil identify
 --json``), the auto-tuned PID a drive ships: the best RMS on the identified plant with gain
 margin >= 6 dB, phase margin >= 45° on the identified loop, integral action on and the
-friction feedforward from the identification (:func:`hil.tune.auto_tune_pid`). Prints the
-gains, the RMS and the stability margins of the PID (:mod:`hil.margins`); ``--write``
+friction feedforward from the identification (:func:`hil.offline.tune.auto_tune_pid`). Prints the
+gains, the RMS and the stability margins of the PID (:mod:`hil.offline.margins`); ``--write``
 writes the configuration with ``control.law = "pid"`` and the tuned ``[control.pid]``
 table. ``--check`` tunes nothing: it prints the margins of the configuration's own PID
 and exits 1 if they are below ``--gain-margin-db`` / ``--phase-margin-deg``.
@@ -22,7 +22,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from hil.config import load_config
+from hil.config.run import load_config
 from hil.errors import ConfigError
 
 __all__ = ["register", "run"]
@@ -69,7 +69,7 @@ def _margin_lines(label: str, m: Any) -> str:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from hil.autotune import config_margins
+    from hil.offline.autotune import config_margins
 
     cfg = load_config(args.config)
     m = config_margins(cfg)
@@ -87,8 +87,8 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _from_ident(args: argparse.Namespace) -> int:
-    from hil.autotune import auto_tune_pid, auto_tuned_config_text, config_margins
-    from hil.identify import Identification
+    from hil.offline.autotune import auto_tune_pid, auto_tuned_config_text, config_margins
+    from hil.offline.identify import Identification
 
     cfg = load_config(args.config)
     try:
@@ -139,8 +139,14 @@ def run(args: argparse.Namespace) -> int:
     """Run ``hil tune``; returns the exit code."""
     from tqdm import tqdm
 
-    from hil.autotune import config_margins
-    from hil.tune import max_tune_evaluations, plant_set, plant_variant, tune_pid, tuned_config_text
+    from hil.offline.autotune import config_margins
+    from hil.offline.tune import (
+        max_tune_evaluations,
+        plant_set,
+        plant_variant,
+        tune_pid,
+        tuned_config_text,
+    )
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: must be > 0 (got {args.duration})")

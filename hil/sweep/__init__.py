@@ -3,7 +3,7 @@
 ``hil sweep SWEEP.toml`` (:mod:`hil.cli.sweep`). The sweep file and its cases:
 :mod:`hil.sweep.spec`; the engines: :mod:`hil.sweep.engine`; the results table:
 :mod:`hil.sweep.table`; the plot: :mod:`hil.sweep.plot`; the batched simulator they run:
-:mod:`hil.batch`. See docs/sweeps.md.
+:mod:`hil.batch.simulate`. See docs/sweeps.md.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ Engines
 -------
 ``local`` (default)
     A process pool over the machine's cores (``workers``, default: all); each worker runs
-    whole batches through :func:`hil.batch.simulate_batch`. ``workers = 1`` runs the batches
+    whole batches through :func:`hil.batch.simulate.simulate_batch`. ``workers = 1`` runs the
+    batches
     in this process.
 ``dask``
     The same batches as tasks on a Dask cluster: ``scheduler = "tcp://host:port"`` connects
@@ -153,9 +154,10 @@ def run_batch(spec: SweepSpec, case_ids: list[int], min_group: int | None = None
     """Simulate the cases ``case_ids`` of ``spec``; a case that raises becomes its error row.
 
     This is the task every engine runs (in a worker process or on a Dask worker).
-    ``min_group``: see :func:`hil.batch.simulate_batch` (default :data:`hil.batch.MIN_GROUP`).
+    ``min_group``: see :func:`hil.batch.simulate.simulate_batch` (default
+    :data:`hil.batch.simulate.MIN_GROUP`).
     """
-    from hil.batch import MIN_GROUP, simulate_batch
+    from hil.batch.simulate import MIN_GROUP, simulate_batch
 
     _pin_blas()
     t0 = time.process_time()

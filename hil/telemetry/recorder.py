@@ -11,7 +11,7 @@ thread: ``rr.log`` of one scalar costs ~34 µs median with ms outliers, ``send_c
 ~0.3 µs per sample in batches of 500 (docs/architecture.md#telemetry).
 
 A key absent from a period's row (the loop decimates its auxiliary signals, see
-:mod:`hil.loop_telemetry`) or whose value is NaN writes no sample: a column's chunk holds
+:mod:`hil.realtime.period_log`) or whose value is NaN writes no sample: a column's chunk holds
 only the rows where it has a value.
 
 Memory is bounded: beyond the spares, at most :data:`MAX_EXTRA_BUFFERS` more buffers are

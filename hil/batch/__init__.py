@@ -1,0 +1,1 @@
+"""Batched simulation: many cases of one structure at once (``hil sweep``)."""

@@ -1,0 +1,1 @@
+"""From a run configuration to the objects of a run: law, plant, reference."""

@@ -1,0 +1,1 @@
+"""Run configuration: the run file and every choice type it names."""

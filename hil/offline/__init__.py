@@ -1,0 +1,1 @@
+"""Offline work on a run: simulation, replay, tuning, identification, servo figures."""
