@@ -24,13 +24,11 @@ import itertools
 import os
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import can
 import canopen
 from can.interfaces.virtual import VirtualBus
 
-from drivers.cia402.client import Cia402Client
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap, earliest
 from firmware_sim.faults import FaultInjector
@@ -223,12 +221,6 @@ class Cia402Lockstep:
         if msg.is_error_frame or msg.is_remote_frame:
             return
         net.notify(msg.arbitration_id, msg.data, now)
-
-    # ------------------------------------------------------------------ host side
-    def client(self, node_id: int | None = None, **kwargs: Any) -> Cia402Client:
-        """A :class:`Cia402Client` on the host network, paced by this link."""
-        return Cia402Client(self.host_network, node_id or self.drive.node_id, clock=self,
-                            **kwargs)
 
     def close(self) -> None:
         """Remove torque on the drive and shut both buses down."""

@@ -25,8 +25,9 @@ import pytest
 from hil.batch import jit as batch_jit
 from hil.batch.simulate import flat_config, scalar_summary, simulate_batch
 from hil.batch.support import unknown_fields
+from hil.build.config import parse_config
 from hil.build.law import build_law
-from hil.config.run import RunConfig, parse_config
+from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 from hil.sweep.spec import set_dotted
 

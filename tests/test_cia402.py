@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402.client import Cia402Client, Cia402Fault
+from drivers.cia402.client import Cia402Client, Cia402Fault, open_client
 from drivers.cia402.objects import (
     DEFAULT_EDS,
     Controlword,
@@ -72,7 +72,7 @@ def make_rig(n: int = 2, period_s: float = 0.002, *, friction: bool = False,
 
     rec = Recorder()
     link = Cia402Lockstep(make, listeners=[rec])
-    return Rig(link, link.drive, link.client(), rec)
+    return Rig(link, link.drive, open_client(link, link.drive.node_id), rec)
 
 
 @pytest.fixture
@@ -508,7 +508,7 @@ def test_a_drive_without_the_vendor_objects(tmp_path: Path) -> None:
 
     rec = Recorder()
     link = Cia402Lockstep(make, listeners=[rec])
-    cl = link.client(eds=eds)
+    cl = open_client(link, link.drive.node_id, eds=eds)
     cl.prepare(0.002, 2, 30.0, 3)
     assert cl._sdo_read(Index.RPDO1_COMM, 5) == 6  # 3 periods of 2 ms
     fb = cl.recv_feedback(0.1)
@@ -575,7 +575,7 @@ def test_a_lost_sync_keeps_the_phase_with_the_counter_and_is_caught_without(
         syncs = iter(range(1, 10**6))
         if drop_sync is not None:
             link.drop = lambda msg, t: msg.arbitration_id == 0x080 and next(syncs) == drop_sync
-        cl = link.client(eds=eds)
+        cl = open_client(link, link.drive.node_id, eds=eds)
         cl.prepare(0.002, 2, 30.0, 5)
         fb = cl.recv_feedback(0.1)
         out = []
@@ -610,7 +610,7 @@ def test_a_refused_start_names_its_cause() -> None:
 
     link = Cia402Lockstep(make)
     try:
-        cl = link.client()
+        cl = open_client(link, link.drive.node_id)
         with pytest.raises(DriveRefused, match=r"EMCY 0x6320 .* at NMT start"):
             cl.prepare(0.002, 2, 30.0, 5)
         assert link.drive.nmt_state == "OPERATIONAL" and link.drive.config_error is not None

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from drivers.cia402.objects import PowerState
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.build.config import load_config, parse_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.offline.sim import simulate
 from hil.realtime.demo import DEMO_CONFIG

@@ -20,7 +20,7 @@ import can
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from drivers.cia402.client import Cia402Client, Cia402Fault
+from drivers.cia402.client import Cia402Client, Cia402Fault, open_client
 from drivers.cia402.objects import PowerState
 from drivers.errors import DriveStateLost
 from drivers.units import RAD_PER_COUNT
@@ -28,7 +28,8 @@ from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_lockstep import Cia402Lockstep
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.motor import DMB1045, MotorPlant
-from hil.config.run import RunConfig, load_config
+from hil.build.config import load_config
+from hil.config.run import RunConfig
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.loop import ControlLoop, StopReason
 from hil.realtime.runner import execute, lockstep_drive
@@ -244,7 +245,7 @@ def _rig(eds_sync_counter: bool = True) -> tuple[Cia402Lockstep, Cia402Client]:
         return Cia402Drive(1, plant, clock=clock, period_s=0.002, n=2)
 
     link = Cia402Lockstep(make)
-    cl = link.client()
+    cl = open_client(link, link.drive.node_id)
     cl.prepare(0.002, 2, 30.0, 5)
     return link, cl
 

@@ -45,7 +45,8 @@ def test_every_command_help_is_plain_text(command: str,
 
 
 def test_plain_text_rules() -> None:
-    assert plain_text("see :mod:`hil.offline.replay` and ``hil sim X``") == "see hil.offline.replay and hil sim X"
+    assert plain_text("see :mod:`hil.offline.replay` and ``hil sim X``") == (
+        "see hil.offline.replay and hil sim X")
     assert plain_text(":class:`~drivers.client.DriveClient`") == "DriveClient"
     assert plain_text(":ref:`the timing <timing-model>`") == "the timing"
 

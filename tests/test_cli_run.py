@@ -10,8 +10,8 @@ import pytest
 
 from drivers.protocol import Command, Feedback, Setpoint, decode
 from firmware_sim.emulator import Emulator
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import load_config
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.runner import build_firmware
 from hil.telemetry.readback import read_rrd

@@ -18,8 +18,8 @@ from typing import Any
 
 import pytest
 
+from hil.build.config import load_config
 from hil.cli import main
-from hil.config.run import load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ("move J×1 f×1", "move payload ×0.3 at 2 s")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.config.run import load_config, parse_config
+from hil.build.config import load_config, parse_config
 from hil.errors import ConfigError, HilError
 
 GOOD = {
@@ -162,8 +162,8 @@ def test_a_reference_field_the_kind_does_not_use_is_an_error() -> None:
 def test_choice_lists_are_the_owning_modules_literals() -> None:
     from typing import get_args
 
+    from hil.config.choices import OverrunPolicy
     from hil.config.run import LAWS, ControlConfig, TimingConfig, law_table
-    from hil.realtime.loop import OverrunPolicy
     from hil.reference.dispatch import REFERENCE_KINDS, ReferenceKind
 
     assert set(LAWS) == {f for f in ControlConfig.__dataclass_fields__ if f in LAWS}

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
+from hil.build.config import load_config
 from hil.build.law import build_law
-from hil.config.run import load_config
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.build.config import load_config
 from hil.build.law import build_law
-from hil.config.run import load_config
 from hil.realtime.controller import Controller
 from hil.realtime.demo import DEMO_CONFIG
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import load_config
 from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -13,7 +13,8 @@ import pytest
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045
-from hil.config.run import RunConfig, parse_config
+from hil.build.config import parse_config
+from hil.config.run import RunConfig
 from hil.offline.sim import SimResult, simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

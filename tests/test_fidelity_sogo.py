@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.build.law import plant_tf
-from hil.config.run import load_config
+from hil.build.config import load_config
+from hil.build.plant import plant_tf
 from hil.design.ndelay import ndelay_model
 from hil.offline.sim import simulate
 
@@ -19,7 +19,7 @@ TAU_S = 0.01
 
 def _true_theta(changed: bool) -> np.ndarray:
     """θ = (α_1..α_3, β_1..β_3) of eq. (29): the ZOH model of C(s)G(s), C designed for T = 0.123
-    s and kept across the change (``hil.build.law.plant_tf``)."""
+    s and kept across the change (``hil.build.plant.plant_tf``)."""
     cfg = load_config(EXAMPLES / "sogo_with_filter.toml")
     tf = plant_tf(cfg, changed=changed)
     model = ndelay_model(tf.num, tf.den, TAU_S, 1, 0.0)

@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from drivers.trace import TracingBus
+from hil.build.config import load_config, parse_config
 from hil.build.plant import plant_params
 from hil.cli import main
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.config.run import RunConfig
 from hil.errors import HilError
 from hil.offline.identify import (
     IdentData,

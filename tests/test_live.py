@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 from drivers.trace import TracingBus
+from hil.build.config import load_config
 from hil.build.law import build_law
 from hil.cli import EXIT_OK, main
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.realtime.controller import Controller
 from hil.realtime.demo import DEMO_CONFIG

@@ -19,7 +19,7 @@ from firmware_sim.motor import DMB1045
 from hil.adaptive.friction import LoadTerms, implied_inertia, smooth_sign
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.options import EstimatorOptions
-from hil.config.run import load_config
+from hil.build.config import load_config
 from hil.design.limiting_zeros import limiting_zero_polys
 from hil.errors import ConfigError
 from hil.offline.sim import simulate

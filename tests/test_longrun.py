@@ -22,8 +22,9 @@ import pytest
 from drivers.client import DriveClient
 from drivers.protocol import DriveState
 from firmware_sim.emulator import Emulator
+from hil.build.config import load_config
 from hil.cli import EXIT_INTERRUPTED, main
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.loop import StopReason
 from hil.realtime.runner import build_firmware, execute, lockstep_drive
@@ -98,7 +99,7 @@ def test_a_one_hour_run_allocates_at_enable_what_a_one_second_run_does(
 _RSS_SCRIPT = textwrap.dedent("""
     import json, resource, sys
     from drivers.client import DriveClient
-    from hil.config.run import load_config
+    from hil.build.config import load_config
     from hil.realtime.demo import DEMO_CONFIG
     from hil.realtime.scheduling import StopFlag
     from hil.realtime.runner import execute, lockstep_drive

@@ -11,7 +11,8 @@ import pytest
 
 from drivers.protocol import DriveState, FaultCode
 from firmware_sim.faults import FaultConfig, FaultInjector
-from hil.config.run import RunConfig, load_config
+from hil.build.config import load_config
+from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.loop import StopReason

@@ -15,7 +15,8 @@ import pytest
 from drivers.client import ClientCounters
 from drivers.errors import DriveTimeout
 from drivers.protocol import Feedback, FeedbackFlags
-from hil.realtime.loop import ControlLoop, LoopOptions, OverrunPolicy, StopReason
+from hil.config.choices import OverrunPolicy
+from hil.realtime.loop import ControlLoop, LoopOptions, StopReason
 
 PERIOD_S = 0.002
 N = 2

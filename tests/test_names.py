@@ -8,9 +8,9 @@ import json
 import pytest
 
 from hil.adaptive.base import estimate_names, format_estimates, unit_label
+from hil.build.config import load_config
 from hil.build.law import build_law
 from hil.cli import EXIT_OK, main
-from hil.config.run import load_config
 from hil.realtime.demo import DEMO_CONFIG
 from hil.telemetry import paths
 

@@ -20,10 +20,10 @@ import pytest
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.cli import make_plant_factory
 from firmware_sim.motor import DMB1045, MotorPlant
-from hil.build.law import build_plant
-from hil.build.plant import plant_params
+from hil.build.config import load_config, parse_config
+from hil.build.plant import build_plant, plant_params
 from hil.cli import main
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.offline.sim import simulate
 from hil.realtime.demo import DEMO_CONFIG

@@ -28,8 +28,8 @@ from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.options import EstimatorOptions
 from hil.adaptive.rls import Rls
+from hil.build.config import load_config
 from hil.build.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function
-from hil.config.run import load_config
 from hil.offline.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.build.config import load_config, parse_config
 from hil.cli import main
-from hil.config.run import load_config, parse_config
 from hil.offline.sim import simulate
 from hil.offline.tune import PlantCase, evaluate_pid, plant_set, plant_variant, tune_pid
 
@@ -37,7 +37,7 @@ def test_plant_variant_scales_inertia_and_friction() -> None:
     """plant_set("robust") is the 5 x 3 grid; a variant's motor has J and friction scaled
     (a constant torque accelerates a 5x inertia 5x slower, no friction at 0x)."""
     assert len(plant_set("robust")) == 15 and plant_set("nominal") == (PlantCase(),)
-    from hil.build.law import build_plant
+    from hil.build.plant import build_plant
 
     cfg = parse_config(_cfg())
     plant = build_plant(plant_variant(cfg, PlantCase(5.0, 0.0)))

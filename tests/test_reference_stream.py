@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config.run import RunConfig, load_config
+from hil.build.config import load_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.realtime.controller import Controller
 from hil.realtime.demo import DEMO_CONFIG

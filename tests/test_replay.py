@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from drivers.trace import TracingBus
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import load_config
 from hil.offline.replay import read_trace, replay
 from hil.realtime.demo import DEMO_CONFIG, emulator_process
 from hil.realtime.runner import execute, lockstep_drive

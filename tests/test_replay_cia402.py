@@ -18,8 +18,9 @@ import pytest
 
 from drivers.trace import TracingBus
 from firmware_sim.faults import FaultConfig, FaultInjector
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.offline.replay import read_trace, replay, replay_trace
 from hil.realtime.demo import DEMO_CONFIG, emulator_process
 from hil.realtime.runner import execute, lockstep_drive

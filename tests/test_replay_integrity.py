@@ -20,8 +20,8 @@ import pytest
 from drivers.protocol import Command, Function, Opcode, decode, split_id
 from drivers.trace import TracingBus
 from firmware_sim.faults import FaultConfig, FaultInjector
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import load_config
 from hil.errors import ConfigError
 from hil.offline.replay import read_trace, replay, replay_trace
 from hil.realtime.demo import DEMO_CONFIG

@@ -17,8 +17,8 @@ import pytest
 
 from drivers.protocol import Setpoint, decode
 from drivers.trace import TracingBus
+from hil.build.config import load_config
 from hil.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, main
-from hil.config.run import load_config
 from hil.errors import ConfigError
 from hil.offline.replay import iter_trace, replay, replay_trace, trace_parts
 from hil.realtime.demo import DEMO_CONFIG

@@ -130,7 +130,8 @@ def test_scan_covers_the_repository() -> None:
     names = {_rel(p) for p in FILES}
     # the scan sees the files that cite others the most (a broken walk would pass vacuously)
     assert {"README.md", "drivers/PROTOCOL.md", "docs/architecture.md", "docs/papers.md",
-            "hil/config/run.py", "hil/data/demo.toml", ".ci/run", "tests/test_repo_paths.py"} <= names
+            "hil/config/run.py", "hil/data/demo.toml", ".ci/run",
+            "tests/test_repo_paths.py"} <= names
     assert any(n.startswith("examples/") for n in names)
 
 

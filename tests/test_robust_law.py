@@ -28,8 +28,9 @@ import pytest
 from hil.adaptive.options import ROBUST_FEEDBACK, ROBUST_OPTIONS, EstimatorOptions
 from hil.batch.simulate import scalar_summary, simulate_batch
 from hil.batch.support import batch_support
+from hil.build.config import load_config
 from hil.build.law import build_law
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -246,7 +247,7 @@ def test_feedback_options_are_checked(fields: dict[str, Any], words: str | None)
 def test_rolloff_out_of_range_is_a_config_error() -> None:
     import tomllib
 
-    from hil.config.run import parse_config
+    from hil.build.config import parse_config
 
     doc = tomllib.loads((ROOT / "examples" / "compare" / "adaptive_move.toml").read_text())
     doc["control"]["mracs"]["rolloff"] = 3

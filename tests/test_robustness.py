@@ -19,8 +19,9 @@ from types import ModuleType
 
 import pytest
 
+from hil.build.config import load_config, parse_config
 from hil.cli import main
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 from hil.offline.tune import PlantCase, plant_set, plant_variant
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.motor import DMB1045
-from hil.config.run import load_config, parse_config
+from hil.build.config import load_config, parse_config
 from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

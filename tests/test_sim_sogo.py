@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.config.run import load_config
+from hil.build.config import load_config
 from hil.offline.sim import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

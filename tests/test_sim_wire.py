@@ -20,8 +20,10 @@ from drivers.units import RAD_PER_COUNT, Unwrapper, torque_nm_to_mnm
 from firmware_sim.firmware import DriveFirmware, OutputEncoder
 from firmware_sim.motor import DMB1045
 from firmware_sim.plant import LtiPlant
-from hil.build.law import build_law, build_plant, build_reference, effective_torque_limit
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.build.config import load_config, parse_config
+from hil.build.law import build_law, build_reference, effective_torque_limit
+from hil.build.plant import build_plant
+from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 from hil.realtime.controller import Controller
 

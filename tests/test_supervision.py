@@ -15,8 +15,9 @@ import pytest
 from drivers.protocol import DriveState
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.adaptive.mracs import NDelayMracs
+from hil.build.config import load_config
 from hil.build.law import build_law
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.loop import StopReason
 from hil.realtime.runner import execute, lockstep_drive

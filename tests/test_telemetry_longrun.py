@@ -21,9 +21,10 @@ from typing import Any
 import pytest
 
 from drivers.protocol import Feedback, FeedbackFlags
+from hil.build.config import load_config
 from hil.cli import EXIT_FAULT, main
 from hil.cli._report import exit_code
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.realtime.demo import DEMO_CONFIG
 from hil.realtime.period_log import PeriodLogger
 from hil.realtime.runner import execute, lockstep_drive
@@ -99,7 +100,7 @@ def test_rotation_gives_files_each_readable_on_its_own_holding_every_period_once
 _FSIZE_SCRIPT = textwrap.dedent("""
     import json, sys
     from hil.cli._report import exit_code
-    from hil.config.run import load_config
+    from hil.build.config import load_config
     from hil.realtime.demo import DEMO_CONFIG
     from hil.realtime.runner import execute, lockstep_drive
     from hil.telemetry import RrdSink

@@ -206,7 +206,7 @@ def test_the_runner_records_real_time_files_in_a_child_and_everything_else_in_pr
     whole real-time run recorded by the child."""
     import dataclasses
 
-    from hil.config.run import load_config
+    from hil.build.config import load_config
     from hil.realtime.demo import DEMO_CONFIG
     from hil.realtime.runner import _open_telemetry, execute, lockstep_drive
 
@@ -306,7 +306,7 @@ def test_a_client_that_cannot_open_leaves_no_recorder_behind(
     import can
 
     import hil.realtime.runner as runner
-    from hil.config.run import load_config
+    from hil.build.config import load_config
     from hil.realtime.demo import DEMO_CONFIG
 
     made: list[object] = []

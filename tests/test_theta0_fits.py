@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.build.config import load_config
 from hil.build.law import fit_b_n, nominal_model
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.design.limiting_zeros import limiting_zero_polys
 from hil.offline.sim import simulate
 

@@ -141,7 +141,7 @@ def throughput_cia402(periods: int) -> dict[str, float]:
     """CiA 402 in lockstep (canopen host and drive on the lockstep link)."""
     link = _cia402_link()
     try:
-        return _run_cia402(link.client(), periods)
+        return _run_cia402(open_client(link, link.drive.node_id), periods)
     finally:
         link.close()
 
@@ -161,7 +161,7 @@ def bus_load(periods: int = 5000) -> tuple[list[str], float, float]:
     counter = _Count()
     link = _cia402_link([counter])
     try:
-        client = link.client()
+        client = open_client(link, link.drive.node_id)
         client.prepare(PERIOD_S, N, 30.0, 50)
         fb = client.recv_feedback(1.0)
         counter.on = True

@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
+from hil.build.config import load_config
 from hil.build.law import build_law
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -47,7 +47,7 @@ def _load() -> str:
 
 
 def _cfgs(k: int, seconds: float) -> list[Any]:
-    from hil.config.run import parse_config
+    from hil.build.config import parse_config
     from hil.sweep.spec import set_dotted
 
     base = tomllib.loads(EXAMPLE.read_text())

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 def timing_contract(out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from hil.config.run import load_config
+    from hil.build.config import load_config
     from hil.realtime.demo import DEMO_CONFIG
 
     cfg = load_config(DEMO_CONFIG)
@@ -142,27 +142,31 @@ def module_map(out: Path) -> None:
                     dst = _wing(t)
                     if dst is not None and dst != src:
                         edges[(src, dst)] += 1
+    # rows bottom to top: the wire and the math, the laws and signals, then the wings in the
+    # order tests/test_layering.py enforces (a wing imports only rows below it)
     layers = {
-        "drivers": 0, "firmware_sim": 1, "hil.design": 0, "hil.adaptive": 1,
-        "hil.telemetry": 1, "hil.cli": 4,
+        "drivers": 0, "firmware_sim": 1, "hil.design": 0, "hil.errors": 0, "hil.schema": 0,
+        "hil.results": 0, "hil.adaptive": 1, "hil.reference": 1, "hil.config": 2,
+        "hil.build": 3, "hil.telemetry": 3, "hil.realtime": 4, "hil.offline": 5,
+        "hil.multiaxis": 5, "hil.batch": 6, "hil.sweep": 6, "hil.cli": 7,
     }
-    order = sorted(wings, key=lambda w: (layers.get(w, 2 if w.count(".") else 3), w))
+    order = sorted(wings, key=lambda w: (layers.get(w, 7), w))
     rows: dict[int, list[str]] = {}
     for w in order:
-        rows.setdefault(layers.get(w, 2 if w.count(".") else 3), []).append(w)
+        rows.setdefault(layers.get(w, 7), []).append(w)
     pos = {}
     for level, names in rows.items():
         for k, name in enumerate(names):  # a crowded row is staggered so labels stay legible
             stagger = (0.3 if k % 2 else -0.3) if len(names) > 8 else 0.0
             pos[name] = ((k + 0.5) / len(names), level + stagger)
-    fig, ax = plt.subplots(figsize=(13, 7))
+    fig, ax = plt.subplots(figsize=(13, 8))
     for (a, b), count in edges.items():
         (x0, y0), (x1, y1) = pos[a], pos[b]
         ax.annotate("", (x1, y1), (x0, y0), arrowprops={
             "arrowstyle": "->", "color": "0.7", "lw": 0.4 + 0.15 * min(count, 8)})
     for name, (x, y) in pos.items():
         ax.text(x, y, name.replace("hil.", "hil/"), ha="center", va="center", fontsize=7.5,
-                bbox={"boxstyle": "round", "fc": "#eef4fb" if y < 2 else "#fdf1e3",
+                bbox={"boxstyle": "round", "fc": "#eef4fb" if y < 1.5 else "#fdf1e3",
                       "ec": "0.5"})
     ax.set_ylim(-0.5, max(rows) + 0.5)
     ax.set_xlim(-0.05, 1.05)

@@ -25,8 +25,9 @@ import numpy as np
 
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.motor import DMB1045
-from hil.build.law import plant_tf
-from hil.config.run import RunConfig, load_config, parse_config
+from hil.build.config import load_config, parse_config
+from hil.build.plant import plant_tf
+from hil.config.run import RunConfig
 from hil.design.ndelay import ndelay_model
 from hil.errors import HilError
 from hil.offline.sim import SimResult, simulate

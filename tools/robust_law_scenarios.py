@@ -65,8 +65,9 @@ from drivers.units import RAD_PER_COUNT  # noqa: E402
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue  # noqa: E402
 from hil.adaptive.friction import implied_inertia  # noqa: E402
 from hil.adaptive.options import ROBUST_FEEDBACK, ROBUST_OPTIONS, ROBUST_P0  # noqa: E402
+from hil.build.config import parse_config  # noqa: E402
 from hil.build.law import build_law  # noqa: E402
-from hil.config.run import RunConfig, parse_config  # noqa: E402
+from hil.config.run import RunConfig  # noqa: E402
 from hil.offline.sim import SimResult, simulate  # noqa: E402
 
 DEMO = ROOT / "hil" / "data" / "demo.toml"

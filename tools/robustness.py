@@ -62,7 +62,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from drivers.units import RAD_PER_COUNT  # noqa: E402
-from hil.config.run import load_config, parse_config  # noqa: E402
+from hil.build.config import load_config, parse_config  # noqa: E402
 from hil.offline.sim import simulate  # noqa: E402
 from hil.offline.tune import (  # noqa: E402
     FRICTION_FACTORS,
@@ -577,7 +577,7 @@ def compare_commissioned(out: Path, *, duration_s: float = 4.0, jobs: int = 2,
         comm = {c["name"]: c for c in pool.map(
             _commission, [(s, str(cdir), duration_s, pid_evaluations) for s in scens])}
         cells: list[tuple[dict[str, Any], str, str]] = []
-        from hil.build.law import motor_params
+        from hil.build.plant import motor_params
         from hil.offline.identify import Identification, commissioned_law
 
         for k, scen in enumerate(scens):

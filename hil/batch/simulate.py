@@ -39,7 +39,8 @@ from hil.batch import jit as batch_jit
 from hil.batch.laws import BatchMracs, BatchPid, uniform
 from hil.batch.motor import BatchMotor
 from hil.batch.support import batch_support, flat_config
-from hil.build.law import build_reference, effective_torque_limit, motor_params
+from hil.build.law import build_reference, effective_torque_limit
+from hil.build.plant import motor_params
 from hil.config.run import RunConfig
 from hil.offline.servo_metrics import in_rest, rest_schedule, theta_extras
 

@@ -19,8 +19,9 @@ from collections.abc import Callable
 from typing import Any
 
 from hil.batch.laws import MracsCase
+from hil.build.config import parse_config
 from hil.build.law import build_law
-from hil.config.run import RunConfig, parse_config
+from hil.config.run import RunConfig
 
 __all__ = ["batch_support", "flat_config", "unknown_fields"]
 

@@ -1,61 +1,70 @@
-"""Build the law, the plant and the reference of a run from its :class:`~hil.config.run.RunConfig`.
+"""Build the law of a run (and its plant and reference) from its :class:`~hil.config.run.RunConfig`.
 
-The factory only translates: the configuration says what, the law classes, :mod:`hil.build.plant`
-and :mod:`hil.reference.dispatch` know how. It is used by the offline simulator
-(:mod:`hil.offline.sim`), the
-real-time loop (``hil run``) and the configuration's own validation
-(:func:`check_build`), so all of them run the very same law built from the very same file.
+The builders only translate: the configuration says what, the law classes,
+:mod:`hil.build.plant` and :mod:`hil.reference.dispatch` know how. They are used by the
+offline simulator (:mod:`hil.offline.sim`), the real-time loop (``hil run``) and the
+configuration's own check (:func:`check_build`), so all of them run the very same law built
+from the very same file. What a build knows of the plant (the motor's parameters, the G(s)
+the law is designed from, its n-delay model, the torque limit) is computed once per build, as
+one frozen :class:`NominalPlant`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Literal, assert_never
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, assert_never
 
 import numpy as np
 
 from hil.adaptive.base import ControlLaw, FloatArray
-from hil.build.plant import (
-    MOTOR_RELATIVE_DEGREE,
-    PlantModel,
-    PlantPreset,
-    SimPlant,
-    build_plant,
-    motor_params,
-    plant_tf,
-)
+from hil.build.plant import PlantModel, build_plant, motor_params, plant_tf
 from hil.design.ndelay import NDelayModel, ndelay_model
 from hil.errors import ConfigError, ConfigProblems, DesignError, HilError
 
 if TYPE_CHECKING:
+    from firmware_sim.motor import MotorParams
     from hil.adaptive.baselines import PidPositionLaw, ReferenceTiming
     from hil.config.run import RunConfig
     from hil.reference.dispatch import ReferenceStream
 
 __all__ = [
-    "MOTOR_RELATIVE_DEGREE",
-    "PlantModel",
-    "PlantPreset",
-    "SimPlant",
-    "Theta0Mode",
+    "NominalPlant",
     "build_law",
-    "build_plant",
     "build_reference",
     "build_reference_stream",
     "check_build",
     "effective_torque_limit",
     "fit_b_n",
     "initial_theta",
-    "motor_params",
     "nominal_model",
+    "nominal_plant",
     "pid_law",
-    "plant_tf",
 ]
 
-#: ``[estimator] theta0`` by name: the least-squares limiting-zero fit of the B_jN, the same
-#: fit with each channel's DC gain matched to the plant's, zeros, or the LS fit with every B
-#: coefficient times ``theta0_scale`` (a wrong gain: a wrong inertia J/scale for the motor).
-Theta0Mode = Literal["ls_fit", "dc_matched", "scaled", "zero"]
+
+@dataclass(frozen=True)
+class NominalPlant:
+    """What one build knows of the plant, computed once (:func:`nominal_plant`).
+
+    ``motor`` is the preset's parameters as shipped, what a law is designed from (None for a
+    G(s) plant; the simulated motor is :func:`hil.build.plant.plant_params`), ``tf`` the G(s)
+    the law is designed from, ``model`` its exact n-delay model with
+    the law's delay, ``torque_limit`` what the law and the Controller clamp to.
+    """
+
+    motor: MotorParams | None
+    tf: PlantModel
+    model: NDelayModel
+    torque_limit: float | None
+
+
+def nominal_plant(cfg: RunConfig) -> NominalPlant:
+    """The :class:`NominalPlant` of ``cfg``: each question about the plant asked once."""
+    motor = motor_params(cfg) if cfg.plant.preset is not None else None
+    tf = plant_tf(cfg)
+    return NominalPlant(motor=motor, tf=tf, model=_ndelay(cfg, tf),
+                        torque_limit=_torque_limit(cfg, motor))
 
 
 def nominal_model(cfg: RunConfig) -> NDelayModel:
@@ -64,8 +73,11 @@ def nominal_model(cfg: RunConfig) -> NDelayModel:
     For a motor preset this is the rigid-body model 1/(J s²) (relative degree 2, as Mizuno
     section 7 assumes); the law's delay is ``control.delay_periods``.
     """
+    return _ndelay(cfg, plant_tf(cfg))
+
+
+def _ndelay(cfg: RunConfig, tf: PlantModel) -> NDelayModel:
     c = cfg.control
-    tf = plant_tf(cfg)
     model = ndelay_model(tf.num, tf.den, c.period_s, c.n, tf.dead_time_s)
     if model.delay_periods != c.delay_periods:
         model = NDelayModel(
@@ -85,12 +97,16 @@ def effective_torque_limit(cfg: RunConfig) -> float | None:
     ``control.torque_limit_nm``, else with the wire model the drive's limit, else for a motor
     preset its amplifier limit, else none.
     """
+    return _torque_limit(cfg, motor_params(cfg) if cfg.plant.preset is not None else None)
+
+
+def _torque_limit(cfg: RunConfig, motor: MotorParams | None) -> float | None:
     if cfg.control.torque_limit_nm is not None:
         return cfg.control.torque_limit_nm
     if cfg.sim.wire:
         return cfg.drive.torque_limit_nm
-    if cfg.plant.preset is not None:
-        return motor_params(cfg).torque_limit_nm
+    if motor is not None:
+        return motor.torque_limit_nm
     return None
 
 
@@ -152,8 +168,10 @@ def initial_theta(cfg: RunConfig, fitted: list[float], na: int) -> list[float]:
     return list(fitted)
 
 
-def build_law(cfg: RunConfig) -> ControlLaw:
+def build_law(cfg: RunConfig, nominal: NominalPlant | None = None) -> ControlLaw:
     """The configured control law, designed from the nominal model of the plant.
+
+    ``nominal``: the build's :class:`NominalPlant` if the caller has it already.
 
     Raises
     ------
@@ -161,19 +179,19 @@ def build_law(cfg: RunConfig) -> ControlLaw:
         If the law cannot be built from this configuration (names the field).
     """
     law = cfg.control.law
-    limit = effective_torque_limit(cfg)
-    if law == "pid":
-        return _build_pid(cfg, limit)
+    if law == "pid":  # a PID needs no model of the plant beyond the inertia
+        return _build_pid(cfg, nominal)
+    nom = nominal if nominal is not None else nominal_plant(cfg)
     if law == "naive_mrac":
-        return _build_naive(cfg, limit)
+        return _build_naive(cfg, nom)
     if law == "mracs":
-        return _build_mracs(cfg, limit)
+        return _build_mracs(cfg, nom)
     if law == "amf":
-        return _build_amf(cfg, limit)
+        return _build_amf(cfg, nom)
     assert_never(law)
 
 
-def _build_pid(cfg: RunConfig, limit: float | None) -> ControlLaw:
+def _build_pid(cfg: RunConfig, nominal: NominalPlant | None) -> ControlLaw:
     from hil.adaptive.baselines import pid_gains
 
     c = cfg.control
@@ -181,7 +199,8 @@ def _build_pid(cfg: RunConfig, limit: float | None) -> ControlLaw:
     assert pid is not None
     inertia = pid.inertia_kg_m2
     if inertia is None:
-        inertia = motor_params(cfg).inertia_kgm2
+        motor = nominal.motor if nominal is not None else None
+        inertia = (motor if motor is not None else motor_params(cfg)).inertia_kgm2
     kp, kd, ki = pid_gains(inertia, pid.bandwidth_hz, pid.zeta, pid.ki_ratio)
     if pid.kp is not None and pid.kd is not None:  # explicit gains (hil tune pid)
         kp, kd, ki = pid.kp, pid.kd, pid.ki if pid.ki is not None else 0.0
@@ -230,12 +249,12 @@ def _exact_theta(model: NDelayModel) -> tuple[list[float], int]:
     return a[1:] + b, len(a) - 1
 
 
-def _build_naive(cfg: RunConfig, limit: float | None) -> ControlLaw:
+def _build_naive(cfg: RunConfig, nom: NominalPlant) -> ControlLaw:
     from hil.adaptive.baselines import NaiveMrac
 
     c = cfg.control
     assert c.naive_mrac is not None
-    fitted, na = _exact_theta(nominal_model(cfg))
+    fitted, na = _exact_theta(nom.model)
     th = initial_theta(cfg, fitted, na)
     try:
         return NaiveMrac(
@@ -244,13 +263,13 @@ def _build_naive(cfg: RunConfig, limit: float | None) -> ControlLaw:
             delay_periods=c.delay_periods,
             a_star=c.naive_mrac.a_star,
             estimator=cfg.estimator.options,
-            torque_limit_nm=limit,
+            torque_limit_nm=nom.torque_limit,
         )
     except DesignError as err:
         raise ConfigError(f"estimator.theta0: {err}") from err
 
 
-def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
+def _build_mracs(cfg: RunConfig, nom: NominalPlant) -> ControlLaw:
     from hil.adaptive.mracs import NDelayMracs
     from hil.design.limiting_zeros import limiting_zero_polys, theta_from_polynomials
 
@@ -259,8 +278,7 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
     assert p is not None
     est = cfg.estimator
     r = cfg.relative_degree
-    model = nominal_model(cfg)
-    tf = plant_tf(cfg)
+    model, tf, limit = nom.model, nom.tf, nom.torque_limit
     m = max(len(np.trim_zeros(np.asarray(tf.num), "f")) - 1, 0)
     nd = len(model.a) - 1 if p.model_order is None else p.model_order
     b_l = [list(map(float, poly)) for poly in limiting_zero_polys(r, c.n, c.period_s)]
@@ -288,7 +306,7 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
         theta0=initial_theta(cfg, fitted, nd),
         shared_b_n=p.shared_b_n,
         load_terms=p.load_terms,
-        load_theta0=_load_theta0(cfg, p.load_terms),
+        load_theta0=_load_theta0(cfg, p.load_terms, nom.motor),
         period_s=c.period_s,
         friction_velocity=p.friction_velocity,
         m=m,
@@ -303,7 +321,8 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
     )
 
 
-def _load_theta0(cfg: RunConfig, terms: tuple[str, ...]) -> tuple[float, ...]:
+def _load_theta0(cfg: RunConfig, terms: tuple[str, ...],
+                 motor: MotorParams | None) -> tuple[float, ...]:
     """``[estimator] load_theta0``: a list, or the preset's nominal friction / zeros."""
     given = cfg.estimator.load_theta0
     if isinstance(given, tuple):
@@ -314,13 +333,12 @@ def _load_theta0(cfg: RunConfig, terms: tuple[str, ...]) -> tuple[float, ...]:
             )
         return given
     nominal = {"bias": 0.0, "coulomb": 0.0, "viscous": 0.0}
-    if given == "nominal" and cfg.plant.preset is not None and cfg.plant.friction:
-        prm = motor_params(cfg)
-        nominal.update(coulomb=prm.coulomb_nm, viscous=prm.viscous_nm_s_per_rad)
+    if given == "nominal" and motor is not None and cfg.plant.friction:
+        nominal.update(coulomb=motor.coulomb_nm, viscous=motor.viscous_nm_s_per_rad)
     return tuple(nominal[t] for t in terms)
 
 
-def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:
+def _build_amf(cfg: RunConfig, nom: NominalPlant) -> ControlLaw:
     """Sogo section 4: RLS model following with full zero cancellation on the ZOH model of
     C(s)G(s) (the relocation filter is part of the plant); feedback poles ``control.amf.poles``."""
     from hil.adaptive.amf import RelocatedZeroAmf
@@ -328,7 +346,7 @@ def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:
     c = cfg.control
     p = c.amf
     assert p is not None
-    fitted, na = _exact_theta(nominal_model(cfg))
+    fitted, na = _exact_theta(nom.model)
     nb = max(len(fitted) - na, na)
     fitted = fitted + [0.0] * (na + nb - len(fitted))
     return RelocatedZeroAmf(
@@ -337,7 +355,7 @@ def _build_amf(cfg: RunConfig, limit: float | None) -> ControlLaw:
         feedback_poles=p.poles,
         theta0=initial_theta(cfg, fitted, na),
         delay_periods=c.delay_periods,
-        input_limit=limit if limit is not None else math.inf,
+        input_limit=nom.torque_limit if nom.torque_limit is not None else math.inf,
         on_unstable_zero=p.on_unstable_zero,
         estimator=cfg.estimator.options,
     )

@@ -20,8 +20,8 @@ from hil.cli.run import (
     telemetry_rates,
     telemetry_sink,
 )
+from hil.config.choices import PROTOCOLS
 from hil.realtime.demo import demo_config, emulator_process
-from hil.realtime.drives import PROTOCOLS
 from hil.realtime.runner import RunOutcome, execute, lockstep_drive
 from hil.realtime.scheduling import StopFlag
 

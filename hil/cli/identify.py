@@ -27,8 +27,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hil.build.config import load_config
 from hil.cli import command_help
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 
 __all__ = ["register", "run"]

@@ -35,8 +35,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.build.config import load_config
 from hil.cli import EXIT_FAULT, EXIT_OK
-from hil.config.run import load_config
 
 __all__ = ["register"]
 

@@ -15,12 +15,13 @@ from typing import Any, TypedDict
 
 from drivers.bus import close_bus, open_bus
 from drivers.trace import TracingBus, check_trace_path
+from hil.build.config import load_config
 from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, command_help
 from hil.cli._report import exit_code, print_outcome
 from hil.cli._view import view_hint
-from hil.config.run import BusConfig, RunConfig, load_config
+from hil.config.choices import OverrunPolicy
+from hil.config.run import BusConfig, RunConfig
 from hil.errors import ConfigError
-from hil.realtime.loop import OverrunPolicy
 from hil.realtime.period_log import DEFAULT_AUX_EVERY
 from hil.realtime.runner import RunOutcome, execute
 from hil.realtime.scheduling import StopFlag

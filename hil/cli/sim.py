@@ -17,9 +17,10 @@ from typing import Any
 
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import estimate_names, format_estimates
+from hil.build.config import load_config
 from hil.build.law import build_law
 from hil.cli import command_help
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
 from hil.offline.sim import SimResult, simulate
 from hil.results import tracking_figures
 

@@ -22,7 +22,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from hil.config.run import load_config
+from hil.build.config import load_config
 from hil.errors import ConfigError
 
 __all__ = ["register", "run"]

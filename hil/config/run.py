@@ -22,13 +22,17 @@ The file is parsed with :mod:`tomllib` and validated *up front*: every bad field
 by its dotted name (``control.period_s: must be > 0 (got -0.1)``) in one
 :class:`~hil.errors.ConfigError` (``source: N bad field(s):`` then one line per field);
 unknown keys and sections are errors too (they are almost always typos). When the fields are
-valid the law, the plant and the reference are built once (:func:`hil.build.law.check_build`),
-so a configuration that loads is one that runs: nothing reaches a drive before that.
+valid, :func:`hil.build.config.load_config` (what every command reads a run file with) also
+builds the law, the plant and the reference once (:func:`hil.build.law.check_build`), so a
+configuration that loads is one that runs: nothing reaches a drive before that. This module's
+:func:`parse_fields` and :func:`load_fields` stop at the fields: the configuration imports
+nothing that builds or runs it.
 
 Sections
 --------
 ``[plant]``
-    :class:`hil.build.plant.PlantConfig`: ``preset = "DMB1045"`` (the DD motor of Mizuno Table 1) or
+    :class:`hil.config.plant.PlantConfig`: ``preset = "DMB1045"`` (the DD motor of Mizuno Table 1)
+    or
     a G(s) ``num``/``den`` (descending powers of s) with its change and relocation filter.
 ``[control]``
     ``period_s`` (T, within what the drive accepts), ``n`` (sub-period inputs),
@@ -69,6 +73,8 @@ from typing import Annotated, Any, Literal, get_args, get_type_hints
 
 from pydantic import AfterValidator, Field
 
+from drivers.cia402.client import DEFAULT_HOST_NODE_ID
+from drivers.cia402.objects import eds_problem, interpolation_period
 from drivers.protocol import MAX_N
 from drivers.units import INT16_MAX
 from firmware_sim.firmware import MAX_PERIOD_US, MAX_WATCHDOG_PERIODS, MIN_PERIOD_US
@@ -76,11 +82,9 @@ from hil.adaptive.baselines import PidConfig
 from hil.adaptive.friction import LoadTerm, LoadTheta0Mode
 from hil.adaptive.mracs import UnstableZeroPolicy
 from hil.adaptive.options import EstimatorOptions
-from hil.build.law import Theta0Mode
-from hil.build.plant import PlantChange, PlantConfig, RelocationConfig
+from hil.config.choices import DriveProtocol, OverrunPolicy, Theta0Mode
+from hil.config.plant import PlantChange, PlantConfig, RelocationConfig
 from hil.errors import ConfigError
-from hil.realtime.drives import DriveProtocol, cia402_problems
-from hil.realtime.loop import OverrunPolicy
 from hil.reference.dispatch import ReferenceConfig
 from hil.schema import (
     Bool,
@@ -118,8 +122,12 @@ __all__ = [
     "SimConfig",
     "TelemetryConfig",
     "TimingConfig",
-    "load_config",
-    "parse_config",
+    "cia402_node",
+    "cia402_problems",
+    "config_error",
+    "load_fields",
+    "parse_fields",
+    "protocol_of",
 ]
 
 #: The control laws; each has its sub-table ``[control.<law>]`` (a field of :class:`ControlConfig`).
@@ -515,6 +523,56 @@ class RunConfig:
                 yield "reference.path", f"file not found: {p}"
 
 
+_CIA402_MAX_N = 16  # the RPDO miss mask (0x2001) is 16 bits
+
+
+def protocol_of(cfg: RunConfig) -> str:
+    """The configured drive protocol."""
+    return str(cfg.drive.protocol)
+
+
+def cia402_problems(cfg: RunConfig,
+                    bad: frozenset[str] = frozenset()) -> Iterator[tuple[str, str]]:
+    """What a CiA 402 drive cannot do with ``cfg`` (``(field, message)``, for RunConfig.check).
+
+    ``bad``: fields already reported as bad (their value is a default here): checks that read
+    them are skipped, the others still run, so every bad CiA 402 field is named at once.
+    """
+    c = cfg.control
+    if not bad & {"control.period_s", "control.n"}:
+        cycle_us = c.period_s * 1e6 / c.n
+        if abs(cycle_us - round(cycle_us)) > 1e-6:
+            yield ("control.period_s",
+                   f"protocol cia402: T/n = {cycle_us:.6g} µs must be a whole number of µs "
+                   "(the SYNC cycle 0x1006), e.g. T = 2.1 ms for n = 3 (drivers/CIA402.md)")
+        else:
+            try:
+                interpolation_period(round(cycle_us))
+            except ValueError as err:
+                yield "control.period_s", f"protocol cia402: T/n for 0x60C2: {err}"
+    if "control.n" not in bad and c.n > _CIA402_MAX_N:
+        yield "control.n", f"protocol cia402: at most {_CIA402_MAX_N} (RPDO miss mask)"
+    if not bad & {"drive.node_id", "bus.node_id"}:
+        field = "drive.node_id" if cfg.drive.node_id is not None else "bus.node_id"
+        node = cia402_node(cfg)
+        if node == 0:
+            yield "drive.node_id", "protocol cia402: CANopen node ids are 1..127 (bus.node_id is 0)"
+        elif node == DEFAULT_HOST_NODE_ID:
+            yield (field, f"protocol cia402: {node} is the host's own node id (its heartbeat "
+                          f"0x{0x700 + node:03X}, which the drive's consumer 0x1016 watches): "
+                          "use 1..126 for the drive")
+    if cfg.drive.eds is not None and "drive.eds" not in bad:
+        problem = eds_problem(cfg.resolve_path(cfg.drive.eds))
+        if problem is not None:
+            yield "drive.eds", problem
+
+
+def cia402_node(cfg: RunConfig) -> int:
+    """The CANopen node id of the drive: ``drive.node_id``, else ``bus.node_id``."""
+    node = cfg.drive.node_id
+    return int(node if node is not None else cfg.bus.node_id)
+
+
 def _duration_problem(duration_s: float, period_s: float) -> str | None:
     if not (duration_s > 0 and math.isfinite(duration_s)):
         return f"must be > 0 (got {duration_s!r})"
@@ -552,14 +610,13 @@ _SECTIONS: dict[str, type] = {
 }
 
 
-def parse_config(
+def parse_fields(
     mapping: Mapping[str, Any],
     *,
     source: str = "<mapping>",
     base_dir: str | Path = ".",
-    build: bool = True,
 ) -> RunConfig:
-    """Validate a parsed TOML mapping into a :class:`RunConfig`.
+    """Validate a parsed TOML mapping into a :class:`RunConfig`, field by field.
 
     Parameters
     ----------
@@ -569,11 +626,6 @@ def parse_config(
         Where it came from (used in messages and stored in :meth:`RunConfig.to_dict`).
     base_dir : str or Path
         Directory that relative paths (``reference.path``) resolve against.
-    build : bool
-        Also build the law, the plant and the reference (:func:`hil.build.law.check_build`,
-        about 50 ms) so that their errors are reported here. False only for a caller that
-        builds them itself right after (a batch of many cases) and reports its own errors.
-
     Raises
     ------
     ConfigError
@@ -597,24 +649,21 @@ def parse_config(
             reported = frozenset(e.split(":", 1)[0] for e in errors)
             partial = RunConfig(**sections, source=source, base_dir=str(base_dir))
             errors.extend(f"{key}: {msg}" for key, msg in cia402_problems(partial, reported))
-        raise _error(source, errors)
+        raise config_error(source, errors)
     cfg = RunConfig(**sections, source=source, base_dir=str(base_dir))
     errors.extend(f"{key}: {msg}" for key, msg in cfg.check())
-    if not errors and build:
-        from hil.build.law import check_build
-
-        errors.extend(check_build(cfg))
     if errors:
-        raise _error(source, errors)
+        raise config_error(source, errors)
     return cfg
 
 
-def _error(source: str, errors: list[str]) -> ConfigError:
+def config_error(source: str, errors: list[str]) -> ConfigError:
+    """The one ConfigError of a run file: ``source: N bad field(s):`` then one per line."""
     return ConfigError(f"{source}: {len(errors)} bad field(s):\n  " + "\n  ".join(errors))
 
 
-def load_config(path: str | Path) -> RunConfig:
-    """Read and validate a TOML run configuration.
+def load_fields(path: str | Path) -> RunConfig:
+    """Read a TOML run configuration and validate its fields (no law is built).
 
     Raises
     ------
@@ -630,4 +679,4 @@ def load_config(path: str | Path) -> RunConfig:
         data = tomllib.loads(text.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    return parse_config(data, source=str(p), base_dir=p.parent)
+    return parse_fields(data, source=str(p), base_dir=p.parent)

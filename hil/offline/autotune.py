@@ -148,7 +148,7 @@ def auto_tune_pid(
     for law in LAWS:
         control.pop(law, None)
     control["law"] = "pid"
-    from hil.config.run import parse_config
+    from hil.build.config import parse_config
 
     base = parse_config(doc, source=cfg.source, base_dir=cfg.base_dir)
     id_cfg = parse_config(identified_config(base, ident),

@@ -43,10 +43,10 @@ import canopen
 
 from drivers.cia402.client import Cia402Client
 from drivers.errors import HilError
-from hil.config.run import RunConfig
+from hil.config.run import RunConfig, cia402_node
 from hil.errors import ConfigError
-from hil.offline.replay import ReplayResult, RunScan, check_configuration, truncation
-from hil.realtime.drives import cia402_node, open_client
+from hil.offline.replay_result import ReplayResult, RunScan, check_configuration, truncation
+from hil.realtime.drives import open_client
 from hil.realtime.live import LiveControl, live_parameters
 from hil.realtime.loop import ControlLoop, LoopOptions
 from hil.realtime.runner import build_controller, prepare_drive

@@ -85,7 +85,8 @@ def theta_extras(
 ) -> dict[str, Any]:
     """``theta_initial`` and, for the MRACS on a motor preset, the inertia θ implies and the
     load terms (module docstring), from the configuration and the two estimates alone."""
-    from hil.build.law import motor_params, nominal_model
+    from hil.build.law import nominal_model
+    from hil.build.plant import motor_params
 
     out: dict[str, Any] = {"theta_initial": list(theta_initial)}
     c = cfg.control

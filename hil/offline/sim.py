@@ -53,8 +53,8 @@ import numpy as np
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
-from hil.build.law import build_law, build_plant, build_reference, effective_torque_limit
-from hil.build.plant import measurement_noise_std
+from hil.build.law import build_law, build_reference, effective_torque_limit
+from hil.build.plant import build_plant, measurement_noise_std
 from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.offline.servo_metrics import rest_max_abs_error_counts, servo_summary

@@ -49,8 +49,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from hil.adaptive.baselines import PidPositionLaw, ReferenceTiming, pid_gains
-from hil.build.law import motor_params
 from hil.build.law import pid_law as factory_pid_law
+from hil.build.plant import motor_params
 from hil.config.run import LAWS, PidConfig, RunConfig
 from hil.errors import ConfigError
 from hil.offline.sim import SimResult, simulate

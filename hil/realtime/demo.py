@@ -27,7 +27,8 @@ import can
 from drivers.bus import open_bus
 from drivers.errors import BusError
 from firmware_sim.cli import parse_endpoint
-from hil.config.run import RunConfig, load_config
+from hil.build.config import load_config
+from hil.config.run import RunConfig
 
 __all__ = ["DEMO_CONFIG", "EmulatorProcess", "demo_config", "emulator_process"]
 

@@ -12,73 +12,27 @@ import contextlib
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, get_args
+from typing import TYPE_CHECKING, Any
 
-from drivers.cia402.client import DEFAULT_HOST_NODE_ID, Cia402Client
+from drivers.cia402.client import Cia402Client
 from drivers.cia402.client import open_client as open_cia402_client
-from drivers.cia402.objects import eds_problem, interpolation_period
 from drivers.client import DriveClient
+from hil.config.run import cia402_node, protocol_of
 
 if TYPE_CHECKING:
     from hil.config.run import RunConfig
 
 __all__ = [
-    "PROTOCOLS",
-    "DriveProtocol",
     "cia402_emulator_argv",
     "cia402_lockstep",
-    "cia402_node",
-    "cia402_problems",
     "open_client",
     "prepare_cia402",
-    "protocol_of",
 ]
 
-#: ``[drive] protocol``: the hil protocol (drivers/PROTOCOL.md) or CiA 402 (drivers/CIA402.md).
-DriveProtocol = Literal["hil", "cia402"]
-PROTOCOLS: tuple[str, ...] = get_args(DriveProtocol)
-_CIA402_MAX_N = 16  # the RPDO miss mask (0x2001) is 16 bits
 
 
-def protocol_of(cfg: RunConfig) -> str:
-    """The configured drive protocol."""
-    return str(cfg.drive.protocol)
 
 
-def cia402_problems(cfg: RunConfig,
-                    bad: frozenset[str] = frozenset()) -> Iterator[tuple[str, str]]:
-    """What a CiA 402 drive cannot do with ``cfg`` (``(field, message)``, for RunConfig.check).
-
-    ``bad``: fields already reported as bad (their value is a default here): checks that read
-    them are skipped, the others still run, so every bad CiA 402 field is named at once.
-    """
-    c = cfg.control
-    if not bad & {"control.period_s", "control.n"}:
-        cycle_us = c.period_s * 1e6 / c.n
-        if abs(cycle_us - round(cycle_us)) > 1e-6:
-            yield ("control.period_s",
-                   f"protocol cia402: T/n = {cycle_us:.6g} µs must be a whole number of µs "
-                   "(the SYNC cycle 0x1006), e.g. T = 2.1 ms for n = 3 (drivers/CIA402.md)")
-        else:
-            try:
-                interpolation_period(round(cycle_us))
-            except ValueError as err:
-                yield "control.period_s", f"protocol cia402: T/n for 0x60C2: {err}"
-    if "control.n" not in bad and c.n > _CIA402_MAX_N:
-        yield "control.n", f"protocol cia402: at most {_CIA402_MAX_N} (RPDO miss mask)"
-    if not bad & {"drive.node_id", "bus.node_id"}:
-        field = "drive.node_id" if cfg.drive.node_id is not None else "bus.node_id"
-        node = cia402_node(cfg)
-        if node == 0:
-            yield "drive.node_id", "protocol cia402: CANopen node ids are 1..127 (bus.node_id is 0)"
-        elif node == DEFAULT_HOST_NODE_ID:
-            yield (field, f"protocol cia402: {node} is the host's own node id (its heartbeat "
-                          f"0x{0x700 + node:03X}, which the drive's consumer 0x1016 watches): "
-                          "use 1..126 for the drive")
-    if cfg.drive.eds is not None and "drive.eds" not in bad:
-        problem = eds_problem(cfg.resolve_path(cfg.drive.eds))
-        if problem is not None:
-            yield "drive.eds", problem
 
 
 def cia402_emulator_argv(cfg: RunConfig, *, transport: str, pace: str, monitor: bool,
@@ -112,10 +66,6 @@ def open_client(cfg: RunConfig, bus: Any) -> DriveClient | Cia402Client:
     return DriveClient(bus, node_id=cfg.bus.node_id)
 
 
-def cia402_node(cfg: RunConfig) -> int:
-    """The CANopen node id of the drive: ``drive.node_id``, else ``bus.node_id``."""
-    node = cfg.drive.node_id
-    return int(node if node is not None else cfg.bus.node_id)
 
 
 def prepare_cia402(client: Cia402Client, cfg: RunConfig, *, reset_fault: bool = False) -> None:
@@ -140,7 +90,7 @@ def cia402_lockstep(cfg: RunConfig, *, faults: Any = None) -> Iterator[tuple[Any
     """
     from firmware_sim.cia402 import Cia402Drive
     from firmware_sim.cia402_lockstep import Cia402Lockstep
-    from hil.build.law import build_plant
+    from hil.build.plant import build_plant
 
     c = cfg.control
     encoder_plant = build_plant(cfg)  # a SimPlant: it has its encoder

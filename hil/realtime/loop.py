@@ -50,6 +50,7 @@ from drivers.link import DriveLink
 from drivers.protocol import HEARTBEAT_PERIOD_S, Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
+from hil.config.choices import OverrunPolicy
 from hil.errors import EstimatorError
 from hil.realtime.period_log import DEFAULT_AUX_EVERY, PeriodLogger
 from hil.realtime.scheduling import StopFlag
@@ -58,19 +59,12 @@ from hil.realtime.stats import LogHistogram, RunningStats
 __all__ = [
     "ControlLoop",
     "LoopOptions",
-    "OverrunPolicy",
     "PeriodHistory",
     "RunResult",
     "RunStats",
     "StopReason",
 ]
 
-class OverrunPolicy(StrEnum):
-    """What the loop does when a period is late (see the module docstring)."""
-
-    WARN = "warn"
-    HOLD = "hold"
-    TORQUE_OFF = "torque_off"
 
 
 class StopReason(StrEnum):

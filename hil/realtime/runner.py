@@ -39,13 +39,15 @@ from drivers.errors import DriveFault
 from drivers.protocol import DriveState
 from firmware_sim.emulator import Emulator, LockstepHostBus
 from firmware_sim.firmware import DriveFirmware
-from hil.build.law import build_law, build_plant, build_reference_stream, effective_torque_limit
-from hil.config.run import RunConfig
+from hil.build.law import build_law, build_reference_stream, effective_torque_limit
+from hil.build.plant import build_plant
+from hil.config.choices import OverrunPolicy
+from hil.config.run import RunConfig, protocol_of
 from hil.errors import ConfigError
 from hil.realtime.controller import Controller
-from hil.realtime.drives import cia402_lockstep, open_client, prepare_cia402, protocol_of
+from hil.realtime.drives import cia402_lockstep, open_client, prepare_cia402
 from hil.realtime.live import ControlServer, LiveControl, live_parameters
-from hil.realtime.loop import ControlLoop, LoopOptions, OverrunPolicy, RunResult
+from hil.realtime.loop import ControlLoop, LoopOptions, RunResult
 from hil.realtime.period_log import DEFAULT_AUX_EVERY
 from hil.realtime.scheduling import (
     StopFlag,

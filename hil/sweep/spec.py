@@ -40,7 +40,7 @@ the last dimension fastest, so every case is a function of the sweep file alone.
 A case's configuration is the base mapping (the variant's base file if it names one, else
 ``[sweep] base``, else empty) with ``[base]`` merged over it, then the variant's overrides,
 then each axis's value set by dotted name (``control.pid.bandwidth_hz``), and is validated by
-:func:`hil.config.run.parse_config`. A sweep file is checked up front: every problem (an unknown
+:func:`hil.build.config.parse_config`. A sweep file is checked up front: every problem (an unknown
 field, an empty axis, a bad distribution, a value the configuration rejects) is named in one
 :class:`SweepError` (exit 2). Values drawn at random are checked at the support's ends (uniform
 and loguniform: ``low`` and ``high``; normal: ``mean``); a draw the configuration rejects
@@ -69,7 +69,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.config.run import RunConfig, parse_config
+from hil.build.config import parse_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError
 
 __all__ = ["DEFAULT_MAX_CASE_PERIODS", "DEFAULT_MAX_MEMORY_MB", "Axis", "SweepError",

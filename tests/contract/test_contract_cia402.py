@@ -109,7 +109,7 @@ def _start(backend: str, *, n: int, period_s: float, fault_at_s: float | None,
                                faults=FaultInjector(config))
 
         link = Cia402Lockstep(make)
-        dut = Cia402Dut(backend, link.client(), link=link,
+        dut = Cia402Dut(backend, open_client(link, link.drive.node_id), link=link,
                         other=lambda: VirtualBus(channel=link.channel))
         dut.closers.append(link.close)
         return dut

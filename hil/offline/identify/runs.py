@@ -13,7 +13,8 @@ import numpy as np
 
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import FloatArray
-from hil.config.run import RunConfig, parse_config
+from hil.build.config import parse_config
+from hil.config.run import RunConfig
 from hil.errors import ConfigError, HilError
 from hil.offline.identify.model import IdentData, Identification
 
@@ -229,7 +230,7 @@ def identified_config(cfg: RunConfig, ident: Identification) -> dict[str, Any]:
     the identified friction and load (``load_theta0``); the PID gets ``inertia_kg_m2`` and the
     friction feedforward (``hil tune pid --from`` designs its gains).
     """
-    from hil.build.law import motor_params
+    from hil.build.plant import motor_params
 
     if cfg.plant.preset is None:
         raise ConfigError("plant.preset: the identified plant is written as a motor preset")
