@@ -81,7 +81,7 @@ def _check(name: str, source: str) -> None:
 @pytest.mark.parametrize("name", sorted(MRACS_CASES))
 def test_generated_mracs_step_source_matches_snapshot(name: str) -> None:
     law = MRACS_CASES[name]()
-    source = step_source(law)
+    source = step_source(law.structure())
     assert source is not None and law.generated
     _check(name, source)
 
@@ -90,7 +90,7 @@ def test_structures_without_a_generated_step_run_the_generic_code() -> None:
     # Mizuno section 6 (plant 49, r = 3, m = 1: B̂_jN is cancelled by a recursion) has no
     # straight-line step; its RLS update (10 parameters) is generated (snapshot below).
     law = mizuno_section6(3)
-    assert step_source(law) is None and not law.generated
+    assert step_source(law.structure()) is None and not law.generated
     assert law.rls is not None and law.rls.generated
     assert not dd_motor(generated=False).generated
 

@@ -17,12 +17,11 @@ The law chooses: ``NDelayMracs(..., generated=False)`` runs the generic code onl
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, cast
+from typing import Any, cast
 
-if TYPE_CHECKING:
-    from hil.adaptive.mracs import NDelayMracs
+from hil.adaptive.structure import MracsStructure
 
-__all__ = ["GeneratedStep", "generate_step", "step_source"]
+__all__ = ["GeneratedStep", "generate_step", "refusal", "step_source"]
 
 def _lit(x: float) -> str:
     """A float as an exact Python literal (repr round-trips), parenthesized."""
@@ -38,12 +37,40 @@ def _dot0(coeffs: Sequence[str], values: Sequence[str]) -> str:
     return "(0.0 + " + " + ".join(terms) + ")" if terms else "0"
 
 
-#: The generated step: ``fast(law, y, y_m_ahead) -> [u_1..u_n]``.
-GeneratedStep = Callable[["NDelayMracs", float, float], list[float]]
+#: The generated step: ``fast(law, y, y_m_ahead) -> [u_1..u_n]`` (``law`` the
+#: :class:`hil.adaptive.mracs.NDelayMracs` whose structure it was generated from).
+GeneratedStep = Callable[[Any, float, float], list[float]]
 
 
-def step_source(law: NDelayMracs) -> str | None:
-    """Source of the straight-line :meth:`NDelayMracs.step_list` for this law, or None.
+def refusal(st: MracsStructure) -> str | None:
+    """Why this structure has no generated step (None: :func:`step_source` covers it).
+
+    A law whose structure is refused runs the generic code (``law.generated`` is False and
+    ``law.generated_refusal`` holds this reason): the generator never writes a step that
+    would compute a different law.
+    """
+    rls = st.rls
+    if rls is None:
+        return "fixed gains (adaptive = false)"
+    if rls.unroll is False or rls.size > 12:
+        return "the estimator has no generated update"
+    if st.m != 0:
+        return f"m = {st.m}: B̂_jN is cancelled by a recursion"
+    if st.computational_delay_periods != 0:
+        return "computational_delay_periods > 0"
+    if st.load is not None:
+        return "load terms"
+    if st.feedback is not None:
+        return "observer / rolloff / integral (the generalised eq. 44)"
+    od = st.omega_design
+    if od.active and not od.real:
+        return "an omega with complex zeros"
+    return None
+
+
+def step_source(st: MracsStructure) -> str | None:
+    """Source of the straight-line :meth:`NDelayMracs.step_list` for this structure, or None
+    (:func:`refusal` says why).
 
     Built for the common configurations (adaptive with the generated RLS update, m = 0, no
     computational delay, no Ω or Ω with real zeros, eq. (44) as printed: no observer,
@@ -55,29 +82,23 @@ def step_source(law: NDelayMracs) -> str | None:
     order, so both give identical floats (``sum`` of a map becomes ``0.0 + a + b ...``);
     tests/test_perf_equivalence.py checks them against each other. Rare paths (first period,
     non-finite data, a frozen or held estimator, the updates skipped after a lost measurement)
-    run
-    the generic code. The controller design (44),
+    run the generic code. The controller design (44),
     (33) is cached keyed on the identity of ``_ctrl_theta`` and written back to the generic
     attributes only when they are read (``_design_stale``).
     """
-    rls = law.rls
-    if rls is None or not rls.generated or law.m != 0 or law.d_c != 0 or law.load is not None:
+    if refusal(st) is not None:
         return None
-    if law._rst is not None:  # observer / roll-off / integral: eq. (44) generalised, generic only
-        return None
-    od = law.omega_design
-    if od.active and not od.real:
-        return None
-    n, nd, d = law.n, law.nd, law.delay_periods
-    shared = law.shared_b_n
-    n_b = 1 if shared else n
+    od = st.omega_design
+    n, nd, d = st.n, st.nd, st.delay_periods
+    shared = st.shared_b_n
+    n_b = st.n_b
     size = nd + n_b
-    len_u, len_w, len_y = law._len_u, law._len_w, law._len_y
-    len_ym, len_v, len_d, len_g = law._len_ym, law._len_v, law._len_d, law._len_g
-    a_st = law.a_star
-    a_pad = law._a_star_pad
-    b_st = law.b_star
-    g0 = law._g0
+    len_u, len_w, len_y = st.len_u, st.len_w, st.len_y
+    len_ym, len_v, len_d, len_g = st.len_ym, st.len_v, st.len_d, st.len_g
+    a_st = st.a_star
+    a_pad = st.a_star_pad
+    b_st = st.b_star
+    g0 = st.g0
     L: list[str] = ["def fast(self, y, y_m_ahead):"]
 
     def emit(line: str, ind: int = 1) -> None:
@@ -102,7 +123,7 @@ def step_source(law: NDelayMracs) -> str | None:
         new_u = [f"p{j}", *olds[: len_u - 1]]
         for k in range(len_u - 1, -1, -1):
             emit(f"uh[{k}] = {new_u[k]}", 2)
-        bl = [_lit(x) for x in law._bl_norm[j]]
+        bl = [_lit(x) for x in st.b_l_norm[j]]
         emit(f"wn = {_dot0(bl, new_u)}", 2)
         emit(f"wh = W[{j}]", 2)
         for k in range(len_w - 1, 0, -1):
@@ -123,7 +144,7 @@ def step_source(law: NDelayMracs) -> str | None:
     emit("if redesign:")
     emit("self._est_seen = est", 2)
     emit("".join(f"e{k}, " for k in range(size)) + "= est", 2)
-    fe = law._from_est
+    fe = st.from_est
     for k in range(size):
         emit(f"th{k} = e{k} * {_lit(fe[k])}", 2)
     emit("theta = [" + ", ".join(f"th{k}" for k in range(size)) + "]", 2)
@@ -236,8 +257,8 @@ def step_source(law: NDelayMracs) -> str | None:
         emit(f"acc -= {_dot0(lbs[1:], vs)}")
         emit("v = acc / lb0")
     else:
-        lb_c = law._lb
-        if law._lb_tail:
+        lb_c = st.lb
+        if len(lb_c) > 1:
             emit(f"acc -= {_dot0([_lit(x) for x in lb_c[1:]], vs)}")
         emit(f"v = acc / {_lit(lb_c[0])}")
     new_v = ["v", *vs[: len_v - 1]]
@@ -277,9 +298,9 @@ def step_source(law: NDelayMracs) -> str | None:
     return "\n".join(L).replace("(1.0) * ", "").replace(" * (1.0)", "").replace(" / (1.0)", "")
 
 
-def generate_step(law: NDelayMracs) -> GeneratedStep | None:
-    """Compile :func:`step_source` for this law; None where the structure has no fast path."""
-    src = step_source(law)
+def generate_step(st: MracsStructure) -> GeneratedStep | None:
+    """Compile :func:`step_source` for this structure; None where :func:`refusal` says."""
+    src = step_source(st)
     if src is None:
         return None
     namespace: dict[str, object] = {}
