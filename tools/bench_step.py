@@ -2,12 +2,17 @@
 
 Usage::
 
-    .venv/bin/python tools/bench_step.py [--steps 100000] [--case dd|dd2|p49n3|amf|all]
+    .venv/bin/python tools/bench_step.py [--steps 100000]
+        [--case dd|dd2|p49n3|amf|demo|demo_generic|all]
 
 Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1, dead
 zone 0 so the estimator updates and the law is redesigned every period), ``dd2`` the same
 with d = 2 (over the drive's double buffer), ``p49n3`` the section-6 design for plant (49)
-with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following.
+with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following,
+``demo`` the law of ``hil demo`` (hil/data/demo.toml: the robust MRACS with load terms, its
+feedback design and estimator options; d = 2, its generated step) and ``demo_generic`` the
+same law on the generic code (the reference the generated step equals bit for bit). Target
+(issue 18): ``demo`` median <= 6 us where ``dd`` takes ~2-4 us.
 
 Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
 law has it, around ``law.step_list`` (what :class:`hil.controller.Controller` calls); the
@@ -49,11 +54,29 @@ def _law(case: str) -> tuple[ControlLaw, float]:
         return law, 0.002
     if case == "p49n3":
         return mizuno_section6(3), 0.03
+    if case in ("demo", "demo_generic"):
+        from pathlib import Path
+
+        from hil.adaptive.mracs import NDelayMracs
+        from hil.config import load_config
+        from hil.factory import build_law
+
+        cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml")
+        demo = build_law(cfg)
+        assert isinstance(demo, NDelayMracs)
+        if case == "demo_generic":
+            demo.use_generated(False)
+        elif not demo.generated:
+            raise SystemExit(f"demo: no generated step ({demo.generated_refusal})")
+        return demo, cfg.control.period_s
     if case == "amf":
         from hil.adaptive.amf import RelocatedZeroAmf
 
         return RelocatedZeroAmf.sogo_design(), 0.01
     raise SystemExit(f"unknown case {case!r}")
+
+
+_CASES = ("dd", "dd2", "p49n3", "amf", "demo", "demo_generic")
 
 
 def bench(
@@ -102,9 +125,9 @@ def _load() -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
-    parser.add_argument("--case", default="all", choices=["dd", "dd2", "p49n3", "amf", "all"])
+    parser.add_argument("--case", default="all", choices=[*_CASES, "all"])
     args = parser.parse_args()
-    cases = ["dd", "dd2", "p49n3", "amf"] if args.case == "all" else [args.case]
+    cases = list(_CASES) if args.case == "all" else [args.case]
     print(f"one control step (estimator + law), {args.steps} steps per pass, microseconds")
     print(_load())
     print(
@@ -127,7 +150,8 @@ def main() -> int:
                     f" {moved:8.1%}"
                 )
     print(_load())
-    print("targets (issue 3, dd): median <= 15 us, p99 <= 40 us; 'adapted' = share of steps")
+    print("targets (issue 3, dd): median <= 15 us, p99 <= 40 us; (issue 18, demo): median")
+    print("<= 6 us where dd takes ~2-4 us; 'adapted' = share of steps")
     print("in which the estimate moved (outside the dead zone), i.e. the law was redesigned")
     return 0
 

@@ -800,6 +800,18 @@ class NDelayMracs:
         """True when :meth:`step_list` runs the generated straight-line code."""
         return self._fast is not None
 
+    def use_generated(self, on: bool) -> None:
+        """Run the generated step (where the structure has one) or the generic code only,
+        from the next period on; both give identical floats (:attr:`generated_refusal`
+        says why a law has none)."""
+        if not on:
+            self._fast = None
+            self.generated_refusal = "generated=False"
+            return
+        st = self.structure()
+        self.generated_refusal = refusal(st)
+        self._fast = generate_step(st) if self.generated_refusal is None else None
+
     @property
     def theta(self) -> list[float]:
         """Current estimate θ̂ in the units of eq. (36) (a copy)."""
