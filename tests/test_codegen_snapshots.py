@@ -46,7 +46,31 @@ def _dd_motor_n3_two_zero_omega() -> NDelayMracs:
     return dd_motor(n=3, omega=(1.0, -1.5, 0.5))
 
 
+def _demo_law() -> NDelayMracs:
+    # the demo's robust law (hil/data/demo.toml): load terms with both gates, the robust
+    # feedback (observer, rolloff 1, integral, bumpless bias), the filtered estimator
+    from hil.config import load_config
+    from hil.factory import build_law
+
+    law = build_law(load_config(Path(__file__).resolve().parent.parent / "hil/data/demo.toml"))
+    assert isinstance(law, NDelayMracs)
+    return law
+
+
+def _fixed_gain_load_terms() -> NDelayMracs:
+    # examples/compare/mracs_fixed_move.toml: fixed gains with load terms
+    from hil.config import load_config
+    from hil.factory import build_law
+
+    law = build_law(load_config(Path(__file__).resolve().parent.parent
+                                / "examples/compare/mracs_fixed_move.toml"))
+    assert isinstance(law, NDelayMracs)
+    return law
+
+
 MRACS_CASES: dict[str, Callable[[], NDelayMracs]] = {
+    "mracs_demo_robust_law": _demo_law,
+    "mracs_fixed_gain_load_terms": _fixed_gain_load_terms,
     "mracs_r1_n1_d3": _r1_n1_d3,
     "mracs_dd_motor_n2_d2": _dd_motor_n2_d2,
     "mracs_dd_motor_n3_two_zero_omega": _dd_motor_n3_two_zero_omega,
@@ -108,3 +132,8 @@ def test_generated_rls_update_source_matches_snapshot(
     name: str, size: int, bounded: tuple[int, ...]
 ) -> None:
     _check(name, update_source(size, bounded))
+
+
+def test_generated_rls_update_with_the_demo_options_matches_snapshot() -> None:
+    # the demo's estimator: 6 parameters, regressor filter c = 0.5, covariance resetting
+    _check("rls_size6_filter_reset", update_source(6, (), 0.5, (), True, 25))

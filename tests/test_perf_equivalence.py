@@ -385,11 +385,36 @@ def _law_state(law: NDelayMracs) -> dict[str, Any]:
     return state
 
 
-@pytest.mark.parametrize("path", _SHIPPED)
+#: variants the options allow beside the shipped files: the estimator's robust options
+#: without the robust feedback (the excitation gate's load-only updates then run), the
+#: robust feedback with rolloff 2 and separate B_jN, a plain estimator with integral action
+_VARIANTS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
+    "robust_options_only": ("hil/data/demo.toml",
+                            {"observer": (1.0,), "rolloff": 0, "integral": False}, {}),
+    "rolloff2_separate_b": ("examples/dd_motor_robust_law.toml",
+                            {"rolloff": 2, "shared_b_n": False},
+                            {"p0": (1e-6, 1e-6, 10.0, 10.0, 0.1, 1.0, 0.01)}),
+    "integral_no_bias": ("examples/compare/comparison_law.toml",
+                         {"integral": True, "load_terms": ("coulomb", "viscous")},
+                         {"p0": (1e-6, 1e-6, 10.0, 1.0, 0.01)}),
+}
+
+
+def _variant(name: str) -> Any:
+    path, mracs, est = _VARIANTS[name]
+    cfg = load_config(ROOT / path)
+    mc = cfg.control.mracs
+    assert mc is not None
+    return dataclasses.replace(
+        cfg, control=dataclasses.replace(cfg.control, mracs=dataclasses.replace(mc, **mracs)),
+        estimator=dataclasses.replace(cfg.estimator, **est))
+
+
+@pytest.mark.parametrize("path", [*_SHIPPED, *_VARIANTS])
 def test_generated_step_of_each_shipped_law_equals_the_generic_step(path: str) -> None:
     from hil.factory import build_law
 
-    cfg = load_config(ROOT / path)
+    cfg = _variant(path) if path in _VARIANTS else load_config(ROOT / path)
     fast = build_law(cfg)
     ref = build_law(cfg)
     assert isinstance(fast, NDelayMracs) and isinstance(ref, NDelayMracs)
@@ -406,6 +431,11 @@ def test_generated_step_of_each_shipped_law_equals_the_generic_step(path: str) -
         return inner(y, y_m_ahead, predicted)
 
     fast._step_generic = counting  # type: ignore[method-assign]
+    for law in (fast, ref):  # the controller's warm-up (hil.controller), then its reset
+        for _ in range(30):
+            law.step_list(0.0, 0.0)
+        law.reset()
+    generic_calls[0] = 0
     steps = 6000
     a = _drive_shipped(fast, steps, seed=5)
     b = _drive_shipped(ref, steps, seed=5)
@@ -432,15 +462,17 @@ def test_uncovered_structures_are_refused_by_name() -> None:
     assert not d_c.generated and d_c.generated_refusal == "computational_delay_periods > 0"
 
 
-@pytest.mark.parametrize("options", [
-    {"filter_pole": 0.5, "lambda1": 0.995, "reset_error": 0.05, "reset_periods": 25,
-     "dead_zone": 0.005},
-    {"filter_pole": 0.3, "random_walk": [0.0, 0.0, 1e-3, 0.0, 1e-4], "lambda1": 0.99,
-     "trace_max": 13.5, "theta_min": [-1.0, -1.0, 0.2, -1.0, -1.0]},
-    {"reset_error": 0.02, "reset_periods": 10, "band_policy": "reset", "trace_max": 13.5},
+@pytest.mark.parametrize(("options", "events"), [
+    ({"filter_pole": 0.5, "lambda1": 0.995, "reset_error": 0.05, "reset_periods": 25,
+      "dead_zone": 0.005}, ("covariance_resets", "dead_zone_hits")),
+    ({"filter_pole": 0.3, "random_walk": [0.0, 0.0, 1e-3, 0.0, 1e-4], "lambda1": 0.99,
+      "trace_min": 0.5, "theta_min": [-1.0, -1.0, 0.2, -1.0, -1.0]},
+     ("band_events", "projection_events")),
+    ({"reset_error": 0.02, "reset_periods": 10, "band_policy": "reset", "trace_min": 0.5},
+     ("covariance_resets", "band_events")),
 ])
 def test_generated_rls_update_with_robust_options_equals_the_list_code(
-    options: dict[str, Any],
+    options: dict[str, Any], events: tuple[str, ...]
 ) -> None:
     rng = np.random.default_rng(1)
     fast = Rls([0.1] * 5, [1.0, 1.0, 10.0, 1.0, 0.01], **options)
@@ -463,3 +495,4 @@ def test_generated_rls_update_with_robust_options_equals_the_list_code(
                 "covariance_resets")
     assert [getattr(fast, c) for c in counters] == [getattr(slow, c) for c in counters]
     assert fast.updates > 1000
+    assert all(getattr(fast, e) > 0 for e in events)  # the option's branch really ran

@@ -28,7 +28,10 @@ Because B̂_jN is estimated, the T_j are re-solved every period, in closed form
 
 The Diophantine (44) is re-solved every period by power-series division (deg L = d - 1,
 a handful of flops for d = 1, 2). All of the hot path uses plain Python floats; for the
-common structures it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`).
+structures that ship (load terms, the robust feedback and estimator options, fixed gains
+included) it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`), which
+reads the law's public :class:`hil.adaptive.structure.MracsStructure` (:meth:`NDelayMracs.
+structure`).
 Ready-made designs (Mizuno sections 6 and 7) are in :mod:`hil.adaptive.presets`.
 
 Units: the law works in the plant's output and input units (DD motor factories: y in rad,
@@ -120,8 +123,10 @@ class NDelayMracs:
         collinear in the regressor). Default False (eq. 36 as printed).
     generated : bool
         Run the generated straight-line step of :mod:`hil.adaptive.mracs_codegen` where this
-        structure has one (default True; identical floats, about twice as fast). False runs
-        the generic code only; :attr:`generated` says which one runs.
+        structure has one (default True; identical floats, several times faster). False runs
+        the generic code only; :attr:`generated` says which one runs and
+        :attr:`generated_refusal` why the generator refused (m > 0, d_c > 0, an Ω with
+        complex zeros, an estimator without a generated update).
     load_terms, load_theta0, period_s, friction_velocity
         Load torques in the regressor (:mod:`hil.adaptive.friction`: any of ``"bias"``,
         ``"coulomb"``, ``"viscous"``; m = 0), their initial values (N·m, N·m, N·m·s/rad),
@@ -136,10 +141,10 @@ class NDelayMracs:
         L (integral action on the error, a servo drive's position-loop integrator). With a
         ``bias`` load term the integrator and τ̂_b hand torque over bumplessly
         (:meth:`_transfer_bias`), and the excitation gate's load-only updates are off (the
-        integrator holds the rest). All at their defaults: eq. (44) as printed, bit for bit
-        (and the generated step); otherwise the generic code runs: the generated step
-        (:mod:`hil.adaptive.mracs_codegen`) does not mirror them, and the batch kernels fall
-        back to the scalar law (unknown ``control.mracs`` fields). docs/robust_law.md.
+        integrator holds the rest). All at their defaults: eq. (44) as printed, bit for bit.
+        The generated step (:mod:`hil.adaptive.mracs_codegen`) mirrors them (the closed-form
+        design of :meth:`_solve_feedback`); the batch kernels fall back to the scalar law
+        (unknown ``control.mracs`` fields). docs/robust_law.md.
 
     Notes
     -----

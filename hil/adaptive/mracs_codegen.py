@@ -1,17 +1,22 @@
 """Generated straight-line code for :meth:`hil.adaptive.mracs.NDelayMracs.step_list`.
 
 The interpreter overhead per arithmetic operation is what a small MRACS costs in Python. For
-the common structures (adaptive with the generated RLS update of
-:mod:`hil.adaptive.rls_codegen`, m = 0, no computational delay, no Ω or an Ω with real zeros)
-:func:`generate_step` writes one function in which everything fixed at construction is a
-float literal and every signal a local, and compiles it with :func:`exec` (the source is
-built from integers and float literals only). It performs exactly the floating-point
-operations of the generic code, in the same order, so both give identical floats;
-tests/test_perf_equivalence.py checks them against each other and
+the structures that ship (m = 0, no computational delay, no Ω or an Ω with real zeros;
+adaptive with the generated RLS update of :mod:`hil.adaptive.rls_codegen` or fixed gains;
+with or without load terms, the excitation and sliding gates, the generalised feedback
+design and the bumpless bias transfer) :func:`generate_step` writes one function in which
+everything fixed at construction is a float literal and every signal a local, and compiles
+it with :func:`exec` (the source is built from integers and float literals only). It reads
+the law only through its public :class:`hil.adaptive.structure.MracsStructure`; what it does
+not cover, :func:`refusal` names, and the law then runs the generic code
+(``law.generated_refusal``). The step performs exactly the floating-point operations of the
+generic code, in the same order, so both give identical floats (the generic ``sum`` of a map
+is written ``(0.0 + a * b + ...)``: CPython 3.11's plain left-to-right float sum);
+tests/test_perf_equivalence.py checks them against each other for every shipped law and
 tests/test_codegen_snapshots.py keeps the emitted source under review.
 
-The law chooses: ``NDelayMracs(..., generated=False)`` runs the generic code only, and
-``law.generated`` says whether the generated step is in use.
+The law chooses: ``NDelayMracs(..., generated=False)`` (or ``law.use_generated(False)``)
+runs the generic code only, and ``law.generated`` says whether the generated step is in use.
 """
 
 from __future__ import annotations

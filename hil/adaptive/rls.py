@@ -38,7 +38,7 @@ Safeguards
   high-frequency gain b_0 >= b_min > 0 so a law never divides by ~0).
 
 Robust options (docs/robust_law.md; each off by default, and off the update above is
-unchanged bit for bit and runs as generated code)
+unchanged bit for bit; on or off the update runs as generated code)
 -------------------------------------------------------------------------------------------
 * **Regressor filter** ``filter_pole`` c: y and ξ pass F(z^-1) = ((1 - c)/(1 - c z^-1))^2
   (unit DC gain) before the update; the dead zone then acts on the filtered error.
@@ -49,9 +49,10 @@ unchanged bit for bit and runs as generated code)
 * **Covariance resetting** ``reset_error``: P back to P(0) when the running RMS of ε over
   about ``reset_periods`` full updates exceeds it (``covariance_resets`` counts).
 
-None of them is mirrored by the batched kernels (hil/batch_laws.py): an estimator with one
-of them on has no generated update, so its law has no fast path and a batch runs it on the
-scalar law.
+The generated update (:mod:`hil.adaptive.rls_codegen`) mirrors the filter, the random walk
+and covariance resetting; a partial update runs the list code. None of them is mirrored by
+the batched kernels (hil/batch_laws.py): a batch runs such a law on the scalar law (its
+fields are unknown to hil/batch_support.py).
 """
 
 from __future__ import annotations
