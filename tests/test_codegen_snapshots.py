@@ -23,7 +23,7 @@ import pytest
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.mracs_codegen import step_source
 from hil.adaptive.presets import dd_motor, mizuno_section6
-from hil.adaptive.rls_codegen import update_source
+from hil.adaptive.rls_codegen import source_for, update_source
 
 SNAPSHOTS = Path(__file__).resolve().parent / "snapshots"
 UPDATE = os.environ.get("UPDATE_SNAPSHOTS") == "1"
@@ -135,5 +135,10 @@ def test_generated_rls_update_source_matches_snapshot(
 
 
 def test_generated_rls_update_with_the_demo_options_matches_snapshot() -> None:
-    # the demo's estimator: 6 parameters, regressor filter c = 0.5, covariance resetting
-    _check("rls_size6_filter_reset", update_source(6, (), 0.5, (), True, 25))
+    # the demo's estimator: 6 parameters, regressor filter c = 0.5, forgetting, covariance
+    # resetting to its P(0) (literals)
+    rls = _demo_law().rls
+    assert rls is not None and rls.generated
+    source = source_for(rls.structure())
+    assert source is not None
+    _check("rls_demo_filter_reset", source)

@@ -496,3 +496,23 @@ def test_generated_rls_update_with_robust_options_equals_the_list_code(
     assert [getattr(fast, c) for c in counters] == [getattr(slow, c) for c in counters]
     assert fast.updates > 1000
     assert all(getattr(fast, e) > 0 for e in events)  # the option's branch really ran
+
+
+def test_the_demo_simulated_on_the_wire_is_the_same_run_with_and_without_the_generated_step(
+) -> None:
+    # hil sim of the demo file (wire, mN·m quantisation, encoder noise, record_applied):
+    # the generated step gives the very run of the generic code
+    from hil.factory import build_law
+
+    cfg = load_config(ROOT / "hil/data/demo.toml")
+    fast = build_law(cfg)
+    ref = build_law(cfg)
+    assert isinstance(fast, NDelayMracs) and isinstance(ref, NDelayMracs)
+    ref.use_generated(False)
+    assert fast.generated and not ref.generated
+    a = simulate(cfg, duration_s=2.5, law=fast)
+    b = simulate(cfg, duration_s=2.5, law=ref)
+    for name in ("y", "u", "theta", "trace_p", "error"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.theta_final == b.theta_final
+    assert fast.rls is not None and fast.rls.updates > 100

@@ -3,16 +3,18 @@
 Usage::
 
     .venv/bin/python tools/bench_step.py [--steps 100000]
-        [--case dd|dd2|p49n3|amf|demo|demo_generic|all]
+        [--case dd|dd2|p49n3|amf|demo|demo_run|demo_generic|all]
 
 Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1, dead
 zone 0 so the estimator updates and the law is redesigned every period), ``dd2`` the same
 with d = 2 (over the drive's double buffer), ``p49n3`` the section-6 design for plant (49)
 with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following,
 ``demo`` the law of ``hil demo`` (hil/data/demo.toml: the robust MRACS with load terms, its
-feedback design and estimator options; d = 2, its generated step) and ``demo_generic`` the
-same law on the generic code (the reference the generated step equals bit for bit). Target
-(issue 18): ``demo`` median <= 6 us where ``dd`` takes ~2-4 us.
+feedback design and estimator options; d = 2, its generated step) on the synthetic signal
+(it adapts nearly every period: the worst case), ``demo_run`` the same law replaying a
+``hil sim`` of the demo (its moves and rests), and ``demo_generic`` the law on the generic
+code (the reference the generated step equals bit for bit). Target (issue 18): ``demo``
+median <= 6 us where ``dd`` takes ~2-4 us.
 
 Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
 law has it, around ``law.step_list`` (what :class:`hil.controller.Controller` calls); the
@@ -54,7 +56,7 @@ def _law(case: str) -> tuple[ControlLaw, float]:
         return law, 0.002
     if case == "p49n3":
         return mizuno_section6(3), 0.03
-    if case in ("demo", "demo_generic"):
+    if case in ("demo", "demo_run", "demo_generic"):
         from pathlib import Path
 
         from hil.adaptive.mracs import NDelayMracs
@@ -76,7 +78,7 @@ def _law(case: str) -> tuple[ControlLaw, float]:
     raise SystemExit(f"unknown case {case!r}")
 
 
-_CASES = ("dd", "dd2", "p49n3", "amf", "demo", "demo_generic")
+_CASES = ("dd", "dd2", "p49n3", "amf", "demo", "demo_run", "demo_generic")
 
 
 def bench(
@@ -92,29 +94,67 @@ def bench(
     fn: Callable[[float, float], object] | None = getattr(law, call, None)
     if fn is None:
         return None
-    t = np.arange(steps + 2) * period_s
-    y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
-    rng = np.random.default_rng(0)
-    noise = (1e-4 * rng.standard_normal(steps + 2)).tolist()
+    d = law.delay_periods
+    ys, yms, period = _signals(case, steps, period_s, d)
     times = [0] * steps
     clock = time.perf_counter_ns if clock_name == "wall" else time.thread_time_ns
-    d = law.delay_periods
     rls = getattr(law, "rls", None)
-    updates0 = rls.updates - rls.dead_zone_hits if rls is not None else 0
+    moved_n = 0
+    seen = rls.theta if rls is not None else None
+    reset = getattr(law, "reset", None)
     gc.collect()
     gc.disable()
     try:
         for i in range(steps):
-            y = y_m[i] + noise[i]
-            ym = y_m[i + d] if i + d < len(y_m) else 0.0
+            if period and i % period == 0 and reset is not None:
+                reset()  # a fresh run of the recorded trajectory (outside the timing)
+                seen = rls.theta if rls is not None else None
+            y = ys[i]
+            ym = yms[i]
             t0 = clock()
             fn(y, ym)
             times[i] = clock() - t0
+            if rls is not None and rls.theta is not seen:
+                seen = rls.theta
+                moved_n += 1
     finally:
         gc.enable()
-    moved = (rls.updates - rls.dead_zone_hits - updates0) / steps if rls is not None else 0.0
+    moved = moved_n / steps
     us = sorted(x / 1000.0 for x in times)
     return statistics.median(us), us[int(0.99 * (len(us) - 1))], us[-1], moved
+
+
+def _signals(
+    case: str, steps: int, period_s: float, d: int
+) -> tuple[list[float], list[float], int]:
+    """y(i) and y_m(i + d) for every step, and the length of one recorded run (0: none).
+
+    ``demo_run`` replays the measured output and the reference of a ``hil sim`` of
+    hil/data/demo.toml (the demo's moves, rests, 1 count of encoder noise, the wire),
+    restarting the law (``reset``) at the start of each replay; every other case the
+    cheap synthetic sequence: two sines and 1e-4 of noise (the estimator updates nearly
+    every period)."""
+    if case == "demo_run":
+        from pathlib import Path
+
+        from hil.config import load_config
+        from hil.sim import simulate
+
+        cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml")
+        res = simulate(cfg)
+        y_rec = res.y.tolist()
+        ym_rec = res.y_m.tolist()
+        run = len(y_rec)
+        ahead = [ym_rec[i + d] if i + d < run else ym_rec[-1] for i in range(run)]
+        reps = steps // run + 1
+        return (y_rec * reps)[:steps], (ahead * reps)[:steps], run
+    t = np.arange(steps + 2) * period_s
+    y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
+    rng = np.random.default_rng(0)
+    noise = (1e-4 * rng.standard_normal(steps + 2)).tolist()
+    ys = [y_m[i] + noise[i] for i in range(steps)]
+    yms = [y_m[i + d] if i + d < len(y_m) else 0.0 for i in range(steps)]
+    return ys, yms, 0
 
 
 def _load() -> str:

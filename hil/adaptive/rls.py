@@ -329,6 +329,7 @@ class Rls:
         (:class:`hil.adaptive.structure.RlsStructure`)."""
         return RlsStructure(
             size=self.size,
+            p0=tuple(tuple(row) for row in self._p0),
             theta_min=tuple(self._lo),
             theta_max=tuple(self._hi),
             bounded=tuple(self._bounded),

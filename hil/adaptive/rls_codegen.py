@@ -30,6 +30,7 @@ __all__ = [
     "generated_filter",
     "generated_update",
     "refusal",
+    "source_for",
     "update_for",
     "update_source",
 ]
@@ -98,13 +99,27 @@ def refusal(structure: RlsStructure) -> str | None:
     return None
 
 
+def _arguments(
+    structure: RlsStructure,
+) -> tuple[int, tuple[int, ...], float, tuple[tuple[int, float], ...], bool, int,
+           tuple[tuple[float, ...], ...] | None]:
+    """The arguments of :func:`update_source` / :func:`generated_update` for a structure."""
+    walk = tuple((k, structure.random_walk[k]) for k in structure.walk)
+    resetting = structure.reset_error > 0.0
+    return (structure.size, structure.bounded, structure.filter_pole, walk, resetting,
+            structure.reset_periods, structure.p0 if resetting else None)
+
+
+def source_for(structure: RlsStructure) -> str | None:
+    """:func:`update_source` of this estimator's structure, None where :func:`refusal` says."""
+    return None if refusal(structure) is not None else update_source(*_arguments(structure))
+
+
 def update_for(structure: RlsStructure) -> GeneratedUpdate | None:
     """The generated update of this estimator's structure, None where :func:`refusal` says."""
     if refusal(structure) is not None:
         return None
-    walk = tuple((k, structure.random_walk[k]) for k in structure.walk)
-    return generated_update(structure.size, structure.bounded, structure.filter_pole, walk,
-                            structure.reset_error > 0.0, structure.reset_periods)
+    return generated_update(*_arguments(structure))
 
 
 def update_source(
@@ -114,6 +129,7 @@ def update_source(
     walk: tuple[tuple[int, float], ...] = (),
     resetting: bool = False,
     reset_periods: int = 1,
+    p0: tuple[tuple[float, ...], ...] | None = None,
 ) -> str:
     """Source of straight-line scalar code for the whole :meth:`Rls.update`, ``size`` parameters.
 
@@ -129,7 +145,9 @@ def update_source(
     ``filter_pole`` runs the regressor filter on y and ξ first (:meth:`Rls.filtered`),
     ``walk`` adds Q_k to the diagonal of the new P after the forgetting (before its
     trace), ``resetting`` runs covariance resetting after the projection, as the generic
-    code does (window ``reset_periods``).
+    code does (window ``reset_periods``); with ``p0`` given, the reset P is built from its
+    literals and its trace is the literal Python's own ``sum`` gives (the same floats as
+    the generic copy of P(0) and its ``sum``), else copied from ``self._p0`` at run time.
     """
     ks = range(size)
     xs = "".join(f"x{k}, " for k in ks)
@@ -237,9 +255,18 @@ def update_source(
             "    if e2 > rerr * rerr:",
             "        self._err2 = 0.0",
             "        self.covariance_resets += 1",
-            "        new_p = [list(row) for row in self._p0]",
-            f"        trace = sum(new_p[k][k] for k in range({size}))",
         ]
+        if p0 is None:
+            ln += [
+                "        new_p = [list(row) for row in self._p0]",
+                f"        trace = sum(new_p[k][k] for k in range({size}))",
+            ]
+        else:
+            rows_src = ", ".join("[" + ", ".join(_lit(x) for x in row) + "]" for row in p0)
+            ln += [
+                f"        new_p = [{rows_src}]",
+                f"        trace = {_lit(sum(p0[k][k] for k in range(size)))}",
+            ]
     ln += [
         "    self.p = new_p",
         "    self.trace_p = trace",
@@ -257,9 +284,10 @@ def generated_update(
     walk: tuple[tuple[int, float], ...] = (),
     resetting: bool = False,
     reset_periods: int = 1,
+    p0: tuple[tuple[float, ...], ...] | None = None,
 ) -> GeneratedUpdate:
     """Compile :func:`update_source` (once per size, set of projected entries and options)."""
     namespace: dict[str, object] = {}
-    src = update_source(size, bounded, filter_pole, walk, resetting, reset_periods)
+    src = update_source(size, bounded, filter_pole, walk, resetting, reset_periods, p0)
     exec(src, namespace)  # built from integers and float literals only
     return cast(GeneratedUpdate, namespace["update"])

@@ -36,6 +36,8 @@ class RlsStructure:
     ----------
     size : int
         Number of parameters.
+    p0 : tuple of tuple of float
+        P(0), the full matrix (what resets go back to).
     theta_min, theta_max : tuple of float
         Projection bounds (±inf: unbounded); ``bounded`` lists the projected entries.
     bounded : tuple of int
@@ -57,6 +59,7 @@ class RlsStructure:
     """
 
     size: int
+    p0: tuple[Floats, ...]
     theta_min: Floats
     theta_max: Floats
     bounded: tuple[int, ...]
