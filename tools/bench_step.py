@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python tools/bench_step.py [--steps 100000]
-        [--case dd|dd2|p49n3|amf|demo|demo_run|demo_generic|all]
+        [--case dd|dd2|p49n3|amf|demo|demo_run|demo_generic|fixed_load|fixed_load_generic|all]
 
 Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1, dead
 zone 0 so the estimator updates and the law is redesigned every period), ``dd2`` the same
@@ -13,7 +13,9 @@ with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following
 feedback design and estimator options; d = 2, its generated step) on the synthetic signal
 (it adapts nearly every period: the worst case), ``demo_run`` the same law replaying a
 ``hil sim`` of the demo (its moves and rests), and ``demo_generic`` the law on the generic
-code (the reference the generated step equals bit for bit). Target (issue 18): ``demo``
+code (the reference the generated step equals bit for bit); ``fixed_load`` and
+``fixed_load_generic`` the fixed-gain MRACS with load terms of
+examples/compare/mracs_fixed_move.toml, generated and generic. Target (issue 18): ``demo``
 median <= 6 us where ``dd`` takes ~2-4 us.
 
 Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
@@ -56,20 +58,20 @@ def _law(case: str) -> tuple[ControlLaw, float]:
         return law, 0.002
     if case == "p49n3":
         return mizuno_section6(3), 0.03
-    if case in ("demo", "demo_run", "demo_generic"):
+    if case in _FILES:
         from pathlib import Path
 
         from hil.adaptive.mracs import NDelayMracs
         from hil.config import load_config
         from hil.factory import build_law
 
-        cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml")
+        cfg = load_config(Path(__file__).resolve().parent.parent / _FILES[case])
         demo = build_law(cfg)
         assert isinstance(demo, NDelayMracs)
-        if case == "demo_generic":
+        if case.endswith("_generic"):
             demo.use_generated(False)
         elif not demo.generated:
-            raise SystemExit(f"demo: no generated step ({demo.generated_refusal})")
+            raise SystemExit(f"{case}: no generated step ({demo.generated_refusal})")
         return demo, cfg.control.period_s
     if case == "amf":
         from hil.adaptive.amf import RelocatedZeroAmf
@@ -78,7 +80,15 @@ def _law(case: str) -> tuple[ControlLaw, float]:
     raise SystemExit(f"unknown case {case!r}")
 
 
-_CASES = ("dd", "dd2", "p49n3", "amf", "demo", "demo_run", "demo_generic")
+#: the cases that build a shipped configuration's law
+_FILES = {
+    "demo": "hil/data/demo.toml",
+    "demo_run": "hil/data/demo.toml",
+    "demo_generic": "hil/data/demo.toml",
+    "fixed_load": "examples/compare/mracs_fixed_move.toml",
+    "fixed_load_generic": "examples/compare/mracs_fixed_move.toml",
+}
+_CASES = ("dd", "dd2", "p49n3", "amf", *_FILES)
 
 
 def bench(

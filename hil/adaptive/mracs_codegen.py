@@ -182,7 +182,6 @@ def step_source(st: MracsStructure) -> str | None:
         emit(f"self.prediction_error = y - {_dot0([_lit(t) for t in th0], raw)}")
         for k in range(nth):
             emit(f"th{k} = {_lit(th0[k])}")
-        emit("theta = self._theta0")
     elif load is None:
         emit("self.prediction_error = rls._fused(rls, y, [" + ", ".join(xi) + "])")
     else:
@@ -192,7 +191,8 @@ def step_source(st: MracsStructure) -> str | None:
         rst = st.rls
         assert rst is not None
         # the filter-only period of the generic code: the filter sees it, ε = y − θ̂ᵀξ
-        skip_lines = (["rls.advance_filter(y, xi)"] if rst.filtered else []) + [
+        # (Rls.advance_filter's generated function, called directly)
+        skip_lines = (["rls._advance(rls, y, xi)"] if rst.filtered else []) + [
             "E = rls.theta",
             "self.prediction_error = y - "
             + _dot0([f"E[{k}]" for k in range(nth)], [f"x{k}" for k in range(nth)]),
