@@ -150,13 +150,13 @@ def step_source(st: MracsStructure) -> str | None:
             emit(f"ph = PHI[{k}]", 2)
             olds = [f"f{i}" for i in range(load.len_phi)]
             emit("".join(f"{o}, " for o in olds) + "= ph", 2)
-            new_ph = [f"LP[{k}]", *olds[: load.len_phi - 1]]
+            emit(f"fn = LP[{k}]", 2)
+            new_ph = ["fn", *olds[: load.len_phi - 1]]
             for i in range(load.len_phi - 1, -1, -1):
                 emit(f"ph[{i}] = {new_ph[i]}", 2)
             filt = "0.0"
             for blk in load.bl_norm:
-                phs = [f"ph[{i}]" for i in range(load.len_phi)]
-                filt = f"({filt} + {_dot0([_lit(x) for x in blk], phs)})"
+                filt = f"({filt} + {_dot0([_lit(x) for x in blk], new_ph)})"
             emit(f"reg = REG[{k}]", 2)
             for i in range(d - 1, 0, -1):
                 emit(f"reg[{i}] = reg[{i - 1}]", 2)
