@@ -13,6 +13,7 @@ and review the diff of tests/snapshots/ in the commit.
 
 from __future__ import annotations
 
+import ast
 import difflib
 import os
 from collections.abc import Callable
@@ -142,3 +143,39 @@ def test_generated_rls_update_with_the_demo_options_matches_snapshot() -> None:
     source = source_for(rls.structure())
     assert source is not None
     _check("rls_demo_filter_reset", source)
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module a file imports (``TYPE_CHECKING`` and in-function imports included)."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+    return out
+
+
+def test_the_generators_read_the_structure_and_hil_adaptive_has_no_import_circle() -> None:
+    adaptive = Path(__file__).resolve().parent.parent / "hil" / "adaptive"
+    graph = {f"hil.adaptive.{p.stem}": {m for m in _imports(p) if m.startswith("hil.adaptive.")}
+             for p in adaptive.glob("*.py") if p.stem != "__init__"}
+    # the generators know the laws only through hil.adaptive.structure
+    assert "hil.adaptive.mracs" not in graph["hil.adaptive.mracs_codegen"]
+    assert "hil.adaptive.rls" not in graph["hil.adaptive.rls_codegen"]
+    assert "hil.adaptive.rls" not in graph["hil.adaptive.options"]
+    for p in ("mracs_codegen.py", "rls_codegen.py"):
+        assert "AttributeError" not in (adaptive / p).read_text(encoding="utf-8")
+
+    def reaches(start: str, goal: str) -> bool:
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph.get(todo.pop(), ()):
+                if nxt == goal:
+                    return True
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return False
+
+    assert [m for m in graph if reaches(m, m)] == []
