@@ -516,3 +516,24 @@ def test_the_demo_simulated_on_the_wire_is_the_same_run_with_and_without_the_gen
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.theta_final == b.theta_final
     assert fast.rls is not None and fast.rls.updates > 100
+
+
+def test_a_pickled_law_rebuilds_its_generated_step_and_continues_the_same_floats() -> None:
+    import pickle
+
+    from hil.factory import build_law
+
+    law = build_law(load_config(ROOT / "hil/data/demo.toml"))
+    assert isinstance(law, NDelayMracs) and law.generated
+    _drive_shipped(law, 300, seed=2)
+    copy = pickle.loads(pickle.dumps(law))
+    assert isinstance(copy, NDelayMracs) and copy.generated
+    assert copy.rls is not None and copy.rls.generated
+    assert _drive_shipped(copy, 500, seed=3) == _drive_shipped(law, 500, seed=3)
+    assert _law_state(copy) == _law_state(law)
+    ref = build_law(load_config(ROOT / "hil/data/demo.toml"))
+    assert isinstance(ref, NDelayMracs)
+    ref.use_generated(False)
+    assert not pickle.loads(pickle.dumps(ref)).generated  # the choice survives
+    refused = pickle.loads(pickle.dumps(mizuno_section6(3)))
+    assert not refused.generated and "m = 1" in str(refused.generated_refusal)

@@ -805,6 +805,17 @@ class NDelayMracs:
         """True when :meth:`step_list` runs the generated straight-line code."""
         return self._fast is not None
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the generated step (compiled code, rebuilt on unpickling)."""
+        state = dict(self.__dict__)
+        state["_fast"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        if self.generated_refusal is None:  # (a refused law keeps its reason)
+            self.use_generated(True)
+
     def use_generated(self, on: bool) -> None:
         """Run the generated step (where the structure has one) or the generic code only,
         from the next period on; both give identical floats (:attr:`generated_refusal`

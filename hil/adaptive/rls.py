@@ -368,6 +368,19 @@ class Rls:
         self._f2 = f2
         return f2[0], f2[1:]
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the generated functions (compiled code, rebuilt on unpickling)."""
+        state = dict(self.__dict__)
+        state["_fused"] = state["_advance"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        struct = self.structure()
+        self._fused = update_for(struct)
+        self._advance = (generated_filter(self.size, self.filter_pole)
+                         if self._fused is not None and self._filter else None)
+
     def advance_filter(self, y: float, xi: Sequence[float]) -> None:
         """:meth:`filtered` without its result: the period a law skips the update (the
         filter sees every period); the generated step where the update is generated."""
