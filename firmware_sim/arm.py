@@ -57,20 +57,24 @@ joint 1 is the single DD motor with J = M_11(q2) up to the integration error
 (``tests/test_arm.py`` checks it against :class:`MotorPlant`: 0.017 counts over 1 s with
 friction and lag at the default 4 steps per T/n, rounding without the lag).
 
-Not modelled: joint end stops (``ArmParams.q2_range_rad`` is the range the preset is designed
-for, not a stop), encoder noise and glitches, load-inertia steps.
+Encoder noise (optional, per joint): :class:`EncoderNoise`, the single-axis motor's seeded
+stream. Not modelled: joint end stops (``ArmParams.q2_range_rad`` is the range the preset is
+designed for, not a stop), encoder glitches, load-inertia steps.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
 
 from firmware_sim.motor import DMB1045, MotorParams
 from firmware_sim.plant import PlantError
 
-__all__ = ["DD_ARM2", "ArmParams", "ArmPlant", "LinkParams"]
+__all__ = ["ARM_PRESETS", "DD_ARM2", "ArmParams", "ArmPlant", "EncoderNoise", "LinkParams"]
 
 _TWO_PI = 2.0 * math.pi
 JOINTS = 2
@@ -207,6 +211,47 @@ DD_ARM2 = ArmParams(
 )
 
 
+#: The coupled plants of a multi-axis run file's ``[plant] preset`` (docs/multi_axis.md);
+#: single motors are :data:`firmware_sim.motor.PRESETS`.
+ARM_PRESETS: Mapping[str, ArmParams] = MappingProxyType({"DD_ARM2": DD_ARM2})
+
+#: Noise draws taken from the generator at a time (the stream does not depend on it).
+_NOISE_BLOCK = 4096
+
+
+class EncoderNoise:
+    """One encoder's seeded measurement noise, whole counts, one draw per period.
+
+    The stream is :class:`firmware_sim.motor.MotorPlant`'s for the same seed and σ
+    (``round(σ · N(0, 1))`` from ``numpy.random.default_rng(seed)``; tests/test_arm.py checks
+    they agree draw for draw): the reading at the start is exact (:meth:`restart`), each
+    :meth:`draw` (after a period) takes the next value.
+    """
+
+    def __init__(self, std_counts: float, seed: int) -> None:
+        s = float(std_counts)
+        if not math.isfinite(s) or s < 0.0:
+            raise PlantError(f"noise std: must be finite and >= 0, got {std_counts!r}")
+        self.std_counts = s
+        self.seed = int(seed)
+        self.restart()
+
+    def restart(self) -> None:
+        """Back to the start of the stream; the current value is 0 (an exact reading)."""
+        self._rng = np.random.default_rng(self.seed)
+        self._buf: list[int] = []
+        self.counts = 0
+
+    def draw(self) -> None:
+        """Take the next value (nothing without noise)."""
+        if self.std_counts <= 0.0:
+            return
+        if not self._buf:
+            draws = np.rint(self._rng.standard_normal(_NOISE_BLOCK) * self.std_counts)
+            self._buf = [int(v) for v in draws[::-1]]
+        self.counts = self._buf.pop()
+
+
 class ArmPlant:
     """Deterministic fixed-step simulation of the two-link DD arm under the n-delay input.
 
@@ -230,6 +275,11 @@ class ArmPlant:
         Model each motor's first-order current-loop lag.
     locked : (bool, bool), optional
         Hold a joint at its angle whatever the torque (a brake).
+    noise_counts_std : (float, float), optional
+        Per joint, σ of the encoder's Gaussian noise, counts (:class:`EncoderNoise`; the
+        single-axis motor's stream for the same seed).
+    seeds : (int, int), optional
+        Per joint, the seed of that noise.
     """
 
     def __init__(
@@ -242,6 +292,8 @@ class ArmPlant:
         friction: bool = True,
         current_lag: bool = True,
         locked: tuple[bool, bool] = (False, False),
+        noise_counts_std: tuple[float, float] = (0.0, 0.0),
+        seeds: tuple[int, int] = (0, 0),
     ) -> None:
         if not isinstance(params, ArmParams):
             raise PlantError("params: must be an ArmParams")
@@ -253,6 +305,11 @@ class ArmPlant:
                 raise PlantError(f"{name}: must be an integer >= 1, got {v!r}")
         if len(locked) != JOINTS:
             raise PlantError(f"locked: need {JOINTS} flags, got {len(locked)}")
+        if len(noise_counts_std) != JOINTS or len(seeds) != JOINTS:
+            raise PlantError(f"noise_counts_std, seeds: need {JOINTS} values each")
+        self._noise = tuple(EncoderNoise(s, seed)
+                            for s, seed in zip(noise_counts_std, seeds, strict=True))
+        self._noisy = any(nz.std_counts > 0.0 for nz in self._noise)
         self._params = params
         self._period_s = p
         self._n = n
@@ -285,13 +342,21 @@ class ArmPlant:
         self.reset()
 
     def reset(self) -> None:
-        """Back to rest at q = (0, 0), t = 0."""
+        """Back to rest at q = (0, 0), t = 0, the encoder noise restarted."""
         self._q = [0.0, 0.0]
         self._w = [0.0, 0.0]
         self._tm = [0.0, 0.0]
         self._sub_index = 0
         self._periods = 0
         self._clamped = (False, False)
+        self.restart_noise()
+
+    def restart_noise(self, joint: int | None = None) -> None:
+        """Restart the encoder noise of ``joint`` (0 or 1; None: both) from its seed: the
+        reading now is exact (as :meth:`firmware_sim.motor.MotorPlant.restart_noise`)."""
+        for j, nz in enumerate(self._noise):
+            if joint is None or joint == j:
+                nz.restart()
 
     def set_state(
         self,
@@ -380,9 +445,11 @@ class ArmPlant:
         return self._q[0], self._q[1]
 
     def encoder_counts(self) -> tuple[int, int]:
-        """Each joint motor's multi-turn encoder, ``floor(q · counts_per_rev / 2π)``, counts."""
-        return (math.floor(self._q[0] * self._counts_per_rad[0]),
-                math.floor(self._q[1] * self._counts_per_rad[1]))
+        """Each joint motor's multi-turn encoder, ``floor(q · counts_per_rev / 2π)`` plus this
+        period's noise draw, counts."""
+        n1, n2 = self._noise
+        return (math.floor(self._q[0] * self._counts_per_rad[0]) + n1.counts,
+                math.floor(self._q[1] * self._counts_per_rad[1]) + n2.counts)
 
     # ------------------------------------------------------------- stepping
     def _rhs(self, q1: float, q2: float, w1: float, w2: float, t1: float, t2: float
@@ -533,6 +600,9 @@ class ArmPlant:
             self._sub_index += 1
         self._clamped = (clamped[0], clamped[1])
         self._periods += 1
+        if self._noisy:
+            for nz in self._noise:
+                nz.draw()
         return self._q[0], self._q[1]
 
     def __repr__(self) -> str:

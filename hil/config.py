@@ -118,8 +118,11 @@ __all__ = [
     "SimConfig",
     "TelemetryConfig",
     "TimingConfig",
+    "config_problems",
     "load_config",
     "parse_config",
+    "problems_error",
+    "read_toml",
 ]
 
 #: The control laws; each has its sub-table ``[control.<law>]`` (a field of :class:`ControlConfig`).
@@ -579,6 +582,29 @@ def parse_config(
     ConfigError
         Naming every bad field, one per line (``section.key: problem``).
     """
+    cfg, errors = config_problems(mapping, source=source, base_dir=base_dir, build=build)
+    if errors:
+        raise problems_error(source, errors)
+    assert cfg is not None
+    return cfg
+
+
+def config_problems(
+    mapping: Mapping[str, Any],
+    *,
+    source: str = "<mapping>",
+    base_dir: str | Path = ".",
+    build: bool = True,
+) -> tuple[RunConfig | None, list[str]]:
+    """:func:`parse_config` without the raise: (the configuration or None, the problems).
+
+    One ``section.key: problem`` line per problem; the configuration is None when there is
+    any. For a caller that reports problems of several configurations together (a
+    multi-axis file, :mod:`hil.multiaxis.config`).
+    """
+    if "axis" in mapping:
+        return None, ["axis: a multi-axis file ([[axis]] tables): this command takes one axis "
+                      "(hil sim takes several, docs/multi_axis.md)"]
     errors = [f"{key}: unknown section" for key in mapping if key not in _SECTIONS]
     sections: dict[str, Any] = {}
     for name, cls in _SECTIONS.items():
@@ -597,20 +623,32 @@ def parse_config(
             reported = frozenset(e.split(":", 1)[0] for e in errors)
             partial = RunConfig(**sections, source=source, base_dir=str(base_dir))
             errors.extend(f"{key}: {msg}" for key, msg in cia402_problems(partial, reported))
-        raise _error(source, errors)
+        return None, errors
     cfg = RunConfig(**sections, source=source, base_dir=str(base_dir))
     errors.extend(f"{key}: {msg}" for key, msg in cfg.check())
     if not errors and build:
         from hil.factory import check_build
 
         errors.extend(check_build(cfg))
-    if errors:
-        raise _error(source, errors)
-    return cfg
+    return (None, errors) if errors else (cfg, [])
 
 
-def _error(source: str, errors: list[str]) -> ConfigError:
+def problems_error(source: str, errors: list[str]) -> ConfigError:
+    """The one error of a file's problems: ``source: N bad field(s):`` then one per line."""
     return ConfigError(f"{source}: {len(errors)} bad field(s):\n  " + "\n  ".join(errors))
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The TOML document at ``path`` (ConfigError naming the file if unreadable or invalid)."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read: {err.strerror or err}") from err
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{p}: not valid TOML: {err}") from err
 
 
 def load_config(path: str | Path) -> RunConfig:
@@ -622,12 +660,4 @@ def load_config(path: str | Path) -> RunConfig:
         If the file is missing, is not valid TOML, or any field is bad (all of them named).
     """
     p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read: {err.strerror or err}") from err
-    try:
-        data = tomllib.loads(text.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    return parse_config(data, source=str(p), base_dir=p.parent)
+    return parse_config(read_toml(p), source=str(p), base_dir=p.parent)
