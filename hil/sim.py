@@ -60,7 +60,7 @@ from hil.factory import build_law, build_plant, build_reference, effective_torqu
 from hil.plant import measurement_noise_std
 from hil.servo_metrics import rest_max_abs_error_counts, servo_summary
 
-__all__ = ["SimResult", "input_transport_periods", "simulate"]
+__all__ = ["SimResult", "input_transport_periods", "sim_controller", "sim_result", "simulate"]
 
 
 def input_transport_periods(cfg: RunConfig) -> int:
@@ -239,25 +239,8 @@ def simulate(
     n = c.n
     num_periods = cfg.num_periods
     law = build_law(cfg) if law is None else law
-    d = law.delay_periods
-    ref = build_reference(cfg, num_periods + d + 1)
-    peak_ref = float(np.max(np.abs(ref))) if len(ref) else 0.0
-    if not peak_ref <= MAX_ABS_REFERENCE:  # NaN too: a reference no run could follow
-        raise ConfigError(
-            f"reference: |y_m| reaches {peak_ref:.3g}, beyond {MAX_ABS_REFERENCE:g} output "
-            "units (160,000 revolutions in rad): no run could follow it")
-    start_i = math.ceil(cfg.sim.metric_start_s / period_s - 1e-9)
-    end_s = cfg.sim.metric_end_s if cfg.sim.metric_end_s is not None else cfg.sim.duration_s
-    end_i = math.ceil(end_s / period_s - 1e-9)
+    ctrl, ref, (start_i, end_i) = sim_controller(cfg, law)
     wire = cfg.sim.wire
-    ctrl = Controller(
-        law,
-        ref,
-        torque_limit_nm=effective_torque_limit(cfg),
-        quantize_mnm=wire,
-        metric_start=start_i,
-        metric_end=end_i,
-    )
     plant = build_plant(cfg)
     motor = cfg.plant.preset is not None
     # y through the drive's encoder (whole counts): always over the wire, optionally direct.
@@ -364,21 +347,87 @@ def simulate(
         if gc_was_enabled:
             gc.enable()
 
+    if not raw_rec:
+        ths, tps = ths_tel, tps_tel
+    return sim_result(cfg, ctrl, ref, (start_i, end_i), ys=ys, us=us, trues=trues, ths=ths,
+                      tps=tps, raw_estimates=raw_rec, theta0=theta0, periods=periods,
+                      divergence=diverged, wall_s=wall, cpu_s=cpu)
+
+
+def sim_controller(cfg: RunConfig, law: ControlLaw
+                   ) -> tuple[Controller, FloatArray, tuple[int, int]]:
+    """The :class:`Controller` of a simulated run, its reference and metric window (periods).
+
+    Raises ConfigError for a reference no run could follow (beyond :data:`MAX_ABS_REFERENCE`).
+    """
+    period_s = cfg.control.period_s
+    ref = build_reference(cfg, cfg.num_periods + law.delay_periods + 1)
+    peak_ref = float(np.max(np.abs(ref))) if len(ref) else 0.0
+    if not peak_ref <= MAX_ABS_REFERENCE:  # NaN too: a reference no run could follow
+        raise ConfigError(
+            f"reference: |y_m| reaches {peak_ref:.3g}, beyond {MAX_ABS_REFERENCE:g} output "
+            "units (160,000 revolutions in rad): no run could follow it")
+    start_i = math.ceil(cfg.sim.metric_start_s / period_s - 1e-9)
+    end_s = cfg.sim.metric_end_s if cfg.sim.metric_end_s is not None else cfg.sim.duration_s
+    end_i = math.ceil(end_s / period_s - 1e-9)
+    ctrl = Controller(
+        law,
+        ref,
+        torque_limit_nm=effective_torque_limit(cfg),
+        quantize_mnm=cfg.sim.wire,
+        metric_start=start_i,
+        metric_end=end_i,
+    )
+    return ctrl, ref, (start_i, end_i)
+
+
+def sim_result(
+    cfg: RunConfig,
+    ctrl: Controller,
+    ref: FloatArray,
+    window: tuple[int, int],
+    *,
+    ys: list[float],
+    us: list[list[float]],
+    trues: list[float] | None,
+    ths: list[list[float]],
+    tps: list[float],
+    raw_estimates: bool,
+    theta0: list[float],
+    periods: int,
+    divergence: str,
+    wall_s: float,
+    cpu_s: float,
+) -> SimResult:
+    """The :class:`SimResult` of a simulated run from its per-period records.
+
+    ``ys``, ``us``, ``trues``, ``ths``, ``tps`` may be longer than ``periods`` (preallocated;
+    they are cut here). ``ths``: per period the estimator's own θ list when
+    ``raw_estimates`` (an :class:`~hil.adaptive.mracs.NDelayMracs`: scaled to eq. 36 units
+    here), else the law's ``telemetry()`` θ.
+    """
+    law = ctrl.law
+    c = cfg.control
+    period_s = c.period_s
+    n = c.n
+    start_i, end_i = window
+    p = len(theta0)
+    diverged = divergence
     del ys[periods:]
     del us[periods:]
     if trues is not None:
         del trues[periods:]
-    if raw_rec:
+    if raw_estimates:
         del ths[periods:]
         del tps[periods:]
-        assert mracs is not None
-        scale = np.array(mracs.estimate_scale, dtype=np.float64)
+        assert isinstance(law, NDelayMracs)
+        scale = np.array(law.estimate_scale, dtype=np.float64)
         th_arr = np.fromiter(chain.from_iterable(ths), np.float64, periods * p)
         th_arr = th_arr.reshape(periods, p) * scale
         tp_arr = np.asarray(tps, dtype=float)
     else:
-        th_arr = np.asarray(ths_tel, dtype=float).reshape(len(ths_tel), p)
-        tp_arr = np.asarray(tps_tel, dtype=float)
+        th_arr = np.asarray(ths, dtype=float).reshape(len(ths), p)
+        tp_arr = np.asarray(tps, dtype=float)
     y_arr = np.asarray(ys, dtype=float)
     u_arr = np.fromiter(chain.from_iterable(us), np.float64, periods * n).reshape(periods, n)
     ym = ref[:periods].copy()
@@ -386,7 +435,9 @@ def simulate(
     m = ctrl.metrics()
     theta_final, _ = _estimates(law)
     units = cfg.reference.units
-    window = (start_i * period_s, min(end_i, periods) * period_s)
+    window_s = (start_i * period_s, min(end_i, periods) * period_s)
+    wire = cfg.sim.wire
+    motor = cfg.plant.preset is not None
     return SimResult(
         t=t,
         y=y_arr,
@@ -404,15 +455,15 @@ def simulate(
         theta_final=theta_final,
         error_units=units,
         input_units="N·m" if motor else "plant input units",
-        window_s=window,
+        window_s=window_s,
         periods=periods,
         clamped_periods=m.clamped_periods,
         law=c.law,
         n=n,
-        delay_periods=d,
+        delay_periods=law.delay_periods,
         wire=wire,
-        wall_time_s=wall,
-        cpu_time_s=cpu,
+        wall_time_s=wall_s,
+        cpu_time_s=cpu_s,
         y_true=None if trues is None else np.asarray(trues, dtype=float),
         window_periods=(start_i, min(end_i, periods)),
         extra=servo_summary(

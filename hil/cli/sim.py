@@ -18,12 +18,13 @@ from typing import Any
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import estimate_names, format_estimates
 from hil.cli import command_help
-from hil.config import RunConfig, load_config
+from hil.config import RunConfig
 from hil.factory import build_law
+from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.results import tracking_figures
 from hil.sim import SimResult, simulate
 
-__all__ = ["register", "run", "sim_figures", "write_rrd"]
+__all__ = ["jsonable", "register", "run", "sim_figures", "sim_summary", "sim_text", "write_rrd"]
 
 
 def register(subparsers: Any) -> None:
@@ -42,11 +43,12 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` as JSON-ready data: numpy numbers as floats, non-finite floats as None."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, float) or hasattr(value, "dtype"):
         f = float(value)
         return f if math.isfinite(f) else None
@@ -114,7 +116,8 @@ def sim_figures(result: SimResult, cfg: RunConfig) -> dict[str, Any]:
     return out
 
 
-def _text(result: SimResult, cfg: RunConfig) -> str:
+def sim_text(result: SimResult, cfg: RunConfig) -> str:
+    """The text summary of ``hil sim`` (one axis)."""
     w0, w1 = result.window_s
     lines = [
         f"hil sim {cfg.source}: law {result.law}, n = {result.n}, d = {result.delay_periods}"
@@ -177,8 +180,32 @@ def _text(result: SimResult, cfg: RunConfig) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``hil sim``; returns the exit code."""
-    cfg = load_config(args.config)
+    cfg = load_any_config(args.config)
+    if isinstance(cfg, MultiAxisConfig):  # [[axis]] tables: several axes (docs/multi_axis.md)
+        from hil.multiaxis.sim import run_group
+
+        return run_group(cfg, args)
     result = simulate(cfg, duration_s=args.duration)
+    summary = sim_summary(result, cfg)
+    rrd_note = None
+    if args.rrd:
+        try:
+            rrd_note = write_rrd(result, cfg, args.rrd)
+        except ImportError as err:
+            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
+            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
+        summary["rrd"] = rrd_note
+    if args.json:
+        print(json.dumps(jsonable(summary), indent=2))
+    else:
+        print(sim_text(result, cfg))
+        if rrd_note is not None:
+            print(f"  recording: {rrd_note}")
+    return 1 if result.diverged else 0
+
+
+def sim_summary(result: SimResult, cfg: RunConfig) -> dict[str, Any]:
+    """The ``hil sim --json`` document of one axis (the names of :mod:`hil.results`)."""
     summary = result.summary()
     if _has_encoder(result, cfg):  # docs/units.md: counts beside rad where an encoder exists
         # the shared names of hil.results, as hil run / hil demo report them
@@ -192,18 +219,4 @@ def run(args: argparse.Namespace) -> int:
                 n: {"initial": a, "final": b, "unit": u} for n, a, b, u in zip(
                     names, summary["theta_initial"], result.theta_final, units, strict=True)}
     summary.update(sim_figures(result, cfg))
-    rrd_note = None
-    if args.rrd:
-        try:
-            rrd_note = write_rrd(result, cfg, args.rrd)
-        except ImportError as err:
-            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
-            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
-        summary["rrd"] = rrd_note
-    if args.json:
-        print(json.dumps(_jsonable(summary), indent=2))
-    else:
-        print(_text(result, cfg))
-        if rrd_note is not None:
-            print(f"  recording: {rrd_note}")
-    return 1 if result.diverged else 0
+    return summary
