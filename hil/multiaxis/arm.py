@@ -1,0 +1,146 @@
+"""The arm comparison (issue 19): the controllers per joint, their commissioning, the figures.
+
+Three controllers per joint of the coupled arm (``examples/arm/arm_adaptive.toml``), each a
+multi-axis document derived from that file so that they differ in the law alone:
+
+- ``adaptive``: the file as it is (the robust law of ``hil/data/demo.toml`` per joint);
+- ``mracs_fixed``: the same law with adaptation off (``estimator.adaptive = false``), θ fixed
+  at the same start;
+- ``pid_auto``: per joint the PID a drive ships after commissioning, auto-tuned
+  (:func:`hil.autotune.auto_tune_pid`: gain margin >= 6 dB, phase margin >= 45°, integral
+  action) on the plant ``hil identify`` identified at **one pose**: the arm stretched
+  (q = 0) with the other joint braked, where each joint is the single DD motor with the
+  inertia M_jj(0) (``firmware_sim.arm`` with a joint locked equals
+  :class:`firmware_sim.motor.MotorPlant`, tests/test_arm.py); each axis's own configuration
+  (:class:`hil.multiaxis.config.AxisConfig`) is exactly that single-axis plant.
+
+:func:`modal_gain_spread` is the figure that explains what decentralized laws face on this
+arm: with each joint's loop designed for M_jj (the other joint held), the two modes of the
+coupled arm see loop gains λ_min..λ_max times the design's, the eigenvalues of
+M(q)^-1 diag(M(q)).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.arm import ArmParams
+from hil.multiaxis.config import AxisConfig
+
+__all__ = [
+    "CONTROLLERS",
+    "commission_joint",
+    "dump_multi_toml",
+    "fixed_gain_doc",
+    "modal_gain_spread",
+    "pid_doc",
+]
+
+#: The controllers compared, in table order.
+CONTROLLERS: tuple[str, ...] = ("adaptive", "pid_auto", "mracs_fixed")
+
+
+def modal_gain_spread(params: ArmParams, q2_rad: float) -> tuple[float, float]:
+    """(λ_min, λ_max) of M(q)^-1 diag(M(q)) at joint 2's angle ``q2_rad`` (module docstring)."""
+    mass = np.array(params.mass_matrix(q2_rad))
+    lam = np.linalg.eigvals(np.linalg.solve(mass, np.diag(np.diag(mass))))
+    return float(np.min(lam.real)), float(np.max(lam.real))
+
+
+def fixed_gain_doc(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """The multi-axis document ``doc`` with adaptation off on every axis."""
+    out = copy.deepcopy(dict(doc))
+    out.setdefault("estimator", {})["adaptive"] = False
+    for axis in out.get("axis", []):
+        est = axis.get("estimator")
+        if isinstance(est, dict):
+            est.pop("adaptive", None)
+    return out
+
+
+def pid_doc(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The multi-axis document ``doc`` with ``control.law = "pid"`` and axis ``name``'s gains
+    ``pids[name]`` (a ``[control.pid]`` table); the adaptive law's sub-table and estimator
+    settings are left out."""
+    from hil.config import LAWS
+
+    out = copy.deepcopy(dict(doc))
+    out.pop("estimator", None)
+    control = {k: v for k, v in out.get("control", {}).items() if k not in LAWS}
+    out["control"] = {**control, "law": "pid"}
+    for axis in out.get("axis", []):
+        axis.pop("estimator", None)
+        axis["control"] = {"pid": dict(pids[axis["name"]])}
+    return out
+
+
+#: The commissioning excitation's peak torque at the pose's inertia, N·m: the excitation of
+#: ``hil identify`` (2.2 N·m at the rotor alone) scaled down to this for a joint that
+#: carries the arm (its 95 rad/s² would ask 190 N·m of joint 1).
+EXCITATION_TORQUE_NM = 10.0
+
+
+def excitation_amplitude(axis: AxisConfig, duration_s: float = 5.0) -> float:
+    """``hil identify --excite-amplitude`` for a joint: at most 1, the excitation's peak
+    acceleration times the joint's inertia at the pose within :data:`EXCITATION_TORQUE_NM`."""
+    from hil.identify import excitation_reference
+    from hil.plant import plant_params
+
+    period = axis.run.control.period_s
+    _, y = excitation_reference(period, duration_s)
+    peak_acc = float(np.max(np.abs(np.diff(y, 2)))) / period**2
+    inertia = plant_params(axis.run).inertia_kgm2
+    return min(1.0, EXCITATION_TORQUE_NM / (inertia * peak_acc))
+
+
+def commission_joint(axis: AxisConfig, *, duration_s: float = 5.0,
+                     evaluations: int = 200) -> dict[str, Any]:
+    """``hil identify --excite`` then ``hil tune pid --from`` for one joint at its pose
+    (the excitation scaled by :func:`excitation_amplitude`).
+
+    Returns ``{"ident": Identification.summary(), "auto": AutoTuneResult.summary(),
+    "excitation_amplitude": a}``.
+    """
+    from hil.autotune import auto_tune_pid
+    from hil.config import parse_config
+    from hil.identify import commission, identify
+    from hil.tune import PidGains, with_pid
+
+    amplitude = excitation_amplitude(axis, duration_s)
+    with tempfile.TemporaryDirectory(prefix="hil-arm-commission-") as tmp:
+        data, _ = commission(axis.run, Path(tmp) / "excitation.csv", duration_s=duration_s,
+                             amplitude=amplitude)
+    ident = identify(data)
+    source = axis.run.to_dict()
+    source.pop("source", None)
+    placeholder = PidGains(1.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, "current")
+    pid_cfg = parse_config(with_pid(source, placeholder),
+                           source=f"{axis.run.source} (PID)", base_dir=axis.run.base_dir)
+    auto = auto_tune_pid(pid_cfg, ident, max_evaluations=evaluations)
+    return {"ident": ident.summary(), "auto": auto.summary(),
+            "excitation_amplitude": amplitude}
+
+
+def dump_multi_toml(doc: Mapping[str, Any], header: Sequence[str] = ()) -> str:
+    """TOML text of a multi-axis document (:func:`hil.tune.dump_toml` plus ``[[axis]]``)."""
+    from hil.tune import dump_toml
+
+    shared = {k: v for k, v in doc.items() if k != "axis"}
+    parts = [dump_toml(shared, header)]
+    for axis in doc.get("axis", []):
+        keys = {k: v for k, v in axis.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in axis.items() if isinstance(v, dict)}
+        # name ([A-Za-z0-9_-]) and node_id (an integer): their JSON is their TOML
+        lines = ["", "[[axis]]"] + [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
+        parts.append("\n".join(lines) + "\n")
+        if tables:
+            parts.append(dump_toml({"axis": tables}))
+    return "".join(parts)
+
