@@ -24,7 +24,17 @@ from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.results import tracking_figures
 from hil.sim import SimResult, simulate
 
-__all__ = ["jsonable", "register", "run", "sim_figures", "sim_summary", "sim_text", "write_rrd"]
+__all__ = [
+    "jsonable",
+    "register",
+    "rrd_columns",
+    "rrd_row",
+    "run",
+    "sim_figures",
+    "sim_summary",
+    "sim_text",
+    "write_rrd",
+]
 
 
 def register(subparsers: Any) -> None:
@@ -60,43 +70,53 @@ def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
 
     Returns where the data went. Raises :class:`ImportError` if hil.telemetry is missing.
     """
-    from hil.telemetry import RrdSink, Telemetry, paths
+    from hil.telemetry import RrdSink, Telemetry
 
-    n = result.n
-    p = result.theta.shape[1] if result.theta.size else 0
-    names, _ = estimate_names(build_law(cfg), p)  # the same paths as a run's (one vocabulary)
-    columns = [
-        paths.SERVO_REFERENCE,
-        paths.SERVO_POSITION,
-        paths.SERVO_ERROR,
-        paths.SERVO_ERROR_COUNTS,
-        *(paths.torque_path(j) for j in range(1, n + 1)),
-        *(paths.estimate_path(name) if not name.startswith("theta") else paths.theta_path(k)
-          for k, name in enumerate(names)),
-        paths.ADAPTIVE_TRACE_P,
-    ]
     tel = Telemetry(
         RrdSink(path),
         recording_name=f"hil sim {cfg.source}",
-        n=n,
+        n=result.n,
         period_s=cfg.control.period_s,
         config=cfg.to_dict(),
-        columns=columns,
+        columns=rrd_columns(result, cfg),
         wait_when_full=True,  # offline: wait for the writer rather than drop rows
     )
     try:
         for i in range(result.periods):
-            row = [float(result.y_m[i]), float(result.y[i]), float(result.error[i]),
-                   float(result.error[i]) / RAD_PER_COUNT]
-            row.extend(float(v) for v in result.u[i])
-            if p:
-                row.extend(float(v) for v in result.theta[i])
-            row.append(float(result.trace_p[i]) if result.trace_p.size else math.nan)
-            tel.record_row(i, float(result.t[i]), row)
+            tel.record_row(i, float(result.t[i]), rrd_row(result, i))
     finally:
         tel.close()
     tel.raise_if_failed()  # a write failure (disk full, I/O error) is a failure: exit 1
     return tel.description
+
+
+def rrd_columns(result: SimResult, cfg: RunConfig) -> list[str]:
+    """The entity paths of a simulated run's recording, in the order of :func:`rrd_row`."""
+    from hil.telemetry import paths
+
+    p = result.theta.shape[1] if result.theta.size else 0
+    names, _ = estimate_names(build_law(cfg), p)  # the same paths as a run's (one vocabulary)
+    return [
+        paths.SERVO_REFERENCE,
+        paths.SERVO_POSITION,
+        paths.SERVO_ERROR,
+        paths.SERVO_ERROR_COUNTS,
+        *(paths.torque_path(j) for j in range(1, result.n + 1)),
+        *(paths.estimate_path(name) if not name.startswith("theta") else paths.theta_path(k)
+          for k, name in enumerate(names)),
+        paths.ADAPTIVE_TRACE_P,
+    ]
+
+
+def rrd_row(result: SimResult, i: int) -> list[float]:
+    """Period ``i`` of a simulated run, the values of :func:`rrd_columns`."""
+    row = [float(result.y_m[i]), float(result.y[i]), float(result.error[i]),
+           float(result.error[i]) / RAD_PER_COUNT]
+    row.extend(float(v) for v in result.u[i])
+    if result.theta.size:
+        row.extend(float(v) for v in result.theta[i])
+    row.append(float(result.trace_p[i]) if result.trace_p.size else math.nan)
+    return row
 
 
 def _has_encoder(result: SimResult, cfg: RunConfig) -> bool:

@@ -395,13 +395,22 @@ def run_group(cfg: MultiAxisConfig, args: Any) -> int:
 
     from hil.cli.sim import jsonable
 
-    if getattr(args, "rrd", None):
-        print("hil sim: --rrd is not built yet for a multi-axis file (docs/multi_axis.md)",
-              file=sys.stderr)
-        return 2
     result = simulate_group(cfg, duration_s=args.duration)
+    doc = group_json(result)
+    rrd_note = None
+    if getattr(args, "rrd", None):
+        try:
+            from hil.multiaxis.telemetry import write_group_rrd
+
+            rrd_note = write_group_rrd(result, args.rrd)
+        except ImportError as err:
+            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
+            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
+        doc["rrd"] = rrd_note
     if args.json:
-        print(json.dumps(jsonable(group_json(result)), indent=2))
+        print(json.dumps(jsonable(doc), indent=2))
     else:
         print(group_text(result))
+        if rrd_note is not None:
+            print(f"recording: {rrd_note}")
     return 1 if result.faulted else 0

@@ -19,7 +19,17 @@ import rerun.blueprint as rrb
 
 from hil.telemetry import paths
 
-__all__ = ["SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines", "servo_blueprint"]
+__all__ = [
+    "ARM_VIEW_NAME",
+    "GROUP_AXIS_VIEWS",
+    "SERIES_STYLES",
+    "VIEW_NAMES",
+    "SeriesStyle",
+    "group_blueprint",
+    "group_view_names",
+    "series_lines",
+    "servo_blueprint",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,6 +186,63 @@ def servo_blueprint() -> rrb.Blueprint:
                 rrb.TextDocumentView(name=next(names), origin=paths.CONFIG),
             ),
             row_shares=[3, 3, 3, 2],
+        ),
+        rrb.TimePanel(timeline=paths.TIME_TIMELINE, state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Several axes (issue 19, docs/multi_axis.md)
+# --------------------------------------------------------------------------------------------
+
+#: The views of each axis's row in :func:`group_blueprint` ("{axis}" is its name).
+GROUP_AXIS_VIEWS: tuple[str, ...] = (
+    "{axis}: position (rad), measured and reference",
+    "{axis}: tracking error (counts)",
+    "{axis}: torques u1..un (N·m)",
+)
+#: The coupled arm's 2-D view in :func:`group_blueprint`.
+ARM_VIEW_NAME = "Arm (m): links, tip path against the reference path"
+
+
+def group_view_names(axes: tuple[str, ...] | list[str], arm: bool) -> tuple[str, ...]:
+    """Names of the views of :func:`group_blueprint`, in layout order."""
+    names = [v.format(axis=a) for a in axes for v in GROUP_AXIS_VIEWS]
+    if arm:
+        names.append(ARM_VIEW_NAME)
+    return (*names, "Events", "Configuration")
+
+
+def group_blueprint(axes: tuple[str, ...] | list[str], arm: bool) -> rrb.Blueprint:
+    """The layout of a multi-axis run: one row per axis (position against reference, error in
+    counts, torques, under ``axes/<name>/``), the arm's 2-D view beside them when the plant
+    is the coupled arm, then the event log and the configuration."""
+    names = iter(group_view_names(axes, arm))
+    rows: list[rrb.Container] = []
+    for a in axes:
+        def at(path: str, axis: str = a) -> str:
+            return paths.axis_path(axis, path)
+
+        rows.append(rrb.Horizontal(
+            rrb.TimeSeriesView(name=next(names), origin="/",
+                               contents=[at(paths.SERVO_REFERENCE), at(paths.SERVO_POSITION)]),
+            rrb.TimeSeriesView(name=next(names), origin="/",
+                               contents=[at(paths.SERVO_ERROR_COUNTS)]),
+            rrb.TimeSeriesView(name=next(names), origin="/", contents=[at("servo/torque/**")]),
+            column_shares=[3, 2, 2],
+        ))
+    column: rrb.Container = rrb.Vertical(*rows)
+    if arm:
+        column = rrb.Horizontal(column, rrb.Spatial2DView(name=next(names), origin="arm"),
+                                column_shares=[3, 2])
+    return rrb.Blueprint(
+        rrb.Vertical(
+            column,
+            rrb.Tabs(rrb.TextLogView(name=next(names), origin=paths.EVENTS),
+                     rrb.TextDocumentView(name=next(names), origin=paths.CONFIG)),
+            row_shares=[4, 1],
         ),
         rrb.TimePanel(timeline=paths.TIME_TIMELINE, state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),

@@ -12,6 +12,11 @@ __all__ = [
     "ADAPTIVE_PREDICTION_ERROR",
     "ADAPTIVE_TRACE_P",
     "ADAPTIVE_V",
+    "ARM_LINKS",
+    "ARM_TIP",
+    "ARM_TIP_PATH",
+    "ARM_TIP_REFERENCE",
+    "AXES",
     "BUS_CRC_ERRORS",
     "BUS_DROPPED",
     "BUS_LOST_FEEDBACK",
@@ -37,6 +42,7 @@ __all__ = [
     "TIMING_REPLY_LATENCY_US",
     "TIMING_SLACK_US",
     "TIMING_WAKE_LATENCY_US",
+    "axis_path",
     "estimate_path",
     "standard_paths",
     "theta_path",
@@ -84,6 +90,23 @@ DRIVE_CLAMPED = "drive/clamped"
 EVENTS = "events"
 #: The resolved run configuration (static ``TextDocument``, TOML text).
 CONFIG = "config"
+
+
+#: A multi-axis run (docs/multi_axis.md): every axis's paths under ``axes/<name>/``; the
+#: coupled arm's 2-D view (metres, the base at the origin) under ``arm/``: the links at the
+#: current time (base - elbow - tip), the tip, and the tip's whole path and reference path.
+AXES = "axes"
+ARM_LINKS = "arm/links"
+ARM_TIP = "arm/tip"
+ARM_TIP_PATH = "arm/tip_path"
+ARM_TIP_REFERENCE = "arm/tip_reference"
+
+
+def axis_path(axis: str, path: str) -> str:
+    """The entity path of one axis's ``path`` in a multi-axis run: ``axes/<axis>/<path>``."""
+    if not axis or "/" in axis:
+        raise ValueError(f"bad axis name {axis!r}")
+    return f"{AXES}/{axis}/{path}"
 
 
 def torque_path(j: int) -> str:
