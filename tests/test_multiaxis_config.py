@@ -186,3 +186,17 @@ def test_single_axis_files_are_unchanged() -> None:
     assert load_any_config(demo).to_dict() == load_config(demo).to_dict()
     with pytest.raises(ConfigError, match="axis: a multi-axis file"):
         load_config(ARM)
+
+
+def test_hil_sim_refuses_a_bad_multi_axis_file_naming_the_axis(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.cli import EXIT_CONFIG, main
+
+    text = ARM.read_text().replace("theta0_scale = 0.0756", "theta0_scale = -1.0")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    assert main(["sim", str(bad)]) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert f"{bad}: 1 bad field(s):" in err
+    assert "axis joint2: estimator.theta0_scale: must be > 0 (got -1.0)" in err
+    assert "Traceback" not in err
