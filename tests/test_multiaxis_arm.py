@@ -82,3 +82,26 @@ def test_the_arm_comparison_as_measured() -> None:
         assert "exceeds sim.max_abs_y = 4" in res.fault_reason
         assert 1000 < res.periods < 1200
         assert all(r.diverged for r in res.axes.values())
+
+
+def test_the_arm_comparison_with_the_host_s_decoupler_as_measured() -> None:
+    def decoupled(doc: dict[str, Any]) -> dict[str, Any]:
+        return {**doc, "group": {"decoupling": "dynamics"}}
+
+    doc = read_toml(ARM)
+    pid = _run(decoupled(read_toml(PID)), "pid")
+    ada = _run(decoupled(doc), "adaptive")
+    fixed = _run(decoupled(fixed_gain_doc(doc)), "fixed")
+    assert not (pid.faulted or ada.faulted or fixed.faulted)
+    # As measured over [0.5, 3) s: joint 2 (constant inertia M22) adaptive 1.9 counts RMS
+    # against the PID's 5.7 (3.0x, the target is 5x), within 2 counts at rest; joint 1, whose
+    # inertia falls threefold while its law is not excited, adaptive 17.2 against the PID's
+    # 11.5: the adaptive law is worse there (targets NOT met).
+    assert _rms_counts(ada, "joint2") < 2.3
+    assert _rms_counts(pid, "joint2") / _rms_counts(ada, "joint2") > 2.5
+    rest = ada.axes["joint2"].true_position_figures(ada.config.axis("joint2").run)
+    assert rest["rest_max_abs_error_true_counts"] < 2.0
+    assert 12.0 < _rms_counts(ada, "joint1") < 21.0
+    assert _rms_counts(pid, "joint1") < 14.0 < _rms_counts(ada, "joint1")
+    # adaptation helps joint 1 against the same law with fixed gains (24.7 counts)
+    assert _rms_counts(fixed, "joint1") > 1.3 * _rms_counts(ada, "joint1")

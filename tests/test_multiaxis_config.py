@@ -200,3 +200,23 @@ def test_hil_sim_refuses_a_bad_multi_axis_file_naming_the_axis(
     assert f"{bad}: 1 bad field(s):" in err
     assert "axis joint2: estimator.theta0_scale: must be > 0 (got -1.0)" in err
     assert "Traceback" not in err
+
+
+def test_decoupling_needs_the_coupled_plant_and_is_the_group_s() -> None:
+    lines = _problems(_doc({"name": "a", "node_id": 1}, {"name": "b", "node_id": 2},
+                           group={"decoupling": "inertia"}))
+    assert lines == ["group.decoupling: needs a coupled plant ([plant] preset = one of "
+                     "'DD_ARM2')"]
+    data = tomllib.loads(ARM.read_text())
+    data["group"] = {"decoupling": "fast"}
+    data["axis"][0]["group"] = {"decoupling": "inertia"}
+    lines = _problems(data)
+    assert "group.decoupling: must be one of 'none', 'inertia' or 'dynamics' (got 'fast')" \
+        in lines
+    assert ("axis joint1: group: one [group] for every axis: give it at the top level, not "
+            "per axis") in lines
+    data["group"] = {"decoupling": "dynamics"}
+    del data["axis"][0]["group"]
+    cfg = parse_multi_config(data, source="ok", build=False)
+    assert cfg.group.decoupling == "dynamics" and cfg.to_dict()["group"] == {
+        "decoupling": "dynamics"}

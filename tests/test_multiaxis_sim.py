@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.units import RAD_PER_COUNT
+from drivers.units import RAD_PER_COUNT, torque_nm_to_mnm
+from firmware_sim.arm import DD_ARM2
 from hil.adaptive.base import ControlLaw
 from hil.cli import main
 from hil.factory import build_law
@@ -189,3 +190,36 @@ def test_a_fault_exits_1_naming_the_axis(tmp_path: Path,
     assert g["fault_reason"].startswith("|u| = ") and "sim.max_abs_u = 0.05" in g["fault_reason"]
     assert main(["sim", str(path)]) == 1
     assert "GROUP STOP: axis b: |u| = " in capsys.readouterr().out
+
+
+def test_decoupling_sends_m_diag_m_inverse_u_plus_the_coriolis_feedforward() -> None:
+    doc = tomllib.loads(ARM.read_text())
+    doc["group"] = {"decoupling": "dynamics"}
+    cfg = parse_multi_config(doc, source="decoupled").with_duration(0.6)
+    group = simulate_group(cfg)
+    assert not group.faulted
+    j1, j2 = group.axes["joint1"], group.axes["joint2"]
+    params = DD_ARM2
+    _, beta, _ = params.inertia_terms
+    period = cfg.period_s
+    arm = build_coupled_plant(cfg)
+    for i in range(group.periods):
+        assert (j1.y[i], j2.y[i]) == tuple(c * RAD_PER_COUNT for c in arm.encoder_counts())
+        if i == 0:
+            arm.advance([[0.0, 0.0], [0.0, 0.0]])
+            continue
+        k = i - 1  # the setpoint of period k plays now, computed at the pose measured at k
+        (m11, m12), (_, m22) = params.mass_matrix(j2.y[k])
+        # the references' velocities over the period it plays in, [(k+1)T, (k+2)T)
+        v1, v2 = ((r.y_m[k + 2] - r.y_m[k + 1]) / period if k + 2 < group.periods else None
+                  for r in (j1, j2))
+        if v1 is None or v2 is None:
+            break
+        hs = beta * math.sin(j2.y[k])
+        c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
+        t1 = [torque_nm_to_mnm(a + m12 / m22 * b + c1) / 1000.0
+              for a, b in zip(j1.u[k], j2.u[k], strict=True)]
+        t2 = [torque_nm_to_mnm(m12 / m11 * a + b + c2) / 1000.0
+              for a, b in zip(j1.u[k], j2.u[k], strict=True)]
+        arm.advance([t1, t2])
+    assert abs(j2.y[-1]) > 1e-3  # it moved

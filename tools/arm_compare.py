@@ -17,8 +17,12 @@ peak torque in N·m, and whether the group safety rule stopped the run (which ax
 the issue's targets against the figures, and the modal gain spread of the arm
 (:func:`hil.multiaxis.arm.modal_gain_spread`).
 
+``--decoupling inertia|dynamics`` runs every controller's group with that ``[group]
+decoupling`` (:mod:`hil.multiaxis.config`): the host's model-based decoupler in front of the
+joints' laws.
+
 Usage: .venv/bin/python tools/arm_compare.py [--duration 8] [--pid-from FILE.toml]
-       [--evaluations 200] [--write-pid OUT.toml] [--json]
+       [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--json]
 
 ``--pid-from`` takes the PIDs from a run file instead of commissioning them (the commissioning
 and the auto-tune take a few minutes).
@@ -78,8 +82,9 @@ def joint_rows(result: MultiSimResult) -> dict[str, dict[str, Any]]:
 
 
 def run_all(doc: dict[str, Any], pids: dict[str, dict[str, Any]], *, source: str,
-            duration_s: float | None) -> dict[str, Any]:
+            duration_s: float | None, decoupling: str = "none") -> dict[str, Any]:
     """Every controller on the arm: {controller: {"group": ..., "joints": ...}}."""
+    doc = {**doc, "group": {**doc.get("group", {}), "decoupling": decoupling}}
     docs = {"adaptive": doc, "pid_auto": pid_doc(doc, pids), "mracs_fixed": fixed_gain_doc(doc)}
     out: dict[str, Any] = {}
     for name in CONTROLLERS:
@@ -140,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--evaluations", type=int, default=200,
                     help="auto-tune evaluations per reference timing (default 200)")
     ap.add_argument("--write-pid", metavar="OUT.toml", help="write the PID group as a run file")
+    ap.add_argument("--decoupling", choices=("none", "inertia", "dynamics"), default="none",
+                    help="[group] decoupling of every controller's group (default none)")
     ap.add_argument("--json", action="store_true", help="print everything as JSON")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -172,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"{m['phase_margin_deg']:.3g}° on the identified loop.")
         Path(args.write_pid).write_text(dump_multi_toml(pid_doc(doc, pids), header),
                                         encoding="utf-8")
-    rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration)
+    rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration,
+                   decoupling=args.decoupling)
     params = cfg.coupling.params if cfg.coupling is not None else None
     spread: dict[str, tuple[float, float]] = {}
     if params is not None:

@@ -52,6 +52,15 @@ stretched, the other joint held) over the rotor inertia. The joints' measurement
 ``sim.encoder_noise_counts`` per axis, each with its axis's seed; ``[disturbance]`` is not
 modelled on the coupled plant (refused).
 
+Decoupling (a coupled plant only, ``hil sim``; not built on the wire): ``[group] decoupling =
+"inertia"`` has the host map the joints' law outputs u through W(q̂) = M(q̂) diag(M(q̂))^-1 (q̂
+the measured joint angles of the period, M the preset's mass matrix) before they go to the
+drives, so that joint j moves as a single DD motor of inertia M_jj(q) under its own u_j (the
+cross-coupling of the accelerations cancelled, each joint's inertia still pose-dependent:
+joint 1's threefold change stays for its law); ``"dynamics"`` adds the Coriolis and
+centrifugal torques c(q̂, q̇_m) at the references' velocities (a feedforward). ``"none"`` (the
+default): each law's torque goes to its drive as it is.
+
 Every problem is one line, an axis's prefixed with its name
 (``axis joint2: control.mracs.a_star: A* must be stable ...``); a problem every axis has
 alike (a bad shared field that no axis overrides) is reported once, unprefixed.
@@ -65,7 +74,7 @@ import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, Field
 
@@ -79,6 +88,7 @@ __all__ = [
     "GROUP_FIELDS",
     "AxisConfig",
     "CoupledPlantConfig",
+    "GroupConfig",
     "MultiAxisConfig",
     "build_coupled_plant",
     "is_multi_axis",
@@ -135,6 +145,13 @@ class CoupledPlantConfig:
         return ARM_PRESETS[self.preset]
 
 
+@section
+class GroupConfig:
+    """``[group]``: settings of the group's host side (module docstring)."""
+
+    decoupling: Literal["none", "inertia", "dynamics"] = "none"
+
+
 @dataclass(frozen=True)
 class AxisConfig:
     """One axis: its name, node id, place in the file and its ordinary configuration.
@@ -157,6 +174,7 @@ class MultiAxisConfig:
 
     axes: tuple[AxisConfig, ...]
     coupling: CoupledPlantConfig | None = None
+    group: GroupConfig = dataclasses.field(default_factory=GroupConfig)
     source: str = "<mapping>"
     base_dir: str = "."
 
@@ -216,6 +234,7 @@ class MultiAxisConfig:
         }
         if self.coupling is not None:
             out["coupling"] = dataclasses.asdict(self.coupling)
+        out["group"] = dataclasses.asdict(self.group)
         return out
 
 
@@ -290,7 +309,8 @@ def _axis_problems(index: int, table: Any, shared: Mapping[str, Any],
         if key in _AXIS_KEYS:
             continue
         if key not in _SECTION_NAMES:
-            yield f"{key}: unknown key"
+            yield f"{key}: unknown key" if key != "group" else (
+                "group: one [group] for every axis: give it at the top level, not per axis")
         elif not isinstance(value, Mapping):
             yield f"{key}: must be a table"
     for sec, key in GROUP_FIELDS:
@@ -330,7 +350,7 @@ def _shared_problems(shared: Mapping[str, Any]) -> Iterator[str]:
 def _axis_mapping(shared: Mapping[str, Any], table: Mapping[str, Any], index: int,
                   coupled: CoupledPlantConfig | None) -> dict[str, Any]:
     """The single-axis document of one axis: shared sections merged with its own."""
-    base = {k: v for k, v in shared.items() if k != "axis"}
+    base = {k: v for k, v in shared.items() if k not in ("axis", "group")}
     own = {k: v for k, v in table.items() if k not in _AXIS_KEYS}
     if coupled is not None:
         base["plant"] = _joint_plant(coupled, index)
@@ -393,6 +413,11 @@ def parse_multi_config(
         if dist:
             errors.append("disturbance: not modelled on the coupled plant "
                           f"{plant['preset']} (give no [disturbance])")
+    group, errs, _ = validate(GroupConfig, mapping.get("group", {}), "group")
+    errors.extend(errs)
+    if group is not None and group.decoupling != "none" and coupling is None:
+        errors.append("group.decoupling: needs a coupled plant ([plant] preset = one of "
+                      f"{', '.join(map(repr, ARM_PRESETS))})")
     tables = mapping.get("axis")
     tables = tables if isinstance(tables, list) else []
     if coupling is not None and len(tables) != JOINTS:
@@ -439,7 +464,8 @@ def parse_multi_config(
         for k, (table, (cfg, _)) in enumerate(zip(tables, results, strict=True))
         if cfg is not None
     )
-    return MultiAxisConfig(axes=axes, coupling=coupling, source=source, base_dir=str(base_dir))
+    return MultiAxisConfig(axes=axes, coupling=coupling, group=group or GroupConfig(),
+                           source=source, base_dir=str(base_dir))
 
 
 def load_multi_config(path: str | Path) -> MultiAxisConfig:

@@ -10,7 +10,11 @@ figures, built by the same functions), and the plants are advanced together:
 - **a coupled plant** (``[plant] preset = "DD_ARM2"``): one
   :class:`firmware_sim.arm.ArmPlant` (:func:`hil.multiaxis.config.build_coupled_plant`),
   advanced once per period with every joint's n torques; each joint's law sees its own
-  encoder (joint 2's measures the relative angle q2).
+  encoder (joint 2's measures the relative angle q2). With ``[group] decoupling =
+  "inertia"`` the torques sent are W(q̂) u, W = M diag(M)^-1 at the measured q̂2 of the period,
+  with ``"dynamics"`` plus c(q̂2, q̇_m), the Coriolis and centrifugal torques at the
+  references' velocities over the period the setpoint plays in (rounded to whole mN·m over
+  the wire); each axis's records keep its law's own u.
 
 Per period i: first every axis's measurement y(i) (the encoder latched at iT), then every
 axis's law, then the plants over [iT, (i+1)T) with the torques the timing model applies (over
@@ -39,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.units import RAD_PER_COUNT
+from drivers.units import RAD_PER_COUNT, torque_nm_to_mnm_sat
 from firmware_sim.arm import ArmParams
 from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
@@ -206,9 +210,10 @@ class _Axis:
         tp = tel.get("trace_p")
         self.tps.append(math.nan if tp is None else float(np.asarray(tp)))
 
-    def applied(self, i: int) -> list[float]:
-        """The torques the plant gets over [iT, (i+1)T) (transport delay, drive limit)."""
-        u = self.us[i]
+    def applied(self, i: int, sent: list[float] | None = None) -> list[float]:
+        """The torques the plant gets over [iT, (i+1)T) (transport delay, drive limit) when
+        period i sends ``sent`` (None: the law's own torques)."""
+        u = self.us[i] if sent is None else sent
         if self.pending:
             self.pending.append(u)
             u = self.pending.pop(0)
@@ -258,6 +263,13 @@ def simulate_group(
             for a in cfg.axes]
     if arm is not None:
         axes.sort(key=lambda ax: ax.axis.joint if ax.axis.joint is not None else 0)
+    decouple = None
+    if cfg.coupling is not None and cfg.group.decoupling != "none":
+        velocities = None
+        if cfg.group.decoupling == "dynamics":
+            velocities = (_reference_velocity(axes[0]), _reference_velocity(axes[1]))
+        decouple = _Decoupler(cfg.coupling.params, quantize=axes[0].cfg.sim.wire,
+                              velocities=velocities)
     num = cfg.num_periods
     periods = num
     fault_axis: str | None = None
@@ -298,7 +310,10 @@ def simulate_group(
                 periods = i + 1
                 break
             # ---- the plants over [iT, (i+1)T)
-            if arm is not None:
+            if arm is not None and decouple is not None:
+                sent = decouple([ax.us[i] for ax in axes], axes[1].ys[i], i)
+                arm.advance([ax.applied(i, sent[j]) for j, ax in enumerate(axes)])
+            elif arm is not None:
                 arm.advance([ax.applied(i) for ax in axes])
             else:
                 for ax in axes:
@@ -330,6 +345,45 @@ def simulate_group(
     return MultiSimResult(config=cfg, axes=results, periods=periods, fault_axis=fault_axis,
                           fault_reason=reason, wall_time_s=wall, cpu_time_s=cpu, arm=trace,
                           inertia_true=inertia)
+
+
+def _reference_velocity(ax: _Axis) -> list[float]:
+    """Per period i, the reference velocity over the period the setpoint of i plays in,
+    [(i + k)T, (i + k + 1)T), k the axis's transport delay: (y_m(i+k+1) - y_m(i+k)) / T."""
+    k = len(ax.pending)
+    ref = ax.ref
+    num = ax.cfg.num_periods
+    period = ax.cfg.control.period_s
+    return [(float(ref[i + k + 1]) - float(ref[i + k])) / period for i in range(num)]
+
+
+class _Decoupler:
+    """τ = M(q̂) diag(M(q̂))^-1 u per sub-period (``[group] decoupling = "inertia"``,
+    :mod:`hil.multiaxis.config`), q̂2 the measured joint-2 angle; over the wire rounded to
+    whole mN·m as the drive receives it (:func:`drivers.units.torque_nm_to_mnm_sat`)."""
+
+    def __init__(self, params: ArmParams, *, quantize: bool,
+                 velocities: tuple[list[float], list[float]] | None = None) -> None:
+        self._params = params
+        self._quantize = quantize
+        self._beta = params.inertia_terms[1]
+        self._v = velocities
+
+    def __call__(self, u: list[list[float]], q2: float, i: int = 0) -> list[list[float]]:
+        (m11, m12), (_, m22) = self._params.mass_matrix(q2)
+        w12, w21 = m12 / m22, m12 / m11
+        u1, u2 = u
+        c1 = c2 = 0.0
+        if self._v is not None:  # Coriolis and centrifugal torques at the reference velocities
+            v1, v2 = self._v[0][i], self._v[1][i]
+            hs = self._beta * math.sin(q2)
+            c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
+        t1 = [a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
+        t2 = [w21 * a + b + c2 for a, b in zip(u1, u2, strict=True)]
+        if self._quantize:
+            t1 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t1]
+            t2 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t2]
+        return [t1, t2]
 
 
 def _arm_trace(params: ArmParams, joints: list[SimResult]) -> ArmTrace:
