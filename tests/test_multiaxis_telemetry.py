@@ -81,3 +81,17 @@ def test_axis_paths() -> None:
     assert paths.axis_path("x", paths.SERVO_POSITION) == "axes/x/servo/position"
     with pytest.raises(ValueError):
         paths.axis_path("a/b", paths.SERVO_POSITION)
+
+
+def test_hil_sim_rrd_of_a_multi_axis_file(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from hil.cli import main
+
+    rrd = tmp_path / "run.rrd"
+    assert main(["sim", str(ARM), "--duration", "0.2", "--rrd", str(rrd), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["rrd"] == str(rrd) and set(doc["axes"]) == {"joint1", "joint2"}
+    counts = read_rrd(rrd).row_counts()
+    assert counts[paths.axis_path("joint2", paths.SERVO_POSITION)] == 100
