@@ -19,11 +19,22 @@ from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import estimate_names, format_estimates
 from hil.build.law import build_law
 from hil.cli import command_help
-from hil.config.run import RunConfig, load_config
+from hil.config.run import RunConfig
+from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.offline.sim import SimResult, simulate
 from hil.results import tracking_figures
 
-__all__ = ["register", "run", "sim_figures", "write_rrd"]
+__all__ = [
+    "jsonable",
+    "register",
+    "rrd_columns",
+    "rrd_row",
+    "run",
+    "sim_figures",
+    "sim_summary",
+    "sim_text",
+    "write_rrd",
+]
 
 
 def register(subparsers: Any) -> None:
@@ -42,11 +53,12 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` as JSON-ready data: numpy numbers as floats, non-finite floats as None."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, float) or hasattr(value, "dtype"):
         f = float(value)
         return f if math.isfinite(f) else None
@@ -58,43 +70,53 @@ def write_rrd(result: SimResult, cfg: RunConfig, path: str) -> str:
 
     Returns where the data went. Raises :class:`ImportError` if hil.telemetry is missing.
     """
-    from hil.telemetry import RrdSink, Telemetry, paths
+    from hil.telemetry import RrdSink, Telemetry
 
-    n = result.n
-    p = result.theta.shape[1] if result.theta.size else 0
-    names, _ = estimate_names(build_law(cfg), p)  # the same paths as a run's (one vocabulary)
-    columns = [
-        paths.SERVO_REFERENCE,
-        paths.SERVO_POSITION,
-        paths.SERVO_ERROR,
-        paths.SERVO_ERROR_COUNTS,
-        *(paths.torque_path(j) for j in range(1, n + 1)),
-        *(paths.estimate_path(name) if not name.startswith("theta") else paths.theta_path(k)
-          for k, name in enumerate(names)),
-        paths.ADAPTIVE_TRACE_P,
-    ]
     tel = Telemetry(
         RrdSink(path),
         recording_name=f"hil sim {cfg.source}",
-        n=n,
+        n=result.n,
         period_s=cfg.control.period_s,
         config=cfg.to_dict(),
-        columns=columns,
+        columns=rrd_columns(result, cfg),
         wait_when_full=True,  # offline: wait for the writer rather than drop rows
     )
     try:
         for i in range(result.periods):
-            row = [float(result.y_m[i]), float(result.y[i]), float(result.error[i]),
-                   float(result.error[i]) / RAD_PER_COUNT]
-            row.extend(float(v) for v in result.u[i])
-            if p:
-                row.extend(float(v) for v in result.theta[i])
-            row.append(float(result.trace_p[i]) if result.trace_p.size else math.nan)
-            tel.record_row(i, float(result.t[i]), row)
+            tel.record_row(i, float(result.t[i]), rrd_row(result, i))
     finally:
         tel.close()
     tel.raise_if_failed()  # a write failure (disk full, I/O error) is a failure: exit 1
     return tel.description
+
+
+def rrd_columns(result: SimResult, cfg: RunConfig) -> list[str]:
+    """The entity paths of a simulated run's recording, in the order of :func:`rrd_row`."""
+    from hil.telemetry import paths
+
+    p = result.theta.shape[1] if result.theta.size else 0
+    names, _ = estimate_names(build_law(cfg), p)  # the same paths as a run's (one vocabulary)
+    return [
+        paths.SERVO_REFERENCE,
+        paths.SERVO_POSITION,
+        paths.SERVO_ERROR,
+        paths.SERVO_ERROR_COUNTS,
+        *(paths.torque_path(j) for j in range(1, result.n + 1)),
+        *(paths.estimate_path(name) if not name.startswith("theta") else paths.theta_path(k)
+          for k, name in enumerate(names)),
+        paths.ADAPTIVE_TRACE_P,
+    ]
+
+
+def rrd_row(result: SimResult, i: int) -> list[float]:
+    """Period ``i`` of a simulated run, the values of :func:`rrd_columns`."""
+    row = [float(result.y_m[i]), float(result.y[i]), float(result.error[i]),
+           float(result.error[i]) / RAD_PER_COUNT]
+    row.extend(float(v) for v in result.u[i])
+    if result.theta.size:
+        row.extend(float(v) for v in result.theta[i])
+    row.append(float(result.trace_p[i]) if result.trace_p.size else math.nan)
+    return row
 
 
 def _has_encoder(result: SimResult, cfg: RunConfig) -> bool:
@@ -114,7 +136,8 @@ def sim_figures(result: SimResult, cfg: RunConfig) -> dict[str, Any]:
     return out
 
 
-def _text(result: SimResult, cfg: RunConfig) -> str:
+def sim_text(result: SimResult, cfg: RunConfig) -> str:
+    """The text summary of ``hil sim`` (one axis)."""
     w0, w1 = result.window_s
     lines = [
         f"hil sim {cfg.source}: law {result.law}, n = {result.n}, d = {result.delay_periods}"
@@ -177,8 +200,32 @@ def _text(result: SimResult, cfg: RunConfig) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``hil sim``; returns the exit code."""
-    cfg = load_config(args.config)
+    cfg = load_any_config(args.config)
+    if isinstance(cfg, MultiAxisConfig):  # [[axis]] tables: several axes (docs/multi_axis.md)
+        from hil.multiaxis.sim import run_group
+
+        return run_group(cfg, args)
     result = simulate(cfg, duration_s=args.duration)
+    summary = sim_summary(result, cfg)
+    rrd_note = None
+    if args.rrd:
+        try:
+            rrd_note = write_rrd(result, cfg, args.rrd)
+        except ImportError as err:
+            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
+            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
+        summary["rrd"] = rrd_note
+    if args.json:
+        print(json.dumps(jsonable(summary), indent=2))
+    else:
+        print(sim_text(result, cfg))
+        if rrd_note is not None:
+            print(f"  recording: {rrd_note}")
+    return 1 if result.diverged else 0
+
+
+def sim_summary(result: SimResult, cfg: RunConfig) -> dict[str, Any]:
+    """The ``hil sim --json`` document of one axis (the names of :mod:`hil.results`)."""
     summary = result.summary()
     if _has_encoder(result, cfg):  # docs/units.md: counts beside rad where an encoder exists
         # the shared names of hil.results, as hil run / hil demo report them
@@ -192,18 +239,4 @@ def run(args: argparse.Namespace) -> int:
                 n: {"initial": a, "final": b, "unit": u} for n, a, b, u in zip(
                     names, summary["theta_initial"], result.theta_final, units, strict=True)}
     summary.update(sim_figures(result, cfg))
-    rrd_note = None
-    if args.rrd:
-        try:
-            rrd_note = write_rrd(result, cfg, args.rrd)
-        except ImportError as err:
-            rrd_note = f"unavailable (hil.telemetry cannot be imported: {err})"
-            print(f"hil sim: --rrd {rrd_note}", file=sys.stderr)
-        summary["rrd"] = rrd_note
-    if args.json:
-        print(json.dumps(_jsonable(summary), indent=2))
-    else:
-        print(_text(result, cfg))
-        if rrd_note is not None:
-            print(f"  recording: {rrd_note}")
-    return 1 if result.diverged else 0
+    return summary
