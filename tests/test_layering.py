@@ -19,10 +19,10 @@ PACKAGES = ("hil", "firmware_sim", "drivers")
 #: The wings of ``hil`` above the math, lowest first (docs/architecture.md): a wing imports
 #: only the wings before it in this list, never one after it.
 WINGS = ("hil.config", "hil.build", "hil.telemetry", "hil.realtime", "hil.offline",
-         "hil.batch", "hil.sweep", "hil.cli")
+         "hil.multiaxis", "hil.batch", "hil.sweep", "hil.cli")
 
 #: Everything that runs things or reads a run file: the math layers below must not import them.
-RUN_WINGS = (*WINGS, "hil.multiaxis")
+RUN_WINGS = WINGS
 
 #: (importer prefix, banned prefixes, why)
 RULES: list[tuple[str, tuple[str, ...], str]] = [
@@ -36,8 +36,7 @@ RULES: list[tuple[str, tuple[str, ...], str]] = [
     ("drivers", ("hil", "firmware_sim"), "the drive protocols are a library of their own"),
     ("firmware_sim", ("hil", "drivers.client", "drivers.cia402.client", "drivers.link"),
      "the emulated drive knows nothing of the host"),
-    *[(wing, (*WINGS[i + 1:], "hil.multiaxis"),
-       f"{wing} is below {', '.join(WINGS[i + 1:])}")
+    *[(wing, WINGS[i + 1:], f"{wing} is below {', '.join(WINGS[i + 1:])}")
       for i, wing in enumerate(WINGS[:-1])],
     ("hil.telemetry", ("hil.config", "hil.build"), "telemetry records what it is given"),
 ]

@@ -526,7 +526,7 @@ def _commission(args: tuple[dict[str, Any], str, float, int]) -> dict[str, Any]:
 
 def run_cell(path: str) -> dict[str, Any]:
     """One cell: exactly the figures ``hil sim CELL.toml --json`` prints (picklable)."""
-    from hil.cli.sim import sim_figures
+    from hil.offline.sim_report import sim_figures
 
     cfg = load_config(path)
     res = simulate(cfg, record_estimates=False)

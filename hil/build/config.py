@@ -14,8 +14,9 @@ from typing import Any
 
 from hil.build.law import check_build
 from hil.config.run import RunConfig, config_error, load_fields, parse_fields
+from hil.config.run import config_problems as field_problems
 
-__all__ = ["load_config", "parse_config"]
+__all__ = ["config_problems", "load_config", "parse_config"]
 
 
 def _built(cfg: RunConfig) -> RunConfig:
@@ -23,6 +24,25 @@ def _built(cfg: RunConfig) -> RunConfig:
     if errors:
         raise config_error(cfg.source, errors)
     return cfg
+
+
+def config_problems(
+    mapping: Mapping[str, Any],
+    *,
+    source: str = "<mapping>",
+    base_dir: str | Path = ".",
+    build: bool = True,
+) -> tuple[RunConfig | None, list[str]]:
+    """:func:`parse_config` without the raise: (the configuration or None, the problems).
+
+    For a caller that reports the problems of several configurations together (a multi-axis
+    file, :mod:`hil.multiaxis.config`).
+    """
+    cfg, errors = field_problems(mapping, source=source, base_dir=base_dir)
+    if cfg is None or not build:
+        return cfg, errors
+    errors = check_build(cfg)
+    return (None, errors) if errors else (cfg, [])
 
 
 def parse_config(
