@@ -5,7 +5,9 @@ this module is the hand-written, ``struct``-based hot path that ``tests/test_pro
 proves byte-identical to cantools' reading of the DBC. Host and emulator share it, so they
 cannot disagree about a byte.
 
-Identifiers are 11-bit, ``id = function << 4 | node_id`` (see :class:`Function`). The periodic
+Identifiers are 11-bit, ``id = function << 4 | node_id`` (see :class:`Function`); function 0x0
+is the group function, whose low nibble is a message kind instead of a node id
+(:class:`GroupKind`: 0x000 GroupTorqueOff, 0x001 GroupSync, for every node of the bus). The periodic
 frames (Setpoint, SetpointFD, Feedback) carry end-to-end protection: byte 0 is a sequence
 counter and byte 1 a CRC-8/SAE-J1850 (:mod:`drivers.crc`) computed over the two bytes of the
 arbitration id (little-endian, the "data id") followed by every payload byte except byte 1.
@@ -31,6 +33,7 @@ from drivers.errors import CrcError, FieldRangeError, FrameError
 
 __all__ = [
     "FEEDBACK_LENGTH",
+    "GROUP_FUNCTION",
     "HEARTBEAT_PERIOD_S",
     "MAX_N",
     "MAX_NODE_ID",
@@ -47,6 +50,10 @@ __all__ = [
     "FieldRangeError",
     "FrameLengths",
     "Function",
+    "GroupKind",
+    "GroupSync",
+    "GroupSyncFlags",
+    "GroupTorqueOff",
     "HeartbeatDrive",
     "HeartbeatHost",
     "Message",
@@ -60,6 +67,7 @@ __all__ = [
     "decode",
     "e2e_crc",
     "encode",
+    "encode_group_sync",
     "encode_setpoint",
     "frame_id",
     "split_id",
@@ -84,6 +92,20 @@ class Function(IntEnum):
     HEARTBEAT_HOST = 0x6
     HEARTBEAT_DRIVE = 0x7
     MISS_REPORT = 0x8
+
+
+#: The group function (bits 10..4 of the id = 0): its low nibble is a :class:`GroupKind`.
+GROUP_FUNCTION = 0x0
+
+
+class GroupKind(IntEnum):
+    """The group frames' identifiers (function 0x0; the low nibble is the kind, not a node).
+
+    Both beat every per-node frame in arbitration; GroupTorqueOff beats GroupSync.
+    """
+
+    TORQUE_OFF = 0x000
+    SYNC = 0x001
 
 
 PERIODIC_FUNCTIONS: frozenset[Function] = frozenset(
@@ -289,8 +311,56 @@ class MissReport:
     watchdog_count: int
 
 
+class GroupSyncFlags(IntFlag):
+    """GroupSync status bits (high nibble of byte 2)."""
+
+    MASTER_FAULT = 1
+    """The time master has faulted or is going torque-off: every follower goes torque-off."""
+
+
+@dataclass(frozen=True, slots=True)
+class GroupSync:
+    """Time master → every node at each period boundary: the group's shared time base.
+
+    A follower takes the end of this frame as its boundary iT (drivers/PROTOCOL.md, "Group
+    frames"). End-to-end protected like the periodic frames (seq + CRC-8 over the data id
+    0x001, byte 0 and byte 2).
+
+    Attributes
+    ----------
+    seq : int
+        Period index mod 256: the seq of every Feedback of that period (u8).
+    master_node : int
+        The time master's node id (u4).
+    flags : int
+        :class:`GroupSyncFlags` bits (u4): MASTER_FAULT. :func:`decode` returns the flag.
+    """
+
+    seq: int
+    master_node: int
+    flags: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class GroupTorqueOff:
+    """Host → every node: torque off at receipt, each drive latches DISABLED.
+
+    Attributes
+    ----------
+    reason : int
+        Why: a :class:`FaultCode` (u8; NONE when the axis was lost or disabled, see
+        drivers/PROTOCOL.md).
+    axis_node : int
+        The node id of the axis that caused it (u8).
+    """
+
+    reason: int
+    axis_node: int
+
+
 Message: TypeAlias = (
     Feedback | Setpoint | Command | Status | HeartbeatHost | HeartbeatDrive | MissReport
+    | GroupSync | GroupTorqueOff
 )
 """Any decoded protocol message."""
 
@@ -306,6 +376,8 @@ class FrameLengths:
     HEARTBEAT_HOST = 2
     HEARTBEAT_DRIVE = 8
     MISS_REPORT = 8
+    GROUP_TORQUE_OFF = 2
+    GROUP_SYNC = 3
 
 
 def frame_id(function: int, node_id: int) -> int:
@@ -362,6 +434,9 @@ _STATUS = struct.Struct("<BBBBBBH")
 _HB_HOST = struct.Struct("<BB")
 _HB_DRIVE = struct.Struct("<BBHBBH")
 _MISS_REPORT = struct.Struct("<HHHBB")
+_GROUP_TORQUE_OFF = struct.Struct("<BB")
+_GROUP_SYNC_ID = int(GroupKind.SYNC)
+_GROUP_SYNC_FLAGS = tuple(GroupSyncFlags(i) for i in range(16))
 
 _ZEROS_FD = (0,) * SETPOINT_FD_SLOTS
 _FLAGS = tuple(FeedbackFlags(i) for i in range(16))
@@ -415,6 +490,8 @@ _RANGES: dict[type, tuple[tuple[str, tuple[int, int]], ...]] = {
         ("transport", _U16),
         ("watchdog_count", _U8),
     ),
+    GroupSync: (("seq", _U8), ("master_node", _U4), ("flags", _U4)),
+    GroupTorqueOff: (("reason", _U8), ("axis_node", _U8)),
 }
 
 
@@ -529,6 +606,34 @@ def _enc_feedback(msg: Feedback, node_id: int) -> can.Message:
     return can.Message(arbitration_id=arb, is_extended_id=False, data=buf)
 
 
+def encode_group_sync(seq: int, master_node: int, flags: int = 0) -> can.Message:
+    """Encode a GroupSync without building the dataclass (the time master's per-period path).
+
+    Raises
+    ------
+    FieldRangeError
+        A field does not fit its wire range (the field is named).
+    """
+    if not (0 <= seq <= 0xFF and 0 <= master_node <= 0xF and 0 <= flags <= 0xF):
+        _validate(GroupSync(seq, master_node, flags))
+    buf = bytearray((seq, 0, master_node | (flags << 4)))
+    buf[1] = e2e_crc(_GROUP_SYNC_ID, buf)
+    return can.Message(arbitration_id=_GROUP_SYNC_ID, is_extended_id=False, data=buf)
+
+
+def _enc_group_sync(msg: GroupSync, node_id: int) -> can.Message:
+    return encode_group_sync(msg.seq, msg.master_node, msg.flags)
+
+
+def _enc_group_torque_off(msg: GroupTorqueOff, node_id: int) -> can.Message:
+    try:
+        data = bytearray(_GROUP_TORQUE_OFF.pack(msg.reason, msg.axis_node))
+    except (struct.error, TypeError):
+        _validate(msg)
+        raise  # pragma: no cover
+    return can.Message(arbitration_id=int(GroupKind.TORQUE_OFF), is_extended_id=False, data=data)
+
+
 def _enc_plain(
     layout: struct.Struct, function: int, values: Callable[[Any], tuple[int, ...]]
 ) -> Callable[[Any, int], can.Message]:
@@ -570,19 +675,22 @@ _ENCODERS: dict[type, Callable[[Any, int], can.Message]] = {
         Function.MISS_REPORT,
         lambda m: (m.host_late, m.drive_stalled, m.transport, m.watchdog_count, 0),
     ),
+    GroupSync: _enc_group_sync,
+    GroupTorqueOff: _enc_group_torque_off,
 }
 
 
-def encode(msg: Message, node_id: int) -> can.Message:
+def encode(msg: Message, node_id: int = 0) -> can.Message:
     """Encode a protocol message for a node as a python-can frame.
 
     Parameters
     ----------
     msg : Message
         Any of Feedback, Setpoint, Command, Status, HeartbeatHost, HeartbeatDrive,
-        MissReport.
+        MissReport, GroupSync, GroupTorqueOff.
     node_id : int
-        Drive node, 0..15; the identifier is ``function << 4 | node_id``.
+        Drive node, 0..15; the identifier is ``function << 4 | node_id``. Ignored by the
+        group frames, whose identifiers are fixed (:class:`GroupKind`).
 
     Returns
     -------
@@ -668,6 +776,17 @@ def _dec_miss_report(arb: int, data: bytearray) -> Message:
     return MissReport(host, stalled, transport, watchdog)
 
 
+def _dec_group_sync(arb: int, data: bytearray) -> Message:
+    _check_crc(arb, data)
+    packed = data[2]
+    return GroupSync(data[0], packed & 0xF, _GROUP_SYNC_FLAGS[packed >> 4])
+
+
+def _dec_group_torque_off(arb: int, data: bytearray) -> Message:
+    reason, axis = _GROUP_TORQUE_OFF.unpack(data)
+    return GroupTorqueOff(_FAULTS.get(reason, reason), axis)
+
+
 _DecodeFn = Callable[[int, bytearray], Message]
 _DECODERS: dict[int, tuple[int, _DecodeFn]] = {
     Function.COMMAND: (FrameLengths.COMMAND, _dec_command),
@@ -678,6 +797,10 @@ _DECODERS: dict[int, tuple[int, _DecodeFn]] = {
     Function.HEARTBEAT_HOST: (FrameLengths.HEARTBEAT_HOST, _dec_hb_host),
     Function.HEARTBEAT_DRIVE: (FrameLengths.HEARTBEAT_DRIVE, _dec_hb_drive),
     Function.MISS_REPORT: (FrameLengths.MISS_REPORT, _dec_miss_report),
+}
+_GROUP_DECODERS: dict[int, tuple[int, _DecodeFn]] = {
+    GroupKind.TORQUE_OFF: (FrameLengths.GROUP_TORQUE_OFF, _dec_group_torque_off),
+    GroupKind.SYNC: (FrameLengths.GROUP_SYNC, _dec_group_sync),
 }
 
 
@@ -692,8 +815,9 @@ def decode(frame: can.Message) -> tuple[int, Message]:
     Returns
     -------
     tuple[int, Message]
-        The node id (low 4 bits of the identifier) and the typed message. A Setpoint comes
-        back with every slot of its frame (3 for classic, 14 for CAN FD).
+        The node id (low 4 bits of the identifier; for the group frames, which address every
+        node, their :class:`GroupKind`) and the typed message. A Setpoint comes back with
+        every slot of its frame (3 for classic, 14 for CAN FD).
 
     Raises
     ------
@@ -705,7 +829,8 @@ def decode(frame: can.Message) -> tuple[int, Message]:
     arb = frame.arbitration_id
     if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
         raise FrameError(f"not a protocol frame (extended, remote or error): id 0x{arb:X}")
-    entry = _DECODERS.get(arb >> 4)
+    function = arb >> 4
+    entry = _DECODERS.get(function) if function else _GROUP_DECODERS.get(arb)
     if entry is None or arb > 0x7FF:
         raise FrameError(f"unknown identifier 0x{arb:03X}")
     length, decoder = entry
@@ -761,6 +886,12 @@ def dbc_signals(msg: Message) -> dict[str, int]:
         }
     if isinstance(msg, HeartbeatHost):
         return {"Counter": msg.counter, "Reserved": 0}
+    if isinstance(msg, GroupSync):
+        flags = int(msg.flags)
+        return {"Seq": msg.seq, "MasterNode": msg.master_node, "MasterFault": flags & 1,
+                "Reserved": flags >> 1}
+    if isinstance(msg, GroupTorqueOff):
+        return {"Reason": msg.reason, "Axis": msg.axis_node}
     if isinstance(msg, MissReport):
         return {
             "HostLate": msg.host_late,

@@ -266,7 +266,8 @@ def test_decode_rejects_length_id_crc() -> None:
     with pytest.raises(FrameError, match="unknown identifier"):
         decode(can.Message(arbitration_id=0x091, is_extended_id=False, data=good.data))
     with pytest.raises(FrameError, match="unknown identifier"):
-        decode(can.Message(arbitration_id=0x001, is_extended_id=False, data=good.data))
+        decode(can.Message(arbitration_id=0x00F, is_extended_id=False, data=good.data))  # 0x000
+    # and 0x001 are the group frames (tests/test_multiaxis_wire_frames.py)
     with pytest.raises(FrameError, match="extended"):
         decode(can.Message(arbitration_id=0x031, is_extended_id=True, data=good.data))
     with pytest.raises(FrameError):

@@ -87,7 +87,8 @@ def test_dbc_matches_protocol_tables(db: Any) -> None:
         "HeartbeatDrive": (Function.HEARTBEAT_DRIVE, FrameLengths.HEARTBEAT_DRIVE),
         "MissReport": (Function.MISS_REPORT, FrameLengths.MISS_REPORT),
     }
-    assert {m.name for m in db.messages} == set(expected)
+    group = {"GroupTorqueOff", "GroupSync"}  # fixed ids: tests/test_multiaxis_wire_frames.py
+    assert {m.name for m in db.messages} == set(expected) | group
     for name, (function, length) in expected.items():
         m = db.get_message_by_name(name)
         assert m.frame_id == (function << 4) | 1
