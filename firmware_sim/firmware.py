@@ -554,10 +554,7 @@ class DriveFirmware:
         self._k += 1
         k = self._k
         if k > 0:
-            torques = self._active_nm
-            if self._cut_from_j is not None:
-                torques = [t if j < self._cut_from_j else 0.0 for j, t in enumerate(torques)]
-            self.plant.advance(torques)
+            self.plant.advance(self.torques_to_play())
             # t_k = t_base + (k - k_base) T: exact nominal instants, no accumulated rounding.
             self.time_s = self._time_base_s + (k - self._k_base) * self.period_s
         self._cut_from_j = None
@@ -718,6 +715,24 @@ class DriveFirmware:
             self._set_state(DriveState.DISABLED)
         self._active_nm = [0.0] * self.n
         self._hold_nm = 0.0
+
+    def torques_to_play(self) -> list[float]:
+        """The sub-period torques the plant plays over the period that ends at the next
+        boundary (a torque removal applied), N·m: what :meth:`on_period_boundary` advances the
+        plant with. A plant shared by several nodes (``firmware_sim.group``) reads it first."""
+        torques = self._active_nm
+        cut = self._cut_from_j
+        if cut is not None:
+            torques = [t if j < cut else 0.0 for j, t in enumerate(torques)]
+        return torques
+
+    def torque_off_now(self, offset_s: float = 0.0) -> None:
+        """Remove torque from the sub-interval containing ``offset_s`` and latch DISABLED, as
+        TORQUE_OFF does but without a reply (the unsolicited Status goes out before the next
+        Feedback): the group torque-off (drivers/PROTOCOL.md, "Group frames"). A fault stays."""
+        if self.state == DriveState.ENABLED:
+            self._remove_torque(offset_s)
+            self._set_state(DriveState.DISABLED)
 
     def inject_fault(self, code: FaultCode = FaultCode.INJECTED, offset_s: float = 0.0) -> None:
         """Fault the drive now (torque off from the current sub-interval, latched)."""

@@ -62,7 +62,38 @@ __all__ = [
     "RunResult",
     "RunStats",
     "StopReason",
+    "latched_at_feedback",
+    "latched_in_lost_period",
 ]
+
+def latched_at_feedback(flags: int, sent: list[float], last_applied: list[float],
+                        limit: float, record_applied: Callable[[Sequence[float]], None]
+                        ) -> list[float]:
+    """What the drive latched for the period that starts at a Feedback (PROTOCOL.md): the
+    last setpoint ``sent``, or on a miss the held last sub-period value, or the setpoint
+    clamped to ``limit``; the law is told (``record_applied``) when it is not ``sent``."""
+    if flags & FeedbackFlags.MISSED:
+        applied = [last_applied[-1]] * len(sent)
+        record_applied(applied)
+    elif flags & FeedbackFlags.TORQUE_CLAMPED:
+        applied = [min(max(v, -limit), limit) for v in sent]
+        record_applied(applied)
+    else:
+        applied = sent
+    return applied
+
+
+def latched_in_lost_period(first: bool, sent: list[float], last_applied: list[float],
+                           record_applied: Callable[[Sequence[float]], None]) -> list[float]:
+    """What the drive latched for a period whose Feedback was lost: for the first of a run
+    of lost periods the last setpoint as ``sent`` (its flags were lost with it); for a later
+    one the held last value, since the previous lost period's setpoint was never sent."""
+    if first:
+        return sent
+    applied = [last_applied[-1]] * len(sent)
+    record_applied(applied)
+    return applied
+
 
 class OverrunPolicy(StrEnum):
     """What the loop does when a period is late (see the module docstring)."""
@@ -452,7 +483,6 @@ class ControlLoop:
         heartbeat_every = max(1, round(HEARTBEAT_PERIOD_S / period_s))  # after the setpoint
         busy_poll_s = opts.busy_poll_s
         missed_flag = FeedbackFlags.MISSED
-        clamped_flag = FeedbackFlags.TORQUE_CLAMPED
         st = res.stats
         add_error = st.error_rad.add
         add_torque = st.torque_nm.add
@@ -515,11 +545,8 @@ class ControlLoop:
                     if num_periods is not None and i + lost >= num_periods:
                         break  # the run's last periods are gone: no measurement to end on
                     for k in range(lost):
-                        if k > 0:  # the previous missing period's setpoint was never sent
-                            last_applied = [last_applied[-1]] * n
-                            record_applied(last_applied)
-                        else:
-                            last_applied = ctrl.last_u_list  # its Feedback was lost: as sent
+                        last_applied = latched_in_lost_period(
+                            k == 0, ctrl.last_u_list, last_applied, record_applied)
                         step_missing(i + k)
                         st.lost_periods += 1
                         if tel is not None:
@@ -562,16 +589,8 @@ class ControlLoop:
             flags = fb.flags
             missed = bool(flags & missed_flag)
             if i > 0:
-                sent = ctrl.last_u_list
-                if missed:
-                    applied = [last_applied[-1]] * n
-                    record_applied(applied)
-                elif flags & clamped_flag:
-                    applied = [min(max(v, -limit), limit) for v in sent]
-                    record_applied(applied)
-                else:
-                    applied = sent
-                last_applied = applied
+                last_applied = latched_at_feedback(
+                    flags, ctrl.last_u_list, last_applied, limit, record_applied)
 
             t0 = clock()
             u = ctrl.step_list(i, y)

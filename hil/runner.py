@@ -97,9 +97,13 @@ class RunOutcome:
 
 
 def prepare_drive(
-    client: DriveClient | Cia402Client, cfg: RunConfig, *, reset_fault: bool = False
+    client: DriveClient | Cia402Client, cfg: RunConfig, *, reset_fault: bool = False,
+    enable: bool = True,
 ) -> None:
     """Heartbeat, state check, configure and enable (steps 1-3 of the module docstring).
+
+    With ``enable=False`` the drive is left configured and DISABLED (a group enables every
+    axis only once all are configured: ``hil/multiaxis/loop.py``).
 
     Raises
     ------
@@ -111,6 +115,8 @@ def prepare_drive(
         The drive refused the configuration, or its heartbeat does not show it afterwards.
     """
     if isinstance(client, Cia402Client):  # drivers/CIA402.md, "Bring-up"
+        if not enable:
+            raise ConfigError("a CiA 402 group bring-up is not built yet (issue 19)")
         prepare_cia402(client, cfg, reset_fault=reset_fault)
         return
     timeout_s = cfg.drive.heartbeat_timeout_s
@@ -135,7 +141,8 @@ def prepare_drive(
         timeout_s=timeout_s,
     )
     client.verify_configuration(timeout_s)
-    client.enable()
+    if enable:
+        client.enable()
 
 
 def build_controller(cfg: RunConfig, num_periods: int) -> Controller:

@@ -1,0 +1,1 @@
+"""Several axes on one bus (issue 19): docs/multi_axis.md."""
