@@ -138,6 +138,8 @@ class MultiAxisResult:
     axis: str | None = None
     axis_node: int | None = None
     group_torque_off_period: int | None = None
+    #: The drives' boundary index of the run's period 0 (lockstep: after the bring-up).
+    first_boundary: int | None = None
     events: list[str] = field(default_factory=list)
 
     @property
@@ -464,5 +466,6 @@ def run_lockstep(
             max_lost_periods=max_lost_periods, history_periods=history_periods)
         loop = MultiAxisLoop(clients, controllers, options, pacer=group.service,
                              names=[f"axis {k + 1}" for k in range(len(cfgs))])
+        loop.result.first_boundary = group.firmwares[0].period_index + 1
         result = loop.run()
     return result, group
