@@ -217,6 +217,7 @@ class MultiAxisLoop:
         self._pacer = pacer
         self._stop = stop if stop is not None else StopFlag()
         self._group_bus = clients[0].bus
+        self._lost = [0] * count  # consecutive lost Feedbacks per axis, now
         self._result = MultiAxisResult(
             stop_reason=StopReason.COMPLETED, message="", periods=0,
             axes=[AxisResult(name, client.node_id,
@@ -266,7 +267,7 @@ class MultiAxisLoop:
         pacer = self._pacer
         stop = self._stop
         origin: list[int | None] = [None] * count
-        lost = [0] * count
+        lost = self._lost
         last_applied = [[0.0] * c.n for c in ctrls]
         prev_u = [[0.0] * c.n for c in ctrls]
         for i in range(opts.num_periods):
@@ -281,13 +282,13 @@ class MultiAxisLoop:
                     fb = client.recv_feedback(0.0)
                 except DriveTimeout:
                     fb = None
+                except DriveStateLost as err:  # a DriveFault: first
+                    raise _GroupStop(a, StopReason.DRIVE_STATE, str(err),
+                                     FaultCode.NONE) from err
                 except DriveFault as err:
                     axes[a].fault_code = err.fault_code
                     raise _GroupStop(a, StopReason.DRIVE_FAULT, str(err),
                                      err.fault_code) from err
-                except DriveStateLost as err:
-                    raise _GroupStop(a, StopReason.DRIVE_STATE, str(err),
-                                     FaultCode.NONE) from err
                 if fb is None:
                     lost[a] += 1
                     if lost[a] > max_lost:
@@ -351,8 +352,14 @@ class MultiAxisLoop:
         axis = res.axes[stop.index]
         res.axis, res.axis_node = axis.name, axis.node_id
         self._send_group_torque_off(res, stop.fault_code, axis.node_id)
+        # Another axis going silent at the same time may be the cause (a lost time master
+        # shows first as its followers' sync-loss WATCHDOG faults): say so.
+        silent = "".join(
+            f"; {other.name} (node {other.node_id}) had lost its last {count} Feedback(s)"
+            for k, (other, count) in enumerate(zip(res.axes, self._lost, strict=True))
+            if count and k != stop.index)
         self._stop_with(res, stop.reason,
-                        f"{axis.name} (node {axis.node_id}): {stop.reason}: {stop}")
+                        f"{axis.name} (node {axis.node_id}): {stop.reason}: {stop}{silent}")
 
     def _send_group_torque_off(self, res: MultiAxisResult, reason: int, node: int) -> None:
         """The group torque-off, at once (best effort: never raises)."""
