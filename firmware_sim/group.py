@@ -121,6 +121,10 @@ class ArmJoint:
         """Joint j's encoder (joint 2's measures the relative angle q2)."""
         return self.shared.arm.encoder_counts()[self.joint]
 
+    def restart_noise(self) -> None:
+        """Restart joint j's encoder noise (the firmware does at ENABLE, as for one motor)."""
+        self.shared.arm.restart_noise(self.joint)
+
 
 @dataclass
 class NodeCounters:

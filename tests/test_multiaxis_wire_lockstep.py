@@ -110,7 +110,9 @@ def test_lockstep_arm_equals_offline_wire_timing() -> None:
     cfgs = [axis_config("dd_motor_wire.toml", node, 1.0, scale)
             for node, scale in ((1, 1.0), (2, 0.5))]
     periods = cfgs[0].num_periods
-    res, group = run_lockstep(cfgs, arms=[GroupArm(DD_ARM2, 1, 2)], history_periods=periods)
+    c = cfgs[0].control
+    arm = GroupArm(ArmPlant(DD_ARM2, period_s=c.period_s, n=c.n), 1, 2)
+    res, group = run_lockstep(cfgs, arms=[arm], history_periods=periods)
     assert res.ok, res.message
     ys, us = _offline_arm(cfgs, periods)
     for j, axis in enumerate(res.axes):
@@ -135,4 +137,4 @@ def test_group_refuses_bad_groups_before_the_wire() -> None:
     with pytest.raises(ParameterError, match=r"same control\.period_s"):
         run_lockstep([cfg, other])
     with pytest.raises(ParameterError, match="not a free axis"):
-        run_lockstep([cfg], arms=[GroupArm(DD_ARM2, 1, 2)])
+        run_lockstep([cfg], arms=[GroupArm(ArmPlant(DD_ARM2, period_s=0.002, n=2), 1, 2)])

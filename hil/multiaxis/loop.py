@@ -45,7 +45,7 @@ from drivers.client import DriveClient
 from drivers.errors import DriveFault, DriveStateLost, DriveTimeout, HilError, ParameterError
 from drivers.protocol import HEARTBEAT_PERIOD_S, FaultCode, FeedbackFlags, GroupTorqueOff, encode
 from drivers.units import RAD_PER_COUNT
-from firmware_sim.arm import ArmParams, ArmPlant
+from firmware_sim.arm import ArmPlant
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware
 from firmware_sim.group import GroupLockstep, SharedArm
@@ -58,6 +58,7 @@ from hil.loop import (
     latched_at_feedback,
     latched_in_lost_period,
 )
+from hil.multiaxis.config import MultiAxisConfig, build_coupled_plant
 from hil.rt import StopFlag
 from hil.runner import build_controller, build_firmware, prepare_drive
 
@@ -69,6 +70,7 @@ __all__ = [
     "MultiAxisResult",
     "lockstep_group",
     "run_lockstep",
+    "run_lockstep_file",
 ]
 
 
@@ -389,10 +391,11 @@ class GroupArm:
     """Two axes of the group are the joints of one coupled arm (``firmware_sim/arm.py``).
 
     ``joint1_node`` and ``joint2_node`` are the node ids of the axes driving joint 1 and 2;
-    their run configurations' ``[plant]`` is not used (the arm is the plant).
+    their run configurations' ``[plant]`` is not used (``plant`` is the plant). Build the plant
+    with :func:`hil.multiaxis.config.build_coupled_plant` (as ``hil sim`` does) or directly.
     """
 
-    params: ArmParams
+    plant: ArmPlant
     joint1_node: int
     joint2_node: int
 
@@ -410,8 +413,7 @@ def _group_firmwares(cfgs: Sequence[RunConfig], faults: Mapping[int, FaultConfig
         for j, node in enumerate((arm.joint1_node, arm.joint2_node)):
             if node not in nodes or node in joints:
                 raise ParameterError(f"arm joint {j + 1}: node {node} is not a free axis")
-        cfg = cfgs[nodes.index(arm.joint1_node)]
-        shared = SharedArm(ArmPlant(arm.params, period_s=cfg.control.period_s, n=cfg.control.n))
+        shared = SharedArm(arm.plant)
         joints[arm.joint1_node] = (shared, 0)
         joints[arm.joint2_node] = (shared, 1)
     firmwares = []
@@ -455,10 +457,28 @@ def lockstep_group(
             client.bus.shutdown()
 
 
+def run_lockstep_file(
+    cfg: MultiAxisConfig, *, faults: Mapping[int, FaultConfig] | None = None,
+    history_periods: int = 0, max_lost_periods: int = 3,
+) -> tuple[MultiAxisResult, GroupLockstep]:
+    """:func:`run_lockstep` of a multi-axis run file (its axes, its coupled plant if any,
+    the axes named as in the file)."""
+    if cfg.protocol != "hil":
+        raise ParameterError(f"{cfg.source}: the multi-axis lockstep runs the hil protocol only "
+                             f"(drive.protocol = {cfg.protocol!r}: CiA 402 is not built yet)")
+    arms: list[GroupArm] = []
+    if cfg.coupling is not None:
+        by_joint = sorted((a for a in cfg.axes if a.joint is not None), key=lambda a: a.joint or 0)
+        arms.append(GroupArm(build_coupled_plant(cfg), by_joint[0].node_id, by_joint[1].node_id))
+    return run_lockstep([a.run for a in cfg.axes], faults=faults, arms=arms,
+                        history_periods=history_periods, max_lost_periods=max_lost_periods,
+                        names=list(cfg.names))
+
+
 def run_lockstep(
     cfgs: Sequence[RunConfig], *, faults: Mapping[int, FaultConfig] | None = None,
     arms: Sequence[GroupArm] = (), history_periods: int = 0,
-    max_lost_periods: int = 3,
+    max_lost_periods: int = 3, names: Sequence[str] | None = None,
 ) -> tuple[MultiAxisResult, GroupLockstep]:
     """Run the axes of ``cfgs`` together in lockstep for the first one's duration.
 
@@ -472,7 +492,7 @@ def run_lockstep(
             torque_limits_nm=tuple(cfg.drive.torque_limit_nm for cfg in cfgs),
             max_lost_periods=max_lost_periods, history_periods=history_periods)
         loop = MultiAxisLoop(clients, controllers, options, pacer=group.service,
-                             names=[f"axis {k + 1}" for k in range(len(cfgs))])
+                             names=names)
         loop.result.first_boundary = group.firmwares[0].period_index + 1
         result = loop.run()
     return result, group
