@@ -140,8 +140,12 @@ class NodeCounters:
     """Torque taken off by a GroupSync with MASTER_FAULT."""
     group_torque_offs: int = 0
     """GroupTorqueOff frames received."""
+    host_frames: int = 0
+    """Per-node frames from the host addressed to this node (its acceptance filter passed
+    them); the host's other per-node frames (``GroupCounters.host_node_frames`` minus these)
+    are dropped by its filter."""
     foreign_frames: int = 0
-    """Frames on the bus not for this node (dropped by its acceptance filter)."""
+    """Group-function frames this node could not use (a bad one, another master's GroupSync)."""
     host_overruns: int = 0
     """Frames for the host dropped because its view held :data:`HOST_QUEUE_FRAMES` unread."""
     last_torque_period: int = -1
@@ -163,6 +167,8 @@ class GroupCounters:
     """GroupSyncs that reached the host."""
     host_group_torque_offs: int = 0
     """GroupTorqueOff frames the host sent."""
+    host_node_frames: int = 0
+    """Per-node (and non-protocol) frames the host sent."""
 
     def as_dict(self) -> dict[str, int]:
         """All counters by name."""
@@ -270,8 +276,7 @@ class GroupLockstep:
         arb = frame.arbitration_id
         now = self._host_now_s
         if frame.is_extended_id:
-            for node in self._nodes:
-                node.counters.foreign_frames += 1
+            self.counters.host_node_frames += 1  # no node's filter takes it
             return
         function = arb >> 4
         if function == GROUP_FUNCTION:
@@ -280,12 +285,12 @@ class GroupLockstep:
             for node in self._nodes:
                 self._ingest(node, frame, now)
             return
+        self.counters.host_node_frames += 1  # every other node's filter drops it
         target = self._by_id.get(arb & 0xF) if function in _HOST_TO_DRIVE else None
-        for index, node in enumerate(self._nodes):
-            if index == target:
-                self._ingest(node, frame, now)
-            else:
-                node.counters.foreign_frames += 1
+        if target is not None:
+            node = self._nodes[target]
+            node.counters.host_frames += 1
+            self._ingest(node, frame, now)
 
     def _ingest(self, node: _Node, frame: can.Message, now_s: float) -> None:
         arb = frame.arbitration_id
@@ -362,8 +367,11 @@ class GroupLockstep:
         self._deliver(nb)
         for node in nodes:
             fw = node.firmware
-            if fw.period_index >= 0 and any(t != 0.0 for t in fw.torques_to_play()):
-                node.counters.last_torque_period = fw.period_index
+            if fw.period_index >= 0:
+                for torque in fw.torques_to_play():
+                    if torque != 0.0:
+                        node.counters.last_torque_period = fw.period_index
+                        break
         for arm, joints in self._arms:
             if joints[0].period_index >= 0:
                 arm.advance([fw.torques_to_play() for fw in joints])
@@ -380,29 +388,25 @@ class GroupLockstep:
         # What the followers got: the master's injector may drop or corrupt it (bus-off).
         arrived = [sync] if master.faults is None else [
             f for _, f in master.faults.filter_tx(sync, t)]
-        self._emit_sync(arrived, t)
+        valid: GroupSync | None = None
+        for frame in arrived:  # one decode for every follower (one frame on one bus)
+            heapq.heappush(self._tx, (t, next(self._tie), 0, frame))
+            try:
+                msg = decode(frame)[1]
+            except FrameError:
+                continue
+            if valid is None and isinstance(msg, GroupSync):
+                valid = msg
         for frame in frames:
             self._emit(0, frame, t)
         for index in range(1, len(nodes)):
-            self._follower_boundary(index, arrived, t)
+            self._follower_boundary(index, valid, t)
 
-    def _emit_sync(self, arrived: list[can.Message], t: float) -> None:
-        for frame in arrived:
-            heapq.heappush(self._tx, (t, next(self._tie), 0, frame))
-
-    def _follower_boundary(self, index: int, arrived: list[can.Message], t: float) -> None:
+    def _follower_boundary(self, index: int, valid: GroupSync | None, t: float) -> None:
         node = self._nodes[index]
         c = node.counters
-        sync: GroupSync | None = None
-        if node.faults is None or not node.faults.bus_off_at(t):
-            for frame in arrived:
-                try:
-                    msg = decode(frame)[1]
-                except FrameError:
-                    continue
-                if isinstance(msg, GroupSync):
-                    sync = msg
-                    break
+        faults = node.faults
+        sync = valid if faults is None or not faults.bus_off_at(t) else None
         fw = node.firmware
         frames = fw.on_period_boundary()
         for frame in frames:
@@ -417,7 +421,7 @@ class GroupLockstep:
         else:
             c.syncs_rx += 1
             node.sync_missing = 0
-            if sync.flags & _MASTER_FAULT and fw.state == DriveState.ENABLED:
+            if int(sync.flags) & _MASTER_FAULT and fw.state == DriveState.ENABLED:
                 c.master_fault_offs += 1
                 fw.torque_off_now(0.0)
 
@@ -449,16 +453,22 @@ class GroupHostBus(can.BusABC):
         """Put a frame on the group's bus (every node's acceptance filter sees it)."""
         self._group.host_send(msg)
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame of this node: queued, or after the group delivered what waits for
+        the drives (no time passes), or, with a timeout > 0 (or None), after one more period
+        (:meth:`GroupLockstep.service`). No wall-clock wait: simulated time."""
         queue = self._queue
         if queue:
-            return queue.popleft(), False
+            return queue.popleft()
         group = self._group
         group.poll()
         if queue:
-            return queue.popleft(), False
+            return queue.popleft()
         if timeout is None or timeout > 0.0:
             group.service()
             if queue:
-                return queue.popleft(), False
-        return None, False
+                return queue.popleft()
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True

@@ -66,16 +66,20 @@ __all__ = [
     "latched_in_lost_period",
 ]
 
+_MISSED = int(FeedbackFlags.MISSED)
+_CLAMPED = int(FeedbackFlags.TORQUE_CLAMPED)
+
+
 def latched_at_feedback(flags: int, sent: list[float], last_applied: list[float],
                         limit: float, record_applied: Callable[[Sequence[float]], None]
                         ) -> list[float]:
     """What the drive latched for the period that starts at a Feedback (PROTOCOL.md): the
     last setpoint ``sent``, or on a miss the held last sub-period value, or the setpoint
     clamped to ``limit``; the law is told (``record_applied``) when it is not ``sent``."""
-    if flags & FeedbackFlags.MISSED:
+    if flags & _MISSED:
         applied = [last_applied[-1]] * len(sent)
         record_applied(applied)
-    elif flags & FeedbackFlags.TORQUE_CLAMPED:
+    elif flags & _CLAMPED:
         applied = [min(max(v, -limit), limit) for v in sent]
         record_applied(applied)
     else:

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -142,6 +143,9 @@ class MultiAxisResult:
     group_torque_off_period: int | None = None
     #: The drives' boundary index of the run's period 0 (lockstep: after the bring-up).
     first_boundary: int | None = None
+    #: Wall-clock and CPU (this thread) time of the periods, s (not the bring-up).
+    wall_time_s: float = 0.0
+    cpu_time_s: float = 0.0
     events: list[str] = field(default_factory=list)
 
     @property
@@ -164,6 +168,9 @@ class MultiAxisResult:
             "group_torque_off_period": self.group_torque_off_period,
             "axes": [a.summary() for a in self.axes],
         }
+
+
+_MISSED = int(FeedbackFlags.MISSED)
 
 
 class _GroupStop(Exception):
@@ -236,6 +243,7 @@ class MultiAxisLoop:
         """Run until the end, a stop request or a group stop. Torque is off on every axis
         when this returns."""
         res = self._result
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             self._periods(res)
         except _GroupStop as stop:
@@ -251,6 +259,8 @@ class MultiAxisLoop:
             self._send_group_torque_off(res, FaultCode.NONE, 0)
             raise
         finally:
+            res.wall_time_s = time.perf_counter() - t0
+            res.cpu_time_s = time.thread_time() - c0
             self._torque_off(res)
         return res
 
@@ -305,6 +315,7 @@ class MultiAxisLoop:
                     st.lost_periods += 1
                     continue
                 lost[a] = 0
+                flags = int(fb.flags)
                 counts = client.position_counts
                 assert counts is not None  # set by every accepted Feedback
                 base = origin[a]
@@ -312,7 +323,7 @@ class MultiAxisLoop:
                     base = origin[a] = counts  # bumpless start, as the single-axis loop
                 elif i > 0:
                     last_applied[a] = latched_at_feedback(
-                        fb.flags, ctrl.last_u_list, last_applied[a], limits[a],
+                        flags, ctrl.last_u_list, last_applied[a], limits[a],
                         ctrl.record_applied)
                 y = (counts - base) * RAD_PER_COUNT
                 u = ctrl.step_list(i, y)
@@ -330,14 +341,15 @@ class MultiAxisLoop:
                     if i > 0:
                         st.torque_step_nm.add(v - pu[j])
                 prev_u[a] = u
-                if fb.flags & FeedbackFlags.MISSED:
+                missed = flags & _MISSED
+                if missed:
                     st.misses += 1
                 hist = axes[a].history
                 if hist is not None and i < hist.capacity:
                     hist.reference_rad[i] = y_m
                     hist.position_rad[i] = y
                     hist.torque_nm[i] = u
-                    hist.miss[i] = bool(fb.flags & FeedbackFlags.MISSED)
+                    hist.miss[i] = bool(missed)
             if i % heartbeat_every == 0:
                 for client in clients:
                     client.send_heartbeat()
