@@ -26,18 +26,20 @@ acceptance filter would (the GroupSyncs the host sees are counted on the group,
 :attr:`GroupCounters.host_syncs`). Waiting on it pumps the group like
 :class:`firmware_sim.emulator.LockstepHostBus` does: frames waiting for the drives are
 delivered first (commands are answered at no cost in simulated time); only a wait with a
-timeout > 0 that still finds nothing ends the period (:meth:`GroupLockstep.service`), so a
-multi-axis host reads each node with a zero timeout after the period's boundary, and a lost
-Feedback does not move the others on. Each node's fault injector filters its frames as
-:class:`~firmware_sim.emulator.Emulator` does (drop, duplicate, corrupt, bus-off, the
-injected drive fault, a foreign TORQUE_OFF); injected latency delays a frame within the
-lockstep period grid (a frame later than the next boundary is delivered after it).
+timeout > 0 that still finds nothing ends periods (:meth:`GroupLockstep.service`), as many as
+the timeout covers in simulated time, so a multi-axis host reads each node with a zero
+timeout after the period's boundary, and a lost Feedback does not move the others on.
+Each node's fault injector filters its frames as :class:`~firmware_sim.emulator.Emulator`
+does (drop, duplicate, corrupt, bus-off, the injected drive fault, a foreign TORQUE_OFF);
+injected latency delays a frame within the lockstep period grid (a frame later than the next
+boundary is delivered after it).
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -455,8 +457,9 @@ class GroupHostBus(can.BusABC):
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next frame of this node: queued, or after the group delivered what waits for
-        the drives (no time passes), or, with a timeout > 0 (or None), after one more period
-        (:meth:`GroupLockstep.service`). No wall-clock wait: simulated time."""
+        the drives (no time passes), or, with a timeout > 0, after as many more periods
+        (:meth:`GroupLockstep.service`) as the timeout covers in simulated time (None: until
+        a frame comes). No wall-clock wait."""
         queue = self._queue
         if queue:
             return queue.popleft()
@@ -464,10 +467,14 @@ class GroupHostBus(can.BusABC):
         group.poll()
         if queue:
             return queue.popleft()
-        if timeout is None or timeout > 0.0:
+        if timeout is not None and not timeout > 0.0:
+            return None
+        periods = -1 if timeout is None else max(1, math.ceil(timeout / group.period_s))
+        while periods != 0:
             group.service()
             if queue:
                 return queue.popleft()
+            periods -= 1
         return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
