@@ -25,9 +25,10 @@ Frames per period (steady streaming, drivers/PROTOCOL.md and drivers/CIA402.md):
 - hil protocol, per axis: Feedback (8 bytes) and Setpoint (8, n <= 3) or SetpointFD (32 bytes,
   CAN FD, 4 <= n <= 14) every period; HeartbeatHost (2), HeartbeatDrive (8) and the MissReport
   (8) that goes with every HeartbeatDrive, once every ``max(1, round(0.1 s / T))`` periods (the
-  loop's and the drive's 10 Hz). Nothing is shared between axes today (each node has its own
-  ids); a MissReport before a missed period's Feedback and Command/Status exchanges are not
-  steady traffic and are left out.
+  loop's and the drive's 10 Hz). Shared by a group of two or more axes: the time master's
+  GroupSync (3 bytes) every period (drivers/PROTOCOL.md, "Group frames"; a lone drive sends
+  none). A MissReport before a missed period's Feedback, a GroupTorqueOff and Command/Status
+  exchanges are not steady traffic and are left out.
 - CiA 402: n SYNCs per period (1 byte: the counter of 0x1019), shared by every node on the bus
   (one SYNC for all, as the standard intends); per axis n RPDO1 (0x6071, 2 bytes) and one
   TPDO1 (0x6041, 0x6064, 0x2001: 8 bytes); heartbeats of 1 byte, one per drive every
@@ -127,8 +128,11 @@ class FrameRate:
     per_period : Fraction
         Frames per control period.
     shared : bool
-        One stream for the whole bus (the CiA 402 SYNC, the host's CANopen heartbeat) rather
-        than one per axis.
+        One stream for the whole bus (the CiA 402 SYNC, the host's CANopen heartbeat, the hil
+        protocol's GroupSync) rather than one per axis.
+    group : bool
+        Sent only by a group of two or more axes (the hil protocol's GroupSync: a lone drive
+        is its own time base).
     """
 
     name: str
@@ -136,6 +140,7 @@ class FrameRate:
     fd: bool
     per_period: Fraction
     shared: bool = False
+    group: bool = False
 
     @property
     def bits(self) -> tuple[int, int]:
@@ -184,6 +189,8 @@ def frame_rates(protocol: str, n: int, period_s: float) -> tuple[FrameRate, ...]
             FrameRate("HeartbeatHost", FrameLengths.HEARTBEAT_HOST, False, hb),
             FrameRate("HeartbeatDrive", FrameLengths.HEARTBEAT_DRIVE, False, hb),
             FrameRate("MissReport", FrameLengths.MISS_REPORT, False, hb),
+            FrameRate("GroupSync", FrameLengths.GROUP_SYNC, False, Fraction(1), shared=True,
+                      group=True),
         )
     return (
         FrameRate("SYNC", _SYNC_BYTES, False, Fraction(n), shared=True),
@@ -277,6 +284,8 @@ def bus_load(axes: int, protocol: str, n: int, period_s: float, bitrate_bps: int
                              f"{_MAX_AXES[protocol]} axes, got {axes!r}")
     if isinstance(bitrate_bps, bool) or not isinstance(bitrate_bps, int) or bitrate_bps <= 0:
         raise ParameterError(f"bitrate_bps: must be an integer > 0, got {bitrate_bps!r}")
+    if axes == 1:
+        frames = tuple(f for f in frames if not f.group)
     worst, plain = Fraction(0), Fraction(0)
     for f in frames:
         count = f.per_period * (1 if f.shared else axes)
@@ -291,7 +300,7 @@ def check_bus_load(load: BusLoad, limit: Fraction = LOAD_LIMIT) -> None:
     Raises
     ------
     BusLoadError
-        With the figure: ``bus load 80.1 % (worst-case stuffing) > 80 %: 3 axes, hil, n=4,
+        With the figure: ``bus load 84.3 % (worst-case stuffing) > 80 %: 3 axes, hil, n=4,
         T=2 ms at 1000 kbit/s; at most 2 axes fit``.
     """
     if load.load > limit:

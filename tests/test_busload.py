@@ -17,9 +17,13 @@ T = 2 ms at 1 Mbit/s carries 2000 bits a period; 80 % is 1600 bits.
 - hil protocol, n <= 3, one axis: Feedback 135 + Setpoint 135 = 270 every period; once every
   round(0.1 / 0.002) = 50 periods HeartbeatHost 75 + HeartbeatDrive 135 + MissReport 135 = 345,
   i.e. 6.9 a period: 276.9 bits, 13.845 %; 2 + 3/50 = 2.06 frames a period.
-  5 axes: 1384.5 bits = 69.225 %; 6 axes: 1661.4 = 83.07 % (refused): 5 fit.
+  5 axes: 1384.5 bits = 69.225 %, 6 axes: 1661.4 = 83.07 %, before the GroupSync (below).
 - hil protocol, n = 4 (SetpointFD): 135 + 392 + 6.9 = 533.9 bits, 26.695 %; 2 axes 53.39 %;
   3 axes 1601.7 bits = 80.085 %, just above the limit: 2 fit.
+- hil protocol, a group of two or more axes adds the time master's GroupSync (3 bytes) once a
+  period: 71 + ⌊57/4⌋ = 71 + 14 = 85 bits, 4.25 %: 5 axes at n <= 3 1469.5 bits = 73.475 %
+  (docs/multi_axis.md's figure), 6 axes 1746.4 = 87.32 %; n = 4: 2 axes 1152.8 = 57.64 %,
+  3 axes 1686.7 = 84.335 %. One axis alone sends none.
 - CiA 402, n = 2: shared 2 SYNC × 65 + host heartbeat 65 × 0.002/0.1 = 130 + 1.3 = 131.3;
   per axis 2 RPDO × 75 + TPDO 135 + drive heartbeat 1.3 = 286.3: one axis 417.6 bits =
   20.88 %, 5.04 frames a period; unstuffed 2 × 55 + 2 × 63 + 111 + 2 × 0.02 × 55 = 349.2 bits,
@@ -95,7 +99,16 @@ def test_hil_protocol_uses_the_fd_setpoint_above_n_3() -> None:
     b = bus_load(1, "hil", 4, T, MBIT)
     assert b.needs_fd
     assert b.worst_bits_per_period == Fraction(5339, 10)
-    assert bus_load(3, "hil", 4, T, MBIT).load == Fraction(16017, 20000)  # 80.085 %
+    assert bus_load(3, "hil", 4, T, MBIT).load == Fraction(16867, 20000)  # 84.335 %
+    assert bus_load(2, "hil", 4, T, MBIT).worst_bits_per_period == Fraction(11528, 10)
+
+
+def test_hil_group_sync_is_shared_and_only_in_a_group() -> None:
+    one, two, five = (bus_load(k, "hil", 2, T, MBIT) for k in (1, 2, 5))
+    assert "GroupSync" not in [f.name for f in one.frames]
+    assert two.worst_bits_per_period - 2 * one.worst_bits_per_period == 85
+    assert five.worst_bits_per_period == Fraction(14695, 10)  # 73.475 %
+    assert five.frames_per_period == 5 * Fraction(103, 50) + 1
 
 
 def test_hil_frame_lengths_are_the_codecs() -> None:
@@ -103,7 +116,9 @@ def test_hil_frame_lengths_are_the_codecs() -> None:
     assert sizes == {"Feedback": FrameLengths.FEEDBACK, "SetpointFD": FrameLengths.SETPOINT_FD,
                      "HeartbeatHost": FrameLengths.HEARTBEAT_HOST,
                      "HeartbeatDrive": FrameLengths.HEARTBEAT_DRIVE,
-                     "MissReport": FrameLengths.MISS_REPORT}
+                     "MissReport": FrameLengths.MISS_REPORT,
+                     "GroupSync": FrameLengths.GROUP_SYNC}
+    assert sizes["GroupSync"] == 3
     assert sizes["SetpointFD"] == 32 and sizes["HeartbeatHost"] == 2
 
 
@@ -145,22 +160,23 @@ def test_axes_that_fit_at_1_mbit(protocol: str, n: int, fit: int) -> None:
 
 
 def test_refusal_above_80_percent_names_the_figure() -> None:
-    check_bus_load(bus_load(2, "hil", 4, T, MBIT))  # 53.4 %: fine
+    check_bus_load(bus_load(2, "hil", 4, T, MBIT))  # 57.6 %: fine
     check_bus_load(bus_load(7, "cia402", 1, T, MBIT))  # 77.3 %: fine
     with pytest.raises(BusLoadError) as err:
         check_bus_load(bus_load(3, "hil", 4, T, MBIT))
     msg = str(err.value)
-    assert "bus load 80.1 %" in msg and "> 80 %" in msg and "3 axes" in msg
+    assert "bus load 84.3 %" in msg and "> 80 %" in msg and "3 axes" in msg
     assert "at most 2 axes fit" in msg
     assert isinstance(err.value, ParameterError)  # the CLI's one-line bad-input path
-    with pytest.raises(BusLoadError, match=r"bus load 83\.1 %"):
+    with pytest.raises(BusLoadError, match=r"bus load 87\.3 %"):
         check_bus_load(bus_load(6, "hil", 2, T, MBIT))
 
 
 def test_a_slower_bus_or_shorter_period_fits_fewer() -> None:
-    assert max_axes("hil", 2, T, 500_000) == 2  # 1000 bits/period, 800 allowed: 276.9 × 2
-    assert max_axes("hil", 2, 0.001, MBIT) == 2  # heartbeat every 100 periods: 273.45 × 2
-    assert max_axes("hil", 2, 0.1, 125_000) == 16  # all 16 node ids (78.7 %)
+    # 1000 bits/period, 800 allowed: 276.9 × 2 + 85 (GroupSync)
+    assert max_axes("hil", 2, T, 500_000) == 2
+    assert max_axes("hil", 2, 0.001, MBIT) == 2  # heartbeat every 100 periods: 273.45 × 2 + 85
+    assert max_axes("hil", 2, 0.1, 125_000) == 16  # all 16 node ids (79.4 %)
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
@@ -178,10 +194,10 @@ def test_bad_arguments_are_refused(kwargs: dict[str, object], match: str) -> Non
 
 def test_summary_and_json() -> None:
     b = bus_load(2, "hil", 2, T, MBIT)
-    assert b.summary() == ("bus: 2 axes, hil, n=2, T=2 ms, 1000 kbit/s: 4.120 frames/period "
-                           "(2.060 per axis), load 27.7 % worst case (22.8 % unstuffed)")
+    assert b.summary() == ("bus: 2 axes, hil, n=2, T=2 ms, 1000 kbit/s: 5.120 frames/period "
+                           "(2.060 per axis), load 31.9 % worst case (26.3 % unstuffed)")
     d = b.as_dict()
-    assert d["load"] == pytest.approx(0.27690) and d["needs_fd"] is False
+    assert d["load"] == pytest.approx(0.31940) and d["needs_fd"] is False
     assert [f["name"] for f in d["frames"]][:2] == ["Feedback", "Setpoint"]
 
 
@@ -199,7 +215,7 @@ def test_the_docs_table_is_the_tools_output() -> None:
     text = (ROOT / "docs" / "multi_axis.md").read_text(encoding="utf-8")
     block = text.split("<!-- bus_budget:begin -->\n", 1)[1].split("\n<!-- bus_budget:end -->")[0]
     assert block == tool.markdown(tool.rows(T, MBIT, [1, 2, 3, 4]), T, MBIT)
-    assert "| hil | 4 | 2.06 | 0.00 | 26.7 % | 2 | 53.4 %" in block
+    assert "| hil | 4 | 2.06 | 1.00 | 26.7 % | 2 | 57.6 %" in block
 
 
 def test_the_tool_refuses_bad_input_with_one_line(capsys: pytest.CaptureFixture[str]) -> None:

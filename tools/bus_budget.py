@@ -54,11 +54,13 @@ def rows(period_s: float, bitrate_bps: int, ns: list[int]) -> list[Row]:
     for protocol in PROTOCOLS:
         for n in ns:
             one = bus_load(1, protocol, n, period_s, bitrate_bps)
+            two = bus_load(2, protocol, n, period_s, bitrate_bps)  # a group: its shared frames
             fit = max_axes(protocol, n, period_s, bitrate_bps)
             full = bus_load(fit, protocol, n, period_s, bitrate_bps) if fit else None
             out.append(Row(
                 protocol, n, float(one.frames_per_period_per_axis),
-                float(one.frames_per_period - one.frames_per_period_per_axis), float(one.load),
+                float(two.frames_per_period - 2 * two.frames_per_period_per_axis),
+                float(one.load),
                 fit, float(full.load) if full else None, one.needs_fd,
                 cia402_cycle_problem(period_s, n) if protocol == "cia402" else None))
     return out
