@@ -72,7 +72,7 @@ def test_fault_on_one_axis_stops_the_group(seed: int, first_boundary: int) -> No
     res, group = run_lockstep(cfgs, faults={node: FaultConfig(seed=seed, fault_at_s=at_s)})
     assert res.first_boundary == first_boundary
     assert res.stop_reason is StopReason.DRIVE_FAULT
-    assert res.axis_node == node and res.axis == f"axis {node}"
+    assert res.axis_node == node and res.axis == str(node)
     assert f"axis {node} (node {node})" in res.message and "INJECTED" in res.message
     assert res.axes[node - 1].fault_code == FaultCode.INJECTED
     # the host saw it in the period it happened and sent GroupTorqueOff at once

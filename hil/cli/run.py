@@ -160,6 +160,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--reset-fault", action="store_true",
                    help="clear a latched drive fault before configuring")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--lockstep", action="store_true",
+                   help="a multi-axis file ([[axis]] tables): its drives emulated in-process on "
+                        "one simulated bus, deterministic (docs/multi_axis.md)")
     rt = p.add_argument_group("real time (override [timing])")
     rt.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU N")
     rt.add_argument("--no-gc-freeze", action="store_true",
@@ -189,6 +192,10 @@ def _server_address(args: argparse.Namespace, b: BusConfig,
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.lockstep:
+        from hil.multiaxis.cli import run_lockstep_command
+
+        return run_lockstep_command(args)
     cfg = load_config(args.config)
     if args.node is not None:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, node_id=args.node))

@@ -197,7 +197,7 @@ class MultiAxisLoop:
     pacer : callable
         Ends a period; returns when its Feedbacks are in (see the module docstring).
     names : sequence of str, optional
-        The axes' names in messages (default ``axis 1`` ...).
+        The axes' names in messages, ``axis NAME (node ID)`` (default ``1``, ``2`` ...).
     stop : StopFlag, optional
         Checked once per period; set by SIGINT/SIGTERM.
     """
@@ -217,7 +217,7 @@ class MultiAxisLoop:
             raise ParameterError("one controller and one torque limit per client, at least one")
         if options.num_periods < 0:
             raise ParameterError("num_periods must be >= 0")
-        names = list(names) if names is not None else [f"axis {k + 1}" for k in range(count)]
+        names = list(names) if names is not None else [str(k + 1) for k in range(count)]
         if len(names) != count:
             raise ParameterError("one name per axis")
         self._clients = list(clients)
@@ -369,11 +369,10 @@ class MultiAxisLoop:
         # Another axis going silent at the same time may be the cause (a lost time master
         # shows first as its followers' sync-loss WATCHDOG faults): say so.
         silent = "".join(
-            f"; {other.name} (node {other.node_id}) had lost its last {count} Feedback(s)"
+            f"; axis {other.name} (node {other.node_id}) had lost its last {count} Feedback(s)"
             for k, (other, count) in enumerate(zip(res.axes, self._lost, strict=True))
             if count and k != stop.index)
-        self._stop_with(res, stop.reason,
-                        f"{axis.name} (node {axis.node_id}): {stop.reason}: {stop}{silent}")
+        self._stop_with(res, stop.reason, f"axis {axis.name} (node {axis.node_id}): {stop}{silent}")
 
     def _send_group_torque_off(self, res: MultiAxisResult, reason: int, node: int) -> None:
         """The group torque-off, at once (best effort: never raises)."""
@@ -389,7 +388,7 @@ class MultiAxisLoop:
         """The per-node TORQUE_OFF Commands with their confirmations (never raises)."""
         for axis, client in zip(res.axes, self._clients, strict=True):
             axis.torque_off_acknowledged = client.torque_off()
-            res.events.append(f"{axis.name}: torque off"
+            res.events.append(f"axis {axis.name}: torque off"
                               + (" (acknowledged)" if axis.torque_off_acknowledged
                                  else " (no reply)"))
 
@@ -471,7 +470,7 @@ def lockstep_group(
 
 def run_lockstep_file(
     cfg: MultiAxisConfig, *, faults: Mapping[int, FaultConfig] | None = None,
-    history_periods: int = 0, max_lost_periods: int = 3,
+    history_periods: int = 0, max_lost_periods: int = 3, stop: StopFlag | None = None,
 ) -> tuple[MultiAxisResult, GroupLockstep]:
     """:func:`run_lockstep` of a multi-axis run file (its axes, its coupled plant if any,
     the axes named as in the file)."""
@@ -484,13 +483,14 @@ def run_lockstep_file(
         arms.append(GroupArm(build_coupled_plant(cfg), by_joint[0].node_id, by_joint[1].node_id))
     return run_lockstep([a.run for a in cfg.axes], faults=faults, arms=arms,
                         history_periods=history_periods, max_lost_periods=max_lost_periods,
-                        names=list(cfg.names))
+                        names=list(cfg.names), stop=stop)
 
 
 def run_lockstep(
     cfgs: Sequence[RunConfig], *, faults: Mapping[int, FaultConfig] | None = None,
     arms: Sequence[GroupArm] = (), history_periods: int = 0,
     max_lost_periods: int = 3, names: Sequence[str] | None = None,
+    stop: StopFlag | None = None,
 ) -> tuple[MultiAxisResult, GroupLockstep]:
     """Run the axes of ``cfgs`` together in lockstep for the first one's duration.
 
@@ -504,7 +504,7 @@ def run_lockstep(
             torque_limits_nm=tuple(cfg.drive.torque_limit_nm for cfg in cfgs),
             max_lost_periods=max_lost_periods, history_periods=history_periods)
         loop = MultiAxisLoop(clients, controllers, options, pacer=group.service,
-                             names=names)
+                             names=names, stop=stop)
         loop.result.first_boundary = group.firmwares[0].period_index + 1
         result = loop.run()
     return result, group
