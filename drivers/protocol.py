@@ -34,6 +34,7 @@ from drivers.errors import CrcError, FieldRangeError, FrameError
 __all__ = [
     "FEEDBACK_LENGTH",
     "GROUP_FUNCTION",
+    "GROUP_TORQUE_OFF_HOST",
     "HEARTBEAT_PERIOD_S",
     "MAX_N",
     "MAX_NODE_ID",
@@ -96,6 +97,10 @@ class Function(IntEnum):
 
 #: The group function (bits 10..4 of the id = 0): its low nibble is a :class:`GroupKind`.
 GROUP_FUNCTION = 0x0
+
+
+#: GroupTorqueOff's axis when no axis caused it (the host's own stop: Ctrl-C, an error).
+GROUP_TORQUE_OFF_HOST = 0xFF
 
 
 class GroupKind(IntEnum):
@@ -351,7 +356,8 @@ class GroupTorqueOff:
         Why: a :class:`FaultCode` (u8; NONE when the axis was lost or disabled, see
         drivers/PROTOCOL.md).
     axis_node : int
-        The node id of the axis that caused it (u8).
+        The node id of the axis that caused it (u8); :data:`GROUP_TORQUE_OFF_HOST` (0xFF)
+        when none did (the host's own stop).
     """
 
     reason: int

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import signal
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,15 @@ from firmware_sim.group import SYNC_LOSS_PERIODS, GroupLockstep
 from firmware_sim.motor import DMB1045, MotorPlant
 from hil.config import RunConfig, load_config
 from hil.loop import StopReason
-from hil.multiaxis.loop import MultiAxisResult, run_lockstep
+from hil.multiaxis.loop import (
+    MultiAxisLoop,
+    MultiAxisOptions,
+    MultiAxisResult,
+    lockstep_group,
+    run_lockstep,
+)
+from hil.rt import StopFlag
+from hil.runner import build_controller
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 AXES = 3
@@ -168,3 +177,35 @@ def test_master_fault_flag_takes_the_followers_off_without_the_host() -> None:
     assert [fw.state for fw in group.firmwares] == [
         DriveState.FAULT, DriveState.DISABLED, DriveState.DISABLED]
     assert [group.node_counters(k).master_fault_offs for k in (2, 3)] == [1, 1]
+
+
+def test_a_stop_request_takes_every_axis_off() -> None:
+    """SIGINT/SIGTERM (the StopFlag) mid-run: the host's own stop, GroupTorqueOff with axis
+    0xFF, then every node's TORQUE_OFF acknowledged; not a success."""
+    cfgs = configs()
+    stop = StopFlag()
+    with lockstep_group(cfgs) as (group, clients):
+        first = group.firmwares[0].period_index + 1
+        periods = 0
+
+        def pacer() -> None:
+            nonlocal periods
+            group.service()
+            periods += 1
+            if periods == 120:
+                stop.request(signal.SIGTERM)
+
+        options = MultiAxisOptions(period_s=cfgs[0].control.period_s,
+                                   num_periods=cfgs[0].num_periods,
+                                   torque_limits_nm=(30.0,) * AXES)
+        loop = MultiAxisLoop(clients, [build_controller(c, cfgs[0].num_periods) for c in cfgs],
+                             options, pacer=pacer, stop=stop)
+        res = loop.run()
+        assert res.stop_reason is StopReason.INTERRUPTED and res.exit_code == 1
+        assert res.periods == 120 and res.axis is None
+        assert any("axis node 255" in e for e in res.events)
+        assert all(a.torque_off_acknowledged for a in res.axes)
+        for fw in group.firmwares:
+            assert group.node_counters(fw.node_id).group_torque_offs == 1
+            assert group.node_counters(fw.node_id).last_torque_period <= first + 120
+            assert fw.state == DriveState.DISABLED

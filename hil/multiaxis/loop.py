@@ -18,8 +18,10 @@ and :class:`hil.loop.PeriodHistory`.
   single-axis loop does for a lost Feedback. More than ``max_lost_periods`` in a row is a lost
   drive.
 - **Group safety**: a fault (a FAULT Status or flag), a lost drive, a drive that left ENABLED,
-  or a diverging axis → at once a GroupTorqueOff (reason = the axis' fault code, NONE for the
-  others; axis = its node id) that takes every drive's torque off at receipt, then the
+  a diverging axis, or an error on one axis' link (a bus error, another sender on its
+  Feedback id) → at once a GroupTorqueOff (reason = the axis' fault code, NONE for the
+  others; axis = its node id; 0xFF for a stop of the host's own: Ctrl-C, a stop request, an
+  error not tied to an axis) that takes every drive's torque off at receipt, then the
   per-node TORQUE_OFF Commands with their confirmations. The run's result names the axis and
   the reason, and :attr:`MultiAxisResult.exit_code` is 1. Every exit path (the end, a stop
   request, an error) sends the per-node torque-offs.
@@ -44,7 +46,14 @@ import can
 
 from drivers.client import DriveClient
 from drivers.errors import DriveFault, DriveStateLost, DriveTimeout, HilError, ParameterError
-from drivers.protocol import HEARTBEAT_PERIOD_S, FaultCode, FeedbackFlags, GroupTorqueOff, encode
+from drivers.protocol import (
+    GROUP_TORQUE_OFF_HOST,
+    HEARTBEAT_PERIOD_S,
+    FaultCode,
+    FeedbackFlags,
+    GroupTorqueOff,
+    encode,
+)
 from drivers.units import RAD_PER_COUNT
 from firmware_sim.arm import ArmPlant
 from firmware_sim.faults import FaultConfig, FaultInjector
@@ -250,13 +259,13 @@ class MultiAxisLoop:
             self._group_torque_off(res, stop)
         except HilError as err:
             self._stop_with(res, StopReason.ERROR, str(err))
-            self._send_group_torque_off(res, FaultCode.NONE, 0)
+            self._send_group_torque_off(res, FaultCode.NONE, GROUP_TORQUE_OFF_HOST)
         except KeyboardInterrupt:
             self._stop_with(res, StopReason.INTERRUPTED, "interrupted")
-            self._send_group_torque_off(res, FaultCode.NONE, 0)
+            self._send_group_torque_off(res, FaultCode.NONE, GROUP_TORQUE_OFF_HOST)
         except Exception as err:  # a bug still ends with torque off on every axis
             self._stop_with(res, StopReason.ERROR, f"{type(err).__name__}: {err}")
-            self._send_group_torque_off(res, FaultCode.NONE, 0)
+            self._send_group_torque_off(res, FaultCode.NONE, GROUP_TORQUE_OFF_HOST)
             raise
         finally:
             res.wall_time_s = time.perf_counter() - t0
@@ -286,6 +295,7 @@ class MultiAxisLoop:
             if stop.is_set:
                 self._stop_with(res, StopReason.INTERRUPTED,
                                 f"stopped by signal {stop.signal_number}")
+                self._send_group_torque_off(res, FaultCode.NONE, GROUP_TORQUE_OFF_HOST)
                 return
             pacer()
             for a in range(count):
@@ -301,6 +311,8 @@ class MultiAxisLoop:
                     axes[a].fault_code = err.fault_code
                     raise _GroupStop(a, StopReason.DRIVE_FAULT, str(err),
                                      err.fault_code) from err
+                except HilError as err:  # this axis' link: a bus error, a foreign sender...
+                    raise _GroupStop(a, StopReason.ERROR, str(err), FaultCode.NONE) from err
                 if fb is None:
                     lost[a] += 1
                     if lost[a] > max_lost:
@@ -333,7 +345,10 @@ class MultiAxisLoop:
                         a, StopReason.DIVERGED,
                         f"tracking error {y - y_m:.3g} rad exceeds the divergence limit "
                         f"{divergence:.3g} rad at period {i}", FaultCode.NONE)
-                client.send_setpoint(fb.seq, u)
+                try:
+                    client.send_setpoint(fb.seq, u)
+                except HilError as err:
+                    raise _GroupStop(a, StopReason.ERROR, str(err), FaultCode.NONE) from err
                 st.error_rad.add(y - y_m)
                 pu = prev_u[a]
                 for j, v in enumerate(u):
