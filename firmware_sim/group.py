@@ -218,6 +218,8 @@ class GroupLockstep:
         periods = {fw.period_s for fw in ordered}
         if len(periods) != 1:
             raise ParameterError(f"every node needs the same period, got {sorted(periods)}")
+        if len({fw.period_index for fw in ordered}) != 1:
+            raise ParameterError("every node must start at the same boundary (one period grid)")
         self._nodes = [_Node(fw) for fw in ordered]
         self._by_id = {fw.node_id: index for index, fw in enumerate(ordered)}
         arms: dict[int, tuple[SharedArm, list[DriveFirmware | None]]] = {}

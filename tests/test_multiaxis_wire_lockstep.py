@@ -138,3 +138,28 @@ def test_group_refuses_bad_groups_before_the_wire() -> None:
         run_lockstep([cfg, other])
     with pytest.raises(ParameterError, match="not a free axis"):
         run_lockstep([cfg], arms=[GroupArm(ArmPlant(DD_ARM2, period_s=0.002, n=2), 1, 2)])
+
+
+def test_latency_within_the_period_changes_nothing() -> None:
+    """Node 2's frames take 0.3 T each way: its Feedback comes later, its setpoints still make
+    the boundary, and every axis equals hil sim exactly."""
+    cfgs = [axis_config(FILES[k], k + 1, 0.6) for k in range(2)]
+    periods = cfgs[0].num_periods
+    res, group = run_lockstep(cfgs, faults={2: FaultConfig(latency_s=0.3 * 0.002)},
+                              history_periods=periods)
+    assert res.ok, res.message
+    for cfg, axis in zip(cfgs, res.axes, strict=True):
+        hist = axis.history
+        assert hist is not None
+        assert np.array_equal(hist.position_rad, simulate(cfg).y[:periods])
+    assert all(fw.counters.misses == 0 for fw in group.firmwares)
+
+
+def test_a_feedback_a_period_late_is_passed_over_and_the_drive_is_lost() -> None:
+    """Node 2's frames take 1.2 T each way: each Feedback arrives in the next period, where
+    the host passes it over (late_feedback) and counts the period's own as lost."""
+    cfgs = [axis_config(FILES[k], k + 1, 0.6) for k in range(2)]
+    res, _ = run_lockstep(cfgs, faults={2: FaultConfig(latency_s=1.2 * 0.002)})
+    assert res.stop_reason.value == "feedback_lost" and res.axis_node == 2
+    assert res.axes[1].late_feedback >= 1 and res.axes[0].late_feedback == 0
+    assert res.axes[1].stats.lost_periods == 3

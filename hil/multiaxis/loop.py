@@ -122,6 +122,8 @@ class AxisResult:
     history: PeriodHistory | None = None
     fault_code: int | None = None
     torque_off_acknowledged: bool = False
+    #: Feedbacks of an earlier period read after their own (passed over).
+    late_feedback: int = 0
 
     def summary(self) -> dict[str, object]:
         """The axis' end-of-run figures; tracking errors in encoder counts."""
@@ -134,6 +136,7 @@ class AxisResult:
             "peak_torque_nm": self.stats.torque_nm.max_abs if self.stats.torque_nm.count else 0.0,
             "misses": self.stats.misses,
             "lost_feedback_periods": self.stats.lost_periods,
+            "late_feedback": self.late_feedback,
             "fault_code": self.fault_code,
             "torque_off_acknowledged": self.torque_off_acknowledged,
         }
@@ -288,6 +291,7 @@ class MultiAxisLoop:
         pacer = self._pacer
         stop = self._stop
         origin: list[int | None] = [None] * count
+        seq0: int | None = None  # the group's Feedback seq of period 0
         lost = self._lost
         last_applied = [[0.0] * c.n for c in ctrls]
         prev_u = [[0.0] * c.n for c in ctrls]
@@ -302,6 +306,17 @@ class MultiAxisLoop:
                 client, ctrl, st = clients[a], ctrls[a], axes[a].stats
                 try:
                     fb = client.recv_feedback(0.0)
+                    # One time base: every Feedback of period i carries one seq. One of an
+                    # earlier period (late past its own) is passed over and counted.
+                    while seq0 is not None and fb.seq != (seq0 + i) & 0xFF:
+                        if (seq0 + i - fb.seq) & 0xFF >= 128:
+                            raise _GroupStop(a, StopReason.ERROR,
+                                             f"node {client.node_id}: Feedback {fb.seq} is ahead "
+                                             f"of the group's period {i} (seq "
+                                             f"{(seq0 + i) & 0xFF}): not one time base",
+                                             FaultCode.NONE)
+                        axes[a].late_feedback += 1
+                        fb = client.recv_feedback(0.0)
                 except DriveTimeout:
                     fb = None
                 except DriveStateLost as err:  # a DriveFault: first
@@ -327,6 +342,8 @@ class MultiAxisLoop:
                     st.lost_periods += 1
                     continue
                 lost[a] = 0
+                if seq0 is None:
+                    seq0 = (fb.seq - i) & 0xFF
                 flags = int(fb.flags)
                 counts = client.position_counts
                 assert counts is not None  # set by every accepted Feedback
@@ -476,6 +493,13 @@ def lockstep_group(
             prepare_drive(client, cfg, enable=False)
         for client in clients:
             client.enable()
+        # Normally nothing is queued now (the enables took no simulated time); with latency
+        # on the way, periods passed: the run starts on the next boundary for every axis.
+        group.poll()
+        for client in clients:
+            with contextlib.suppress(DriveTimeout):
+                while True:
+                    client.recv_feedback(0.0)
         yield group, clients
     finally:
         for client in clients:
