@@ -91,6 +91,16 @@ def test_refused_options(extra: list[str], match: str,
     assert len(err) == 1 and match in err[0]
 
 
+def test_a_recording_it_cannot_make_is_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "arm.toml"
+    path.write_text(ARM.read_text() + '\n[telemetry]\nrrd = "arm.rrd"\n')
+    assert main(["run", str(path), "--lockstep", "--duration", "0.1"]) == 2
+    assert "records no telemetry yet" in capsys.readouterr().err
+    assert main(["run", str(path), "--lockstep", "--duration", "0.1", "--no-telemetry"]) == 0
+    assert not (tmp_path / "arm.rrd").exists()
+
+
 def test_a_single_axis_file_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", str(ROOT / "examples" / "dd_motor_wire.toml"), "--lockstep"]) == 2
     assert "for multi-axis files" in capsys.readouterr().err

@@ -68,6 +68,11 @@ def run_lockstep_command(args: argparse.Namespace) -> int:
     if not isinstance(cfg, MultiAxisConfig):
         raise ParameterError("--lockstep: for multi-axis files ([[axis]] tables); one axis runs "
                              "in lockstep with `hil demo --lockstep` or offline with `hil sim`")
+    tel = cfg.axes[0].run.telemetry
+    if tel.enabled and tel.rrd and not getattr(args, "no_telemetry", False):
+        raise ParameterError(f"telemetry.rrd = {tel.rrd!r}: a multi-axis run over the wire "
+                             "records no telemetry yet (--no-telemetry runs it without; "
+                             "`hil sim --rrd` records the simulation)")
     if args.duration is not None:
         cfg = cfg.with_duration(args.duration)
     with StopFlag() as stop:
