@@ -172,7 +172,10 @@ def test_a_dead_parent_leaves_a_complete_file_with_every_row_it_recorded(tmp_pat
     child = int(proc.stdout.split()[0])
     assert _wait_exit(child, 60.0), "the recorder outlived its parent"
     assert RrdFrames(rrd).complete()
-    assert len(read_rrd(rrd).scalars["servo/position"]) == 2000
+    # the parent sent its columns and 2000 rows and died at once, often within one poll of
+    # the child: the child must still read the pipe to its end (this lost every row in
+    # about 1 run of 20 on a loaded machine)
+    assert len(read_rrd(rrd).scalars.get("servo/position", [])) == 2000, proc.stderr[-2000:]
 
 
 def test_a_write_failure_in_the_child_is_loud_and_keeps_the_file_readable(

@@ -531,12 +531,15 @@ def _child_main() -> int:
     buf = b""
     child: _Child | None = None
     eof = False
+    orphaned = False  # the parent is gone: read what it sent before dying, then end
     while not eof:
-        ready, _, _ = select.select([fd_in], [], [], POLL_S)
+        ready, _, _ = select.select([fd_in], [], [], 0.0 if orphaned else POLL_S)
         if ready:
             chunk = os.read(fd_in, 65536)
             eof = not chunk
             buf += chunk
+        elif orphaned:  # nothing more in the pipe: every message the parent sent is read
+            eof = True
         while b"\n" in buf:
             line, buf = buf.split(b"\n", 1)
             msg = json.loads(line)
@@ -557,8 +560,9 @@ def _child_main() -> int:
                 break
         if child is not None:
             child.drain()
-            if not child.parent_alive():
-                eof = True
+            # A parent that died (killed mid-run) may have sent its columns and rows just
+            # before: the pipe is read to its end before the last drain, never abandoned.
+            orphaned = orphaned or not child.parent_alive()
     if child is None:
         return 1
     child.drain()
