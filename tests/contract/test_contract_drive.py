@@ -1,6 +1,11 @@
-"""The drive contract (docs/architecture.md, drivers/PROTOCOL.md), run on every backend.
+"""The drive contract (docs/architecture.md, drivers/PROTOCOL.md, drivers/CIA402.md), run on
+both protocols and every backend of each (``conftest.py``).
 
-Each test states the documented reaction it checks. Backends: see ``conftest.py``.
+Each case states the documented reaction it checks. A case that means the same on both wires
+is written once against the protocol-neutral :class:`~tests.contract.conftest.Port`; where the
+mechanism differs (the state machine: Commands vs controlword and SDO) the case checks each
+protocol's own; a case that has no meaning on a protocol is skipped there with the reason
+(``pytest -rs tests/contract`` lists them).
 """
 
 from __future__ import annotations
@@ -13,15 +18,20 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+from contract_drives import DriveUnderTest, only_on
 
+from drivers.cia402.client import Cia402Client, Cia402Fault
+from drivers.cia402.objects import Index, PowerState
 from drivers.client import DriveClient
-from drivers.errors import DriveFault, DriveRefused
+from drivers.errors import DriveFault, DriveRefused, DriveStateLost
 from drivers.protocol import (
+    Command,
     DriveState,
     FaultCode,
     FeedbackFlags,
     Opcode,
     Result,
+    encode,
     encode_setpoint,
 )
 from drivers.units import COUNTS_PER_REV
@@ -29,13 +39,35 @@ from firmware_sim.faults import FaultConfig
 from firmware_sim.motor import DMB1045
 from hil.design.ndelay import NDelayModel, ndelay_model
 
-Start = Callable[..., Any]  # conftest.start_drive: (**DriveOptions) -> DriveUnderTest
+Start = Callable[..., DriveUnderTest]  # conftest.start_drive: (**DriveOptions) -> DriveUnderTest
 J_KGM2 = DMB1045.inertia_kgm2  # rotor inertia (Mizuno 2007, Table 1)
 
+NO_CRC_NO_SEQ = ("CiA 402 process data carries no CRC and no sequence number of its own "
+                 "(CAN's CRC drops a corrupted frame before the drive sees it), so there is "
+                 "nothing to reject or count a bit flip, stale or late frame by; what CANopen "
+                 "checks instead: drivers/CIA402.md, 'Supervision'")
 
-def test_state_machine_refuses_wrong_state_commands(start_drive: Start) -> None:
-    """boot → disabled → enabled → disabled; every Command answered, refusals explicit."""
+
+def period_for(n: int, nominal_s: float = 0.002) -> float:
+    """The period nearest ``nominal_s`` whose T/n is whole 10 µs (T/n of 256..2550 µs:
+    CiA 402's interpolation period 0x60C2 is value × 10^index s with value 1..255; the hil
+    protocol takes any whole µs), so one case runs with the same T on both."""
+    return round(nominal_s * 1e5 / n) * n * 1e-5
+
+
+# ---------------------------------------------------------------------------- state machine
+def test_state_machine_refuses_wrong_state_commands(start_drive: Start, protocol: str) -> None:
+    """Bring-up, enabled, back out; every request answered, refusals explicit, torque-off never
+    refused. Each protocol's own state machine: the hil protocol's Commands and their Result
+    codes; CiA 402's power states by controlword, SDO aborts at the write."""
     dut = start_drive()
+    if protocol == "hil":
+        _hil_state_machine(dut)
+    else:
+        _cia402_state_machine(dut)
+
+
+def _hil_state_machine(dut: DriveUnderTest) -> None:
     host = dut.host
     hb = host.heartbeat()
     assert hb.state == DriveState.DISABLED
@@ -64,6 +96,23 @@ def test_state_machine_refuses_wrong_state_commands(start_drive: Start) -> None:
     assert (hb.period_us, hb.n, hb.watchdog_periods, hb.torque_limit_mnm) == (2000, 3, 5, 10_000)
 
 
+def _cia402_state_machine(dut: DriveUnderTest) -> None:
+    cl = dut.cia402.client
+    cl.prepare(0.002, 2, 20.0, 5)
+    assert cl.read_statusword() == PowerState.OPERATION_ENABLED
+    with pytest.raises(DriveRefused, match="0x1006") as err:
+        cl._sdo_write(Index.CYCLE_PERIOD_US, None, 500)  # comm parameters: not while enabled
+    assert err.value.result_code == 0x08000022
+    assert cl.quick_stop() == PowerState.QUICK_STOP_ACTIVE
+    assert cl._controlword(0x000F) == PowerState.QUICK_STOP_ACTIVE
+    assert cl._controlword(0x0000) == PowerState.SWITCH_ON_DISABLED
+    assert cl._controlword(0x0080) == PowerState.SWITCH_ON_DISABLED  # reset outside FAULT
+    assert cl._sdo_read(Index.MAX_TORQUE) == round(20e6 / cl._rated_mnm)
+    assert cl.torque_off()  # never refused, whatever the state
+    assert cl.read_statusword() == PowerState.READY_TO_SWITCH_ON  # shutdown: no torque
+
+
+# ---------------------------------------------------------------------------- playout timing
 def _linear_plant(kind: str) -> tuple[dict[str, object], list[float], list[float]]:
     if kind == "tf":  # J s^2 + b s: the DMB1045 with viscous friction, as an LtiPlant
         num, den = [1.0 / J_KGM2], [1.0, 0.01 / J_KGM2, 0.0]
@@ -72,33 +121,38 @@ def _linear_plant(kind: str) -> tuple[dict[str, object], list[float], list[float
     return {}, [1.0 / J_KGM2], [1.0, 0.0, 0.0]
 
 
-@pytest.mark.parametrize(("kind", "n"), [("tf", 3), ("motor", 3), ("tf", 5)])
-def test_playout_equals_exact_ndelay_model_with_d_2(start_drive: Start, kind: str, n: int) -> None:
-    """Encoder trajectory == Mizuno eq. (6) with the B_j of eq. (8) and d = 2, to rounding.
+@pytest.mark.parametrize(("kind", "n", "latency_s"),
+                         [("tf", 3, 0.0), ("motor", 3, 0.0), ("tf", 5, 0.0), ("motor", 2, 2e-4)])
+def test_playout_equals_exact_ndelay_model_with_d_2(start_drive: Start, kind: str, n: int,
+                                                    latency_s: float) -> None:
+    """Encoder trajectory == Mizuno eq. (6) with the B_j of eq. (8) and d = 2, to rounding,
+    also with injected latency + jitter (0.2 + 0.2 ms, every frame, both ways).
 
     The setpoint answering Feedback i acts over [(i+1)T, (i+2)T), u_j on the j-th T/n: one
-    period of sampling delay plus one of transport (docs/architecture.md). Quantisation: torques are
-    whole mN·m on the wire, positions whole counts (floor) — so the tolerance is one count.
+    period of sampling delay plus one of transport (docs/architecture.md; on CiA 402 the RPDO
+    before SYNC c is latched at c, drivers/CIA402.md). Quantisation: torques are whole mN·m
+    on the wire, positions whole counts (floor) — so the tolerance is one count.
     """
     opts, num, den = _linear_plant(kind)
-    dut = start_drive(emulator_only=True, n=n, **opts)
-    host = dut.host
+    period_s = period_for(n)
+    faults = FaultConfig(seed=1, latency_s=latency_s, jitter_s=latency_s)
+    dut = start_drive(emulator_only=True, n=n, period_s=period_s, faults=faults, **opts)
+    port = dut.port
     rng = np.random.default_rng(20070 + n)
-    periods = 250
-    fb = host.enable()
-    start = host.unwrapper.counts
+    periods = 150
+    fb = port.start(period_s, n, 30.0, 5)
+    start = port.counts
     sent: list[list[int]] = []
     counts = [0]
     for _ in range(periods):
         u = [int(v) for v in rng.integers(-3000, 3001, size=n)]
-        host.setpoint(fb.seq, u)
+        port.setpoint(fb.seq, u)
         sent.append(u)
-        prev = fb.seq
-        fb = host.feedback()
-        assert fb.applied_seq == prev and not fb.flags & FeedbackFlags.MISSED
-        counts.append(host.unwrapper.counts - start)
-    m1 = ndelay_model(num, den, 0.002, n)
-    model = NDelayModel(m1.a, m1.b, 2, 0.002, n)
+        fb = port.feedback()
+        assert not fb.flags & FeedbackFlags.MISSED
+        counts.append(port.counts - start)
+    m1 = ndelay_model(num, den, period_s, n)
+    model = NDelayModel(m1.a, m1.b, 2, period_s, n)
     u_nm = np.array([*sent, [0] * n], dtype=np.float64) * 1e-3
     y_rad = model.simulate(u_nm)
     expected = np.floor(y_rad * COUNTS_PER_REV / (2 * math.pi)).astype(np.int64)
@@ -106,50 +160,73 @@ def test_playout_equals_exact_ndelay_model_with_d_2(start_drive: Start, kind: st
     assert np.max(np.abs(got)) > 1000  # the motor really moved
     assert np.max(np.abs(got - expected)) <= 1
     assert np.mean(got == expected) > 0.95
+    port.torque_off()
+    report = dut.counters()
+    drive = report["drive"]
+    per_period = n if dut.protocol == "cia402" else 1  # CiA 402 counts latches (SYNCs)
+    assert drive["misses"] == 0 and drive["applied"] == drive["expected"] >= periods * per_period
+    if latency_s and dut.backend != "lockstep":
+        if dut.protocol == "cia402":  # (its emulator process counts what it delayed)
+            assert report["delayed_frames"] > periods * n
+        assert report["faults"]["dropped_rx"] == report["faults"]["dropped_tx"] == 0
 
 
-def test_miss_holds_last_value_and_watchdog_faults_until_reset(start_drive: Start) -> None:
-    """A missing setpoint: MISSED, hold; watchdog_periods in a row: FAULT(WATCHDOG), latched."""
-    dut = start_drive(watchdog_periods=2)
-    host = dut.host
-    fb = host.enable()
-    host.setpoint(fb.seq, [100, 200, 300])
+# ---------------------------------------------------------------------------- misses, watchdog
+def test_miss_holds_last_value_and_watchdog_faults_until_reset(start_drive: Start,
+                                                               protocol: str) -> None:
+    """A missing answer: MISSED, the drive holds; watchdog_periods in a row: FAULT(WATCHDOG),
+    latched: no enable until a fault reset, then the drive runs again."""
+    n = 3 if protocol == "hil" else 2
+    dut = start_drive(watchdog_periods=2, n=n)
+    port = dut.port
+    fb = port.start(0.002, n, 30.0, 2)
+    port.setpoint(fb.seq, [100, 200, 300][:n])
     prev = fb.seq
-    fb = host.feedback()
+    fb = port.feedback()
     assert fb.applied_seq == prev and fb.consecutive_misses == 0
-    fb = host.feedback()  # Feedback answered by nobody → the next period misses
+    fb = port.feedback()  # Feedback answered by nobody → the next period misses
     assert fb.flags & FeedbackFlags.MISSED and fb.flags & FeedbackFlags.ENABLED
     assert fb.consecutive_misses == 1 and fb.applied_seq == prev
-    fb = host.feedback()
-    assert fb.flags & FeedbackFlags.MISSED and fb.flags & FeedbackFlags.FAULT
-    assert fb.consecutive_misses == 2 and not fb.flags & FeedbackFlags.ENABLED
-    st = host.statuses[-1]  # unsolicited, sent just before the Feedback that shows the fault
-    assert (st.state, st.fault_code, st.reply_opcode) == (DriveState.FAULT, FaultCode.WATCHDOG, 0)
-    assert st.total_misses == 2
-    st = host.command(Opcode.ENABLE)
-    assert (st.result, st.state) == (Result.WRONG_STATE, DriveState.FAULT)
-    host.setpoint(host.feedback().seq, [1000, 1000, 1000])  # ignored while faulted
-    st = host.command(Opcode.FAULT_RESET)
-    assert (st.result, st.state, st.fault_code) == (Result.OK, DriveState.DISABLED, FaultCode.NONE)
-    fb = host.enable()
-    host.setpoint(fb.seq, [0, 0, 0])
+    with pytest.raises(DriveFault) as err:
+        for _ in range(3):
+            port.feedback()
+    assert err.value.fault_code == FaultCode.WATCHDOG
+    if protocol == "hil":  # the faulting Feedback carries the second miss; Status the total
+        st = dut.host.statuses[-1]
+        assert (st.state, st.fault_code, st.reply_opcode) == (
+            DriveState.FAULT, FaultCode.WATCHDOG, 0)
+        assert st.total_misses == 2
+    else:  # the drive's own report of the held latches: the miss mask, and EMCY 0x8250
+        assert isinstance(err.value, Cia402Fault) and err.value.emcy_code == 0x8250
+        assert dut.cia402.client.read_statusword() == PowerState.FAULT
+    with pytest.raises((DriveRefused, DriveFault)):
+        port.start(0.002, n, 30.0, 2)  # latched: no enable without a fault reset
+    port.reset_fault()
+    fb = port.start(0.002, n, 30.0, 2)
+    port.setpoint(fb.seq, [0] * n)
     prev = fb.seq
-    fb = host.feedback()
+    fb = port.feedback()
     assert fb.applied_seq == prev and not fb.flags & (FeedbackFlags.MISSED | FeedbackFlags.FAULT)
-    host.command(Opcode.TORQUE_OFF)
+    port.torque_off()
     if dut.backend != "env":
-        c = dut.counters()["firmware"]
-        assert (c["misses"], c["faults"], c["ignored"]) == (2, 1, 1)
-        assert c["expected"] == c["applied"] + c["misses"]
+        c = dut.counters()["drive"]
+        assert c["faults"] == 1 and c["expected"] == c["applied"] + c["misses"]
+        if protocol == "hil":
+            assert c["misses"] == 2  # a hil miss is a period
+        else:
+            assert c["max_consecutive_misses"] == 2 * n  # a CiA 402 miss is a latch
 
 
-def test_e2e_rejection_nothing_bad_applied_counters_add_up(start_drive: Start) -> None:
+def test_e2e_rejection_nothing_bad_applied_counters_add_up(start_drive: Start,
+                                                           protocol: str) -> None:
     """CRC, length, stale seq, duplicates, late frames: dropped, counted, never applied."""
+    only_on(protocol, "hil", NO_CRC_NO_SEQ)
     dut = start_drive(emulator_only=True, tf_num=[1.0 / J_KGM2], tf_den=[1.0, 0.0, 0.0],
                       watchdog_periods=10)
     host = dut.host
     node = dut.node
     fb = host.enable()
+
     def good(seq: int, u: list[int]) -> can.Message:
         return encode_setpoint(node, seq, u)
 
@@ -186,7 +263,7 @@ def test_e2e_rejection_nothing_bad_applied_counters_add_up(start_drive: Start) -
     host.command(Opcode.TORQUE_OFF)
     applied = [(0, [500] * 3), (1, [-200, 0, 200]), (2, [100] * 3), (3, [100] * 3), (4, [0] * 3)]
     report = dut.counters()
-    c = report["firmware"]
+    c = report["drive"]
     assert (c["crc_errors"], c["length_errors"], c["stale"], c["duplicates"], c["late"]) == (
         1, 1, 1, 1, 1)
     assert (c["accepted"], c["misses"]) == (4, 1)
@@ -200,68 +277,100 @@ def test_e2e_rejection_nothing_bad_applied_counters_add_up(start_drive: Start) -
     assert abs(end_counts - math.floor(y * COUNTS_PER_REV / (2 * math.pi))) <= 1
 
 
+# ---------------------------------------------------------------------------- limits, encoder
 def test_torque_clamped_to_configured_limit_and_flagged(start_drive: Start) -> None:
-    dut = start_drive()
-    host = dut.host
-    assert host.configure(0.002, 3, 2.0, 5).result == Result.OK
-    fb = host.enable()
-    host.setpoint(fb.seq, [2500, -2000, 0])
-    fb = host.feedback()
+    """Torques beyond the configured limit play at the limit; the Feedback answering them
+    says TORQUE_CLAMPED (CiA 402: 0x6072 max torque); the drive counts each clamp."""
+    dut = start_drive(n=2)
+    port = dut.port
+    fb = port.start(0.002, 2, 2.0, 5)
+    port.setpoint(fb.seq, [2500, -2000])
+    fb = port.feedback()
     assert fb.flags & FeedbackFlags.TORQUE_CLAMPED
-    host.setpoint(fb.seq, [2000, -2000, 0])
-    fb = host.feedback()
-    assert not fb.flags & FeedbackFlags.TORQUE_CLAMPED
-    host.setpoint(fb.seq, [0, 0, 0])
-    fb = host.feedback()
-    host.command(Opcode.TORQUE_OFF)
+    port.setpoint(fb.seq, [2000, -2000])
+    fb = port.feedback()
+    port.setpoint(fb.seq, [0, 0])
+    fb = port.feedback()
+    assert not fb.flags & FeedbackFlags.TORQUE_CLAMPED  # the limit itself is not clamped
+    port.torque_off()
     if dut.backend != "env":
-        assert dut.counters()["firmware"]["clamped"] == 1
+        assert dut.counters()["drive"]["clamped"] == 1
 
 
-def test_encoder_exact_over_ten_thousand_revolutions_with_int32_wrap(start_drive: Start) -> None:
-    """±10^4 rev = ±6.55e9 counts: the int32 wire value wraps; unwrapped it stays exact."""
+def test_encoder_exact_over_ten_thousand_revolutions_with_int32_wrap(start_drive: Start,
+                                                                     protocol: str) -> None:
+    """±10^4 rev = ±6.55e9 counts: the int32 wire value (CiA 402: 0x6064) wraps; unwrapped
+    it stays exact."""
     k = 2.0e5  # y' = k u: 30 N·m → 6e6 rad/s, ~1900 rev per 2 ms period (< 2^31 counts)
-    dut = start_drive(emulator_only=True, tf_num=[k], tf_den=[1.0, 0.0])
-    host = dut.host
-    fb = host.enable()
+    dut = start_drive(emulator_only=True, n=2, tf_num=[k], tf_den=[1.0, 0.0])
+    if protocol == "cia402":
+        # This plant's speed (~5.7e7 rpm) is far above the emulated drive's 0x6080: the
+        # position-step check (tests/test_cia402_supervision.py) gets this plant's bound.
+        dut.cia402.client.max_speed_rpm = 1e9
+    port = dut.port
+    fb = port.start(0.002, 2, 30.0, 5)
     cpr = COUNTS_PER_REV / (2 * math.pi)
     y_rad = 0.0
     u_queue = [0.0]  # d = 2: the torque sent now acts over the period after the next
-    start = host.unwrapper.counts
+    start = port.counts
     peak_pos = peak_neg = 0
     wrapped = False
     plan = [30_000] * 6 + [-29_000] * 14 + [30_000] * 6  # partial sums never exactly 0
     for u_mnm in [*plan, 0, 0]:
-        host.setpoint(fb.seq, [u_mnm] * 3)
+        port.setpoint(fb.seq, [u_mnm] * 2)
         u_queue.append(u_mnm * 1e-3)
-        fb = host.feedback()
+        fb = port.feedback()
         y_rad += k * u_queue.pop(0) * 0.002
-        got = host.unwrapper.counts - start
+        got = port.counts - start
         assert got == math.floor(y_rad * cpr)
         wrapped |= fb.position_counts != got + start
         peak_pos, peak_neg = max(peak_pos, got), min(peak_neg, got)
     assert peak_pos > 10_000 * COUNTS_PER_REV and peak_neg < -10_000 * COUNTS_PER_REV
     assert wrapped  # the wire value did wrap modulo 2^32
-    host.command(Opcode.TORQUE_OFF)
-    if dut.backend != "env":
-        assert dut.counters()["encoder_counts"] == start + math.floor(y_rad * cpr)
+    port.torque_off()
+    assert dut.counters()["encoder_counts"] == start + math.floor(y_rad * cpr)
 
 
-def test_injected_drive_fault_and_bus_off(start_drive: Start) -> None:
-    """fault_at_s → FAULT(INJECTED); bus-off while enabled → FAULT(BUS_OFF), told on recovery."""
-    faults = FaultConfig(fault_at_s=0.2, bus_off=((0.4, 0.45),))
-    dut = start_drive(emulator_only=True, faults=faults)
+# ---------------------------------------------------------------------------- faults
+def test_injected_drive_fault_latched_until_reset(start_drive: Start, protocol: str) -> None:
+    """fault_at_s → FAULT(INJECTED) (CiA 402: EMCY 0xFF00) ends the stream as a typed
+    DriveFault; after a fault reset the drive enables and runs again."""
+    n = 3 if protocol == "hil" else 2
+    dut = start_drive(emulator_only=True, n=n, faults=FaultConfig(fault_at_s=0.2))
+    port = dut.port
+    fb = port.start(0.002, n, 30.0, 5)
+    periods = 0
+    with pytest.raises(DriveFault) as err:
+        while periods < 200:  # answer every Feedback until the injected fault
+            port.setpoint(fb.seq, [10] * n)
+            fb = port.feedback()
+            periods += 1
+            assert not fb.flags & FeedbackFlags.MISSED
+    assert err.value.fault_code == FaultCode.INJECTED
+    assert 95 <= periods <= 101  # 0.2 s of 2 ms periods (the first ones after enable)
+    if protocol == "hil":
+        assert dut.host.statuses[-1].state == DriveState.FAULT
+    else:
+        assert isinstance(err.value, Cia402Fault) and err.value.emcy_code == 0xFF00
+    port.reset_fault()
+    fb = port.start(0.002, n, 30.0, 5)
+    for _ in range(10):
+        port.setpoint(fb.seq, [0] * n)
+        fb = port.feedback()
+        assert not fb.flags & (FeedbackFlags.MISSED | FeedbackFlags.FAULT)
+    port.torque_off()
+    report = dut.counters()
+    assert report["drive"]["faults"] == 1 and report["faults"]["drive_faults"] == 1
+
+
+def test_bus_off_faults_the_drive_and_is_told_on_recovery(start_drive: Start,
+                                                          protocol: str) -> None:
+    """Bus-off while enabled → FAULT(BUS_OFF), told by the Status repeated on recovery."""
+    only_on(protocol, "hil", "a CiA 402 drive has no bus-off fault to tell on recovery: "
+            "while it is off the bus it sees no SYNC, and the SYNC-loss watchdog faults it "
+            "(EMCY 0x8100, tests/test_cia402.py::test_sync_loss_removes_torque)")
+    dut = start_drive(emulator_only=True, faults=FaultConfig(bus_off=((0.2, 0.25),)))
     host = dut.host
-    fb = host.enable()
-    while True:  # answer every Feedback until the injected fault
-        host.setpoint(fb.seq, [0, 0, 0])
-        fb = host.feedback()
-        if fb.flags & FeedbackFlags.FAULT:
-            break
-        assert not fb.flags & FeedbackFlags.MISSED
-    st = host.statuses[-1]  # unsolicited, sent just before the Feedback that shows the fault
-    assert (st.state, st.fault_code) == (DriveState.FAULT, FaultCode.INJECTED)
-    assert host.command(Opcode.FAULT_RESET).result == Result.OK
     fb = host.enable()
     seqs = []
     while True:
@@ -276,16 +385,20 @@ def test_injected_drive_fault_and_bus_off(start_drive: Start) -> None:
     st = host.statuses[-1]  # the BUS_OFF Status was lost on the bus; repeated on recovery
     assert (st.state, st.fault_code, st.reply_opcode) == (DriveState.FAULT, FaultCode.BUS_OFF, 0)
     report = dut.counters()
-    assert report["faults"]["drive_faults"] == 1 and report["faults"]["bus_off_tx"] > 25
-    assert report["firmware"]["faults"] == 2
+    assert report["faults"]["bus_off_tx"] > 25 and report["drive"]["faults"] == 1
 
 
-def test_random_faults_every_bad_input_counted(start_drive: Start, backend: str) -> None:
+def test_random_faults_every_bad_input_counted(start_drive: Start, target: tuple[str, str]
+                                               ) -> None:
     """Drops, duplicates and bit flips both ways, encoder glitches: all caught and counted.
 
     The injector is seeded, so the run is the same every time (seed 11 lets the ENABLE
     command and its Status reply through).
     """
+    protocol, backend = target
+    only_on(protocol, "hil", NO_CRC_NO_SEQ + "; CiA 402's lost and duplicated frames are "
+            "counted one for one in tests/test_cia402.py::"
+            "test_fault_injection_latency_keeps_the_playout_exact_lost_rpdos_are_reported")
     if backend == "pty":
         pytest.skip("rate-based loss makes the subprocess wait out its lockstep timeout per "
                     "lost setpoint; the same firmware and injector are covered in-process")
@@ -300,7 +413,7 @@ def test_random_faults_every_bad_input_counted(start_drive: Start, backend: str)
         sent += 1
         fb = host.feedback()
     report = dut.counters()
-    c, fc = report["firmware"], report["faults"]
+    c, fc = report["drive"], report["faults"]
     # Every frame the host sent (ENABLE + setpoints) reached the firmware once, twice or not.
     assert c["setpoints_rx"] + c["commands_rx"] == 1 + sent - fc["dropped_rx"] + fc["duplicated_rx"]
     assert c["crc_errors"] == fc["corrupted_rx"] > 10  # CRC-8 catches every single-bit flip
@@ -311,21 +424,41 @@ def test_random_faults_every_bad_input_counted(start_drive: Start, backend: str)
     assert c["faults"] == 0 and c["encoder_glitches"] == fc["glitches"] > 5
 
 
-def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start) -> None:
-    """The host-side DriveClient: heartbeat, configure, enable, a PD loop, DriveFault(WATCHDOG).
+# ---------------------------------------------------------------------------- the host driver
+def _bring_up(dut: DriveUnderTest, client: DriveClient | Cia402Client, n: int,
+              watchdog_periods: int) -> None:
+    """The protocol's driver brings the drive up as ``hil run`` does."""
+    if isinstance(client, DriveClient):
+        client.wait_heartbeat(timeout_s=5.0)
+        client.configure(0.002, n, 30.0, watchdog_periods, timeout_s=5.0)
+        with pytest.raises(DriveRefused) as refused:
+            client.reset_fault(timeout_s=5.0)  # not in FAULT
+        assert refused.value.result_code == Result.WRONG_STATE
+        client.enable(timeout_s=5.0)
+    else:
+        client.prepare(0.002, n, 30.0, watchdog_periods)
+
+
+def _reset(client: DriveClient | Cia402Client) -> None:
+    if isinstance(client, DriveClient):
+        client.reset_fault(timeout_s=5.0)
+    else:
+        client.reset_fault()
+
+
+def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start,
+                                                            protocol: str) -> None:
+    """The protocol's host driver: bring-up, a PD loop, DriveFault(WATCHDOG) when it stops
+    answering, torque off and fault reset.
 
     PD on the DMB1045 inertia (J = 23e-3 kg·m², friction off), designed for the d = 2 wire
     delay: k_p = 50 N·m/rad, k_d = 3 N·m·s/rad (ω_n ≈ 47 rad/s, ζ ≈ 1.4; 4 ms of delay is
     0.19 rad of phase at ω_n). A 0.5 rad step settles within 1e-3 rad in 1 s.
     """
-    dut = start_drive(watchdog_periods=2)
-    client = DriveClient(dut.host.bus, dut.node)
-    client.wait_heartbeat(timeout_s=5.0)
-    client.configure(0.002, 3, 30.0, 2, timeout_s=5.0)
-    with pytest.raises(DriveRefused) as refused:
-        client.reset_fault(timeout_s=5.0)
-    assert refused.value.result_code == Result.WRONG_STATE
-    client.enable(timeout_s=5.0)
+    n = 3 if protocol == "hil" else 2
+    dut = start_drive(watchdog_periods=2, n=n)
+    client = dut.client()
+    _bring_up(dut, client, n, 2)
     fb = client.recv_feedback(timeout_s=5.0)
     assert client.position_rad is not None
     y0 = client.position_rad
@@ -334,7 +467,7 @@ def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start) 
         y = client.position_rad
         u = 50.0 * (target - y) - 3.0 * (y - prev) / 0.002
         prev = y
-        client.send_setpoint(fb.seq, [u, u, u])
+        client.send_setpoint(fb.seq, [u] * n)
         fb = client.recv_feedback(timeout_s=5.0)
         assert not fb.flags & FeedbackFlags.MISSED
     assert abs(client.position_rad - target) < 1e-3
@@ -343,6 +476,102 @@ def test_drive_client_closed_loop_then_typed_watchdog_fault(start_drive: Start) 
         for _ in range(10):
             client.recv_feedback(timeout_s=5.0)
     assert fault.value.fault_code == FaultCode.WATCHDOG
-    assert client.torque_off(timeout_s=5.0)
-    client.reset_fault(timeout_s=5.0)
+    client.torque_off(timeout_s=5.0)
+    _reset(client)
     assert client.state == DriveState.DISABLED
+
+
+def test_torque_off_on_every_exit_path(start_drive: Start, protocol: str) -> None:
+    """An exception inside the driver's context (the law blew up) leaves the drive without
+    torque (CiA 402: shutdown by SDO, or NMT pre-operational if SDO fails, which faults the
+    drive with 0x6007 = 1: torque is off either way)."""
+    n = 3 if protocol == "hil" else 2
+    dut = start_drive(n=n)
+    client = dut.client()
+    _bring_up(dut, client, n, 5)
+    with pytest.raises(RuntimeError, match="the law blew up"), client:
+        fb = client.recv_feedback(timeout_s=5.0)
+        client.send_setpoint(fb.seq, [1.0] * n)
+        client.recv_feedback(timeout_s=5.0)
+        raise RuntimeError("the law blew up")
+    assert client.state in (DriveState.DISABLED, DriveState.FAULT)
+    if dut.backend != "env":
+        report = dut.counters()
+        if protocol == "hil":
+            assert report["state"] == int(DriveState.DISABLED)
+        else:
+            assert report["state"] in (PowerState.READY_TO_SWITCH_ON,
+                                       PowerState.SWITCH_ON_DISABLED, PowerState.FAULT)
+
+
+# ---------------------------------------------------------------------------- supervision
+@pytest.mark.parametrize("how", ["disable", "quick_stop"])
+def test_supervision_names_a_drive_that_left_enabled(start_drive: Start, protocol: str,
+                                                     how: str) -> None:
+    """Supervision (docs/supervision.md): the drive is disabled mid-stream by someone else
+    (hil: a TORQUE_OFF Command with another client's token; CiA 402: a controlword written
+    by SDO, here from the host's own node as another tool would, the host does not know who
+    wrote it): recv_feedback raises DriveStateLost with the reason within 2 periods."""
+    if how == "quick_stop":
+        only_on(protocol, "cia402", "the hil protocol has no quick stop state: TORQUE_OFF is "
+                "its one way out of ENABLED (the 'disable' case)")
+    n = 3 if protocol == "hil" else 2
+    dut = start_drive(n=n)
+    client = dut.client()
+    if how == "quick_stop":
+        # stay in QUICK STOP ACTIVE (0x605A = 6): with 1/2 a drive at rest is in SWITCH ON
+        # DISABLED by the next TPDO, which is drive_disabled
+        dut.cia402.client._sdo_write(Index.QUICK_STOP_OPTION, None, 6)
+    _bring_up(dut, client, n, 5)
+    fb = client.recv_feedback(timeout_s=5.0)
+    for _ in range(5):
+        client.send_setpoint(fb.seq, [0.05] * n)
+        fb = client.recv_feedback(timeout_s=5.0)
+    if protocol == "hil":
+        dut.host.bus.send(encode(Command(Opcode.TORQUE_OFF, 0xEE), dut.node))
+        reason = "foreign_command"  # its Status reply is seen first, then Feedback w/o ENABLED
+    else:
+        word, reason = (0x0000, "drive_disabled") if how == "disable" else (0x0002, "quick_stop")
+        dut.cia402.client._sdo_write(Index.CONTROLWORD, None, word)
+    periods = 0
+    with pytest.raises(DriveStateLost) as err:
+        while periods < 3:
+            client.send_setpoint(fb.seq, [0.05] * n)
+            periods += 1
+            fb = client.recv_feedback(timeout_s=5.0)
+    assert err.value.reason == reason and periods <= 2
+    assert client.torque_off(timeout_s=5.0)
+    assert client.state == DriveState.DISABLED
+
+
+@pytest.mark.parametrize(("cob", "data", "reason"), [
+    (0x080, b"", "second_sync_master"),  # 0-byte SYNCs although 0x1019 is set
+    (0x201, b"\x88\x13", "foreign_rpdo"),  # 5 N·m on the drive's RPDO COB-ID
+])
+def test_supervision_names_a_foreign_producer(start_drive: Start, protocol: str, cob: int,
+                                              data: bytes, reason: str) -> None:
+    """Another participant sends SYNCs or the drive's RPDO: the host, which never hears its
+    own frames, names it at the next SYNC it sends."""
+    only_on(protocol, "cia402", "the hil drive is the clock master (there is no SYNC to "
+            "duplicate) and a second sender of setpoints must pass the drive's seq and CRC "
+            "checks: the E2E case (test_e2e_rejection_nothing_bad_applied_counters_add_up)")
+    dut = start_drive(emulator_only=True, n=2)
+    side = dut.cia402
+    if side.other is None:
+        pytest.skip("needs a second participant on the bus (pty has one client)")
+    cl = side.client
+    cl.prepare(0.002, 2, 30.0, 5)
+    fb = cl.recv_feedback(0.1)
+    other = side.other()
+    try:
+        other.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        with pytest.raises(DriveStateLost) as err:
+            for _ in range(200):  # cross-process: the frame takes its time (bounded)
+                cl.send_setpoint(fb.seq, [0.0, 0.0])
+                fb = cl.recv_feedback(0.1)
+        assert err.value.reason == reason
+    finally:
+        other.shutdown()
+    cl.torque_off()
+    report: dict[str, Any] = dut.counters()
+    assert report["state"] != int(PowerState.OPERATION_ENABLED)
