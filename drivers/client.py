@@ -223,6 +223,14 @@ class DriveClient(ConfiguredDrive):
         self._torque_limit_nm: float | None = None
         self._watchdog_periods: int | None = None
         self._configured: Command | None = None
+        # What a watchdog fault is blamed on (:meth:`_stall_cause`): Feedbacks accepted since
+        # the last setpoint, and the longest gap between two setpoints on the host's clock
+        # within the last watchdog_periods + 2 setpoints.
+        self._unanswered = 0
+        self._setpoints = 0
+        self._last_setpoint_s: float | None = None
+        self._stall_s = 0.0
+        self._stall_at = 0
 
     # ------------------------------------------------------------------ properties
     @property
@@ -272,6 +280,10 @@ class DriveClient(ConfiguredDrive):
         self._last_fb_seq = None
         self._jump_seq = None
         self._reject_level = 0.0
+        self._unanswered = 0
+        self._last_setpoint_s = None
+        self._stall_s = 0.0
+        self._stall_at = self._setpoints
 
     @property
     def misses_by_cause(self) -> dict[str, int] | None:
@@ -362,6 +374,15 @@ class DriveClient(ConfiguredDrive):
             self.counters.torque_saturations += 1
         sent = tuple(values)
         self._send(encode_setpoint(self._node, seq & 0xFF, sent))
+        now = self._clock()
+        last, self._last_setpoint_s = self._last_setpoint_s, now
+        self._setpoints += 1
+        self._unanswered = 0
+        if last is not None:
+            gap = now - last
+            if gap >= self._stall_s or self._setpoints - self._stall_at > (
+                    self._watchdog_periods or 0) + 2:
+                self._stall_s, self._stall_at = gap, self._setpoints
         return sent
 
     @staticmethod
@@ -552,13 +573,14 @@ class DriveClient(ConfiguredDrive):
                 if not self._accept_feedback(fb):
                     continue
                 self.counters.feedback += 1
+                self._unanswered += 1
                 self.last_feedback = fb
                 self._unwrapper.update(fb.position_counts)
                 if fb.flags & _FAULT_FLAG:
                     code = self._fault_code()
                     raise DriveFault(
-                        f"node {self._node}: Feedback {fb.seq} flags FAULT ({_fault_name(code)})"
-                        + _fault_hint(code),
+                        f"node {self._node}: Feedback {fb.seq} flags FAULT: the drive latched "
+                        f"{_fault_name(code)}" + self._stall_cause(code),
                         fault_code=code, missed=bool(fb.flags & _MISSED_FLAG),
                     )
                 if self._supervising and not fb.flags & _ENABLED_FLAG:
@@ -570,8 +592,8 @@ class DriveClient(ConfiguredDrive):
             if isinstance(msg, Status):
                 if msg.state == DriveState.FAULT:
                     raise DriveFault(
-                        f"node {self._node}: drive FAULT {_fault_name(msg.fault_code)}"
-                        + _fault_hint(msg.fault_code),
+                        f"node {self._node}: drive FAULT: the drive latched "
+                        f"{_fault_name(msg.fault_code)}" + self._stall_cause(msg.fault_code),
                         fault_code=msg.fault_code,
                     )
                 if self._supervising:
@@ -593,6 +615,30 @@ class DriveClient(ConfiguredDrive):
             raise DriveStateLost(
                 f"node {self._node}: drive left ENABLED (Status: {_state_name(msg.state)})",
                 reason="drive_disabled")
+
+    def _stall_cause(self, code: int) -> str:
+        """Why the drive latched ``code``: for a watchdog or a lost host heartbeat, this
+        host's own stall when it explains the fault (Feedbacks left unanswered, or a gap
+        between setpoints on its clock, longer than the watchdog); else the generic hint."""
+        wd, period_s = self._watchdog_periods, self._period_s
+        if code in (FaultCode.WATCHDOG, FaultCode.HOST_HEARTBEAT_LOST) and wd and period_s:
+            recent = self._setpoints - self._stall_at <= wd + 2
+            if self._unanswered >= wd:
+                what = f"answered none of the last {self._unanswered} Feedbacks"
+            elif recent and self._stall_s > wd * period_s:
+                what = f"stalled {self._stall_s * 1e3:.1f} ms between two setpoints"
+            elif code == FaultCode.WATCHDOG and self._last_setpoint_s is not None:
+                return (f": this host answered the Feedbacks (the longest gap between its last "
+                        f"setpoints {self._stall_s * 1e3:.1f} ms, the watchdog "
+                        f"{wd * period_s * 1e3:.0f} ms): its setpoints were lost or came after "
+                        "the deadline on the way (the transport, or a slow adapter)")
+            else:
+                return _fault_hint(code)
+            return (f": the cause is this host, which {what}, longer than the drive's watchdog "
+                    f"of {wd} periods ({wd * period_s * 1e3:.0f} ms) (an overloaded machine, or "
+                    "a control thread without real-time priority: [timing] realtime_priority; "
+                    "a larger watchdog_periods tolerates more)")
+        return _fault_hint(code)
 
     @property
     def supervising(self) -> bool:

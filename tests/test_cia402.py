@@ -718,5 +718,31 @@ def test_a_host_stall_is_named_by_the_fault_that_latched() -> None:
         cl.recv_feedback(0.1)
     assert err.value.emcy_code == 0x8100 and err.value.fault_code == FaultCode.WATCHDOG
     assert r.drive.counters.emcy >= 2  # 0x8100, then 0x8130
+    msg = str(err.value)  # what latched, and the host's stall (on its clock) as the cause
+    assert "EMCY 0x8100" in msg and "the drive latched WATCHDOG" in msg
+    assert ("the cause is this host, which stalled 500.0 ms without sending a SYNC, longer "
+            "than the drive's watchdog of 5 periods (10 ms); its later EMCY 0x8130 follows "
+            "from the same stall") in msg
     assert cl._sdo_read(Index.ERROR_CODE) == 0x8100
+    r.link.close()
+
+
+def test_sync_loss_on_the_bus_is_not_blamed_on_the_host() -> None:
+    """The host sends every SYNC on time but the bus loses them (dropped on the way to the
+    drive): the drive latches WATCHDOG on SYNC loss, and the message does not name a host
+    stall (the host's gaps between SYNCs were one cycle)."""
+    r = enabled_rig(2)
+    cl = r.client
+    fb = cl.recv_feedback(0.1)
+    for _ in range(5):
+        cl.send_setpoint(fb.seq, [0.0, 0.0])
+        fb = cl.recv_feedback(0.1)
+    r.link.drop = lambda frame, _t: frame.arbitration_id == 0x080
+    with pytest.raises(Cia402Fault) as err:
+        for _ in range(20):
+            cl.send_setpoint(fb.seq, [0.0, 0.0])
+            fb = cl.recv_feedback(0.1)
+    assert err.value.emcy_code == 0x8100 and err.value.fault_code == FaultCode.WATCHDOG
+    assert "the drive latched WATCHDOG" in str(err.value)
+    assert "the cause is this host" not in str(err.value)
     r.link.close()

@@ -145,3 +145,113 @@ def test_a_run_with_lost_feedback_replays_identically(tmp_path: object) -> None:
     assert summary["identical"] is True
     # Every Setpoint the run sent was recomputed (the lost periods sent none).
     assert summary["recorded_setpoints"] == summary["computed_setpoints"] == res.periods - lost
+
+
+# ---------------------------------------------------------------------------- host stall
+def _lockstep_client(clock: object = None, **faults: object) -> tuple[object, object, object]:
+    """DriveClient ↔ the emulated drive in lockstep (its host heartbeat consumer on: 0.3 s)."""
+    import can
+
+    from drivers.client import DriveClient
+    from firmware_sim.emulator import Emulator, LockstepHostBus
+    from firmware_sim.firmware import DriveFirmware
+    from firmware_sim.motor import DMB1045, MotorPlant
+
+    fw = DriveFirmware(1, MotorPlant(DMB1045, period_s=PERIOD_S, n=3), period_s=PERIOD_S, n=3,
+                       torque_limit_nm=10.0, watchdog_periods=5,
+                       faults=FaultInjector(FaultConfig(**faults)),  # type: ignore[arg-type]
+                       host_heartbeat_timeout_s=0.3)
+    channel = f"stall-{id(fw)}"
+    emu = Emulator.on_virtual(channel, fw)
+    bus = LockstepHostBus(can.Bus(interface="virtual", channel=channel), emu)
+    kw = {} if clock is None else {"clock": clock}
+    client = DriveClient(bus, 1, **kw)  # type: ignore[arg-type]
+    client.wait_heartbeat(5.0)
+    client.configure(PERIOD_S, 3, 10.0, 5, timeout_s=5.0)
+    client.enable(timeout_s=5.0)
+    return client, emu, bus
+
+
+def test_a_host_that_stops_answering_is_named_as_the_cause_of_the_watchdog() -> None:
+    """The host stops answering for N periods (and its heartbeat stops with it): the drive
+    latches WATCHDOG after 5 periods, long before its 0.3 s heartbeat timeout; the message
+    names what latched and the host's stall as the cause, never HOST_HEARTBEAT_LOST."""
+    from drivers.errors import DriveFault
+    from drivers.protocol import FaultCode
+
+    client, emu, bus = _lockstep_client()
+    try:
+        fb = client.recv_feedback(5.0)
+        for _ in range(20):
+            client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+            client.send_heartbeat()
+            fb = client.recv_feedback(5.0)
+        periods = 0
+        with pytest.raises(DriveFault) as err:
+            while periods < 400:  # 0.8 s: past the heartbeat timeout, if it were not latched
+                client.recv_feedback(5.0)
+                periods += 1
+        assert periods == 4  # the 5th Feedback unanswered: the 5th miss latches (its Status)
+        assert err.value.fault_code == FaultCode.WATCHDOG
+        msg = str(err.value)
+        assert "the drive latched WATCHDOG" in msg and "HEARTBEAT" not in msg
+        assert "the cause is this host, which answered none of the last 5 Feedbacks" in msg
+        assert emu.firmware.fault_code == FaultCode.WATCHDOG
+        assert client.torque_off(timeout_s=5.0)
+    finally:
+        emu.close()
+        bus.shutdown()
+
+
+def test_a_host_stall_on_its_clock_is_named_and_a_transport_loss_is_not_blamed_on_it(
+) -> None:
+    """Real time, the host that stalled reads the Feedbacks queued meanwhile and answers them
+    late: the gap between its setpoints on its own clock (injected: 0.5 s) is the cause.
+    A host that answered everything while the setpoints were lost on the way is not blamed."""
+    from drivers.errors import DriveFault
+    from drivers.protocol import FaultCode
+
+    now = [0.0]
+    client, emu, bus = _lockstep_client(clock=lambda: now[0])
+    try:
+        fb = client.recv_feedback(5.0)
+        for _ in range(10):
+            now[0] += PERIOD_S
+            client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+            client.send_heartbeat()
+            fb = client.recv_feedback(5.0)
+        for _ in range(250):  # the host is stalled 0.5 s: the drive's periods go by unread
+            emu.service()
+        now[0] += 0.5
+        with pytest.raises(DriveFault) as err:
+            for _ in range(300):  # it wakes up and answers each Feedback queued meanwhile
+                client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+                fb = client.recv_feedback(5.0)
+        assert err.value.fault_code == FaultCode.WATCHDOG
+        assert "the cause is this host, which stalled 500.0 ms between two setpoints" in str(
+            err.value)
+    finally:
+        emu.close()
+        bus.shutdown()
+    # every setpoint lost on the way from the 5th on: the host answered each Feedback
+    client, emu, bus = _lockstep_client()
+    send, sent = bus.send, [0]
+
+    def lossy(frame: object, timeout: float | None = None) -> None:
+        sent[0] += 1
+        if sent[0] <= 5:
+            send(frame, timeout)  # type: ignore[arg-type]
+
+    bus.send = lossy  # type: ignore[method-assign]
+    try:
+        fb = client.recv_feedback(5.0)
+        with pytest.raises(DriveFault) as err:
+            for _ in range(100):
+                client.send_setpoint(fb.seq, [0.0, 0.0, 0.0])
+                fb = client.recv_feedback(5.0)
+        assert err.value.fault_code == FaultCode.WATCHDOG
+        msg = str(err.value)
+        assert "this host answered the Feedbacks" in msg and "the cause is this host" not in msg
+    finally:
+        emu.close()
+        bus.shutdown()

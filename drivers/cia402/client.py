@@ -222,6 +222,11 @@ class Cia402Client(ConfiguredDrive):
         self._watchdog_periods: int | None = None
         self._syncs = 0
         self._t0 = 0.0
+        self._sync_tx_s: float | None = None  # host clock at the last SYNC sent
+        self._stall_s = 0.0
+        """Longest gap between two SYNCs this host sent since the last accepted TPDO, s: a
+        host stall, named as the cause of the drive's watchdog (:meth:`_fault_error`)."""
+        self._later_emcy = 0  # the last EMCY code after the first (the cause), 0: none
         self._answers: dict[int, tuple[int, ...]] = {}
         self._period = -1  # index p of the last TPDO received
         self._periods_elapsed = 1  # periods from the previous TPDO to the last one
@@ -363,10 +368,13 @@ class Cia402Client(ConfiguredDrive):
             self.counters.rx += 1
             if entry.code & 0xFF00 == 0:  # error reset
                 self._emcy = None
+                self._later_emcy = 0
             elif self._emcy is None:
                 # The first EMCY is the cause: a drive that faulted on SYNC loss (a host stall)
                 # reports the lost host heartbeat after it too, which is not what latched.
                 self._emcy = entry
+            elif entry.code != self._emcy.code:
+                self._later_emcy = entry.code
             self._cond.notify_all()
 
     def _on_heartbeat(self, state: int) -> None:
@@ -876,6 +884,9 @@ class Cia402Client(ConfiguredDrive):
         self._tpdo2 = None
         self._tpdo2_checked = self._tpdo2_count
         self._supervising = True
+        self._sync_tx_s = None
+        self._stall_s = 0.0
+        self._later_emcy = 0
         self._streaming()
         self._t0 = self._clock.now() - self._syncs * self._cycle_s
 
@@ -959,8 +970,24 @@ class Cia402Client(ConfiguredDrive):
         code = fault_code_of_emcy(e.code, bytes(e.data))
         return Cia402Fault(
             f"node {self._node_id}: {what}: EMCY 0x{e.code:04X} ({e.get_desc()}), error "
-            f"register 0x{e.register:02X} ({FaultCode(code).name})",
+            f"register 0x{e.register:02X}: the drive latched {FaultCode(code).name}"
+            + self._stall_cause(code),
             fault_code=code, emcy_code=e.code, error_register=e.register)
+
+    def _stall_cause(self, code: int) -> str:
+        """A watchdog (SYNC loss, RPDO timeout) or a lost host heartbeat the host's own stall
+        explains: say so, with the gap measured on the host's clock ('' otherwise)."""
+        if code not in (FaultCode.WATCHDOG, FaultCode.HOST_HEARTBEAT_LOST):
+            return ""
+        period_s, wd = self._period_s, self._watchdog_periods
+        if not period_s or not wd or self._stall_s <= wd * period_s:
+            return ""
+        later = (f"; its later EMCY 0x{self._later_emcy:04X} follows from the same stall"
+                 if self._later_emcy else "")
+        return (f": the cause is this host, which stalled {self._stall_s * 1e3:.1f} ms without "
+                f"sending a SYNC, longer than the drive's watchdog of {wd} periods "
+                f"({wd * period_s * 1e3:.0f} ms){later} (an overloaded machine, or a control "
+                "thread without real-time priority: [timing] realtime_priority)")
 
     def _slot(self, c: int) -> int | None:
         """Target torque (per mille) the RPDO before SYNC ``c`` carries; None: send nothing."""
@@ -1035,6 +1062,10 @@ class Cia402Client(ConfiguredDrive):
         self.last_rpdo_tx_s = t
 
     def _send_sync(self) -> None:
+        now = self._clock.now()
+        last, self._sync_tx_s = self._sync_tx_s, now
+        if last is not None and now - last > self._stall_s:
+            self._stall_s = now - last
         overflow = self._sync_overflow
         try:
             if overflow:  # counter 1..overflow; SYNC c (from 1 after NMT start) carries c
@@ -1132,6 +1163,7 @@ class Cia402Client(ConfiguredDrive):
             self._first_period = p
         self._periods_elapsed = elapsed
         self._period = p
+        self._stall_s = 0.0
         self.counters.feedback += 1
         self._unwrapper.update(pos)
         self._check_tpdo2(n)
