@@ -40,6 +40,7 @@ from drivers.errors import HilError, ParameterError
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.cia402_timers import TimedNetwork, TimerHeap, earliest
 from firmware_sim.cli import (
+    drive_loop_first,
     float_list,
     make_plant_factory,
     open_endpoints,
@@ -292,7 +293,8 @@ def run(args: argparse.Namespace) -> int:
     gc.disable()
     code = EXIT_OK
     try:
-        proc.run(stop, args.duration)
+        with drive_loop_first():
+            proc.run(stop, args.duration)
     except (OSError, can.CanError, HilError) as err:
         print(f"cia402_emulator: error: {err}", file=sys.stderr)
         code = EXIT_FAULT

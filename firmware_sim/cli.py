@@ -28,6 +28,7 @@ Exit code 2: bad options. ``hil emulate`` is the same command.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import gc
 import json
@@ -36,7 +37,7 @@ import re
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any
@@ -430,6 +431,24 @@ def open_endpoints(
     return bus, endpoint, monitor, extra
 
 
+DRIVE_SWITCH_INTERVAL_S = 2e-4
+"""The drive process' GIL switch interval, s. CPython's default (5 ms, 2.5 periods of the
+demo) is how long another thread of this process that does not block (the socketcand hub's
+thread forwarding a flood of foreign frames, a pty reader) may hold the GIL while the drive's
+loop thread waits for it at a period boundary; 0.2 ms bounds that wait to a tenth of T."""
+
+
+@contextlib.contextmanager
+def drive_loop_first() -> Iterator[None]:
+    """Run the block with :data:`DRIVE_SWITCH_INTERVAL_S` (the previous interval restored)."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(DRIVE_SWITCH_INTERVAL_S)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the emulator from parsed options; returns the exit code."""
     problem = _validate(args)
@@ -481,7 +500,8 @@ def run(args: argparse.Namespace) -> int:
         gc.freeze()
         gc.disable()
     try:
-        emulator.run(duration_s=args.duration, stop=stop)
+        with drive_loop_first():
+            emulator.run(duration_s=args.duration, stop=stop)
     except (OSError, can.CanError, HilError) as err:
         print(f"firmware_sim: error: {err}", file=sys.stderr)
         code = EXIT_FAULT

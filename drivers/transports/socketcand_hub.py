@@ -260,7 +260,10 @@ class SocketcandHub:
         How long accepting pauses when file descriptors are exhausted.
     elements_per_round : int
         Most elements handled per client per round of the selector thread (the rest waits
-        for its next turn, after the other clients').
+        for its next turn, after the other clients'). It bounds how long one client's flood
+        delays another client's frame (the host's setpoint behind a backlog of foreign
+        frames): 16 elements, ~0.3 ms of this thread's time, where 256 were ~5 ms, more than
+        a 2 ms period.
     cpu_budget : float
         Largest share of a core the selector thread uses, over 50 ms windows.
     thread_priority : int or None
@@ -287,7 +290,7 @@ class SocketcandHub:
         handshake_timeout_s: float = 5.0,
         idle_timeout_s: float | None = 300.0,
         accept_pause_s: float = 0.1,
-        elements_per_round: int = 256,
+        elements_per_round: int = 16,
         cpu_budget: float = 0.5,
         thread_priority: int | None = None,
         clock: Callable[[], float] = time.monotonic,

@@ -236,6 +236,9 @@ class DriveUnderTest:
         self._lines: queue.Queue[str] = queue.Queue()
         self._final: dict[str, Any] | None = None
         self._closers: list[Callable[[], None]] = []
+        self.other: Callable[[], can.BusABC] | None = (
+            side.other if isinstance(side, Cia402Side) else None)
+        """Opens another participant's bus (None where the transport has one client: pty)."""
 
     @property
     def node(self) -> int:
@@ -320,6 +323,7 @@ def _start_lockstep(options: DriveOptions) -> DriveUnderTest:
     emu = Emulator.on_virtual(channel, fw)
     bus = LockstepHostBus(can.Bus(interface="virtual", channel=channel), emu)
     dut = DriveUnderTest("hil", "lockstep", Host(bus, options.node), options)
+    dut.other = lambda: VirtualBus(channel=channel)
     dut.emulator = emu
     dut._closers += [emu.close, bus.shutdown]
     return dut

@@ -171,6 +171,64 @@ def test_playout_equals_exact_ndelay_model_with_d_2(start_drive: Start, kind: st
         assert report["faults"]["dropped_rx"] == report["faults"]["dropped_tx"] == 0
 
 
+FLOOD_PER_PERIOD = 16
+"""Foreign frames between two periods: 8,000 frames/s at T = 2 ms, what a 1 Mbit/s bus
+carries at most with 8-byte frames (the flood of issue 16 was 6,800/s)."""
+
+
+def _foreign_frames(protocol: str, k: int) -> list[can.Message]:
+    """Node 2's periodic traffic: a drive beside ours on the same bus."""
+    if protocol == "hil":  # its setpoints (valid, CRC and all) and a Feedback-sized frame
+        return [encode_setpoint(2, k & 0xFF, [3000, -3000, 3000]),
+                can.Message(arbitration_id=0x032, data=bytes(8), is_extended_id=False)]
+    return [can.Message(arbitration_id=0x202, data=b"\x88\x13", is_extended_id=False),
+            can.Message(arbitration_id=0x182, data=bytes(8), is_extended_id=False)]
+
+
+def test_a_flood_of_foreign_frames_between_periods_changes_nothing(start_drive: Start,
+                                                                   protocol: str) -> None:
+    """Another node's traffic at a saturated bus' rate, injected between periods: the drive
+    ignores it (its acceptance filter, or not its COB-IDs), no miss, and the trajectory is
+    the exact n-delay model's, as without it."""
+    n = 3 if protocol == "hil" else 2
+    _, num, den = _linear_plant("motor")  # the MotorPlant, friction and current lag off
+    dut = start_drive(emulator_only=True, n=n)
+    if dut.other is None:
+        pytest.skip("needs a second participant on the bus (pty has one client)")
+    port = dut.port
+    fb = port.start(0.002, n, 30.0, 5)
+    start = port.counts
+    other = dut.other()
+    rng = np.random.default_rng(6800)
+    periods = 100
+    sent: list[list[int]] = []
+    counts = [0]
+    try:
+        for k in range(periods):
+            frames = _foreign_frames(protocol, k)
+            for j in range(FLOOD_PER_PERIOD):
+                other.send(frames[j % len(frames)])
+            u = [int(v) for v in rng.integers(-3000, 3001, size=n)]
+            port.setpoint(fb.seq, u)
+            sent.append(u)
+            fb = port.feedback()
+            assert not fb.flags & FeedbackFlags.MISSED
+            counts.append(port.counts - start)
+    finally:
+        other.shutdown()
+    m1 = ndelay_model(num, den, 0.002, n)
+    y = NDelayModel(m1.a, m1.b, 2, 0.002, n).simulate(
+        np.array([*sent, [0] * n], dtype=np.float64) * 1e-3)
+    expected = np.floor(y * COUNTS_PER_REV / (2 * math.pi)).astype(np.int64)
+    got = np.array(counts, dtype=np.int64)
+    assert np.max(np.abs(got)) > 1000 and np.max(np.abs(got - expected)) <= 1
+    port.torque_off()
+    report = dut.counters()
+    assert report["drive"]["misses"] == 0
+    if dut.emulator is not None:  # the hil emulator counts what its filter let through
+        assert dut.emulator.counters.foreign_frames == FLOOD_PER_PERIOD * periods
+
+
 # ---------------------------------------------------------------------------- misses, watchdog
 def test_miss_holds_last_value_and_watchdog_faults_until_reset(start_drive: Start,
                                                                protocol: str) -> None:
