@@ -520,6 +520,37 @@ def test_one_flooding_client_gets_its_turn_and_a_cpu_budget() -> None:
             local.shutdown()
 
 
+def test_a_client_over_the_cpu_budget_is_throttled_not_the_bus() -> None:
+    """Over the CPU budget the hub stops reading the client that used the window (here one
+    pouring 20,000 frames of node 2), not the whole bus: another client's frame (the host's
+    setpoint) crosses at once. With a budget of 0.005 % a pause of the hub's thread would
+    last several seconds; the frame must come within RECV_S (2 s) of its send, ahead of the
+    rest of the flood."""
+    with SocketcandHub(elements_per_round=16) as hub:
+        flood = _raw_handshake(hub)
+        other = _client(hub)
+        local = hub.local_bus()
+        try:
+            assert hub.wait_clients(2, RECV_S)
+            hub._cpu_budget = 0.00005  # after the handshakes, which it would throttle too
+            flood.sendall(b"< send 022 2 01 02 >" * 20000)
+            _wait(lambda: hub.counters.cpu_budget_pauses >= 1, "a CPU budget pause")
+            other.send(_std(0x21, b"\x05"))
+            deadline = time.monotonic() + RECV_S
+            flooded = 0
+            while True:
+                got = local.recv(max(0.0, deadline - time.monotonic()))
+                assert got is not None, "the other client's frame did not cross in time"
+                if got.arbitration_id == 0x21:
+                    break
+                flooded += 1
+            assert flooded < 20000  # it overtook the throttled flood
+        finally:
+            flood.close()
+            other.shutdown()
+            local.shutdown()
+
+
 _EMFILE_CHILD = r"""
 import json, os, resource, socket, time
 from drivers.transports.socketcand_hub import SocketcandHub

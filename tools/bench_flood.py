@@ -107,14 +107,16 @@ def _one(args: argparse.Namespace) -> None:
     host_cpu = (host1.ru_utime - host0.ru_utime) + (host1.ru_stime - host0.ru_stime)
     emu_counts = drive.get("emulator", {})
     foreign_drive = emu_counts.get("foreign_frames", drive.get("frames_rx"))
-    print(f"  stop {res.stop_reason} ({res.message}); periods {k}, misses {misses}, "
-          f"RMS error {res.summary().get('rms_error_counts')}")
+    print(f"  stop {res.stop_reason} ({res.message}); periods {k}, misses {misses} (by cause: "
+          f"{out.misses_by_cause}), RMS error {res.summary().get('rms_error_counts')}")
     seen = {key: v for key, v in out.client_counters.items() if "foreign" in key or "other" in key}
     print(f"  flood: {reached or 'none'}; drive saw foreign {foreign_drive}; host counters "
           f"{seen}")
     print(f"  reply latency median {lat['median_us']:.0f} µs, p99 {lat['p99_us']:.0f} µs, "
           f"max {lat['max_us']:.0f} µs; CPU: host {100 * host_cpu / wall:.0f} %, drive process "
-          f"{100 * drive_cpu / wall:.0f} % of a core; "
+          f"{100 * drive_cpu / wall:.0f} % of a core; control thread "
+          + (f"SCHED_FIFO {out.realtime_priority}" if out.realtime_priority else "normal")
+          + "; "
           f"load average {os.getloadavg()[0]:.2f}")
 
 

@@ -21,9 +21,12 @@ stays readable; a client that has not finished its handshake within ``handshake_
 or on which nothing has moved either way for ``idle_timeout_s``, is dropped; a client whose
 queued replies (``< x >`` sent repeatedly and never read) pass ``client_buffer_bytes`` is
 dropped; each client's input is handled at most ``elements_per_round`` elements per round, in
-turn; and the selector thread keeps within ``cpu_budget`` of a core (it pauses for the rest of
-a 50 ms window when over). With ``thread_priority`` it runs under SCHED_FIFO at that priority:
-the emulator gives it one below its own loop, so the drive's periodic work comes first.
+turn; and the selector thread keeps within ``cpu_budget`` of a core over 50 ms windows: when over,
+the client whose elements used most of the window is not read for the rest of it (its
+input waits in the kernel, then TCP pushes back), while the others go on being served, so a
+flooding participant costs the host's setpoints nothing. With ``thread_priority`` it runs
+under SCHED_FIFO at that priority: the emulator gives it one below its own loop, so the
+drive's periodic work comes first.
 
 Handshake detail: python-can's client checks each handshake reply with one ``recv`` and an
 exact comparison, so ``< ok >`` must arrive alone. After a client enters raw mode the hub
@@ -98,7 +101,9 @@ class HubCounters:
     dropped_idle: int = 0
     #: clients dropped because their unread replies passed client_buffer_bytes
     dropped_flooding: int = 0
-    #: times the selector thread paused to keep within its CPU budget
+    #: times the selector thread went over its CPU budget: the client that used most of the
+    #: window is not read for the rest of it (the thread itself pauses only when no client
+    #: caused it), so a flooding client never delays the others' frames
     cpu_budget_pauses: int = 0
 
 
@@ -135,6 +140,8 @@ class _Client:
         self.dead = False
         self.backlog = False  # elements left for the next round
         self.elements: collections.deque[bytes] = collections.deque()  # parsed, not handled
+        self.window_elements = 0  # elements handled in the current CPU-budget window
+        self.throttled_until = 0.0  # over the budget: its input is not read until then
 
 
 class HubBus(can.BusABC):
@@ -529,6 +536,9 @@ class SocketcandHub:
         now = self._clock()
         waits: list[float] = []
         for c in self._all_clients.values():
+            if c.throttled_until > now:
+                waits.append(c.throttled_until - now)
+                continue
             if c.backlog:
                 return 0.0  # elements left over from the last round
             if c.state == _STATE_RAW and not c.live:
@@ -550,13 +560,23 @@ class SocketcandHub:
             used = time.thread_time() - cpu0
             if used > self._cpu_budget * _CPU_WINDOW_S:
                 self.counters.cpu_budget_pauses += 1
-                # rest until the share is back within budget; close() still wakes it
-                rest_s = max(0.0, start + used / self._cpu_budget - now)
-                with contextlib.suppress(OSError, ValueError):
-                    select.select([self._wake_r], [], [], rest_s)
-                self._cpu_window = (self._clock(), time.thread_time())
+                # rest until the share is back within budget: the heaviest client only
+                until = start + used / self._cpu_budget
+                heaviest = max(self._all_clients.values(), default=None,
+                               key=lambda c: c.window_elements)
+                if heaviest is not None and heaviest.window_elements > 0:
+                    heaviest.throttled_until = until
+                else:  # (no client's input caused it) close() still wakes it
+                    with contextlib.suppress(OSError, ValueError):
+                        select.select([self._wake_r], [], [], max(0.0, until - now))
+                self._new_cpu_window()
             return
-        self._cpu_window = (now, time.thread_time())
+        self._new_cpu_window()
+
+    def _new_cpu_window(self) -> None:
+        self._cpu_window = (self._clock(), time.thread_time())
+        for c in self._all_clients.values():
+            c.window_elements = 0
 
     def _check_timeouts(self) -> None:
         now = self._clock()
@@ -593,14 +613,30 @@ class SocketcandHub:
         self._flush(client)
 
     def _update_interest(self) -> None:
+        now = self._clock()
         for client in list(self._all_clients.values()):
             if client.dead:
                 self._drop_client(client)
                 continue
-            want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
-            key = self._selector.get_key(client.sock)
-            if key.events != want:
-                self._selector.modify(client.sock, want, client)
+            read = client.throttled_until <= now
+            want = (selectors.EVENT_READ if read else 0) | (
+                selectors.EVENT_WRITE if client.out else 0)
+            if not want:  # throttled, nothing to send: out of the selector until it ends
+                if self._registered(client):
+                    self._selector.unregister(client.sock)
+                continue
+            if self._registered(client):
+                if self._selector.get_key(client.sock).events != want:
+                    self._selector.modify(client.sock, want, client)
+            else:
+                self._selector.register(client.sock, want, client)
+
+    def _registered(self, client: _Client) -> bool:
+        try:
+            self._selector.get_key(client.sock)
+        except KeyError:
+            return False
+        return True
 
     def _accept(self) -> None:
         while True:
@@ -682,7 +718,9 @@ class SocketcandHub:
             if garbage:
                 self.counters.client_errors += 1
             todo.extend(elements)
-        for _ in range(min(self._elements_per_round, len(todo))):
+        count = min(self._elements_per_round, len(todo))
+        client.window_elements += count
+        for _ in range(count):
             self._handle(client, todo.popleft().split())
             if client.dead:
                 todo.clear()
@@ -690,8 +728,9 @@ class SocketcandHub:
         client.backlog = bool(todo) or (bool(client.inbuf) and b">" in client.inbuf)
 
     def _work_backlogs(self) -> None:
+        now = self._clock()
         for client in list(self._all_clients.values()):
-            if client.backlog and not client.dead:
+            if client.backlog and not client.dead and client.throttled_until <= now:
                 self._handle_some(client)
 
     def _handle(self, client: _Client, tokens: list[bytes]) -> None:
