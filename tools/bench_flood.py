@@ -11,7 +11,7 @@ of this (host) process, the flood rate reached, and the machine's load average.
 Usage::
 
     .venv/bin/python tools/bench_flood.py [--rate 6800] [--duration 20] [--runs 2]
-                                          [--protocol hil|cia402] [--load K]
+                                          [--protocol hil|cia402] [--load K] [--telemetry RRD]
 
 ``--load K`` runs K CPU-bound processes beside them for the whole measurement. ``--rate 0``
 is the same run without the flood, to compare.
@@ -27,6 +27,7 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from bench_loop import background_load  # tools/ is this script's directory
@@ -69,8 +70,12 @@ def _cpu_s(pid: int) -> float:
 
 def _one(args: argparse.Namespace) -> None:
     cfg = demo_config().with_duration(args.duration)
-    cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, protocol=args.protocol),
-                              telemetry=dataclasses.replace(cfg.telemetry, enabled=False))
+    cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive, protocol=args.protocol))
+    sink = None
+    if args.telemetry:  # the demo's default: Rerun recorded by a child process
+        from hil.telemetry import RrdSink
+
+        sink = RrdSink(Path(args.telemetry))
     with emulator_process(cfg, transport="socketcand") as emu:
         flood = None
         if args.rate > 0:
@@ -87,7 +92,8 @@ def _one(args: argparse.Namespace) -> None:
         host0 = resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
         try:
-            out = execute(cfg, bus, history_periods=cfg.num_periods)
+            out = execute(cfg, bus, telemetry_sink=sink, recording_name="bench_flood",
+                          history_periods=cfg.num_periods)
         finally:
             wall = time.perf_counter() - t0
             host1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -106,7 +112,8 @@ def _one(args: argparse.Namespace) -> None:
     lat = percentiles_us(res.reply_latency_s[:k])
     host_cpu = (host1.ru_utime - host0.ru_utime) + (host1.ru_stime - host0.ru_stime)
     emu_counts = drive.get("emulator", {})
-    foreign_drive = emu_counts.get("foreign_frames", drive.get("frames_rx"))
+    foreign_drive = emu_counts.get("foreign_frames",
+                                   f"n/a (CiA 402: {drive.get('frames_rx')} frames in all)")
     print(f"  stop {res.stop_reason} ({res.message}); periods {k}, misses {misses} (by cause: "
           f"{out.misses_by_cause}), RMS error {res.summary().get('rms_error_counts')}")
     seen = {key: v for key, v in out.client_counters.items() if "foreign" in key or "other" in key}
@@ -127,6 +134,8 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=2)
     p.add_argument("--protocol", choices=("hil", "cia402"), default="hil")
     p.add_argument("--load", type=int, default=0, metavar="K")
+    p.add_argument("--telemetry", metavar="RRD", default=None,
+                   help="record Rerun telemetry to this .rrd (as hil demo does); default: none")
     args = p.parse_args()
     if args.rate < 0 or args.runs < 1 or args.load < 0:
         p.error("--rate must be >= 0, --runs >= 1, --load >= 0")
