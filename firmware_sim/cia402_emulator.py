@@ -45,6 +45,7 @@ from firmware_sim.cli import (
     make_plant_factory,
     open_endpoints,
 )
+from firmware_sim.emulator import realtime_thread
 from firmware_sim.faults import FaultConfig, FaultInjector
 
 __all__ = ["DriveProcess", "add_arguments", "main", "run"]
@@ -71,12 +72,14 @@ class DriveProcess:
         does not pause it, as a real motor's) or on SYNC time (each SYNC advances it by
         0x1006 however late: figures without the host's and the emulator's own lateness).
         Lockstep pace is always SYNC time.
+    realtime_priority : int or None
+        Real-time pace: SCHED_FIFO priority of the loop thread when permitted (None: normal).
     """
 
     def __init__(self, bus: can.BusABC, make_drive: Callable[[Callable[[], float]], Cia402Drive],
                  *, pace: str = "realtime", lockstep_timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.perf_counter,
-                 plant_clock: str = "drive") -> None:
+                 plant_clock: str = "drive", realtime_priority: int | None = None) -> None:
         if pace not in ("realtime", "lockstep"):
             raise ParameterError(f"pace must be 'realtime' or 'lockstep', got {pace!r}")
         if plant_clock not in ("drive", "sync"):
@@ -84,6 +87,9 @@ class DriveProcess:
         self.bus = bus
         self.clock = clock
         self.pace = pace
+        self.realtime_priority = realtime_priority
+        self.granted_priority = 0
+        """SCHED_FIFO priority the loop got (0: normal scheduling)."""
         self.lockstep_timeout_s = lockstep_timeout_s
         self._timers = TimerHeap(clock)
         self._delayed: list[tuple[float, int, can.Message, bool]] = []  # (t, tie, frame, rx)
@@ -146,7 +152,20 @@ class DriveProcess:
         return earliest(self._timers.next_due(), delayed, self.drive.next_deadline())
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
-        """Serve until ``stop`` is set or ``duration_s`` wall seconds passed; torque off after."""
+        """Serve until ``stop`` is set or ``duration_s`` wall seconds passed; torque off after.
+
+        Real-time pace: under SCHED_FIFO ``realtime_priority`` when permitted. On its own
+        clock the motor plays every period the drive finds a SYNC late, and this process
+        finding it late is what counts: at normal priority on a loaded machine its own
+        wake-ups were late by whole periods (held-torque periods the host never caused, the
+        CiA 402 instability of issue 16 item 4, drivers/CIA402.md).
+        """
+        prio = self.realtime_priority if self.pace == "realtime" else None
+        with realtime_thread(prio) as granted:
+            self.granted_priority = granted
+            self._serve(stop, duration_s)
+
+    def _serve(self, stop: threading.Event, duration_s: float | None) -> None:
         clock, bus, drive = self.clock, self.bus, self.drive
         end = None if duration_s is None else clock() + duration_s
         try:
@@ -174,6 +193,7 @@ class DriveProcess:
                 "fault_code": int(d.fault_code), "nmt": d.nmt_state,
                 "encoder_counts": int(d.plant.encoder_counts()), "frames_rx": self.frames_rx,
                 "tx_errors": self.tx_errors, "delayed_frames": self.delayed_frames,
+                "realtime_priority": self.granted_priority,
                 "faults": self.faults.counters.as_dict() if self.faults is not None else {}}
 
 
@@ -211,6 +231,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="realtime: SYNC loss judged on the wall clock; lockstep: the host "
                         "sends SYNCs as fast as it likes (default realtime)")
     p.add_argument("--lockstep-timeout-s", type=float, default=1.0, metavar="S")
+    p.add_argument("--rt-priority", type=int, default=20, metavar="PRIO",
+                   help="realtime: run the drive's loop thread under SCHED_FIFO at this "
+                        "priority when the system allows it (0: normal scheduling; default 20, "
+                        "as python -m firmware_sim); the socketcand hub's thread one below")
     p.add_argument("--plant-clock", choices=("drive", "sync"), default="drive",
                    help="realtime pace: the motor runs on the drive's clock (default: a host "
                         "that stalls does not pause it) or on SYNC time (figures without the "
@@ -278,7 +302,8 @@ def run(args: argparse.Namespace) -> int:
                            period_s=args.period_s, n=args.n, faults=faults)
 
     proc = DriveProcess(bus, make, pace=args.pace, lockstep_timeout_s=args.lockstep_timeout_s,
-                        plant_clock=getattr(args, "plant_clock", "drive"))
+                        plant_clock=getattr(args, "plant_clock", "drive"),
+                        realtime_priority=getattr(args, "rt_priority", 20) or None)
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: FrameType | None) -> None:

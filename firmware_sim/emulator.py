@@ -83,7 +83,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -95,7 +95,7 @@ from drivers.protocol import DriveState, Function, Status, encode
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
 
-__all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace"]
+__all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace", "realtime_thread"]
 
 Pace = Literal["lockstep", "realtime"]
 
@@ -108,6 +108,26 @@ _HOST_TO_DRIVE = frozenset(
 )
 _SETPOINT_FUNCTIONS = frozenset((int(Function.SETPOINT), int(Function.SETPOINT_FD)))
 _FEEDBACK = int(Function.FEEDBACK)
+
+
+@contextlib.contextmanager
+def realtime_thread(priority: int | None) -> Iterator[int]:
+    """SCHED_FIFO ``priority`` for the calling thread for the block (the drive's loop, of
+    both emulators); yields the priority granted, 0 if not permitted (normal scheduling)."""
+    if priority is None or not hasattr(os, "sched_setscheduler"):
+        yield 0
+        return
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield 0  # not permitted: normal scheduling
+        return
+    try:
+        yield priority
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
 
 
 @dataclass
@@ -483,26 +503,10 @@ class Emulator:
         return self.idle_period_s if self.idle_period_s is not None else self.firmware.period_s
 
     def _run_realtime(self, duration_s: float | None, stop: threading.Event) -> None:
-        restore = self._raise_priority()
-        try:
+        with realtime_thread(self.realtime_priority) as granted:
+            if granted:
+                self.counters.realtime_priority = granted
             self._realtime_loop(duration_s, stop)
-        finally:
-            if restore is not None:
-                with contextlib.suppress(OSError):
-                    os.sched_setscheduler(0, restore[0], os.sched_param(restore[1]))
-
-    def _raise_priority(self) -> tuple[int, int] | None:
-        """SCHED_FIFO for this thread (pid 0 is the calling thread); the old policy, or None."""
-        prio = self.realtime_priority
-        if prio is None or not hasattr(os, "sched_setscheduler"):
-            return None
-        try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (OSError, AttributeError):
-            return None  # not permitted: normal scheduling
-        self.counters.realtime_priority = prio
-        return old
 
     def _realtime_loop(self, duration_s: float | None, stop: threading.Event) -> None:
         fw, bus, clock = self.firmware, self.bus, self.clock

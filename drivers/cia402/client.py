@@ -142,11 +142,11 @@ class Cia402Counters:
     """Latches the drive reported without a fresh RPDO (TPDO miss mask bits)."""
     sdo_transfers: int = 0
     sync_slips: int = 0
+    """Real time with ``slip_after_s``: times the SYNC schedule was moved after a host stall."""
     tpdo_out_of_phase: int = 0
     """TPDOs that came after another SYNC than the period boundary (a SYNC lost/duplicated)."""
     duplicate_tpdos: int = 0
     """TPDOs equal to the one before them in the same SYNC cycle (ignored)."""
-    """Real time with ``slip_after_s``: times the SYNC schedule was moved after a host stall."""
 
 
 class Cia402Client(ConfiguredDrive):
