@@ -107,7 +107,16 @@ class DriveProcess:
         self.frames_rx = 0
         self.tx_errors = 0
         self.delayed_frames = 0
+        # The acceptance filter of a CAN controller: the COB-IDs the drive listens to (NMT,
+        # SYNC, its SDO and RPDO, the host heartbeat it consumes), kept up to date as they
+        # change; the socketcand hub refuses other nodes' frames before it builds them.
+        self.network.on_subscriptions = self._set_filters
         self.drive.attach(self.network)
+        self._set_filters()
+
+    def _set_filters(self) -> None:
+        ids = sorted(self.network.subscribers)
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
     def _filtered(self, msg: can.Message, rx: bool) -> list[can.Message]:
         """Fault injection: the frames to hand over now; delayed ones go to the heap (FIFO

@@ -12,6 +12,7 @@ from __future__ import annotations
 import heapq
 import itertools
 from collections.abc import Callable
+from typing import Any
 
 import can
 import canopen
@@ -86,9 +87,23 @@ class TimerHeap:
 class TimedNetwork(canopen.Network):
     """A canopen network whose ``send_periodic`` tasks run on a :class:`TimerHeap`."""
 
+    on_subscriptions: Callable[[], None] | None = None
+    """Called after every subscribe/unsubscribe: the drive process sets its bus' acceptance
+    filter to the COB-IDs subscribed, as a CAN controller's is."""
+
     def __init__(self, bus: can.BusABC, timers: TimerHeap) -> None:
         super().__init__(bus)
         self.timers = timers
+
+    def subscribe(self, can_id: int, callback: Any) -> None:
+        super().subscribe(can_id, callback)
+        if self.on_subscriptions is not None:
+            self.on_subscriptions()
+
+    def unsubscribe(self, can_id: int, callback: Any = None) -> None:
+        super().unsubscribe(can_id, callback)
+        if self.on_subscriptions is not None:
+            self.on_subscriptions()
 
     def send_periodic(self, can_id: int, data: bytes, period: float,  # type: ignore[override]
                       remote: bool = False) -> _Periodic:

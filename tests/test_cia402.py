@@ -746,3 +746,51 @@ def test_sync_loss_on_the_bus_is_not_blamed_on_the_host() -> None:
     assert "the drive latched WATCHDOG" in str(err.value)
     assert "the cause is this host" not in str(err.value)
     r.link.close()
+
+
+def test_drive_process_loop_asks_for_real_time_priority() -> None:
+    """The emulated CiA 402 drive's loop runs under SCHED_FIFO (``--rt-priority``, default 20
+    as ``python -m firmware_sim``) in real time, none in lockstep: at normal priority on a
+    loaded machine its own late wake-ups played held-torque periods on its own clock
+    (drivers/CIA402.md, "Real time under load"). Whether the system grants it is reported."""
+    import argparse
+    import os
+    import threading
+
+    from firmware_sim.cia402_emulator import DriveProcess, add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args([]).rt_priority == 20
+    assert parser.parse_args(["--rt-priority", "0"]).rt_priority == 0
+
+    def make(clock: object) -> Cia402Drive:
+        return Cia402Drive(1, MotorPlant(DMB1045, period_s=0.002, n=2), clock=clock,  # type: ignore[arg-type]
+                           period_s=0.002, n=2)
+
+    class Stop(threading.Event):
+        def __init__(self) -> None:
+            super().__init__()
+            self.seen: list[int] = []
+
+        def is_set(self) -> bool:  # the loop's first check: see the policy, then stop
+            self.seen.append(os.sched_getscheduler(0))
+            return True
+
+    for pace in ("realtime", "lockstep"):
+        bus = can.Bus(interface="virtual", channel=f"rt-priority-{pace}")
+        stop = Stop()
+        try:
+            proc = DriveProcess(bus, make, pace=pace, realtime_priority=20)
+            proc.run(stop)
+            seen = stop.seen
+            granted = proc.report()["realtime_priority"]
+            assert granted == proc.granted_priority
+            if pace == "lockstep":
+                assert granted == 0 and seen == [os.SCHED_OTHER]
+            else:  # SCHED_FIFO 20 where permitted, normal scheduling (reported 0) where not
+                assert (granted, seen) in ((20, [os.SCHED_FIFO]), (0, [os.SCHED_OTHER]))
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER  # restored after the loop
+            proc.network.bus.shutdown()  # type: ignore[union-attr]
+        finally:
+            bus.shutdown()

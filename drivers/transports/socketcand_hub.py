@@ -166,24 +166,32 @@ class HubBus(can.BusABC):
         # emulator that outlived its SIGTERM); Queue's Condition-based wait does not.
         self._queue: queue.Queue[can.Message | None] = queue.Queue()
         self._queue_frames = queue_frames
-        self._accept: tuple[int, int] | None = None  # (can_id, can_mask), standard ids
+        self._accept: tuple[tuple[int, int], ...] | None = None  # (can_id, can_mask) pairs
         self.listen = listen
         self.channel = hub.channel
         self.channel_info = f"socketcand hub {hub.address[0]}:{hub.address[1]} {hub.channel}"
         super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """A single standard-id filter is applied by the hub before it builds the frame (a
-        CAN controller's acceptance filter); anything else is left to python-can."""
+        """Standard-id filters are applied by the hub before it builds the frame (a CAN
+        controller's acceptance filter: a frame passes if one matches); anything with an
+        extended-id filter is left to python-can."""
         accept = None
-        if filters is not None and len(filters) == 1 and not filters[0].get("extended", False):
-            f = filters[0]
-            accept = (int(f["can_id"]) & 0x7FF, int(f["can_mask"]) & 0x7FF)
+        if filters and not any(f.get("extended", False) for f in filters):
+            accept = tuple((int(f["can_id"]) & int(f["can_mask"]) & 0x7FF,
+                            int(f["can_mask"]) & 0x7FF) for f in filters)
         self._accept = accept
 
     def _refuses(self, can_id: int, ext: bool) -> bool:
         accept = self._accept
-        return accept is not None and (ext or can_id & accept[1] != accept[0] & accept[1])
+        if accept is None:
+            return False
+        if ext:
+            return True
+        for want, mask in accept:
+            if can_id & mask == want:
+                return False
+        return True
 
     def _deliver(self, msg: can.Message) -> bool:
         if self._is_shutdown:

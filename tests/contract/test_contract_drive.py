@@ -227,6 +227,10 @@ def test_a_flood_of_foreign_frames_between_periods_changes_nothing(start_drive: 
     assert report["drive"]["misses"] == 0
     if dut.emulator is not None:  # the hil emulator counts what its filter let through
         assert dut.emulator.counters.foreign_frames == FLOOD_PER_PERIOD * periods
+    if dut.backend == "socketcand":  # the CiA 402 drive's acceptance filter (its COB-IDs):
+        # the hub refused the flood before the drive's loop saw it (n SYNCs + n RPDOs a
+        # period, the bring-up's SDO and the heartbeats; the flood alone would be 1,600)
+        assert report["frames_rx"] < periods * 2 * n + 200
 
 
 # ---------------------------------------------------------------------------- misses, watchdog
