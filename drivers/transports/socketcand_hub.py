@@ -351,6 +351,7 @@ class SocketcandHub:
         self._selector.register(self._listener, selectors.EVENT_READ, None)
         self._selector.register(self._wake_r, selectors.EVENT_READ, None)
         self._all_clients: dict[int, _Client] = {}  # selector thread only
+        self._deferred: set[_Client] = set()  # clients with frames queued this round
         self._accept_fn: Callable[[], tuple[socket.socket, Any]] = self._listener.accept
         self._thread = threading.Thread(
             target=self._serve, name=f"socketcand-hub-{self._address[1]}", daemon=True
@@ -443,9 +444,12 @@ class SocketcandHub:
         clients = self._clients
         if len(clients) > (1 if origin in clients else 0):
             line = format_frame(can_id, ext, now, data)
+            # From a TCP client (this selector thread): queued, sent once per round
+            # (_flush_deferred), one send() for a round's frames instead of one per frame.
+            defer = isinstance(origin, _Client)
             for client in clients:
                 if client is not origin:
-                    self._client_write(client, line)
+                    self._client_write(client, line, defer=defer)
         for bus in self._locals:
             if bus is origin or not bus.listen:
                 continue
@@ -468,8 +472,9 @@ class SocketcandHub:
             else:
                 counters.dropped_local_overrun += 1
 
-    def _client_write(self, client: _Client, line: bytes) -> None:
-        """Queue or send one frame element to a client; never blocks."""
+    def _client_write(self, client: _Client, line: bytes, *, defer: bool = False) -> None:
+        """Queue or send one frame element to a client; never blocks. ``defer``: queue it
+        for :meth:`_flush_deferred` at the end of the selector thread's round."""
         wake = False
         with client.lock:
             if client.dead:
@@ -481,12 +486,14 @@ class SocketcandHub:
                     client.pending += line
                     self.counters.deliveries += 1
                 return
-            if client.out:
+            if client.out or defer:
                 if len(client.out) + len(line) > self._client_buffer_bytes:
                     self.counters.dropped_slow_client += 1
                     return
                 client.out += line
                 self.counters.deliveries += 1
+                if defer:
+                    self._deferred.add(client)
                 return
             try:
                 sent = client.sock.send(line)
@@ -534,6 +541,7 @@ class SocketcandHub:
                         _LOG.exception("socketcand hub: dropping client %s", client.peer)
                         client.dead = True
             self._work_backlogs()
+            self._flush_deferred()
             self._end_graces()
             self._check_timeouts()
             self._update_interest()
@@ -734,6 +742,12 @@ class SocketcandHub:
                 todo.clear()
                 break
         client.backlog = bool(todo) or (bool(client.inbuf) and b">" in client.inbuf)
+
+    def _flush_deferred(self) -> None:
+        """Send what this round queued for each client (selector thread only)."""
+        deferred = self._deferred
+        while deferred:
+            self._flush(deferred.pop())
 
     def _work_backlogs(self) -> None:
         now = self._clock()
