@@ -494,6 +494,10 @@ class SocketcandHub:
                 self.counters.deliveries += 1
                 if defer:
                     self._deferred.add(client)
+                elif client in self._deferred:
+                    # A local participant's frame (the drive's Feedback) behind this round's
+                    # queued frames: send them all now, it does not wait for the round's end.
+                    self._send_out(client)
                 return
             try:
                 sent = client.sock.send(line)
@@ -699,16 +703,21 @@ class SocketcandHub:
 
     def _flush(self, client: _Client) -> None:
         with client.lock:
-            while client.out and not client.dead:
-                try:
-                    sent = client.sock.send(client.out)
-                except BlockingIOError:
-                    return
-                except OSError:
-                    client.dead = True
-                    return
-                del client.out[:sent]
-                client.last_activity = self._clock()
+            self._send_out(client)
+
+    def _send_out(self, client: _Client) -> None:
+        """Send what ``client.out`` holds as far as the socket takes it (``client.lock``
+        held)."""
+        while client.out and not client.dead:
+            try:
+                sent = client.sock.send(client.out)
+            except BlockingIOError:
+                return
+            except OSError:
+                client.dead = True
+                return
+            del client.out[:sent]
+            client.last_activity = self._clock()
 
     def _read(self, client: _Client) -> None:
         if client.backlog:
