@@ -21,9 +21,12 @@ stays readable; a client that has not finished its handshake within ``handshake_
 or on which nothing has moved either way for ``idle_timeout_s``, is dropped; a client whose
 queued replies (``< x >`` sent repeatedly and never read) pass ``client_buffer_bytes`` is
 dropped; each client's input is handled at most ``elements_per_round`` elements per round, in
-turn; and the selector thread keeps within ``cpu_budget`` of a core (it pauses for the rest of
-a 50 ms window when over). With ``thread_priority`` it runs under SCHED_FIFO at that priority:
-the emulator gives it one below its own loop, so the drive's periodic work comes first.
+turn; and the selector thread keeps within ``cpu_budget`` of a core over 50 ms windows: when over,
+the client whose elements used most of the window is not read for the rest of it (its
+input waits in the kernel, then TCP pushes back), while the others go on being served, so a
+flooding participant costs the host's setpoints nothing. With ``thread_priority`` it runs
+under SCHED_FIFO at that priority: the emulator gives it one below its own loop, so the
+drive's periodic work comes first.
 
 Handshake detail: python-can's client checks each handshake reply with one ``recv`` and an
 exact comparison, so ``< ok >`` must arrive alone. After a client enters raw mode the hub
@@ -98,7 +101,9 @@ class HubCounters:
     dropped_idle: int = 0
     #: clients dropped because their unread replies passed client_buffer_bytes
     dropped_flooding: int = 0
-    #: times the selector thread paused to keep within its CPU budget
+    #: times the selector thread went over its CPU budget: the client that used most of the
+    #: window is not read for the rest of it (the thread itself pauses only when no client
+    #: caused it), so a flooding client never delays the others' frames
     cpu_budget_pauses: int = 0
 
 
@@ -135,6 +140,8 @@ class _Client:
         self.dead = False
         self.backlog = False  # elements left for the next round
         self.elements: collections.deque[bytes] = collections.deque()  # parsed, not handled
+        self.window_elements = 0  # elements handled in the current CPU-budget window
+        self.throttled_until = 0.0  # over the budget: its input is not read until then
 
 
 class HubBus(can.BusABC):
@@ -159,24 +166,32 @@ class HubBus(can.BusABC):
         # emulator that outlived its SIGTERM); Queue's Condition-based wait does not.
         self._queue: queue.Queue[can.Message | None] = queue.Queue()
         self._queue_frames = queue_frames
-        self._accept: tuple[int, int] | None = None  # (can_id, can_mask), standard ids
+        self._accept: tuple[tuple[int, int], ...] | None = None  # (can_id, can_mask) pairs
         self.listen = listen
         self.channel = hub.channel
         self.channel_info = f"socketcand hub {hub.address[0]}:{hub.address[1]} {hub.channel}"
         super().__init__(channel=hub.channel, can_filters=can_filters, **kwargs)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """A single standard-id filter is applied by the hub before it builds the frame (a
-        CAN controller's acceptance filter); anything else is left to python-can."""
+        """Standard-id filters are applied by the hub before it builds the frame (a CAN
+        controller's acceptance filter: a frame passes if one matches); anything with an
+        extended-id filter is left to python-can."""
         accept = None
-        if filters is not None and len(filters) == 1 and not filters[0].get("extended", False):
-            f = filters[0]
-            accept = (int(f["can_id"]) & 0x7FF, int(f["can_mask"]) & 0x7FF)
+        if filters and not any(f.get("extended", False) for f in filters):
+            accept = tuple((int(f["can_id"]) & int(f["can_mask"]) & 0x7FF,
+                            int(f["can_mask"]) & 0x7FF) for f in filters)
         self._accept = accept
 
     def _refuses(self, can_id: int, ext: bool) -> bool:
         accept = self._accept
-        return accept is not None and (ext or can_id & accept[1] != accept[0] & accept[1])
+        if accept is None:
+            return False
+        if ext:
+            return True
+        for want, mask in accept:
+            if can_id & mask == want:
+                return False
+        return True
 
     def _deliver(self, msg: can.Message) -> bool:
         if self._is_shutdown:
@@ -260,7 +275,10 @@ class SocketcandHub:
         How long accepting pauses when file descriptors are exhausted.
     elements_per_round : int
         Most elements handled per client per round of the selector thread (the rest waits
-        for its next turn, after the other clients').
+        for its next turn, after the other clients'). It bounds how long one client's flood
+        delays another client's frame (the host's setpoint behind a backlog of foreign
+        frames): 16 elements, ~0.3 ms of this thread's time, where 256 were ~5 ms, more than
+        a 2 ms period.
     cpu_budget : float
         Largest share of a core the selector thread uses, over 50 ms windows.
     thread_priority : int or None
@@ -287,7 +305,7 @@ class SocketcandHub:
         handshake_timeout_s: float = 5.0,
         idle_timeout_s: float | None = 300.0,
         accept_pause_s: float = 0.1,
-        elements_per_round: int = 256,
+        elements_per_round: int = 16,
         cpu_budget: float = 0.5,
         thread_priority: int | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -333,6 +351,7 @@ class SocketcandHub:
         self._selector.register(self._listener, selectors.EVENT_READ, None)
         self._selector.register(self._wake_r, selectors.EVENT_READ, None)
         self._all_clients: dict[int, _Client] = {}  # selector thread only
+        self._deferred: set[_Client] = set()  # clients with frames queued this round
         self._accept_fn: Callable[[], tuple[socket.socket, Any]] = self._listener.accept
         self._thread = threading.Thread(
             target=self._serve, name=f"socketcand-hub-{self._address[1]}", daemon=True
@@ -425,9 +444,12 @@ class SocketcandHub:
         clients = self._clients
         if len(clients) > (1 if origin in clients else 0):
             line = format_frame(can_id, ext, now, data)
+            # From a TCP client (this selector thread): queued, sent once per round
+            # (_flush_deferred), one send() for a round's frames instead of one per frame.
+            defer = isinstance(origin, _Client)
             for client in clients:
                 if client is not origin:
-                    self._client_write(client, line)
+                    self._client_write(client, line, defer=defer)
         for bus in self._locals:
             if bus is origin or not bus.listen:
                 continue
@@ -450,8 +472,9 @@ class SocketcandHub:
             else:
                 counters.dropped_local_overrun += 1
 
-    def _client_write(self, client: _Client, line: bytes) -> None:
-        """Queue or send one frame element to a client; never blocks."""
+    def _client_write(self, client: _Client, line: bytes, *, defer: bool = False) -> None:
+        """Queue or send one frame element to a client; never blocks. ``defer``: queue it
+        for :meth:`_flush_deferred` at the end of the selector thread's round."""
         wake = False
         with client.lock:
             if client.dead:
@@ -463,12 +486,18 @@ class SocketcandHub:
                     client.pending += line
                     self.counters.deliveries += 1
                 return
-            if client.out:
+            if client.out or defer:
                 if len(client.out) + len(line) > self._client_buffer_bytes:
                     self.counters.dropped_slow_client += 1
                     return
                 client.out += line
                 self.counters.deliveries += 1
+                if defer:
+                    self._deferred.add(client)
+                elif client in self._deferred:
+                    # A local participant's frame (the drive's Feedback) behind this round's
+                    # queued frames: send them all now, it does not wait for the round's end.
+                    self._send_out(client)
                 return
             try:
                 sent = client.sock.send(line)
@@ -516,6 +545,7 @@ class SocketcandHub:
                         _LOG.exception("socketcand hub: dropping client %s", client.peer)
                         client.dead = True
             self._work_backlogs()
+            self._flush_deferred()
             self._end_graces()
             self._check_timeouts()
             self._update_interest()
@@ -526,6 +556,9 @@ class SocketcandHub:
         now = self._clock()
         waits: list[float] = []
         for c in self._all_clients.values():
+            if c.throttled_until > now:
+                waits.append(c.throttled_until - now)
+                continue
             if c.backlog:
                 return 0.0  # elements left over from the last round
             if c.state == _STATE_RAW and not c.live:
@@ -547,13 +580,23 @@ class SocketcandHub:
             used = time.thread_time() - cpu0
             if used > self._cpu_budget * _CPU_WINDOW_S:
                 self.counters.cpu_budget_pauses += 1
-                # rest until the share is back within budget; close() still wakes it
-                rest_s = max(0.0, start + used / self._cpu_budget - now)
-                with contextlib.suppress(OSError, ValueError):
-                    select.select([self._wake_r], [], [], rest_s)
-                self._cpu_window = (self._clock(), time.thread_time())
+                # rest until the share is back within budget: the heaviest client only
+                until = start + used / self._cpu_budget
+                heaviest = max(self._all_clients.values(), default=None,
+                               key=lambda c: c.window_elements)
+                if heaviest is not None and heaviest.window_elements > 0:
+                    heaviest.throttled_until = until
+                else:  # (no client's input caused it) close() still wakes it
+                    with contextlib.suppress(OSError, ValueError):
+                        select.select([self._wake_r], [], [], max(0.0, until - now))
+                self._new_cpu_window()
             return
-        self._cpu_window = (now, time.thread_time())
+        self._new_cpu_window()
+
+    def _new_cpu_window(self) -> None:
+        self._cpu_window = (self._clock(), time.thread_time())
+        for c in self._all_clients.values():
+            c.window_elements = 0
 
     def _check_timeouts(self) -> None:
         now = self._clock()
@@ -590,14 +633,30 @@ class SocketcandHub:
         self._flush(client)
 
     def _update_interest(self) -> None:
+        now = self._clock()
         for client in list(self._all_clients.values()):
             if client.dead:
                 self._drop_client(client)
                 continue
-            want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
-            key = self._selector.get_key(client.sock)
-            if key.events != want:
-                self._selector.modify(client.sock, want, client)
+            read = client.throttled_until <= now
+            want = (selectors.EVENT_READ if read else 0) | (
+                selectors.EVENT_WRITE if client.out else 0)
+            if not want:  # throttled, nothing to send: out of the selector until it ends
+                if self._registered(client):
+                    self._selector.unregister(client.sock)
+                continue
+            if self._registered(client):
+                if self._selector.get_key(client.sock).events != want:
+                    self._selector.modify(client.sock, want, client)
+            else:
+                self._selector.register(client.sock, want, client)
+
+    def _registered(self, client: _Client) -> bool:
+        try:
+            self._selector.get_key(client.sock)
+        except KeyError:
+            return False
+        return True
 
     def _accept(self) -> None:
         while True:
@@ -644,16 +703,21 @@ class SocketcandHub:
 
     def _flush(self, client: _Client) -> None:
         with client.lock:
-            while client.out and not client.dead:
-                try:
-                    sent = client.sock.send(client.out)
-                except BlockingIOError:
-                    return
-                except OSError:
-                    client.dead = True
-                    return
-                del client.out[:sent]
-                client.last_activity = self._clock()
+            self._send_out(client)
+
+    def _send_out(self, client: _Client) -> None:
+        """Send what ``client.out`` holds as far as the socket takes it (``client.lock``
+        held)."""
+        while client.out and not client.dead:
+            try:
+                sent = client.sock.send(client.out)
+            except BlockingIOError:
+                return
+            except OSError:
+                client.dead = True
+                return
+            del client.out[:sent]
+            client.last_activity = self._clock()
 
     def _read(self, client: _Client) -> None:
         if client.backlog:
@@ -679,16 +743,25 @@ class SocketcandHub:
             if garbage:
                 self.counters.client_errors += 1
             todo.extend(elements)
-        for _ in range(min(self._elements_per_round, len(todo))):
+        count = min(self._elements_per_round, len(todo))
+        client.window_elements += count
+        for _ in range(count):
             self._handle(client, todo.popleft().split())
             if client.dead:
                 todo.clear()
                 break
         client.backlog = bool(todo) or (bool(client.inbuf) and b">" in client.inbuf)
 
+    def _flush_deferred(self) -> None:
+        """Send what this round queued for each client (selector thread only)."""
+        deferred = self._deferred
+        while deferred:
+            self._flush(deferred.pop())
+
     def _work_backlogs(self) -> None:
+        now = self._clock()
         for client in list(self._all_clients.values()):
-            if client.backlog and not client.dead:
+            if client.backlog and not client.dead and client.throttled_until <= now:
                 self._handle_some(client)
 
     def _handle(self, client: _Client, tokens: list[bytes]) -> None:
