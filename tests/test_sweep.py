@@ -149,8 +149,10 @@ def test_sweep_writes_one_row_per_case_and_resumes(tmp_path: Path,
         assert r["controller"] == spec.params(r["case"])["controller"]
         assert r["law"] == ("pid" if r["controller"] == "pid" else "mracs")
         assert r["kernel"] == "batched" and r["error"] == "" and r["periods"] == 300
-        assert r["rms_error"] > 0 and len(json.loads(r["theta_final"])) == (
-            0 if r["law"] == "pid" else 4)
+        assert r["rms_error"] > 0
+        # θ one named column each (the law's parameter_names); null for the PID, which has none
+        theta = [r[f"theta_final_{k}"] for k in ("a1", "a2", "b1_0", "b2_0")]
+        assert all((v is None) == (r["law"] == "pid") for v in theta), r
     # resume: drop the middle part; only its cases run again, the others are left alone
     table = ResultsTable(out, spec)
     parts = table.part_files()
@@ -221,6 +223,52 @@ def test_the_plot_is_drawn(tmp_path: Path) -> None:
     summary = run_sweep(spec, tmp_path / "out", workers=1, min_group=1)
     assert summary.plot.endswith("plot.png")
     assert Path(summary.plot).stat().st_size > 5000
+
+
+HEAT = f"""
+[sweep]
+base = "{EX / 'dd_motor_mracs.toml'}"
+batch_size = 2
+plot = {{ x = "plant.inertia_factor", y = "plant.friction_factor", metric = "METRIC" }}
+[base.sim]
+duration_s = 0.4
+metric_start_s = 0.1
+[[axis]]
+name = "plant.inertia_factor"
+values = [1.0, 2.0]
+[[axis]]
+name = "plant.friction_factor"
+values = [0.0, 1.0]
+"""
+
+
+@pytest.mark.parametrize("metric, unit", [("rms_error", "rad"), ("max_abs_u", "N·m"),
+                                          ("theta_final_b1_0", "rad/(N·m)")])
+def test_the_heat_maps_colour_bar_names_the_metrics_unit(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, metric: str, unit: str) -> None:
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    labels: list[str] = []
+    colorbar = Figure.colorbar
+
+    def spy(self: Figure, *args: object, **kwargs: object) -> object:
+        labels.append(str(kwargs.get("label")))
+        return colorbar(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Figure, "colorbar", spy)
+    spec = load_sweep(_write(tmp_path, HEAT.replace("METRIC", metric)))
+    summary = run_sweep(spec, tmp_path / "out", workers=1, min_group=1)
+    assert summary.plot.endswith("plot.png")
+    assert labels == [f"median {metric} [{unit}]"]
+
+
+def test_the_csv_table_names_the_estimates_too(tmp_path: Path) -> None:
+    spec = load_sweep(_write(tmp_path, SMALL))
+    b = run_sweep(spec, tmp_path / "csv", workers=1, plot=False, fmt="csv", min_group=1)
+    header = Path(b.table).read_text().splitlines()[0].split(",")
+    assert "theta_final_b1_0" in header and "theta_initial_a1" in header
+    assert "error_units" not in header and "theta_final" not in header
 
 
 @pytest.mark.parametrize("path", sorted((EX / "sweeps").glob("*.toml")), ids=lambda p: p.name)

@@ -8,8 +8,10 @@
   beside it, the empirical distribution (CDF) of the metric per line: the answer as a
   distribution rather than one run.
 
-Diverged cases keep the metric of their truncated run and are counted in the legend. Needs
-matplotlib (``pip install matplotlib``); without it no plot is written and the summary says so.
+Every axis and the colour bar name the metric's unit, read from the table's schema (the
+field metadata of :mod:`hil.sweep.table`). Diverged cases keep the metric of their truncated
+run and are counted in the legend. Needs matplotlib (``pip install matplotlib``); without it
+no plot is written and the summary says so.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from hil.results import RESULT_FIELDS
 from hil.sweep.spec import Axis, SweepSpec
-from hil.sweep.table import columns, read_rows
+from hil.sweep.table import column_units, columns, file_columns, read_rows
 
 __all__ = ["plot_sweep"]
 
@@ -44,9 +47,13 @@ def _choose(spec: SweepSpec) -> tuple[Axis | None, Axis | None, str]:
     return x, y, metric
 
 
-#: Summary metrics in the plant's output unit (error_units) and input unit (input_units).
-_ERROR_METRICS = frozenset({"rms_error", "max_abs_error"})
-_INPUT_METRICS = frozenset({"max_abs_u", "du_rms"})
+def metric_unit(table_path: str | Path, metric: str) -> str:
+    """The unit of the column ``metric``: its field metadata in the table's schema, else
+    (a CSV table) the unit symbol of :data:`hil.results.RESULT_FIELDS`, else ""."""
+    unit = column_units(table_path).get(metric)
+    if unit is None and metric in RESULT_FIELDS:
+        unit = RESULT_FIELDS[metric].unit
+    return unit or ""
 
 
 def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
@@ -61,17 +68,13 @@ def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
     x_ax, y_ax, metric = _choose(spec)
     others = [a for a in spec.axes
               if a.kind != "random" and a is not x_ax and a is not y_ax]
-    want = ({"case", metric, "diverged", "error", "error_units", "input_units"}
-            | {a.name for a in spec.axes})
-    units_seen: set[str] = set()
+    want = {"case", metric, "diverged", "error"} | {a.name for a in spec.axes}
     cols = columns(spec.axes)
     groups: dict[tuple[Any, ...], list[tuple[Any, Any, float, bool]]] = defaultdict(list)
-    for row in read_rows(table_path, cols, columns_only=[c for c, _ in cols if c in want]):
+    present = [c for c in file_columns(table_path) if c in want]
+    for row in read_rows(table_path, cols, columns_only=present):
         if row.get("error"):
             continue
-        unit_col = "input_units" if metric in _INPUT_METRICS else "error_units"
-        if metric in _INPUT_METRICS or metric in _ERROR_METRICS:
-            units_seen.add(str(row.get(unit_col) or "?"))
         key = tuple(row[a.name] for a in others)
         xv = row[x_ax.name] if x_ax is not None else 0
         yv = row[y_ax.name] if y_ax is not None else None
@@ -82,7 +85,8 @@ def plot_sweep(spec: SweepSpec, table_path: str | Path, out: str | Path) -> str:
         return "none (no finished case)"
 
     # the metric with its unit, as every axis and colour bar of the plot names it
-    metric_label = metric + (f" [{', '.join(sorted(units_seen))}]" if units_seen else "")
+    unit = metric_unit(table_path, metric)
+    metric_label = metric + (f" [{unit}]" if unit else "")
 
     def label(key: tuple[Any, ...]) -> str:
         return ", ".join(f"{a.name}={v}" for a, v in zip(others, key, strict=True)) or "all"

@@ -18,14 +18,23 @@ that fails (0 bytes, a flipped bit, unreadable, cases outside its range) is name
 to ``PART.bad`` and its cases run again; the cases of the good parts are skipped. Rows stream:
 a part holds one batch, and merging reads one part at a time.
 
-Columns: ``case``; one per axis (its dotted name; variant axes: the variant label; lists as
-JSON); then the ``hil sim --json`` summary (``rms_error``, ``max_abs_error``, ``max_abs_u``,
-``du_rms``, ``diverged``, ``divergence``, ``theta_final`` (JSON list), ``error_units``,
-``input_units``, ``window_start_s``, ``window_end_s``, ``periods``, ``clamped_periods``,
-``law``, ``n``, ``delay_periods``, ``wire``), any further summary keys as JSON in ``extra``,
-``kernel`` (``batched``/``scalar``) and ``error`` (empty, or what the case raised; its summary
-columns are then null). ``realtime_factor`` is left out: it is a wall-clock figure, and the
-table is the same whichever engine or machine ran it.
+Columns (docs/sweeps.md, "Columns"): ``case``; one per axis (its dotted name; variant axes:
+the variant label; lists as JSON); then the ``hil sim --json`` summary under its names
+(:data:`hil.results.RESULT_FIELDS`): ``rms_error``, ``max_abs_error``, ``max_abs_u``,
+``du_rms``, ``diverged``, ``divergence``, ``window_start_s``, ``window_end_s``, ``periods``,
+``clamped_periods``, ``law``, ``n``, ``delay_periods``, ``wire``; the named estimates, one
+float column each: ``theta_initial_NAME`` and ``theta_final_NAME`` for every entry of the
+law's ``parameter_names`` (``theta_final_b0``), ``load_final_TERM`` for the load terms in
+physical units (``load_final_bias_nm``); the summary's other scalar figures of the
+vocabulary (``inertia_implied_kg_m2``, ``rest_max_abs_error_counts``, ...) as float columns;
+any further summary key as JSON in ``extra``; ``kernel`` (``batched``/``scalar``) and
+``error`` (empty, or what the case raised; its summary columns are then null).
+
+Units are written once, in the Arrow schema: each field's metadata holds ``unit`` (``rad``,
+``N·m``, ``rad/(N·m)``, ``s``...; the plant's own units resolved) and ``description``. A part's
+columns are those its rows have (a PID case has no θ); the merged table has the union, in
+order of first appearance, null where a case has no such entry. ``realtime_factor`` is left
+out: it is a wall-clock figure, and the table is the same whichever engine or machine ran it.
 """
 
 from __future__ import annotations
@@ -37,15 +46,18 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterator, Mapping, Sequence
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.adaptive.base import estimate_names, unit_label
+from hil.results import NAMED_FIELDS, RESULT_FIELDS, named_column, unit_from_name
 from hil.sweep.spec import Axis, SweepError, SweepSpec
 
-__all__ = ["SUMMARY_COLUMNS", "BadPart", "ResultsTable", "atomic_write", "have_pyarrow", "make_row",
-           "read_rows"]
+__all__ = ["SUMMARY_COLUMNS", "BadPart", "ResultsTable", "atomic_write", "column_units",
+           "file_columns", "have_pyarrow", "make_row", "read_rows"]
 
 SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("rms_error", "float"),
@@ -54,9 +66,6 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("du_rms", "float"),
     ("diverged", "bool"),
     ("divergence", "str"),
-    ("theta_final", "str"),
-    ("error_units", "str"),
-    ("input_units", "str"),
     ("window_start_s", "float"),
     ("window_end_s", "float"),
     ("periods", "int"),
@@ -69,7 +78,13 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("kernel", "str"),
     ("error", "str"),
 )
-_SUMMARY_KEYS = {name for name, _ in SUMMARY_COLUMNS} | {"window_s"}
+#: Summary keys a row holds otherwise than by their own name (the units go to the schema).
+_SUMMARY_KEYS = ({name for name, _ in SUMMARY_COLUMNS} | {"window_s", "error_units",
+                                                           "input_units", *NAMED_FIELDS})
+#: Where make_row leaves what write_part turns into named columns and units (not a column).
+_NAMED_KEY = "__named__"
+#: Distinct laws whose estimate names are kept (the cases of one grid cell share theirs).
+_NAMES_CACHE = 256
 
 
 def have_pyarrow() -> bool:
@@ -83,7 +98,8 @@ def have_pyarrow() -> bool:
 
 
 def columns(axes: Sequence[Axis]) -> list[tuple[str, str]]:
-    """(name, kind) of every column, in order."""
+    """(name, kind) of every fixed column, in order; the named columns
+    (``theta_final_b0``...) follow them, as the rows have them."""
     return [("case", "int"), *((ax.name, ax.column_kind) for ax in axes), *SUMMARY_COLUMNS]
 
 
@@ -99,9 +115,18 @@ def _finite(x: Any) -> Any:
     return x if not isinstance(x, float) or math.isfinite(x) else None
 
 
+def _scalar_figure(key: str, value: Any) -> bool:
+    """A further summary figure of the vocabulary that gets a float column of its own."""
+    return key in RESULT_FIELDS and (value is None or (
+        isinstance(value, int | float) and not isinstance(value, bool)))
+
+
 def make_row(case: int, params: Mapping[str, Any], axes: Sequence[Axis],
              summary: Mapping[str, Any] | None, kernel: str, error: str) -> dict[str, Any]:
-    """One table row (see the module docstring); ``summary`` None for a case that raised."""
+    """One table row (see the module docstring); ``summary`` None for a case that raised.
+
+    The estimates and the units stay under a private key until
+    :meth:`ResultsTable.write_part` names them (it knows the sweep's laws)."""
     row: dict[str, Any] = {"case": case}
     for ax in axes:
         row[ax.name] = _param(params[ax.name], ax.column_kind)
@@ -114,21 +139,79 @@ def make_row(case: int, params: Mapping[str, Any], axes: Sequence[Axis],
             row[name] = summary.get(name)
         w = summary.get("window_s") or [None, None]
         row["window_start_s"], row["window_end_s"] = w[0], w[1]
-        row["theta_final"] = json.dumps([float(x) for x in summary.get("theta_final", [])])
         extra = {k: v for k, v in summary.items() if k not in _SUMMARY_KEYS}
+        for k in [k for k, v in extra.items() if _scalar_figure(k, v)]:
+            v = extra.pop(k)
+            row[k] = None if v is None else _finite(float(v))
         row["extra"] = json.dumps(extra, sort_keys=True, default=repr) if extra else ""
         for name in ("rms_error", "max_abs_error", "max_abs_u", "du_rms"):
             row[name] = _finite(float(row[name])) if row[name] is not None else None
+        row[_NAMED_KEY] = {
+            "error_units": str(summary.get("error_units") or "y"),
+            "input_units": str(summary.get("input_units") or "u"),
+            **{f: summary[f] for f in NAMED_FIELDS if summary.get(f)},
+        }
     row["kernel"] = kernel
     row["error"] = error
     return row
 
 
-def _arrow_schema(cols: Sequence[tuple[str, str]]) -> Any:
+def _resolve(symbol: str, y_unit: str, u_unit: str) -> str:
+    """A unit symbol of :mod:`hil.results` written in the case's plant units."""
+    return symbol if symbol in ("", "1") else unit_label(symbol, y_unit, u_unit)
+
+
+_UNIT_SEP = " | "
+
+
+def _join_units(units: Iterable[str]) -> str:
+    """One unit, or where the cases of a sweep differ (a motor and a coefficient plant) each
+    of them, sorted, separated by `` | ``."""
+    return _UNIT_SEP.join(sorted({u for us in units for u in us.split(_UNIT_SEP) if u}))
+
+
+def _arrow_schema(cols: Sequence[tuple[str, str]],
+                  units: Mapping[str, str] | None = None) -> Any:
     import pyarrow as pa
 
     types = {"float": pa.float64(), "int": pa.int64(), "bool": pa.bool_(), "str": pa.string()}
-    return pa.schema([(name, types[kind]) for name, kind in cols])
+    fields = []
+    for name, kind in cols:
+        meta: dict[str, str] = {}
+        unit = (units or {}).get(name, "")
+        if unit:
+            meta["unit"] = unit
+        if name in RESULT_FIELDS:
+            meta["description"] = RESULT_FIELDS[name].doc
+        fields.append(pa.field(name, types[kind], metadata=meta or None))
+    return pa.schema(fields)
+
+
+def file_columns(path: str | Path) -> list[str]:
+    """The column names of a Parquet or CSV part or results file, in order."""
+    p = Path(path)
+    if p.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        return list(pq.read_schema(p).names)
+    with p.open(newline="", encoding="utf-8") as fh:
+        return next(csv.reader(fh), [])
+
+
+def column_units(path: str | Path) -> dict[str, str]:
+    """Column -> unit of a Parquet part or results file (its schema's field metadata);
+    empty for a CSV file (it has no schema: docs/sweeps.md)."""
+    p = Path(path)
+    if p.suffix != ".parquet":
+        return {}
+    import pyarrow.parquet as pq
+
+    out: dict[str, str] = {}
+    for f in pq.read_schema(p):
+        unit = (f.metadata or {}).get(b"unit")
+        if unit:
+            out[f.name] = unit.decode()
+    return out
 
 
 def _csv_value(v: Any) -> str:
@@ -215,10 +298,13 @@ class ResultsTable:
         self.out = Path(out_dir)
         self.spec = spec
         self.cols = columns(spec.axes)
+        self._fixed = {name for name, _ in self.cols}
         self.fmt = fmt or ("parquet" if have_pyarrow() else "csv")
         self.parts = self.out / "parts"
         #: Parts :meth:`scan` found bad and moved aside (in this process).
         self.bad_parts: list[BadPart] = []
+        self._random = {ax.name for ax in spec.axes if ax.kind == "random"}
+        self._names: OrderedDict[tuple[Any, ...], tuple[list[str], list[str]]] = OrderedDict()
         self.parts.mkdir(parents=True, exist_ok=True)
         meta = self.out / "sweep.json"
         info = {"source": spec.source, "digest": spec.digest, "cases": spec.num_cases}
@@ -243,28 +329,94 @@ class ResultsTable:
         files = [(m, p) for p in self.parts.iterdir() if (m := _PART_RE.match(p.name))]
         return [p for m, p in sorted(files, key=lambda mp: (int(mp[0].group(1)), mp[1].name))]
 
-    def _encode(self, rows: Sequence[Mapping[str, Any]]) -> bytes:
+    def estimate_names(self, case: int, size: int) -> tuple[list[str], list[str]]:
+        """The names and unit symbols of the ``size`` estimates of ``case``'s law (its
+        ``parameter_names``; ``theta0..`` for a law without). The law is built once per
+        combination of the grid and variant values (random draws change values, never a
+        law's structure), the last :data:`_NAMES_CACHE` kept."""
+        params = self.spec.params(case)
+        key = (size, *(json.dumps(params[a.name], sort_keys=True) for a in self.spec.axes
+                       if a.name not in self._random))
+        hit = self._names.get(key)
+        if hit is not None:
+            self._names.move_to_end(key)
+            return hit
+        from hil.factory import build_law
+
+        try:
+            _, cfg = self.spec.config(case)
+            law: object = build_law(cfg)
+        except Exception:  # the case ran, so its law builds; if not, its entries are numbered
+            law = None
+        names = estimate_names(law, size)
+        self._names[key] = names
+        if len(self._names) > _NAMES_CACHE:
+            self._names.popitem(last=False)
+        return names
+
+    def _named(self, rows: Sequence[Mapping[str, Any]]) -> tuple[
+            list[dict[str, Any]], list[tuple[str, str]], dict[str, str]]:
+        """The rows with their estimates as named columns; the columns and their units."""
+        out: list[dict[str, Any]] = []
+        extra_cols: dict[str, None] = {}  # in order of first appearance
+        units: dict[str, set[str]] = {}
+        for r in rows:
+            row = dict(r)
+            info = row.pop(_NAMED_KEY, None)
+            if info is not None:
+                y, u = info["error_units"], info["input_units"]
+                for name, _ in SUMMARY_COLUMNS:
+                    if name in RESULT_FIELDS and RESULT_FIELDS[name].unit:
+                        units.setdefault(name, set()).add(
+                            _resolve(RESULT_FIELDS[name].unit, y, u))
+                for key in row:
+                    if key in RESULT_FIELDS and key not in self._fixed:
+                        extra_cols[key] = None
+                        units.setdefault(key, set()).add(_resolve(RESULT_FIELDS[key].unit, y, u))
+                for field in ("theta_initial", "theta_final"):
+                    values = info.get(field) or []
+                    names, syms = self.estimate_names(int(row["case"]), len(values))
+                    for name, sym, v in zip(names, syms, values, strict=True):
+                        col = named_column(field, name)
+                        row[col] = _finite(float(v))
+                        extra_cols[col] = None
+                        units.setdefault(col, set()).add(_resolve(sym, y, u))
+                for term, v in (info.get("load_final") or {}).items():
+                    col = named_column("load_final", term)
+                    row[col] = None if v is None else _finite(float(v))
+                    extra_cols[col] = None
+                    units.setdefault(col, set()).add(unit_from_name(term))
+            out.append(row)
+        for name, _ in self.cols:
+            if name not in units and name in RESULT_FIELDS and RESULT_FIELDS[name].unit:
+                units[name] = {RESULT_FIELDS[name].unit}  # no row to resolve it (all raised)
+        cols = [*self.cols, *((c, "float") for c in extra_cols)]
+        return out, cols, {k: _join_units(v) for k, v in units.items()}
+
+    def _encode(self, rows: Sequence[Mapping[str, Any]], cols: Sequence[tuple[str, str]],
+                units: Mapping[str, str]) -> bytes:
         if self.fmt == "parquet":
             import pyarrow as pa
             import pyarrow.parquet as pq
 
             table = pa.Table.from_pylist([dict(r) for r in rows],
-                                         schema=_arrow_schema(self.cols))
+                                         schema=_arrow_schema(cols, units))
             sink = pa.BufferOutputStream()
             pq.write_table(table, sink)
             return bytes(sink.getvalue().to_pybytes())
         buf = io.StringIO(newline="")
         w = csv.writer(buf)
-        w.writerow([name for name, _ in self.cols])
+        w.writerow([name for name, _ in cols])
         for r in rows:
-            w.writerow([_csv_value(r.get(name)) for name, _ in self.cols])
+            w.writerow([_csv_value(r.get(name)) for name, _ in cols])
         return buf.getvalue().encode("utf-8")
 
     def write_part(self, rows: Sequence[Mapping[str, Any]]) -> Path:
         """Write one finished batch atomically, its checksum in its name; returns its path."""
         rows = sorted(rows, key=lambda r: r["case"])
         first, last = rows[0]["case"], rows[-1]["case"]
-        data = self._encode(rows)
+        named, cols, units = self._named(rows)
+        data = self._encode(named, cols, units)
         path = self.parts / f"cases-{first:09d}-{last:09d}-{_digest(data)}.{self.fmt}"
         atomic_write(path, data)
         return path
@@ -327,27 +479,49 @@ class ResultsTable:
         for p in self.part_files():
             yield from read_rows(p, self.cols)
 
+    def _merged_columns(self) -> tuple[list[tuple[str, str]], dict[str, str]]:
+        """The union of the parts' columns (fixed ones first, then in order of first
+        appearance) and their units (each part's schema; a CSV part has no units)."""
+        cols = list(self.cols)
+        seen = set(self._fixed)
+        units: dict[str, list[str]] = {}
+        for p in self.part_files():
+            for name, unit in column_units(p).items():
+                units.setdefault(name, []).append(unit)
+            for name in file_columns(p):
+                if name not in seen:
+                    seen.add(name)
+                    cols.append((name, "float"))  # every named column is a float
+        return cols, {k: _join_units(v) for k, v in units.items()}
+
     def merge(self) -> Path:
         """Write ``results.parquet`` (or ``.csv``) from the parts atomically; its path."""
         target = self.out / f"results.{self.fmt}"
         tmp = target.with_name(target.name + ".tmp")
+        cols, units = self._merged_columns()
         if self.fmt == "parquet":
             import pyarrow as pa
             import pyarrow.parquet as pq
 
-            schema = _arrow_schema(self.cols)
+            schema = _arrow_schema(cols, units)
             with pq.ParquetWriter(tmp, schema) as writer:
                 for p in self.part_files():
-                    rows = list(read_rows(p, self.cols))
+                    rows = list(read_rows(p, cols))
                     writer.write_table(pa.Table.from_pylist(rows, schema=schema))
         else:
             with tmp.open("w", newline="", encoding="utf-8") as fh:
                 w = csv.writer(fh)
-                w.writerow([name for name, _ in self.cols])
-                for row in self.iter_rows():
-                    w.writerow([_csv_value(row.get(name)) for name, _ in self.cols])
+                w.writerow([name for name, _ in cols])
+                for p in self.part_files():
+                    for row in read_rows(p, cols):
+                        w.writerow([_csv_value(row.get(name)) for name, _ in cols])
         _commit(tmp, target)
         return target
+
+
+def _kind(kinds: Mapping[str, str], name: str) -> str:
+    """A CSV column's kind: given, else a named column (float) if kinds were given at all."""
+    return kinds.get(name) or ("float" if kinds else "str")
 
 
 def _rows_of(data: bytes, suffix: str, cols: Sequence[tuple[str, str]] | None,
@@ -363,12 +537,14 @@ def _rows_of(data: bytes, suffix: str, cols: Sequence[tuple[str, str]] | None,
     kinds = dict(cols or ())
     for raw in csv.DictReader(io.StringIO(data.decode("utf-8"), newline="")):
         names = columns_only or list(raw)
-        yield {k: _from_csv(raw[k], kinds.get(k, "str")) for k in names}
+        yield {k: _from_csv(raw[k], _kind(kinds, k)) for k in names}
 
 
 def read_rows(path: str | Path, cols: Sequence[tuple[str, str]] | None = None, *,
               columns_only: Sequence[str] | None = None) -> Iterator[dict[str, Any]]:
-    """Rows of a part or results file (Parquet or CSV) as dicts."""
+    """Rows of a part or results file (Parquet or CSV) as dicts. For CSV, ``cols`` gives the
+    kinds of the fixed columns (:func:`columns`); any other column is then a named float
+    column. Without it every CSV value is a string."""
     p = Path(path)
     if p.suffix == ".parquet":
         import pyarrow.parquet as pq
@@ -380,4 +556,4 @@ def read_rows(path: str | Path, cols: Sequence[tuple[str, str]] | None = None, *
     with p.open(newline="", encoding="utf-8") as fh:
         for raw in csv.DictReader(fh):
             names = columns_only or list(raw)
-            yield {k: _from_csv(raw[k], kinds.get(k, "str")) for k in names}
+            yield {k: _from_csv(raw[k], _kind(kinds, k)) for k in names}
