@@ -110,3 +110,28 @@ def test_ctrl_c_ends_hil_run_with_130_after_torque_off(tmp_path: Path) -> None:
     assert code == EXIT_INTERRUPTED, out
     assert "Traceback" not in out and "KeyboardInterrupt" not in out, out
     assert "interrupted" in out
+
+
+def test_ctrl_c_ends_hil_replay_with_130(tmp_path: Path) -> None:
+    """``hil replay`` of a long trace (a lockstep run of 160 s, 80,000 periods: seconds to
+    replay) interrupted once busy: 130, one line, no traceback."""
+    from drivers.trace import TracingBus
+    from hil.config import load_config
+    from hil.runner import execute, lockstep_drive
+
+    config = EXAMPLES / "dd_motor_mracs.toml"
+    cfg = load_config(config).with_duration(160.0)
+    trace = tmp_path / "long.blf"
+    with lockstep_drive(cfg) as (bus, _):
+        traced = TracingBus(bus, trace)
+        try:
+            assert execute(cfg, traced).result.periods == 80000
+        finally:
+            traced.shutdown()
+    code, err = _interrupt_when_busy(["replay", str(trace), str(config), "--duration", "160"],
+                                     2.0, tmp_path)
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    (line,) = err.strip().splitlines()  # one line: how far it got, identical so far
+    assert line.startswith("hil replay: interrupted after "), line
+    assert line.endswith(" of 80,000 recorded periods (identical so far)"), line

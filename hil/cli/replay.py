@@ -16,7 +16,8 @@ holds agree, unless ``--partial``: then those periods are compared and the verdi
 Exit codes: 0 identical and complete (or, with ``--partial``, identical over what the trace
 holds), 1 a difference (the first one printed with both values) or a truncated trace, 2 bad
 input (a missing or unreadable file, a trace of another node or protocol, a configuration
-that does not match the trace's).
+that does not match the trace's), 130 interrupted (Ctrl-C: one line saying how far it got
+and whether the periods replayed so far agree; the periods not reached are no difference).
 
 A trace rotated by ``hil run --log-can FILE --log-can-max-mb MB`` replays as one run: give
 its first part, FILE; the parts that follow it (``<stem>.001<suffix>``, ``<stem>.002<suffix>``
@@ -35,7 +36,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_FAULT, EXIT_OK
+from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from hil.config import load_config
 
 __all__ = ["register"]
@@ -73,6 +74,8 @@ def _main(args: argparse.Namespace) -> int:
             cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive,
                                                                      node_id=args.node))
     result = replay_trace(args.trace, cfg)
+    if result.stop_reason == "interrupted":  # Ctrl-C: the loop stopped cleanly, say so
+        return _interrupted(result, args.json)
     ok = result.identical and (result.complete or (args.partial and bool(result.truncated)))
     if args.json:
         print(json.dumps(result.to_dict(), indent=2, sort_keys=True))
@@ -97,3 +100,19 @@ def _main(args: argparse.Namespace) -> int:
                "the rest of the run was not compared; --partial accepts what it holds")
         print(f"hil replay: trace truncated: {result.truncated} ({how})", file=sys.stderr)
     return EXIT_OK if ok else EXIT_FAULT
+
+
+def _interrupted(result: Any, as_json: bool) -> int:
+    """Ctrl-C during the replay: exit 130 with one line saying how far it got and whether the
+    periods replayed so far agree (``--json``: the partial result too, ``stop_reason``
+    ``interrupted``). The Setpoints it did not reach are not a difference."""
+    diff = result.first_difference
+    cut_short = diff is not None and diff["computed"] is None and (
+        diff["period"] == result.computed_setpoints)
+    if as_json:
+        print(json.dumps(result.to_dict(), indent=2, sort_keys=True))
+    so_far = ("identical so far" if diff is None or cut_short else
+              f"they differ from period {diff['period']} on")
+    print(f"hil replay: interrupted after {result.computed_setpoints:,} of "
+          f"{result.recorded_setpoints:,} recorded periods ({so_far})", file=sys.stderr)
+    return EXIT_INTERRUPTED
