@@ -27,6 +27,7 @@ from hil.tune import (
     PlantCase,
     dump_toml,
     evaluate_pid,
+    restarted_budget,
     restarted_nelder_mead,
     with_pid,
 )
@@ -106,6 +107,18 @@ def _violation(m: Margins, gains: PidGains, gm: float, pm: float, ratio: float) 
             + max(0.0, ratio - have) / ratio)
 
 
+#: Rounds and trials per round of the compass polish of :func:`auto_tune_pid`.
+_POLISH_ROUNDS, _POLISH_TRIALS = 8, 16
+
+
+def max_auto_tune_evaluations(max_evaluations: int) -> int:
+    """An upper bound on :func:`auto_tune_pid`'s simulated designs (a progress bar's ETA): for
+    each reference timing the grid, a restarted Nelder-Mead and the compass polish."""
+    grid = len(_AUTO_BANDWIDTHS_HZ) * len(_AUTO_ZETAS) * len(_AUTO_KI_RATIOS) * 2
+    per_timing = grid + restarted_budget(max_evaluations) + _POLISH_ROUNDS * _POLISH_TRIALS
+    return len(TUNED_TIMINGS) * per_timing
+
+
 def auto_tune_pid(
     cfg: RunConfig,
     ident: Identification,
@@ -116,8 +129,12 @@ def auto_tune_pid(
     duration_s: float | None = None,
     max_evaluations: int = 200,
     progress: Callable[[str], None] | None = None,
+    on_evaluation: Callable[[int], None] | None = None,
 ) -> AutoTuneResult:
     """The PID for the best RMS on the identified plant, within the margins (module below).
+
+    ``progress`` gets a line per stage, ``on_evaluation`` the count after every simulated
+    design (a progress bar, its total :func:`max_auto_tune_evaluations`).
 
     The RMS is that of ``cfg``'s reference, timing, torque limit and encoder noise on the
     identified plant (:func:`hil.identify.identified_config`); the feedforward is the
@@ -168,7 +185,10 @@ def auto_tune_pid(
     def rms_of(g: PidGains) -> float:
         nonlocal evaluations
         evaluations += 1
-        return evaluate_pid(id_cfg, g, [PlantCase()], duration_s=duration_s)[0]
+        rms = evaluate_pid(id_cfg, g, [PlantCase()], duration_s=duration_s)[0]
+        if on_evaluation is not None:
+            on_evaluation(evaluations)
+        return rms
 
     def gains(x: Sequence[float], timing: ReferenceTiming) -> PidGains:
         kp, kd, ki, tf = (float(10.0 ** float(v)) for v in x)
@@ -182,7 +202,7 @@ def auto_tune_pid(
         RMS is rugged near rest (friction), where a simplex stalls on a local ridge."""
         f, g = cand
         x = np.log10([g.kp, g.kd, g.ki, g.derivative_filter_s])
-        for _round in range(8):
+        for _round in range(_POLISH_ROUNDS):
             improved = False
             for k in range(4):
                 for factor in (0.9, 0.97, 1.03, 1.1):

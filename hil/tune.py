@@ -383,8 +383,13 @@ def max_tune_evaluations(max_evaluations: int) -> int:
     of ``max_evaluations`` with up to three restarts of a quarter of it."""
     grid = len(TUNED_TIMINGS) * len(_GRID_BANDWIDTHS_HZ) * len(_GRID_ZETAS) * len(
         _GRID_KI_RATIOS)
-    per_search = max_evaluations + 3 * max(max_evaluations // 4, 1)
-    return grid + (len(TUNED_TIMINGS) + 3) * per_search
+    return grid + (len(TUNED_TIMINGS) + 3) * restarted_budget(max_evaluations)
+
+
+def restarted_budget(max_evaluations: int) -> int:
+    """The most objective evaluations :func:`restarted_nelder_mead` makes: ``max_evaluations``
+    and up to three restarts of a quarter of it."""
+    return max_evaluations + 3 * max(max_evaluations // 4, 1)
 
 
 def restarted_nelder_mead(

@@ -51,10 +51,11 @@ def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path) -> 
 @pytest.mark.parametrize("argv, busy", [
     (["sim", str(DEMO_CONFIG), "--duration", "3000"], 2.0),
     (["demo", "--lockstep", "--duration", "3000", "--no-telemetry"], 2.0),
+    (["demo", "--duration", "3000", "--no-telemetry"], 2.0),
     (["tune", "pid", str(EXAMPLES / "compare" / "pid_nominal_move.toml")], 2.0),
     (["sweep", "long_sweep.toml", "--out", "sweep-out", "--workers", "1"], 1.0),
     (["identify", str(DEMO_CONFIG), "--excite", "--duration", "600"], 2.0),
-], ids=["sim", "demo-lockstep", "tune", "sweep", "identify"])
+], ids=["sim", "demo-lockstep", "demo-realtime", "tune", "sweep", "identify"])
 def test_ctrl_c_is_exit_130_without_a_traceback(argv: list[str], busy: float,
                                                 tmp_path: Path) -> None:
     # A sweep long enough to be interrupted (50,000 cases; the shipped ones take seconds).

@@ -513,7 +513,8 @@ class SocketcandHub:
                         if events & selectors.EVENT_READ and not client.dead:
                             self._read(client)
                     except Exception:  # one bad client must not stop the bus
-                        _LOG.exception("socketcand hub: dropping client %s", client.peer)
+                        if not self._closed:  # a frame that raced the shutdown: no fault
+                            _LOG.exception("socketcand hub: dropping client %s", client.peer)
                         client.dead = True
             self._work_backlogs()
             self._end_graces()

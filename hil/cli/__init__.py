@@ -9,6 +9,12 @@ Exit codes (shared by every subcommand):
 - ``1`` a fault or runtime failure (drive fault, lost bus, divergence)
 - ``2`` bad input: usage, configuration or design inputs
 - ``130`` interrupted by Ctrl-C (after torque-off and flushing data)
+
+One BLAS thread: every command's matrices are small (designs, ``expm``, 4-parameter fits),
+where a threaded OpenBLAS only contends for the cores; on a loaded machine it made ``hil tune
+pid --from`` 5.6x slower (31.9 s against 5.7 s). A command starts with
+``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS`` set to 1 unless the environment sets them
+(its child processes inherit them; ``hil sweep``'s workers pin themselves anyway).
 """
 
 from __future__ import annotations
@@ -172,8 +178,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
+#: The BLAS libraries' thread settings (read when numpy loads them; see the module docstring).
+_BLAS_THREADS_ENV = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args_in = sys.argv[1:] if argv is None else list(argv)
+    for var in _BLAS_THREADS_ENV:  # before numpy is imported by any command
+        os.environ.setdefault(var, "1")
     if args_in == ["--version"]:  # answered without importing every subcommand (scipy...)
         print(f"hil {_version()}")
         return EXIT_OK

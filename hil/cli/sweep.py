@@ -5,10 +5,12 @@
 
 Every case's ``hil sim --json`` summary and parameters become one row of
 ``DIR/results.parquet`` (``.csv`` without pyarrow), written batch by batch; rerunning the same
-command resumes (finished cases are skipped). A progress bar (cases, rate, ETA) goes to stderr;
-``--json`` prints the summary (``cases``, ``failures``, ``wall_s``, ``case_periods_per_s``, ...)
-on stdout. On resume every part is verified; a bad one (0 bytes, a flipped bit, unreadable) is
-named on stderr, moved aside to ``PART.bad`` and its cases run again. Exit codes: 0 done (cases
+command resumes (finished cases are skipped). A progress bar (cases, rate, ETA) goes to stderr
+when it is a terminal; a line per stage goes there in any case (the sweep starts, the table is
+written), so a log or ``--json`` mode shows it too. ``--json`` prints the summary
+(``cases``, ``failures``, ``wall_s``, ``case_periods_per_s``, ...) on stdout. On resume every
+part is verified; a bad one (0 bytes, a flipped bit, unreadable) is named on stderr, moved
+aside to ``PART.bad`` and its cases run again. Exit codes: 0 done (cases
 that raised or diverged are rows of the table, not failures of the sweep; bad parts that were
 run again leave the table complete), 2 a bad sweep file (every problem named), bad options, or
 a sweep above its size bounds (cases × periods, memory; refused before anything starts).
@@ -20,6 +22,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +65,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``hil sweep``; returns the exit code."""
     from hil.sweep import load_sweep, run_sweep
-    from hil.sweep.spec import SweepError
+    from hil.sweep.spec import SweepError, check_size
     from hil.sweep.table import BadPart
 
     if args.scheduler is not None and args.engine != "dask":
@@ -75,6 +78,16 @@ def run(args: argparse.Namespace) -> int:
               f"its cases ({bad.first_case}..{bad.last_case}) run again", file=sys.stderr,
               flush=True)
 
+    t0 = time.monotonic()
+
+    def stage(text: str) -> None:  # a line per stage on stderr (also in --json mode)
+        print(f"[{time.monotonic() - t0:5.1f} s] hil sweep: {text}", file=sys.stderr,
+              flush=True)
+
+    # the size bounds first (run_sweep checks them again): a refused sweep says only why
+    check_size(spec, max_case_periods=args.max_case_periods, max_memory_mb=args.max_memory_mb)
+    stage(f"{spec.num_cases:,} cases in batches of {spec.batch_size:,} on the {args.engine} "
+          f"engine, into {out}")
     summary = run_sweep(
         spec, out, engine=args.engine, workers=args.workers, scheduler=args.scheduler,
         progress=not args.no_progress and sys.stderr.isatty(), plot=not args.no_plot,
@@ -82,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
         max_case_periods=args.max_case_periods, max_memory_mb=args.max_memory_mb,
         on_bad_part=bad_part,
     )
+    stage(f"done: {summary.ran:,} cases run, {summary.skipped:,} already done; table "
+          f"{summary.table}")
     doc = summary.as_dict()
     if args.json:
         print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)

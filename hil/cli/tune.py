@@ -16,9 +16,11 @@ Exit codes: 0 ok, 1 margins not met (``--check``) or no design meets them, 2 bad
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import tomllib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -87,7 +89,12 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _from_ident(args: argparse.Namespace) -> int:
-    from hil.autotune import auto_tune_pid, auto_tuned_config_text, config_margins
+    from hil.autotune import (
+        auto_tune_pid,
+        auto_tuned_config_text,
+        config_margins,
+        max_auto_tune_evaluations,
+    )
     from hil.identify import Identification
 
     cfg = load_config(args.config)
@@ -96,10 +103,12 @@ def _from_ident(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as err:
         raise ConfigError(f"--from {args.from_ident}: cannot read JSON: {err}") from err
     ident = Identification.from_summary(doc, source=args.from_ident)
-    progress = None if args.json else (lambda s: print(f"  {s}", file=sys.stderr))
-    res = auto_tune_pid(cfg, ident, gain_margin_db=args.gain_margin_db,
-                        phase_margin_deg=args.phase_margin_deg, duration_s=args.duration,
-                        max_evaluations=args.max_evaluations, progress=progress)
+    with _progress(max_auto_tune_evaluations(args.max_evaluations), "tune pid --from") as (
+            progress, on_evaluation):
+        res = auto_tune_pid(cfg, ident, gain_margin_db=args.gain_margin_db,
+                            phase_margin_deg=args.phase_margin_deg, duration_s=args.duration,
+                            max_evaluations=args.max_evaluations, progress=progress,
+                            on_evaluation=on_evaluation)
     out = res.summary()
     on_cfg = config_margins(cfg, res.gains) if cfg.plant.preset is not None else None
     if on_cfg is not None:
@@ -135,10 +144,29 @@ def _print_gains(g: Any) -> None:
           f"{g.coulomb_ff_nm:.4g} N·m, viscous {g.viscous_ff:.4g} N·m·s/rad")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``hil tune``; returns the exit code."""
+@contextlib.contextmanager
+def _progress(total: int, desc: str) -> Iterator[tuple[Callable[[str], None],
+                                                       Callable[[int], None]]]:
+    """A line per stage on stderr (also in ``--json`` mode: stdout holds the JSON alone) and,
+    on a terminal, a bar of the objective evaluations with an ETA (its total is an upper
+    bound: the search may end early). Yields (stage, on_evaluation)."""
     from tqdm import tqdm
 
+    bar = tqdm(total=total, unit="eval", desc=desc, file=sys.stderr,
+               disable=not sys.stderr.isatty(), leave=False)
+
+    def stage(line: str) -> None:
+        bar.clear()
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    try:
+        yield stage, lambda k: bar.update(k - bar.n)
+    finally:
+        bar.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``hil tune``; returns the exit code."""
     from hil.autotune import config_margins
     from hil.tune import max_tune_evaluations, plant_set, plant_variant, tune_pid, tuned_config_text
 
@@ -151,26 +179,16 @@ def run(args: argparse.Namespace) -> int:
     if args.from_ident:
         return _from_ident(args)
     cfg = load_config(args.config)
-    # A line per stage (also in --json mode, on stderr), and on a terminal a bar of the
-    # objective evaluations with an ETA (its total is an upper bound: it may end early).
-    bar = tqdm(total=max_tune_evaluations(args.max_evaluations), unit="eval",
-               desc="tune pid", file=sys.stderr, disable=not sys.stderr.isatty(), leave=False)
-
-    def progress(line: str) -> None:
-        bar.clear()
-        print(f"  {line}", file=sys.stderr)
-
-    try:
+    with _progress(max_tune_evaluations(args.max_evaluations), "tune pid") as (
+            progress, on_evaluation):
         res = tune_pid(
             cfg,
             args.plants,
             duration_s=args.duration,
             max_evaluations=args.max_evaluations,
             progress=progress,
-            on_evaluation=lambda k: bar.update(k - bar.n),
+            on_evaluation=on_evaluation,
         )
-    finally:
-        bar.close()
     out = res.summary()
     margins = {p.label: config_margins(plant_variant(cfg, p), res.gains)
                for p in plant_set(args.plants)}
