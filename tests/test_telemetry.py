@@ -390,3 +390,98 @@ def test_flusher_thread_runs_niced(tmp_path: Path) -> None:
         assert os.sched_getscheduler(tid) == os.SCHED_OTHER
     finally:
         tel.close()
+
+
+def test_a_runs_events_name_enable_moves_misses_lost_feedback_live_changes_and_the_fault(
+        tmp_path: Path) -> None:
+    """The Events panel of a real run (the demo's law in lockstep against the emulator, its
+    recording read back): the enable, each move's start and end, a setpoint the drive missed,
+    a Feedback lost on the bus, a live change with its old and new value, and the drive's
+    fault that ends the run, each at its period."""
+    from firmware_sim.faults import FaultConfig, FaultInjector
+    from hil.config import load_config
+    from hil.demo import DEMO_CONFIG
+    from hil.loop import StopReason
+    from hil.runner import execute, lockstep_drive
+
+    cfg = load_config(DEMO_CONFIG).with_duration(2.0)
+    faults = FaultInjector(FaultConfig(seed=3, drop_rx=0.01, drop_tx=0.01, fault_at_s=1.9))
+    rrd = tmp_path / "run.rrd"
+    with lockstep_drive(cfg, faults=faults) as (bus, _):
+        out = execute(cfg, bus, telemetry_sink=RrdSink(rrd),
+                      changes=[{"period": 300, "name": "reference.offset_rad", "new": 0.01}])
+    res = out.result
+    assert res.stop_reason is StopReason.DRIVE_FAULT, res.message
+    events = read_rrd(rrd).events
+    by_text = [(p, level, text) for p, _, level, text in sorted(events)]
+
+    def first(prefix: str) -> tuple[int, str, str]:
+        hit = [e for e in by_text if e[2].startswith(prefix)]
+        assert hit, (prefix, by_text)
+        return hit[0]
+
+    assert first("drive enabled")[:2] == (0, "INFO")
+    moves = [e for e in by_text if e[2].startswith("move ")]
+    assert moves[0][2].startswith("move starts") and moves[1][2].startswith("move ends")
+    assert moves[0][0] < moves[1][0]
+    live = first("live: ")
+    assert live == (300, "INFO", "live: reference.offset_rad 0 -> 0.01 rad")  # old -> new
+    assert first("late period")[1] == "WARN" and "drive missed the setpoint" in first(
+        "late period")[2]
+    assert first("Feedback of period")[1] == "WARN"
+    fault = [e for e in by_text if e[1] == "ERROR"]
+    assert fault and fault[-1][0] == res.periods and "fault" in fault[-1][2].lower(), by_text
+
+
+def _views(container: Any) -> Iterator[Any]:
+    for item in container.contents:
+        if hasattr(item, "origin"):
+            yield item
+        else:
+            yield from _views(item)
+
+
+#: The unit each standard path is in (docs/units.md; estimates: eq. 36 on the DD motor).
+UNITS = {
+    paths.SERVO_REFERENCE: "rad", paths.SERVO_POSITION: "rad", paths.SERVO_ERROR: "rad",
+    paths.SERVO_ERROR_COUNTS: "counts", "servo/torque/**": "N·m",
+    "+ adaptive/theta/**": "pure numbers", "adaptive/theta/b/**": "rad/(N·m)",
+    "adaptive/theta/load/**": "rad", paths.ADAPTIVE_TRACE_P: "pure number",
+    paths.ADAPTIVE_V: "rad", paths.ADAPTIVE_MR_ERROR: "rad",
+    paths.ADAPTIVE_PREDICTION_ERROR: "rad", paths.TIMING_REPLY_LATENCY_US: "µs",
+    paths.TIMING_SLACK_US: "µs", paths.TIMING_WAKE_LATENCY_US: "µs",
+    paths.TIMING_COMPUTE_US: "µs", paths.TIMING_MISS: "0/1", paths.DRIVE_CLAMPED: "0/1",
+    paths.DRIVE_CONSECUTIVE_MISSES: "count", "bus/**": "frames",
+    paths.DRIVE_STATE: "0 boot, 1 disabled, 2 enabled, 3 fault",
+}
+
+
+def test_every_plot_names_the_unit_of_its_series_and_no_series_flattens_another() -> None:
+    from hil.telemetry.blueprint import SERIES_STYLES, servo_blueprint
+
+    views = list(_views(servo_blueprint().root_container))
+    assert [v.name for v in views] == list(VIEW_NAMES)
+    plots = [v for v in views if type(v).__name__ == "TimeSeriesView"]
+    assert len(plots) == len(VIEW_NAMES) - 2  # all but the event log and the configuration
+    where: dict[str, str] = {}
+    for view in plots:
+        shown = [c for c in view.contents if not c.startswith("- ")]
+        for path in shown:
+            assert path in UNITS, (view.name, path)  # every series has a known unit...
+            assert f"({UNITS[path]}" in view.name or f", {UNITS[path]}" in view.name, (
+                view.name, path)  # ...which its plot's title names
+            where[path] = view.name
+    # estimates of different magnitudes in different plots: b0 ~ 40 next to a_k ~ 1 or a
+    # load term ~ 0.01 would flatten them; trace P (~1e-3..1e3) apart from v (rad)
+    groups = ["+ adaptive/theta/**", "adaptive/theta/b/**", "adaptive/theta/load/**",
+              paths.ADAPTIVE_TRACE_P, paths.ADAPTIVE_V]
+    assert len({where[g] for g in groups}) == len(groups)
+    assert paths.estimate_path("a1").startswith("adaptive/theta/a/")
+    assert paths.estimate_path("b1_0").startswith("adaptive/theta/b/")
+    assert paths.estimate_path("coulomb").startswith("adaptive/theta/load/")
+    # the reference distinguishable from the position it covers: another colour, thinner,
+    # drawn on top (the viewer draws a view's series in path order)
+    ref, pos = SERIES_STYLES[paths.SERVO_REFERENCE], SERIES_STYLES[paths.SERVO_POSITION]
+    assert where[paths.SERVO_REFERENCE] == where[paths.SERVO_POSITION]
+    assert ref.color != pos.color and ref.width * 2 <= pos.width
+    assert sorted([paths.SERVO_REFERENCE, paths.SERVO_POSITION])[-1] == paths.SERVO_REFERENCE

@@ -5,8 +5,13 @@ and the tracking error in counts; the n sub-period torques, the parameter estima
 groups (A-part, B-part, load terms: no series flattens another) and trace P; the timing
 figures (reply latency, slack, wake-up and compute time) next to misses and torque
 clamping; and a tab row with the event log, the error in rad, the adaptive error signals,
-bus counters, drive state and the run's configuration. The time panel starts on the
-control-time timeline.
+the model-reference input v, bus counters, drive state and the run's configuration. The
+time panel starts on the control-time timeline.
+
+Every plot's name carries the unit of its series (docs/telemetry.md, "The viewer"): the
+viewer has no axis label of its own, so the view's title is where a unit is read. One unit
+per plot, and series of one magnitude: trace P (estimator coordinates) and v (rad) have
+plots of their own, so neither flattens the other.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from typing import Literal
 import rerun as rr
 import rerun.blueprint as rrb
 
+from drivers.protocol import DriveState
 from hil.telemetry import paths
 
 __all__ = ["SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines", "servo_blueprint"]
@@ -86,17 +92,19 @@ VIEW_NAMES: tuple[str, ...] = (
     "Position (rad): measured wide, reference thin on top",
     "Tracking error (counts)",
     "Torques u1..un (N·m)",
-    "Estimates Â: a_k",
+    "Estimates Â: a_k (pure numbers)",
     "Estimates B̂: b (rad/(N·m))",
-    "Estimates: load terms",
-    "Covariance trace P, Lyapunov V",
+    "Estimates: load terms (rad, θ's units; N·m in the summary)",
+    "Covariance trace P (pure number, estimator coordinates)",
     "Timing (µs)",
     "Misses and clamping (0/1, count)",
     "Events",
     "Tracking error (rad)",
     "Adaptive errors (rad)",
+    "Model-reference input v (rad)",
     "Bus counters (frames)",
-    "Drive state",
+    # the codes of drivers.protocol.DriveState (a CiA 402 drive's state is mapped to them)
+    "Drive state (" + ", ".join(f"{s.value} {s.name.lower()}" for s in DriveState) + ")",
     "Configuration",
 )
 
@@ -135,11 +143,8 @@ def servo_blueprint() -> rrb.Blueprint:
                                    contents=["adaptive/theta/b/**"]),
                 rrb.TimeSeriesView(name=next(names), origin="/",
                                    contents=["adaptive/theta/load/**"]),
-                rrb.TimeSeriesView(
-                    name=next(names),
-                    origin="/",
-                    contents=[paths.ADAPTIVE_TRACE_P, paths.ADAPTIVE_V],
-                ),
+                rrb.TimeSeriesView(name=next(names), origin="/",
+                                   contents=[paths.ADAPTIVE_TRACE_P]),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(
@@ -171,6 +176,7 @@ def servo_blueprint() -> rrb.Blueprint:
                     origin="/",
                     contents=[paths.ADAPTIVE_MR_ERROR, paths.ADAPTIVE_PREDICTION_ERROR],
                 ),
+                rrb.TimeSeriesView(name=next(names), origin="/", contents=[paths.ADAPTIVE_V]),
                 rrb.TimeSeriesView(name=next(names), origin="/", contents=["bus/**"]),
                 rrb.TimeSeriesView(name=next(names), origin="/", contents=[paths.DRIVE_STATE]),
                 rrb.TextDocumentView(name=next(names), origin=paths.CONFIG),
