@@ -29,8 +29,9 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path) -> tuple[int, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "hil", *argv], cwd=tmp_path,
+def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path,
+                         program: tuple[str, ...] = ("-m", "hil")) -> tuple[int, str]:
+    proc = subprocess.Popen([sys.executable, *program, *argv], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
@@ -136,3 +137,47 @@ def test_ctrl_c_ends_hil_replay_with_130(tmp_path: Path) -> None:
     (line,) = err.strip().splitlines()  # one line: how far it got, identical so far
     assert line.startswith("hil replay: interrupted after "), line
     assert line.endswith(" of 80,000 recorded periods (identical so far)"), line
+
+
+def _interrupt_after_line(cmd: list[str], prefix: str, tmp_path: Path) -> tuple[int, str]:
+    """Run ``cmd``; once it printed a stderr line starting with ``prefix`` (a bounded wait:
+    EOF if it dies first), SIGINT its process group; (exit code, all of stderr)."""
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    seen: list[str] = []
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            seen.append(line)
+            if line.startswith(prefix):
+                break
+        assert proc.poll() is None, "".join(seen)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, "".join(seen) + err
+
+
+def test_ctrl_c_ends_tools_robustness_with_130(tmp_path: Path) -> None:
+    """tools/robustness.py (minutes on a process pool): Ctrl-C once its pool works (its
+    first stage line) gives 130 and its one line, no traceback from it or its workers."""
+    code, err = _interrupt_after_line(
+        [sys.executable, str(ROOT / "tools" / "robustness.py"), "--out", str(tmp_path / "o"),
+         "--jobs", "2"], "robustness: ", tmp_path)
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "robustness: interrupted (the cells written so far are in --out)"), err
+
+
+def test_ctrl_c_ends_tools_reproduce_papers_with_130(tmp_path: Path) -> None:
+    code, err = _interrupt_when_busy(["--out", str(tmp_path / "o"), "--no-plots"], 2.0,
+                                     tmp_path,
+                                     program=(str(ROOT / "tools" / "reproduce_papers.py"),))
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "reproduce_papers: interrupted (the runs finished so far were printed)"), err

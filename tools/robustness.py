@@ -50,9 +50,10 @@ import argparse
 import csv
 import json
 import math
+import multiprocessing
+import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -230,11 +231,12 @@ def compare(
     cfg_dir = out / "configs"
     cfg_dir.mkdir(exist_ok=True)
     plants = [PlantCase(j, f) for j in inertias for f in frictions]
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    with _pool(jobs) as pool:
         if tuned is None:
             tasks = [(r, p, duration_s, pid_evaluations) for r in refs
                      for p in ("nominal", "robust")]
-            tuned = {(r, p): s for r, p, s in pool.map(_tune, tasks)}
+            tuned = {(r, p): s for r, p, s in _progress(
+                pool.imap(_tune, tasks), len(tasks), "PID tunings (minutes each)", "tuning")}
         cells: list[tuple[str, str, PlantCase, str]] = []
         for ref in refs:
             docs = {
@@ -263,7 +265,7 @@ def compare(
                         encoding="utf-8",
                     )
                     cells.append((ctrl, ref, case, str(path)))
-        results = _progress(pool.map(run_case, [c[3] for c in cells], chunksize=4),
+        results = _progress(pool.imap(run_case, [c[3] for c in cells], chunksize=4),
                             len(cells), "cells")
     rows = []
     for (ctrl, ref, case, cell_path), r in zip(cells, results, strict=True):
@@ -571,9 +573,10 @@ def compare_commissioned(out: Path, *, duration_s: float = 4.0, jobs: int = 2,
     scens = [s for s in scenarios() if only is None or s["name"] in only]
     fixed = {(ref, kind): _gains(pid_summary_from(fixed_pids / f"pid_{kind}_{ref}.toml"))
              for ref in REFERENCES for kind in ("nominal", "robust")}
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        comm = {c["name"]: c for c in pool.map(
-            _commission, [(s, str(cdir), duration_s, pid_evaluations) for s in scens])}
+    with _pool(jobs) as pool:
+        comm = {c["name"]: c for c in _progress(pool.imap(
+            _commission, [(s, str(cdir), duration_s, pid_evaluations) for s in scens]),
+            len(scens), "commissionings (identify, auto-tune)", "scenario")}
         cells: list[tuple[dict[str, Any], str, str]] = []
         from hil.factory import motor_params
         from hil.identify import Identification, commissioned_law
@@ -600,7 +603,7 @@ def compare_commissioned(out: Path, *, duration_s: float = 4.0, jobs: int = 2,
                                                 f"{scen['name']}, {C_LABELS[ctrl]}"]),
                                 encoding="utf-8")
                 cells.append((scen, ctrl, str(path)))
-        results = _progress(pool.map(run_cell, [c[2] for c in cells], chunksize=4),
+        results = _progress(pool.imap(run_cell, [c[2] for c in cells], chunksize=4),
                             len(cells), "commissioned cells")
     rows = [{"scenario": scen["name"], "kind": scen["kind"], "reference": scen["ref"],
              "controller": ctrl, "config": str(Path(path).relative_to(out)), **r}
@@ -728,13 +731,25 @@ def _finite(x: Any) -> Any:
     return x
 
 
-def _progress(results: Any, total: int, what: str) -> list[Any]:
-    """The pool's results in order, with a bar and ETA on a terminal (tqdm), a line else."""
+def _ignore_sigint() -> None:
+    """A pool worker leaves Ctrl-C to the parent (which ends the pool): no traceback each."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _pool(jobs: int) -> Any:
+    """The worker processes; leaving the ``with`` block (results read, an error, Ctrl-C)
+    terminates them at once, so an interrupted run ends without waiting for its cells."""
+    return multiprocessing.Pool(jobs, initializer=_ignore_sigint)
+
+
+def _progress(results: Any, total: int, what: str, unit: str = "cell") -> list[Any]:
+    """The pool's results in order, with a bar and ETA on a terminal (tqdm), a line per stage
+    else (every stage of the run, the PID tunings included: none is silent)."""
     from tqdm import tqdm
 
     if not sys.stderr.isatty():
         print(f"robustness: {total} {what}", file=sys.stderr, flush=True)
-    return list(tqdm(results, total=total, unit="cell", desc=what, file=sys.stderr,
+    return list(tqdm(results, total=total, unit=unit, desc=what, file=sys.stderr,
                      disable=not sys.stderr.isatty(), leave=False))
 
 
