@@ -446,7 +446,8 @@ UNITS = {
     paths.SERVO_REFERENCE: "rad", paths.SERVO_POSITION: "rad", paths.SERVO_ERROR: "rad",
     paths.SERVO_ERROR_COUNTS: "counts", "servo/torque/**": "N·m",
     "+ adaptive/theta/**": "pure numbers", "adaptive/theta/b/**": "rad/(N·m)",
-    "adaptive/theta/load/**": "rad", paths.ADAPTIVE_TRACE_P: "pure number",
+    **{paths.estimate_path(t): "rad" for t in ("bias", "coulomb", "viscous")},
+    paths.ADAPTIVE_TRACE_P: "pure number",
     paths.ADAPTIVE_V: "rad", paths.ADAPTIVE_MR_ERROR: "rad",
     paths.ADAPTIVE_PREDICTION_ERROR: "rad", paths.TIMING_REPLY_LATENCY_US: "µs",
     paths.TIMING_SLACK_US: "µs", paths.TIMING_WAKE_LATENCY_US: "µs",
@@ -457,7 +458,10 @@ UNITS = {
 
 
 def test_every_plot_names_the_unit_of_its_series_and_no_series_flattens_another() -> None:
-    from hil.telemetry.blueprint import SERIES_STYLES, servo_blueprint
+    from hil.adaptive.friction import LOAD_TERMS
+    from hil.telemetry.blueprint import LOAD_TERM_NAMES, SERIES_STYLES, servo_blueprint
+
+    assert LOAD_TERM_NAMES == LOAD_TERMS  # the blueprint's copy of the law's load terms
 
     views = list(_views(servo_blueprint().root_container))
     assert [v.name for v in views] == list(VIEW_NAMES)
@@ -472,9 +476,10 @@ def test_every_plot_names_the_unit_of_its_series_and_no_series_flattens_another(
                 view.name, path)  # ...which its plot's title names
             where[path] = view.name
     # estimates of different magnitudes in different plots: b0 ~ 40 next to a_k ~ 1 or a
-    # load term ~ 0.01 would flatten them; trace P (~1e-3..1e3) apart from v (rad)
-    groups = ["+ adaptive/theta/**", "adaptive/theta/b/**", "adaptive/theta/load/**",
-              paths.ADAPTIVE_TRACE_P, paths.ADAPTIVE_V]
+    # load term ~ 0.01 would flatten them, as Coulomb ~ 10 the bias; trace P (~1e-3..1e3)
+    # apart from v (rad)
+    groups = ["+ adaptive/theta/**", "adaptive/theta/b/**", paths.ADAPTIVE_TRACE_P,
+              paths.ADAPTIVE_V, *(paths.estimate_path(t) for t in LOAD_TERMS)]
     assert len({where[g] for g in groups}) == len(groups)
     assert paths.estimate_path("a1").startswith("adaptive/theta/a/")
     assert paths.estimate_path("b1_0").startswith("adaptive/theta/b/")

@@ -2,7 +2,7 @@
 
 Top to bottom: position against reference (measured wide and pale, reference thin on top)
 and the tracking error in counts; the n sub-period torques, the parameter estimates in three
-groups (A-part, B-part, load terms: no series flattens another) and trace P; the timing
+groups (A-part, B-part, one plot per load term: no series flattens another) and trace P; the timing
 figures (reply latency, slack, wake-up and compute time) next to misses and torque
 clamping; and a tab row with the event log, the error in rad, the adaptive error signals,
 the model-reference input v, bus counters, drive state and the run's configuration. The
@@ -25,7 +25,8 @@ import rerun.blueprint as rrb
 from drivers.protocol import DriveState
 from hil.telemetry import paths
 
-__all__ = ["SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines", "servo_blueprint"]
+__all__ = ["LOAD_TERM_NAMES", "SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines",
+           "servo_blueprint"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +88,11 @@ def series_lines(path: str) -> rr.SeriesLines:
         interpolation_mode="StepAfter" if style.step else "Linear",
     )
 
+#: The load terms a law may estimate, one plot each (Coulomb ~ 10 would flatten a bias ~ 0.01):
+#: :data:`hil.adaptive.friction.LOAD_TERMS`, written here because importing hil.adaptive
+#: costs the recorder's process seconds (scipy); tests/test_telemetry.py holds them equal.
+LOAD_TERM_NAMES: tuple[str, ...] = ("bias", "coulomb", "viscous")
+
 #: Names of the views of :func:`servo_blueprint`, in layout order.
 VIEW_NAMES: tuple[str, ...] = (
     "Position (rad): measured wide, reference thin on top",
@@ -94,8 +100,8 @@ VIEW_NAMES: tuple[str, ...] = (
     "Torques u1..un (N·m)",
     "Estimates Â: a_k (pure numbers)",
     "Estimates B̂: b (rad/(N·m))",
-    "Estimates: load terms (rad, θ's units; N·m in the summary)",
-    "Covariance trace P (pure number, estimator coordinates)",
+    *(f"Load term {term} (rad)" for term in LOAD_TERM_NAMES),
+    "Trace P (pure number)",
     "Timing (µs)",
     "Misses and clamping (0/1, count)",
     "Events",
@@ -141,8 +147,10 @@ def servo_blueprint() -> rrb.Blueprint:
                                              "- adaptive/theta/load/**"]),
                 rrb.TimeSeriesView(name=next(names), origin="/",
                                    contents=["adaptive/theta/b/**"]),
-                rrb.TimeSeriesView(name=next(names), origin="/",
-                                   contents=["adaptive/theta/load/**"]),
+                rrb.Vertical(*(
+                    rrb.TimeSeriesView(name=next(names), origin="/",
+                                       contents=[paths.estimate_path(term)])
+                    for term in LOAD_TERM_NAMES)),
                 rrb.TimeSeriesView(name=next(names), origin="/",
                                    contents=[paths.ADAPTIVE_TRACE_P]),
             ),
