@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -279,3 +280,33 @@ def test_the_example_sweeps_are_valid(path: Path) -> None:
         params, cfg = spec.config(case)
         assert set(params) == {a.name for a in spec.axes}
         assert cfg.num_periods > 0
+
+
+def test_a_part_of_the_earlier_layout_still_merges(tmp_path: Path) -> None:
+    """A sweep resumed over a part written before the estimates had named columns (θ as a
+    JSON string, the units per row): the merge keeps that part's columns with their types
+    beside the new ones, nothing lost, nothing run again."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    spec = load_sweep(_write(tmp_path, SMALL))
+    out = tmp_path / "out"
+    run_sweep(spec, out, workers=1, plot=False, min_group=1)
+    table = ResultsTable(out, spec)
+    first = table.part_files()[0]
+    old = pq.read_table(first)
+    keep = [c for c in old.column_names if not c.startswith(("theta_", "load_", "inertia_"))]
+    rows = old.select(keep).to_pylist()
+    legacy = pa.Table.from_pylist([{**r, "theta_final": "[-2.0, 1.0]", "error_units": "rad"}
+                                   for r in rows])
+    m = re.match(r"(cases-\d+-\d+)-", first.name)
+    assert m is not None
+    first.unlink()
+    pq.write_table(legacy, first.with_name(m.group(1) + ".parquet"))  # no checksum: old
+    summary = run_sweep(spec, out, workers=1, plot=False, min_group=1)
+    assert summary.ran == 0 and not summary.bad_parts
+    merged = list(read_rows(summary.table))
+    assert [r["case"] for r in merged] == list(range(8))
+    assert merged[0]["theta_final"] == "[-2.0, 1.0]" and merged[0]["theta_final_a1"] is None
+    assert merged[6]["law"] == "mracs"  # a case of a part in the new layout
+    assert merged[6]["theta_final"] is None and merged[6]["theta_final_a1"] is not None

@@ -488,10 +488,10 @@ class ResultsTable:
         for p in self.part_files():
             for name, unit in column_units(p).items():
                 units.setdefault(name, []).append(unit)
-            for name in file_columns(p):
+            for name, kind in file_kinds(p):
                 if name not in seen:
                     seen.add(name)
-                    cols.append((name, "float"))  # every named column is a float
+                    cols.append((name, kind))
         return cols, {k: _join_units(v) for k, v in units.items()}
 
     def merge(self) -> Path:
@@ -519,9 +519,37 @@ class ResultsTable:
         return target
 
 
+def _added_kind(name: str) -> str:
+    """The kind of a column beyond the fixed ones (:func:`columns`) in a CSV file, which has
+    no schema: a named estimate or a figure of the vocabulary is a float; anything else
+    (a column of an earlier version of the table, e.g. ``theta_final`` as JSON) a string."""
+    named = any(name.startswith(f + "_") for f in NAMED_FIELDS)
+    return "float" if named or (name in RESULT_FIELDS and name not in _SUMMARY_KEYS) else "str"
+
+
+def file_kinds(path: str | Path) -> list[tuple[str, str]]:
+    """(name, kind) of every column of a part or results file: a Parquet file's from its
+    schema, a CSV file's from its header (:func:`_added_kind` beyond the fixed columns)."""
+    p = Path(path)
+    if p.suffix != ".parquet":
+        return [(name, _added_kind(name)) for name in file_columns(p)]
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def kind(t: Any) -> str:
+        if pa.types.is_boolean(t):
+            return "bool"
+        if pa.types.is_integer(t):
+            return "int"
+        return "float" if pa.types.is_floating(t) else "str"
+
+    return [(f.name, kind(f.type)) for f in pq.read_schema(p)]
+
+
 def _kind(kinds: Mapping[str, str], name: str) -> str:
-    """A CSV column's kind: given, else a named column (float) if kinds were given at all."""
-    return kinds.get(name) or ("float" if kinds else "str")
+    """A CSV column's kind: given, else that of a column beyond the fixed ones if kinds were
+    given at all, else a string."""
+    return kinds.get(name) or (_added_kind(name) if kinds else "str")
 
 
 def _rows_of(data: bytes, suffix: str, cols: Sequence[tuple[str, str]] | None,
