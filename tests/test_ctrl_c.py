@@ -136,7 +136,9 @@ def test_ctrl_c_ends_hil_replay_with_130(tmp_path: Path) -> None:
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     (line,) = err.strip().splitlines()  # one line: how far it got, identical so far
     assert line.startswith("hil replay: interrupted after "), line
-    assert line.endswith(" of 80,000 recorded periods (identical so far)"), line
+    assert line.endswith(" periods of the trace (identical so far)"), line
+    replayed = int(line.split("after ")[1].split(" ")[0].replace(",", ""))
+    assert 0 < replayed < 80000, line
 
 
 def _interrupt_after_line(cmd: list[str], prefix: str, tmp_path: Path) -> tuple[int, str]:

@@ -113,6 +113,6 @@ def _interrupted(result: Any, as_json: bool) -> int:
         print(json.dumps(result.to_dict(), indent=2, sort_keys=True))
     so_far = ("identical so far" if diff is None or cut_short else
               f"they differ from period {diff['period']} on")
-    print(f"hil replay: interrupted after {result.computed_setpoints:,} of "
-          f"{result.recorded_setpoints:,} recorded periods ({so_far})", file=sys.stderr)
+    print(f"hil replay: interrupted after {result.computed_setpoints:,} periods of the trace "
+          f"({so_far})", file=sys.stderr)
     return EXIT_INTERRUPTED
