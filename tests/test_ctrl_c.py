@@ -176,8 +176,10 @@ def test_ctrl_c_ends_tools_robustness_with_130(tmp_path: Path) -> None:
 
 
 def test_ctrl_c_ends_tools_reproduce_papers_with_130(tmp_path: Path) -> None:
-    code, err = _interrupt_when_busy(["--out", str(tmp_path / "o"), "--no-plots"], 2.0,
-                                     tmp_path,
+    """tools/reproduce_papers.py with its plots (about 7 s of CPU; the table alone takes
+    2): Ctrl-C once 3 s of CPU are spent gives 130 and its one line."""
+    pytest.importorskip("matplotlib")
+    code, err = _interrupt_when_busy(["--out", str(tmp_path / "o")], 3.0, tmp_path,
                                      program=(str(ROOT / "tools" / "reproduce_papers.py"),))
     assert code == EXIT_INTERRUPTED, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
