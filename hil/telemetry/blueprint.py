@@ -2,11 +2,16 @@
 
 Top to bottom: position against reference (measured wide and pale, reference thin on top)
 and the tracking error in counts; the n sub-period torques, the parameter estimates in three
-groups (A-part, B-part, load terms: no series flattens another) and trace P; the timing
+groups (A-part, B-part, one plot per load term: no series flattens another) and trace P; the timing
 figures (reply latency, slack, wake-up and compute time) next to misses and torque
 clamping; and a tab row with the event log, the error in rad, the adaptive error signals,
-bus counters, drive state and the run's configuration. The time panel starts on the
-control-time timeline.
+the model-reference input v, bus counters, drive state and the run's configuration. The
+time panel starts on the control-time timeline.
+
+Every plot's name carries the unit of its series (docs/telemetry.md, "The viewer"): the
+viewer has no axis label of its own, so the view's title is where a unit is read. One unit
+per plot, and series of one magnitude: trace P (estimator coordinates) and v (rad) have
+plots of their own, so neither flattens the other.
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from typing import Literal
 import rerun as rr
 import rerun.blueprint as rrb
 
+from drivers.protocol import DriveState
 from hil.telemetry import paths
 
-__all__ = ["SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines", "servo_blueprint"]
+__all__ = ["LOAD_TERM_NAMES", "SERIES_STYLES", "VIEW_NAMES", "SeriesStyle", "series_lines",
+           "servo_blueprint"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,22 +88,29 @@ def series_lines(path: str) -> rr.SeriesLines:
         interpolation_mode="StepAfter" if style.step else "Linear",
     )
 
+#: The load terms a law may estimate, one plot each (Coulomb ~ 10 would flatten a bias ~ 0.01):
+#: :data:`hil.adaptive.friction.LOAD_TERMS`, written here because importing hil.adaptive
+#: costs the recorder's process seconds (scipy); tests/test_telemetry.py holds them equal.
+LOAD_TERM_NAMES: tuple[str, ...] = ("bias", "coulomb", "viscous")
+
 #: Names of the views of :func:`servo_blueprint`, in layout order.
 VIEW_NAMES: tuple[str, ...] = (
     "Position (rad): measured wide, reference thin on top",
     "Tracking error (counts)",
     "Torques u1..un (N·m)",
-    "Estimates Â: a_k",
+    "Estimates Â: a_k (pure numbers)",
     "Estimates B̂: b (rad/(N·m))",
-    "Estimates: load terms",
-    "Covariance trace P, Lyapunov V",
+    *(f"Load term {term} (rad)" for term in LOAD_TERM_NAMES),
+    "Trace P (pure number)",
     "Timing (µs)",
     "Misses and clamping (0/1, count)",
     "Events",
     "Tracking error (rad)",
     "Adaptive errors (rad)",
+    "Model-reference input v (rad)",
     "Bus counters (frames)",
-    "Drive state",
+    # the codes of drivers.protocol.DriveState (a CiA 402 drive's state is mapped to them)
+    "Drive state (" + ", ".join(f"{s.value} {s.name.lower()}" for s in DriveState) + ")",
     "Configuration",
 )
 
@@ -133,13 +147,12 @@ def servo_blueprint() -> rrb.Blueprint:
                                              "- adaptive/theta/load/**"]),
                 rrb.TimeSeriesView(name=next(names), origin="/",
                                    contents=["adaptive/theta/b/**"]),
+                rrb.Vertical(*(
+                    rrb.TimeSeriesView(name=next(names), origin="/",
+                                       contents=[paths.estimate_path(term)])
+                    for term in LOAD_TERM_NAMES)),
                 rrb.TimeSeriesView(name=next(names), origin="/",
-                                   contents=["adaptive/theta/load/**"]),
-                rrb.TimeSeriesView(
-                    name=next(names),
-                    origin="/",
-                    contents=[paths.ADAPTIVE_TRACE_P, paths.ADAPTIVE_V],
-                ),
+                                   contents=[paths.ADAPTIVE_TRACE_P]),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(
@@ -171,6 +184,7 @@ def servo_blueprint() -> rrb.Blueprint:
                     origin="/",
                     contents=[paths.ADAPTIVE_MR_ERROR, paths.ADAPTIVE_PREDICTION_ERROR],
                 ),
+                rrb.TimeSeriesView(name=next(names), origin="/", contents=[paths.ADAPTIVE_V]),
                 rrb.TimeSeriesView(name=next(names), origin="/", contents=["bus/**"]),
                 rrb.TimeSeriesView(name=next(names), origin="/", contents=[paths.DRIVE_STATE]),
                 rrb.TextDocumentView(name=next(names), origin=paths.CONFIG),
