@@ -29,8 +29,9 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path) -> tuple[int, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "hil", *argv], cwd=tmp_path,
+def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path,
+                         program: tuple[str, ...] = ("-m", "hil")) -> tuple[int, str]:
+    proc = subprocess.Popen([sys.executable, *program, *argv], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
@@ -51,10 +52,11 @@ def _interrupt_when_busy(argv: list[str], busy_cpu_s: float, tmp_path: Path) -> 
 @pytest.mark.parametrize("argv, busy", [
     (["sim", str(DEMO_CONFIG), "--duration", "3000"], 2.0),
     (["demo", "--lockstep", "--duration", "3000", "--no-telemetry"], 2.0),
+    (["demo", "--duration", "3000", "--no-telemetry"], 2.0),
     (["tune", "pid", str(EXAMPLES / "compare" / "pid_nominal_move.toml")], 2.0),
     (["sweep", "long_sweep.toml", "--out", "sweep-out", "--workers", "1"], 1.0),
     (["identify", str(DEMO_CONFIG), "--excite", "--duration", "600"], 2.0),
-], ids=["sim", "demo-lockstep", "tune", "sweep", "identify"])
+], ids=["sim", "demo-lockstep", "demo-realtime", "tune", "sweep", "identify"])
 def test_ctrl_c_is_exit_130_without_a_traceback(argv: list[str], busy: float,
                                                 tmp_path: Path) -> None:
     # A sweep long enough to be interrupted (50,000 cases; the shipped ones take seconds).
@@ -110,3 +112,76 @@ def test_ctrl_c_ends_hil_run_with_130_after_torque_off(tmp_path: Path) -> None:
     assert code == EXIT_INTERRUPTED, out
     assert "Traceback" not in out and "KeyboardInterrupt" not in out, out
     assert "interrupted" in out
+
+
+def test_ctrl_c_ends_hil_replay_with_130(tmp_path: Path) -> None:
+    """``hil replay`` of a long trace (a lockstep run of 160 s, 80,000 periods: seconds to
+    replay) interrupted once busy: 130, one line, no traceback."""
+    from drivers.trace import TracingBus
+    from hil.build.config import load_config
+    from hil.realtime.runner import execute, lockstep_drive
+
+    config = EXAMPLES / "dd_motor_mracs.toml"
+    cfg = load_config(config).with_duration(160.0)
+    trace = tmp_path / "long.blf"
+    with lockstep_drive(cfg) as (bus, _):
+        traced = TracingBus(bus, trace)
+        try:
+            assert execute(cfg, traced).result.periods == 80000
+        finally:
+            traced.shutdown()
+    code, err = _interrupt_when_busy(["replay", str(trace), str(config), "--duration", "160"],
+                                     2.0, tmp_path)
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    (line,) = err.strip().splitlines()  # one line: how far it got, identical so far
+    assert line.startswith("hil replay: interrupted after "), line
+    assert line.endswith(" periods of the trace (identical so far)"), line
+    replayed = int(line.split("after ")[1].split(" ")[0].replace(",", ""))
+    assert 0 < replayed < 80000, line
+
+
+def _interrupt_after_line(cmd: list[str], prefix: str, tmp_path: Path) -> tuple[int, str]:
+    """Run ``cmd``; once it printed a stderr line starting with ``prefix`` (a bounded wait:
+    EOF if it dies first), SIGINT its process group; (exit code, all of stderr)."""
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    seen: list[str] = []
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            seen.append(line)
+            if line.startswith(prefix):
+                break
+        assert proc.poll() is None, "".join(seen)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, "".join(seen) + err
+
+
+def test_ctrl_c_ends_tools_robustness_with_130(tmp_path: Path) -> None:
+    """tools/robustness.py (minutes on a process pool): Ctrl-C once its pool works (its
+    first stage line) gives 130 and its one line, no traceback from it or its workers."""
+    code, err = _interrupt_after_line(
+        [sys.executable, str(ROOT / "tools" / "robustness.py"), "--out", str(tmp_path / "o"),
+         "--jobs", "2"], "robustness: ", tmp_path)
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "robustness: interrupted (the cells written so far are in --out)"), err
+
+
+def test_ctrl_c_ends_tools_reproduce_papers_with_130(tmp_path: Path) -> None:
+    """tools/reproduce_papers.py with its plots (about 7 s of CPU; the table alone takes
+    2): Ctrl-C once 3 s of CPU are spent gives 130 and its one line."""
+    pytest.importorskip("matplotlib")
+    code, err = _interrupt_when_busy(["--out", str(tmp_path / "o")], 3.0, tmp_path,
+                                     program=(str(ROOT / "tools" / "reproduce_papers.py"),))
+    assert code == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "reproduce_papers: interrupted (the runs finished so far were printed)"), err

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -149,8 +150,10 @@ def test_sweep_writes_one_row_per_case_and_resumes(tmp_path: Path,
         assert r["controller"] == spec.params(r["case"])["controller"]
         assert r["law"] == ("pid" if r["controller"] == "pid" else "mracs")
         assert r["kernel"] == "batched" and r["error"] == "" and r["periods"] == 300
-        assert r["rms_error"] > 0 and len(json.loads(r["theta_final"])) == (
-            0 if r["law"] == "pid" else 4)
+        assert r["rms_error"] > 0
+        # θ one named column each (the law's parameter_names); null for the PID, which has none
+        theta = [r[f"theta_final_{k}"] for k in ("a1", "a2", "b1_0", "b2_0")]
+        assert all((v is None) == (r["law"] == "pid") for v in theta), r
     # resume: drop the middle part; only its cases run again, the others are left alone
     table = ResultsTable(out, spec)
     parts = table.part_files()
@@ -223,6 +226,52 @@ def test_the_plot_is_drawn(tmp_path: Path) -> None:
     assert Path(summary.plot).stat().st_size > 5000
 
 
+HEAT = f"""
+[sweep]
+base = "{EX / 'dd_motor_mracs.toml'}"
+batch_size = 2
+plot = {{ x = "plant.inertia_factor", y = "plant.friction_factor", metric = "METRIC" }}
+[base.sim]
+duration_s = 0.4
+metric_start_s = 0.1
+[[axis]]
+name = "plant.inertia_factor"
+values = [1.0, 2.0]
+[[axis]]
+name = "plant.friction_factor"
+values = [0.0, 1.0]
+"""
+
+
+@pytest.mark.parametrize("metric, unit", [("rms_error", "rad"), ("max_abs_u", "N·m"),
+                                          ("theta_final_b1_0", "rad/(N·m)")])
+def test_the_heat_maps_colour_bar_names_the_metrics_unit(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, metric: str, unit: str) -> None:
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    labels: list[str] = []
+    colorbar = Figure.colorbar
+
+    def spy(self: Figure, *args: object, **kwargs: object) -> object:
+        labels.append(str(kwargs.get("label")))
+        return colorbar(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Figure, "colorbar", spy)
+    spec = load_sweep(_write(tmp_path, HEAT.replace("METRIC", metric)))
+    summary = run_sweep(spec, tmp_path / "out", workers=1, min_group=1)
+    assert summary.plot.endswith("plot.png")
+    assert labels == [f"median {metric} [{unit}]"]
+
+
+def test_the_csv_table_names_the_estimates_too(tmp_path: Path) -> None:
+    spec = load_sweep(_write(tmp_path, SMALL))
+    b = run_sweep(spec, tmp_path / "csv", workers=1, plot=False, fmt="csv", min_group=1)
+    header = Path(b.table).read_text().splitlines()[0].split(",")
+    assert "theta_final_b1_0" in header and "theta_initial_a1" in header
+    assert "error_units" not in header and "theta_final" not in header
+
+
 @pytest.mark.parametrize("path", sorted((EX / "sweeps").glob("*.toml")), ids=lambda p: p.name)
 def test_the_example_sweeps_are_valid(path: Path) -> None:
     spec = load_sweep(path)
@@ -231,3 +280,33 @@ def test_the_example_sweeps_are_valid(path: Path) -> None:
         params, cfg = spec.config(case)
         assert set(params) == {a.name for a in spec.axes}
         assert cfg.num_periods > 0
+
+
+def test_a_part_of_the_earlier_layout_still_merges(tmp_path: Path) -> None:
+    """A sweep resumed over a part written before the estimates had named columns (θ as a
+    JSON string, the units per row): the merge keeps that part's columns with their types
+    beside the new ones, nothing lost, nothing run again."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    spec = load_sweep(_write(tmp_path, SMALL))
+    out = tmp_path / "out"
+    run_sweep(spec, out, workers=1, plot=False, min_group=1)
+    table = ResultsTable(out, spec)
+    first = table.part_files()[0]
+    old = pq.read_table(first)
+    keep = [c for c in old.column_names if not c.startswith(("theta_", "load_", "inertia_"))]
+    rows = old.select(keep).to_pylist()
+    legacy = pa.Table.from_pylist([{**r, "theta_final": "[-2.0, 1.0]", "error_units": "rad"}
+                                   for r in rows])
+    m = re.match(r"(cases-\d+-\d+)-", first.name)
+    assert m is not None
+    first.unlink()
+    pq.write_table(legacy, first.with_name(m.group(1) + ".parquet"))  # no checksum: old
+    summary = run_sweep(spec, out, workers=1, plot=False, min_group=1)
+    assert summary.ran == 0 and not summary.bad_parts
+    merged = list(read_rows(summary.table))
+    assert [r["case"] for r in merged] == list(range(8))
+    assert merged[0]["theta_final"] == "[-2.0, 1.0]" and merged[0]["theta_final_a1"] is None
+    assert merged[6]["law"] == "mracs"  # a case of a part in the new layout
+    assert merged[6]["theta_final"] is None and merged[6]["theta_final_a1"] is not None

@@ -72,6 +72,7 @@ import numpy as np
 from hil.build.config import parse_config
 from hil.config.run import RunConfig
 from hil.errors import ConfigError
+from hil.sweep.columns import SUMMARY_COLUMNS
 
 __all__ = ["DEFAULT_MAX_CASE_PERIODS", "DEFAULT_MAX_MEMORY_MB", "Axis", "SweepError",
            "SweepSpec", "check_size", "load_sweep", "parse_sweep"]
@@ -485,8 +486,6 @@ def parse_sweep(data: Mapping[str, Any], *, source: str = "<sweep>",
     names = [a.name for a in axes]
     for name in sorted({n for n in names if names.count(n) > 1}):
         errors.append(f"axis {name}: given more than once")
-    from hil.sweep.table import SUMMARY_COLUMNS
-
     reserved = {"case"} | {c for c, _ in SUMMARY_COLUMNS}
     for name in sorted(set(names) & reserved):
         errors.append(f"axis {name}: is a column of the results table; name the axis otherwise")
