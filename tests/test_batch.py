@@ -4,22 +4,25 @@ Each case below is run once through :func:`hil.batch.simulate.simulate_batch` (a
 cases
 of one structure share a kernel and stop on their own) and once through the scalar simulator;
 every field of the ``hil sim --json`` summary must agree to 1e-12 relative (the kernel repeats
-the scalar floating-point operations, so in practice they are identical). The cases cover
-every law the kernel supports (adaptive MRACS with RLS, fixed MRACS, PID) in the direct and the
-wire timing models, and the paths that matter: adapting every period, the dead zone, forgetting
-with the covariance band, saturation, divergence of y and of u, load-inertia and torque steps,
-encoder and output noise, and a case whose scalar run raises.
+the scalar floating-point operations, so in practice they are identical) and each must have
+run on the compiled kernel (``path``). The cases cover every law and plant the kernel supports
+(adaptive MRACS with RLS, fixed MRACS, with and without the load terms and one shared B_N, the
+PID; the DD motor and coefficient plants with m = 1) in the direct and the wire timing models,
+and the paths that matter: adapting every period, the dead zone, forgetting with the
+covariance band, saturation, divergence of y and of u, load-inertia and torque steps, encoder
+and output noise, the error at rest after moves, the sliding gate, and a case whose scalar
+run raises.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-import os
 import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hil.batch import jit as batch_jit
@@ -48,6 +51,14 @@ FIX = "dd_motor_robust_mracs_fixed.toml"
 PID = "dd_motor_robust_pid.toml"
 WIRE = "dd_motor_wire.toml"
 ROB_SHORT = {"sim.duration_s": 1.5, "sim.metric_start_s": 0.3, "disturbance.load_step_at_s": 0.6}
+CMP = EX / "compare"  # the comparison's laws (examples/compare/)
+CMP_ADA = str(CMP / "adaptive_step_sine.toml")
+CMP_FIX = str(CMP / "mracs_fixed_step_sine.toml")
+CMP_PID = str(CMP / "pid_robust_step_sine.toml")
+MZ2 = "mizuno_sec6_n2.toml"
+MZ3 = "mizuno_sec6_n3.toml"
+MZ_SHORT = {"sim.duration_s": 12.0, "sim.metric_start_s": 2.0}
+MOVE = {"kind": "move", "move_time_s": 0.3, "dwell_s": 0.4, "amplitude": 0.5, "units": "rad"}
 
 CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("mracs adapting every period", MR, {**SHORT, "estimator.dead_zone": 0.0}),
@@ -99,7 +110,39 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("mracs move reference (error at rest)", MR, {
         **SHORT, "reference": {"kind": "move", "move_time_s": 0.3, "dwell_s": 0.3,
                                "amplitude": 0.5, "units": "rad"}}),
+    ("pid of the comparison (feedforward, current timing), plant set", CMP_PID, {
+        **SHORT, "plant.inertia_factor": 0.5, "plant.friction_factor": 0.0}),
+    ("pid encoder noise, move reference", PID, {
+        **ROB_SHORT, "disturbance.output_noise_std": 2e-5, "sim.seed": 5, "reference": MOVE}),
+    # the load terms of the regressor with one shared B_N (the demo's law): compiled only
+    ("load terms adaptive, wire, plant set", CMP_ADA, {
+        **SHORT, "plant.inertia_factor": 3.0, "plant.friction_factor": 2.0}),
+    ("load terms adaptive, move reference (sliding gate)", CMP_ADA, {
+        **SHORT, "reference": MOVE}),
+    ("load terms adaptive, torque step + encoder noise, scaled theta0", CMP_ADA, {
+        **SHORT, "disturbance.torque_nm": 1.5, "disturbance.torque_at_s": 0.6,
+        "disturbance.output_noise_std": 2e-5, "sim.seed": 11, "estimator.theta0": "scaled",
+        "estimator.theta0_scale": 0.7}),
+    ("load terms adaptive, per-term load, inertia step", CMP_ADA, {
+        **SHORT, "control.mracs.load_terms": ["coulomb", "viscous"],
+        "disturbance.load_step_at_s": 0.5, "disturbance.load_inertia_factor": 2.0,
+        "estimator.p0": [1e-06, 1e-06, 10.0, 1.0, 0.01]}),
+    ("load terms fixed, wire, plant set", CMP_FIX, {
+        **SHORT, "plant.inertia_factor": 7.0, "plant.friction_factor": 1.0}),
+    # coefficient (LTI) plants under the MRACS with m = 1 (Mizuno's plant (49)): compiled only
+    ("plant (49), n = 2, scaled theta0", MZ2, {**MZ_SHORT, "estimator.theta0_scale": 0.6}),
+    ("plant (49), n = 3", MZ3, MZ_SHORT),
+    ("plant (49), encoder, output noise, torque step, forgetting", MZ2, {
+        **MZ_SHORT, "sim.quantize_encoder": True, "disturbance.output_noise_std": 1e-4,
+        "sim.seed": 4, "disturbance.torque_nm": 0.2, "disturbance.torque_at_s": 4.0,
+        "estimator.lambda1": 0.995, "estimator.lambda2": 1.0, "estimator.trace_max": 50.0}),
+    ("plant (49), dead time, fixed gains", MZ2, {
+        **MZ_SHORT, "plant.dead_time_s": 0.045, "control.delay_periods": 2,
+        "estimator.adaptive": False}),
+    ("plant (49) diverges", MZ2, {**MZ_SHORT, "sim.max_abs_y": 1.05}),
 ]
+#: The cases of the load-term laws.
+LOAD_CASES = {label for label, name, _ in CASES if name in (CMP_ADA, CMP_FIX)}
 
 
 def _close(a: Any, b: Any) -> bool:
@@ -112,36 +155,19 @@ def _close(a: Any, b: Any) -> bool:
     return bool(a == b) and type(a) is type(b)
 
 
-def _run_all(jit: bool) -> dict[str, Any]:
+@pytest.fixture(scope="module")
+def batched() -> dict[str, Any]:
+    """Every case through the compiled kernel, all at once (cases of a structure together)."""
+    if not batch_jit.available():
+        pytest.skip("the compiled batch kernel is off (HIL_BATCH_JIT=0) or numba is missing")
     cfgs = [_cfg(name, over) for _, name, over in CASES]
-    old = os.environ.get("HIL_BATCH_JIT")
-    os.environ["HIL_BATCH_JIT"] = "1" if jit else "0"
-    try:
-        res = simulate_batch(cfgs, min_group=1)
-    finally:
-        if old is None:
-            del os.environ["HIL_BATCH_JIT"]
-        else:
-            os.environ["HIL_BATCH_JIT"] = old
+    res = simulate_batch(cfgs, min_group=1)
     return {label: (cfg, r) for (label, _, _), cfg, r in zip(CASES, cfgs, res, strict=True)}
 
 
-@pytest.fixture(scope="module")
-def batched() -> dict[str, Any]:
-    """Every case through the numpy kernel."""
-    return _run_all(jit=False)
-
-
-@pytest.fixture(scope="module")
-def batched_jit() -> dict[str, Any]:
-    """Every case through the compiled kernel where it applies (numba installed)."""
-    if not batch_jit.available() and "HIL_BATCH_JIT" not in os.environ:
-        pytest.skip("numba is not installed (pip install 'hil[fast]')")
-    return _run_all(jit=True)
-
-
-def _check_equal(cfg: RunConfig, res: Any) -> None:
+def _check_equal(cfg: RunConfig, res: Any, path: str) -> None:
     assert res.kernel == "batched", res.fallback
+    assert res.path == path  # the implementation the test names really ran
     assert res.error == ""
     scalar = scalar_summary(cfg)
     assert set(res.summary) == set(scalar)
@@ -151,12 +177,20 @@ def _check_equal(cfg: RunConfig, res: Any) -> None:
 
 @pytest.mark.parametrize("label", [c[0] for c in CASES])
 def test_batched_equals_scalar(batched: dict[str, Any], label: str) -> None:
-    _check_equal(*batched[label])
+    _check_equal(*batched[label], "compiled")
 
 
-@pytest.mark.parametrize("label", [c[0] for c in CASES])
-def test_compiled_batch_equals_scalar(batched_jit: dict[str, Any], label: str) -> None:
-    _check_equal(*batched_jit[label])
+def test_without_the_compiled_kernel_every_case_runs_scalar(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """HIL_BATCH_JIT=0 (or no numba): the scalar simulator runs every case, named as such."""
+    monkeypatch.setenv("HIL_BATCH_JIT", "0")
+    short = {"sim.duration_s": 0.4, "sim.metric_start_s": 0.1}
+    cfgs = [_cfg(MR, short), _cfg(PID, short)]
+    res = simulate_batch(cfgs, min_group=1)
+    assert [r.kernel for r in res] == ["scalar", "scalar"]
+    assert all("HIL_BATCH_JIT=0" in r.fallback and r.path == "" for r in res)
+    assert [r.summary for r in res] == [scalar_summary(c) for c in cfgs]
 
 
 def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
@@ -184,6 +218,35 @@ def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
     assert rls_counts("mracs wide dead zone").dead_zone_hits > 0.5 * dz.updates
     assert rls_counts("mracs forgetting + band, wire").band_events > 0
     assert rls_counts("mracs band reset, explicit theta0").band_events > 0
+    noisy = s["pid encoder noise, move reference"]
+    assert noisy["rest_max_abs_error_counts"] is not None
+
+
+def test_the_load_term_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
+    """The load terms move, the sliding gate closes, the error at rest is scored."""
+    s = {label: res.summary for label, (_, res) in batched.items()}
+    for label in LOAD_CASES:
+        assert len(s[label]["theta_final"]) == len(s[label]["theta_initial"]) > 4
+    ada = s["load terms adaptive, wire, plant set"]
+    assert ada["theta_final"][-3:] != ada["theta_initial"][-3:]  # the load terms adapted
+    fix = s["load terms fixed, wire, plant set"]
+    assert fix["theta_final"] == fix["theta_initial"]
+    # the sliding gate's condition occurs (hil.adaptive.friction): the shaft still (a step
+    # below ε·T) while the reference moves, in some periods, not all
+    cfg, _ = batched["load terms adaptive, move reference (sliding gate)"]
+    run = simulate(cfg, record_estimates=False)
+    step = cfg.control.mracs.friction_velocity * cfg.control.period_s  # type: ignore[union-attr]
+    dy = np.abs(np.diff(run.y))
+    still = (dy[1:] < step) | (dy[:-1] < step)
+    moving = np.abs(np.diff(run.y_m))[1:] > 0.0
+    assert 0 < int(np.sum(still & moving)) < len(still)
+    assert s["load terms adaptive, move reference (sliding gate)"][
+        "rest_max_abs_error_counts"] is not None
+    assert s["plant (49) diverges"]["diverged"]
+    assert "max_abs_y" in s["plant (49) diverges"]["divergence"]
+    assert s["plant (49), dead time, fixed gains"]["input_units"] == "plant input units"
+    noisy = s["plant (49), encoder, output noise, torque step, forgetting"]
+    assert noisy["theta_final"] != noisy["theta_initial"]
 
 
 def test_a_case_whose_scalar_run_raises_is_rerun_and_records_it() -> None:
@@ -199,13 +262,12 @@ def test_a_case_whose_scalar_run_raises_is_rerun_and_records_it() -> None:
 
 
 def test_unsupported_configurations_fall_back_to_the_scalar_simulator() -> None:
-    lti = parse_config(
-        tomllib.loads((EX / "mizuno_sec6_n2.toml").read_text()) | {"sim": {"duration_s": 3.0}},
-        base_dir=EX,
-    )
-    res = simulate_batch([lti], min_group=1)[0]
-    assert res.kernel == "scalar" and "LTI" in res.fallback
-    assert _close(res.summary, scalar_summary(lti)) or res.summary == scalar_summary(lti)
+    for name, why in (("naive_mrac_plant49.toml", "LTI"), ("sogo_without_filter.toml", "LTI")):
+        cfg = parse_config(tomllib.loads((EX / name).read_text()) | {"sim": {"duration_s": 12.0}},
+                           base_dir=EX)
+        res = simulate_batch([cfg], min_group=1)[0]
+        assert res.kernel == "scalar" and why in res.fallback
+        assert res.summary == scalar_summary(cfg)
 
 
 def test_small_groups_run_on_the_scalar_simulator() -> None:
@@ -223,3 +285,16 @@ def test_fields_the_kernel_does_not_know_must_sit_at_their_defaults() -> None:
         "control.friction_comp"
     ]
     assert unknown_fields(cfg, {**flat, "plant.new_thing": True}) == ["plant.new_thing"]
+
+
+@pytest.mark.parametrize("name", ["dd_robustness.toml", "mizuno49_theta0_mc.toml"])
+def test_every_case_of_the_shipped_sweeps_is_batched(name: str) -> None:
+    """examples/sweeps/: no case is left to the scalar simulator."""
+    if not batch_jit.available():
+        pytest.skip("the compiled batch kernel is off (HIL_BATCH_JIT=0) or numba is missing")
+    from hil.batch.simulate import batch_support
+    from hil.sweep import load_sweep
+
+    spec = load_sweep(EX / "sweeps" / name)
+    why = {batch_support(spec.config(c, build=False)[1])[1] for c in range(spec.num_cases)}
+    assert why == {""}

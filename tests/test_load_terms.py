@@ -61,7 +61,9 @@ def test_load_entries_are_scaled_like_b_and_give_the_physical_values_back() -> N
     assert est == pytest.approx({"bias_nm": 0.05, "coulomb_nm": 0.3,
                                  "viscous_nm_s_per_rad": 0.01}, rel=1e-12)
     assert implied_inertia(th, 2, 1) == pytest.approx(J, rel=1e-12)
-    assert not law.generated  # the load terms run the generic step
+    # the load terms have the generated step (issue 18; bit for bit the generic code:
+    # tests/test_perf_equivalence.py)
+    assert law.generated
 
 
 def test_cancelling_torque_is_added_to_every_sub_period_input() -> None:

@@ -28,7 +28,7 @@ from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue
 from hil.adaptive.mracs import NDelayMracs
 from hil.adaptive.options import EstimatorOptions
 from hil.adaptive.rls import Rls
-from hil.build.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function
+from hil.build.presets import DD_MOTOR_ESTIMATOR, dd_motor, from_transfer_function, mizuno_section6
 from hil.config.run import load_config
 from hil.offline.sim import simulate
 
@@ -290,3 +290,245 @@ def test_generated_step_equals_generic_step_for_other_structures(
         ym = math.sin(0.01 * (i + 1))
         assert fast.step_list(y, ym) == ref.step_list(y, ym)
     assert _state(fast) == _state(ref)
+
+
+# ---------------------------------------------------------------- the laws that ship (issue 18)
+# The demo's robust law (load terms, ROBUST_FEEDBACK, ROBUST_OPTIONS), the examples' load-term
+# laws (adaptive and fixed gains) and the fixed-gain law without load terms: the generated
+# step against the generic code, in a closed loop with everything a run does to a law.
+
+_SHIPPED = [
+    "hil/data/demo.toml",
+    "examples/dd_motor_robust_law.toml",
+    "examples/compare/comparison_law.toml",
+    "examples/compare/adaptive_move.toml",
+    "examples/compare/mracs_fixed_move.toml",
+    "examples/dd_motor_robust_mracs_fixed.toml",
+]
+
+
+def _drive_shipped(law: NDelayMracs, steps: int, seed: int) -> list[list[float]]:
+    """A closed loop on the DD motor's rigid body with Coulomb friction and a load torque
+    that steps on, a payload change (inertia ×3) half way, encoder-sized noise, minimum-jerk
+    moves with rests, missed setpoints (the held value recorded), lost measurements
+    (:meth:`step_missing`), one NaN, and the live changes of :mod:`hil.realtime.live` (dead zone,
+    forgetting, hold, covariance reset) where the law adapts."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps + 3) * 0.002
+    phase = np.mod(t, 1.0)
+    s = np.clip((phase - 0.1) / 0.5, 0.0, 1.0)
+    ref = (10 * s**3 - 15 * s**4 + 6 * s**5) * np.where(np.mod(t, 2.0) < 1.0, 1.0, -1.0)
+    ym = ref.tolist()
+    noise = (9.6e-6 * rng.standard_normal(steps + 3)).tolist()
+    pos, vel = 0.0, 0.0
+    sub = 0.002 / law.n
+    outs: list[list[float]] = []
+    d = law.delay_periods
+    queue = [[0.0] * law.n for _ in range(d - 1)]
+    rls = law.rls
+    for i in range(steps):
+        j = DMB1045.inertia_kgm2 * (3.0 if i >= steps // 2 else 1.0)
+        load = 0.2 if i >= steps // 3 else 0.0
+        y = pos + noise[i]
+        if i == steps - 40:
+            y = math.nan
+        if rls is not None and i == steps // 4:
+            rls.dead_zone *= 2.0
+            rls.set_forgetting(0.99, 1.0)
+        if rls is not None and i == steps // 4 + 200:
+            law.hold_adaptation = True
+        if rls is not None and i == steps // 4 + 260:
+            law.hold_adaptation = False
+            rls.reset_covariance()
+        if i % 97 == 50:
+            u = law.step_missing(pos, ym[i + d])  # a lost Feedback: the law predicts y(i)
+        else:
+            u = law.step_list(y, ym[i + d])
+        outs.append(list(u))
+        applied = list(u)
+        if i % 37 == 11:
+            applied = [applied[-1]] * law.n  # a missed setpoint: the drive holds the last value
+            law.record_applied(applied)
+        queue.append(applied)
+        for uj in queue.pop(0):
+            fric = 0.3 * math.tanh(vel / 1e-3)
+            acc = (uj - load - fric) / j
+            pos += vel * sub + 0.5 * acc * sub * sub
+            vel += acc * sub
+    return outs
+
+
+def _law_state(law: NDelayMracs) -> dict[str, Any]:
+    rls = law.rls
+    state: dict[str, Any] = {
+        "theta": law.theta,
+        "controller_theta": law.controller_theta,
+        "compensators": law.compensators,
+        "diophantine": law.diophantine,
+        "signals": (law.v, law.u, law.mr_error, law.prediction_error, law.saturated,
+                    law.unstable_zero, law.unstable_zero_events, law.periods,
+                    law.predicted_steps, law.nonfinite_inputs),
+        "histories": (law._y, law._ym, law._v, law._u, law._w),
+        "tau_b": law._tau_b,
+    }
+    if law.load is not None:
+        state["load"] = (law.load._phi, law.load._reg, law.load._acc, law.load._v_prev)
+    if rls is not None:
+        state["rls"] = (rls.p, rls.trace_p, rls.epsilon, rls.updates, rls.dead_zone_hits,
+                        rls.band_events, rls.projection_events, rls.covariance_resets,
+                        rls.frozen, rls._f1, rls._f2, rls._err2)
+    return state
+
+
+#: variants the options allow beside the shipped files: the estimator's robust options
+#: without the robust feedback (the excitation gate's load-only updates then run), the
+#: robust feedback with rolloff 2 and separate B_jN, a plain estimator with integral action
+_VARIANTS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
+    "robust_options_only": ("hil/data/demo.toml",
+                            {"observer": (1.0,), "rolloff": 0, "integral": False}, {}),
+    "rolloff2_separate_b": ("examples/dd_motor_robust_law.toml",
+                            {"rolloff": 2, "shared_b_n": False},
+                            {"p0": (1e-6, 1e-6, 10.0, 10.0, 0.1, 1.0, 0.01)}),
+    "integral_no_bias": ("examples/compare/comparison_law.toml",
+                         {"integral": True, "load_terms": ("coulomb", "viscous")},
+                         {"p0": (1e-6, 1e-6, 10.0, 1.0, 0.01)}),
+}
+
+
+def _variant(name: str) -> Any:
+    path, mracs, est = _VARIANTS[name]
+    cfg = load_config(ROOT / path)
+    mc = cfg.control.mracs
+    assert mc is not None
+    return dataclasses.replace(
+        cfg, control=dataclasses.replace(cfg.control, mracs=dataclasses.replace(mc, **mracs)),
+        estimator=dataclasses.replace(cfg.estimator, **est))
+
+
+@pytest.mark.parametrize("path", [*_SHIPPED, *_VARIANTS])
+def test_generated_step_of_each_shipped_law_equals_the_generic_step(path: str) -> None:
+    from hil.build.law import build_law
+
+    cfg = _variant(path) if path in _VARIANTS else load_config(ROOT / path)
+    fast = build_law(cfg)
+    ref = build_law(cfg)
+    assert isinstance(fast, NDelayMracs) and isinstance(ref, NDelayMracs)
+    ref.use_generated(False)
+    assert fast.generated and fast.generated_refusal is None, fast.generated_refusal
+    assert not ref.generated
+    # vacuity guard: count the periods the generated step handed to the generic code
+    generic_calls = [0]
+    inner = fast._step_generic
+
+    def counting(y: float, y_m_ahead: float, predicted: bool = False) -> list[float]:
+        if not predicted:
+            generic_calls[0] += 1
+        return inner(y, y_m_ahead, predicted)
+
+    fast._step_generic = counting  # type: ignore[method-assign]
+    for law in (fast, ref):  # the controller's warm-up (hil.realtime.controller), then its reset
+        for _ in range(30):
+            law.step_list(0.0, 0.0)
+        law.reset()
+    generic_calls[0] = 0
+    steps = 6000
+    a = _drive_shipped(fast, steps, seed=5)
+    b = _drive_shipped(ref, steps, seed=5)
+    assert a == b  # every input of every period, ==
+    assert _law_state(fast) == _law_state(ref)
+    # the first period, the NaN, the held and skipped ones: a few hundred at most of 6000
+    assert generic_calls[0] < steps // 10, generic_calls[0]
+    if fast.rls is not None:
+        assert fast.rls.updates > 100  # the estimator really ran
+    fast.reset()
+    ref.reset()
+    assert _drive_shipped(fast, 600, seed=6) == _drive_shipped(ref, 600, seed=6)
+
+
+def test_uncovered_structures_are_refused_by_name() -> None:
+    from hil.adaptive.mracs_codegen import refusal
+
+    law = mizuno_section6(3)  # m = 1
+    assert not law.generated and law.generated_refusal is not None
+    assert "m = 1" in law.generated_refusal
+    assert refusal(law.structure()) == law.generated_refusal
+    d_c = NDelayMracs(n=1, delay_periods=1, nd=1, b_l=[[1.0]], a_star=[1.0, -0.5],
+                      theta0=[-0.9, 1.0], computational_delay_periods=1)
+    assert not d_c.generated and d_c.generated_refusal == "computational_delay_periods > 0"
+
+
+@pytest.mark.parametrize(("options", "events"), [
+    ({"filter_pole": 0.5, "lambda1": 0.995, "reset_error": 0.05, "reset_periods": 25,
+      "dead_zone": 0.005}, ("covariance_resets", "dead_zone_hits")),
+    ({"filter_pole": 0.3, "random_walk": [0.0, 0.0, 1e-3, 0.0, 1e-4], "lambda1": 0.99,
+      "trace_min": 0.5, "theta_min": [-1.0, -1.0, 0.2, -1.0, -1.0]},
+     ("band_events", "projection_events")),
+    ({"reset_error": 0.02, "reset_periods": 10, "band_policy": "reset", "trace_min": 0.5},
+     ("covariance_resets", "band_events")),
+])
+def test_generated_rls_update_with_robust_options_equals_the_list_code(
+    options: dict[str, Any], events: tuple[str, ...]
+) -> None:
+    rng = np.random.default_rng(1)
+    fast = Rls([0.1] * 5, [1.0, 1.0, 10.0, 1.0, 0.01], **options)
+    slow = Rls([0.1] * 5, [1.0, 1.0, 10.0, 1.0, 0.01], unroll=False, **options)
+    assert fast.generated and not slow.generated
+    true = np.array([0.5, -0.2, 1.0, 0.3, -0.1])
+    for i in range(3000):
+        xi = rng.standard_normal(5).tolist()
+        y = float(true @ xi + 0.01 * rng.standard_normal()) * (3.0 if i > 1500 else 1.0)
+        if i % 7 == 3:  # a skipped update: the filter alone
+            fast.advance_filter(y, xi)
+            slow.filtered(y, xi)
+            continue
+        if i % 11 == 5:  # a load-only update (the free entries)
+            assert fast.update(y, xi, [3, 4], 0.1) == slow.update(y, xi, [3, 4], 0.1)
+            continue
+        assert fast.update(y, xi) == slow.update(y, xi)
+        assert fast.theta == slow.theta and fast.p == slow.p and fast.trace_p == slow.trace_p
+    counters = ("updates", "dead_zone_hits", "band_events", "projection_events",
+                "covariance_resets")
+    assert [getattr(fast, c) for c in counters] == [getattr(slow, c) for c in counters]
+    assert fast.updates > 1000
+    assert all(getattr(fast, e) > 0 for e in events)  # the option's branch really ran
+
+
+def test_the_demo_simulated_on_the_wire_is_the_same_run_with_and_without_the_generated_step(
+) -> None:
+    # hil sim of the demo file (wire, mN·m quantisation, encoder noise, record_applied):
+    # the generated step gives the very run of the generic code
+    from hil.build.law import build_law
+
+    cfg = load_config(ROOT / "hil/data/demo.toml")
+    fast = build_law(cfg)
+    ref = build_law(cfg)
+    assert isinstance(fast, NDelayMracs) and isinstance(ref, NDelayMracs)
+    ref.use_generated(False)
+    assert fast.generated and not ref.generated
+    a = simulate(cfg, duration_s=2.5, law=fast)
+    b = simulate(cfg, duration_s=2.5, law=ref)
+    for name in ("y", "u", "theta", "trace_p", "error"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.theta_final == b.theta_final
+    assert fast.rls is not None and fast.rls.updates > 100
+
+
+def test_a_pickled_law_rebuilds_its_generated_step_and_continues_the_same_floats() -> None:
+    import pickle
+
+    from hil.build.law import build_law
+
+    law = build_law(load_config(ROOT / "hil/data/demo.toml"))
+    assert isinstance(law, NDelayMracs) and law.generated
+    _drive_shipped(law, 300, seed=2)
+    copy = pickle.loads(pickle.dumps(law))
+    assert isinstance(copy, NDelayMracs) and copy.generated
+    assert copy.rls is not None and copy.rls.generated
+    assert _drive_shipped(copy, 500, seed=3) == _drive_shipped(law, 500, seed=3)
+    assert _law_state(copy) == _law_state(law)
+    ref = build_law(load_config(ROOT / "hil/data/demo.toml"))
+    assert isinstance(ref, NDelayMracs)
+    ref.use_generated(False)
+    assert not pickle.loads(pickle.dumps(ref)).generated  # the choice survives
+    refused = pickle.loads(pickle.dumps(mizuno_section6(3)))
+    assert not refused.generated and "m = 1" in str(refused.generated_refusal)

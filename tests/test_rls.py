@@ -220,8 +220,11 @@ def test_robust_options_off_keep_the_generated_update_and_its_floats() -> None:
     for y, xi in data:
         assert plain.update(y, xi) == explicit.update(y, xi)
     assert plain.theta == explicit.theta and plain.p == explicit.p
+    # on, each has its generated update too (issue 18), bit for bit the list code's:
+    # tests/test_perf_equivalence.py runs both on the same data
     for kw in ({"filter_pole": 0.5}, {"random_walk": 1e-3}, {"reset_error": 1.0}):
-        assert not Rls([0.0] * 4, 10.0, **kw).generated  # type: ignore[arg-type]
+        assert Rls([0.0] * 4, 10.0, **kw).generated  # type: ignore[arg-type]
+        assert not Rls([0.0] * 4, 10.0, unroll=False, **kw).generated  # type: ignore[arg-type]
 
 
 def test_free_update_moves_only_the_free_entries_and_leaves_p() -> None:

@@ -209,12 +209,13 @@ def test_feedback_design_places_the_poles_at_a_star_times_the_observer(
     else:
         assert abs(_poly_eval(dd, -1.0)) > 1e-3
     assert (abs(_poly_eval(ell, 1.0)) < 1e-12) == bool(fields.get("integral"))
-    assert law.generated is False  # type: ignore[attr-defined]
+    assert law.generated  # type: ignore[attr-defined]  # issue 18: test_perf_equivalence
 
 
 def test_feedback_defaults_are_eq_44_as_printed_and_keep_the_generated_step() -> None:
     """The options at their defaults, given explicitly: the generated step, bit for bit the
-    law without them; any of them on: the generic code (no generated step mirrors it)."""
+    law without them; any of them on: the generated step too, the generic code's floats
+    (issue 18; the long runs are in tests/test_perf_equivalence.py)."""
     path = "examples/dd_motor_mracs.toml"
     plain = build_law(load_config(ROOT / path))
     explicit = build_law(_law_config(path, observer=(1.0,), rolloff=0, integral=False))
@@ -224,7 +225,13 @@ def test_feedback_defaults_are_eq_44_as_printed_and_keep_the_generated_step() ->
         y, ym = 1e-3 * rng.standard_normal(), 0.1 * math.sin(0.05 * i)
         assert plain.step_list(y, ym) == explicit.step_list(y, ym)
     for fields in ({"rolloff": 1}, {"observer": (1.0, -0.5), "rolloff": 1}, {"integral": True}):
-        assert not build_law(_law_config(path, **fields)).generated  # type: ignore[attr-defined]
+        fast = build_law(_law_config(path, **fields))
+        ref = build_law(_law_config(path, **fields))
+        ref.use_generated(False)  # type: ignore[attr-defined]
+        assert fast.generated and not ref.generated  # type: ignore[attr-defined]
+        for i in range(300):
+            y, ym = 1e-3 * rng.standard_normal(), 0.1 * math.sin(0.05 * i)
+            assert fast.step_list(y, ym) == ref.step_list(y, ym)
 
 
 @pytest.mark.parametrize(("fields", "words"), [

@@ -2,12 +2,21 @@
 
 Usage::
 
-    .venv/bin/python tools/bench_step.py [--steps 100000] [--case dd|dd2|p49n3|amf|all]
+    .venv/bin/python tools/bench_step.py [--steps 100000]
+        [--case dd|dd2|p49n3|amf|demo|demo_run|demo_generic|fixed_load|fixed_load_generic|all]
 
 Cases: ``dd`` the DD-motor design of Mizuno section 7 (n = 2, nd = 2, m = 0, d = 1, dead
 zone 0 so the estimator updates and the law is redesigned every period), ``dd2`` the same
 with d = 2 (over the drive's double buffer), ``p49n3`` the section-6 design for plant (49)
-with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following.
+with n = 3 (nd = 4, m = 1, d = 1), ``amf`` Sogo's relocated-zero model following,
+``demo`` the law of ``hil demo`` (hil/data/demo.toml: the robust MRACS with load terms, its
+feedback design and estimator options; d = 2, its generated step) on the synthetic signal
+(it adapts nearly every period: the worst case), ``demo_run`` the same law replaying a
+``hil sim`` of the demo (its moves and rests), and ``demo_generic`` the law on the generic
+code (the reference the generated step equals bit for bit); ``fixed_load`` and
+``fixed_load_generic`` the fixed-gain MRACS with load terms of
+examples/compare/mracs_fixed_move.toml, generated and generic. Target (issue 18): ``demo``
+median <= 6 us where ``dd`` takes ~2-4 us.
 
 Each step is timed around ``law.step`` (the public call, returning an ndarray) and, where the
 law has it, around ``law.step_list`` (what :class:`hil.realtime.controller.Controller` calls); the
@@ -49,11 +58,37 @@ def _law(case: str) -> tuple[ControlLaw, float]:
         return law, 0.002
     if case == "p49n3":
         return mizuno_section6(3), 0.03
+    if case in _FILES:
+        from pathlib import Path
+
+        from hil.adaptive.mracs import NDelayMracs
+        from hil.build.law import build_law
+        from hil.config.run import load_config
+
+        cfg = load_config(Path(__file__).resolve().parent.parent / _FILES[case])
+        demo = build_law(cfg)
+        assert isinstance(demo, NDelayMracs)
+        if case.endswith("_generic"):
+            demo.use_generated(False)
+        elif not demo.generated:
+            raise SystemExit(f"{case}: no generated step ({demo.generated_refusal})")
+        return demo, cfg.control.period_s
     if case == "amf":
         from hil.adaptive.amf import RelocatedZeroAmf
 
         return RelocatedZeroAmf.sogo_design(), 0.01
     raise SystemExit(f"unknown case {case!r}")
+
+
+#: the cases that build a shipped configuration's law
+_FILES = {
+    "demo": "hil/data/demo.toml",
+    "demo_run": "hil/data/demo.toml",
+    "demo_generic": "hil/data/demo.toml",
+    "fixed_load": "examples/compare/mracs_fixed_move.toml",
+    "fixed_load_generic": "examples/compare/mracs_fixed_move.toml",
+}
+_CASES = ("dd", "dd2", "p49n3", "amf", *_FILES)
 
 
 def bench(
@@ -69,29 +104,67 @@ def bench(
     fn: Callable[[float, float], object] | None = getattr(law, call, None)
     if fn is None:
         return None
-    t = np.arange(steps + 2) * period_s
-    y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
-    rng = np.random.default_rng(0)
-    noise = (1e-4 * rng.standard_normal(steps + 2)).tolist()
+    d = law.delay_periods
+    ys, yms, period = _signals(case, steps, period_s, d)
     times = [0] * steps
     clock = time.perf_counter_ns if clock_name == "wall" else time.thread_time_ns
-    d = law.delay_periods
     rls = getattr(law, "rls", None)
-    updates0 = rls.updates - rls.dead_zone_hits if rls is not None else 0
+    moved_n = 0
+    seen = rls.theta if rls is not None else None
+    reset = getattr(law, "reset", None)
     gc.collect()
     gc.disable()
     try:
         for i in range(steps):
-            y = y_m[i] + noise[i]
-            ym = y_m[i + d] if i + d < len(y_m) else 0.0
+            if period and i % period == 0 and reset is not None:
+                reset()  # a fresh run of the recorded trajectory (outside the timing)
+                seen = rls.theta if rls is not None else None
+            y = ys[i]
+            ym = yms[i]
             t0 = clock()
             fn(y, ym)
             times[i] = clock() - t0
+            if rls is not None and rls.theta is not seen:
+                seen = rls.theta
+                moved_n += 1
     finally:
         gc.enable()
-    moved = (rls.updates - rls.dead_zone_hits - updates0) / steps if rls is not None else 0.0
+    moved = moved_n / steps
     us = sorted(x / 1000.0 for x in times)
     return statistics.median(us), us[int(0.99 * (len(us) - 1))], us[-1], moved
+
+
+def _signals(
+    case: str, steps: int, period_s: float, d: int
+) -> tuple[list[float], list[float], int]:
+    """y(i) and y_m(i + d) for every step, and the length of one recorded run (0: none).
+
+    ``demo_run`` replays the measured output and the reference of a ``hil sim`` of
+    hil/data/demo.toml (the demo's moves, rests, 1 count of encoder noise, the wire),
+    restarting the law (``reset``) at the start of each replay; every other case the
+    cheap synthetic sequence: two sines and 1e-4 of noise (the estimator updates nearly
+    every period)."""
+    if case == "demo_run":
+        from pathlib import Path
+
+        from hil.config.run import load_config
+        from hil.offline.sim import simulate
+
+        cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "data" / "demo.toml")
+        res = simulate(cfg)
+        y_rec = res.y.tolist()
+        ym_rec = res.y_m.tolist()
+        run = len(y_rec)
+        ahead = [ym_rec[i + d] if i + d < run else ym_rec[-1] for i in range(run)]
+        reps = steps // run + 1
+        return (y_rec * reps)[:steps], (ahead * reps)[:steps], run
+    t = np.arange(steps + 2) * period_s
+    y_m = (np.sin(2 * math.pi * 1.0 * t) + 0.3 * np.sin(2 * math.pi * 7.3 * t)).tolist()
+    rng = np.random.default_rng(0)
+    noise = (1e-4 * rng.standard_normal(steps + 2)).tolist()
+    ys = [y_m[i] + noise[i] for i in range(steps)]
+    yms = [y_m[i + d] if i + d < len(y_m) else 0.0 for i in range(steps)]
+    return ys, yms, 0
 
 
 def _load() -> str:
@@ -102,9 +175,9 @@ def _load() -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
-    parser.add_argument("--case", default="all", choices=["dd", "dd2", "p49n3", "amf", "all"])
+    parser.add_argument("--case", default="all", choices=[*_CASES, "all"])
     args = parser.parse_args()
-    cases = ["dd", "dd2", "p49n3", "amf"] if args.case == "all" else [args.case]
+    cases = list(_CASES) if args.case == "all" else [args.case]
     print(f"one control step (estimator + law), {args.steps} steps per pass, microseconds")
     print(_load())
     print(
@@ -127,7 +200,8 @@ def main() -> int:
                     f" {moved:8.1%}"
                 )
     print(_load())
-    print("targets (issue 3, dd): median <= 15 us, p99 <= 40 us; 'adapted' = share of steps")
+    print("targets (issue 3, dd): median <= 15 us, p99 <= 40 us; (issue 18, demo): median")
+    print("<= 6 us where dd takes ~2-4 us; 'adapted' = share of steps")
     print("in which the estimate moved (outside the dead zone), i.e. the law was redesigned")
     return 0
 

@@ -2,8 +2,8 @@
 
 All in one run (figures from one run compare; the machine may be shared):
 
-1. **Scalar vs batched** (the compiled kernel where numba is installed, and the numpy one),
-   the DD-motor case adapting every period: ``dd_motor_mracs.toml``
+1. **Scalar vs batched** (the compiled kernel, hil/batch/jit.py), the DD-motor case adapting
+   every period: ``dd_motor_mracs.toml``
    (DMB1045 with friction and current lag, MRACS n = 2, d = 1) with ``estimator.dead_zone = 0``,
    ``--seconds`` of simulated time per case. Scalar: :func:`hil.offline.sim.simulate` per case, end
    to
@@ -16,6 +16,10 @@ All in one run (figures from one run compare; the machine may be shared):
    both (as in the sweep's workers: a threaded BLAS only slows the small design matrices).
 2. **Local engine over 1 and 2 workers**: the same case as a sweep of ``--engine-cases`` cases
    in batches of 1,000 through :func:`hil.sweep.run_sweep` (configs built, table written).
+   Then the shipped sweeps (``examples/sweeps/``) as ``hil sweep FILE --json`` runs them:
+   ``scalar_fallback`` and ``case_periods_per_s`` against the scalar figure above, once as
+   run (the local pool, numba's compiled kernels loaded from its cache by the worker) and
+   once warm (in this process, kernels loaded: what the per-case setup and the kernel cost).
 3. **Dask LocalCluster overhead per batch**: a sweep of ``--dask-batches`` one-case batches of
    0.05 s on the local engine (2 workers) and on a started, warmed-up LocalCluster of 2 worker
    processes on 127.0.0.1 (through ``--scheduler``): (wall Dask - wall local) / batches, and
@@ -28,9 +32,12 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import os
 import resource
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 import tomllib
@@ -39,6 +46,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "dd_motor_mracs.toml"
+#: The sweeps the repository ships (examples/sweeps/), run as ``hil sweep FILE`` runs them.
+SHIPPED = ("dd_robustness.toml", "mizuno49_theta0_mc.toml")
 
 
 def _load() -> str:
@@ -109,14 +118,15 @@ def main() -> None:
     print(f"scalar hil sim, end to end: median {s_med:,.0f} case-periods/s wall, "
           f"{s_cpu:,.0f}/s CPU time (loop alone {statistics.median(loop):,.0f}/s wall; "
           f"{periods} periods per case)")
-    kernels = [("compiled", "1"), ("numpy", "0")] if batch_jit.available() else [("numpy", "0")]
+    if not batch_jit.available():
+        raise SystemExit("bench_sweep: the compiled batch kernel is off (HIL_BATCH_JIT=0) or "
+                         "numba is missing: nothing batched to measure")
     simulate_batch(_cfgs(16, 0.05))  # compile (or load the cached compilation) first
     ks = (100, 1000) if args.quick else (100, 1000, 10000)
-    for name, flag in kernels:
-        os.environ["HIL_BATCH_JIT"] = flag
+    for name in ("compiled",):
         for k in ks:
             cfgs = _cfgs(k, args.seconds)
-            reps = 1 if k >= 10000 or name == "numpy" else max(1, args.repeats)
+            reps = 1 if k >= 10000 else max(1, args.repeats)
             rates, cpus = [], []
             for _ in range(1 if args.quick else reps):
                 t0, c0 = time.perf_counter(), time.process_time()
@@ -129,9 +139,37 @@ def main() -> None:
             print(f"batched ({name:8s}) K = {k:6,d}: median {b_med:12,.0f} case-periods/s "
                   f"wall ({b_med / s_med:6.1f}x), {b_cpu:12,.0f}/s CPU ({b_cpu / s_cpu:6.1f}x) "
                   f"over {len(rates)} run(s)")
-    os.environ.pop("HIL_BATCH_JIT", None)
-    # ---- 2. local engine scaling
     from hil.sweep import load_sweep, run_sweep
+
+    # ---- 1b. the shipped sweeps, as `hil sweep FILE --json` runs them (issue 18's target)
+    for name in SHIPPED:
+        path = ROOT / "examples" / "sweeps" / name
+        spec = load_sweep(path)
+        with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmpdir:
+            # exactly the command: a fresh process (its workers load the compiled kernels)
+            proc = subprocess.run(
+                [sys.executable, "-m", "hil", "sweep", str(path), "--json", "--out",
+                 str(Path(tmpdir) / "cold"), "--no-plot", "--no-progress"],
+                capture_output=True, text=True, check=True)
+            cold = json.loads(proc.stdout)
+            warm = run_sweep(spec, Path(tmpdir) / "warm", workers=1, plot=False).as_dict()
+        # the scalar simulator on this sweep's own cases: one per variant, end to end
+        own = []
+        for case in range(0, spec.num_cases, max(1, spec.num_cases // 4)):
+            cfg = spec.config(case, build=False)[1]
+            t0 = time.perf_counter()
+            simulate(cfg, record_estimates=False)
+            own.append(cfg.num_periods / (time.perf_counter() - t0))
+        o_med = statistics.median(own)
+        for label, s in (("hil sweep --json (fresh process)", cold),
+                         ("in-process, kernels loaded", warm)):
+            r = s["case_periods_per_s"]
+            print(f"{name} {label}: {s['cases']} cases, scalar_fallback "
+                  f"{s['scalar_fallback']}, {r:12,.0f} case-periods/s in {s['wall_s']:.2f} s "
+                  f"= {r / s_med:5.1f}x scalar "
+                  f"hil sim ({r / o_med:5.1f}x the scalar run of its own cases, "
+                  f"{o_med:,.0f}/s)")
+    # ---- 2. local engine scaling
 
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmpdir:
         tmp = Path(tmpdir)
@@ -180,7 +218,8 @@ def main() -> None:
                   f"{local.wall_s:.2f} s: overhead {per * 1e3:.1f} ms per batch; cluster "
                   f"start-up {start:.2f} s")
     print(_load())
-    print("target (issue 12): batched >= 50x the scalar case-periods/s with K >= 1,000")
+    print("target (issue 12): batched >= 50x the scalar case-periods/s with K >= 1,000; "
+          "issue 18: the shipped sweeps with scalar_fallback 0 and >= 50x scalar hil sim")
 
 
 if __name__ == "__main__":

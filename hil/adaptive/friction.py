@@ -50,6 +50,7 @@ from collections.abc import Sequence
 from operator import mul
 from typing import Literal, get_args
 
+from hil.adaptive.structure import LoadStructure
 from hil.errors import ConfigError
 
 __all__ = [
@@ -135,6 +136,23 @@ class LoadTerms:
         self._pending = [0.0] * k
         self._v_prev = 0.0  # the reference starts at rest (y_m(j) = 0 for j < d)
         self._acc = [0.0] * (self.delay_periods + 1)  # |ÿ_m| of periods i, i-1, .., i-d
+
+    def structure(self, first_index: int, load_gain: float) -> LoadStructure:
+        """These terms' part of the law's :class:`hil.adaptive.structure.MracsStructure`
+        (``first_index``: the index in θ of the first load entry)."""
+        return LoadStructure(
+            terms=self.terms,
+            period_s=self.period_s,
+            friction_velocity=self.friction_velocity,
+            excitation_acc=self.excitation_acc,
+            load_gain=float(load_gain),
+            bl_norm=tuple(tuple(b) for b in self._bl),
+            weights=tuple(self._weights),
+            kappa=self._kappa,
+            len_phi=self._len_phi,
+            sliding_gate=self.sliding_gate,
+            first_index=int(first_index),
+        )
 
     def beta(self, b_part: Sequence[float], shared: bool) -> float:
         """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""

@@ -28,7 +28,10 @@ Because B̂_jN is estimated, the T_j are re-solved every period, in closed form
 
 The Diophantine (44) is re-solved every period by power-series division (deg L = d - 1,
 a handful of flops for d = 1, 2). All of the hot path uses plain Python floats; for the
-common structures it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`).
+structures that ship (load terms, the robust feedback and estimator options, fixed gains
+included) it runs as generated straight-line code (:mod:`hil.adaptive.mracs_codegen`), which
+reads the law's public :class:`hil.adaptive.structure.MracsStructure` (:meth:`NDelayMracs.
+structure`).
 Ready-made designs (Mizuno sections 6 and 7) are in :mod:`hil.build.presets`.
 
 Units: the law works in the plant's output and input units (DD motor factories: y in rad,
@@ -49,9 +52,10 @@ import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
 from hil.adaptive.friction import LoadTerms
-from hil.adaptive.mracs_codegen import generate_step
+from hil.adaptive.mracs_codegen import generate_step, refusal
 from hil.adaptive.options import EstimatorOptions
 from hil.adaptive.rls import Rls
+from hil.adaptive.structure import FeedbackStructure, MracsStructure
 from hil.design.diophantine import solve_bezout
 from hil.design.limiting_zeros import Coeffs
 from hil.design.poly import max_zero_radius, pmul_floats
@@ -119,8 +123,10 @@ class NDelayMracs:
         collinear in the regressor). Default False (eq. 36 as printed).
     generated : bool
         Run the generated straight-line step of :mod:`hil.adaptive.mracs_codegen` where this
-        structure has one (default True; identical floats, about twice as fast). False runs
-        the generic code only; :attr:`generated` says which one runs.
+        structure has one (default True; identical floats, several times faster). False runs
+        the generic code only; :attr:`generated` says which one runs and
+        :attr:`generated_refusal` why the generator refused (m > 0, d_c > 0, an Ω with
+        complex zeros, an estimator without a generated update).
     load_terms, load_theta0, period_s, friction_velocity
         Load torques in the regressor (:mod:`hil.adaptive.friction`: any of ``"bias"``,
         ``"coulomb"``, ``"viscous"``; m = 0), their initial values (N·m, N·m, N·m·s/rad),
@@ -135,10 +141,10 @@ class NDelayMracs:
         L (integral action on the error, a servo drive's position-loop integrator). With a
         ``bias`` load term the integrator and τ̂_b hand torque over bumplessly
         (:meth:`_transfer_bias`), and the excitation gate's load-only updates are off (the
-        integrator holds the rest). All at their defaults: eq. (44) as printed, bit for bit
-        (and the generated step); otherwise the generic code runs: the generated step
-        (:mod:`hil.adaptive.mracs_codegen`) does not mirror them, and the batch kernels fall
-        back to the scalar law (unknown ``control.mracs`` fields). docs/robust_law.md.
+        integrator holds the rest). All at their defaults: eq. (44) as printed, bit for bit.
+        The generated step (:mod:`hil.adaptive.mracs_codegen`) mirrors them (the closed-form
+        design of :meth:`_solve_feedback`); the batch kernels fall back to the scalar law
+        (unknown ``control.mracs`` fields). docs/robust_law.md.
 
     Notes
     -----
@@ -294,7 +300,8 @@ class NDelayMracs:
         self._len_lb = self.delay_periods + len(b_st) - 1
         #: the reference term's polynomial: A* (eq. 43), A* A_o with an observer
         self._ref_poly = a_st
-        self._rst = self._feedback_design(observer, rolloff, integral)
+        self._feedback = self._feedback_design(observer, rolloff, integral)
+        self._fb_good: tuple[list[float], list[float]] = ([], [])  # the last solved design
         self._len_y = max(nd, self._len_d)
         self._len_v = max(len_g, self._len_lb)
         self._len_u = max(r, m, 1)
@@ -310,10 +317,62 @@ class NDelayMracs:
         self._design_stale = False
         self._L: list[float] = []
         self._D: list[float] = []
+        self._lb0 = tuple(self._lb)
         self.reset()
-        # the generated step mirrors eq. (44) as printed only (step_source says None with an
-        # observer or fixed parts: the generic code runs; the batch kernels fall back too)
-        self._fast = generate_step(self) if generated else None
+        #: why :meth:`step_list` runs the generic code (None: the generated step runs);
+        #: :func:`hil.adaptive.mracs_codegen.refusal` names what the generator does not cover
+        self.generated_refusal: str | None = (
+            refusal(self.structure()) if generated else "generated=False"
+        )
+        self._fast = (
+            generate_step(self.structure()) if self.generated_refusal is None else None
+        )
+
+    def structure(self) -> MracsStructure:
+        """What this law fixed at construction, for its fast paths
+        (:class:`hil.adaptive.structure.MracsStructure`): the generated step and the batch
+        kernels read it, and nothing private of the law."""
+        load = self.load
+        return MracsStructure(
+            n=self.n,
+            delay_periods=self.delay_periods,
+            nd=self.nd,
+            m=self.m,
+            r=self.r,
+            shared_b_n=self.shared_b_n,
+            n_base=self._n_base,
+            n_theta=len(self._theta0),
+            adaptive=self.adaptive,
+            computational_delay_periods=self.d_c,
+            zero_radius_max=self.zero_radius_max,
+            b_l_norm=tuple(tuple(b) for b in self._bl_norm),
+            regressor_scale=self.regressor_scale,
+            to_est=tuple(self._to_est),
+            from_est=tuple(self._from_est),
+            theta0=tuple(self._theta0),
+            a_star=tuple(self.a_star),
+            b_star=tuple(self.b_star),
+            a_star_pad=tuple(self._a_star_pad),
+            ref_poly=tuple(self._ref_poly),
+            g0=tuple(tuple(g) for g in self._g0),
+            omega_design=self.omega_design,
+            len_u=self._len_u,
+            len_w=self._len_w,
+            len_y=self._len_y,
+            len_ym=self._len_ym,
+            len_v=self._len_v,
+            len_d=self._len_d,
+            len_g=self._len_g,
+            len_lb=self._len_lb,
+            lb=self._lb0,
+            feedback=self._feedback,
+            load=None if load is None else load.structure(self._n_base,
+                                                          self.estimator.load_gain),
+            bumpless=self._bumpless,
+            bias_index=self._bias_index,
+            estimator=self.estimator,
+            rls=None if self.rls is None else self.rls.structure(),
+        )
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -353,7 +412,7 @@ class NDelayMracs:
 
     def _feedback_design(
         self, observer: Coeffs, rolloff: int, integral: bool
-    ) -> tuple[list[float], list[float], int, int, FloatArray] | None:
+    ) -> FeedbackStructure | None:
         """Check the observer and fixed parts, set the history lengths they need; None when
         they are all at their defaults (eq. 44 as printed)."""
         a_o = [float(x) for x in observer]
@@ -383,35 +442,70 @@ class NDelayMracs:
             raise ConfigError(
                 f"a_star/observer: A* A_o has degree {len(poly) - 1}, at most {size - 1} "
                 f"with nd = {nd}, d = {d}, rolloff = {rolloff}, integral = {bool(integral)}")
-        # Sylvester matrix: the D' columns (z^-d H_S shifted) are fixed, the L' ones follow Â
-        mat = np.zeros((size, size))
-        for k in range(n_d):
-            for j, h in enumerate(h_s):
-                mat[d + k + j, n_l + k] = h
         self._ref_poly = poly
         self._len_d = max(self._len_d, n_d + len(h_s) - 1)
         self._len_lb = n_l + len(h_r) - 1 + len(self.b_star) - 1
-        return h_r, h_s, n_l, n_d, mat
+        return FeedbackStructure(h_r=tuple(h_r), h_s=tuple(h_s), n_l=n_l, n_d=n_d,
+                                 poly=tuple(poly))
 
     def _solve_feedback(self, a: list[float]) -> tuple[list[float], list[float]]:
-        """L = H_R L', D̂ = H_S D' of ``Â H_R L' + z^-d H_S D' = A* A_o`` (see the class)."""
-        assert self._rst is not None
-        h_r, h_s, n_l, n_d, mat = self._rst
-        a_r = pmul_floats([1.0, *a], h_r)
+        """L = H_R L', D̂ = H_S D' of ``Â H_R L' + z^-d H_S D' = A* A_o`` (see the class).
+
+        Solved in closed form, in three steps (the generated step of
+        :mod:`hil.adaptive.mracs_codegen` performs the same operations in the same order,
+        so both give identical floats; keep them in step):
+
+        1. L'_0..L'_{d-1}: power-series division of A* A_o by Â_r = Â H_R (Â_r(0) = 1),
+           leaving the remainder z^-d R.
+        2. the k = deg H_S further coefficients L'_hi of L' make R − Â_r L'_hi divisible by
+           H_S = (1 + z^-1)^k, i.e. vanish (k = 1) or vanish with its derivative (k = 2) at
+           z^-1 = −1: from Â_r(−1), Â_r'(−1), R(−1), R'(−1).
+        3. D' = (R − Â_r L'_hi) / H_S by division from the lowest power.
+
+        When Â_r(−1) is 0 or not finite (Â shares a root with H_S: no solution) the last
+        design is kept.
+        """
+        fb = self._feedback
+        assert fb is not None
+        h_r, h_s, n_l, n_d = fb.h_r, fb.h_s, fb.n_l, fb.n_d
+        d = self.delay_periods
+        k_s = len(h_s) - 1
         size = n_l + n_d
-        for k in range(n_l):
-            mat[:, k] = 0.0
-            for j, x in enumerate(a_r):
+        a_r = pmul_floats([1.0, *a], h_r)
+        na = len(a_r)
+        rem = list(fb.poly) + [0.0] * (size - len(fb.poly))
+        ell = [0.0] * n_l
+        for k in range(d):  # 1.
+            lk = rem[k]
+            ell[k] = lk
+            for j in range(1, na):
                 if k + j < size:
-                    mat[k + j, k] = x
-        rhs = np.zeros(size)
-        rhs[: len(self._ref_poly)] = self._ref_poly
-        try:
-            sol = np.linalg.solve(mat, rhs)
-        except np.linalg.LinAlgError:  # Â shares a root with z^-d H_S: keep the last design
-            return self._L, self._D
-        ell = pmul_floats([float(x) for x in sol[:n_l]], h_r)
-        dd = pmul_floats([float(x) for x in sol[n_l:]], h_s)
+                    rem[k + j] = rem[k + j] - lk * a_r[j]
+        q = rem[d:size]
+        if k_s:  # 2.
+            a_m1 = _at_minus_one(a_r)
+            if a_m1 == 0.0 or a_m1 - a_m1 != 0.0:
+                return self._fb_good
+            s = _at_minus_one(q) / a_m1
+            if k_s == 1:
+                hi = [s]
+            else:
+                l1 = (_slope_at_minus_one(q) - _slope_at_minus_one(a_r) * s) / a_m1
+                hi = [s + l1, l1]
+            for t, lt in enumerate(hi):
+                ell[d + t] = lt
+                for j in range(na):
+                    q[t + j] = q[t + j] - lt * a_r[j]
+        dp = [0.0] * n_d
+        for i in range(n_d):  # 3.
+            acc = q[i]
+            for t in range(1, k_s + 1):
+                if i - t >= 0:
+                    acc = acc - h_s[t] * dp[i - t]
+            dp[i] = acc
+        ell = pmul_floats(ell, h_r)
+        dd = pmul_floats(dp, h_s)
+        self._fb_good = (ell, dd)
         return ell, dd
 
     def _update_controller(self, theta: list[float]) -> None:
@@ -421,7 +515,7 @@ class NDelayMracs:
         b_n = self._split_b(theta)
         d = self.delay_periods
         a_st = self._a_star_pad
-        if self._rst is not None:  # observer / fixed parts: the general Diophantine
+        if self._feedback is not None:  # observer / fixed parts: the general Diophantine
             ell, dd = self._solve_feedback(a)
             self._lb = pmul_floats(ell, self.b_star)
             self._lb_tail = self._lb[1:]
@@ -711,6 +805,29 @@ class NDelayMracs:
         """True when :meth:`step_list` runs the generated straight-line code."""
         return self._fast is not None
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the generated step (compiled code, rebuilt on unpickling)."""
+        state = dict(self.__dict__)
+        state["_fast"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        if self.generated_refusal is None:  # (a refused law keeps its reason)
+            self.use_generated(True)
+
+    def use_generated(self, on: bool) -> None:
+        """Run the generated step (where the structure has one) or the generic code only,
+        from the next period on; both give identical floats (:attr:`generated_refusal`
+        says why a law has none)."""
+        if not on:
+            self._fast = None
+            self.generated_refusal = "generated=False"
+            return
+        st = self.structure()
+        self.generated_refusal = refusal(st)
+        self._fast = generate_step(st) if self.generated_refusal is None else None
+
     @property
     def theta(self) -> list[float]:
         """Current estimate θ̂ in the units of eq. (36) (a copy)."""
@@ -797,3 +914,20 @@ class NDelayMracs:
             "saturated": 1.0 if self.saturated else 0.0,
             "unstable_zero": 1.0 if self.unstable_zero else 0.0,
         }
+
+
+def _at_minus_one(p: Sequence[float]) -> float:
+    """p(z^-1 = −1) = ((0 + p_0) − p_1) + p_2 − ..., in this order (the generated step's)."""
+    acc = 0.0
+    for i, c in enumerate(p):
+        acc = acc - c if i % 2 else acc + c
+    return acc
+
+
+def _slope_at_minus_one(p: Sequence[float]) -> float:
+    """dp/dx at x = z^-1 = −1: Σ_i i p_i (−1)^(i−1), ascending i, in this order."""
+    acc = 0.0
+    for i in range(1, len(p)):
+        term = i * p[i]
+        acc = acc - term if i % 2 == 0 else acc + term
+    return acc

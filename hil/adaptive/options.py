@@ -13,14 +13,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field
 
-from hil.adaptive.rls import BandPolicy, NonFinitePolicy
 from hil.schema import Bool, Float, Int, NonNegFloat, PosFloat, Unbounded, section
 
-__all__ = ["P0", "ROBUST_FEEDBACK", "ROBUST_OPTIONS", "ROBUST_P0", "EstimatorOptions"]
+__all__ = [
+    "P0",
+    "ROBUST_FEEDBACK",
+    "ROBUST_OPTIONS",
+    "ROBUST_P0",
+    "BandPolicy",
+    "EstimatorOptions",
+    "NonFinitePolicy",
+]
+
+#: What trace P leaving its band does (:class:`hil.adaptive.rls.Rls`).
+BandPolicy = Literal["clamp", "reset"]
+#: What a non-finite estimate does (:class:`hil.adaptive.rls.Rls`).
+NonFinitePolicy = Literal["freeze", "raise"]
 
 #: P(0): a scalar (P(0) = p0·I) or the diagonal of P(0), one entry per parameter.
 P0 = PosFloat | Annotated[tuple[PosFloat, ...], Field(min_length=1)]

@@ -38,7 +38,7 @@ Safeguards
   high-frequency gain b_0 >= b_min > 0 so a law never divides by ~0).
 
 Robust options (docs/robust_law.md; each off by default, and off the update above is
-unchanged bit for bit and runs as generated code)
+unchanged bit for bit; on or off the update runs as generated code)
 -------------------------------------------------------------------------------------------
 * **Regressor filter** ``filter_pole`` c: y and ξ pass F(z^-1) = ((1 - c)/(1 - c z^-1))^2
   (unit DC gain) before the update; the dead zone then acts on the filtered error.
@@ -49,9 +49,10 @@ unchanged bit for bit and runs as generated code)
 * **Covariance resetting** ``reset_error``: P back to P(0) when the running RMS of ε over
   about ``reset_periods`` full updates exceeds it (``covariance_resets`` counts).
 
-None of them is mirrored by the batched kernels (hil/batch/laws.py): an estimator with one
-of them on has no generated update, so its law has no fast path and a batch runs it on the
-scalar law.
+The generated update (:mod:`hil.adaptive.rls_codegen`) mirrors the filter, the random walk
+and covariance resetting; a partial update runs the list code. None of them is mirrored by
+the batched kernels (hil/batch/laws.py): a batch runs such a law on the scalar law (its
+fields are unknown to hil/batch/support.py).
 """
 
 from __future__ import annotations
@@ -60,21 +61,24 @@ import math
 from collections.abc import Mapping, Sequence
 from itertools import repeat
 from operator import add, mul, sub
-from typing import TYPE_CHECKING, Literal, get_args
+from typing import get_args
 
 import numpy as np
 
 from hil.adaptive.base import FloatArray, TelemetryValue
-from hil.adaptive.rls_codegen import UNROLL_MAX, GeneratedUpdate, generated_update
+from hil.adaptive.options import BandPolicy, EstimatorOptions, NonFinitePolicy
+from hil.adaptive.rls_codegen import (
+    UNROLL_MAX,
+    FilterAdvance,
+    GeneratedUpdate,
+    generated_filter,
+    refusal,
+    update_for,
+)
+from hil.adaptive.structure import RlsStructure
 from hil.errors import ConfigError, EstimatorError
 
-if TYPE_CHECKING:
-    from hil.adaptive.options import EstimatorOptions
-
 __all__ = ["UNROLL_MAX", "BandPolicy", "NonFinitePolicy", "P0Like", "Rls"]
-
-BandPolicy = Literal["clamp", "reset"]
-NonFinitePolicy = Literal["freeze", "raise"]
 
 
 P0Like = float | Sequence[float] | Sequence[Sequence[float]] | FloatArray
@@ -252,14 +256,17 @@ class Rls:
         #: about ``reset_periods`` of them) exceeds ``reset_error``² (0: never)
         self.reset_error = float(reset_error)
         self._reset_alpha = 1.0 / int(reset_periods)
+        self.reset_periods = int(reset_periods)
         self.filter_pole = float(filter_pole)
         self._filter = self.filter_pole > 0.0
-        # the generated update knows no filter: a filtered estimator runs the list code
-        self._fused: GeneratedUpdate | None = (
-            generated_update(size, tuple(self._bounded))
-            if unroll
-            and size <= UNROLL_MAX
-            and not (self._filter or self._walk or reset_error > 0.0)
+        self._unroll = bool(unroll)
+        struct = self.structure()
+        #: why :meth:`update` runs the generic list code (None: it runs the generated one)
+        self.generated_refusal = refusal(struct)
+        self._fused: GeneratedUpdate | None = update_for(struct)
+        self._advance: FilterAdvance | None = (
+            generated_filter(size, self.filter_pole)
+            if self._fused is not None and self._filter
             else None
         )
         trace0 = sum(self._p0[k][k] for k in range(size))
@@ -317,6 +324,24 @@ class Rls:
         """True when :meth:`update` runs the generated straight-line code."""
         return self._fused is not None
 
+    def structure(self) -> RlsStructure:
+        """What this estimator fixed at construction, for its fast paths
+        (:class:`hil.adaptive.structure.RlsStructure`)."""
+        return RlsStructure(
+            size=self.size,
+            p0=tuple(tuple(row) for row in self._p0),
+            theta_min=tuple(self._lo),
+            theta_max=tuple(self._hi),
+            bounded=tuple(self._bounded),
+            filter_pole=self.filter_pole,
+            random_walk=tuple(self.random_walk),
+            walk=tuple(self._walk),
+            reset_error=self.reset_error,
+            reset_periods=self.reset_periods,
+            dead_zone_freezes_covariance=self.dead_zone_freezes_covariance,
+            unroll=self._unroll,
+        )
+
     def predict(self, xi: Sequence[float]) -> float:
         """ŷ = θ̂ᵀ ξ (eq. 38)."""
         th = self.theta
@@ -342,6 +367,28 @@ class Rls:
         self._f1 = f1
         self._f2 = f2
         return f2[0], f2[1:]
+
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the generated functions (compiled code, rebuilt on unpickling)."""
+        state = dict(self.__dict__)
+        state["_fused"] = state["_advance"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        struct = self.structure()
+        self._fused = update_for(struct)
+        self._advance = (generated_filter(self.size, self.filter_pole)
+                         if self._fused is not None and self._filter else None)
+
+    def advance_filter(self, y: float, xi: Sequence[float]) -> None:
+        """:meth:`filtered` without its result: the period a law skips the update (the
+        filter sees every period); the generated step where the update is generated."""
+        adv = self._advance
+        if adv is not None:
+            adv(self, y, xi)
+        elif self._filter:
+            self.filtered(y, xi)
 
     def update(
         self,

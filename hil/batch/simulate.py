@@ -3,31 +3,30 @@
 :func:`simulate_batch` takes validated configurations and returns, per case, the summary
 ``hil sim --json`` prints for it (:meth:`hil.offline.sim.SimResult.summary` without
 ``realtime_factor``, which is a wall-clock figure). Cases that share a structure (the same law
-kind, n, d, design constants, period, wire model and motor model) run in one vectorised kernel:
-numpy arrays over the case axis, per-case parameters (θ(0), P(0), λ1, λ2, δ, trace band,
-limits, plant inertia and load steps, friction torque disturbance, encoder noise, reference,
-duration, metric window, divergence bounds), and each case stops on its own (divergence or its
-own duration); stopped cases leave the arrays. Every case performs the floating-point
-operations of its scalar ``hil sim`` run in the same order (see :mod:`hil.batch.laws` and
-:mod:`hil.batch.motor`), so a batched summary equals the scalar one bit for bit; the tests hold
-it to 1e-12 relative.
+kind, n, d, design constants, period, wire model and plant kind) run in one compiled kernel
+(:mod:`hil.batch.jit`, numba) with per-case parameters (θ(0), P(0), λ1, λ2, δ, trace band,
+limits, plant parameters and load steps, torque disturbance, noise and seeds, reference,
+duration, metric window, divergence bounds); each case stops on its own (divergence or its own
+duration). Every case performs the floating-point operations of its scalar ``hil sim`` run in
+the same order, so a batched summary equals the scalar one bit for bit; the tests hold it to
+1e-12 relative.
 
-What the kernel covers: the DD-motor preset (friction, current lag, load-inertia step, load
-torque, encoder noise, direct or wire timing model) under the n-delay MRACS (adaptive with RLS,
-dead zone, forgetting and covariance band, or fixed) in the structure of its generated step
-(m = 0, no computational delay, Ω with real zeros or none), or under the PID baseline.
-Everything else - coefficient (LTI) plants, the AMF, the naive MRAC, configuration fields the
-kernel does not know about set away from their defaults - runs through the scalar simulator,
-case by case: still correct, only slower, and counted (``kernel = "scalar"``). So is a batched
-case that reaches a path the kernel does not reproduce (a division by zero, a NaN torque):
-it is rerun by the scalar simulator, which then records what it raises.
+What the kernel covers (docs/sweeps.md, "The batched kernel"): the DD-motor preset and
+coefficient (LTI) plants, under the n-delay MRACS (adaptive or fixed, m <= 2, one or a shared
+B_N, the load terms) read through its :class:`hil.adaptive.structure.MracsStructure`, or the
+PID baseline on the motor. Everything else - the AMF, the naive MRAC, configuration fields the
+kernel does not know about set away from their defaults, or every case when numba is missing
+or ``HIL_BATCH_JIT=0`` - runs through the scalar simulator, case by case: still correct, only
+slower, and counted (``kernel = "scalar"``). So is a batched case that reaches a path the
+kernel does not reproduce (a division by zero, a NaN torque into the motor): it is rerun by
+the scalar simulator, which then records what it raises.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,12 +35,11 @@ import numpy as np
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import FloatArray
 from hil.batch import jit as batch_jit
-from hil.batch.laws import BatchMracs, BatchPid, uniform
-from hil.batch.motor import BatchMotor
-from hil.batch.support import batch_support, flat_config
+from hil.batch.motor import MotorArrays, motor_arrays
+from hil.batch.support import batch_support, flat_config, lti_plant
 from hil.build.law import build_reference, effective_torque_limit, motor_params
 from hil.config.run import RunConfig
-from hil.offline.servo_metrics import in_rest, rest_schedule, theta_extras
+from hil.offline.servo_metrics import rest_schedule, theta_extras
 
 __all__ = [
     "CHUNK",
@@ -59,13 +57,15 @@ class CaseResult:
     """The outcome of one case: its summary, or the error it raised.
 
     ``kernel`` is ``"batched"`` or ``"scalar"`` (the scalar simulator ran it, with the reason
-    in ``fallback``).
+    in ``fallback``); ``path`` names the batched implementation that ran it (``"compiled"``
+    or ``"numpy"``; empty for a scalar run).
     """
 
     summary: dict[str, Any] | None
     error: str
     kernel: str
     fallback: str = ""
+    path: str = ""
 
 
 def scalar_summary(cfg: RunConfig) -> dict[str, Any]:
@@ -84,21 +84,12 @@ def _run_scalar(cfg: RunConfig, why: str) -> CaseResult:
         return CaseResult(None, f"{type(err).__name__}: {err}", "scalar", why)
 
 
-# ------------------------------------------------------------------------------ the kernel
-def _round_mnm(w: FloatArray) -> FloatArray:
-    """drivers.units.torque_nm_to_mnm_sat(w)[0] * 0.001 for finite w, elementwise."""
-    x = w * 1000.0
-    pos = np.where(x >= 32_767.5, 32_767.0, np.trunc(x + 0.5))
-    neg = np.where(x <= -32_768.5, -32_768.0, -np.trunc(-x + 0.5))
-    return np.where(x >= 0.0, pos, neg) * 0.001 + 0.0  # an int 0 is +0.0
-
-
+# ------------------------------------------------------------------------------ a group
 class _Group:
-    """One structure's cases: setup, the period loop, per-case stop and summaries."""
+    """One structure's cases: their per-case arrays, the compiled kernel, the summaries."""
 
     def __init__(self, cfgs: Sequence[RunConfig], infos: Sequence[Any]) -> None:
         self.cfgs = cfgs
-        laws = [info[0] for info in infos]
         c0 = cfgs[0]
         k = len(cfgs)
         self.k = k
@@ -107,15 +98,18 @@ class _Group:
         self.wire = c0.sim.wire
         # y through the drive's encoder (whole counts): over the wire, or sim.quantize_encoder
         self.counts = self.wire or bool(getattr(c0.sim, "quantize_encoder", False))
-        self.d = laws[0].delay_periods
+        self.proto = infos[0][0]
+        self.cases = [info[1] for info in infos]  # MracsCase, or the PidPositionLaw
+        self.is_pid = c0.control.law == "pid"
+        self.d = self.proto.delay_periods
         d = self.d
         self.num = np.array([c.num_periods for c in cfgs])
         ends = [c.sim.metric_end_s if c.sim.metric_end_s is not None else c.sim.duration_s
                 for c in cfgs]
         self.start = np.array([math.ceil(c.sim.metric_start_s / self.T - 1e-9) for c in cfgs])
         self.end = np.array([math.ceil(e / self.T - 1e-9) for e in ends])
-        self.max_y = uniform([c.sim.max_abs_y for c in cfgs])
-        self.max_u = uniform([c.sim.max_abs_u for c in cfgs])
+        self.max_y = np.array([c.sim.max_abs_y for c in cfgs], dtype=float)
+        self.max_u = np.array([c.sim.max_abs_u for c in cfgs], dtype=float)
         # references, shared between cases with the same reference settings
         refs: dict[str, int] = {}
         rows: list[FloatArray] = []
@@ -132,137 +126,125 @@ class _Group:
             idx.append(refs[key])
         self.ref = np.array(rows)  # (R, width)
         self.ref_idx = np.array(idx)
-        self.shared_ref = len(rows) == 1
-        self.ref_list = self.ref[0].tolist() if self.shared_ref else []
         # limits: the Controller's and the drive's
         lims = [effective_torque_limit(c) for c in cfgs]
-        self.lim = uniform([x if x is not None else math.inf for x in lims])
-        self.law_lim_same = all(
-            getattr(law, "input_limit", None) == (x if x is not None else math.inf)
-            for law, x in zip(laws, lims, strict=True)
-        )
-        self.drive_lim = uniform([c.drive.torque_limit_nm if self.wire else math.inf
-                                  for c in cfgs])
+        self.lim = np.array([x if x is not None else math.inf for x in lims], dtype=float)
+        self.drive_lim = np.array([c.drive.torque_limit_nm if self.wire else math.inf
+                                   for c in cfgs], dtype=float)
         dead = [math.floor(c.plant.dead_time_s / self.T + 1e-9) for c in cfgs]
         transports = {1 if self.wire else max(0, c.control.delay_periods - 1 - dp)
                       for c, dp in zip(cfgs, dead, strict=True)}
         assert len(transports) == 1
         self.transport = transports.pop()
-        # the plant
-        steps = [(c.disturbance.load_step_at_s, c.disturbance.load_inertia_factor) for c in cfgs]
-        noise = [c.disturbance.output_noise_std / RAD_PER_COUNT for c in cfgs]
-        self.plant = BatchMotor(
-            [_scaled_motor(c) for c in cfgs], period_s=self.T, n=self.n,
-            friction=[c.plant.friction for c in cfgs],
-            current_lag=[c.plant.current_lag for c in cfgs], load_steps=steps,
-            noise_counts_std=noise if self.counts else [0.0] * k,
-            seeds=[c.sim.seed for c in cfgs],
-        )
+        # the plant: the motor preset, or a coefficient plant
+        self.motor = c0.plant.preset is not None
+        self.plant: MotorArrays | None = None
+        self.lti: tuple[FloatArray, int, int, float] | None = None
+        if self.motor:
+            self.plant = motor_arrays(
+                [_scaled_motor(c) for c in cfgs], period_s=self.T, n=self.n,
+                friction=[c.plant.friction for c in cfgs],
+                current_lag=[c.plant.current_lag for c in cfgs],
+                load_steps=[(c.disturbance.load_step_at_s, c.disturbance.load_inertia_factor)
+                            for c in cfgs],
+            )
+        else:
+            plants = [lti_plant(c) for c in cfgs]
+            self.lti = (np.array([p[0] for p in plants]), plants[0][1], plants[0][2],
+                        plants[0][3])
         self.torque_events: dict[int, list[tuple[int, float]]] = {}
         for case, c in enumerate(cfgs):
             dist = c.disturbance
             if dist.torque_nm:
                 ti = math.ceil(dist.torque_at_s / self.T - 1e-9)
                 self.torque_events.setdefault(ti, []).append((case, dist.torque_nm))
-        self.sim_noise: FloatArray | None = None
-        if not self.counts and any(c.disturbance.output_noise_std > 0 for c in cfgs):
-            nz = np.zeros((k, int(self.num.max())))
-            for case, c in enumerate(cfgs):
-                std = c.disturbance.output_noise_std
-                if std > 0:
-                    rng = np.random.default_rng(c.sim.seed)
-                    nz[case, : c.num_periods] = rng.standard_normal(c.num_periods) * std
-            self.sim_noise = nz.T.copy()
-        if c0.control.law == "pid":
-            self.law: Any = BatchPid([info[1] for info in infos])
-        else:
-            self.law = BatchMracs(laws[0], [info[1] for info in infos])
-            # The MRACS limits its own inputs (NaN -> 0) to the Controller's limit; with the
-            # mN·m rounding (at most half a unit up) and the drive's clamp, every torque the
-            # motor gets is finite and within this bound: its own clamp is then the identity.
-            bound = float(np.max(self.lim)) + (0.0005 if self.wire else 0.0)
-            if self.wire:
-                bound = min(bound, float(np.max(self.drive_lim)))
-            self.plant.bounded = bound <= self.plant.limit
-        self.is_pid = c0.control.law == "pid"
-        z = np.zeros(k)
-        self.sum_e2, self.max_e, self.max_uabs, self.sum_du2 = z.copy(), z.copy(), z.copy(), z
-        # error at rest after moves (hil.offline.servo_metrics), -1: no rest period seen yet
+        # measurement noise, drawn up front as the scalar run draws it: the motor's encoder
+        # in whole counts, otherwise added to y
+        stds = [c.disturbance.output_noise_std for c in cfgs]
+        self.noise: FloatArray | None = None
+        self.noise_mode = 0
+        if any(x > 0 for x in stds):
+            encoder = self.motor and self.counts
+            self.noise_mode = 1 if encoder else 2
+            self.noise = batch_jit.noise_table(
+                [c.sim.seed for c in cfgs],
+                [x / RAD_PER_COUNT for x in stds] if encoder else stds,
+                [c.num_periods for c in cfgs], int(self.num.max()), encoder)
+        # error at rest after moves (hil.offline.servo_metrics)
         sched = [rest_schedule(c) for c in cfgs]
         self.rest_on = np.array([s is not None for s in sched])
         self.rest_sched = [np.array([s[j] if s else math.inf for s in sched]) for j in range(3)]
-        self.rest_max = np.full(k, -1.0)
-        self.t_now = 0.0
-        self.clamped = np.zeros(k, dtype=np.int64)
-        self.pos = np.arange(k)  # original case of each position
-        self.pending: list[list[Any]] = []
 
-    # -------------------------------------------------------------- stopping and compaction
-    def _keep(self, keep: Any) -> None:
-        idx = np.flatnonzero(keep)
-        self.pos = self.pos[idx]
-        self.num, self.start, self.end = self.num[idx], self.start[idx], self.end[idx]
-        self.ref_idx = self.ref_idx[idx]
-        for name in ("max_y", "max_u", "lim", "drive_lim"):
-            v = getattr(self, name)
-            if isinstance(v, np.ndarray):
-                setattr(self, name, v[idx])
-        for name in ("sum_e2", "max_e", "max_uabs", "sum_du2", "clamped", "rest_on", "rest_max"):
-            setattr(self, name, getattr(self, name)[idx])
-        self.rest_sched = [a[idx] for a in self.rest_sched]
-        if self.sim_noise is not None:
-            self.sim_noise = self.sim_noise[:, idx]
-        self.pending = [[a[idx] for a in p] for p in self.pending]
-        self.plant.keep(idx)
-        self.law.keep(idx)
-        remap = {int(old): new for new, old in enumerate(idx)}
-        self.torque_events = {
-            i: [(remap[c], t) for c, t in ev if c in remap] for i, ev in self.torque_events.items()
+    # -------------------------------------------------------------- the run
+    def run(self) -> tuple[dict[int, CaseResult], list[int]]:
+        """Simulate every case; returns (results by case, cases to rerun scalar)."""
+        results: dict[int, CaseResult] = {}
+        rerun: list[int] = []
+        if self.is_pid:
+            out = batch_jit.run_pid(batch_jit.prepare_pid(self, self.cases), self.k)
+            law = _CompiledLaw(None, None)
+        else:
+            args = batch_jit.prepare_mracs(self, self.proto, self.cases)
+            theta0 = args["theta0"]
+            out = batch_jit.run_mracs(args, self.k, theta0.shape[0])
+            if args["adaptive"]:  # the law reports θ(0) through its estimator's coordinates
+                theta0 = theta0 * args["to_est"][:, None] * args["fe"][:, None]
+            law = _CompiledLaw(theta0, out["o_theta"], self.proto.nd)
+        status, periods, div = out["o_status"], out["o_periods"], out["o_div"]
+        T = self.T
+        for p in range(self.k):
+            st = int(status[p])
+            if st == 3:  # a path the kernel does not reproduce: the scalar run records it
+                rerun.append(p)
+                continue
+            per = int(periods[p])
+            msg = ""
+            if st == 1:
+                msg = (f"|y| = {float(div[p]):.3g} exceeds sim.max_abs_y = "
+                       f"{float(self.max_y[p]):g} at t = {per * T:g} s")
+            elif st == 2:
+                msg = (f"|u| = {float(div[p]):.3g} exceeds sim.max_abs_u = "
+                       f"{float(self.max_u[p]):g} at t = {(per - 1) * T:g} s")
+            results[p] = CaseResult(self._summary(p, per, msg, out, law), "", "batched",
+                                    path="compiled")
+        return results, rerun
+
+    def _summary(self, p: int, periods: int, msg: str, out: dict[str, Any],
+                 law: _CompiledLaw) -> dict[str, Any]:
+        """The case's ``hil sim --json`` summary (hil.offline.sim.SimResult.summary, no wall
+        time)."""
+        cfg = self.cfgs[p]
+        count = max(0, min(int(self.end[p]), periods) - int(self.start[p]))
+        ndu = count * (self.n - 1)
+        rest = float(out["o_rest"][p])
+        th0, th1 = law.theta_initial(p), law.theta_final(p)
+        return {
+            "rms_error": math.sqrt(float(out["o_sum_e2"][p]) / count) if count else 0.0,
+            "max_abs_error": float(out["o_max_e"][p]),
+            "max_abs_u": float(out["o_max_u"][p]),
+            "du_rms": math.sqrt(float(out["o_sum_du2"][p]) / ndu) if ndu else 0.0,
+            "diverged": bool(msg),
+            "divergence": msg,
+            "theta_final": th1,
+            "error_units": cfg.reference.units,
+            "input_units": "N·m" if self.motor else "plant input units",
+            "window_s": [int(self.start[p]) * self.T, min(int(self.end[p]), periods) * self.T],
+            "periods": periods,
+            "clamped_periods": int(out["o_clamped"][p]),
+            "law": cfg.control.law,
+            "n": self.n,
+            "delay_periods": self.d,
+            "wire": self.wire,
+            **theta_extras(self._extras_cfg(cfg, law.nd), th0, th1, (periods - 1) * self.T),
+            **({"rest_max_abs_error_counts": rest / RAD_PER_COUNT if rest >= 0.0 else None}
+               if self.rest_on[p] else {}),
         }
-        self.k = len(idx)
 
-    def _finish(self, at: Any, periods: int, why: Callable[[int], str]) -> None:
-        for p in (np.flatnonzero(at) if at.dtype == bool else at):
-            case = int(self.pos[p])
-            cfg = self.cfgs[case]
-            count = max(0, min(int(self.end[p]), periods) - int(self.start[p]))
-            ndu = count * (self.n - 1)
-            msg = why(int(p))
-            self.results[case] = CaseResult(
-                {
-                    "rms_error": math.sqrt(float(self.sum_e2[p]) / count) if count else 0.0,
-                    "max_abs_error": float(self.max_e[p]),
-                    "max_abs_u": float(self.max_uabs[p]),
-                    "du_rms": math.sqrt(float(self.sum_du2[p]) / ndu) if ndu else 0.0,
-                    "diverged": bool(msg),
-                    "divergence": msg,
-                    "theta_final": self.law.theta_final(int(p)),
-                    "error_units": cfg.reference.units,
-                    "input_units": "N·m",
-                    "window_s": [
-                        int(self.start[p]) * self.T, min(int(self.end[p]), periods) * self.T
-                    ],
-                    "periods": periods,
-                    "clamped_periods": int(self.clamped[p]),
-                    "law": cfg.control.law,
-                    "n": self.n,
-                    "delay_periods": self.d,
-                    "wire": self.wire,
-                    **theta_extras(self._extras_cfg(cfg), self.law.theta_initial(int(p)),
-                                   self.law.theta_final(int(p)), (periods - 1) * self.T),
-                    **({"rest_max_abs_error_counts": float(self.rest_max[p]) / RAD_PER_COUNT
-                        if self.rest_max[p] >= 0.0 else None} if self.rest_on[p] else {}),
-                },
-                "",
-                "batched",
-            )
-
-    def _extras_cfg(self, cfg: RunConfig) -> RunConfig:
+    def _extras_cfg(self, cfg: RunConfig, nd: int | None) -> RunConfig:
         """``cfg`` with ``control.mracs.model_order`` = the law's nd, its value anyway: then
         :func:`hil.offline.servo_metrics.theta_extras` reads nd instead of designing the nominal
         model
         again (two matrix exponentials per case)."""
-        nd = getattr(self.law, "nd", None)
         p = cfg.control.mracs
         if nd is None or p is None or p.model_order is not None:
             return cfg
@@ -273,196 +255,20 @@ class _Group:
             self._extras_control = ctl
         return dataclasses.replace(cfg, control=ctl)
 
-    # -------------------------------------------------------------- the loop
-    def run(self) -> tuple[dict[int, CaseResult], list[int]]:
-        """Simulate every case; returns (results by case, cases to rerun scalar)."""
-        self.results: dict[int, CaseResult] = {}
-        self.rerun: list[int] = []
-        if isinstance(self.law, BatchMracs) and batch_jit.available():
-            args = batch_jit.prepare(self)
-            if args is not None:
-                return self._run_jit(args)
-        return self._run_numpy()
 
-    def _run_jit(self, args: dict[str, Any]) -> tuple[dict[int, CaseResult], list[int]]:
-        out = batch_jit.run_mracs(args, self.k, self.law.size)
-        status, periods, div = out["o_status"], out["o_periods"], out["o_div"]
-        self.sum_e2, self.max_e = out["o_sum_e2"], out["o_max_e"]
-        self.max_uabs, self.sum_du2 = out["o_max_u"], out["o_sum_du2"]
-        self.clamped = out["o_clamped"]
-        theta = out["o_theta"]
-        self.law.theta_final = lambda p: [float(x) for x in theta[:, p]]
-        T = self.T
-        for p in range(self.k):
-            st = int(status[p])
-            if st == 3:
-                self.rerun.append(int(self.pos[p]))
-                continue
-            per = int(periods[p])
-            if st == 1:
-                why = _y_message(div, self.max_y, per * T)
-            elif st == 2:
-                why = _u_message(div, self.max_u, (per - 1) * T)
-            else:
-                why = _no_message
-            self._finish(np.array([p]), per, why)
-        return self.results, self.rerun
+@dataclass
+class _CompiledLaw:
+    """What :meth:`_Group._summary` reads of a law after the compiled kernel ran."""
 
-    def _run_numpy(self) -> tuple[dict[int, CaseResult], list[int]]:
-        n, d, T = self.n, self.d, self.T
-        self.pending = [[np.zeros(self.k) for _ in range(n)] for _ in range(self.transport)]
-        nmax = int(self.num.max())
-        uniform_window = bool(
-            np.all(self.start == self.start[0]) and np.all(self.end == self.end[0])
-        )
-        with np.errstate(all="ignore"):
-            for i in range(nmax):
-                if self.k == 0:
-                    break
-                done = self.num == i
-                if done.any():
-                    self._finish(done, i, _no_message)
-                    self._keep(~done)
-                    if self.k == 0:
-                        break
-                plant = self.plant
-                if self.counts:
-                    y = plant.encoder_counts() * RAD_PER_COUNT
-                else:
-                    y = plant.th
-                    if self.sim_noise is not None:
-                        y = y + self.sim_noise[i]
-                ok = np.abs(y) <= self.max_y
-                if not ok.all():
-                    bad = ~ok
-                    self._finish(bad, i, _y_message(y, self.max_y, i * T))
-                    self._keep(ok)
-                    if self.k == 0:
-                        break
-                    y = y[ok]
-                    plant = self.plant
-                if self.shared_ref:
-                    ym = self.ref_list[min(i + d, len(self.ref_list) - 1)] + 0.0
-                    r_now: Any = self.ref_list[i] + 0.0
-                else:
-                    ym = self.ref[self.ref_idx, i + d] + 0.0
-                    r_now = self.ref[self.ref_idx, i] + 0.0
-                ul = self.law.step(y, ym)
-                ul = self._controller(ul)
-                # metrics over the window
-                if uniform_window:
-                    in_win: Any = self.start[0] <= i < self.end[0]
-                else:
-                    in_win = (self.start <= i) & (i < self.end)
-                if in_win is not False:
-                    self.t_now = i * T
-                    self._metrics(y, r_now, ul, in_win)
-                # divergence of the input
-                big: Any = 0.0
-                for u in ul:
-                    big = big + np.abs(u)
-                over = ~(big <= self.max_u)
-                if over.any():
-                    big2: Any = None
-                    for u in ul:
-                        a = np.where(u == u, np.abs(u), math.inf)
-                        big2 = a if big2 is None else np.maximum(big2, a)
-                    over &= ~(big2 <= self.max_u)
-                    if over.any():
-                        self._finish(over, i + 1, _u_message(big2, self.max_u, i * T))
-                        keep = ~over
-                        self._keep(keep)
-                        ul = [u[keep] for u in ul]
-                        if self.k == 0:
-                            break
-                ev = self.torque_events.get(i)
-                if ev:
-                    cases = np.array([c for c, _ in ev])
-                    self.plant.set_load_torque(cases, np.array([t for _, t in ev]))
-                if self.transport:
-                    self.pending.append(ul)
-                    applied = self.pending.pop(0)
-                else:
-                    applied = ul
-                dl = self.drive_lim
-                if not (isinstance(dl, float) and math.isinf(dl)):
-                    applied = [np.minimum(np.maximum(v, -dl), dl) for v in applied]
-                nan_cases = self.plant.advance(applied)
-                unsafe = nan_cases | self.law.unsafe
-                if unsafe.any():
-                    self.rerun.extend(int(self.pos[p]) for p in np.flatnonzero(unsafe))
-                    self._keep(~unsafe)
-        if self.k:
-            self._finish(np.ones(self.k, dtype=bool), nmax, _no_message)
-        return self.results, self.rerun
+    theta0: FloatArray | None  # (size, K), eq. (36) units; None: a PID
+    theta: FloatArray | None  # θ at the end, (size, K)
+    nd: int | None = None
 
-    def _controller(self, ul: list[Any]) -> list[Any]:
-        """hil.realtime.controller.Controller.step_list: clamp, mN·m rounding, record_applied."""
-        lim = self.lim
-        if not self.wire and self.law_lim_same and not self.is_pid:
-            return ul  # the law limits to the same value: nothing to clamp
-        if not self.wire and isinstance(lim, float) and math.isinf(lim):
-            return ul
-        trigger: Any = True
-        if not self.wire:
-            trigger = np.zeros(self.k, dtype=bool)
-            for u in ul:
-                trigger |= (u > lim) | (u < -lim)
-            if not trigger.any():
-                return ul
-        out = []
-        changed = np.zeros(self.k, dtype=bool)
-        clamped = np.zeros(self.k, dtype=bool)
-        for u in ul:
-            w = np.minimum(np.maximum(u, -lim), lim)
-            clamped |= (u > lim) | (u < -lim)
-            if self.wire:
-                w = np.where(w - w == 0.0, _round_mnm(w), w)
-            w = np.where(trigger, w, u)
-            changed |= w != u
-            out.append(w)
-        clamped &= trigger
-        self.clamped = self.clamped + clamped
-        res = [np.where(changed, w, u) for w, u in zip(out, ul, strict=True)]
-        if self.is_pid:
-            self.law.record_applied(res, changed)
-        else:
-            self.law.record_applied(res)
-        return res
+    def theta_initial(self, pos: int) -> list[float]:
+        return [] if self.theta0 is None else [float(x) for x in self.theta0[:, pos]]
 
-    def _metrics(self, y: FloatArray, r_now: Any, ul: list[Any], in_win: Any) -> None:
-        e = y - r_now
-        sq = self.sum_e2 + e * e
-        me = np.maximum(self.max_e, np.abs(e))  # y and y_m are finite: no NaN to propagate
-        mu = self.max_uabs
-        for u in ul:
-            mu = np.maximum(mu, np.abs(u))
-        du2: Any = None
-        if self.n == 2:
-            du = ul[0] - ul[1]
-            du2 = self.sum_du2 + du * du
-        elif self.n > 2:
-            acc: Any = 0.0
-            prev = ul[0]
-            for cur in ul[1:]:
-                du = prev - cur
-                acc = acc + du * du
-                prev = cur
-            du2 = self.sum_du2 + acc
-        if self.rest_on.any():
-            rest = in_rest(self.t_now, *self.rest_sched) & self.rest_on & in_win
-            ae = np.abs(e)
-            self.rest_max = np.where(rest & (ae > self.rest_max), ae, self.rest_max)
-        if in_win is True:
-            self.sum_e2, self.max_e, self.max_uabs = sq, me, mu
-            if du2 is not None:
-                self.sum_du2 = du2
-        else:
-            self.sum_e2 = np.where(in_win, sq, self.sum_e2)
-            self.max_e = np.where(in_win, me, self.max_e)
-            self.max_uabs = np.where(in_win, mu, self.max_uabs)
-            if du2 is not None:
-                self.sum_du2 = np.where(in_win, du2, self.sum_du2)
+    def theta_final(self, pos: int) -> list[float]:
+        return [] if self.theta is None else [float(x) for x in self.theta[:, pos]]
 
 
 def _scaled_motor(cfg: RunConfig) -> Any:
@@ -482,37 +288,15 @@ def _scaled_motor(cfg: RunConfig) -> Any:
     return prm
 
 
-def _at(v: Any, p: int) -> float:
-    return float(v[p]) if isinstance(v, np.ndarray) else float(v)
-
-
-def _no_message(p: int) -> str:
-    return ""
-
-
-def _y_message(y: FloatArray, max_y: Any, t_s: float) -> Callable[[int], str]:
-    """hil.offline.sim's divergence message for the output of the case at position p."""
-    def msg(p: int) -> str:
-        return (f"|y| = {abs(float(y[p])):.3g} exceeds sim.max_abs_y = {_at(max_y, p):g} "
-                f"at t = {t_s:g} s")
-    return msg
-
-
-def _u_message(big: FloatArray, max_u: Any, t_s: float) -> Callable[[int], str]:
-    """hil.offline.sim's divergence message for the input of the case at position p."""
-    def msg(p: int) -> str:
-        return (f"|u| = {float(big[p]):.3g} exceeds sim.max_abs_u = {_at(max_u, p):g} "
-                f"at t = {t_s:g} s")
-    return msg
-
-
 # ------------------------------------------------------------------------------ public entry
-#: Below this many cases of one structure the scalar simulator is faster than the kernel
-#: (whose cost per period is ~200 numpy calls whatever K is).
+#: Below this many cases of one structure the scalar simulator runs them: the kernel's
+#: per-case setup (its arrays, the reference) and, in a fresh process, loading the compiled
+#: kernel cost about as much as simulating a few cases.
 MIN_GROUP = 8
-#: Largest number of cases in one kernel: more, and the working set leaves the CPU caches
-#: (per case ~40 arrays of 8 bytes, P is 16 of them).
+#: Largest number of cases in one kernel call: bounds the per-case arrays, and the noise
+#: tables of noisy cases (8 bytes per case and period) to :data:`NOISE_VALUES` values.
 CHUNK = 2048
+NOISE_VALUES = 4_000_000
 
 
 def simulate_batch(cfgs: Iterable[RunConfig], *, min_group: int = MIN_GROUP) -> list[CaseResult]:
@@ -540,8 +324,12 @@ def simulate_batch(cfgs: Iterable[RunConfig], *, min_group: int = MIN_GROUP) -> 
             for i, _ in members:
                 results[i] = _run_scalar(cfg_list[i], why)
             continue
-        # chunks of at most CHUNK cases: beyond that the arrays leave the caches
-        nchunks = -(-len(members) // CHUNK)
+        # chunks of at most CHUNK cases (fewer with noise tables: NOISE_VALUES at most)
+        most = CHUNK
+        if any(cfg_list[i].disturbance.output_noise_std > 0 for i, _ in members):
+            longest = max(cfg_list[i].num_periods for i, _ in members)
+            most = max(1, min(CHUNK, NOISE_VALUES // max(longest, 1)))
+        nchunks = -(-len(members) // most)
         size = -(-len(members) // nchunks)
         for start in range(0, len(members), size):
             chunk = members[start : start + size]

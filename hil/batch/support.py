@@ -4,9 +4,9 @@
 structure share a kernel) or the reason it runs on the scalar simulator. Two rules keep new
 features from ever giving wrong results: a configuration field the kernel does not know must
 sit at its default (:func:`unknown_fields`, checked per class once and then per case by
-attribute), and the law is read only through the structures the kernels reproduce (an
-attribute that changed shape means "scalar"). The scalar laws built here are cached and only
-read, never stepped.
+attribute), and the MRACS is read only through its public structure
+(:class:`hil.adaptive.structure.MracsStructure`), whose every feature the kernel does not
+reproduce means "scalar". The scalar laws built here are cached and only read, never stepped.
 """
 
 from __future__ import annotations
@@ -18,11 +18,12 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+from hil.batch import jit as batch_jit
 from hil.batch.laws import MracsCase
 from hil.build.law import build_law
 from hil.config.run import RunConfig, parse_config
 
-__all__ = ["batch_support", "flat_config", "unknown_fields"]
+__all__ = ["batch_support", "flat_config", "lti_plant", "unknown_fields"]
 
 
 _KNOWN = {
@@ -47,6 +48,7 @@ _CONTROL_KNOWN = {
     "period_s", "n", "delay_periods", "law", "torque_limit_nm",
     "mracs.on_unstable_zero", "mracs.a_star", "mracs.b_star", "mracs.omega",
     "mracs.input_difference", "mracs.relative_degree", "mracs.model_order",
+    "mracs.shared_b_n", "mracs.load_terms", "mracs.friction_velocity",
     "pid.bandwidth_hz", "pid.zeta", "pid.ki_ratio", "pid.inertia_kg_m2",
     "pid.velocity_feedforward", "pid.anti_windup", "pid.kp", "pid.kd", "pid.ki",
     "pid.reference_timing", "pid.derivative_filter_s", "pid.inertia_ff_kg_m2", "pid.viscous_ff",
@@ -54,7 +56,7 @@ _CONTROL_KNOWN = {
 }
 _ESTIMATOR_KNOWN = {
     "adaptive", "p0", "lambda1", "lambda2", "dead_zone", "trace_min", "trace_max",
-    "band_policy", "on_nonfinite", "theta0", "theta0_scale",
+    "band_policy", "on_nonfinite", "theta0", "theta0_scale", "load_theta0",
 }
 
 
@@ -240,7 +242,8 @@ def _mracs_case(cfg: RunConfig, proto: Any) -> MracsCase:
     from hil.build.law import initial_theta
 
     est = cfg.estimator
-    th = [float(x) for x in initial_theta(cfg, [float(x) for x in proto._theta0], proto.nd)]
+    st = proto.structure()
+    th = [float(x) for x in initial_theta(cfg, [float(x) for x in st.theta0], st.nd)]
     if not all(math.isfinite(x) for x in th):
         raise ValueError("theta0: must be finite")
     size = len(th)
@@ -261,14 +264,39 @@ def _mracs_case(cfg: RunConfig, proto: Any) -> MracsCase:
 
 
 def _mracs_case_from_law(law: Any) -> MracsCase:
-    rls = law.rls
-    th = [float(x) for x in law._theta0]
-    if rls is None:
+    """The per-case settings of the scalar law ``law`` itself (its θ(0) and estimator)."""
+    st = law.structure()
+    th = [float(x) for x in st.theta0]
+    if st.rls is None:
         size = len(th)
         return MracsCase(th, [[0.0] * size for _ in range(size)], 0.0, 1.0, 1.0, 0.0, 0.0,
                          math.inf)
-    return MracsCase(th, [list(r) for r in rls._p0], sum(rls._p0[k][k] for k in range(rls.size)),
+    p0 = st.rls.p0
+    rls = law.rls
+    return MracsCase(th, [list(r) for r in p0], sum(p0[k][k] for k in range(st.rls.size)),
                      rls.lambda1, rls.lambda2, rls.dead_zone, rls.trace_min, rls.trace_max)
+
+
+_LTI_CACHE: OrderedDict[str, tuple[Any, int, int, float]] = OrderedDict()
+
+
+def lti_plant(cfg: RunConfig) -> tuple[Any, int, int, float]:
+    """(period map, state order, dead-time sub-intervals, encoder counts per unit) of the
+    coefficient plant :func:`hil.build.plant.build_plant` builds for ``cfg`` (cached)."""
+    from firmware_sim.firmware import OutputEncoder
+    from hil.build.plant import build_plant
+
+    key = repr((cfg.plant, cfg.control.period_s, cfg.control.n))
+    got = _LTI_CACHE.get(key)
+    if got is None:
+        lp = build_plant(cfg).plant  # type: ignore[attr-defined]
+        if lp.input_hook is not None:
+            raise ValueError("a plant with an input hook")
+        got = (lp._big.copy(), lp.order, lp._dead_sub, OutputEncoder(lp).counts_per_unit)
+        _LTI_CACHE[key] = got
+        if len(_LTI_CACHE) > 256:
+            _LTI_CACHE.popitem(last=False)
+    return got
 
 
 #: The design signature of a (cached, never stepped) scalar law: what makes a group.
@@ -281,14 +309,21 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
     from hil.adaptive.baselines import PidPositionLaw
     from hil.adaptive.mracs import NDelayMracs
 
+    if not batch_jit.available():
+        return None, "the compiled batch kernel is off (HIL_BATCH_JIT=0, or no numba)", None
+    lti: tuple[Any, ...] = ()
     if cfg.plant.preset is None:
-        return None, "coefficient (LTI) plant", None
+        if cfg.control.law != "mracs":
+            return None, f"coefficient (LTI) plant under law {cfg.control.law}", None
+        _, order, dead_sub, cpu = lti_plant(cfg)
+        lti = ("lti", order, dead_sub, cpu)
     odd = unknown_fields(cfg)
     if odd:
         return None, "fields the batched kernel does not know: " + ", ".join(odd), None
     case: Any = None
     law: Any = None
-    if cfg.control.law == "mracs":
+    mr = cfg.control.mracs
+    if cfg.control.law == "mracs" and not (mr is not None and mr.load_terms):
         fit = "dc_matched" if cfg.estimator.theta0 == "dc_matched" else "ls_fit"
         key = fit + _law_key(cfg, _CASE_EST)
         try:
@@ -298,46 +333,54 @@ def batch_support(cfg: RunConfig) -> tuple[tuple[Any, ...] | None, str, Any]:
             law = None
         if law is not None and type(law) is NDelayMracs:
             case = _mracs_case(cfg, law)
-    if law is None:
+    if law is None:  # (with load terms θ(0) is the case's own law's: β c_k rounds per case)
         law = _cached(_law_key(cfg), lambda: build_law(cfg))
     base: tuple[Any, ...] = (
         cfg.control.period_s, cfg.control.n, law.delay_periods, cfg.sim.wire,
         cfg.sim.wire or getattr(cfg.sim, "quantize_encoder", False), cfg.plant.preset,
-        cfg.disturbance.output_noise_std > 0.0,  # noisy cases stay in the numpy kernel
+        cfg.disturbance.output_noise_std > 0.0,  # noisy cases draw their noise up front
+        *lti,
     )
     if type(law) is PidPositionLaw:
         return (*base, "pid", law.velocity_feedforward, law.anti_windup,
                 law.torque_limit_nm is None, law.reference_timing), "", (law, law)
     if type(law) is not NDelayMracs:
         return None, f"law {cfg.control.law}", None
-    try:
-        if case is None:
-            case = _mracs_case_from_law(law)
-        if law.m != 0 or law.d_c != 0 or law.shared_b_n or len(law._theta0) != law.nd + law.n:
-            return None, "MRACS structure (m, d_c or shared B_N)", None
-        od = law.omega_design
-        if od.active and not od.real:
-            return None, "Ω with complex zeros", None
-        rls = law.rls
-        if rls is not None and (
-            law._fast is None or rls._bounded or rls.dead_zone_freezes_covariance
-            or rls.on_nonfinite != "freeze"
-        ):
-            return None, "RLS options (projection, covariance freeze, raise)", None
-        design = _DESIGN.get(law)
-        if design is None:
-            design = (
-                law.nd, law._len_u, law._len_w, law._len_y, law._len_ym, law._len_v,
-                law._len_d, law._len_g, repr(law._bl_norm), repr(law._from_est),
-                repr(law._to_est), repr(law.a_star), repr(law.b_star), repr(law._g0),
-                repr(law._lb), law.input_limit, law.on_unstable_zero,
-                rls.band_policy if rls is not None else "",
-                repr((od.rx, od.rinvp, od.rg0, od.rnum, od.g0_pad, od.rq_pad))
-                if od.active else "",
-            )
-            _DESIGN[law] = design
-    except AttributeError as err:  # the law changed shape: the scalar simulator is safe
-        return None, f"law internals changed ({err})", None
+    st = law.structure()  # hil.adaptive.structure.MracsStructure: all the kernel reads
+    if case is None:
+        case = _mracs_case_from_law(law)
+    load = st.load
+    if st.m > 2 or st.computational_delay_periods != 0:
+        return None, "MRACS structure (m > 2 or d_c)", None
+    if st.feedback is not None:
+        return None, "MRACS observer or fixed parts", None
+    if load is not None and (
+        load.excitation_acc != 0.0 or st.bumpless or (load.sliding_gate and st.len_y < 2)
+    ):
+        return None, "load terms with the excitation gate or integral action", None
+    od = st.omega_design
+    if od.active and not od.real:
+        return None, "Ω with complex zeros", None
+    rls = st.rls
+    est = st.estimator
+    if rls is not None and (
+        law.rls is None or not law.rls.generated or rls.bounded
+        or rls.dead_zone_freezes_covariance
+        or rls.filtered or rls.walk or rls.reset_error != 0.0 or est.on_nonfinite != "freeze"
+    ):
+        return None, "RLS options (projection, filter, random walk, resetting, raise)", None
+    design = _DESIGN.get(law)
+    if design is None:
+        design = (
+            st.nd, st.len_u, st.len_w, st.len_y, st.len_ym, st.len_v, st.len_d, st.len_g,
+            repr((st.b_l_norm, st.from_est, st.to_est, st.a_star, st.b_star, st.g0, st.lb)),
+            law.input_limit, law.on_unstable_zero, est.band_policy if rls is not None else "",
+            repr((od.rx, od.rinvp, od.rg0, od.rnum, od.g0_pad, od.rq_pad)) if od.active else "",
+            st.shared_b_n, st.m, st.zero_radius_max,
+            "" if load is None else repr((load.terms, load.friction_velocity, load.period_s,
+                                          load.weights, load.kappa)),
+        )
+        _DESIGN[law] = design
     return (*base, "mracs", rls is not None, *design), "", (law, case)
 
 
