@@ -51,7 +51,7 @@ unchanged bit for bit; on or off the update runs as generated code)
 
 The generated update (:mod:`hil.adaptive.rls_codegen`) mirrors the filter, the random walk
 and covariance resetting; a partial update runs the list code. None of them is mirrored by
-the batched kernels (hil/batch/laws.py): a batch runs such a law on the scalar law (its
+the compiled batch kernel (hil/batch/jit.py): a batch runs such a law on the scalar law (its
 fields are unknown to hil/batch/support.py).
 """
 
