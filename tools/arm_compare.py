@@ -17,12 +17,15 @@ peak torque in N·m, and whether the group safety rule stopped the run (which ax
 the issue's targets against the figures, and the modal gain spread of the arm
 (:func:`hil.multiaxis.arm.modal_gain_spread`).
 
-``--decoupling inertia|dynamics`` runs every controller's group with that ``[group]
-decoupling`` (:mod:`hil.multiaxis.config`): the host's model-based decoupler in front of the
-joints' laws.
+``--decoupling inertia|dynamics|computed_torque`` runs every controller's group with that
+``[group] decoupling`` (:mod:`hil.multiaxis.config`): the host's model-based decoupler in
+front of the joints' laws. ``--payload-kg KG`` has the simulated arm carry another payload
+than the preset's (``[plant] payload_kg``): the model every controller was commissioned with,
+and the decoupler's, stay the preset's.
 
 Usage: .venv/bin/python tools/arm_compare.py [--duration 8] [--pid-from FILE.toml]
-       [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--json]
+       [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--payload-kg KG]
+       [--json]
 
 ``--pid-from`` takes the PIDs from a run file instead of commissioning them (the commissioning
 and the auto-tune take a few minutes).
@@ -59,6 +62,8 @@ from hil.multiaxis.sim import MultiSimResult, simulate_group  # noqa: E402
 ARM = ROOT / "examples" / "arm" / "arm_adaptive.toml"
 #: The issue's targets: adaptive RMS per joint >= 5x below the PID's, rest error <= 2 counts.
 RMS_RATIO_TARGET = 5.0
+#: ``--decoupling``: the values of ``[group] decoupling``.
+DECOUPLINGS = ("none", "inertia", "dynamics", "computed_torque")
 REST_TARGET_COUNTS = 2.0
 
 
@@ -145,8 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--evaluations", type=int, default=200,
                     help="auto-tune evaluations per reference timing (default 200)")
     ap.add_argument("--write-pid", metavar="OUT.toml", help="write the PID group as a run file")
-    ap.add_argument("--decoupling", choices=("none", "inertia", "dynamics"), default="none",
+    ap.add_argument("--decoupling", choices=DECOUPLINGS, default="none",
                     help="[group] decoupling of every controller's group (default none)")
+    ap.add_argument("--payload-kg", type=float, default=None,
+                    help="[plant] payload_kg: the payload the simulated arm carries (default "
+                         "the preset's, the one every controller was commissioned with)")
     ap.add_argument("--json", action="store_true", help="print everything as JSON")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -179,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"{m['phase_margin_deg']:.3g}° on the identified loop.")
         Path(args.write_pid).write_text(dump_multi_toml(pid_doc(doc, pids), header),
                                         encoding="utf-8")
+    if args.payload_kg is not None:  # after the commissioning: a payload it did not see
+        doc["plant"] = {**doc["plant"], "payload_kg": args.payload_kg}
     rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration,
                    decoupling=args.decoupling)
     params = cfg.coupling.params if cfg.coupling is not None else None

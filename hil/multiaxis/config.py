@@ -44,11 +44,14 @@ cover one window), ``drive.protocol`` (a bus carries one protocol), and the whol
 A coupled plant: ``[plant] preset = "DD_ARM2"`` (:data:`firmware_sim.arm.ARM_PRESETS`) at the
 top level, with exactly one ``[[axis]]`` per joint, **in joint order** (the first is joint 1,
 the base; the second joint 2, the elbow). The top-level ``[plant]`` then takes ``friction``,
-``current_lag`` (booleans, both joints) and ``substeps`` (RK4 steps per T/n, default 4) and
-nothing else; an axis gives no ``[plant]`` of its own. Each joint's own configuration holds
-the joint as a single-axis plant for everything that is per axis (the law's design model, the
-figures): its motor preset with ``inertia_factor`` = M_jj at the start pose (q = 0, the arm
-stretched, the other joint held) over the rotor inertia. The joints' measurement noise is
+``current_lag`` (booleans, both joints), ``substeps`` (RK4 steps per T/n, default 4) and
+``payload_kg`` (the payload the simulated arm carries, default the preset's: the joints'
+configurations and the host's decoupler keep the preset's model, so this is a payload the
+machine was not commissioned with) and nothing else; an axis gives no ``[plant]`` of its
+own. Each joint's own configuration holds the joint as a single-axis plant for everything
+that is per axis (the law's design model, the figures): its motor preset with
+``inertia_factor`` = M_jj at the start pose (q = 0, the arm stretched, the other joint held)
+over the rotor inertia. The joints' measurement noise is
 ``sim.encoder_noise_counts`` per axis, each with its axis's seed; ``[disturbance]`` is not
 modelled on the coupled plant (refused).
 
@@ -58,8 +61,11 @@ the measured joint angles of the period, M the preset's mass matrix) before they
 drives, so that joint j moves as a single DD motor of inertia M_jj(q) under its own u_j (the
 cross-coupling of the accelerations cancelled, each joint's inertia still pose-dependent:
 joint 1's threefold change stays for its law); ``"dynamics"`` adds the Coriolis and
-centrifugal torques c(q̂, q̇_m) at the references' velocities (a feedforward). ``"none"`` (the
-default): each law's torque goes to its drive as it is.
+centrifugal torques c(q̂, q̇_m) at the references' velocities (a feedforward);
+``"computed_torque"`` is ``"dynamics"`` with W(q̂) = M(q̂) diag(M(0))^-1: joint j then moves as
+the single DD motor of constant inertia M_jj(0) that its own configuration holds, at every
+pose (joint 1's threefold change is the model's, from the measured q̂2, no longer its law's).
+``"none"`` (the default): each law's torque goes to its drive as it is.
 
 Every problem is one line, an axis's prefixed with its name
 (``axis joint2: control.mracs.a_star: A* must be stable ...``); a problem every axis has
@@ -83,7 +89,7 @@ from firmware_sim.motor import PRESETS, MotorParams
 from hil.build.config import config_problems
 from hil.config.run import RunConfig, config_error, read_toml
 from hil.errors import ConfigError
-from hil.schema import Bool, Int, Str, section, validate
+from hil.schema import Bool, Float, Int, Str, section, validate
 
 __all__ = [
     "GROUP_FIELDS",
@@ -139,18 +145,29 @@ class CoupledPlantConfig:
     current_lag: Bool = True
     substeps: Annotated[Int, Field(ge=1, le=64)] = 4
     """RK4 steps per T/n sub-interval (:class:`firmware_sim.arm.ArmPlant`)."""
+    payload_kg: Annotated[Float, Field(ge=0.0, le=100.0)] | None = None
+    """The payload the simulated arm carries at the tip, kg (None: the preset's). The model
+    (:attr:`params`: the joints' configurations, the host's decoupler) stays the preset's: a
+    payload the machine was not commissioned with."""
 
     @property
     def params(self) -> ArmParams:
-        """The arm's parameters."""
+        """The arm's parameters as the preset gives them: the machine's model."""
         return ARM_PRESETS[self.preset]
+
+    @property
+    def plant_params(self) -> ArmParams:
+        """The simulated arm's parameters: :attr:`params` with :attr:`payload_kg`."""
+        if self.payload_kg is None:
+            return self.params
+        return dataclasses.replace(self.params, payload_kg=self.payload_kg)
 
 
 @section
 class GroupConfig:
     """``[group]``: settings of the group's host side (module docstring)."""
 
-    decoupling: Literal["none", "inertia", "dynamics"] = "none"
+    decoupling: Literal["none", "inertia", "dynamics", "computed_torque"] = "none"
 
 
 @dataclass(frozen=True)
@@ -256,7 +273,7 @@ def build_coupled_plant(cfg: MultiAxisConfig) -> ArmPlant:
     by_joint = sorted(cfg.axes, key=lambda a: a.joint if a.joint is not None else -1)
     sims = [a.run.sim for a in by_joint]
     return ArmPlant(
-        cp.params,
+        cp.plant_params,
         period_s=cfg.period_s,
         n=cfg.n,
         substeps=cp.substeps,

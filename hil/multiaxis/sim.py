@@ -267,10 +267,11 @@ def simulate_group(
     decouple = None
     if cfg.coupling is not None and cfg.group.decoupling != "none":
         velocities = None
-        if cfg.group.decoupling == "dynamics":
+        if cfg.group.decoupling in ("dynamics", "computed_torque"):
             velocities = (_reference_velocity(axes[0]), _reference_velocity(axes[1]))
         decouple = _Decoupler(cfg.coupling.params, quantize=axes[0].cfg.sim.wire,
-                              velocities=velocities)
+                              velocities=velocities,
+                              start_pose=cfg.group.decoupling == "computed_torque")
     num = cfg.num_periods
     periods = num
     fault_axis: str | None = None
@@ -334,7 +335,7 @@ def simulate_group(
     trace = None
     inertia: dict[str, float] = {}
     if arm is not None and cfg.coupling is not None:
-        params = cfg.coupling.params
+        params = cfg.coupling.plant_params
         trace = _arm_trace(params, [results[a.name] for a in cfg.axes])
         q2 = arm.position_rad[1]
         mass = params.mass_matrix(q2)
@@ -360,27 +361,34 @@ def _reference_velocity(ax: _Axis) -> list[float]:
 
 class _Decoupler:
     """τ = M(q̂) diag(M(q̂))^-1 u per sub-period (``[group] decoupling = "inertia"``,
-    :mod:`hil.multiaxis.config`), q̂2 the measured joint-2 angle; over the wire rounded to
-    whole mN·m as the drive receives it (:func:`drivers.units.torque_nm_to_mnm_sat`)."""
+    :mod:`hil.multiaxis.config`), q̂2 the measured joint-2 angle; with ``start_pose``
+    (``"computed_torque"``) τ = M(q̂) diag(M(0))^-1 u; over the wire rounded to whole mN·m as
+    the drive receives it (:func:`drivers.units.torque_nm_to_mnm_sat`)."""
 
     def __init__(self, params: ArmParams, *, quantize: bool,
-                 velocities: tuple[list[float], list[float]] | None = None) -> None:
+                 velocities: tuple[list[float], list[float]] | None = None,
+                 start_pose: bool = False) -> None:
         self._params = params
         self._quantize = quantize
         self._beta = params.inertia_terms[1]
         self._v = velocities
+        self._start: tuple[float, float] | None = None
+        if start_pose:
+            (d1, _), (_, d2) = params.mass_matrix(0.0)
+            self._start = (d1, d2)
 
     def __call__(self, u: list[list[float]], q2: float, i: int = 0) -> list[list[float]]:
         (m11, m12), (_, m22) = self._params.mass_matrix(q2)
-        w12, w21 = m12 / m22, m12 / m11
+        d1, d2 = (m11, m22) if self._start is None else self._start
+        w11, w12, w21, w22 = m11 / d1, m12 / d2, m12 / d1, m22 / d2
         u1, u2 = u
         c1 = c2 = 0.0
         if self._v is not None:  # Coriolis and centrifugal torques at the reference velocities
             v1, v2 = self._v[0][i], self._v[1][i]
             hs = self._beta * math.sin(q2)
             c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
-        t1 = [a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
-        t2 = [w21 * a + b + c2 for a, b in zip(u1, u2, strict=True)]
+        t1 = [w11 * a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
+        t2 = [w21 * a + w22 * b + c2 for a, b in zip(u1, u2, strict=True)]
         if self._quantize:
             t1 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t1]
             t2 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t2]
