@@ -211,8 +211,8 @@ def test_decoupling_needs_the_coupled_plant_and_is_the_group_s() -> None:
     data["group"] = {"decoupling": "fast"}
     data["axis"][0]["group"] = {"decoupling": "inertia"}
     lines = _problems(data)
-    assert ("group.decoupling: must be one of 'none', 'inertia', 'dynamics' or "
-            "'computed_torque' (got 'fast')") in lines
+    assert ("group.decoupling: must be one of 'none', 'inertia', 'dynamics', "
+            "'computed_torque' or 'adaptive_computed_torque' (got 'fast')") in lines
     assert ("axis joint1: group: one [group] for every axis: give it at the top level, not "
             "per axis") in lines
     data["group"] = {"decoupling": "dynamics"}

@@ -49,10 +49,9 @@ if str(ROOT) not in sys.path:
 from drivers.units import RAD_PER_COUNT  # noqa: E402
 from hil.config.run import read_toml  # noqa: E402
 from hil.multiaxis.arm import (  # noqa: E402
-    CONTROLLERS,
     commission_joint,
+    controller_docs,
     dump_multi_toml,
-    fixed_gain_doc,
     modal_gain_spread,
     pid_doc,
 )
@@ -63,7 +62,7 @@ ARM = ROOT / "examples" / "arm" / "arm_adaptive.toml"
 #: The issue's targets: adaptive RMS per joint >= 5x below the PID's, rest error <= 2 counts.
 RMS_RATIO_TARGET = 5.0
 #: ``--decoupling``: the values of ``[group] decoupling``.
-DECOUPLINGS = ("none", "inertia", "dynamics", "computed_torque")
+DECOUPLINGS = ("none", "inertia", "dynamics", "computed_torque", "adaptive_computed_torque")
 REST_TARGET_COUNTS = 2.0
 
 
@@ -87,14 +86,14 @@ def joint_rows(result: MultiSimResult) -> dict[str, dict[str, Any]]:
 
 
 def run_all(doc: dict[str, Any], pids: dict[str, dict[str, Any]], *, source: str,
-            duration_s: float | None, decoupling: str = "none") -> dict[str, Any]:
-    """Every controller on the arm: {controller: {"group": ..., "joints": ...}}."""
-    doc = {**doc, "group": {**doc.get("group", {}), "decoupling": decoupling}}
-    docs = {"adaptive": doc, "pid_auto": pid_doc(doc, pids), "mracs_fixed": fixed_gain_doc(doc)}
+            duration_s: float | None, decoupling: str = "none",
+            arm_law: bool = False) -> dict[str, Any]:
+    """Every controller on the arm: {controller: {"group": ..., "joints": ...}}
+    (:func:`hil.multiaxis.arm.controller_docs`)."""
+    docs = controller_docs(doc, pids, decoupling=decoupling, arm_law=arm_law)
     out: dict[str, Any] = {}
-    for name in CONTROLLERS:
-        cfg = parse_multi_config(docs[name], source=f"{source} ({name})",
-                                 base_dir=str(ARM.parent))
+    for name, d in docs.items():
+        cfg = parse_multi_config(d, source=f"{source} ({name})", base_dir=str(ARM.parent))
         res = simulate_group(cfg, duration_s=duration_s)
         out[name] = {"group": res.group_summary(), "joints": joint_rows(res)}
     return out
@@ -130,7 +129,7 @@ def table(rows: dict[str, Any]) -> str:
              "| peak torque (N·m) | run |", "|---|---|---:|---:|---:|---:|---|"]
     joints = list(rows["adaptive"]["joints"])
     for joint in joints:
-        for name in CONTROLLERS:
+        for name in rows:
             g = rows[name]["group"]
             j = rows[name]["joints"][joint]
             run = (f"group stop at {g['periods'] * g['period_s']:g} s: axis {g['fault_axis']}: "
@@ -155,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--payload-kg", type=float, default=None,
                     help="[plant] payload_kg: the payload the simulated arm carries (default "
                          "the preset's, the one every controller was commissioned with)")
+    ap.add_argument("--arm-law", action="store_true",
+                    help="the arm's adaptive law (learned computed torque) against the "
+                         "controllers behind the commissioned computed torque (--decoupling "
+                         "is then not used)")
     ap.add_argument("--json", action="store_true", help="print everything as JSON")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -190,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.payload_kg is not None:  # after the commissioning: a payload it did not see
         doc["plant"] = {**doc["plant"], "payload_kg": args.payload_kg}
     rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration,
-                   decoupling=args.decoupling)
+                   decoupling=args.decoupling, arm_law=args.arm_law)
     params = cfg.coupling.params if cfg.coupling is not None else None
     spread: dict[str, tuple[float, float]] = {}
     if params is not None:

@@ -35,16 +35,61 @@ from firmware_sim.arm import ArmParams
 from hil.multiaxis.config import AxisConfig
 
 __all__ = [
+    "ARM_LAW_CONTROLLERS",
     "CONTROLLERS",
     "commission_joint",
+    "controller_docs",
     "dump_multi_toml",
     "fixed_gain_doc",
     "modal_gain_spread",
     "pid_doc",
+    "with_decoupling",
 ]
 
 #: The controllers compared, in table order.
 CONTROLLERS: tuple[str, ...] = ("adaptive", "pid_auto", "mracs_fixed")
+#: With the arm's adaptive law (:func:`controller_docs` ``arm_law=True``): two more rows.
+ARM_LAW_CONTROLLERS: tuple[str, ...] = (*CONTROLLERS, "pid_adaptive_ct", "joint_adaptive")
+
+
+def with_decoupling(doc: Mapping[str, Any], decoupling: str) -> dict[str, Any]:
+    """``doc`` with ``[group] decoupling = decoupling``."""
+    out = copy.deepcopy(dict(doc))
+    out["group"] = {**out.get("group", {}), "decoupling": decoupling}
+    return out
+
+
+def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]], *,
+                    decoupling: str = "none", arm_law: bool = False) -> dict[str, dict[str, Any]]:
+    """The multi-axis documents of the comparison, by controller, in table order.
+
+    Without ``arm_law``: :data:`CONTROLLERS`, each with ``[group] decoupling = decoupling``
+    (the same decoupler for every controller). With ``arm_law`` (docs/multi_axis.md, "The
+    arm's adaptive law"), :data:`ARM_LAW_CONTROLLERS`:
+
+    - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters
+      (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`) and each joint runs the
+      law of ``doc`` with its own adaptation off (its plant is then the constant inertia of its
+      configuration; its own estimator would read the other joint's reaction torques as its
+      plant);
+    - ``pid_auto``, ``mracs_fixed``: the commissioned PID and the fixed-gain law behind the
+      machine's computed torque with the commissioned model (``"computed_torque"``): the same
+      decoupler, without the learning;
+    - ``pid_adaptive_ct``: the PID behind the learning decoupler (what the learning alone gives
+      a PID);
+    - ``joint_adaptive``: the law of ``doc`` with its own adaptation on, behind the learning
+      decoupler.
+    """
+    if not arm_law:
+        return {"adaptive": with_decoupling(doc, decoupling),
+                "pid_auto": with_decoupling(pid_doc(doc, pids), decoupling),
+                "mracs_fixed": with_decoupling(fixed_gain_doc(doc), decoupling)}
+    learn, model = "adaptive_computed_torque", "computed_torque"
+    return {"adaptive": with_decoupling(fixed_gain_doc(doc), learn),
+            "pid_auto": with_decoupling(pid_doc(doc, pids), model),
+            "mracs_fixed": with_decoupling(fixed_gain_doc(doc), model),
+            "pid_adaptive_ct": with_decoupling(pid_doc(doc, pids), learn),
+            "joint_adaptive": with_decoupling(doc, learn)}
 
 
 def modal_gain_spread(params: ArmParams, q2_rad: float) -> tuple[float, float]:

@@ -65,6 +65,9 @@ centrifugal torques c(q̂, q̇_m) at the references' velocities (a feedforward);
 ``"computed_torque"`` is ``"dynamics"`` with W(q̂) = M(q̂) diag(M(0))^-1: joint j then moves as
 the single DD motor of constant inertia M_jj(0) that its own configuration holds, at every
 pose (joint 1's threefold change is the model's, from the measured q̂2, no longer its law's).
+``"adaptive_computed_torque"`` is ``"computed_torque"`` with M and the Coriolis terms from the
+arm's base parameters estimated while it runs (:mod:`hil.multiaxis.arm_law`), started from
+the preset's.
 ``"none"`` (the default): each law's torque goes to its drive as it is.
 
 Every problem is one line, an axis's prefixed with its name
@@ -167,7 +170,8 @@ class CoupledPlantConfig:
 class GroupConfig:
     """``[group]``: settings of the group's host side (module docstring)."""
 
-    decoupling: Literal["none", "inertia", "dynamics", "computed_torque"] = "none"
+    decoupling: Literal["none", "inertia", "dynamics", "computed_torque",
+                        "adaptive_computed_torque"] = "none"
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ from hil.adaptive.mracs import NDelayMracs
 from hil.build.law import build_law
 from hil.build.plant import SimPlant, build_plant, measurement_noise_std
 from hil.errors import EstimatorError
+from hil.multiaxis.arm_law import ArmAdaptiveModel
 from hil.multiaxis.config import AxisConfig, MultiAxisConfig, build_coupled_plant
 from hil.offline.sim import SimResult, input_transport_periods, sim_controller, sim_result
 
@@ -265,13 +266,19 @@ def simulate_group(
     if arm is not None:
         axes.sort(key=lambda ax: ax.axis.joint if ax.axis.joint is not None else 0)
     decouple = None
+    learned: ArmAdaptiveModel | None = None
+    played: list[list[float]] | None = None
     if cfg.coupling is not None and cfg.group.decoupling != "none":
         velocities = None
-        if cfg.group.decoupling in ("dynamics", "computed_torque"):
+        if cfg.group.decoupling in ("dynamics", "computed_torque", "adaptive_computed_torque"):
             velocities = (_reference_velocity(axes[0]), _reference_velocity(axes[1]))
+        if cfg.group.decoupling == "adaptive_computed_torque":
+            learned = ArmAdaptiveModel(cfg.coupling.params, cfg.period_s)
         decouple = _Decoupler(cfg.coupling.params, quantize=axes[0].cfg.sim.wire,
                               velocities=velocities,
-                              start_pose=cfg.group.decoupling == "computed_torque")
+                              start_pose=cfg.group.decoupling != "inertia"
+                              and cfg.group.decoupling != "dynamics",
+                              model=learned)
     num = cfg.num_periods
     periods = num
     fault_axis: str | None = None
@@ -313,8 +320,11 @@ def simulate_group(
                 break
             # ---- the plants over [iT, (i+1)T)
             if arm is not None and decouple is not None:
+                if learned is not None:
+                    learned.observe(axes[0].ys[i], axes[1].ys[i], played)
                 sent = decouple([ax.us[i] for ax in axes], axes[1].ys[i], i)
-                arm.advance([ax.applied(i, sent[j]) for j, ax in enumerate(axes)])
+                played = [ax.applied(i, sent[j]) for j, ax in enumerate(axes)]
+                arm.advance(played)
             elif arm is not None:
                 arm.advance([ax.applied(i) for ax in axes])
             else:
@@ -367,18 +377,23 @@ class _Decoupler:
 
     def __init__(self, params: ArmParams, *, quantize: bool,
                  velocities: tuple[list[float], list[float]] | None = None,
-                 start_pose: bool = False) -> None:
+                 start_pose: bool = False, model: ArmAdaptiveModel | None = None) -> None:
         self._params = params
         self._quantize = quantize
         self._beta = params.inertia_terms[1]
         self._v = velocities
+        self._model = model
         self._start: tuple[float, float] | None = None
         if start_pose:
             (d1, _), (_, d2) = params.mass_matrix(0.0)
             self._start = (d1, d2)
 
     def __call__(self, u: list[list[float]], q2: float, i: int = 0) -> list[list[float]]:
-        (m11, m12), (_, m22) = self._params.mass_matrix(q2)
+        if self._model is not None:  # the learned model (hil.multiaxis.arm_law)
+            (m11, m12), (_, m22) = self._model.mass_matrix(q2)
+            self._beta = self._model.inertia_terms[1]
+        else:
+            (m11, m12), (_, m22) = self._params.mass_matrix(q2)
         d1, d2 = (m11, m22) if self._start is None else self._start
         w11, w12, w21, w22 = m11 / d1, m12 / d2, m12 / d1, m22 / d2
         u1, u2 = u
