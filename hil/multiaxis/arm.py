@@ -67,8 +67,9 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
     (the same decoupler for every controller). With ``arm_law`` (docs/multi_axis.md, "The
     arm's adaptive law"), :data:`ARM_LAW_CONTROLLERS`:
 
-    - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters
-      (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`) and each joint runs the
+    - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters and the
+      joints' friction (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`: M̂, ĉ and
+      the learned friction at the references' velocities) and each joint runs the
       law of ``doc`` with its own adaptation off (its plant is then the constant inertia of its
       configuration; its own estimator would read the other joint's reaction torques as its
       plant);
@@ -76,7 +77,7 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
       machine's computed torque with the commissioned model (``"computed_torque"``): the same
       decoupler, without the learning;
     - ``pid_adaptive_ct``: the PID behind the learning decoupler (what the learning alone gives
-      a PID);
+      a PID), without its own friction feedforward (the decoupler adds the learned one);
     - ``joint_adaptive``: the law of ``doc`` with its own adaptation on, behind the learning
       decoupler.
     """
@@ -85,10 +86,13 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
                 "pid_auto": with_decoupling(pid_doc(doc, pids), decoupling),
                 "mracs_fixed": with_decoupling(fixed_gain_doc(doc), decoupling)}
     learn, model = "adaptive_computed_torque", "computed_torque"
+    # the learning decoupler adds the learned friction: the PID's own friction feedforward goes
+    no_ff = {k: {g: v for g, v in p.items() if g not in ("coulomb_ff_nm", "viscous_ff")}
+             for k, p in pids.items()}
     return {"adaptive": with_decoupling(fixed_gain_doc(doc), learn),
             "pid_auto": with_decoupling(pid_doc(doc, pids), model),
             "mracs_fixed": with_decoupling(fixed_gain_doc(doc), model),
-            "pid_adaptive_ct": with_decoupling(pid_doc(doc, pids), learn),
+            "pid_adaptive_ct": with_decoupling(pid_doc(doc, no_ff), learn),
             "joint_adaptive": with_decoupling(doc, learn)}
 
 

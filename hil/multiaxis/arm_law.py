@@ -2,7 +2,7 @@
 
 ``[group] decoupling = "adaptive_computed_torque"`` (:mod:`hil.multiaxis.config`) is
 ``"computed_torque"`` with the host's model of the arm learned while it runs: the torques
-sent are τ = M̂(q̂) diag(M(0))^-1 u + ĉ(q̂, q̇_m), M̂ and ĉ from the estimated **base
+sent are τ = M̂(q̂) diag(M(0))^-1 u + ĉ(q̂, q̇_m) + F̂(q̇_m), M̂ and ĉ from the estimated **base
 parameters** of the planar elbow arm (Spong, Hutchinson and Vidyasagar, *Robot Modeling and
 Control*, section 7.4.1; the linear-in-the-parameters form of Craig, Hsu and Sastry, "Adaptive
 control of mechanical manipulators", 1987, and of Slotine and Li, 1987):
@@ -14,8 +14,9 @@ control of mechanical manipulators", 1987, and of Slotine and Li, 1987):
 inertia_terms`), θ = (a, β, d, b1, f1, b2, f2): seven numbers that a payload, a tool or a
 changed link change together, whatever the pose. Each joint's law then sees the constant
 inertia its configuration holds at every pose and under every payload, as far as the
-estimate is right; the friction estimates only keep the inertia estimates unbiased (the joints'
-laws compensate friction themselves).
+estimate is right; F̂ is the learned viscous and Coulomb friction of each joint at the
+references' velocities q̇_m (a feedforward: at rest it is zero, and the joints' laws hold the
+rest with their integral action).
 
 How θ is learned (one default, these constants):
 
@@ -122,6 +123,12 @@ class ArmAdaptiveModel:
         """(â, β̂, d̂), kg·m²."""
         th = self.rls.theta
         return th[0], th[1], th[2]
+
+    def friction(self, dq1: float, dq2: float) -> tuple[float, float]:
+        """The learned friction torques of the joints at velocities dq1, dq2, N·m."""
+        th = self.rls.theta
+        return (th[3] * dq1 + th[4] * math.tanh(dq1 / COULOMB_VELOCITY),
+                th[5] * dq2 + th[6] * math.tanh(dq2 / COULOMB_VELOCITY))
 
     def mass_matrix(self, q2_rad: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """M̂(q2) if positive definite with a margin (module docstring), else the model's."""

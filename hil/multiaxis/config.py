@@ -66,8 +66,8 @@ centrifugal torques c(q̂, q̇_m) at the references' velocities (a feedforward);
 the single DD motor of constant inertia M_jj(0) that its own configuration holds, at every
 pose (joint 1's threefold change is the model's, from the measured q̂2, no longer its law's).
 ``"adaptive_computed_torque"`` is ``"computed_torque"`` with M and the Coriolis terms from the
-arm's base parameters estimated while it runs (:mod:`hil.multiaxis.arm_law`), started from
-the preset's.
+arm's base parameters estimated while it runs, plus the learned joint friction at the
+references' velocities (:mod:`hil.multiaxis.arm_law`), started from the preset's.
 ``"none"`` (the default): each law's torque goes to its drive as it is.
 
 Every problem is one line, an axis's prefixed with its name

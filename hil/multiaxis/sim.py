@@ -402,6 +402,9 @@ class _Decoupler:
             v1, v2 = self._v[0][i], self._v[1][i]
             hs = self._beta * math.sin(q2)
             c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
+            if self._model is not None:  # and the learned friction at the references' velocities
+                f1, f2 = self._model.friction(v1, v2)
+                c1, c2 = c1 + f1, c2 + f2
         t1 = [w11 * a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
         t2 = [w21 * a + w22 * b + c2 for a, b in zip(u1, u2, strict=True)]
         if self._quantize:
