@@ -11,11 +11,19 @@ from typing import Any
 
 import pytest
 
-from drivers.units import RAD_PER_COUNT
-from firmware_sim.arm import DD_ARM2
+from drivers.units import RAD_PER_COUNT, torque_nm_to_mnm
+from firmware_sim.arm import DD_ARM2, ArmPlant
 from hil.config.run import read_toml
-from hil.multiaxis.arm import dump_multi_toml, fixed_gain_doc, modal_gain_spread, pid_doc
-from hil.multiaxis.config import load_multi_config, parse_multi_config
+from hil.multiaxis.arm import (
+    ARM_LAW_CONTROLLERS,
+    controller_docs,
+    dump_multi_toml,
+    fixed_gain_doc,
+    modal_gain_spread,
+    pid_doc,
+)
+from hil.multiaxis.arm_law import ArmAdaptiveModel
+from hil.multiaxis.config import build_coupled_plant, load_multi_config, parse_multi_config
 from hil.multiaxis.sim import MultiSimResult, simulate_group
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,3 +113,114 @@ def test_the_arm_comparison_with_the_host_s_decoupler_as_measured() -> None:
     assert _rms_counts(pid, "joint1") < 14.0 < _rms_counts(ada, "joint1")
     # adaptation helps joint 1 against the same law with fixed gains (24.7 counts)
     assert _rms_counts(fixed, "joint1") > 1.3 * _rms_counts(ada, "joint1")
+
+
+# ---- the arm's adaptive law: the host learns the arm's base parameters (hil/multiaxis/arm_law.py)
+
+def test_the_learned_model_finds_the_arm_s_base_parameters() -> None:
+    # The arm carries 7 kg where its model (DD_ARM2) has 4: a damped P loop about a
+    # sinusoidal path excites both joints for 3 s, one count of encoder noise, friction and
+    # current lag on. The estimate must land on the true arm's (a, beta, d) and friction.
+    true = dataclasses.replace(DD_ARM2, payload_kg=7.0)
+    period = 0.002
+    plant = ArmPlant(true, period_s=period, n=2, noise_counts_std=(1.0, 1.0), seeds=(1, 2))
+    model = ArmAdaptiveModel(DD_ARM2, period)
+    assert model.theta[:3] == list(DD_ARM2.inertia_terms)
+    played: list[list[float]] | None = None
+    for i in range(1500):
+        q1, q2 = (c * RAD_PER_COUNT for c in plant.encoder_counts())
+        model.observe(q1, q2, played)
+        t = i * period
+        w1, w2 = plant.velocity_rad_s
+        u1 = 300.0 * (0.8 * math.sin(2 * math.pi * 0.7 * t) - q1) - 40.0 * w1
+        u2 = 60.0 * (1.2 * math.sin(2 * math.pi * 0.9 * t) - q2) - 6.0 * w2
+        played = [[max(-30.0, min(30.0, u1))] * 2, [max(-30.0, min(30.0, u2))] * 2]
+        plant.advance(played)
+    assert model.updates > 1000
+    for est, start, want in zip(model.inertia_terms, DD_ARM2.inertia_terms, true.inertia_terms,
+                                strict=True):
+        assert abs(start / want - 1.0) > 0.25  # the model started far off (35-63 %)
+        assert est == pytest.approx(want, rel=0.015)  # measured within 0.5 %
+    (m11, m12), (_, m22) = model.mass_matrix(1.0)
+    (t11, t12), (_, t22) = true.mass_matrix(1.0)
+    assert (m11, m12, m22) == pytest.approx((t11, t12, t22), rel=0.015)
+    # Coulomb friction per joint (0.3 N·m each): within 0.1 N·m
+    assert model.theta[4] == pytest.approx(true.motor1.coulomb_nm, abs=0.1)
+    assert model.theta[6] == pytest.approx(true.motor2.coulomb_nm, abs=0.1)
+
+
+def test_computed_torque_sends_m_diag_m0_inverse_u_plus_the_coriolis_feedforward() -> None:
+    doc = {**read_toml(ARM), "group": {"decoupling": "computed_torque"}}
+    cfg = parse_multi_config(doc, source="computed torque").with_duration(0.5)
+    group = simulate_group(cfg)
+    assert not group.faulted
+    j1, j2 = group.axes["joint1"], group.axes["joint2"]
+    _, beta, _ = DD_ARM2.inertia_terms
+    (d1, _), (_, d2) = DD_ARM2.mass_matrix(0.0)
+    arm = build_coupled_plant(cfg)
+    period = cfg.period_s
+    checked = 0
+    for i in range(group.periods - 2):
+        assert (j1.y[i], j2.y[i]) == tuple(c * RAD_PER_COUNT for c in arm.encoder_counts())
+        if i == 0:
+            arm.advance([[0.0, 0.0], [0.0, 0.0]])
+            continue
+        k = i - 1  # the setpoint of period k plays now, computed at the pose measured at k
+        (m11, m12), (_, m22) = DD_ARM2.mass_matrix(j2.y[k])
+        v1, v2 = ((r.y_m[k + 2] - r.y_m[k + 1]) / period for r in (j1, j2))
+        hs = beta * math.sin(j2.y[k])
+        c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
+        t1 = [torque_nm_to_mnm(m11 / d1 * a + m12 / d2 * b + c1) / 1000.0
+              for a, b in zip(j1.u[k], j2.u[k], strict=True)]
+        t2 = [torque_nm_to_mnm(m12 / d1 * a + m22 / d2 * b + c2) / 1000.0
+              for a, b in zip(j1.u[k], j2.u[k], strict=True)]
+        arm.advance([t1, t2])
+        checked += 1
+    assert checked > 200 and abs(j2.y[-1]) > 1e-3
+
+
+def _arm_law_runs(payload_kg: float | None, names: tuple[str, ...]) -> dict[str, MultiSimResult]:
+    doc = read_toml(ARM)
+    if payload_kg is not None:
+        doc["plant"] = {**doc["plant"], "payload_kg": payload_kg}
+    pid = load_multi_config(PID)
+    gains = {a.name: {k: v for k, v in dataclasses.asdict(a.run.control.pid).items()
+                      if v is not None} for a in pid.axes if a.run.control.pid is not None}
+    docs = controller_docs(doc, gains, arm_law=True)
+    return {name: _run(docs[name], name) for name in names}
+
+
+def test_the_arm_s_adaptive_law_with_a_payload_it_was_not_commissioned_with() -> None:
+    # 7 kg at the tip, every controller commissioned with the model's 4 kg. As measured over
+    # [0.5, 3) s (docs/multi_axis.md, "The arm's adaptive law"): adaptive 1.38 / 2.25 counts
+    # RMS, 1.72 / 1.21 at rest; the PID behind the commissioned computed torque 14.5 / 32.3;
+    # the fixed-gain law there 2.61 / 6.01; the PID behind the learning decoupler 2.18 / 6.09;
+    # the joints' own adaptation behind it loses the arm (group stop near 1.28 s).
+    runs = _arm_law_runs(7.0, ARM_LAW_CONTROLLERS)
+    for name in ("adaptive", "pid_auto", "mracs_fixed", "pid_adaptive_ct"):
+        assert not runs[name].faulted and runs[name].periods == 1500, name
+    for joint, bound in (("joint1", 1.6), ("joint2", 2.6)):
+        ada = _rms_counts(runs["adaptive"], joint)
+        assert ada < bound
+        assert _rms_counts(runs["pid_auto"], joint) / ada > 5.0  # the issue's 5x: met here
+        assert _rms_counts(runs["mracs_fixed"], joint) / ada > 1.5  # the learning helps
+        assert _rms_counts(runs["pid_adaptive_ct"], joint) / ada > 1.3  # and the joints' law
+        rest = runs["adaptive"].axes[joint].true_position_figures(
+            runs["adaptive"].config.axis(joint).run)
+        assert rest["rest_max_abs_error_true_counts"] <= 2.0  # the issue's 2 counts: met here
+    bad = runs["joint_adaptive"]
+    assert bad.faulted and bad.fault_axis == "joint1" and 500 < bad.periods < 800
+
+
+def test_the_arm_s_adaptive_law_at_the_commissioned_payload() -> None:
+    # The arm as commissioned: the learned model stays the model, and the comparison is the
+    # joints' law against the PID on a decoupled constant-inertia joint. As measured over
+    # [0.5, 3) s: adaptive 0.98 / 1.40 counts RMS against the PID's 2.37 / 4.65 (2.4x and
+    # 3.3x: the 5x target is NOT met at this payload).
+    runs = _arm_law_runs(None, ("adaptive", "pid_auto"))
+    ada, pid = runs["adaptive"], runs["pid_auto"]
+    assert not (ada.faulted or pid.faulted)
+    for joint, bound in (("joint1", 1.2), ("joint2", 1.7)):
+        ratio = _rms_counts(pid, joint) / _rms_counts(ada, joint)
+        assert _rms_counts(ada, joint) < bound
+        assert 2.0 < ratio < 5.0
