@@ -139,7 +139,7 @@ def test_the_learned_model_finds_the_arm_s_base_parameters() -> None:
     assert model.updates > 1000
     for est, start, want in zip(model.inertia_terms, DD_ARM2.inertia_terms, true.inertia_terms,
                                 strict=True):
-        assert abs(start / want - 1.0) > 0.25  # the model started far off (35-63 %)
+        assert abs(start / want - 1.0) > 0.25  # the model started far off (26-39 %)
         assert est == pytest.approx(want, rel=0.015)  # measured within 0.5 %
     (m11, m12), (_, m22) = model.mass_matrix(1.0)
     (t11, t12), (_, t22) = true.mass_matrix(1.0)

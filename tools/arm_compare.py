@@ -25,7 +25,12 @@ and the decoupler's, stay the preset's.
 
 Usage: .venv/bin/python tools/arm_compare.py [--duration 8] [--pid-from FILE.toml]
        [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--payload-kg KG]
-       [--json]
+       [--arm-law] [--json]
+
+``--arm-law`` runs the arm's adaptive law instead (:func:`hil.multiaxis.arm.controller_docs`):
+the host learning the arm's base parameters (``"adaptive_computed_torque"``) with the joints'
+law at fixed gains, against the PID and the fixed-gain law behind the commissioned computed
+torque, the PID behind the learning decoupler, and the joints' own adaptation behind it.
 
 ``--pid-from`` takes the PIDs from a run file instead of commissioning them (the commissioning
 and the auto-tune take a few minutes).
