@@ -224,3 +224,15 @@ def test_the_arm_s_adaptive_law_at_the_commissioned_payload() -> None:
         ratio = _rms_counts(pid, joint) / _rms_counts(ada, joint)
         assert _rms_counts(ada, joint) < bound
         assert 2.0 < ratio < 5.0
+
+
+def test_the_wire_refuses_a_decoupler_it_does_not_apply() -> None:
+    from hil.errors import ParameterError
+    from hil.multiaxis.loop import run_lockstep_file
+
+    for mode in ("dynamics", "computed_torque", "adaptive_computed_torque"):
+        doc = {**read_toml(ARM), "group": {"decoupling": mode}}
+        cfg = parse_multi_config(doc, source="decoupled", base_dir=str(ARM.parent))
+        with pytest.raises(ParameterError, match=f"group.decoupling = '{mode}' is applied by "
+                                                 "hil sim only"):
+            run_lockstep_file(cfg)

@@ -518,6 +518,9 @@ def run_lockstep_file(
     if cfg.protocol != "hil":
         raise ParameterError(f"{cfg.source}: the multi-axis lockstep runs the hil protocol only "
                              f"(drive.protocol = {cfg.protocol!r}: CiA 402 is not built yet)")
+    if cfg.group.decoupling != "none":
+        raise ParameterError(f"{cfg.source}: group.decoupling = {cfg.group.decoupling!r} is "
+                             "applied by hil sim only, not on the wire yet")
     arms: list[GroupArm] = []
     if cfg.coupling is not None:
         by_joint = sorted((a for a in cfg.axes if a.joint is not None), key=lambda a: a.joint or 0)
