@@ -35,6 +35,7 @@ from firmware_sim.arm import ArmParams
 from hil.multiaxis.config import AxisConfig
 
 __all__ = [
+    "ARM_LAW_A_STAR",
     "ARM_LAW_CONTROLLERS",
     "CONTROLLERS",
     "commission_joint",
@@ -43,6 +44,7 @@ __all__ = [
     "fixed_gain_doc",
     "modal_gain_spread",
     "pid_doc",
+    "with_a_star",
     "with_decoupling",
 ]
 
@@ -50,6 +52,24 @@ __all__ = [
 CONTROLLERS: tuple[str, ...] = ("adaptive", "pid_auto", "mracs_fixed")
 #: With the arm's adaptive law (:func:`controller_docs` ``arm_law=True``): two more rows.
 ARM_LAW_CONTROLLERS: tuple[str, ...] = (*CONTROLLERS, "pid_adaptive_ct", "joint_adaptive")
+
+
+#: A* of the joints' MRACS in the arm's adaptive law (every MRACS row of ``arm_law``):
+#: (1 − 0.7 z⁻¹)², the DD-motor design of :func:`hil.build.presets.dd_motor`, one step
+#: slower than the demo's (1 − 0.6 z⁻¹)², for the margin (docs/multi_axis.md).
+ARM_LAW_A_STAR: tuple[float, ...] = (1.0, -1.4, 0.49)
+
+
+def with_a_star(doc: Mapping[str, Any], a_star: Sequence[float]) -> dict[str, Any]:
+    """``doc`` with ``control.mracs.a_star = a_star`` (shared, and on every axis that sets
+    its own)."""
+    out = copy.deepcopy(dict(doc))
+    out.setdefault("control", {}).setdefault("mracs", {})["a_star"] = list(a_star)
+    for axis in out.get("axis", []):
+        mracs = axis.get("control", {}).get("mracs")
+        if isinstance(mracs, dict) and "a_star" in mracs:
+            mracs["a_star"] = list(a_star)
+    return out
 
 
 def with_decoupling(doc: Mapping[str, Any], decoupling: str) -> dict[str, Any]:
@@ -66,6 +86,8 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
     Without ``arm_law``: :data:`CONTROLLERS`, each with ``[group] decoupling = decoupling``
     (the same decoupler for every controller). With ``arm_law`` (docs/multi_axis.md, "The
     arm's adaptive law"), :data:`ARM_LAW_CONTROLLERS`:
+
+    Every MRACS row uses A* = :data:`ARM_LAW_A_STAR`.
 
     - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters and the
       joints' friction (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`: M̂, ĉ and
@@ -86,6 +108,7 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
                 "pid_auto": with_decoupling(pid_doc(doc, pids), decoupling),
                 "mracs_fixed": with_decoupling(fixed_gain_doc(doc), decoupling)}
     learn, model = "adaptive_computed_torque", "computed_torque"
+    doc = with_a_star(doc, ARM_LAW_A_STAR)
     # the learning decoupler adds the learned friction: the PID's own friction feedforward goes
     no_ff = {k: {g: v for g, v in p.items() if g not in ("coulomb_ff_nm", "viscous_ff")}
              for k, p in pids.items()}
