@@ -27,6 +27,7 @@ import json
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -35,8 +36,8 @@ from firmware_sim.arm import ArmParams
 from hil.multiaxis.config import AxisConfig
 
 __all__ = [
-    "ARM_LAW_A_STAR",
     "ARM_LAW_CONTROLLERS",
+    "ARM_LAW_MRACS",
     "CONTROLLERS",
     "commission_joint",
     "controller_docs",
@@ -44,8 +45,8 @@ __all__ = [
     "fixed_gain_doc",
     "modal_gain_spread",
     "pid_doc",
-    "with_a_star",
     "with_decoupling",
+    "with_mracs",
 ]
 
 #: The controllers compared, in table order.
@@ -54,21 +55,27 @@ CONTROLLERS: tuple[str, ...] = ("adaptive", "pid_auto", "mracs_fixed")
 ARM_LAW_CONTROLLERS: tuple[str, ...] = (*CONTROLLERS, "pid_adaptive_ct", "joint_adaptive")
 
 
-#: A* of the joints' MRACS in the arm's adaptive law (every MRACS row of ``arm_law``):
-#: (1 − 0.7 z⁻¹)², the DD-motor design of :func:`hil.build.presets.dd_motor`, one step
-#: slower than the demo's (1 − 0.6 z⁻¹)², for the margin (docs/multi_axis.md).
-ARM_LAW_A_STAR: tuple[float, ...] = (1.0, -1.4, 0.49)
+#: The joints' MRACS design in the arm's adaptive law (every MRACS row of ``arm_law``), the
+#: ``[control.mracs]`` keys that replace the file's: A* = (1 − 0.7 z⁻¹)², the DD-motor design of
+#: :func:`hil.build.presets.dd_motor`, and the observer (1 − 0.8 z⁻¹)³, each one step slower
+#: than the demo's (1 − 0.6 z⁻¹)² and (1 − 0.7 z⁻¹)³: the margin for a payload the model does
+#: not know yet, and less noise at rest (docs/multi_axis.md, "The arm's adaptive law").
+ARM_LAW_MRACS: Mapping[str, tuple[float, ...]] = MappingProxyType({
+    "a_star": (1.0, -1.4, 0.49),
+    "observer": (1.0, -2.4, 1.92, -0.512),
+})
 
 
-def with_a_star(doc: Mapping[str, Any], a_star: Sequence[float]) -> dict[str, Any]:
-    """``doc`` with ``control.mracs.a_star = a_star`` (shared, and on every axis that sets
-    its own)."""
+def with_mracs(doc: Mapping[str, Any], design: Mapping[str, Sequence[float]]) -> dict[str, Any]:
+    """``doc`` with these ``[control.mracs]`` keys (shared, and on every axis that sets
+    one of them)."""
     out = copy.deepcopy(dict(doc))
-    out.setdefault("control", {}).setdefault("mracs", {})["a_star"] = list(a_star)
+    shared = out.setdefault("control", {}).setdefault("mracs", {})
+    shared.update({k: list(v) for k, v in design.items()})
     for axis in out.get("axis", []):
         mracs = axis.get("control", {}).get("mracs")
-        if isinstance(mracs, dict) and "a_star" in mracs:
-            mracs["a_star"] = list(a_star)
+        if isinstance(mracs, dict):
+            mracs.update({k: list(v) for k, v in design.items() if k in mracs})
     return out
 
 
@@ -87,7 +94,7 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
     (the same decoupler for every controller). With ``arm_law`` (docs/multi_axis.md, "The
     arm's adaptive law"), :data:`ARM_LAW_CONTROLLERS`:
 
-    Every MRACS row uses A* = :data:`ARM_LAW_A_STAR`.
+    Every MRACS row uses the design :data:`ARM_LAW_MRACS`.
 
     - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters and the
       joints' friction (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`: M̂, ĉ and
@@ -108,7 +115,7 @@ def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]
                 "pid_auto": with_decoupling(pid_doc(doc, pids), decoupling),
                 "mracs_fixed": with_decoupling(fixed_gain_doc(doc), decoupling)}
     learn, model = "adaptive_computed_torque", "computed_torque"
-    doc = with_a_star(doc, ARM_LAW_A_STAR)
+    doc = with_mracs(doc, ARM_LAW_MRACS)
     # the learning decoupler adds the learned friction: the PID's own friction feedforward goes
     no_ff = {k: {g: v for g, v in p.items() if g not in ("coulomb_ff_nm", "viscous_ff")}
              for k, p in pids.items()}
