@@ -14,7 +14,11 @@ figures, built by the same functions), and the plants are advanced together:
   "inertia"`` the torques sent are W(q̂) u, W = M diag(M)^-1 at the measured q̂2 of the period,
   with ``"dynamics"`` plus c(q̂2, q̇_m), the Coriolis and centrifugal torques at the
   references' velocities over the period the setpoint plays in (rounded to whole mN·m over
-  the wire); each axis's records keep its law's own u.
+  the wire); ``"computed_torque"`` normalises to the start pose instead, W = M(q̂)
+  diag(M(0))^-1; ``"adaptive_computed_torque"`` takes M, the Coriolis terms and a friction
+  feedforward from the arm's base parameters learned while it runs
+  (:class:`hil.multiaxis.arm_law.ArmAdaptiveModel`, fed each period with the measured angles
+  and the torques the drives played); each axis's records keep its law's own u.
 
 Per period i: first every axis's measurement y(i) (the encoder latched at iT), then every
 axis's law, then the plants over [iT, (i+1)T) with the torques the timing model applies (over
