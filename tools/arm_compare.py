@@ -25,7 +25,7 @@ and the decoupler's, stay the preset's.
 
 Usage: .venv/bin/python tools/arm_compare.py [--duration 8] [--pid-from FILE.toml]
        [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--payload-kg KG]
-       [--arm-law] [--json]
+       [--seed S] [--arm-law] [--json]
 
 ``--arm-law`` runs the arm's adaptive law instead (:func:`hil.multiaxis.arm.controller_docs`):
 the host learning the arm's base parameters (``"adaptive_computed_torque"``) with the joints'
@@ -159,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--payload-kg", type=float, default=None,
                     help="[plant] payload_kg: the payload the simulated arm carries (default "
                          "the preset's, the one every controller was commissioned with)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="[sim] seed of the group (the encoders' noise; default the file's)")
     ap.add_argument("--arm-law", action="store_true",
                     help="the arm's adaptive law (learned computed torque) against the "
                          "controllers behind the commissioned computed torque (--decoupling "
@@ -197,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                                         encoding="utf-8")
     if args.payload_kg is not None:  # after the commissioning: a payload it did not see
         doc["plant"] = {**doc["plant"], "payload_kg": args.payload_kg}
+    if args.seed is not None:
+        doc["sim"] = {**doc["sim"], "seed": args.seed}
     rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration,
                    decoupling=args.decoupling, arm_law=args.arm_law)
     params = cfg.coupling.params if cfg.coupling is not None else None
