@@ -280,8 +280,8 @@ def simulate_group(
             learned = ArmAdaptiveModel(cfg.coupling.params, cfg.period_s)
         decouple = _Decoupler(cfg.coupling.params, quantize=axes[0].cfg.sim.wire,
                               velocities=velocities,
-                              start_pose=cfg.group.decoupling != "inertia"
-                              and cfg.group.decoupling != "dynamics",
+                              start_pose=cfg.group.decoupling in (
+                                  "computed_torque", "adaptive_computed_torque"),
                               model=learned)
     num = cfg.num_periods
     periods = num
