@@ -207,7 +207,8 @@ def test_the_arm_s_adaptive_law_with_a_payload_it_was_not_commissioned_with() ->
         assert _rms_counts(runs["pid_adaptive_ct"], joint) / ada > 1.8  # and the joints' law
         rest = runs["adaptive"].axes[joint].true_position_figures(
             runs["adaptive"].config.axis(joint).run)
-        assert rest["rest_max_abs_error_true_counts"] <= 2.0  # the issue's 2 counts: met here
+        # the issue's 2 counts: met on this seed (over seeds 1-3 not on joint 2: docs)
+        assert rest["rest_max_abs_error_true_counts"] <= 2.0
     bad = runs["joint_adaptive"]
     assert bad.faulted and bad.fault_axis == "joint1" and bad.periods < 1500
 
