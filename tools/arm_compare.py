@@ -17,12 +17,20 @@ peak torque in N·m, and whether the group safety rule stopped the run (which ax
 the issue's targets against the figures, and the modal gain spread of the arm
 (:func:`hil.multiaxis.arm.modal_gain_spread`).
 
-``--decoupling inertia|dynamics`` runs every controller's group with that ``[group]
-decoupling`` (:mod:`hil.multiaxis.config`): the host's model-based decoupler in front of the
-joints' laws.
+``--decoupling inertia|dynamics|computed_torque`` runs every controller's group with that
+``[group] decoupling`` (:mod:`hil.multiaxis.config`): the host's model-based decoupler in
+front of the joints' laws. ``--payload-kg KG`` has the simulated arm carry another payload
+than the preset's (``[plant] payload_kg``): the model every controller was commissioned with,
+and the decoupler's, stay the preset's.
 
 Usage: .venv/bin/python tools/arm_compare.py [--duration 8] [--pid-from FILE.toml]
-       [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--json]
+       [--evaluations 200] [--write-pid OUT.toml] [--decoupling MODE] [--payload-kg KG]
+       [--seed S] [--arm-law] [--json]
+
+``--arm-law`` runs the arm's adaptive law instead (:func:`hil.multiaxis.arm.controller_docs`):
+the host learning the arm's base parameters (``"adaptive_computed_torque"``) with the joints'
+law at fixed gains, against the PID and the fixed-gain law behind the commissioned computed
+torque, the PID behind the learning decoupler, and the joints' own adaptation behind it.
 
 ``--pid-from`` takes the PIDs from a run file instead of commissioning them (the commissioning
 and the auto-tune take a few minutes).
@@ -46,10 +54,9 @@ if str(ROOT) not in sys.path:
 from drivers.units import RAD_PER_COUNT  # noqa: E402
 from hil.config.run import read_toml  # noqa: E402
 from hil.multiaxis.arm import (  # noqa: E402
-    CONTROLLERS,
     commission_joint,
+    controller_docs,
     dump_multi_toml,
-    fixed_gain_doc,
     modal_gain_spread,
     pid_doc,
 )
@@ -59,6 +66,8 @@ from hil.multiaxis.sim import MultiSimResult, simulate_group  # noqa: E402
 ARM = ROOT / "examples" / "arm" / "arm_adaptive.toml"
 #: The issue's targets: adaptive RMS per joint >= 5x below the PID's, rest error <= 2 counts.
 RMS_RATIO_TARGET = 5.0
+#: ``--decoupling``: the values of ``[group] decoupling``.
+DECOUPLINGS = ("none", "inertia", "dynamics", "computed_torque", "adaptive_computed_torque")
 REST_TARGET_COUNTS = 2.0
 
 
@@ -82,14 +91,14 @@ def joint_rows(result: MultiSimResult) -> dict[str, dict[str, Any]]:
 
 
 def run_all(doc: dict[str, Any], pids: dict[str, dict[str, Any]], *, source: str,
-            duration_s: float | None, decoupling: str = "none") -> dict[str, Any]:
-    """Every controller on the arm: {controller: {"group": ..., "joints": ...}}."""
-    doc = {**doc, "group": {**doc.get("group", {}), "decoupling": decoupling}}
-    docs = {"adaptive": doc, "pid_auto": pid_doc(doc, pids), "mracs_fixed": fixed_gain_doc(doc)}
+            duration_s: float | None, decoupling: str = "none",
+            arm_law: bool = False) -> dict[str, Any]:
+    """Every controller on the arm: {controller: {"group": ..., "joints": ...}}
+    (:func:`hil.multiaxis.arm.controller_docs`)."""
+    docs = controller_docs(doc, pids, decoupling=decoupling, arm_law=arm_law)
     out: dict[str, Any] = {}
-    for name in CONTROLLERS:
-        cfg = parse_multi_config(docs[name], source=f"{source} ({name})",
-                                 base_dir=str(ARM.parent))
+    for name, d in docs.items():
+        cfg = parse_multi_config(d, source=f"{source} ({name})", base_dir=str(ARM.parent))
         res = simulate_group(cfg, duration_s=duration_s)
         out[name] = {"group": res.group_summary(), "joints": joint_rows(res)}
     return out
@@ -125,7 +134,7 @@ def table(rows: dict[str, Any]) -> str:
              "| peak torque (N·m) | run |", "|---|---|---:|---:|---:|---:|---|"]
     joints = list(rows["adaptive"]["joints"])
     for joint in joints:
-        for name in CONTROLLERS:
+        for name in rows:
             g = rows[name]["group"]
             j = rows[name]["joints"][joint]
             run = (f"group stop at {g['periods'] * g['period_s']:g} s: axis {g['fault_axis']}: "
@@ -145,8 +154,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--evaluations", type=int, default=200,
                     help="auto-tune evaluations per reference timing (default 200)")
     ap.add_argument("--write-pid", metavar="OUT.toml", help="write the PID group as a run file")
-    ap.add_argument("--decoupling", choices=("none", "inertia", "dynamics"), default="none",
+    ap.add_argument("--decoupling", choices=DECOUPLINGS, default="none",
                     help="[group] decoupling of every controller's group (default none)")
+    ap.add_argument("--payload-kg", type=float, default=None,
+                    help="[plant] payload_kg: the payload the simulated arm carries (default "
+                         "the preset's, the one every controller was commissioned with)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="[sim] seed of the group (the encoders' noise; default the file's)")
+    ap.add_argument("--arm-law", action="store_true",
+                    help="the arm's adaptive law (learned computed torque) against the "
+                         "controllers behind the commissioned computed torque (--decoupling "
+                         "is then not used)")
     ap.add_argument("--json", action="store_true", help="print everything as JSON")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -179,8 +197,12 @@ def main(argv: list[str] | None = None) -> int:
                           f"{m['phase_margin_deg']:.3g}° on the identified loop.")
         Path(args.write_pid).write_text(dump_multi_toml(pid_doc(doc, pids), header),
                                         encoding="utf-8")
+    if args.payload_kg is not None:  # after the commissioning: a payload it did not see
+        doc["plant"] = {**doc["plant"], "payload_kg": args.payload_kg}
+    if args.seed is not None:
+        doc["sim"] = {**doc["sim"], "seed": args.seed}
     rows = run_all(doc, pids, source=str(ARM.relative_to(ROOT)), duration_s=args.duration,
-                   decoupling=args.decoupling)
+                   decoupling=args.decoupling, arm_law=args.arm_law)
     params = cfg.coupling.params if cfg.coupling is not None else None
     spread: dict[str, tuple[float, float]] = {}
     if params is not None:

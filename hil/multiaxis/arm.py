@@ -27,6 +27,7 @@ import json
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -35,16 +36,94 @@ from firmware_sim.arm import ArmParams
 from hil.multiaxis.config import AxisConfig
 
 __all__ = [
+    "ARM_LAW_CONTROLLERS",
+    "ARM_LAW_MRACS",
     "CONTROLLERS",
     "commission_joint",
+    "controller_docs",
     "dump_multi_toml",
     "fixed_gain_doc",
     "modal_gain_spread",
     "pid_doc",
+    "with_decoupling",
+    "with_mracs",
 ]
 
 #: The controllers compared, in table order.
 CONTROLLERS: tuple[str, ...] = ("adaptive", "pid_auto", "mracs_fixed")
+#: With the arm's adaptive law (:func:`controller_docs` ``arm_law=True``): two more rows.
+ARM_LAW_CONTROLLERS: tuple[str, ...] = (*CONTROLLERS, "pid_adaptive_ct", "joint_adaptive")
+
+
+#: The joints' MRACS design in the arm's adaptive law (every MRACS row of ``arm_law``), the
+#: ``[control.mracs]`` keys that replace the file's: A* = (1 − 0.7 z⁻¹)², the DD-motor design of
+#: :func:`hil.build.presets.dd_motor`, and the observer (1 − 0.8 z⁻¹)³, each one step slower
+#: than the demo's (1 − 0.6 z⁻¹)² and (1 − 0.7 z⁻¹)³: the margin for a payload the model does
+#: not know yet, and less noise at rest (docs/multi_axis.md, "The arm's adaptive law").
+ARM_LAW_MRACS: Mapping[str, tuple[float, ...]] = MappingProxyType({
+    "a_star": (1.0, -1.4, 0.49),
+    "observer": (1.0, -2.4, 1.92, -0.512),
+})
+
+
+def with_mracs(doc: Mapping[str, Any], design: Mapping[str, Sequence[float]]) -> dict[str, Any]:
+    """``doc`` with these ``[control.mracs]`` keys (shared, and on every axis that sets
+    one of them)."""
+    out = copy.deepcopy(dict(doc))
+    shared = out.setdefault("control", {}).setdefault("mracs", {})
+    shared.update({k: list(v) for k, v in design.items()})
+    for axis in out.get("axis", []):
+        mracs = axis.get("control", {}).get("mracs")
+        if isinstance(mracs, dict):
+            mracs.update({k: list(v) for k, v in design.items() if k in mracs})
+    return out
+
+
+def with_decoupling(doc: Mapping[str, Any], decoupling: str) -> dict[str, Any]:
+    """``doc`` with ``[group] decoupling = decoupling``."""
+    out = copy.deepcopy(dict(doc))
+    out["group"] = {**out.get("group", {}), "decoupling": decoupling}
+    return out
+
+
+def controller_docs(doc: Mapping[str, Any], pids: Mapping[str, Mapping[str, Any]], *,
+                    decoupling: str = "none", arm_law: bool = False) -> dict[str, dict[str, Any]]:
+    """The multi-axis documents of the comparison, by controller, in table order.
+
+    Without ``arm_law``: :data:`CONTROLLERS`, each with ``[group] decoupling = decoupling``
+    (the same decoupler for every controller). With ``arm_law`` (docs/multi_axis.md, "The
+    arm's adaptive law"), :data:`ARM_LAW_CONTROLLERS`:
+
+    Every MRACS row uses the design :data:`ARM_LAW_MRACS`.
+
+    - ``adaptive``: the arm's adaptive law: the host learns the arm's base parameters and the
+      joints' friction (``"adaptive_computed_torque"``, :mod:`hil.multiaxis.arm_law`: M̂, ĉ and
+      the learned friction at the references' velocities) and each joint runs the
+      law of ``doc`` with its own adaptation off (its plant is then the constant inertia of its
+      configuration; its own estimator would read the other joint's reaction torques as its
+      plant);
+    - ``pid_auto``, ``mracs_fixed``: the commissioned PID and the fixed-gain law behind the
+      machine's computed torque with the commissioned model (``"computed_torque"``): the same
+      decoupler, without the learning;
+    - ``pid_adaptive_ct``: the PID behind the learning decoupler (what the learning alone gives
+      a PID), without its own friction feedforward (the decoupler adds the learned one);
+    - ``joint_adaptive``: the law of ``doc`` with its own adaptation on, behind the learning
+      decoupler.
+    """
+    if not arm_law:
+        return {"adaptive": with_decoupling(doc, decoupling),
+                "pid_auto": with_decoupling(pid_doc(doc, pids), decoupling),
+                "mracs_fixed": with_decoupling(fixed_gain_doc(doc), decoupling)}
+    learn, model = "adaptive_computed_torque", "computed_torque"
+    doc = with_mracs(doc, ARM_LAW_MRACS)
+    # the learning decoupler adds the learned friction: the PID's own friction feedforward goes
+    no_ff = {k: {g: v for g, v in p.items() if g not in ("coulomb_ff_nm", "viscous_ff")}
+             for k, p in pids.items()}
+    return {"adaptive": with_decoupling(fixed_gain_doc(doc), learn),
+            "pid_auto": with_decoupling(pid_doc(doc, pids), model),
+            "mracs_fixed": with_decoupling(fixed_gain_doc(doc), model),
+            "pid_adaptive_ct": with_decoupling(pid_doc(doc, no_ff), learn),
+            "joint_adaptive": with_decoupling(doc, learn)}
 
 
 def modal_gain_spread(params: ArmParams, q2_rad: float) -> tuple[float, float]:

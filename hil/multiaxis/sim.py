@@ -14,7 +14,11 @@ figures, built by the same functions), and the plants are advanced together:
   "inertia"`` the torques sent are W(q̂) u, W = M diag(M)^-1 at the measured q̂2 of the period,
   with ``"dynamics"`` plus c(q̂2, q̇_m), the Coriolis and centrifugal torques at the
   references' velocities over the period the setpoint plays in (rounded to whole mN·m over
-  the wire); each axis's records keep its law's own u.
+  the wire); ``"computed_torque"`` normalises to the start pose instead, W = M(q̂)
+  diag(M(0))^-1; ``"adaptive_computed_torque"`` takes M, the Coriolis terms and a friction
+  feedforward from the arm's base parameters learned while it runs
+  (:class:`hil.multiaxis.arm_law.ArmAdaptiveModel`, fed each period with the measured angles
+  and the torques the drives played); each axis's records keep its law's own u.
 
 Per period i: first every axis's measurement y(i) (the encoder latched at iT), then every
 axis's law, then the plants over [iT, (i+1)T) with the torques the timing model applies (over
@@ -50,6 +54,7 @@ from hil.adaptive.mracs import NDelayMracs
 from hil.build.law import build_law
 from hil.build.plant import SimPlant, build_plant, measurement_noise_std
 from hil.errors import EstimatorError
+from hil.multiaxis.arm_law import ArmAdaptiveModel
 from hil.multiaxis.config import AxisConfig, MultiAxisConfig, build_coupled_plant
 from hil.offline.sim import SimResult, input_transport_periods, sim_controller, sim_result
 
@@ -265,12 +270,19 @@ def simulate_group(
     if arm is not None:
         axes.sort(key=lambda ax: ax.axis.joint if ax.axis.joint is not None else 0)
     decouple = None
+    learned: ArmAdaptiveModel | None = None
+    played: list[list[float]] | None = None
     if cfg.coupling is not None and cfg.group.decoupling != "none":
         velocities = None
-        if cfg.group.decoupling == "dynamics":
+        if cfg.group.decoupling in ("dynamics", "computed_torque", "adaptive_computed_torque"):
             velocities = (_reference_velocity(axes[0]), _reference_velocity(axes[1]))
+        if cfg.group.decoupling == "adaptive_computed_torque":
+            learned = ArmAdaptiveModel(cfg.coupling.params, cfg.period_s)
         decouple = _Decoupler(cfg.coupling.params, quantize=axes[0].cfg.sim.wire,
-                              velocities=velocities)
+                              velocities=velocities,
+                              start_pose=cfg.group.decoupling in (
+                                  "computed_torque", "adaptive_computed_torque"),
+                              model=learned)
     num = cfg.num_periods
     periods = num
     fault_axis: str | None = None
@@ -312,8 +324,11 @@ def simulate_group(
                 break
             # ---- the plants over [iT, (i+1)T)
             if arm is not None and decouple is not None:
+                if learned is not None:
+                    learned.observe(axes[0].ys[i], axes[1].ys[i], played)
                 sent = decouple([ax.us[i] for ax in axes], axes[1].ys[i], i)
-                arm.advance([ax.applied(i, sent[j]) for j, ax in enumerate(axes)])
+                played = [ax.applied(i, sent[j]) for j, ax in enumerate(axes)]
+                arm.advance(played)
             elif arm is not None:
                 arm.advance([ax.applied(i) for ax in axes])
             else:
@@ -334,7 +349,7 @@ def simulate_group(
     trace = None
     inertia: dict[str, float] = {}
     if arm is not None and cfg.coupling is not None:
-        params = cfg.coupling.params
+        params = cfg.coupling.plant_params
         trace = _arm_trace(params, [results[a.name] for a in cfg.axes])
         q2 = arm.position_rad[1]
         mass = params.mass_matrix(q2)
@@ -360,27 +375,42 @@ def _reference_velocity(ax: _Axis) -> list[float]:
 
 class _Decoupler:
     """τ = M(q̂) diag(M(q̂))^-1 u per sub-period (``[group] decoupling = "inertia"``,
-    :mod:`hil.multiaxis.config`), q̂2 the measured joint-2 angle; over the wire rounded to
-    whole mN·m as the drive receives it (:func:`drivers.units.torque_nm_to_mnm_sat`)."""
+    :mod:`hil.multiaxis.config`), q̂2 the measured joint-2 angle; with ``start_pose``
+    (``"computed_torque"``) τ = M(q̂) diag(M(0))^-1 u; over the wire rounded to whole mN·m as
+    the drive receives it (:func:`drivers.units.torque_nm_to_mnm_sat`)."""
 
     def __init__(self, params: ArmParams, *, quantize: bool,
-                 velocities: tuple[list[float], list[float]] | None = None) -> None:
+                 velocities: tuple[list[float], list[float]] | None = None,
+                 start_pose: bool = False, model: ArmAdaptiveModel | None = None) -> None:
         self._params = params
         self._quantize = quantize
         self._beta = params.inertia_terms[1]
         self._v = velocities
+        self._model = model
+        self._start: tuple[float, float] | None = None
+        if start_pose:
+            (d1, _), (_, d2) = params.mass_matrix(0.0)
+            self._start = (d1, d2)
 
     def __call__(self, u: list[list[float]], q2: float, i: int = 0) -> list[list[float]]:
-        (m11, m12), (_, m22) = self._params.mass_matrix(q2)
-        w12, w21 = m12 / m22, m12 / m11
+        if self._model is not None:  # the learned model (hil.multiaxis.arm_law)
+            (m11, m12), (_, m22) = self._model.mass_matrix(q2)
+            self._beta = self._model.inertia_terms[1]
+        else:
+            (m11, m12), (_, m22) = self._params.mass_matrix(q2)
+        d1, d2 = (m11, m22) if self._start is None else self._start
+        w11, w12, w21, w22 = m11 / d1, m12 / d2, m12 / d1, m22 / d2
         u1, u2 = u
         c1 = c2 = 0.0
         if self._v is not None:  # Coriolis and centrifugal torques at the reference velocities
             v1, v2 = self._v[0][i], self._v[1][i]
             hs = self._beta * math.sin(q2)
             c1, c2 = -hs * (2.0 * v1 * v2 + v2 * v2), hs * v1 * v1
-        t1 = [a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
-        t2 = [w21 * a + b + c2 for a, b in zip(u1, u2, strict=True)]
+            if self._model is not None:  # and the learned friction at the references' velocities
+                f1, f2 = self._model.friction(v1, v2)
+                c1, c2 = c1 + f1, c2 + f2
+        t1 = [w11 * a + w12 * b + c1 for a, b in zip(u1, u2, strict=True)]
+        t2 = [w21 * a + w22 * b + c2 for a, b in zip(u1, u2, strict=True)]
         if self._quantize:
             t1 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t1]
             t2 = [torque_nm_to_mnm_sat(v)[0] * 0.001 for v in t2]
