@@ -50,8 +50,8 @@ from firmware_sim.firmware import DriveFirmware, EncoderPlant, OutputEncoder, Pl
 from firmware_sim.motor import PRESETS as MOTOR_PRESETS
 
 __all__ = [
-    "Endpoint", "add_arguments", "float_list", "main", "make_plant_factory", "open_endpoints",
-    "parse_endpoint", "run",
+    "Endpoint", "add_arguments", "firmware_from_args", "float_list", "main",
+    "make_plant_factory", "open_endpoints", "parse_endpoint", "run",
 ]
 
 EXIT_OK = 0
@@ -430,31 +430,47 @@ def open_endpoints(
     return bus, endpoint, monitor, extra
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the emulator from parsed options; returns the exit code."""
+def firmware_from_args(args: argparse.Namespace,
+                       plant: EncoderPlant | None = None) -> DriveFirmware:
+    """The drive firmware the options describe, with its fault injector (shared by
+    :mod:`firmware_sim.group_emulator`, whose nodes take these options each).
+
+    ``plant`` replaces the options' plant (a joint of a shared arm).
+
+    Raises
+    ------
+    ValueError, HilError
+        Bad options (a one-line message).
+    """
     problem = _validate(args)
     if problem is not None:
-        print(f"firmware_sim: error: {problem}", file=sys.stderr)
-        return EXIT_CONFIG
-    try:
-        faults = FaultInjector(_fault_config(args))
-        factory = make_plant_factory(
-            preset=args.preset, friction=not args.no_friction,
-            current_lag=not args.no_current_lag, tf_num=args.tf_num, tf_den=args.tf_den,
-            seed=args.seed, current_lag_s=args.current_lag_s,
-            encoder_noise_counts=args.encoder_noise_counts,
-        )
-        plant = factory(args.period_s, args.n)
-    except (ValueError, HilError) as err:
-        print(f"firmware_sim: error: {err}", file=sys.stderr)
-        return EXIT_CONFIG
-    firmware = DriveFirmware(
-        args.node, plant, period_s=args.period_s, n=args.n,
+        raise ParameterError(problem)
+    faults = FaultInjector(_fault_config(args))
+    factory = make_plant_factory(
+        preset=args.preset, friction=not args.no_friction,
+        current_lag=not args.no_current_lag, tf_num=args.tf_num, tf_den=args.tf_den,
+        seed=args.seed, current_lag_s=args.current_lag_s,
+        encoder_noise_counts=args.encoder_noise_counts,
+    )
+    return DriveFirmware(
+        args.node, factory(args.period_s, args.n) if plant is None else plant,
+        period_s=args.period_s, n=args.n,
         torque_limit_nm=args.torque_limit_nm, watchdog_periods=args.watchdog_periods,
-        faults=faults, plant_factory=factory,
+        faults=faults, plant_factory=factory if plant is None else None,
         host_heartbeat_timeout_s=args.host_heartbeat_timeout_s,
         encoder_jump_limit_counts=args.encoder_jump_limit_counts,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the emulator from parsed options; returns the exit code."""
+    try:
+        firmware = firmware_from_args(args)
+    except (ValueError, HilError) as err:
+        print(f"firmware_sim: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    faults = firmware.faults
+    assert isinstance(faults, FaultInjector)
     opened = open_endpoints(args, "firmware_sim")
     if opened is None:
         return EXIT_FAULT

@@ -41,7 +41,7 @@ import heapq
 import itertools
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import can
@@ -206,9 +206,13 @@ class GroupLockstep:
         One per node, distinct node ids, the same period. The lowest node id is the time
         master. Nodes sharing an arm have :class:`ArmJoint` plants of one :class:`SharedArm`
         (both its joints must be in the group).
+    sink : callable, optional
+        Where the drives' frames go, GroupSyncs included, instead of the host views' queues
+        (the real-time group, ``firmware_sim/group_emulator.py``, puts them on a bus).
     """
 
-    def __init__(self, firmwares: Sequence[DriveFirmware]) -> None:
+    def __init__(self, firmwares: Sequence[DriveFirmware], *,
+                 sink: Callable[[can.Message], None] | None = None) -> None:
         if not firmwares:
             raise ParameterError("a group needs at least one node")
         ordered = sorted(firmwares, key=lambda fw: fw.node_id)
@@ -241,6 +245,7 @@ class GroupLockstep:
                 raise ParameterError("the nodes of one arm need the same n")
             self._arms.append((shared.arm, present))
         self.counters = GroupCounters()
+        self._sink = sink
         self.period_s = ordered[0].period_s
         self._tie = itertools.count()
         self._tx: list[_Tx] = []
@@ -275,10 +280,14 @@ class GroupLockstep:
         return GroupHostBus(self, node_id)
 
     # ------------------------------------------------------------------ frames
-    def host_send(self, frame: can.Message) -> None:
-        """A frame the host puts on the bus: every node's acceptance filter sees it."""
+    def host_send(self, frame: can.Message, at_s: float | None = None) -> None:
+        """A frame the host puts on the bus: every node's acceptance filter sees it.
+
+        ``at_s``: its arrival in control time (real time: when it was read); default, lockstep,
+        the time the host last heard from the drives.
+        """
         arb = frame.arbitration_id
-        now = self._host_now_s
+        now = self._host_now_s if at_s is None else at_s
         if frame.is_extended_id:
             self.counters.host_node_frames += 1  # no node's filter takes it
             return
@@ -356,6 +365,11 @@ class GroupLockstep:
                 self._host_now_s = t
             if frame.arbitration_id == GroupKind.SYNC:
                 self.counters.host_syncs += 1
+                if self._sink is not None:
+                    self._sink(frame)
+                continue
+            if self._sink is not None:
+                self._sink(frame)
                 continue
             node = nodes[index]
             queue = node.host_queue
@@ -365,7 +379,7 @@ class GroupLockstep:
             queue.append(frame)
 
     # ------------------------------------------------------------------ boundary
-    def _boundary(self) -> None:
+    def _boundary(self, drive_stalled: bool = False) -> None:
         nodes = self._nodes
         nb = self.next_boundary_s
         self._deliver(nb)
@@ -381,7 +395,7 @@ class GroupLockstep:
                 arm.advance([fw.torques_to_play() for fw in joints])
         master = nodes[0]
         fw = master.firmware
-        frames = fw.on_period_boundary()
+        frames = fw.on_period_boundary(drive_stalled=drive_stalled)
         t = self._period_start_s = fw.time_s
         if self._host_now_s < t:
             self._host_now_s = t
@@ -404,15 +418,16 @@ class GroupLockstep:
         for frame in frames:
             self._emit(0, frame, t)
         for index in range(1, len(nodes)):
-            self._follower_boundary(index, valid, t)
+            self._follower_boundary(index, valid, t, drive_stalled)
 
-    def _follower_boundary(self, index: int, valid: GroupSync | None, t: float) -> None:
+    def _follower_boundary(self, index: int, valid: GroupSync | None, t: float,
+                           drive_stalled: bool = False) -> None:
         node = self._nodes[index]
         c = node.counters
         faults = node.faults
         sync = valid if faults is None or not faults.bus_off_at(t) else None
         fw = node.firmware
-        frames = fw.on_period_boundary()
+        frames = fw.on_period_boundary(drive_stalled=drive_stalled)
         for frame in frames:
             self._emit(index, frame, t)
         # The decisions of this boundary act from the period that starts now.
@@ -428,6 +443,36 @@ class GroupLockstep:
             if int(sync.flags) & _MASTER_FAULT and fw.state == DriveState.ENABLED:
                 c.master_fault_offs += 1
                 fw.torque_off_now(0.0)
+
+    # ------------------------------------------------------------------ real-time API
+    # (firmware_sim/group_emulator.py paces these on the wall clock; frames go to the sink)
+    def advance_to(self, now_s: float) -> None:
+        """Deliver the frames that arrived before ``now_s`` (control time, within the current
+        period), send what the drives released by then."""
+        nb = self.next_boundary_s
+        self._deliver(min(now_s, nb))
+        self._flush(min(now_s, nb) + 1e-12)
+
+    def close_windows(self) -> None:
+        """The setpoint window of the period closes on every node (a later one is late)."""
+        for node in self._nodes:
+            node.firmware.close_window()
+
+    def end_period(self, *, drive_stalled: bool = False) -> None:
+        """Process the next boundary on every node and send its frames (the GroupSync first).
+
+        ``drive_stalled``: the emulator itself was late (the host's budget was cut), so a
+        miss at this boundary is not the host's (``drivers/PROTOCOL.md``, "Miss attribution").
+        """
+        self._boundary(drive_stalled)
+        self._flush(self._period_start_s + 1e-12)
+
+    def next_event_s(self) -> float | None:
+        """Control time of the earliest frame still waiting (an injected latency), or None."""
+        times = [node.rx[0][0] for node in self._nodes if node.rx]
+        if self._tx:
+            times.append(self._tx[0][0])
+        return min(times) if times else None
 
     # ------------------------------------------------------------------ lockstep API
     def poll(self) -> None:

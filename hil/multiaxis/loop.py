@@ -30,8 +30,11 @@ and :class:`hil.realtime.loop.PeriodHistory`.
 - **Pacing**: the ``pacer`` ends a period and returns when its Feedbacks are in (or their
   budget is over). :func:`lockstep_group` gives the lockstep one
   (:meth:`firmware_sim.group.GroupLockstep.service`); every Feedback is then read without
-  waiting. A real-time pacer (a wait on the time master's GroupSync and the period's budget)
-  is not built yet.
+  waiting. The real-time one is :class:`hil.multiaxis.realtime.RealtimePacer` (the
+  Feedbacks of the period as they arrive on the wire, within the period's budget).
+- **Timing**: per period the laws' compute (all axes, :attr:`MultiAxisResult.compute`) and,
+  when the pacer says when the period's last Feedback came in (``feedbacks_in``), the reply
+  latency: that Feedback in -> the last Setpoint out (:attr:`MultiAxisResult.reply_latency`).
 
 Nothing in the period allocates beyond the frames, and nothing grows with the run's length.
 """
@@ -73,6 +76,7 @@ from hil.realtime.loop import (
 )
 from hil.realtime.runner import build_controller, build_firmware, prepare_drive
 from hil.realtime.scheduling import StopFlag
+from hil.realtime.stats import LogHistogram
 
 __all__ = [
     "AxisResult",
@@ -80,6 +84,7 @@ __all__ = [
     "MultiAxisLoop",
     "MultiAxisOptions",
     "MultiAxisResult",
+    "bring_up",
     "lockstep_group",
     "run_lockstep",
     "run_lockstep_file",
@@ -126,6 +131,8 @@ class AxisResult:
     torque_off_acknowledged: bool = False
     #: Feedbacks of an earlier period read after their own (passed over).
     late_feedback: int = 0
+    #: The drive's misses by cause (its MissReports: host_late, emulator_stall, transport).
+    misses_by_cause: dict[str, int] | None = None
 
     def summary(self) -> dict[str, object]:
         """The axis' end-of-run figures; tracking errors in encoder counts."""
@@ -139,6 +146,7 @@ class AxisResult:
             "misses": self.stats.misses,
             "lost_feedback_periods": self.stats.lost_periods,
             "late_feedback": self.late_feedback,
+            "misses_by_cause": self.misses_by_cause,
             "fault_code": self.fault_code,
             "torque_off_acknowledged": self.torque_off_acknowledged,
         }
@@ -161,6 +169,12 @@ class MultiAxisResult:
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
     events: list[str] = field(default_factory=list)
+    #: Per period, every axis' law step together, s.
+    compute: LogHistogram = field(default_factory=LogHistogram)
+    #: Per period, the last Feedback in -> the last Setpoint out, s (real time only).
+    reply_latency: LogHistogram = field(default_factory=LogHistogram)
+    #: Figures of the run a caller adds to the summary (the bus load, the mode...).
+    extra: dict[str, object] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -180,6 +194,10 @@ class MultiAxisResult:
             "periods": self.periods,
             "axis": self.axis,
             "group_torque_off_period": self.group_torque_off_period,
+            "compute": self.compute.percentiles_us(),
+            "reply_latency": (self.reply_latency.percentiles_us()
+                              if self.reply_latency.count else None),
+            **self.extra,
             "axes": [a.summary() for a in self.axes],
         }
 
@@ -214,6 +232,17 @@ class MultiAxisLoop:
         The axes' names in messages, ``axis NAME (node ID)`` (default ``1``, ``2`` ...).
     stop : StopFlag, optional
         Checked once per period; set by SIGINT/SIGTERM.
+    feedbacks_in : callable, optional
+        When the period's last Feedback came in (on ``clock``), or None (reply latency).
+    ready : callable, optional
+        ``ready(a)``: whether axis a's Feedback of the period is in (real time: the pacer
+        knows; the axis is read only then, so that a later period's Feedback is not taken
+        for this one's). Default: every axis is read.
+    on_period : callable, optional
+        Called at the end of every period with its index (telemetry reads
+        :attr:`period_values`); it must not raise.
+    clock : callable
+        Monotonic clock, s.
     """
 
     def __init__(
@@ -225,6 +254,10 @@ class MultiAxisLoop:
         pacer: Callable[[], None],
         names: Sequence[str] | None = None,
         stop: StopFlag | None = None,
+        feedbacks_in: Callable[[], float | None] | None = None,
+        ready: Callable[[int], bool] | None = None,
+        on_period: Callable[[int], None] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         count = len(clients)
         if count == 0 or len(controllers) != count or len(options.torque_limits_nm) != count:
@@ -240,6 +273,13 @@ class MultiAxisLoop:
         self._pacer = pacer
         self._stop = stop if stop is not None else StopFlag()
         self._group_bus = clients[0].bus
+        self._feedbacks_in = feedbacks_in
+        self._ready = ready
+        self._on_period = on_period
+        self._clock = clock
+        #: Per axis, the period just run: (reference, position (NaN: no Feedback), torques).
+        self.period_values: list[tuple[float, float, list[float]]] = [
+            (0.0, math.nan, [0.0] * c.n) for c in controllers]
         self._lost = [0] * count  # consecutive lost Feedbacks per axis, now
         self._result = MultiAxisResult(
             stop_reason=StopReason.COMPLETED, message="", periods=0,
@@ -297,6 +337,14 @@ class MultiAxisLoop:
         lost = self._lost
         last_applied = [[0.0] * c.n for c in ctrls]
         prev_u = [[0.0] * c.n for c in ctrls]
+        clock = self._clock
+        feedbacks_in = self._feedbacks_in
+        on_period = self._on_period
+        values = self.period_values
+        ready = self._ready
+        rec_compute = res.compute.record
+        rec_reply = res.reply_latency.record
+        nan = math.nan
         for i in range(opts.num_periods):
             if stop.is_set:
                 self._stop_with(res, StopReason.INTERRUPTED,
@@ -304,9 +352,12 @@ class MultiAxisLoop:
                 self._send_group_torque_off(res, FaultCode.NONE, GROUP_TORQUE_OFF_HOST)
                 return
             pacer()
+            compute = 0.0
             for a in range(count):
                 client, ctrl, st = clients[a], ctrls[a], axes[a].stats
                 try:
+                    if ready is not None and not ready(a):
+                        raise DriveTimeout("not in this period")
                     fb = client.recv_feedback(0.0)
                     # One time base: every Feedback of period i carries one seq. One of an
                     # earlier period (late past its own) is passed over and counted.
@@ -342,6 +393,7 @@ class MultiAxisLoop:
                         lost[a] == 1, ctrl.last_u_list, last_applied[a], ctrl.record_applied)
                     ctrl.step_missing(i)
                     st.lost_periods += 1
+                    values[a] = (ctrl.y_m(i), nan, ctrl.last_u_list)
                     continue
                 lost[a] = 0
                 if seq0 is None:
@@ -357,8 +409,11 @@ class MultiAxisLoop:
                         flags, ctrl.last_u_list, last_applied[a], limits[a],
                         ctrl.record_applied)
                 y = (counts - base) * RAD_PER_COUNT
+                t0 = clock()
                 u = ctrl.step_list(i, y)
+                compute += clock() - t0
                 y_m = ctrl.y_m(i)
+                values[a] = (y_m, y, u)
                 if not abs(y - y_m) <= divergence:
                     raise _GroupStop(
                         a, StopReason.DIVERGED,
@@ -384,10 +439,17 @@ class MultiAxisLoop:
                     hist.position_rad[i] = y
                     hist.torque_nm[i] = u
                     hist.miss[i] = bool(missed)
+            rec_compute(compute)
+            if feedbacks_in is not None:
+                t_in = feedbacks_in()
+                if t_in is not None:
+                    rec_reply(clock() - t_in)
             if i % heartbeat_every == 0:
                 for client in clients:
                     client.send_heartbeat()
             res.periods = i + 1
+            if on_period is not None:
+                on_period(i)
         res.message = f"completed {res.periods} periods on {count} axes"
 
     def _stop_with(self, res: MultiAxisResult, reason: StopReason, message: str) -> None:
@@ -422,6 +484,7 @@ class MultiAxisLoop:
         """The per-node TORQUE_OFF Commands with their confirmations (never raises)."""
         for axis, client in zip(res.axes, self._clients, strict=True):
             axis.torque_off_acknowledged = client.torque_off()
+            axis.misses_by_cause = client.misses_by_cause
             res.events.append(f"axis {axis.name}: torque off"
                               + (" (acknowledged)" if axis.torque_off_acknowledged
                                  else " (no reply)"))
@@ -491,22 +554,30 @@ def lockstep_group(
     group = GroupLockstep(_group_firmwares(cfgs, faults or {}, arms))
     clients = [DriveClient(group.host_bus(cfg.bus.node_id), cfg.bus.node_id) for cfg in cfgs]
     try:
-        for cfg, client in zip(cfgs, clients, strict=True):
-            prepare_drive(client, cfg, enable=False)
-        for client in clients:
-            client.enable()
-        # Normally nothing is queued now (the enables took no simulated time); with latency
-        # on the way, periods passed: the run starts on the next boundary for every axis.
-        group.poll()
-        for client in clients:
-            with contextlib.suppress(DriveTimeout):
-                while True:
-                    client.recv_feedback(0.0)
+        # Normally nothing is queued after the enables (they took no simulated time); with
+        # latency on the way, periods passed: the run starts on the next boundary for all.
+        bring_up(clients, cfgs, settle=group.poll)
         yield group, clients
     finally:
         for client in clients:
             client.torque_off()
             client.bus.shutdown()
+
+
+def bring_up(clients: Sequence[DriveClient], cfgs: Sequence[RunConfig], *,
+             settle: Callable[[], None]) -> None:
+    """Configure every axis (heartbeat, CONFIGURE, verified), then enable them all, then
+    pass over the Feedbacks already queued (``settle`` first lets a lockstep bus deliver),
+    so that the run's first period is the next boundary for every axis."""
+    for cfg, client in zip(cfgs, clients, strict=True):
+        prepare_drive(client, cfg, enable=False)
+    for client in clients:
+        client.enable()
+    settle()
+    for client in clients:
+        with contextlib.suppress(DriveTimeout):
+            while True:
+                client.recv_feedback(0.0)
 
 
 def run_lockstep_file(

@@ -30,7 +30,8 @@ from firmware_sim.cli import parse_endpoint
 from hil.build.config import load_config
 from hil.config.run import RunConfig
 
-__all__ = ["DEMO_CONFIG", "EmulatorProcess", "demo_config", "emulator_process"]
+__all__ = ["DEMO_CONFIG", "EmulatorProcess", "demo_config", "emulator_options",
+           "emulator_process", "endpoint_process"]
 
 #: The packaged demo configuration.
 DEMO_CONFIG = Path(str(resources.files("hil") / "data" / "demo.toml"))
@@ -97,6 +98,27 @@ class _LineReader:
         return self._buf.decode(errors="replace")
 
 
+def emulator_options(cfg: RunConfig) -> list[str]:
+    """The ``python -m firmware_sim`` options of the configured drive and DD motor: node, T,
+    n, limits, plant, encoder noise (each node of ``firmware_sim/group_emulator.py`` takes
+    them too)."""
+    c = cfg.control
+    return [
+        "--node", str(cfg.bus.node_id),
+        "--period-s", repr(c.period_s),
+        "--n", str(c.n),
+        "--torque-limit-nm", repr(cfg.drive.torque_limit_nm),
+        "--watchdog-periods", str(cfg.drive.watchdog_periods),
+        *(["--preset", cfg.plant.preset] if cfg.plant.preset else []),
+        *(() if cfg.plant.friction else ("--no-friction",)),
+        *(() if cfg.plant.current_lag else ("--no-current-lag",)),
+        *(("--current-lag-s", repr(cfg.plant.current_lag_s))
+          if cfg.plant.current_lag_s is not None else ()),
+        *(("--encoder-noise-counts", repr(cfg.sim.encoder_noise_counts), "--seed",
+           str(cfg.sim.seed)) if cfg.sim.encoder_noise_counts > 0 else ()),
+    ]
+
+
 @contextlib.contextmanager
 def emulator_process(
     cfg: RunConfig,
@@ -119,23 +141,11 @@ def emulator_process(
     BusError
         The emulator did not start or printed no endpoint in time.
     """
-    c = cfg.control
     argv = [
         sys.executable, "-m", "firmware_sim",
         "--transport", transport,
         "--pace", pace,
-        "--node", str(cfg.bus.node_id),
-        "--period-s", repr(c.period_s),
-        "--n", str(c.n),
-        "--torque-limit-nm", repr(cfg.drive.torque_limit_nm),
-        "--watchdog-periods", str(cfg.drive.watchdog_periods),
-        *(["--preset", cfg.plant.preset] if cfg.plant.preset else []),
-        *(() if cfg.plant.friction else ("--no-friction",)),
-        *(() if cfg.plant.current_lag else ("--no-current-lag",)),
-        *(("--current-lag-s", repr(cfg.plant.current_lag_s))
-          if cfg.plant.current_lag_s is not None else ()),
-        *(("--encoder-noise-counts", repr(cfg.sim.encoder_noise_counts), "--seed",
-           str(cfg.sim.seed)) if cfg.sim.encoder_noise_counts > 0 else ()),
+        *emulator_options(cfg),
         *(("--monitor",) if monitor else ()),
         *extra_args,
     ]
@@ -144,6 +154,22 @@ def emulator_process(
 
         argv = cia402_emulator_argv(cfg, transport=transport, pace=pace, monitor=monitor,
                                     extra_args=extra_args)
+    with endpoint_process(argv, monitor=monitor, start_timeout_s=start_timeout_s) as handle:
+        yield handle
+
+
+@contextlib.contextmanager
+def endpoint_process(argv: list[str], *, monitor: bool = False,
+                     start_timeout_s: float = 20.0) -> Iterator[EmulatorProcess]:
+    """Start an emulator command that prints ``ENDPOINT ...`` (and, with ``monitor``,
+    ``MONITOR ...``); yield its handle; on exit SIGTERM, SIGKILL after 5 s, and its last
+    ``COUNTERS`` line read (:attr:`EmulatorProcess.counters_line`).
+
+    Raises
+    ------
+    BusError
+        The emulator did not start or printed no endpoint in time.
+    """
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=None, bufsize=0, env=env)
     assert proc.stdout is not None
