@@ -95,7 +95,7 @@ from drivers.protocol import DriveState, Function, Status, encode
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
 
-__all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace"]
+__all__ = ["Emulator", "EmulatorCounters", "LockstepHostBus", "Pace", "raise_thread_priority"]
 
 Pace = Literal["lockstep", "realtime"]
 
@@ -493,15 +493,9 @@ class Emulator:
 
     def _raise_priority(self) -> tuple[int, int] | None:
         """SCHED_FIFO for this thread (pid 0 is the calling thread); the old policy, or None."""
-        prio = self.realtime_priority
-        if prio is None or not hasattr(os, "sched_setscheduler"):
-            return None
-        try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (OSError, AttributeError):
-            return None  # not permitted: normal scheduling
-        self.counters.realtime_priority = prio
+        old = raise_thread_priority(self.realtime_priority)
+        if old is not None:
+            self.counters.realtime_priority = self.realtime_priority or 0
         return old
 
     def _realtime_loop(self, duration_s: float | None, stop: threading.Event) -> None:
@@ -636,6 +630,19 @@ class Emulator:
         else:
             self.torque_off()
         self.bus.shutdown()
+
+
+def raise_thread_priority(prio: int | None) -> tuple[int, int] | None:
+    """SCHED_FIFO ``prio`` for the calling thread when the system permits it; the old
+    (policy, priority) to restore, or None (unchanged: None or 0 asked, or not permitted)."""
+    if not prio or not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError):
+        return None  # not permitted: normal scheduling
+    return old
 
 
 def _arbitration_id(frame: can.Message) -> int:

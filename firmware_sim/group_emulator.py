@@ -35,6 +35,7 @@ import argparse
 import contextlib
 import gc
 import json
+import os
 import shlex
 import signal
 import sys
@@ -50,6 +51,7 @@ from drivers.errors import HilError, ParameterError
 from drivers.protocol import DriveState, Status, encode
 from firmware_sim.arm import ARM_PRESETS, ArmPlant
 from firmware_sim.cli import add_arguments, firmware_from_args, open_endpoints
+from firmware_sim.emulator import raise_thread_priority
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
 from firmware_sim.group import GroupLockstep, SharedArm
@@ -75,6 +77,8 @@ class GroupRealtimeCounters:
     """Boundaries whose miss (if any) was the emulator's: the host's budget was cut."""
     slips: int = 0
     slipped_s: float = 0.0
+    realtime_priority: int = 0
+    """The SCHED_FIFO priority the pacing thread got (0: normal scheduling)."""
 
     def as_dict(self) -> dict[str, float]:
         """All counters by name."""
@@ -100,6 +104,9 @@ class GroupRealtime:
         latency (as :class:`firmware_sim.emulator.Emulator`'s ``spin_s``).
     slip_after_s : float, optional
         Shift the schedule past a stall of this process longer than this (default: strict).
+    realtime_priority : int, optional
+        Run the pacing thread under SCHED_FIFO at this priority when the system permits it,
+        as a drive's control loop comes first (``counters.realtime_priority`` says).
     clock : callable
         Wall clock, s (injectable).
     """
@@ -107,6 +114,7 @@ class GroupRealtime:
     def __init__(self, bus: can.BusABC, firmwares: Sequence[DriveFirmware], *,
                  guard_s: float | None = None, stall_s: float = 200e-6,
                  spin_s: float = 200e-6, slip_after_s: float | None = None,
+                 realtime_priority: int | None = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.bus = bus
         self.counters = GroupRealtimeCounters()
@@ -118,6 +126,7 @@ class GroupRealtime:
         self.stall_s = float(stall_s)
         self.spin_s = float(spin_s)
         self.slip_after_s = slip_after_s
+        self.realtime_priority = realtime_priority
         self.clock = clock
 
     def _send(self, frame: can.Message) -> None:
@@ -133,10 +142,16 @@ class GroupRealtime:
         """Serve the nodes until ``stop`` or ``duration_s`` of control time; always ends with
         :meth:`torque_off`."""
         stop = stop if stop is not None else threading.Event()
+        restore = raise_thread_priority(self.realtime_priority)
+        if restore is not None:
+            self.counters.realtime_priority = self.realtime_priority or 0
         try:
             self._loop(duration_s, stop)
         finally:
             self.torque_off()
+            if restore is not None:
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, restore[0], os.sched_param(restore[1]))
 
     def _loop(self, duration_s: float | None, stop: threading.Event) -> None:
         group, bus, clock, c = self.group, self.bus, self.clock, self.counters
@@ -319,6 +334,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="the setpoint window closes this long before the boundary (T/10)")
     g.add_argument("--slip-after-s", type=float, default=None, metavar="S",
                    help="shift the schedule past a stall of this process longer than this")
+    g.add_argument("--rt-priority", type=int, default=20, metavar="PRIO",
+                   help="SCHED_FIFO priority of the drives' loop when the system allows it "
+                        "(the hub's thread one below; 0: normal scheduling; default 20)")
     g.add_argument("--no-gc-freeze", action="store_true")
     try:
         args = parser.parse_args(argv)
@@ -339,7 +357,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     can_bus, endpoint, _, extra = opened
     try:
         emulator = GroupRealtime(can_bus, firmwares, guard_s=args.guard_s,
-                                 slip_after_s=args.slip_after_s)
+                                 slip_after_s=args.slip_after_s,
+                                 realtime_priority=args.rt_priority or None)
     except ParameterError as err:
         print(f"group_emulator: error: {err}", file=sys.stderr)
         can_bus.shutdown()

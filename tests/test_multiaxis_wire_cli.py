@@ -96,7 +96,7 @@ def test_a_recording_it_cannot_make_is_refused(
     path = tmp_path / "arm.toml"
     path.write_text(ARM.read_text() + '\n[telemetry]\nrrd = "arm.rrd"\n')
     assert main(["run", str(path), "--lockstep", "--duration", "0.1"]) == 2
-    assert "records no telemetry yet" in capsys.readouterr().err
+    assert "lockstep run records no telemetry" in capsys.readouterr().err
     assert main(["run", str(path), "--lockstep", "--duration", "0.1", "--no-telemetry"]) == 0
     assert not (tmp_path / "arm.rrd").exists()
 

@@ -21,6 +21,7 @@ from hil.cli.run import (
     telemetry_sink,
 )
 from hil.config.choices import PROTOCOLS
+from hil.errors import ConfigError
 from hil.realtime.demo import demo_config, emulator_process
 from hil.realtime.runner import RunOutcome, execute, lockstep_drive
 from hil.realtime.scheduling import StopFlag
@@ -35,6 +36,12 @@ def register(subparsers: Any) -> None:
         help=command_help("demo"),
         description=__doc__,
     )
+    p.add_argument("config", nargs="?", default=None,
+                   help="a multi-axis file ([[axis]] tables): its drives in the group emulator "
+                        "process, run in real time (docs/multi_axis.md); default: the "
+                        "single-axis demo")
+    p.add_argument("--arm", action="store_true",
+                   help="the two-joint DD arm (examples/arm/arm_pid.toml) in the group emulator")
     p.add_argument("--lockstep", action="store_true",
                    help="in-process lockstep emulator: deterministic, faster than real time")
     p.add_argument("--transport", choices=("socketcand", "pty"), default="socketcand",
@@ -52,6 +59,12 @@ def register(subparsers: Any) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.arm or args.config is not None:  # several axes (hil/cli/multiaxis.py)
+        from hil.cli.multiaxis import ARM_DEMO, demo_group_command
+
+        if args.arm and args.config is not None:
+            raise ConfigError("--arm: not with a CONFIG file (it is the arm's file)")
+        return demo_group_command(args, str(ARM_DEMO) if args.arm else args.config)
     cfg = demo_config()
     if args.protocol != cfg.drive.protocol:
         cfg = dataclasses.replace(

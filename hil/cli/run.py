@@ -197,6 +197,12 @@ def _main(args: argparse.Namespace) -> int:
         from hil.cli.multiaxis import run_lockstep_command
 
         return run_lockstep_command(args)
+    from hil.cli.multiaxis import is_multi_axis_file
+
+    if is_multi_axis_file(args.config):  # N axes on one bus (docs/multi_axis.md)
+        from hil.cli.multiaxis import run_group_command
+
+        return run_group_command(args)
     cfg = load_config(args.config)
     if args.node is not None:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, node_id=args.node))

@@ -47,7 +47,7 @@ from hil.multiaxis.loop import MultiAxisLoop, MultiAxisOptions, MultiAxisResult,
 from hil.realtime.busload import BusLoad, bus_load, check_bus_load
 from hil.realtime.demo import EmulatorProcess, emulator_options, endpoint_process
 from hil.realtime.runner import build_controller
-from hil.realtime.scheduling import StopFlag, gc_frozen
+from hil.realtime.scheduling import StopFlag, current_realtime_priority, gc_frozen, realtime_thread
 
 __all__ = [
     "DEFAULT_BITRATE_BPS",
@@ -391,7 +391,9 @@ def run_realtime(
             group.feedbacks_in()
             group.sync_queue.clear()  # the periods passed over: the next GroupSync starts
             ran = True
-            result = loop.run()
+            with realtime_thread(cfgs[0].timing.realtime_priority):
+                priority = current_realtime_priority()
+                result = loop.run()
     finally:
         if not ran:
             for client in clients:
@@ -399,6 +401,7 @@ def run_realtime(
         for client in clients:
             client.bus.shutdown()
     result.extra["group_syncs"] = group.syncs
+    result.extra["realtime_priority"] = priority
     if recorder is not None:
         for text in result.events:
             recorder.event(result.periods, text, "ERROR" if not result.ok else "INFO")
