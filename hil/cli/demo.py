@@ -64,7 +64,8 @@ def _main(args: argparse.Namespace) -> int:
 
         if args.arm and args.config is not None:
             raise ConfigError("--arm: not with a CONFIG file (it is the arm's file)")
-        return demo_group_command(args, str(ARM_DEMO) if args.arm else args.config)
+        return demo_group_command(args, str(ARM_DEMO) if args.arm else args.config,
+                                  telemetry_sink=telemetry_sink)
     cfg = demo_config()
     if args.protocol != cfg.drive.protocol:
         cfg = dataclasses.replace(

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -166,11 +167,10 @@ def _refuse(args: argparse.Namespace, refused: dict[str, object], why: str) -> N
             raise ParameterError(f"{_flag(name)}: {why}")
 
 
-def _group_sink(args: argparse.Namespace, cfg: MultiAxisConfig, default_rrd: str | None) -> Any:
-    """The recording the options ask for (an .rrd only), or None."""
+def _group_sink(args: argparse.Namespace, cfg: MultiAxisConfig, default_rrd: str | None,
+                telemetry_sink: Callable[[argparse.Namespace, Any], Any]) -> Any:
+    """The recording the options ask for (``hil.cli.run.telemetry_sink``), or None."""
     import dataclasses
-
-    from hil.cli.run import telemetry_sink
 
     run = cfg.axes[0].run
     if default_rrd is not None and not run.telemetry.rrd:
@@ -215,17 +215,20 @@ def _run_on_bus(cfg: MultiAxisConfig, load: BusLoad, bus: Any, sink: Any, as_jso
     return _finish(res, load, cfg, mode, as_json, command)
 
 
-def run_group_command(args: argparse.Namespace) -> int:
-    """``hil run FILE`` of a multi-axis file in real time on a bus (module docstring)."""
+def run_group_command(args: argparse.Namespace, *,
+                      telemetry_sink: Callable[[argparse.Namespace, Any], Any],
+                      server_address: Callable[..., dict[str, Any]]) -> int:
+    """``hil run FILE`` of a multi-axis file in real time on a bus (module docstring);
+    ``hil run``'s own helpers are passed in (the sink of its options, the socketcand
+    server's address: ``hil.cli.run`` imports this module, not the reverse)."""
     from drivers.bus import close_bus, open_bus
-    from hil.cli.run import _server_address
 
     _refuse(args, _REFUSED_REALTIME, "not for a multi-axis file (docs/multi_axis.md)")
     cfg, load = _load_group(args, args.config)
     b = cfg.axes[0].run.bus
     interface = args.interface or b.interface
-    address = _server_address(args, b, interface)
-    sink = _group_sink(args, cfg, None)
+    address = server_address(args, b, interface)
+    sink = _group_sink(args, cfg, None, telemetry_sink)
     bus = open_bus(interface, args.channel or b.channel, args.bitrate or b.bitrate, fd=b.fd,
                    **address)
     try:
@@ -235,8 +238,10 @@ def run_group_command(args: argparse.Namespace) -> int:
         close_bus(bus)
 
 
-def demo_group_command(args: argparse.Namespace, path: str) -> int:
-    """``hil demo FILE`` / ``hil demo --arm`` (module docstring)."""
+def demo_group_command(args: argparse.Namespace, path: str, *,
+                       telemetry_sink: Callable[[argparse.Namespace, Any], Any]) -> int:
+    """``hil demo FILE`` / ``hil demo --arm`` (module docstring); ``telemetry_sink`` is
+    ``hil.cli.run``'s."""
     from drivers.bus import close_bus
     from hil.multiaxis.realtime import group_emulator_process
 
@@ -249,7 +254,7 @@ def demo_group_command(args: argparse.Namespace, path: str) -> int:
         raise ParameterError(f"{path}: no such file (--arm needs a source checkout's "
                              "examples/arm/)")
     cfg, load = _load_group(args, path)
-    sink = _group_sink(args, cfg, f"{Path(path).stem}.rrd")
+    sink = _group_sink(args, cfg, f"{Path(path).stem}.rrd", telemetry_sink)
     period = cfg.period_s
     with group_emulator_process(cfg, extra_args=("--slip-after-s", repr(2 * period))) as emu:
         if not args.json:

@@ -202,7 +202,8 @@ def _main(args: argparse.Namespace) -> int:
     if is_multi_axis_file(args.config):  # N axes on one bus (docs/multi_axis.md)
         from hil.cli.multiaxis import run_group_command
 
-        return run_group_command(args)
+        return run_group_command(args, telemetry_sink=telemetry_sink,
+                                 server_address=_server_address)
     cfg = load_config(args.config)
     if args.node is not None:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, node_id=args.node))
