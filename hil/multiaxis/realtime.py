@@ -160,6 +160,11 @@ class GroupBus:
         """The bus of one node's client."""
         return self._views[node_id]
 
+    def close(self) -> None:
+        """Shut the views down (the shared bus is its opener's)."""
+        for view in self._views.values():
+            view.shutdown()
+
     def pump(self, timeout: float | None) -> bool:
         """Read one frame from the shared bus (waiting at most ``timeout``) and file it;
         whether one came."""
@@ -398,8 +403,7 @@ def run_realtime(
         if not ran:
             for client in clients:
                 client.torque_off()
-        for client in clients:
-            client.bus.shutdown()
+        group.close()
     result.extra["group_syncs"] = group.syncs
     result.extra["realtime_priority"] = priority
     if recorder is not None:
