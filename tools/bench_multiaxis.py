@@ -12,10 +12,22 @@ the bring-up), with the garbage collector frozen; the figures are wall clock and
 CPU time (the CPU figure is what the machine's load does not take away), with the load
 average at the end.
 
+``--realtime``: the same axes (or ``--arm``, examples/arm/arm_pid.toml) in real time against
+the group emulator process behind its socketcand hub on 127.0.0.1
+(``hil/multiaxis/realtime.py``), T = 2 ms, telemetry on (an .rrd in a temporary directory,
+recorded by its child process): per axis the drive's host-late misses per 10,000 periods (its
+MissReports: the setpoint came after the window, the host's fault; the emulator's own stalls
+and the transport's are apart), the compute per period (every law of the group, median and
+p99.9) and the reply latency (the period's last Feedback in -> its last Setpoint out, p99.9),
+with the load average before and after each run (the machine is shared: the figures are
+this machine's at that load).
+
 Usage::
 
     .venv/bin/python tools/bench_multiaxis.py                    # 8 axes, both laws, 4 s each
     .venv/bin/python tools/bench_multiaxis.py --axes 4 --law pid --duration-s 10
+    .venv/bin/python tools/bench_multiaxis.py --realtime --arm --duration-s 20
+    .venv/bin/python tools/bench_multiaxis.py --realtime --axes 4 --law demo --duration-s 20
 """
 
 from __future__ import annotations
@@ -71,12 +83,95 @@ def measure(axes: int, law: str, duration_s: float) -> dict[str, float]:
     }
 
 
+def measure_realtime(cfg: MultiAxisConfig) -> dict[str, Any]:
+    """One real-time group run against the emulator process, telemetry on; its figures."""
+    import json
+    import tempfile
+
+    from hil.multiaxis.realtime import (
+        check_group_bus_load,
+        group_emulator_process,
+        open_group_recorder,
+        run_realtime,
+    )
+    from hil.telemetry import make_sink
+
+    check_group_bus_load(cfg)
+    before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        sink = make_sink(str(Path(tmp) / "bench.rrd"))
+        recorder = open_group_recorder(sink, cfg, "bench_multiaxis --realtime")
+        try:
+            with group_emulator_process(
+                    cfg, extra_args=("--slip-after-s", repr(2 * cfg.period_s))) as emu:
+                bus = emu.open_bus()
+                try:
+                    res = run_realtime(cfg, bus, telemetry=recorder)
+                finally:
+                    bus.shutdown()
+        finally:
+            stats = recorder.close()
+    if not res.ok:
+        raise SystemExit(f"bench run failed: {res.message}")
+    emulator = json.loads(emu.counters_line or "{}").get("emulator", {})
+    return {
+        "periods": res.periods,
+        "axes": [(a.name, a.misses_by_cause or {}, a.stats.lost_periods, a.late_feedback)
+                 for a in res.axes],
+        "compute": res.compute.percentiles_us(),
+        "reply": res.reply_latency.percentiles_us(),
+        "rows": int(stats.rows_written),
+        "emulator": emulator,
+        "load_before": before,
+        "load_after": os.getloadavg()[0],
+        "priority": res.extra.get("realtime_priority"),
+    }
+
+
+def print_realtime(label: str, m: dict[str, Any]) -> None:
+    per = 1e4 / m["periods"]
+    c, r, e = m["compute"], m["reply"], m["emulator"]
+    print(f"{label}: {m['periods']} periods, telemetry {m['rows']} rows; load average "
+          f"{m['load_before']:.1f} before, {m['load_after']:.1f} after; host thread "
+          f"SCHED_FIFO {m['priority']}")
+    for name, causes, lost, late in m["axes"]:
+        print(f"  axis {name}: host-late misses {causes.get('host_late', 0) * per:.1f} per "
+              f"10,000 periods (emulator stall {causes.get('emulator_stall', 0) * per:.1f}, "
+              f"transport {causes.get('transport', 0) * per:.1f}); lost Feedbacks {lost}, "
+              f"late {late}")
+    print(f"  compute per period (every law): median {c['median_us']:.1f} us, p99.9 "
+          f"{c['p999_us']:.1f} us; reply latency median {r['median_us']:.0f} us, p99.9 "
+          f"{r['p999_us']:.0f} us, max {r['max_us']:.0f} us")
+    print(f"  emulator: {e.get('late_wakeups', 0)} late wake-ups, {e.get('slips', 0)} slips "
+          f"({e.get('slipped_s', 0.0) * 1e3:.0f} ms cut out), SCHED_FIFO "
+          f"{e.get('realtime_priority', 0)}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--axes", type=int, default=8)
     p.add_argument("--law", choices=("demo", "pid", "both"), default="both")
     p.add_argument("--duration-s", type=float, default=4.0)
+    p.add_argument("--realtime", action="store_true",
+                   help="in real time against the group emulator process (module docstring)")
+    p.add_argument("--arm", action="store_true", help="--realtime: the arm (arm_pid.toml)")
     args = p.parse_args(argv)
+    if args.realtime:
+        if args.arm:
+            from hil.multiaxis.config import load_any_config
+
+            arm = load_any_config(REPO / "examples" / "arm" / "arm_pid.toml")
+            assert isinstance(arm, MultiAxisConfig)
+            runs = [("arm (2 joints, PID)", arm.with_duration(args.duration_s))]
+        else:
+            laws = ("demo", "pid") if args.law == "both" else (args.law,)
+            runs = [(f"{args.axes} independent axes, law {law}",
+                     group_config(args.axes, law, args.duration_s)) for law in laws]
+        print(f"real time over socketcand on 127.0.0.1, T = 2 ms, n = 2, "
+              f"{args.duration_s:g} s per run, {os.cpu_count()} CPUs")
+        for label, cfg in runs:
+            print_realtime(label, measure_realtime(cfg))
+        return 0
     laws = ("demo", "pid") if args.law == "both" else (args.law,)
     print(f"{args.axes} axes in lockstep, T = 2 ms, n = 2, {args.duration_s:g} s simulated")
     for law in laws:

@@ -179,26 +179,12 @@ def _group_sink(args: argparse.Namespace, cfg: MultiAxisConfig, default_rrd: str
     return telemetry_sink(args, run)
 
 
-def _open_recorder(sink: Any, cfg: MultiAxisConfig, name: str) -> Any:
-    """An .rrd recorder in a child process (as for one axis in real time), else in-process
-    without waiting (it drops rather than stall the loop)."""
-    from hil.telemetry import Telemetry
-    from hil.telemetry.process import ProcessTelemetry, supports
-
-    common: dict[str, Any] = {
-        "recording_name": name, "n": cfg.n, "period_s": cfg.period_s,
-        "config": cfg.to_dict(), "batch_size": max(1, round(5.0 / cfg.period_s)),
-        "flush_interval_s": 5.0, "blueprint": False}
-    if cfg.axes[0].run.telemetry.separate_process and supports(sink):
-        return ProcessTelemetry(sink, **common)
-    return Telemetry(sink, wait_when_full=False, **common)
-
-
 def _run_on_bus(cfg: MultiAxisConfig, load: BusLoad, bus: Any, sink: Any, as_json: bool,
                 mode: str, command: str) -> int:
-    from hil.multiaxis.realtime import run_realtime
+    from hil.multiaxis.realtime import open_group_recorder, run_realtime
 
-    recorder = _open_recorder(sink, cfg, f"{command} {cfg.source}") if sink is not None else None
+    recorder = (open_group_recorder(sink, cfg, f"{command} {cfg.source}")
+                if sink is not None else None)
     try:
         with StopFlag() as stop:
             res = run_realtime(cfg, bus, stop=stop, telemetry=recorder)

@@ -59,6 +59,7 @@ __all__ = [
     "group_bus_load",
     "group_emulator_argv",
     "group_emulator_process",
+    "open_group_recorder",
     "percentile_line",
     "run_realtime",
 ]
@@ -349,6 +350,23 @@ class GroupTelemetry:
     def event(self, i: int, text: str, level: str = "INFO") -> None:
         """An event of the run."""
         self.tel.log_event(i, i * self._period_s, text, level)
+
+
+def open_group_recorder(sink: Any, cfg: MultiAxisConfig, name: str) -> Any:
+    """The run's recorder for ``sink``: an ``.rrd`` in a child process (as for one axis in
+    real time, ``telemetry.separate_process``), else in this process without waiting (it
+    drops rather than stall the loop). No blueprint of its own: the viewer's default layout
+    (the group's, :func:`hil.telemetry.blueprint.group_blueprint`, is ``hil sim``'s)."""
+    from hil.telemetry import Telemetry
+    from hil.telemetry.process import ProcessTelemetry, supports
+
+    common: dict[str, Any] = {
+        "recording_name": name, "n": cfg.n, "period_s": cfg.period_s,
+        "config": cfg.to_dict(), "batch_size": max(1, round(5.0 / cfg.period_s)),
+        "flush_interval_s": 5.0, "blueprint": False}
+    if cfg.axes[0].run.telemetry.separate_process and supports(sink):
+        return ProcessTelemetry(sink, **common)
+    return Telemetry(sink, wait_when_full=False, **common)
 
 
 def run_realtime(
