@@ -145,3 +145,20 @@ def test_hil_demo_arm_records_every_axis(tmp_path: Path,
     assert doc["reply_latency"]["p999_us"] > 0.0
     assert [a["name"] for a in doc["axes"]] == ["joint1", "joint2"]
     assert 0.0 < doc["bus_load"]["load"] < 0.8
+
+
+def test_hil_run_of_a_group_exits_1_naming_the_faulting_axis(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _arm(8.0)
+    with group_emulator_process(cfg, node_extra={1: ["--fault-at-s", "2.5"]}) as emu:
+        code = main(["run", str(ARM), "-i", "socketcand", "-c", emu.channel, "--host",
+                     str(emu.options["host"]), "--port", str(emu.options["port"]),
+                     "--duration", "8", "--no-telemetry"])
+    out, err = capsys.readouterr()
+    assert code == 1
+    assert "hil run: drive_fault: axis joint1 (node 1)" in err
+    assert "bus: 2 axes, hil, n=2" in out and "group: drive_fault" in out
+    report = _counters(emu.counters_line)
+    assert report["nodes"]["1"]["state"] == DriveState.FAULT
+    assert report["nodes"]["2"]["state"] == DriveState.DISABLED
+    assert report["nodes"]["2"]["group"]["group_torque_offs"] == 1
