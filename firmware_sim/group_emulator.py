@@ -44,6 +44,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from types import FrameType
+from typing import NoReturn
 
 import can
 
@@ -245,9 +246,15 @@ class GroupRealtime:
                 "emulator": self.counters.as_dict(), "master_node": group.master_node}
 
 
+class _NodeParser(argparse.ArgumentParser):
+    """One node's options: an error is a one-line :class:`ParameterError`, not an exit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise ParameterError(message)
+
+
 def _node_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="--node-args", add_help=False,
-                                     exit_on_error=False)
+    parser = _NodeParser(prog="--node-args", add_help=False, exit_on_error=False)
     add_arguments(parser)
     return parser
 
@@ -267,7 +274,7 @@ def build_group(node_args: Sequence[str], *, arm: str | None = None,
     for text in node_args:
         try:
             parsed.append(parser.parse_args(shlex.split(text)))
-        except (argparse.ArgumentError, SystemExit, ValueError) as err:
+        except (argparse.ArgumentError, ValueError) as err:
             raise ParameterError(f"--node-args {text!r}: {err}") from None
     ids = [a.node for a in parsed]
     if not parsed or len(set(ids)) != len(ids):
