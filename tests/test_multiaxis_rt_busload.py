@@ -82,3 +82,15 @@ def test_the_figure_is_in_the_summary_and_the_json(
     doc = json.loads(capsys.readouterr().out)
     assert doc["bus_load"]["axes"] == 2 and doc["bus_load"]["load"] == pytest.approx(
         0.319, abs=5e-4)
+
+
+@pytest.mark.parametrize("mode", [["run", "--lockstep"], ["demo", "--no-telemetry"]])
+def test_what_the_wire_cannot_do_is_refused_before_anything_starts(
+        mode: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    arm = ROOT / "examples" / "arm" / "arm_pid.toml"
+    path = tmp_path / "decoupled.toml"
+    path.write_text(arm.read_text() + '\n[group]\ndecoupling = "inertia"\n')
+    assert main([mode[0], str(path), *mode[1:]]) == 2
+    out, err = capsys.readouterr()
+    assert "group.decoupling = 'inertia' is applied by `hil sim` only" in err
+    assert "group emulator" not in out

@@ -114,11 +114,12 @@ def _causes(causes: dict[str, int]) -> str:
 def _load_group(args: argparse.Namespace, path: str,
                 not_multi: str | None = None) -> tuple[MultiAxisConfig, BusLoad]:
     """The file, its duration, its bus budget checked (exit 2 above 80 %)."""
-    from hil.multiaxis.realtime import check_group_bus_load
+    from hil.multiaxis.realtime import check_group_bus_load, check_wire_config
 
     cfg = load_any_config(path)
     if not isinstance(cfg, MultiAxisConfig):
         raise ParameterError(not_multi or f"{path}: not a multi-axis file ([[axis]] tables)")
+    check_wire_config(cfg)
     if args.duration is not None:
         cfg = cfg.with_duration(args.duration)
     return cfg, check_group_bus_load(cfg)

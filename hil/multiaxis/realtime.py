@@ -56,6 +56,7 @@ __all__ = [
     "NodeBus",
     "RealtimePacer",
     "check_group_bus_load",
+    "check_wire_config",
     "group_bus_load",
     "group_emulator_argv",
     "group_emulator_process",
@@ -89,6 +90,18 @@ def check_group_bus_load(cfg: MultiAxisConfig) -> BusLoad:
     except ParameterError as err:
         raise type(err)(f"{cfg.source}: {err}") from None
     return load
+
+
+def check_wire_config(cfg: MultiAxisConfig) -> None:
+    """What a group run over the wire (lockstep or real time) cannot do yet, refused before
+    anything is started: the CiA 402 group, the host's decoupler (``hil sim``'s)."""
+    if cfg.protocol != "hil":
+        raise ParameterError(f"{cfg.source}: a multi-axis run over the wire takes the hil "
+                             f"protocol only (drive.protocol = {cfg.protocol!r}: the CiA 402 "
+                             "group is not built, drivers/CIA402.md)")
+    if cfg.group.decoupling != "none":
+        raise ParameterError(f"{cfg.source}: group.decoupling = {cfg.group.decoupling!r} is "
+                             "applied by `hil sim` only, not over the wire yet")
 
 
 class NodeBus(can.BusABC):
@@ -379,13 +392,7 @@ def run_realtime(
 
     ``telemetry``: a recorder (:class:`hil.telemetry.Telemetry` or its process twin) or None.
     """
-    if cfg.protocol != "hil":
-        raise ParameterError(f"{cfg.source}: a multi-axis run over the wire takes the hil "
-                             f"protocol only (drive.protocol = {cfg.protocol!r}: the CiA 402 "
-                             "group is not built, drivers/CIA402.md)")
-    if cfg.coupling is not None and cfg.group.decoupling != "none":
-        raise ParameterError(f"{cfg.source}: group.decoupling = {cfg.group.decoupling!r} is "
-                             "applied by `hil sim` only, not over the wire yet")
+    check_wire_config(cfg)
     cfgs = [a.run for a in cfg.axes]
     nodes = [c.bus.node_id for c in cfgs]
     group = GroupBus(bus, nodes, clock=clock)
