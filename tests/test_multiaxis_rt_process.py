@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 import pytest
 
 from drivers.protocol import DriveState, FaultCode, Function
@@ -25,6 +26,8 @@ from hil.cli import main
 from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.multiaxis.realtime import group_emulator_process, run_realtime
 from hil.realtime.loop import StopReason
+from hil.telemetry import paths
+from hil.telemetry.readback import read_rrd
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM = ROOT / "examples" / "arm" / "arm_pid.toml"
@@ -145,6 +148,19 @@ def test_hil_demo_arm_records_every_axis(tmp_path: Path,
     assert doc["reply_latency"]["p999_us"] > 0.0
     assert [a["name"] for a in doc["axes"]] == ["joint1", "joint2"]
     assert 0.0 < doc["bus_load"]["load"] < 0.8
+    # every axis's series under axes/<name>/, every period, the values the loop's figures
+    # were computed from
+    back = read_rrd(rrd)
+    for axis in doc["axes"]:
+        name = axis["name"]
+        period, _, err = back.series(paths.axis_path(name, paths.SERVO_ERROR_COUNTS))
+        np.testing.assert_array_equal(period, np.arange(200))
+        assert np.sqrt(np.nanmean(err ** 2)) == pytest.approx(axis["rms_error_counts"],
+                                                              rel=1e-9)
+        peak = max(float(np.max(np.abs(back.series(
+            paths.axis_path(name, paths.torque_path(j)))[2]))) for j in (1, 2))
+        assert peak == pytest.approx(axis["peak_torque_nm"], rel=1e-12)
+    assert any("completed 200 periods on 2 axes" in text for _, _, _, text in back.events)
 
 
 def test_hil_run_of_a_group_exits_1_naming_the_faulting_axis(

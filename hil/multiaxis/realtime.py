@@ -432,8 +432,11 @@ def run_realtime(
     result.extra["group_syncs"] = group.syncs
     result.extra["realtime_priority"] = priority
     if recorder is not None:
-        for text in result.events:
-            recorder.event(result.periods, text, "ERROR" if not result.ok else "INFO")
+        if result.ok:
+            recorder.event(result.periods, result.message)
+        for k, text in enumerate(result.events):  # the stop's reason first, then torque-offs
+            recorder.event(result.periods, text, "ERROR" if k == 0 and not result.ok
+                           else "INFO")
     return result
 
 
