@@ -94,3 +94,15 @@ def test_what_the_wire_cannot_do_is_refused_before_anything_starts(
     out, err = capsys.readouterr()
     assert "group.decoupling = 'inertia' is applied by `hil sim` only" in err
     assert "group emulator" not in out
+
+
+@pytest.mark.parametrize(("extra", "match"), [
+    (["--serve-web"], "--serve-web: not for a multi-axis file"),
+    (["--transport", "pty"], "--transport: the group emulator serves socketcand only"),
+    (["--lockstep"], "--lockstep: `hil run FILE --lockstep`"),
+])
+def test_hil_demo_of_a_group_refuses_what_it_cannot_do(
+        extra: list[str], match: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--arm", *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0]

@@ -237,6 +237,8 @@ def demo_group_command(args: argparse.Namespace, path: str, *,
                              "lockstep")
     if getattr(args, "transport", "socketcand") != "socketcand":
         raise ParameterError("--transport: the group emulator serves socketcand only")
+    _refuse(args, {"spawn": False, "serve_web": False, "ctl_socket": None},
+            "not for a multi-axis file (a group run records an .rrd: --rrd FILE)")
     if not Path(path).is_file():
         raise ParameterError(f"{path}: no such file (--arm needs a source checkout's "
                              "examples/arm/)")
