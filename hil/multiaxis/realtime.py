@@ -430,6 +430,8 @@ def run_realtime(
                 client.torque_off()
         group.close()
     result.extra["group_syncs"] = group.syncs
+    result.extra["bus_frames_not_ours"] = group.foreign_frames
+    result.extra["bus_queue_overruns"] = group.overruns  # frames a node's view had no room for
     result.extra["realtime_priority"] = priority
     if recorder is not None:
         if result.ok:
