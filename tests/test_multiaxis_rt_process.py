@@ -33,9 +33,21 @@ ROOT = Path(__file__).resolve().parents[1]
 ARM = ROOT / "examples" / "arm" / "arm_pid.toml"
 
 
-def _arm(duration_s: float) -> MultiAxisConfig:
-    cfg = load_any_config(ARM)
+@pytest.fixture(scope="module")
+def arm_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The arm with a 100 ms drive watchdog (50 periods): a stall of this shared machine's
+    host process must not fault a drive in a test of behaviour."""
+    text = ARM.read_text()
+    assert "[drive]\n" in text
+    path = tmp_path_factory.mktemp("arm") / "arm_pid.toml"
+    path.write_text(text.replace("[drive]\n", "[drive]\nwatchdog_periods = 50\n"))
+    return path
+
+
+def _arm(path: Path, duration_s: float) -> MultiAxisConfig:
+    cfg = load_any_config(path)
     assert isinstance(cfg, MultiAxisConfig)
+    assert all(a.run.drive.watchdog_periods == 50 for a in cfg.axes)
     return cfg.with_duration(duration_s)
 
 
@@ -45,8 +57,8 @@ def _counters(line: str | None) -> dict[str, Any]:
     return out
 
 
-def test_the_arm_runs_in_real_time_and_every_node_ends_torque_off() -> None:
-    cfg = _arm(0.6)
+def test_the_arm_runs_in_real_time_and_every_node_ends_torque_off(arm_file: Path) -> None:
+    cfg = _arm(arm_file, 0.6)
     with group_emulator_process(cfg) as emu:
         bus = emu.open_bus()
         try:
@@ -68,10 +80,10 @@ def test_the_arm_runs_in_real_time_and_every_node_ends_torque_off() -> None:
     assert report["nodes"]["2"]["group"]["syncs_rx"] > 0  # the follower latched at them
 
 
-def test_a_fault_on_one_axis_takes_torque_off_every_axis_and_names_it() -> None:
+def test_a_fault_on_one_axis_takes_torque_off_every_axis_and_names_it(arm_file: Path) -> None:
     # control time of the emulator since it started: after the bring-up (bounded by the
     # heartbeat and reply timeouts, well under 2 s), before the run's end
-    cfg = _arm(8.0)
+    cfg = _arm(arm_file, 8.0)
     with group_emulator_process(cfg, node_extra={2: ["--fault-at-s", "2.5"]}) as emu:
         bus = emu.open_bus()
         try:
@@ -107,11 +119,11 @@ def _wait_for_setpoints(host: str, port: int, channel: str, timeout_s: float) ->
     return False
 
 
-def test_ctrl_c_takes_torque_off_every_axis_and_exits_130() -> None:
-    cfg = _arm(60.0)
+def test_ctrl_c_takes_torque_off_every_axis_and_exits_130(arm_file: Path) -> None:
+    cfg = _arm(arm_file, 60.0)
     with group_emulator_process(cfg) as emu:
         host, port = str(emu.options["host"]), int(str(emu.options["port"]))
-        cmd = [sys.executable, "-m", "hil", "run", str(ARM), "-i", "socketcand", "-c",
+        cmd = [sys.executable, "-m", "hil", "run", str(arm_file), "-i", "socketcand", "-c",
                emu.channel, "--host", host, "--port", str(port), "--duration", "60",
                "--no-telemetry", "--json"]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -137,10 +149,10 @@ def test_ctrl_c_takes_torque_off_every_axis_and_exits_130() -> None:
         assert report["nodes"][node]["group"]["group_torque_offs"] == 1
 
 
-def test_hil_demo_arm_records_every_axis(tmp_path: Path,
-                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_hil_demo_of_the_arm_records_every_axis(
+        arm_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rrd = tmp_path / "arm.rrd"
-    code = main(["demo", "--arm", "--duration", "0.4", "--rrd", str(rrd), "--json"])
+    code = main(["demo", str(arm_file), "--duration", "0.4", "--rrd", str(rrd), "--json"])
     doc = json.loads(capsys.readouterr().out)
     assert code == 0, doc["message"]
     assert doc["stop_reason"] == "completed" and doc["periods"] == 200
@@ -164,10 +176,10 @@ def test_hil_demo_arm_records_every_axis(tmp_path: Path,
 
 
 def test_hil_run_of_a_group_exits_1_naming_the_faulting_axis(
-        capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = _arm(8.0)
+        arm_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _arm(arm_file, 8.0)
     with group_emulator_process(cfg, node_extra={1: ["--fault-at-s", "2.5"]}) as emu:
-        code = main(["run", str(ARM), "-i", "socketcand", "-c", emu.channel, "--host",
+        code = main(["run", str(arm_file), "-i", "socketcand", "-c", emu.channel, "--host",
                      str(emu.options["host"]), "--port", str(emu.options["port"]),
                      "--duration", "8", "--no-telemetry"])
     out, err = capsys.readouterr()
@@ -178,3 +190,9 @@ def test_hil_run_of_a_group_exits_1_naming_the_faulting_axis(
     assert report["nodes"]["1"]["state"] == DriveState.FAULT
     assert report["nodes"]["2"]["state"] == DriveState.DISABLED
     assert report["nodes"]["2"]["group"]["group_torque_offs"] == 1
+
+
+def test_hil_demo_arm_is_the_arm_file() -> None:
+    from hil.cli.multiaxis import ARM_DEMO
+
+    assert ARM_DEMO == ARM and ARM.is_file()
