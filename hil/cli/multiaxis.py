@@ -199,7 +199,12 @@ def _run_on_bus(cfg: MultiAxisConfig, load: BusLoad, bus: Any, sink: Any, as_jso
             print(f"hil: telemetry: {error}", file=sys.stderr)
             _finish(res, load, cfg, mode, as_json, command)
             return 1
-    return _finish(res, load, cfg, mode, as_json, command)
+    code = _finish(res, load, cfg, mode, as_json, command)
+    if sink is not None and not as_json and str(sink.description).endswith(".rrd"):
+        from hil.cli._view import view_hint
+
+        print(view_hint(str(sink.description)))
+    return code
 
 
 def run_group_command(args: argparse.Namespace, *,
