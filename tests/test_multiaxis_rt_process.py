@@ -27,6 +27,7 @@ from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.multiaxis.realtime import group_emulator_process, run_realtime
 from hil.realtime.loop import StopReason
 from hil.telemetry import paths
+from hil.telemetry.blueprint import group_view_names
 from hil.telemetry.readback import read_rrd
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -169,10 +170,12 @@ def test_hil_demo_of_the_arm_records_every_axis(
         np.testing.assert_array_equal(period, np.arange(200))
         assert np.sqrt(np.nanmean(err ** 2)) == pytest.approx(axis["rms_error_counts"],
                                                               rel=1e-9)
-        peak = max(float(np.max(np.abs(back.series(
+        peak = max(float(np.nanmax(np.abs(back.series(
             paths.axis_path(name, paths.torque_path(j)))[2]))) for j in (1, 2))
         assert peak == pytest.approx(axis["peak_torque_nm"], rel=1e-12)
     assert any("completed 200 periods on 2 axes" in text for _, _, _, text in back.events)
+    # the group's layout (a row per axis), sent by the recording's child process
+    assert set(group_view_names(["joint1", "joint2"], arm=False)) <= back.blueprint_strings
 
 
 def test_hil_run_of_a_group_exits_1_naming_the_faulting_axis(

@@ -277,7 +277,8 @@ class MultiAxisLoop:
         self._ready = ready
         self._on_period = on_period
         self._clock = clock
-        #: Per axis, the period just run: (reference, position (NaN: no Feedback), torques).
+        #: Per axis, the period just run: (reference, position, torques sent); position and
+        #: torques NaN when its Feedback was not in (nothing was sent).
         self.period_values: list[tuple[float, float, list[float]]] = [
             (0.0, math.nan, [0.0] * c.n) for c in controllers]
         self._lost = [0] * count  # consecutive lost Feedbacks per axis, now
@@ -345,6 +346,7 @@ class MultiAxisLoop:
         rec_compute = res.compute.record
         rec_reply = res.reply_latency.record
         nan = math.nan
+        unsent = [[nan] * c.n for c in ctrls]
         for i in range(opts.num_periods):
             if stop.is_set:
                 self._stop_with(res, StopReason.INTERRUPTED,
@@ -393,7 +395,7 @@ class MultiAxisLoop:
                         lost[a] == 1, ctrl.last_u_list, last_applied[a], ctrl.record_applied)
                     ctrl.step_missing(i)
                     st.lost_periods += 1
-                    values[a] = (ctrl.y_m(i), nan, ctrl.last_u_list)
+                    values[a] = (ctrl.y_m(i), nan, unsent[a])  # nothing sent: the drive holds
                     continue
                 lost[a] = 0
                 if seq0 is None:

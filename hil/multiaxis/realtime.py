@@ -346,7 +346,7 @@ class GroupTelemetry:
         self._keys = list(self.columns)
 
     def record(self, i: int) -> None:
-        """Period ``i``'s row (a lost Feedback: the position and the error are NaN)."""
+        """Period ``i``'s row (a Feedback not in: position, error and torques NaN)."""
         row, keys = self._row, self._keys
         k = 0
         for y_m, y, u in self._values():
@@ -368,9 +368,11 @@ class GroupTelemetry:
 def open_group_recorder(sink: Any, cfg: MultiAxisConfig, name: str) -> Any:
     """The run's recorder for ``sink``: an ``.rrd`` in a child process (as for one axis in
     real time, ``telemetry.separate_process``), else in this process without waiting (it
-    drops rather than stall the loop). No blueprint of its own: the viewer's default layout
-    (the group's, :func:`hil.telemetry.blueprint.group_blueprint`, is ``hil sim``'s)."""
+    drops rather than stall the loop); with the group's layout, a row per axis
+    (:func:`hil.telemetry.blueprint.group_blueprint`; the arm's 2-D view is ``hil sim``'s
+    only)."""
     from hil.telemetry import Telemetry
+    from hil.telemetry.blueprint import group_blueprint
     from hil.telemetry.process import ProcessTelemetry, supports
 
     common: dict[str, Any] = {
@@ -378,8 +380,11 @@ def open_group_recorder(sink: Any, cfg: MultiAxisConfig, name: str) -> Any:
         "config": cfg.to_dict(), "batch_size": max(1, round(5.0 / cfg.period_s)),
         "flush_interval_s": 5.0, "blueprint": False}
     if cfg.axes[0].run.telemetry.separate_process and supports(sink):
-        return ProcessTelemetry(sink, **common)
-    return Telemetry(sink, wait_when_full=False, **common)
+        return ProcessTelemetry(sink, group_axes=list(cfg.names), **common)
+    tel = Telemetry(sink, wait_when_full=False, **common)
+    tel.recording.send_blueprint(group_blueprint(list(cfg.names), False), make_active=True,
+                                 make_default=True)
+    return tel
 
 
 def run_realtime(

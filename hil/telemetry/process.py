@@ -118,6 +118,7 @@ class ProcessTelemetry:
         recording_id: str | None = None,
         blueprint: bool = True,
         ring_seconds: float = RING_SECONDS,
+        group_axes: Sequence[str] | None = None,
     ) -> None:
         if not supports(sink):
             raise TelemetryConfigError(
@@ -165,6 +166,8 @@ class ProcessTelemetry:
                                 else to_toml(config)),
                 "flush_interval_s": flush_interval_s, "recording_id": recording_id,
                 "blueprint": blueprint, "parent_pid": os.getpid(),
+                # a group's recording (hil/multiaxis/realtime.py): its row-per-axis layout
+                "group_axes": list(group_axes) if group_axes else None,
             }
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "hil.telemetry.process"],
@@ -462,6 +465,11 @@ class _Child:
             batch_size=int(spec["batch_size"]), config=spec["config_text"],
             flush_interval_s=spec["flush_interval_s"], recording_id=spec["recording_id"],
             blueprint=bool(spec["blueprint"]), wait_when_full=True)
+        if spec.get("group_axes"):
+            from hil.telemetry.blueprint import group_blueprint
+
+            self.tel.recording.send_blueprint(group_blueprint(list(spec["group_axes"]), False),
+                                              make_active=True, make_default=True)
         self.rows: Any = None
 
     def columns(self, cols: Sequence[str]) -> None:
