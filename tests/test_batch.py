@@ -81,6 +81,9 @@ CASES: list[tuple[str, str, dict[str, Any]]] = [
     ("mracs saturating", MR, {**SHORT, "control.torque_limit_nm": 0.3,
                               "estimator.dead_zone": 0.0}),
     ("mracs y diverges", MR, {**SHORT, "sim.max_abs_y": 0.3}),
+    # a reference the torque limit cannot follow: the real-time loop's tracking-error limit
+    ("mracs beyond the loop's divergence limit", MR, {**SHORT, "reference.amplitude": 50.0}),
+    ("pid beyond the loop's divergence limit", PID, {**SHORT, "reference.amplitude": 50.0}),
     ("mracs u diverges", MR, {**SHORT, "sim.max_abs_u": 0.5}),
     ("mracs wrong start, lambda1", MR, {**SHORT, "estimator.theta0_scale": 0.1,
                                         "estimator.lambda1": 0.98, "estimator.trace_max": 10.0}),
@@ -198,6 +201,9 @@ def test_the_cases_reach_the_paths_they_name(batched: dict[str, Any]) -> None:
     """Without this the equality above could be of cases that never diverge, saturate..."""
     s = {label: res.summary for label, (_, res) in batched.items()}
     assert s["mracs y diverges"]["diverged"] and "max_abs_y" in s["mracs y diverges"]["divergence"]
+    for label in ("mracs beyond the loop's divergence limit",
+                  "pid beyond the loop's divergence limit"):
+        assert s[label]["diverged"] and "divergence limit" in s[label]["divergence"], s[label]
     assert s["mracs u diverges"]["diverged"] and "max_abs_u" in s["mracs u diverges"]["divergence"]
     assert s["pid diverges"]["diverged"]
     assert s["mracs saturating"]["max_abs_u"] == 0.3  # the law's limit was reached

@@ -26,6 +26,7 @@ from hil.build.plant import build_plant
 from hil.config.run import RunConfig
 from hil.offline.sim import simulate
 from hil.realtime.controller import Controller
+from hil.realtime.demo import DEMO_CONFIG
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -129,3 +130,26 @@ def test_wire_sim_with_encoder_noise_and_current_lag_equals_drive_firmware() -> 
     dev = res.y / RAD_PER_COUNT - np.floor(res.y_true / RAD_PER_COUNT)
     assert np.allclose(dev, np.round(dev), atol=1e-6)  # whole counts of noise
     assert 0.9 < float(np.std(dev)) < 1.2  # round(N(0, 1)): std sqrt(1 + 1/12) = 1.04
+
+
+def test_sim_stops_where_the_lockstep_run_stops_a_diverging_law(tmp_path: Path) -> None:
+    """One divergence limit: a law that loses the axis (its inertia estimate 5x off and not
+    adapting) ends ``hil sim`` at the very period the real-time loop stops with torque off,
+    and the simulation reports it as diverged (before, only |y| > sim.max_abs_y = 1e6 did,
+    and a run 8,870 rad off its reference was 'bounded')."""
+    from hil.realtime.loop import StopReason
+    from hil.realtime.runner import execute, lockstep_drive
+
+    text = DEMO_CONFIG.read_text(encoding="utf-8")
+    text = text.replace("theta0_scale = 0.8", "theta0_scale = 5.0", 1)
+    text = text.replace("p0 = [1e-6, 1e-6, 10.0,", "p0 = [1e-6, 1e-6, 1e-6,", 1)
+    path = tmp_path / "diverging.toml"
+    path.write_text(text, encoding="utf-8")
+    cfg = load_config(path).with_duration(2.0)
+    res = simulate(cfg)
+    assert res.diverged and "divergence limit" in res.divergence, res.divergence
+    assert 100 < res.periods < cfg.num_periods
+    with lockstep_drive(cfg) as (bus, _emu):
+        out = execute(cfg, bus)
+    assert out.result.stop_reason is StopReason.DIVERGED
+    assert out.result.periods == res.periods

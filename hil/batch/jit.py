@@ -307,7 +307,8 @@ def _smooth_sign(v: float, width: float) -> float:
 
 # --------------------------------------------------------------------------- the MRACS
 def _kernel_mracs(
-    num: Any, start: Any, end: Any, max_y: Any, max_u: Any, ref: Any, ref_idx: Any,
+    num: Any, start: Any, end: Any, max_y: Any, div_lim: Any, max_u: Any, ref: Any,
+    ref_idx: Any,
     c_init: Any, c_step: Any, step_sub: Any, inv_j0: Any, inv_j1: Any, friction: Any,
     lag: Any, coulomb: Any, stiction: Any, limit: float, sub_s: float, cpr: float,
     counts: bool, wire: bool, transport: int, drive_lim: Any, lim: Any, torque_i: Any,
@@ -397,6 +398,11 @@ def _kernel_mracs(
             if not (-max_y[k] <= y <= max_y[k]):
                 status = 1
                 div = abs(y)
+                periods = i
+                break
+            if not abs(y - ref[ri, i]) <= div_lim[k]:  # hil.offline.sim: the loop's limit
+                status = 4
+                div = y - ref[ri, i]
                 periods = i
                 break
             ia = i + d
@@ -715,7 +721,8 @@ def _kernel_mracs(
 
 # --------------------------------------------------------------------------- the PID
 def _kernel_pid(
-    num: Any, start: Any, end: Any, max_y: Any, max_u: Any, ref: Any, ref_idx: Any,
+    num: Any, start: Any, end: Any, max_y: Any, div_lim: Any, max_u: Any, ref: Any,
+    ref_idx: Any,
     c_init: Any, c_step: Any, step_sub: Any, inv_j0: Any, inv_j1: Any, friction: Any,
     lag: Any, coulomb: Any, stiction: Any, limit: float, sub_s: float, cpr: float,
     counts: bool, wire: bool, transport: int, drive_lim: Any, lim: Any, torque_i: Any,
@@ -768,6 +775,11 @@ def _kernel_pid(
             if not (-max_y[k] <= y <= max_y[k]):
                 status = 1
                 div = abs(y)
+                periods = i
+                break
+            if not abs(y - ref[ri, i]) <= div_lim[k]:  # hil.offline.sim: the loop's limit
+                status = 4
+                div = y - ref[ri, i]
                 periods = i
                 break
             ia = i + d
@@ -970,6 +982,7 @@ def prepare_common(group: Any) -> dict[str, Any]:
         **out,
         "num": _arr(group.num, k, np.int64), "start": _arr(group.start, k, np.int64),
         "end": _arr(group.end, k, np.int64), "max_y": _arr(group.max_y, k),
+        "div_lim": _arr(group.max_e, k),
         "max_u": _arr(group.max_u, k), "ref": np.ascontiguousarray(group.ref),
         "ref_idx": _arr(group.ref_idx, k, np.int64), "step_sub": step_sub,
         "counts": bool(group.counts), "wire": bool(group.wire),

@@ -39,6 +39,7 @@ from hil.batch.motor import MotorArrays, motor_arrays
 from hil.batch.support import batch_support, flat_config, lti_plant
 from hil.build.law import build_reference, effective_torque_limit
 from hil.build.plant import motor_params
+from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.config.run import RunConfig
 from hil.offline.servo_metrics import rest_schedule, theta_extras
 
@@ -110,6 +111,9 @@ class _Group:
         self.start = np.array([math.ceil(c.sim.metric_start_s / self.T - 1e-9) for c in cfgs])
         self.end = np.array([math.ceil(e / self.T - 1e-9) for e in ends])
         self.max_y = np.array([c.sim.max_abs_y for c in cfgs], dtype=float)
+        # hil.offline.sim's tracking-error limit: the loop's, for a motor's shaft angle
+        self.max_e = np.array([DIVERGENCE_LIMIT_RAD if c.plant.preset is not None else math.inf
+                               for c in cfgs], dtype=float)
         self.max_u = np.array([c.sim.max_abs_u for c in cfgs], dtype=float)
         # references, shared between cases with the same reference settings
         refs: dict[str, int] = {}
@@ -203,6 +207,10 @@ class _Group:
             if st == 1:
                 msg = (f"|y| = {float(div[p]):.3g} exceeds sim.max_abs_y = "
                        f"{float(self.max_y[p]):g} at t = {per * T:g} s")
+            elif st == 4:
+                msg = (f"tracking error {float(div[p]):.3g} rad exceeds the divergence limit "
+                       f"{float(self.max_e[p]):.3g} rad at t = {per * T:g} s (the real-time "
+                       "loop stops there with torque off)")
             elif st == 2:
                 msg = (f"|u| = {float(div[p]):.3g} exceeds sim.max_abs_u = "
                        f"{float(self.max_u[p]):g} at t = {(per - 1) * T:g} s")

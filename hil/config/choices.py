@@ -6,10 +6,16 @@ here, so the configuration never has to import them back.
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 from typing import Literal, get_args
 
-__all__ = ["PROTOCOLS", "DriveProtocol", "OverrunPolicy", "Theta0Mode"]
+__all__ = ["DIVERGENCE_LIMIT_RAD", "PROTOCOLS", "DriveProtocol", "OverrunPolicy", "Theta0Mode"]
+
+#: |y − y_m| beyond this (rad, a motor's shaft) is a run that diverged: the real-time loop
+#: stops with torque off, ``hil sim`` stops and reports it (one limit, so the simulation
+#: predicts the run's end as it predicts its samples).
+DIVERGENCE_LIMIT_RAD = 2.0 * math.pi
 
 
 #: ``[estimator] theta0`` by name: the least-squares limiting-zero fit of the B_jN, the same

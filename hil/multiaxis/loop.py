@@ -64,6 +64,7 @@ from firmware_sim.arm import ArmPlant
 from firmware_sim.faults import FaultConfig, FaultInjector
 from firmware_sim.firmware import DriveFirmware
 from firmware_sim.group import GroupLockstep, SharedArm
+from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.config.run import RunConfig
 from hil.multiaxis.config import MultiAxisConfig, build_coupled_plant
 from hil.realtime.controller import Controller
@@ -115,7 +116,7 @@ class MultiAxisOptions:
     num_periods: int
     torque_limits_nm: tuple[float, ...]
     max_lost_periods: int = 3
-    divergence_limit_rad: float = 2.0 * math.pi
+    divergence_limit_rad: float = DIVERGENCE_LIMIT_RAD
     history_periods: int = 0
 
 

@@ -53,6 +53,7 @@ from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
 from hil.build.law import build_law
 from hil.build.plant import SimPlant, build_plant, measurement_noise_std
+from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.errors import EstimatorError
 from hil.multiaxis.arm_law import ArmAdaptiveModel
 from hil.multiaxis.config import AxisConfig, MultiAxisConfig, build_coupled_plant
@@ -172,6 +173,8 @@ class _Axis:
         self.tps: list[float] = []
         self.max_y = cfg.sim.max_abs_y
         self.max_u = cfg.sim.max_abs_u
+        # a motor's shaft angle: the loop's tracking-error limit (a coefficient plant has none)
+        self.max_e = DIVERGENCE_LIMIT_RAD if motor else math.inf
 
     def measure_fault(self, i: int, y: float, true: float) -> str:
         """Record y(i); the reason it ends the run, or ""."""
@@ -180,6 +183,9 @@ class _Axis:
         if not (-self.max_y <= y <= self.max_y):
             return (f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {self.max_y:g} "
                     f"at t = {i * self.cfg.control.period_s:g} s")
+        if not abs(y - self.ref[i]) <= self.max_e:  # the real-time loop's divergence limit
+            return (f"tracking error {y - self.ref[i]:.3g} rad exceeds the divergence limit "
+                    f"{self.max_e:.3g} rad at t = {i * self.cfg.control.period_s:g} s")
         self.ys[i] = y
         if self.trues is not None:
             self.trues[i] = true

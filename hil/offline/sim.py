@@ -55,6 +55,7 @@ from hil.adaptive.base import ControlLaw, FloatArray
 from hil.adaptive.mracs import NDelayMracs
 from hil.build.law import build_law, build_reference, effective_torque_limit
 from hil.build.plant import build_plant, measurement_noise_std
+from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.config.run import RunConfig
 from hil.errors import ConfigError
 from hil.offline.servo_metrics import rest_max_abs_error_counts, servo_summary
@@ -280,6 +281,8 @@ def simulate(
     tel_rec = rec and not raw_rec
     telemetry = law.telemetry
     max_y = cfg.sim.max_abs_y
+    # a motor's shaft angle: the loop's tracking-error limit (a coefficient plant has none)
+    max_e = DIVERGENCE_LIMIT_RAD if motor else math.inf
     max_u = cfg.sim.max_abs_u
     diverged = ""
     step = ctrl.step_list
@@ -307,6 +310,14 @@ def simulate(
                 diverged = (
                     f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} "
                     f"at t = {i * period_s:g} s"
+                )
+                periods = i
+                break
+            if not abs(y - ref[i]) <= max_e:  # the real-time loop's divergence limit
+                diverged = (
+                    f"tracking error {y - ref[i]:.3g} rad exceeds the divergence limit "
+                    f"{max_e:.3g} rad at t = {i * period_s:g} s (the real-time loop stops "
+                    "there with torque off)"
                 )
                 periods = i
                 break

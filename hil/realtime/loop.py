@@ -34,7 +34,6 @@ a lockstep emulator (simulated time) no period is late and the policy never acts
 
 from __future__ import annotations
 
-import math
 import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -50,7 +49,7 @@ from drivers.link import DriveLink
 from drivers.protocol import HEARTBEAT_PERIOD_S, Feedback, FeedbackFlags
 from drivers.units import RAD_PER_COUNT
 from hil.adaptive.base import ControlLaw
-from hil.config.choices import OverrunPolicy
+from hil.config.choices import DIVERGENCE_LIMIT_RAD, OverrunPolicy
 from hil.errors import EstimatorError
 from hil.realtime.period_log import DEFAULT_AUX_EVERY, PeriodLogger
 from hil.realtime.scheduling import StopFlag
@@ -185,7 +184,7 @@ class LoopOptions:
     overrun_policy: OverrunPolicy = OverrunPolicy.WARN
     overrun_limit: int = 5
     feedback_timeout_s: float = 0.1
-    divergence_limit_rad: float = 2.0 * math.pi
+    divergence_limit_rad: float = DIVERGENCE_LIMIT_RAD
     max_lost_periods: int = 3
     simulated_time: bool = False
     busy_poll_s: float = 0.0
