@@ -9,6 +9,8 @@
   at each period boundary (drivers/CIA402.md).
 - ``module_map.png``: the packages and wings of hil/, firmware_sim/ and drivers/ with the
   import edges between them, read from the code (tests/test_layering.py reads the same graph).
+- ``batch_dispatch.png``: how ``hil sweep`` runs a case: grouped by structure
+  (``hil.batch.support.batch_support``), the compiled kernel or the scalar simulator.
 
 The demo in the viewer (``demo_viewer.png``) comes from tests/test_web_viewer.py, which
 screenshots the web viewer headless (``tests/artifacts/web_viewer.png``); ``--viewer`` runs
@@ -178,6 +180,57 @@ def module_map(out: Path) -> None:
     plt.close(fig)
 
 
+def batch_dispatch(out: Path) -> None:
+    """How ``hil sweep`` runs a case: grouped by structure, the compiled kernel or the scalar
+    simulator (the boxes name the functions that decide, so the picture follows the code)."""
+    import matplotlib.pyplot as plt
+
+    from hil.batch.simulate import MIN_GROUP
+    from hil.sweep.engine import __name__ as engine_module
+
+    boxes = {
+        "spec": (0.10, 0.80, "hil sweep SWEEP.toml\nhil.sweep.spec: cases\n"
+                             "(grid x random x variants)"),
+        "engine": (0.10, 0.50, f"{engine_module}\nbatches of batch_size cases\n"
+                               "process pool (local) or Dask"),
+        "support": (0.45, 0.50, "hil.batch.support.batch_support(cfg)\n"
+                                "group key: one structure\n(law, plant, n, options)"),
+        "kernel": (0.82, 0.72, "compiled kernel (numba)\nhil.batch.jit: MRACS or PID\n"
+                               "on a DD motor or an LTI plant\n= scalar hil sim, bit for bit"),
+        "scalar": (0.82, 0.28, "scalar hil sim per case\n(hil.offline.sim.simulate)\n"
+                               "reason in CaseResult.fallback"),
+        "table": (0.45, 0.12, "hil.sweep.table: one row per case\nParquet parts, atomic, "
+                              "checksummed\nunits in the schema"),
+    }
+    fig, ax = plt.subplots(figsize=(11, 5.5))
+    art = {name: ax.text(x, y, text, ha="center", va="center", fontsize=8.5,
+                         bbox={"boxstyle": "round", "fc": "#eef4fb", "ec": "0.4"})
+           for name, (x, y, text) in boxes.items()}
+    # (from, its anchor, to, its anchor, label): anchors are fractions of the text's box
+    # (from, its anchor, to, its anchor, label, label position)
+    arrows = [("spec", (0.5, 0.0), "engine", (0.5, 1.0), "", (0, 0)),
+              ("engine", (1.0, 0.5), "support", (0.0, 0.5), "each batch", (0.29, 0.53)),
+              ("support", (1.0, 0.7), "kernel", (0.0, 0.5),
+               f"covered, >= {MIN_GROUP} cases\nof one structure", (0.62, 0.66)),
+              ("support", (1.0, 0.3), "scalar", (0.0, 0.5),
+               "not covered, a small group,\nno numba, HIL_BATCH_JIT=0", (0.56, 0.33)),
+              ("kernel", (0.0, 0.0), "table", (0.8, 1.0), "", (0, 0)),
+              ("scalar", (0.0, 0.3), "table", (1.0, 0.5), "", (0, 0))]
+    fig.canvas.draw()  # the text boxes' extents
+    for a, fa, b, fb, label, (lx, ly) in arrows:
+        ax.annotate("", xy=fb, xycoords=art[b], xytext=fa, textcoords=art[a],
+                    arrowprops={"arrowstyle": "->", "color": "0.35", "lw": 1.2})
+        if label:
+            ax.text(lx, ly, label, ha="center", fontsize=7.5, color="0.25")
+    ax.set_xlim(-0.08, 1.05)
+    ax.set_ylim(0.0, 0.95)
+    ax.axis("off")
+    ax.set_title("Batch dispatch: which implementation runs a sweep's case", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "batch_dispatch.png", dpi=100)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "images")
@@ -188,6 +241,7 @@ def main() -> int:
     timing_contract(args.out)
     cia402_slots(args.out)
     module_map(args.out)
+    batch_dispatch(args.out)
     if args.viewer:
         subprocess.run([sys.executable, "-m", "pytest", "-q", "tests/test_web_viewer.py"],
                        cwd=ROOT, check=True)
