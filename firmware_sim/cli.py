@@ -37,7 +37,7 @@ import re
 import signal
 import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any
@@ -500,33 +500,13 @@ def run(args: argparse.Namespace) -> int:
         slip_after_s=args.slip_after_s,
         realtime_priority=args.rt_priority or None,
     )
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"ENDPOINT {endpoint.text()}", flush=True)
     if monitor is not None:
         print(f"MONITOR {monitor.text()}", flush=True)
-    code = EXIT_OK
-    freeze = not args.no_gc_freeze
-    if freeze:  # this process is the drive: no collector pauses mid-run (frames hold no cycles)
-        gc.collect()
-        gc.freeze()
-        gc.disable()
     try:
-        with drive_loop_first():
-            emulator.run(duration_s=args.duration, stop=stop)
-    except (OSError, can.CanError, HilError) as err:
-        print(f"firmware_sim: error: {err}", file=sys.stderr)
-        code = EXIT_FAULT
+        code = serve_drive("firmware_sim", emulator.run, duration_s=args.duration,
+                           gc_freeze=not args.no_gc_freeze)
     finally:
-        if freeze:
-            gc.enable()
-            gc.unfreeze()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         report = {
             "firmware": firmware.counters.as_dict(),
             "emulator": emulator.counters.as_dict(),
@@ -542,6 +522,38 @@ def run(args: argparse.Namespace) -> int:
             for obj in extra:
                 obj.close()
         print(f"COUNTERS {json.dumps(report, sort_keys=True)}", flush=True)
+    return code
+
+
+def serve_drive(name: str, run: Callable[..., None], *, duration_s: float | None,
+                gc_freeze: bool) -> int:
+    """Serve an emulator's ``run(duration_s=..., stop=...)`` as this process' one job: SIGINT
+    and SIGTERM set its stop, the collector is frozen (this process is the drive: no collector
+    pauses mid-run, frames hold no cycles) and the drive loop first for the GIL
+    (:func:`drive_loop_first`); all restored after. Exit code: 0, or 1 naming the error."""
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    code = EXIT_OK
+    if gc_freeze:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        with drive_loop_first():
+            run(duration_s=duration_s, stop=stop)
+    except (OSError, can.CanError, HilError) as err:
+        print(f"{name}: error: {err}", file=sys.stderr)
+        code = EXIT_FAULT
+    finally:
+        if gc_freeze:
+            gc.enable()
+            gc.unfreeze()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
 
 

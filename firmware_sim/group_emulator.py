@@ -33,16 +33,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gc
 import json
 import shlex
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from types import FrameType
 from typing import NoReturn
 
 import can
@@ -50,7 +47,7 @@ import can
 from drivers.errors import HilError, ParameterError
 from drivers.protocol import DriveState, Status, encode
 from firmware_sim.arm import ARM_PRESETS, ArmPlant
-from firmware_sim.cli import add_arguments, firmware_from_args, open_endpoints
+from firmware_sim.cli import add_arguments, firmware_from_args, open_endpoints, serve_drive
 from firmware_sim.emulator import realtime_thread
 from firmware_sim.faults import FaultInjector
 from firmware_sim.firmware import DriveFirmware
@@ -368,30 +365,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for obj in extra:
             obj.close()
         return EXIT_CONFIG
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"ENDPOINT {endpoint.text()}", flush=True)
-    code = EXIT_OK
-    freeze = not args.no_gc_freeze
-    if freeze:
-        gc.collect()
-        gc.freeze()
-        gc.disable()
     try:
-        emulator.run(duration_s=args.duration, stop=stop)
-    except (OSError, can.CanError, HilError) as err:
-        print(f"group_emulator: error: {err}", file=sys.stderr)
-        code = EXIT_FAULT
+        code = serve_drive("group_emulator", emulator.run, duration_s=args.duration,
+                           gc_freeze=not args.no_gc_freeze)
     finally:
-        if freeze:
-            gc.enable()
-            gc.unfreeze()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         try:
             can_bus.shutdown()
         finally:
