@@ -134,3 +134,18 @@ def test_sweep_shows_a_bar_on_a_terminal_and_its_stages_in_json_mode(tmp_path: P
     assert stages == ["hil sweep: 4 cases in batches of 2 on the local engine, into log",
                       f"hil sweep: done: 4 cases run, 0 already done; table "
                       f"{Path('log') / 'results.parquet'}"], proc.stderr
+
+
+def test_hil_sim_shows_its_periods_on_a_terminal_and_nothing_without_one(tmp_path: Path) -> None:
+    """A long ``hil sim`` draws a bar of its periods with an ETA on a terminal; with ``--json``
+    through a pipe its stderr stays free of it (stdout is the JSON alone)."""
+    argv = ["sim", str(DEMO_CONFIG), "--duration", "40"]  # 20,000 periods, a bar of 4 steps
+    code, _out, err = _on_a_terminal(argv, tmp_path)
+    assert code in (0, 1), err[-2000:]  # the run's own verdict; the bar is what is checked
+    counts = [(int(a), int(b)) for a, b in BAR.findall(err)]
+    assert counts and all(b == 20_000 for _, b in counts), err[-2000:]
+    assert any(0 < a < 20_000 for a, _ in counts), counts  # it moved before the end
+    proc = subprocess.run([sys.executable, "-m", "hil", *argv, "--json"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)
+    assert not BAR.search(proc.stderr)
+    assert json.loads(proc.stdout)["periods"] > 0

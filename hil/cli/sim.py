@@ -15,8 +15,9 @@ import sys
 from typing import Any
 
 from hil.cli import command_help
+from hil.config.run import RunConfig
 from hil.multiaxis.config import MultiAxisConfig, load_any_config
-from hil.offline.sim import simulate
+from hil.offline.sim import SimResult, simulate
 from hil.offline.sim_report import jsonable, sim_summary, sim_text, write_rrd
 
 __all__ = [
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_any_config(args.config)
     if isinstance(cfg, MultiAxisConfig):  # [[axis]] tables: several axes (docs/multi_axis.md)
         return run_group(cfg, args)
-    result = simulate(cfg, duration_s=args.duration)
+    result = _simulate_with_progress(cfg, args.duration)
     summary = sim_summary(result, cfg)
     rrd_note = None
     if args.rrd:
@@ -102,3 +103,20 @@ def run_group(cfg: MultiAxisConfig, args: Any) -> int:
         if rrd_note is not None:
             print(f"recording: {rrd_note}")
     return 1 if result.faulted else 0
+
+
+def _simulate_with_progress(cfg: RunConfig, duration_s: float | None) -> SimResult:
+    """:func:`~hil.offline.sim.simulate`, with a bar of the periods and an ETA on a terminal
+    (stderr; hidden when it is not one, so ``--json`` and pipes see nothing of it)."""
+    if not sys.stderr.isatty():
+        return simulate(cfg, duration_s=duration_s)
+    from tqdm import tqdm
+
+    with tqdm(unit="period", desc="hil sim", file=sys.stderr,
+              leave=False) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        return simulate(cfg, duration_s=duration_s, progress=progress)
+

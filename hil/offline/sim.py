@@ -44,6 +44,7 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from itertools import chain
 from typing import Any
@@ -206,6 +207,8 @@ def _estimates(law: ControlLaw) -> tuple[list[float], float]:
 #: The largest |y_m| a reference may reach (output units): beyond it the configuration is
 #: refused before the run (``amplitude = 1e300`` would otherwise "track" with a bounded y).
 MAX_ABS_REFERENCE = 1e6
+#: ``simulate(progress=...)`` is called every this many periods (about 10 ms of the loop).
+PROGRESS_EVERY = 4096
 
 
 def simulate(
@@ -214,6 +217,7 @@ def simulate(
     duration_s: float | None = None,
     law: ControlLaw | None = None,
     record_estimates: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> SimResult:
     """Simulate the closed loop described by ``cfg``.
 
@@ -228,6 +232,9 @@ def simulate(
     record_estimates : bool
         Record θ̂ and trace P every period (for :class:`~hil.adaptive.mracs.NDelayMracs` a
         reference to the estimator's θ list per period; other laws: a ``telemetry()`` call).
+    progress : callable, optional
+        Called as ``progress(periods_done, periods)`` every :data:`PROGRESS_EVERY` periods
+        and at the end (``hil sim``'s bar on a terminal).
 
     Returns
     -------
@@ -300,6 +307,8 @@ def simulate(
         t0 = time.perf_counter()
         c0 = time.thread_time()
         for i in range(num_periods):
+            if progress is not None and not i % PROGRESS_EVERY:
+                progress(i, num_periods)
             # ---- measurement y(i)
             y = encoder() * RAD_PER_COUNT if counts else output()
             if noise_list is not None:
@@ -352,6 +361,8 @@ def simulate(
             if clamp_drive and (max(applied) > drive_limit or min(applied) < -drive_limit):
                 applied = [min(max(v, -drive_limit), drive_limit) for v in applied]
             advance(applied)
+        if progress is not None:
+            progress(periods, num_periods)
         wall = time.perf_counter() - t0
         cpu = time.thread_time() - c0
     finally:
