@@ -64,7 +64,12 @@ if str(ROOT) not in sys.path:
 from drivers.units import RAD_PER_COUNT  # noqa: E402
 from hil.adaptive.base import ControlLaw, FloatArray, TelemetryValue  # noqa: E402
 from hil.adaptive.friction import implied_inertia  # noqa: E402
-from hil.adaptive.options import ROBUST_FEEDBACK, ROBUST_OPTIONS, ROBUST_P0  # noqa: E402
+from hil.adaptive.options import (  # noqa: E402
+    ROBUST_FEEDBACK,
+    ROBUST_GATE,
+    ROBUST_OPTIONS,
+    ROBUST_P0,
+)
 from hil.config import RunConfig, parse_config  # noqa: E402
 from hil.factory import build_law  # noqa: E402
 from hil.sim import SimResult, simulate  # noqa: E402
@@ -119,6 +124,8 @@ class Scenario:
     seed: int = 1
     reference_csv: tuple[tuple[float, float], ...] = ()
     """(t, y_m) knots of a piecewise-linear reference instead of the demo's moves."""
+    reference: Mapping[str, Any] | None = None
+    """A whole ``[reference]`` table instead of the demo's moves (e.g. the step + sine)."""
 
 
 def _creep() -> tuple[tuple[float, float], ...]:
@@ -178,6 +185,8 @@ def scenario_config(
     ``estimator`` merged into ``[estimator]`` and ``feedback`` into ``[control.mracs]``."""
     doc = tomllib.loads(base.read_text())
     doc = _merge(doc, sc.overrides)
+    if sc.reference is not None:
+        doc["reference"] = dict(sc.reference)
     if estimator:
         doc = _merge(doc, {"estimator": estimator})
     if feedback:
@@ -281,8 +290,8 @@ def table(rows: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
     return "\n".join(out)
 
 
-#: The robust law's ``[estimator]``: ROBUST_OPTIONS with P(0) = ROBUST_P0.
-ROBUST_LAW_ESTIMATOR: dict[str, Any] = {**ROBUST_OPTIONS, "p0": list(ROBUST_P0)}
+#: The robust law's ``[estimator]``: ROBUST_OPTIONS and ROBUST_GATE with P(0) = ROBUST_P0.
+ROBUST_LAW_ESTIMATOR: dict[str, Any] = {**ROBUST_OPTIONS, **ROBUST_GATE, "p0": list(ROBUST_P0)}
 
 
 def robust(sc: Scenario, **kw: Any) -> dict[str, Any]:

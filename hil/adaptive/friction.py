@@ -102,6 +102,8 @@ class LoadTerms:
         bl_norm: Sequence[Sequence[float]],
         friction_velocity: float,
         excitation_acc: float = 0.0,
+        excitation_velocity: float = 0.0,
+        excitation_hold: int = 10,
     ) -> None:
         unknown = [t for t in terms if t not in LOAD_TERMS]
         if unknown:
@@ -125,6 +127,15 @@ class LoadTerms:
         if not (excitation_acc >= 0.0 and math.isfinite(excitation_acc)):
             raise ConfigError(f"excitation_acc: must be finite and >= 0, got {excitation_acc}")
         self.excitation_acc = float(excitation_acc)
+        if not (excitation_velocity >= 0.0 and math.isfinite(excitation_velocity)):
+            raise ConfigError(
+                f"excitation_velocity: must be finite and >= 0, got {excitation_velocity}")
+        if int(excitation_hold) != excitation_hold or excitation_hold < 1:
+            raise ConfigError(f"excitation_hold: must be an integer >= 1, got {excitation_hold}")
+        #: the velocity gate (:meth:`_velocity_gate`): full updates only after
+        #: |ẏ_m| >= excitation_velocity over the last excitation_hold periods
+        self.excitation_velocity = float(excitation_velocity)
+        self.excitation_hold = int(excitation_hold)
         self.reset()
 
     def reset(self) -> None:
@@ -135,6 +146,7 @@ class LoadTerms:
         self._pending = [0.0] * k
         self._v_prev = 0.0  # the reference starts at rest (y_m(j) = 0 for j < d)
         self._acc = [0.0] * (self.delay_periods + 1)  # |ÿ_m| of periods i, i-1, .., i-d
+        self._slow = 0  # periods left of the velocity gate (excitation_velocity)
 
     def beta(self, b_part: Sequence[float], shared: bool) -> float:
         """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""
@@ -175,11 +187,27 @@ class LoadTerms:
 
         While the reference's acceleration has stayed below ``excitation_acc`` over the
         regressor's window (rest, creep, small moves: the inertial torque is lost in friction,
-        load torque and noise) the load terms only; otherwise, or without the gate, all.
+        load torque and noise) the load terms only; else, within ``excitation_hold`` periods
+        of |ẏ_m| below ``excitation_velocity`` (an accelerating start or reversal: neither
+        the inertia nor the friction model holds), none (the empty list); otherwise, or
+        without the gates, all.
         """
         if self.excitation_acc > 0.0 and max(self._acc) < self.excitation_acc:
             return [n_base + k for k in range(self.size)]
+        if self._slow > 0:  # the velocity gate (excitation_velocity): no update at all
+            return []
         return None
+
+    def _velocity_gate(self, v_ref: float) -> None:
+        """Restart, or count down, the velocity gate's window: while |ẏ_m| is below
+        ``excitation_velocity`` (a start from rest, a reversal) the friction is stiction and
+        a sign change that the smooth Coulomb term does not model, and at a step's start or a
+        sine's reversal the acceleration is at its largest: a full update there teaches the
+        inertia the friction's error."""
+        if abs(v_ref) < self.excitation_velocity:
+            self._slow = self.excitation_hold
+        elif self._slow > 0:
+            self._slow -= 1
 
     def torque(
         self, theta: Sequence[float], nd: int, n_base: int, shared: bool, ym: Sequence[float]
@@ -188,6 +216,8 @@ class LoadTerms:
         after the first ``n_base``) and y_m(i + d), y_m(i + d − 1) (``ym[0]``, ``ym[1]``);
         remembers φ(i) for the regressor."""
         v_ref = (ym[0] - ym[1]) / self.period_s
+        if self.excitation_velocity > 0.0:
+            self._velocity_gate(v_ref)
         if self.excitation_acc > 0.0:  # |ÿ_m| history for the excitation gate
             acc = self._acc
             acc.pop()

@@ -262,7 +262,9 @@ class NDelayMracs:
             self.load = LoadTerms(load_terms, period_s=period_s, delay_periods=delay_periods,
                                   bl_norm=[[x / scale for x in b] for b in bl],
                                   friction_velocity=friction_velocity,
-                                  excitation_acc=est.excitation_acc)
+                                  excitation_acc=est.excitation_acc,
+                                  excitation_velocity=est.excitation_velocity,
+                                  excitation_hold=est.excitation_hold)
             extra = self.load.coefficients(load_theta0, self._theta0[nd:], self.shared_b_n)
             self._theta0 += extra
             self._to_est += [scale] * len(extra)
@@ -567,11 +569,12 @@ class NDelayMracs:
             elif self._started and (load is None or load.sliding(y, yh)):
                 # poorly exciting data move only the load terms, P stays (estimator options)
                 free = None if load is None else load.free_entries(self._n_base)
-                if free is not None and self._bumpless:
+                if free is not None and (self._bumpless or not free):
                     # integral action in the feedback: the rest is its job. A load-only
                     # update here would teach the bias the torque that stiction holds (a
                     # stuck shaft is explained by any torque in the stiction band), wrong
                     # at the next move; so no update on poorly exciting data at all
+                    # (nor, with or without it, in the velocity gate: free == [])
                     rls.filtered(y, xi)
                     self.prediction_error = y - rls.predict(xi)
                 else:

@@ -20,7 +20,9 @@ from pydantic import Field
 from hil.adaptive.rls import BandPolicy, NonFinitePolicy
 from hil.schema import Bool, Float, Int, NonNegFloat, PosFloat, Unbounded, section
 
-__all__ = ["P0", "ROBUST_FEEDBACK", "ROBUST_OPTIONS", "ROBUST_P0", "EstimatorOptions"]
+__all__ = [
+    "P0", "ROBUST_FEEDBACK", "ROBUST_GATE", "ROBUST_OPTIONS", "ROBUST_P0", "EstimatorOptions",
+]
 
 #: P(0): a scalar (P(0) = p0·I) or the diagonal of P(0), one entry per parameter.
 P0 = PosFloat | Annotated[tuple[PosFloat, ...], Field(min_length=1)]
@@ -63,6 +65,14 @@ class EstimatorOptions:
         last ~``reset_updates`` full updates exceeds ``reset_error`` (output units; 0:
         never): a plant change (payload) then is learned at the start's speed, while
         between changes λ1 = 1 averages the noise. docs/robust_law.md.
+    excitation_velocity : float
+        With load terms: while |ẏ_m| has been below this (output units/s) within the last
+        ``excitation_hold`` periods (a start from rest, a reversal: stiction and the
+        friction's sign change, which the smooth Coulomb term does not model), an update is
+        the gate's (as below ``excitation_acc``); 0: no such gate. docs/robust_law.md.
+    excitation_hold : int
+        The window of ``excitation_velocity``, periods (it covers the breakaway and the
+        regressor filter's memory). docs/robust_law.md.
     random_walk : float or tuple of float
         Q: P grows by diag(Q) at every full update (random-walk parameters, the Kalman
         filter's process noise: P, hence the gain, never falls below what tracks a change of
@@ -84,6 +94,8 @@ class EstimatorOptions:
     reset_error: NonNegFloat = 0.0
     reset_updates: Annotated[Int, Field(ge=1)] = 25
     random_walk: NonNegFloat | Annotated[tuple[NonNegFloat, ...], Field(min_length=1)] = 0.0
+    excitation_velocity: NonNegFloat = 0.0
+    excitation_hold: Annotated[Int, Field(ge=1)] = 7
 
     def check(self) -> Iterator[tuple[str, str]]:
         if self.trace_min >= self.trace_max:
@@ -125,3 +137,15 @@ ROBUST_FEEDBACK: dict[str, list[float] | int | bool] = {
 #: 1-5) instead of 0.5-1.4 s. Not for the estimator alone (there the bias is the only
 #: integral action: the 0.3× payload at σ = 1 is then never learned within 10 %).
 ROBUST_P0: tuple[float, ...] = (1e-6, 1e-6, 10.0, 0.1, 1.0, 0.01)
+
+#: The velocity gate of the robust law (with :data:`ROBUST_FEEDBACK`'s integral action, in
+#: ``[estimator]`` beside :data:`ROBUST_OPTIONS` and :data:`ROBUST_P0`): no update within 7
+#: periods of |ẏ_m| below 0.03 rad/s (a step's start, a sine's reversal: stiction and the
+#: friction's sign change at the largest acceleration, which a full update taught the
+#: inertia). Commissioned against the auto-tuned PID, the step + sine's worst RMS ratio falls
+#: from 3.1 to 0.91 and the worst inertia estimate from 1.13 to 1.06 (docs/robust_law.md).
+#: Not for the estimator alone (without integral action its creep then ends with Ĵ 0.89).
+ROBUST_GATE: dict[str, float | int] = {
+    "excitation_velocity": 0.03,
+    "excitation_hold": 7,
+}
