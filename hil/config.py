@@ -196,6 +196,9 @@ class MracsConfig(_ModelFollowing, _ZeroCancelling):
     """Torques the regressor models (:mod:`hil.adaptive.friction`): bias, coulomb, viscous."""
     friction_velocity: PosFloat = 0.01
     """Width ε of the smooth sign of the reference velocity, output units per second."""
+    friction_stop_ratio: Annotated[Float, Field(gt=0.0, le=1.0)] = 1.0
+    """The smooth sign's width while the reference slows down, a fraction of
+    ``friction_velocity`` (1: the same). docs/robust_law.md."""
     observer: Floats = (1.0,)
     """A_o(z^-1), monic and stable: the feedback's observer polynomial (closed loop A* A_o;
     the reference response stays A*'s). docs/robust_law.md."""

@@ -290,6 +290,7 @@ def _build_mracs(cfg: RunConfig, limit: float | None) -> ControlLaw:
         load_theta0=_load_theta0(cfg, p.load_terms),
         period_s=c.period_s,
         friction_velocity=p.friction_velocity,
+        friction_stop_ratio=p.friction_stop_ratio,
         m=m,
         b_star=p.b_star,
         omega=p.omega if p.input_difference else None,

@@ -101,6 +101,7 @@ class LoadTerms:
         delay_periods: int,
         bl_norm: Sequence[Sequence[float]],
         friction_velocity: float,
+        friction_stop_ratio: float = 1.0,
         excitation_acc: float = 0.0,
         excitation_velocity: float = 0.0,
         excitation_hold: int = 10,
@@ -119,6 +120,10 @@ class LoadTerms:
         self.period_s = float(period_s)
         self.delay_periods = int(delay_periods)
         self.friction_velocity = float(friction_velocity)
+        if not 0.0 < friction_stop_ratio <= 1.0:
+            raise ConfigError(f"friction_stop_ratio: must be in (0, 1], got {friction_stop_ratio}")
+        #: the smooth sign's width while the reference slows down / friction_velocity
+        self.friction_stop_ratio = float(friction_stop_ratio)
         self._bl = [[float(x) for x in b] for b in bl_norm]
         self._weights = [sum(b) for b in self._bl]  # B_jL(1) / s
         self._kappa = sum(self._weights)
@@ -147,6 +152,20 @@ class LoadTerms:
         self._v_prev = 0.0  # the reference starts at rest (y_m(j) = 0 for j < d)
         self._acc = [0.0] * (self.delay_periods + 1)  # |ÿ_m| of periods i, i-1, .., i-d
         self._slow = 0  # periods left of the velocity gate (excitation_velocity)
+        self._v_stop_prev = 0.0  # ẏ_m of the period before (friction_stop_ratio)
+
+    def coulomb_width(self, v_ref: float) -> float:
+        """The smooth sign's width for this period's reference velocity (remembered):
+        ``friction_velocity``, times ``friction_stop_ratio`` while |ẏ_m| falls. At the end of
+        a move the Coulomb compensation then stays on until the reference has stopped: with
+        the full width it faded while the shaft still had the last counts to go, and
+        friction stopped it short (5 counts after a 0.01 rad move; docs/robust_law.md). A
+        creep or a start keeps the full width."""
+        prev = self._v_stop_prev
+        self._v_stop_prev = v_ref
+        if self.friction_stop_ratio != 1.0 and abs(v_ref) < abs(prev):
+            return self.friction_velocity * self.friction_stop_ratio
+        return self.friction_velocity
 
     def beta(self, b_part: Sequence[float], shared: bool) -> float:
         """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""
@@ -228,7 +247,7 @@ class LoadTerms:
             if term == "bias":
                 phi[k] = 1.0
             elif term == "coulomb":
-                phi[k] = smooth_sign(v_ref, self.friction_velocity)
+                phi[k] = smooth_sign(v_ref, self.coulomb_width(v_ref))
             else:
                 phi[k] = v_ref
         beta = self.beta(theta[nd:n_base], shared)

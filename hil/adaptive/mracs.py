@@ -125,6 +125,10 @@ class NDelayMracs:
         Load torques in the regressor (:mod:`hil.adaptive.friction`: any of ``"bias"``,
         ``"coulomb"``, ``"viscous"``; m = 0), their initial values (N·m, N·m, N·m·s/rad),
         T in s and the smooth sign's width (output units/s). θ gains one entry per term.
+    friction_stop_ratio
+        In (0, 1]: the smooth sign's width while the reference slows down, as a fraction of
+        ``friction_velocity`` (the Coulomb compensation stays on until the reference has
+        stopped, :meth:`hil.adaptive.friction.LoadTerms.coulomb_width`); 1: the same width.
     observer, rolloff, integral
         The feedback design of :meth:`_update_controller` generalised to a pole placement with
         fixed parts (Åström & Wittenmark, ch. 5): ``Â H_R L' + z^-d H_S D' = A* A_o`` with
@@ -171,6 +175,7 @@ class NDelayMracs:
         load_theta0: Sequence[float] = (),
         period_s: float | None = None,
         friction_velocity: float = 0.01,
+        friction_stop_ratio: float = 1.0,
         observer: Coeffs = (1.0,),
         rolloff: int = 0,
         integral: bool = False,
@@ -262,6 +267,7 @@ class NDelayMracs:
             self.load = LoadTerms(load_terms, period_s=period_s, delay_periods=delay_periods,
                                   bl_norm=[[x / scale for x in b] for b in bl],
                                   friction_velocity=friction_velocity,
+                                  friction_stop_ratio=friction_stop_ratio,
                                   excitation_acc=est.excitation_acc,
                                   excitation_velocity=est.excitation_velocity,
                                   excitation_hold=est.excitation_hold)

@@ -121,12 +121,15 @@ ROBUST_OPTIONS: dict[str, float | int] = {
 #: :class:`hil.adaptive.mracs.NDelayMracs`) under the shipped A* = (1 - 0.6 z^-1)^2: one zero
 #: of D̂ at z = -1, integral action, and the observer A_o = (1 - 0.7 z^-1)^3. The torque step
 #: RMS at σ = 1 count falls from 0.48 to 0.052 N·m (the PID: 0.027) and a load torque at rest
-#: is held by the integrator (1.2 counts instead of 10, with P(0) = :data:`ROBUST_P0`); not
-#: the default: docs/robust_law.md has the trade-off table and the targets it still misses.
-ROBUST_FEEDBACK: dict[str, list[float] | int | bool] = {
+#: is held by the integrator (1.2 counts instead of 10, with P(0) = :data:`ROBUST_P0`); the
+#: Coulomb compensation's smooth sign 0.3× as wide while the reference slows down (a 0.01 rad
+#: move rests 1.0 count off instead of 5.0); not the default: docs/robust_law.md has the
+#: trade-off table and the targets it still misses.
+ROBUST_FEEDBACK: dict[str, list[float] | int | bool | float] = {
     "observer": [1.0, -2.1, 1.47, -0.343],
     "rolloff": 1,
     "integral": True,
+    "friction_stop_ratio": 0.3,
 }
 
 #: P(0) of the robust law (with :data:`ROBUST_FEEDBACK`) for the demo's θ = (a_1, a_2, b_0,
