@@ -477,17 +477,18 @@ def test_velocity_gate_holds_updates_for_its_window() -> None:
                       friction_velocity=0.003, **bad)  # type: ignore[arg-type]
 
 
-def test_stopping_width_brings_small_moves_and_the_creep_to_the_target() -> None:
+def test_stopping_width_brings_small_moves_to_the_target() -> None:
     """friction_stop_ratio 0.3 (ROBUST_FEEDBACK): the Coulomb compensation stays on while
     the reference slows to its stop; with the full width a 0.01 rad move stopped 5 counts
     short (friction held the shaft before the integrator broke it free). Noise-free rest:
-    0.01 rad moves 1.0 counts (5.0 at ratio 1), creep 0.3 (3.3); at σ = 1 the 0.01 rad moves
-    2.0 (8.0)."""
+    0.01 rad moves 1.0 counts (5.0 at ratio 1); at σ = 1 2.0 (8.0). The creep (a constant
+    0.5 mrad/s, sampled: its rounding jitter is no slowing down, hil.adaptive.friction.SLOWING)
+    keeps the full width: the same run, the same torque steps, as at ratio 1."""
     small, creep = TOOL.BY_NAME["small_moves"], TOOL.BY_NAME["creep"]
     assert fig("small_moves", law="robust")["rest_counts"] <= 1.5
     assert _robust_run(small, friction_stop_ratio=1.0)["rest_counts"] > 4.0
-    assert fig("creep", law="robust")["rest_counts"] <= 1.0
-    assert _robust_run(creep, friction_stop_ratio=1.0)["rest_counts"] > 3.0
+    full = _robust_run(creep, friction_stop_ratio=1.0)
+    assert fig("creep", law="robust")["torque_step_rms_nm"] <= 1.05 * full["torque_step_rms_nm"]
     assert fig("small_moves_s1", law="robust")["rest_counts"] <= 3.0
     assert fig("small_moves_s1", law="robust")["rest_counts"] < _robust_run(
         TOOL.BY_NAME["small_moves_s1"], friction_stop_ratio=1.0)["rest_counts"] - 3.0

@@ -54,6 +54,7 @@ from hil.errors import ConfigError
 
 __all__ = [
     "LOAD_TERMS",
+    "SLOWING",
     "LoadTerm",
     "LoadTerms",
     "LoadTheta0Mode",
@@ -61,6 +62,10 @@ __all__ = [
     "smooth_sign",
 ]
 
+#: The fall of |ẏ_m| in one period, as a fraction of ``friction_velocity``, above which the
+#: reference counts as slowing down (:meth:`LoadTerms.coulomb_width`): a minimum-jerk move's
+#: end falls by ~0.1 of it per period, a sampled creep's rounding jitter by ~1e-10.
+SLOWING = 1e-3
 #: A load term, and all of them in their order in θ.
 LoadTerm = Literal["bias", "coulomb", "viscous"]
 LOAD_TERMS: tuple[str, ...] = get_args(LoadTerm)
@@ -160,12 +165,15 @@ class LoadTerms:
         a move the Coulomb compensation then stays on until the reference has stopped: with
         the full width it faded while the shaft still had the last counts to go, and
         friction stopped it short (5 counts after a 0.01 rad move; docs/robust_law.md). A
-        creep or a start keeps the full width."""
+        creep or a start keeps the full width: "slows down" is a fall by more than
+        :data:`SLOWING` × ``friction_velocity`` in one period, far above the rounding jitter
+        of a sampled constant velocity (which would toggle the width every period)."""
         prev = self._v_stop_prev
         self._v_stop_prev = v_ref
-        if self.friction_stop_ratio != 1.0 and abs(v_ref) < abs(prev):
-            return self.friction_velocity * self.friction_stop_ratio
-        return self.friction_velocity
+        width = self.friction_velocity
+        if self.friction_stop_ratio != 1.0 and abs(v_ref) < abs(prev) - SLOWING * width:
+            return width * self.friction_stop_ratio
+        return width
 
     def beta(self, b_part: Sequence[float], shared: bool) -> float:
         """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""
