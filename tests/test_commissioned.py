@@ -103,3 +103,20 @@ def test_targets_are_computed_from_the_rows(table: tuple[Path, dict[str, Any]]) 
     assert ti["value"] == pytest.approx(
         by[(name, "adaptive_identified")]["rms_error"] / by[(name, "pid_auto")]["rms_error"])
     assert ti["met"] is (ti["value"] <= 1.0)
+
+
+def test_commissioned_robust_law_is_not_thrown_off_by_the_step_sine(tmp_path: Path) -> None:
+    """Issue 17, the time-invariant ratio that failed: the robust law (hil/data/demo.toml)
+    commissioned by ``hil identify`` on the step + sine at σ = 1 learnt the friction's error at
+    the step's start and at each reversal as inertia (RMS 1.73e-4 rad, 4.1× the same law with
+    adaptation off). With the velocity gate (ROBUST_GATE) adapting costs nothing there:
+    within 1.1× of the fixed law (docs/robust_law.md), the inertia within 3 %."""
+    tool = _tool()
+    tool.DEMO = ROOT / "hil" / "data" / "demo.toml"  # what --law sets (the forked pool too)
+    doc = tool.compare_commissioned(tmp_path, duration_s=4.0, jobs=1, pid_evaluations=10,
+                                    only=("step_sine noise σ=1",))
+    by = {r["controller"]: r for r in doc["rows"]}
+    ada, fixed = by["adaptive_identified"], by["mracs_fixed"]
+    assert not ada["diverged"] and not fixed["diverged"]
+    assert ada["rms_error"] <= 1.1 * fixed["rms_error"]
+    assert abs(ada["inertia_ratio"] - 1.0) <= 0.03

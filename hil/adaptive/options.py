@@ -68,8 +68,9 @@ class EstimatorOptions:
     excitation_velocity : float
         With load terms: while |ẏ_m| has been below this (output units/s) within the last
         ``excitation_hold`` periods (a start from rest, a reversal: stiction and the
-        friction's sign change, which the smooth Coulomb term does not model), an update is
-        the gate's (as below ``excitation_acc``); 0: no such gate. docs/robust_law.md.
+        friction's sign change, which the smooth Coulomb term does not model, at the largest
+        acceleration) there is no update at all, the load terms' included (below
+        ``excitation_acc`` that gate decides); 0: no such gate. docs/robust_law.md.
     excitation_hold : int
         The window of ``excitation_velocity``, periods (it covers the breakaway and the
         regressor filter's memory). docs/robust_law.md.
