@@ -54,6 +54,7 @@ from hil.errors import ConfigError
 
 __all__ = [
     "LOAD_TERMS",
+    "SLOWING",
     "LoadTerm",
     "LoadTerms",
     "LoadTheta0Mode",
@@ -61,6 +62,10 @@ __all__ = [
     "smooth_sign",
 ]
 
+#: The fall of |ẏ_m| in one period, as a fraction of ``friction_velocity``, above which the
+#: reference counts as slowing down (:meth:`LoadTerms.coulomb_width`): a minimum-jerk move's
+#: end falls by ~0.1 of it per period, a sampled creep's rounding jitter by ~1e-10.
+SLOWING = 1e-3
 #: A load term, and all of them in their order in θ.
 LoadTerm = Literal["bias", "coulomb", "viscous"]
 LOAD_TERMS: tuple[str, ...] = get_args(LoadTerm)
@@ -101,7 +106,10 @@ class LoadTerms:
         delay_periods: int,
         bl_norm: Sequence[Sequence[float]],
         friction_velocity: float,
+        friction_stop_ratio: float = 1.0,
         excitation_acc: float = 0.0,
+        excitation_velocity: float = 0.0,
+        excitation_hold: int = 10,
     ) -> None:
         unknown = [t for t in terms if t not in LOAD_TERMS]
         if unknown:
@@ -117,6 +125,10 @@ class LoadTerms:
         self.period_s = float(period_s)
         self.delay_periods = int(delay_periods)
         self.friction_velocity = float(friction_velocity)
+        if not 0.0 < friction_stop_ratio <= 1.0:
+            raise ConfigError(f"friction_stop_ratio: must be in (0, 1], got {friction_stop_ratio}")
+        #: the smooth sign's width while the reference slows down / friction_velocity
+        self.friction_stop_ratio = float(friction_stop_ratio)
         self._bl = [[float(x) for x in b] for b in bl_norm]
         self._weights = [sum(b) for b in self._bl]  # B_jL(1) / s
         self._kappa = sum(self._weights)
@@ -125,6 +137,15 @@ class LoadTerms:
         if not (excitation_acc >= 0.0 and math.isfinite(excitation_acc)):
             raise ConfigError(f"excitation_acc: must be finite and >= 0, got {excitation_acc}")
         self.excitation_acc = float(excitation_acc)
+        if not (excitation_velocity >= 0.0 and math.isfinite(excitation_velocity)):
+            raise ConfigError(
+                f"excitation_velocity: must be finite and >= 0, got {excitation_velocity}")
+        if int(excitation_hold) != excitation_hold or excitation_hold < 1:
+            raise ConfigError(f"excitation_hold: must be an integer >= 1, got {excitation_hold}")
+        #: the velocity gate (:meth:`_velocity_gate`): full updates only after
+        #: |ẏ_m| >= excitation_velocity over the last excitation_hold periods
+        self.excitation_velocity = float(excitation_velocity)
+        self.excitation_hold = int(excitation_hold)
         self.reset()
 
     def reset(self) -> None:
@@ -135,6 +156,24 @@ class LoadTerms:
         self._pending = [0.0] * k
         self._v_prev = 0.0  # the reference starts at rest (y_m(j) = 0 for j < d)
         self._acc = [0.0] * (self.delay_periods + 1)  # |ÿ_m| of periods i, i-1, .., i-d
+        self._slow = 0  # periods left of the velocity gate (excitation_velocity)
+        self._v_stop_prev = 0.0  # ẏ_m of the period before (friction_stop_ratio)
+
+    def coulomb_width(self, v_ref: float) -> float:
+        """The smooth sign's width for this period's reference velocity (remembered):
+        ``friction_velocity``, times ``friction_stop_ratio`` while |ẏ_m| falls. At the end of
+        a move the Coulomb compensation then stays on until the reference has stopped: with
+        the full width it faded while the shaft still had the last counts to go, and
+        friction stopped it short (5 counts after a 0.01 rad move; docs/robust_law.md). A
+        creep or a start keeps the full width: "slows down" is a fall by more than
+        :data:`SLOWING` × ``friction_velocity`` in one period, far above the rounding jitter
+        of a sampled constant velocity (which would toggle the width every period)."""
+        prev = self._v_stop_prev
+        self._v_stop_prev = v_ref
+        width = self.friction_velocity
+        if self.friction_stop_ratio != 1.0 and abs(v_ref) < abs(prev) - SLOWING * width:
+            return width * self.friction_stop_ratio
+        return width
 
     def beta(self, b_part: Sequence[float], shared: bool) -> float:
         """β: the b-entries' gain, weighted by B_jL(1) (any common scale of θ cancels)."""
@@ -175,11 +214,27 @@ class LoadTerms:
 
         While the reference's acceleration has stayed below ``excitation_acc`` over the
         regressor's window (rest, creep, small moves: the inertial torque is lost in friction,
-        load torque and noise) the load terms only; otherwise, or without the gate, all.
+        load torque and noise) the load terms only; else, within ``excitation_hold`` periods
+        of |ẏ_m| below ``excitation_velocity`` (an accelerating start or reversal: neither
+        the inertia nor the friction model holds), none (the empty list); otherwise, or
+        without the gates, all.
         """
         if self.excitation_acc > 0.0 and max(self._acc) < self.excitation_acc:
             return [n_base + k for k in range(self.size)]
+        if self._slow > 0:  # the velocity gate (excitation_velocity): no update at all
+            return []
         return None
+
+    def _velocity_gate(self, v_ref: float) -> None:
+        """Restart, or count down, the velocity gate's window: while |ẏ_m| is below
+        ``excitation_velocity`` (a start from rest, a reversal) the friction is stiction and
+        a sign change that the smooth Coulomb term does not model, and at a step's start or a
+        sine's reversal the acceleration is at its largest: a full update there teaches the
+        inertia the friction's error."""
+        if abs(v_ref) < self.excitation_velocity:
+            self._slow = self.excitation_hold
+        elif self._slow > 0:
+            self._slow -= 1
 
     def torque(
         self, theta: Sequence[float], nd: int, n_base: int, shared: bool, ym: Sequence[float]
@@ -188,6 +243,8 @@ class LoadTerms:
         after the first ``n_base``) and y_m(i + d), y_m(i + d − 1) (``ym[0]``, ``ym[1]``);
         remembers φ(i) for the regressor."""
         v_ref = (ym[0] - ym[1]) / self.period_s
+        if self.excitation_velocity > 0.0:
+            self._velocity_gate(v_ref)
         if self.excitation_acc > 0.0:  # |ÿ_m| history for the excitation gate
             acc = self._acc
             acc.pop()
@@ -198,7 +255,7 @@ class LoadTerms:
             if term == "bias":
                 phi[k] = 1.0
             elif term == "coulomb":
-                phi[k] = smooth_sign(v_ref, self.friction_velocity)
+                phi[k] = smooth_sign(v_ref, self.coulomb_width(v_ref))
             else:
                 phi[k] = v_ref
         beta = self.beta(theta[nd:n_base], shared)
