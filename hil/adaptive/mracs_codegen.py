@@ -204,6 +204,7 @@ def step_source(st: MracsStructure) -> str | None:
             emit(f"if (abs(y - y0) >= {_lit(step)} and abs(y0 - y1) >= {_lit(step)})"
                  f" or REG[{ci}][{d - 1}] == 0.0:")
             ind = 2
+        gate_v = load.excitation_velocity > 0.0
         if load.excitation_acc > 0.0:  # LoadTerms.free_entries: the load terms only
             emit(f"if max(LT._acc) < {_lit(load.excitation_acc)}:", ind)
             if st.bumpless:
@@ -213,6 +214,16 @@ def step_source(st: MracsStructure) -> str | None:
                 free = [n_base + k for k in range(len(load.terms))]
                 emit(f"self.prediction_error = rls.update(y, xi, {free!r}, "
                      f"{_lit(load.load_gain)})", ind + 1)
+            if gate_v:  # free_entries == []: the velocity gate, no update at all
+                emit("elif LT._slow > 0:", ind)
+                for line in skip_lines:
+                    emit(line, ind + 1)
+            emit("else:", ind)
+            emit("self.prediction_error = rls._fused(rls, y, xi)", ind + 1)
+        elif gate_v:
+            emit("if LT._slow > 0:", ind)
+            for line in skip_lines:
+                emit(line, ind + 1)
             emit("else:", ind)
             emit("self.prediction_error = rls._fused(rls, y, xi)", ind + 1)
         else:
@@ -397,6 +408,11 @@ def step_source(st: MracsStructure) -> str | None:
         # LoadTerms.torque: φ(i) from the reference velocity, −Σ ĉ_k φ_k / β
         per = _lit(load.period_s)
         emit(f"vr = ({new_ym[0]} - {new_ym[1]}) / {per}")
+        if load.excitation_velocity > 0.0:  # LoadTerms._velocity_gate
+            emit(f"if abs(vr) < {_lit(load.excitation_velocity)}:")
+            emit(f"LT._slow = {int(load.excitation_hold)}", 2)
+            emit("elif LT._slow > 0:")
+            emit("LT._slow -= 1", 2)
         if load.excitation_acc > 0.0:
             emit("LA = LT._acc")
             emit("LA.pop()")
@@ -406,8 +422,19 @@ def step_source(st: MracsStructure) -> str | None:
         for k, term in enumerate(load.terms):
             if term == "bias":
                 emit(f"LP[{k}] = 1.0")
-            elif term == "coulomb":
-                emit(f"sv = vr / {_lit(load.friction_velocity)}")
+            elif term == "coulomb":  # LoadTerms.coulomb_width, then smooth_sign
+                fv = load.friction_velocity
+                if load.friction_stop_ratio != 1.0:
+                    emit("prev = LT._v_stop_prev")
+                emit("LT._v_stop_prev = vr")  # the generic code's state, kept equal
+                if load.friction_stop_ratio != 1.0:
+                    # the generic code's floats: SLOWING × ε and ε × ratio (the structure's)
+                    emit(f"if abs(vr) < abs(prev) - {_lit(load.stop_threshold)}:")
+                    emit(f"sv = vr / {_lit(load.stop_width)}", 2)
+                    emit("else:")
+                    emit(f"sv = vr / {_lit(fv)}", 2)
+                else:
+                    emit(f"sv = vr / {_lit(fv)}")
                 emit(f"LP[{k}] = 1.0 if sv > 1.0 else (-1.0 if sv < -1.0 else sv)")
             else:
                 emit(f"LP[{k}] = vr")

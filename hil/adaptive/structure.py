@@ -105,6 +105,16 @@ class LoadStructure:
         The sliding gate is on (a ``coulomb`` term).
     first_index : int
         Index in θ of the first load entry (the number of base entries).
+    excitation_velocity : float
+        The velocity gate's threshold on |ẏ_m| (0: no gate).
+    excitation_hold : int
+        The velocity gate's window, periods.
+    friction_stop_ratio : float
+        The smooth sign's width factor while the reference slows down (1: none).
+    stop_threshold : float
+        SLOWING × ε: how much |ẏ_m| must fall in a period to count as slowing down.
+    stop_width : float
+        ε × ``friction_stop_ratio``: the smooth sign's width while slowing down.
     """
 
     terms: tuple[str, ...]
@@ -118,6 +128,11 @@ class LoadStructure:
     len_phi: int
     sliding_gate: bool
     first_index: int
+    excitation_velocity: float = 0.0
+    excitation_hold: int = 1
+    friction_stop_ratio: float = 1.0
+    stop_threshold: float = 0.0
+    stop_width: float = 0.0
 
 
 @dataclass(frozen=True)
