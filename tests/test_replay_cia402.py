@@ -208,3 +208,19 @@ def test_hil_run_log_can_of_a_cia402_run_replays_from_the_command_line(
     assert code == EXIT_OK, (err, out)
     assert out["identical"] is True and out["complete"] is True
     assert out["protocol"] == "cia402" and out["recorded_setpoints"] >= periods >= 1
+
+
+@pytest.mark.parametrize("percent", range(40, 100, 5))
+def test_a_trace_cut_anywhere_is_identical_as_far_as_it_goes(
+        trace: Path, tmp_path: Path, percent: int) -> None:
+    """Wherever the cut falls (inside a period too: some of its RPDOs recorded, the TPDO
+    the replay would answer lost), what both hold is compared and found identical; the
+    count of the cut period's RPDOs is not a difference."""
+    from hil.offline.replay import replay_trace
+
+    data = trace.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) * percent // 100])
+    result = replay_trace(cut, _cfg(tmp=tmp_path))
+    assert result.identical, result.first_difference
+    assert result.truncated and not result.complete

@@ -8,6 +8,7 @@ period (the law runs it on a prediction), never a kick.
 from __future__ import annotations
 
 import math
+import tomllib
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ import pytest
 from drivers.protocol import DriveState
 from firmware_sim.faults import FaultConfig, FaultInjector
 from hil.adaptive.mracs import NDelayMracs
-from hil.build.config import load_config
+from hil.build.config import load_config, parse_config
 from hil.build.law import build_law
 from hil.config.run import RunConfig
 from hil.realtime.demo import DEMO_CONFIG
@@ -90,8 +91,15 @@ def test_lost_feedback_costs_one_period_not_a_kick(demo_cfg: RunConfig) -> None:
 
 def test_mracs_step_missing_predicts_and_skips_the_updates_that_hold_the_prediction() -> None:
     """The law's own rule: y(i) from the model (eq. 38), no estimator update on it nor on the
-    next nd regressors that contain it; the control law still runs every period."""
-    cfg = load_config(DEMO_CONFIG)
+    next nd regressors that contain it; the control law still runs every period. The demo's
+    law with its excitation gates off: the reference here stands still, and the gates would
+    hold every update whatever the prediction did."""
+    text = DEMO_CONFIG.read_text(encoding="utf-8")
+    for gate in ("excitation_velocity = 0.03", "excitation_acc = 3.0"):
+        assert gate in text
+        text = text.replace(gate, gate.split("=")[0] + "= 0.0")
+    cfg = parse_config(tomllib.loads(text), source="demo, gates off",
+                       base_dir=DEMO_CONFIG.parent)
     law = build_law(cfg)
     assert isinstance(law, NDelayMracs) and law.rls is not None
     rng = np.random.default_rng(5)

@@ -347,8 +347,11 @@ def replay_cia402(frames: Iterable[can.Message], cfg: RunConfig,
         link.close()
     link.drain()
     first = link.first_difference
-    # a trace cut short: the replay goes on where the trace ends; only what both hold counts
-    overshoot = bool(cut) and link.computed > link.recorded
+    # a trace cut short: the replay goes on where the trace ends, or the cut falls inside a
+    # period (some of its n RPDOs recorded, the TPDO that makes the replay answer them lost);
+    # only what both hold counts
+    overshoot = bool(cut) and (link.computed > link.recorded
+                               or link.recorded - link.computed < n)
     if first is None and link.computed != link.recorded and not overshoot:
         notes.append(f"the replay sent {link.computed} RPDOs, the trace has {link.recorded}")
         first = {"period": link.compared // n, "recorded": None, "computed": None,
