@@ -103,6 +103,10 @@ class NDelayMracs:
     b0_min : float or None
         Projection: keep every b̂_j0 >= ``b0_min`` (> 0, eq. 36 units) so (42) never divides by
         ~0. Default: none.
+    b0_max : float or None
+        Projection: keep every b̂_j0 <= ``b0_max`` (eq. 36 units; with ``b0_min`` the
+        physical range of the inertia, Ioannou & Sun's parameter projection; the run file's
+        ``control.mracs.b0_projection``). Default: none.
     input_limit : float
         Symmetric limit |u_j| <= input_limit applied inside the law (input units, N·m for the
         DD motor); the regressor uses the limited value. Default: no limit.
@@ -166,6 +170,7 @@ class NDelayMracs:
         omega: Coeffs | None = (1.0, -1.0),
         estimator: EstimatorOptions | None = None,
         b0_min: float | None = None,
+        b0_max: float | None = None,
         input_limit: float = math.inf,
         normalize_regressor: bool = True,
         computational_delay_periods: int = 0,
@@ -252,6 +257,7 @@ class NDelayMracs:
             raise ConfigError("theta0: must be finite")
         theta0_est = [t * c for t, c in zip(self._theta0, self._to_est, strict=True)]
         lo: list[float] | None = None
+        hi: list[float] | None = None
         if b0_min is not None:
             if not b0_min > 0.0:
                 raise ConfigError(f"b0_min: must be > 0, got {b0_min}")
@@ -260,6 +266,16 @@ class NDelayMracs:
                 lo[nd + j * (m + 1)] = b0_min * scale
                 if self._theta0[nd + j * (m + 1)] < b0_min:
                     raise ConfigError("theta0: an initial b_j0 is below b0_min")
+        if b0_max is not None:
+            if not (b0_max > 0.0 and math.isfinite(b0_max)):
+                raise ConfigError(f"b0_max: must be finite and > 0, got {b0_max}")
+            if b0_min is not None and b0_max < b0_min:
+                raise ConfigError(f"b0_max: must be >= b0_min ({b0_min}), got {b0_max}")
+            hi = [math.inf] * n_theta
+            for j in range(n_b):
+                hi[nd + j * (m + 1)] = b0_max * scale
+                if self._theta0[nd + j * (m + 1)] > b0_max:
+                    raise ConfigError("theta0: an initial b_j0 is above b0_max")
         self._n_base = n_theta
         self.load: LoadTerms | None = None
         if load_terms:  # bias/friction torques (hil.adaptive.friction), scaled like the b_jk
@@ -274,6 +290,7 @@ class NDelayMracs:
             self._to_est += [scale] * len(extra)
             theta0_est += [t * scale for t in extra]
             lo = None if lo is None else lo + [-math.inf] * len(extra)
+            hi = None if hi is None else hi + [math.inf] * len(extra)
         #: bumpless transfer bias <-> integrator (integral action with a bias load term)
         terms = () if self.load is None else self.load.terms
         self._bumpless = bool(integral) and "bias" in terms
@@ -281,7 +298,7 @@ class NDelayMracs:
         self.rls: Rls | None = None
         self._raise_nonfinite = est.on_nonfinite == "raise"
         if self.adaptive:
-            self.rls = Rls.from_options(theta0_est, est, theta_min=lo)
+            self.rls = Rls.from_options(theta0_est, est, theta_min=lo, theta_max=hi)
         self._bl_norm = [[x / scale for x in b] for b in bl]
 
         # Eq. (21): a fixed particular solution G_j0.

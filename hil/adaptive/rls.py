@@ -154,6 +154,7 @@ class Rls:
         options: EstimatorOptions,
         *,
         theta_min: Sequence[float] | FloatArray | None = None,
+        theta_max: Sequence[float] | FloatArray | None = None,
         dead_zone_freezes_covariance: bool = False,
     ) -> Rls:
         """The estimator with the options of :class:`hil.adaptive.options.EstimatorOptions`
@@ -169,6 +170,7 @@ class Rls:
             trace_max=options.trace_max,
             band_policy=options.band_policy,
             theta_min=theta_min,
+            theta_max=theta_max,
             on_nonfinite=options.on_nonfinite,
             filter_pole=options.filter_pole,
             random_walk=options.random_walk,

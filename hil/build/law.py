@@ -297,13 +297,31 @@ def _build_mracs(cfg: RunConfig, nom: NominalPlant) -> ControlLaw:
         fitted = fitted[:nd] + [
             sum(fitted[nd + k :: m + 1][: c.n]) / c.n for k in range(m + 1)
         ]
+    theta0 = initial_theta(cfg, fitted, nd)
+    b0_bounds: tuple[float | None, float | None] = (None, None)
+    if p.b0_projection is not None:  # the inertia within [J/k, k J] (docs/robust_law.md)
+        n_b = 1 if p.shared_b_n else c.n
+        b0_nominal = fitted[nd :: m + 1][:n_b]
+        if min(b0_nominal) <= 0.0:
+            raise ConfigError("control.mracs.b0_projection: the nominal b_0 is not > 0")
+        k = p.b0_projection
+        b0_bounds = (min(b0_nominal) / k, max(b0_nominal) * k)
+        b0_start = theta0[nd :: m + 1][:n_b]
+        if min(b0_start) < b0_bounds[0] or max(b0_start) > b0_bounds[1]:
+            raise ConfigError(
+                f"control.mracs.b0_projection: the initial b_0 ({min(b0_start):g}) is outside "
+                f"[b_0/{k:g}, {k:g} b_0] = [{b0_bounds[0]:g}, {b0_bounds[1]:g}] "
+                "(estimator.theta0 / theta0_scale start further off than the projection allows)"
+            )
     return NDelayMracs(
         n=c.n,
         delay_periods=c.delay_periods,
         nd=nd,
+        b0_min=b0_bounds[0],
+        b0_max=b0_bounds[1],
         b_l=b_l,
         a_star=p.a_star,
-        theta0=initial_theta(cfg, fitted, nd),
+        theta0=theta0,
         shared_b_n=p.shared_b_n,
         load_terms=p.load_terms,
         load_theta0=_load_theta0(cfg, p.load_terms, nom.motor),

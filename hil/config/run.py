@@ -213,6 +213,9 @@ class MracsConfig(_ModelFollowing, _ZeroCancelling):
     """Zeros of the feedback D̂ at z = -1 (no encoder noise at f_s/2). docs/robust_law.md."""
     integral: Bool = False
     """Integral action in the feedback (L gains 1 - z^-1). docs/robust_law.md."""
+    b0_projection: Annotated[Float, Field(gt=1.0)] | None = None
+    """k: the estimate b̂_0 is projected onto [b_0/k, k b_0] around the plant's nominal b_0
+    (the inertia within [J/k, k J]); none: no projection. docs/robust_law.md#long-runs."""
 
     def check(self) -> Iterator[tuple[str, str]]:
         if self.b_star and self.b_star[0] == 0.0:
