@@ -149,3 +149,40 @@ def test_hil_sim_shows_its_periods_on_a_terminal_and_nothing_without_one(tmp_pat
                           capture_output=True, text=True, timeout=300)
     assert not BAR.search(proc.stderr)
     assert json.loads(proc.stdout)["periods"] > 0
+
+
+def test_hil_replay_shows_the_periods_it_compared_on_a_terminal(tmp_path: Path) -> None:
+    """``hil replay`` of a 20 s lockstep trace (10,000 periods): a bar of the periods
+    compared with an ETA, and the replay's own verdict (identical) unchanged."""
+    from drivers.trace import TracingBus
+    from hil.build.config import load_config
+    from hil.realtime.runner import execute, lockstep_drive
+
+    config = EXAMPLES / "dd_motor_mracs.toml"
+    cfg = load_config(config).with_duration(20.0)
+    trace = tmp_path / "run.blf"
+    with lockstep_drive(cfg) as (bus, _):
+        traced = TracingBus(bus, trace)
+        try:
+            assert execute(cfg, traced).result.periods == 10_000
+        finally:
+            traced.shutdown()
+    code, out, err = _on_a_terminal(["replay", str(trace), str(config), "--duration", "20"],
+                                    tmp_path)
+    assert code == EXIT_OK, out + err[-2000:]
+    assert "identical" in out
+    counts = [(int(a), int(b)) for a, b in BAR.findall(err)]
+    assert counts and all(b == 10_000 for _, b in counts), err[-2000:]
+    assert any(0 < a < 10_000 for a, _ in counts), counts
+
+
+def test_hil_identify_shows_its_commissioning_run_on_a_terminal(tmp_path: Path) -> None:
+    """``hil identify --excite`` of 20 s: the commissioning run's periods as a bar, beside
+    its stage lines."""
+    code, out, err = _on_a_terminal(
+        ["identify", str(DEMO_CONFIG), "--excite", "--duration", "20"], tmp_path)
+    assert code == EXIT_OK, out + err[-2000:]
+    counts = [(int(a), int(b)) for a, b in BAR.findall(err)]
+    assert counts and all(b == 10_000 for _, b in counts), err[-2000:]
+    assert any(0 < a < 10_000 for a, _ in counts), counts
+    assert "commissioning run" in err and "fitting inertia" in err

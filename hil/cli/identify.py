@@ -29,6 +29,7 @@ from typing import Any
 
 from hil.build.config import load_config
 from hil.cli import command_help
+from hil.cli.progress import period_bar
 from hil.config.run import RunConfig
 from hil.errors import ConfigError
 
@@ -127,9 +128,11 @@ def run(args: argparse.Namespace) -> int:
         from hil.offline.identify import commission
 
         stage(f"commissioning run: {args.duration:g} s of excitation in hil sim")
-        with tempfile.TemporaryDirectory(prefix="hil-identify-") as tmp:
+        with (tempfile.TemporaryDirectory(prefix="hil-identify-") as tmp,
+              period_bar("commissioning run") as progress):
             data, _res = commission(cfg, Path(tmp) / "excitation.csv",
-                                    duration_s=args.duration, amplitude=args.excite_amplitude)
+                                    duration_s=args.duration, amplitude=args.excite_amplitude,
+                                    progress=progress)
         true = _true_plant(cfg)
     elif args.log_can:
         data = data_from_trace(args.log_can, cfg)

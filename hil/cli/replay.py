@@ -38,6 +38,7 @@ from typing import Any
 
 from hil.build.config import load_config
 from hil.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+from hil.cli.progress import period_bar
 
 __all__ = ["register"]
 
@@ -73,7 +74,8 @@ def _main(args: argparse.Namespace) -> int:
         if cfg.drive.node_id is not None:
             cfg = dataclasses.replace(cfg, drive=dataclasses.replace(cfg.drive,
                                                                      node_id=args.node))
-    result = replay_trace(args.trace, cfg)
+    with period_bar("hil replay") as progress:
+        result = replay_trace(args.trace, cfg, progress)
     if result.stop_reason == "interrupted":  # Ctrl-C: the loop stopped cleanly, say so
         return _interrupted(result, args.json)
     ok = result.identical and (result.complete or (args.partial and bool(result.truncated)))

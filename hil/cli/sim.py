@@ -15,6 +15,7 @@ import sys
 from typing import Any
 
 from hil.cli import command_help
+from hil.cli.progress import period_bar
 from hil.config.run import RunConfig
 from hil.multiaxis.config import MultiAxisConfig, load_any_config
 from hil.offline.sim import SimResult, simulate
@@ -106,17 +107,6 @@ def run_group(cfg: MultiAxisConfig, args: Any) -> int:
 
 
 def _simulate_with_progress(cfg: RunConfig, duration_s: float | None) -> SimResult:
-    """:func:`~hil.offline.sim.simulate`, with a bar of the periods and an ETA on a terminal
-    (stderr; hidden when it is not one, so ``--json`` and pipes see nothing of it)."""
-    if not sys.stderr.isatty():
-        return simulate(cfg, duration_s=duration_s)
-    from tqdm import tqdm
-
-    with tqdm(unit="period", desc="hil sim", file=sys.stderr,
-              leave=False) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
+    """:func:`~hil.offline.sim.simulate`, with a bar of the periods on a terminal."""
+    with period_bar("hil sim") as progress:
         return simulate(cfg, duration_s=duration_s, progress=progress)
-

@@ -58,7 +58,14 @@ from drivers.errors import FrameError
 from drivers.protocol import Command, Function, Opcode, Setpoint, Status, decode, split_id
 from hil.config.run import RunConfig, protocol_of
 from hil.errors import ConfigError
-from hil.offline.replay_result import ReplayResult, RunScan, check_configuration, truncation
+from hil.offline.replay_result import (
+    PROGRESS_EVERY,
+    Progress,
+    ReplayResult,
+    RunScan,
+    check_configuration,
+    truncation,
+)
 from hil.offline.replay_trace import TraceFrames, iter_trace, part_of, read_trace, trace_parts
 from hil.realtime.live import LiveControl, live_parameters, read_changes
 from hil.realtime.loop import ControlLoop, LoopOptions
@@ -164,8 +171,11 @@ class _ReplayBus(can.BusABC):
     """Hands out the recorded drive frames in order, read ahead only as far as needed, and
     compares each Setpoint the host sends with the next recorded one as it is sent."""
 
-    def __init__(self, frames: Iterable[can.Message], node_id: int) -> None:
+    def __init__(self, frames: Iterable[can.Message], node_id: int,
+                 progress: Progress | None = None, total: int = 0) -> None:
         self._frames = _from_start(frames, node_id)
+        self._progress = progress
+        self._total = total
         self._node_id = node_id
         self._drive: deque[can.Message] = deque()  # read, not yet received by the host
         self._recorded: deque[can.Message] = deque()  # recorded Setpoints not yet compared
@@ -218,6 +228,8 @@ class _ReplayBus(can.BusABC):
             return
         k = self.computed
         self.computed += 1
+        if self._progress is not None and not self.computed % PROGRESS_EVERY:
+            self._progress(self.computed, self._total)
         recorded = self.next_recorded()
         if recorded is None:  # more computed than recorded: the caller reports the counts
             if self.first_extra is None:
@@ -240,7 +252,8 @@ class _ReplayBus(can.BusABC):
 
 
 def replay(frames: Iterable[can.Message], cfg: RunConfig,
-           changes: Sequence[Mapping[str, Any]] = ()) -> ReplayResult:
+           changes: Sequence[Mapping[str, Any]] = (),
+           progress: Progress | None = None) -> ReplayResult:
     """Feed the drive's frames of a trace through the controller of ``cfg`` and compare.
 
     Parameters
@@ -252,6 +265,8 @@ def replay(frames: Iterable[can.Message], cfg: RunConfig,
         The run's configuration, with the run's duration (see the module docstring).
     changes : sequence of mappings
         The run's live changes (:func:`hil.realtime.live.read_changes`), applied at their periods.
+    progress : callable, optional
+        ``progress(periods_done, periods)`` every few thousand periods compared.
 
     Raises
     ------
@@ -261,9 +276,9 @@ def replay(frames: Iterable[can.Message], cfg: RunConfig,
     if protocol_of(cfg) == "cia402":
         from hil.offline.replay_cia402 import replay_cia402
 
-        result = replay_cia402(frames, cfg, changes)
+        result = replay_cia402(frames, cfg, changes, progress)
     else:
-        result = _replay_hil(frames, cfg, changes)
+        result = _replay_hil(frames, cfg, changes, progress)
     if not result.identical and result.recorded_periods != cfg.num_periods:
         result.notes.append(
             f"the recorded run went through {result.recorded_periods} periods, CONFIG's "
@@ -275,7 +290,8 @@ def replay(frames: Iterable[can.Message], cfg: RunConfig,
     return result
 
 
-def replay_trace(path: str | Path, cfg: RunConfig) -> ReplayResult:
+def replay_trace(path: str | Path, cfg: RunConfig,
+                 progress: Progress | None = None) -> ReplayResult:
     """:func:`replay` of the trace file ``path`` and the parts it rotated into, streamed.
 
     Raises
@@ -285,7 +301,7 @@ def replay_trace(path: str | Path, cfg: RunConfig) -> ReplayResult:
         configured node, or its configuration is not CONFIG's.
     """
     parts = trace_parts(path)
-    result = replay(TraceFrames(parts), cfg, read_changes(path))
+    result = replay(TraceFrames(parts), cfg, read_changes(path), progress)
     result.trace_files = [str(p) for p in parts]
     note = part_of(parts[0])
     if note is not None:
@@ -296,7 +312,8 @@ def replay_trace(path: str | Path, cfg: RunConfig) -> ReplayResult:
 
 
 def _replay_hil(frames: Iterable[can.Message], cfg: RunConfig,
-                changes: Sequence[Mapping[str, Any]] = ()) -> ReplayResult:
+                changes: Sequence[Mapping[str, Any]] = (),
+                progress: Progress | None = None) -> ReplayResult:
     node_id = cfg.bus.node_id
     scan = _scan_hil(frames, node_id)  # reads every file: errors first
     cut = truncation(frames, scan)
@@ -307,7 +324,7 @@ def _replay_hil(frames: Iterable[can.Message], cfg: RunConfig,
                           "trace of this node?)" + hint)
     notes = check_configuration(scan, cfg, "CONFIGURE")
     n_recorded = scan.recorded
-    bus = _ReplayBus(frames, node_id)
+    bus = _ReplayBus(frames, node_id, progress, n_recorded)
     client = DriveClient(bus, node_id=node_id, reject_limit=None)
     ctrl = build_controller(cfg, cfg.num_periods)
     options = LoopOptions(

@@ -45,7 +45,14 @@ from drivers.cia402.client import Cia402Client
 from drivers.errors import HilError
 from hil.config.run import RunConfig, cia402_node
 from hil.errors import ConfigError
-from hil.offline.replay_result import ReplayResult, RunScan, check_configuration, truncation
+from hil.offline.replay_result import (
+    PROGRESS_EVERY,
+    Progress,
+    ReplayResult,
+    RunScan,
+    check_configuration,
+    truncation,
+)
 from hil.realtime.drives import open_client
 from hil.realtime.live import LiveControl, live_parameters
 from hil.realtime.loop import ControlLoop, LoopOptions
@@ -160,8 +167,11 @@ class ReplayLink:
 
     simulated = True
 
-    def __init__(self, frames: Iterable[can.Message], node_id: int, rpdo_cob: int, n: int) -> None:
+    def __init__(self, frames: Iterable[can.Message], node_id: int, rpdo_cob: int, n: int,
+                 progress: Progress | None = None, total: int = 0) -> None:
         self._frames: Iterator[can.Message] = iter(frames)
+        self._progress = progress
+        self._total = total
         self._ahead: deque[can.Message] = deque()
         self._anchors = frozenset({_NMT, _SYNC, _SDO_TX + node_id})
         self._sdo_request = _SDO_TX + node_id
@@ -279,6 +289,8 @@ class ReplayLink:
             rec, com = self._recorded.popleft(), self._computed.popleft()
             k = self.compared
             self.compared += 1
+            if self._progress is not None and not self.compared % (PROGRESS_EVERY * self._n):
+                self._progress(self.compared // self._n, self._total)
             if rec != com and self.first_difference is None:
                 self.first_difference = {
                     "period": k // self._n,
@@ -303,7 +315,8 @@ class ReplayLink:
 
 
 def replay_cia402(frames: Iterable[can.Message], cfg: RunConfig,
-                  changes: Sequence[Mapping[str, Any]] = ()) -> ReplayResult:
+                  changes: Sequence[Mapping[str, Any]] = (),
+                  progress: Progress | None = None) -> ReplayResult:
     """:func:`hil.offline.replay.replay` of a CiA 402 trace (see the module docstring)."""
     node_id = cia402_node(cfg)
     scan, rpdo_cob = scan_cia402(frames, node_id)  # reads every file: errors first
@@ -313,7 +326,7 @@ def replay_cia402(frames: Iterable[can.Message], cfg: RunConfig,
                           "--log-can` trace of a CiA 402 run of this node?)")
     notes = check_configuration(scan, cfg, "SDO configuration")
     n = cfg.control.n
-    link = ReplayLink(frames, node_id, rpdo_cob, n)
+    link = ReplayLink(frames, node_id, rpdo_cob, n, progress, scan.periods)
     options = LoopOptions(
         period_s=cfg.control.period_s,
         # the periods whose SYNCs the run sent: one more than its TPDOs when the last TPDO

@@ -6,7 +6,7 @@ dispatch, :mod:`hil.offline.replay_cia402` for CiA 402).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,7 +16,13 @@ from drivers.units import torque_nm_to_mnm_sat
 from hil.config.run import RunConfig
 from hil.errors import ConfigError
 
-__all__ = ["ReplayResult", "RunScan", "check_configuration", "truncation"]
+__all__ = ["PROGRESS_EVERY", "Progress", "ReplayResult", "RunScan", "check_configuration",
+           "truncation"]
+
+#: ``progress(periods_done, periods)``: a replay's report of how far it got (``hil replay``'s
+#: bar on a terminal), called every :data:`PROGRESS_EVERY` periods compared.
+Progress = Callable[[int, int], None]
+PROGRESS_EVERY = 4096
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -205,12 +205,14 @@ def commissioning_config(cfg: RunConfig, csv_path: str | Path, *, duration_s: fl
 
 
 def commission(cfg: RunConfig, csv_path: str | Path, *, duration_s: float = 5.0,
-               amplitude: float = 1.0) -> tuple[IdentData, Any]:
-    """Run the excitation in ``hil sim``; (its samples, the SimResult)."""
+               amplitude: float = 1.0,
+               progress: Callable[[int, int], None] | None = None) -> tuple[IdentData, Any]:
+    """Run the excitation in ``hil sim``; (its samples, the SimResult). ``progress``: as
+    :func:`hil.offline.sim.simulate` takes it."""
     from hil.offline.sim import simulate
 
     run = commissioning_config(cfg, csv_path, duration_s=duration_s, amplitude=amplitude)
-    res = simulate(run, record_estimates=False)
+    res = simulate(run, record_estimates=False, progress=progress)
     if res.diverged:
         raise HilError(f"commissioning run diverged: {res.divergence}")
     data = data_from_sim(res, run)
