@@ -1,8 +1,8 @@
 """Long runs of the demo's adaptive law (issue 17, docs/robust_law.md#long-runs).
 
 The demo's law forgets (λ1 = 0.995) in a direction its moves do not excite (a_1 − a_2, a
-velocity pole of A): without a bound on trace P it winds P up exponentially and diverges
-within a minute; with the demo's ``trace_max`` (and the b_0 projection) it runs for minutes
+velocity pole of A): without a bound on trace P it winds P up exponentially (without the
+velocity gate it diverges within a minute; the gate delays it); with the demo's ``trace_max`` (and the b_0 projection) it runs for minutes
 with the A part held and the inertia estimate where it was. Seeded, deterministic
 simulations (the generated step: ~250× real time).
 """
@@ -77,7 +77,13 @@ def test_without_the_bound_the_forgetting_winds_p_up_and_the_law_diverges() -> N
     assert w[-1] > 1e5
     assert v[0, -1] * v[1, -1] < 0.0 and abs(v[0, -1]) > 0.7 and abs(v[1, -1]) > 0.7
     assert np.sum(w[:-1]) < 1.0  # every other direction stays small
-    res = simulate(cfg, duration_s=60.0)
+    # What the wound-up P does: the law without the velocity gate (the demo's law before
+    # ROBUST_GATE and the stopping width) diverges within a minute; the gate alone only
+    # delays it (P keeps growing as λ1^-N: measured bounded through 300 s at this seed)
+    ungated = dataclasses.replace(
+        _with_mracs(cfg, friction_stop_ratio=1.0),
+        estimator=dataclasses.replace(cfg.estimator, excitation_velocity=0.0))
+    res = simulate(ungated, duration_s=60.0)
     assert res.diverged
     assert "divergence limit" in res.divergence
 
