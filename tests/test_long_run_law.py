@@ -2,9 +2,10 @@
 
 The demo's law forgets (λ1 = 0.995) in a direction its moves do not excite (a_1 − a_2, a
 velocity pole of A): without a bound on trace P it winds P up exponentially (without the
-velocity gate it diverges within a minute; the gate delays it); with the demo's ``trace_max`` (and the b_0 projection) it runs for minutes
-with the A part held and the inertia estimate where it was. Seeded, deterministic
-simulations (the generated step: ~250× real time).
+velocity gate it diverges within a minute; the gate delays it); with the demo's
+``trace_max`` (and the b_0 projection) it runs for minutes with the A part held and the
+inertia estimate where it was. Seeded, deterministic simulations (the generated step: ~250×
+real time).
 """
 
 from __future__ import annotations
