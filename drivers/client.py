@@ -75,6 +75,8 @@ _MAX_GAP = 8  # a forward step up to this is accepted at once (step - 1 frames l
 # Frames read without waiting once a deadline has passed (a backlog after a stall): a bound,
 # so a flooded bus cannot hold the caller forever (~1 s of a saturated 1 Mbit/s bus).
 _MAX_FRAMES_PAST_DEADLINE = 8192
+# Frames :meth:`DriveClient.discard_backlog` reads at most (~10 s of a saturated bus).
+_MAX_BACKLOG = 100_000
 _FAULT_FLAG = int(FeedbackFlags.FAULT)
 _ENABLED_FLAG = int(FeedbackFlags.ENABLED)
 _MISSED_FLAG = int(FeedbackFlags.MISSED)
@@ -129,6 +131,9 @@ class ClientCounters:
         Feedback consumed while waiting for a command reply or heartbeat.
     torque_saturations : int
         Setpoints in which at least one torque saturated the int16 mN·m range.
+    backlog_discarded : int
+        Frames already queued before the bring-up's first request, discarded unread
+        (:meth:`DriveClient.discard_backlog`).
     """
 
     tx: int = 0
@@ -151,6 +156,7 @@ class ClientCounters:
     feedback_resyncs: int = 0
     skipped_feedback: int = 0
     torque_saturations: int = 0
+    backlog_discarded: int = 0
 
 
 class DriveClient(ConfiguredDrive):
@@ -645,6 +651,20 @@ class DriveClient(ConfiguredDrive):
         """True from a successful :meth:`enable` to :meth:`torque_off`: every Feedback must
         carry ENABLED and no other client may command this drive."""
         return self._supervising
+
+    def discard_backlog(self, max_frames: int = _MAX_BACKLOG) -> int:
+        """Discard, without waiting, every frame already queued (at most ``max_frames``): what
+        arrived while this host was busy before its bring-up (a recorder starting, a flooded
+        bus) is older than any request it will send, and a reply queued behind it would wait
+        out its deadline. Returns (and counts) the frames discarded."""
+        n = 0
+        try:
+            while n < max_frames and self._bus.recv(0.0) is not None:
+                n += 1
+        except (can.CanError, OSError) as err:
+            raise BusError(f"node {self._node}: receive failed: {err}") from err
+        self.counters.backlog_discarded += n
+        return n
 
     def wait_heartbeat(self, timeout_s: float, *, skip_boot: bool = True) -> HeartbeatDrive:
         """Wait for the drive's next heartbeat (the way to find out a drive is there).

@@ -535,3 +535,28 @@ def test_emulated_watchdog_fault_reaches_host_with_code() -> None:
     finally:
         client.bus.shutdown()
         emulator.close()
+
+
+def test_discard_backlog_drops_what_queued_before_the_bring_up() -> None:
+    """20,000 frames of another node queued while the host was busy (its recorder starting,
+    a flooded bus): the bring-up drops them unread, counts them, and a reply that arrives
+    afterwards is the next frame (before, a CONFIGURE reply behind such a backlog waited out
+    its deadline: tools/bench_flood.py at 6,800 frames/s with telemetry on)."""
+    channel = f"backlog-{id(object())}"
+    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    other = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        for k in range(20_000):
+            other.send(can.Message(arbitration_id=0x032, data=bytes([k & 0xFF] * 8),
+                                   is_extended_id=False))
+        client = DriveClient(host, node_id=1)
+        assert client.discard_backlog(max_frames=100) == 100  # bounded
+        assert client.discard_backlog() == 19_900
+        assert client.counters.backlog_discarded == 20_000
+        assert host.recv(0.0) is None
+        other.send(can.Message(arbitration_id=0x021, data=b"\x00" * 8, is_extended_id=False))
+        frame = host.recv(1.0)
+        assert frame is not None and frame.arbitration_id == 0x021
+    finally:
+        host.shutdown()
+        other.shutdown()

@@ -101,9 +101,12 @@ class RunOutcome:
 
 def prepare_drive(
     client: DriveClient | Cia402Client, cfg: RunConfig, *, reset_fault: bool = False,
-    enable: bool = True,
+    enable: bool = True, discard_backlog: bool = False,
 ) -> None:
     """Heartbeat, state check, configure and enable (steps 1-3 of the module docstring).
+
+    ``discard_backlog``: first drop every frame queued since the bus was opened (a real bus
+    only: a lockstep bus makes its frames on demand).
 
     With ``enable=False`` the drive is left configured and DISABLED (a group enables every
     axis only once all are configured: ``hil/multiaxis/loop.py``).
@@ -123,6 +126,11 @@ def prepare_drive(
         prepare_cia402(client, cfg, reset_fault=reset_fault)
         return
     timeout_s = cfg.drive.heartbeat_timeout_s
+    # What queued up since the bus was opened (the recorder's child starting, a flood of
+    # other nodes' frames) is older than this bring-up: a reply behind it would wait out its
+    # deadline (6,800 foreign frames/s with telemetry on: no reply to CONFIGURE in 1 s)
+    if discard_backlog:
+        client.discard_backlog()
     hb = client.wait_heartbeat(timeout_s)
     if hb.state == DriveState.FAULT:
         if not reset_fault:
@@ -274,7 +282,8 @@ def execute(
         priority = 0 if options.simulated_time else cfg.timing.realtime_priority
         ctrl.warm_up()  # the first periods after ENABLE cost what the rest cost
         with gc_frozen(cfg.timing.gc_freeze):
-            prepare_drive(client, cfg, reset_fault=reset_fault)
+            prepare_drive(client, cfg, reset_fault=reset_fault,
+                          discard_backlog=not options.simulated_time)
             with realtime_thread(priority) as granted:
                 running_at = current_realtime_priority()  # what the run really gets
                 if priority and not granted:
