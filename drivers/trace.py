@@ -176,6 +176,12 @@ class TracingBus(can.BusABC):
 
     # ------------------------------------------------------------------ what was recorded
     @property
+    def wrapped(self) -> can.BusABC:
+        """The bus this one records (a caller that must know what is underneath: a lockstep
+        bus makes its frames on demand)."""
+        return self._bus
+
+    @property
     def frames_dropped(self) -> int:
         """Frames not in the trace: the queue was full, or the writer had failed."""
         return self._dropped_full + self._lost

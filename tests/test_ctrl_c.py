@@ -176,11 +176,29 @@ def test_ctrl_c_ends_tools_robustness_with_130(tmp_path: Path) -> None:
 
 
 def test_ctrl_c_ends_tools_reproduce_papers_with_130(tmp_path: Path) -> None:
-    """tools/reproduce_papers.py with its plots (about 7 s of CPU; the table alone takes
-    2): Ctrl-C once 3 s of CPU are spent gives 130 and its one line."""
+    """tools/reproduce_papers.py with its plots (12 runs, a plot after each): Ctrl-C once
+    its first plot is written gives 130 and its one line. (A CPU-time trigger was flaky: the
+    generated law step made the whole job about 5 s of CPU, so a 3 s trigger could land as
+    it exited.)"""
     pytest.importorskip("matplotlib")
-    code, err = _interrupt_when_busy(["--out", str(tmp_path / "o")], 3.0, tmp_path,
-                                     program=(str(ROOT / "tools" / "reproduce_papers.py"),))
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "reproduce_papers.py"),
+                             "--out", str(out)], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        while not any(out.glob("*.png")):  # a bounded wait on the job's own progress
+            assert proc.poll() is None, "the job ended before its first plot"
+            assert time.monotonic() < deadline, "no plot within 120 s"
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    code, err = proc.returncode, stdout + stderr
+    assert len(list(out.glob("*.png"))) < 16, "interrupted only at its end"
     assert code == EXIT_INTERRUPTED, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert err.strip().splitlines()[-1] == (

@@ -99,6 +99,18 @@ class RunOutcome:
     control_socket: str | None = None
 
 
+def _makes_frames_on_demand(bus: Any) -> bool:
+    """True for a lockstep bus, also behind a wrapper (``wrapped``, e.g. a
+    :class:`drivers.trace.TracingBus`): its recv pumps the emulator, so it has no backlog and
+    reading it dry would run the drive on."""
+    seen = 0
+    while bus is not None and seen < 8:
+        if isinstance(bus, LockstepHostBus) or getattr(bus, "simulated", False):
+            return True
+        bus, seen = getattr(bus, "wrapped", None), seen + 1
+    return False
+
+
 def prepare_drive(
     client: DriveClient | Cia402Client, cfg: RunConfig, *, reset_fault: bool = False,
     enable: bool = True, discard_backlog: bool = False,
@@ -283,7 +295,7 @@ def execute(
         ctrl.warm_up()  # the first periods after ENABLE cost what the rest cost
         with gc_frozen(cfg.timing.gc_freeze):
             prepare_drive(client, cfg, reset_fault=reset_fault,
-                          discard_backlog=not options.simulated_time)
+                          discard_backlog=not _makes_frames_on_demand(bus))
             with realtime_thread(priority) as granted:
                 running_at = current_realtime_priority()  # what the run really gets
                 if priority and not granted:
