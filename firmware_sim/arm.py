@@ -57,9 +57,10 @@ joint 1 is the single DD motor with J = M_11(q2) up to the integration error
 (``tests/test_arm.py`` checks it against :class:`MotorPlant`: 0.017 counts over 1 s with
 friction and lag at the default 4 steps per T/n, rounding without the lag).
 
-Encoder noise (optional, per joint): :class:`EncoderNoise`, the single-axis motor's seeded
-stream. Not modelled: joint end stops (``ArmParams.q2_range_rad`` is the range the preset is
-designed for, not a stop), encoder glitches, load-inertia steps.
+Encoder noise (optional, per joint): :class:`firmware_sim.motor.EncoderNoise`, the
+single-axis motor's own seeded stream. Not modelled: joint end stops
+(``ArmParams.q2_range_rad`` is the range the preset is designed for, not a stop), encoder
+glitches, load-inertia steps.
 """
 
 from __future__ import annotations
@@ -69,12 +70,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
-import numpy as np
-
-from firmware_sim.motor import DMB1045, MotorParams
+from firmware_sim.motor import DMB1045, EncoderNoise, MotorParams
 from firmware_sim.plant import PlantError
 
-__all__ = ["ARM_PRESETS", "DD_ARM2", "ArmParams", "ArmPlant", "EncoderNoise", "LinkParams"]
+__all__ = ["ARM_PRESETS", "DD_ARM2", "ArmParams", "ArmPlant", "LinkParams"]
 
 _TWO_PI = 2.0 * math.pi
 JOINTS = 2
@@ -216,40 +215,6 @@ DD_ARM2 = ArmParams(
 ARM_PRESETS: Mapping[str, ArmParams] = MappingProxyType({"DD_ARM2": DD_ARM2})
 
 #: Noise draws taken from the generator at a time (the stream does not depend on it).
-_NOISE_BLOCK = 4096
-
-
-class EncoderNoise:
-    """One encoder's seeded measurement noise, whole counts, one draw per period.
-
-    The stream is :class:`firmware_sim.motor.MotorPlant`'s for the same seed and σ
-    (``round(σ · N(0, 1))`` from ``numpy.random.default_rng(seed)``; tests/test_arm.py checks
-    they agree draw for draw): the reading at the start is exact (:meth:`restart`), each
-    :meth:`draw` (after a period) takes the next value.
-    """
-
-    def __init__(self, std_counts: float, seed: int) -> None:
-        s = float(std_counts)
-        if not math.isfinite(s) or s < 0.0:
-            raise PlantError(f"noise std: must be finite and >= 0, got {std_counts!r}")
-        self.std_counts = s
-        self.seed = int(seed)
-        self.restart()
-
-    def restart(self) -> None:
-        """Back to the start of the stream; the current value is 0 (an exact reading)."""
-        self._rng = np.random.default_rng(self.seed)
-        self._buf: list[int] = []
-        self.counts = 0
-
-    def draw(self) -> None:
-        """Take the next value (nothing without noise)."""
-        if self.std_counts <= 0.0:
-            return
-        if not self._buf:
-            draws = np.rint(self._rng.standard_normal(_NOISE_BLOCK) * self.std_counts)
-            self._buf = [int(v) for v in draws[::-1]]
-        self.counts = self._buf.pop()
 
 
 class ArmPlant:

@@ -42,7 +42,8 @@ import numpy as np
 
 from firmware_sim.plant import PlantError, discretize
 
-__all__ = ["DMB1045", "PRESETS", "MotorParams", "MotorPlant"]
+__all__ = [
+    "DMB1045", "PRESETS", "EncoderNoise", "MotorParams", "MotorPlant"]
 
 _TWO_PI = 2.0 * math.pi
 _NOISE_BLOCK = 4096
@@ -139,6 +140,39 @@ PRESETS: Mapping[str, MotorParams] = MappingProxyType({"DMB1045": DMB1045})
 _Coeffs = tuple[float, float, float, float, float, float, float, float, float, float]
 
 
+class EncoderNoise:
+    """One encoder's seeded measurement noise, whole counts, one draw per period.
+
+    ``round(σ · N(0, 1))`` from ``numpy.random.default_rng(seed)``, drawn in blocks of
+    ``_NOISE_BLOCK``: the reading at the start is exact (:meth:`restart`), each :meth:`draw`
+    (after a period) takes the next value. :class:`MotorPlant` and each joint of
+    :class:`firmware_sim.arm.ArmPlant` read their encoder's noise from one of these.
+    """
+
+    def __init__(self, std_counts: float, seed: int) -> None:
+        s = float(std_counts)
+        if not math.isfinite(s) or s < 0.0:
+            raise PlantError(f"noise_counts_std: must be finite and >= 0, got {std_counts!r}")
+        self.std_counts = s
+        self.seed = int(seed)
+        self.restart()
+
+    def restart(self) -> None:
+        """Back to the start of the stream; the current value is 0 (an exact reading)."""
+        self._rng = np.random.default_rng(self.seed)
+        self._buf: list[int] = []
+        self.counts = 0
+
+    def draw(self) -> None:
+        """Take the next value (nothing without noise)."""
+        if self.std_counts <= 0.0:
+            return
+        if not self._buf:
+            draws = np.rint(self._rng.standard_normal(_NOISE_BLOCK) * self.std_counts)
+            self._buf = [int(v) for v in draws[::-1]]
+        self.counts = self._buf.pop()
+
+
 class MotorPlant:
     """Exact n-delay simulation of a DD motor with friction, lag, saturation and encoder.
 
@@ -183,9 +217,6 @@ class MotorPlant:
             raise PlantError(f"period_s: must be finite and > 0, got {period_s!r}")
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
             raise PlantError(f"n: must be an integer >= 1, got {n!r}")
-        ns = float(noise_counts_std)
-        if not math.isfinite(ns) or ns < 0.0:
-            raise PlantError(f"noise_counts_std: must be finite and >= 0, got {noise_counts_std!r}")
         steps: list[tuple[float, float]] = []
         for k, item in enumerate(load_steps):
             try:
@@ -202,11 +233,11 @@ class MotorPlant:
         self._period_s = p
         self._n = int(n)
         self._sub_s = p / self._n
-        self._seed = seed
         self._friction = bool(friction)
         self._lag = bool(current_lag) and params.current_lag_s > 0.0
         self._load_steps = tuple(steps)
-        self._noise_std = ns
+        self._noise = EncoderNoise(noise_counts_std, seed)
+        self._noisy = self._noise.std_counts > 0.0
         self._limit = params.torque_limit_nm
         self._coulomb = params.coulomb_nm if self._friction else 0.0
         self._stiction = params.stiction_nm if self._friction else 0.0
@@ -276,17 +307,7 @@ class MotorPlant:
         however many periods the drive ran before: the noise is on the measurement relative
         to the start, and the start is where the host says zero is.
         """
-        self._rng = np.random.default_rng(self._seed)
-        self._noise_buf: list[int] = []
-        self._noise_counts = 0
-
-    def _draw_noise(self) -> None:
-        if self._noise_std <= 0.0:
-            return
-        if not self._noise_buf:
-            draws = np.rint(self._rng.standard_normal(_NOISE_BLOCK) * self._noise_std)
-            self._noise_buf = [int(v) for v in draws[::-1]]
-        self._noise_counts = self._noise_buf.pop()
+        self._noise.restart()
 
     # ------------------------------------------------------------- controls
     def set_load_inertia_factor(self, factor: float) -> None:
@@ -384,7 +405,7 @@ class MotorPlant:
         ``floor(θ · counts_per_rev / 2π)`` plus this period's noise draw and the optional
         :attr:`encoder_hook`. The int32 wire wrap is :func:`drivers.units.wrap_int32`'s job.
         """
-        counts = math.floor(self._theta * self._counts_per_rad) + self._noise_counts
+        counts = math.floor(self._theta * self._counts_per_rad) + self._noise.counts
         hook = self.encoder_hook
         if hook is not None:
             counts = int(hook(counts))
@@ -471,8 +492,8 @@ class MotorPlant:
         self._theta, self._omega, self._tau_m = th, om, tm
         self._clamped = clamped
         self._periods += 1
-        if self._noise_std > 0.0:
-            self._draw_noise()
+        if self._noisy:
+            self._noise.draw()
         return th
 
     def _apply_load_steps(self) -> None:

@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from firmware_sim.arm import DD_ARM2, ArmPlant, EncoderNoise
-from firmware_sim.motor import DMB1045, MotorPlant
+from firmware_sim.arm import DD_ARM2, ArmPlant
+from firmware_sim.motor import DMB1045, EncoderNoise, MotorPlant
 from hil.build.config import load_config, parse_config
 from hil.errors import ConfigError
 from hil.multiaxis.config import (
