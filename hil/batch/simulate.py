@@ -42,6 +42,7 @@ from hil.build.plant import motor_params
 from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.config.run import RunConfig
 from hil.offline.servo_metrics import rest_schedule, theta_extras
+from hil.offline.sim import tracking_beyond, u_beyond, y_beyond
 
 __all__ = [
     "CHUNK",
@@ -205,15 +206,11 @@ class _Group:
             per = int(periods[p])
             msg = ""
             if st == 1:
-                msg = (f"|y| = {float(div[p]):.3g} exceeds sim.max_abs_y = "
-                       f"{float(self.max_y[p]):g} at t = {per * T:g} s")
+                msg = y_beyond(float(div[p]), float(self.max_y[p]), per * T)
             elif st == 4:
-                msg = (f"tracking error {float(div[p]):.3g} rad exceeds the divergence limit "
-                       f"{float(self.max_e[p]):.3g} rad at t = {per * T:g} s (the real-time "
-                       "loop stops there with torque off)")
+                msg = tracking_beyond(float(div[p]), float(self.max_e[p]), per * T)
             elif st == 2:
-                msg = (f"|u| = {float(div[p]):.3g} exceeds sim.max_abs_u = "
-                       f"{float(self.max_u[p]):g} at t = {(per - 1) * T:g} s")
+                msg = u_beyond(float(div[p]), float(self.max_u[p]), (per - 1) * T)
             results[p] = CaseResult(self._summary(p, per, msg, out, law), "", "batched",
                                     path="compiled")
         return results, rerun

@@ -57,7 +57,15 @@ from hil.config.choices import DIVERGENCE_LIMIT_RAD
 from hil.errors import EstimatorError
 from hil.multiaxis.arm_law import ArmAdaptiveModel
 from hil.multiaxis.config import AxisConfig, MultiAxisConfig, build_coupled_plant
-from hil.offline.sim import SimResult, input_transport_periods, sim_controller, sim_result
+from hil.offline.sim import (
+    SimResult,
+    input_transport_periods,
+    sim_controller,
+    sim_result,
+    tracking_beyond,
+    u_beyond,
+    y_beyond,
+)
 
 __all__ = ["ArmTrace", "MultiSimResult", "group_json", "group_text", "simulate_group", "tip_path"]
 
@@ -181,11 +189,9 @@ class _Axis:
         if self.noise is not None:
             y += self.noise[i]
         if not (-self.max_y <= y <= self.max_y):
-            return (f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {self.max_y:g} "
-                    f"at t = {i * self.cfg.control.period_s:g} s")
+            return y_beyond(abs(y), self.max_y, i * self.cfg.control.period_s)
         if not abs(y - self.ref[i]) <= self.max_e:  # the real-time loop's divergence limit
-            return (f"tracking error {y - self.ref[i]:.3g} rad exceeds the divergence limit "
-                    f"{self.max_e:.3g} rad at t = {i * self.cfg.control.period_s:g} s")
+            return tracking_beyond(y - self.ref[i], self.max_e, i * self.cfg.control.period_s)
         self.ys[i] = y
         if self.trues is not None:
             self.trues[i] = true
@@ -204,7 +210,7 @@ class _Axis:
         t = i * self.cfg.control.period_s
         big = max(abs(v) if v == v else math.inf for v in u)
         if not big <= self.max_u:
-            return f"|u| = {big:.3g} exceeds sim.max_abs_u = {self.max_u:g} at t = {t:g} s"
+            return u_beyond(big, self.max_u, t)
         if self.rls is not None and self.rls.frozen:
             return (f"non-finite estimate: the estimator froze on a non-finite value "
                     f"at t = {t:g} s")

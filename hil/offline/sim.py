@@ -62,7 +62,8 @@ from hil.errors import ConfigError
 from hil.offline.servo_metrics import rest_max_abs_error_counts, servo_summary
 from hil.realtime.controller import Controller
 
-__all__ = ["SimResult", "input_transport_periods", "sim_controller", "sim_result", "simulate"]
+__all__ = ["SimResult", "input_transport_periods", "sim_controller", "sim_result", "simulate",
+           "tracking_beyond", "u_beyond", "y_beyond"]
 
 
 def input_transport_periods(cfg: RunConfig) -> int:
@@ -211,6 +212,23 @@ MAX_ABS_REFERENCE = 1e6
 PROGRESS_EVERY = 4096
 
 
+def y_beyond(abs_y: float, max_y: float, t_s: float) -> str:
+    """Why a run stopped: the measurement left ``sim.max_abs_y`` (the one wording of every
+    simulator: scalar, multi-axis, batched)."""
+    return f"|y| = {abs_y:.3g} exceeds sim.max_abs_y = {max_y:g} at t = {t_s:g} s"
+
+
+def tracking_beyond(error: float, limit: float, t_s: float) -> str:
+    """Why a run stopped: |y − y_m| beyond the real-time loop's divergence limit."""
+    return (f"tracking error {error:.3g} rad exceeds the divergence limit {limit:.3g} rad at "
+            f"t = {t_s:g} s (the real-time loop stops there with torque off)")
+
+
+def u_beyond(big: float, max_u: float, t_s: float) -> str:
+    """Why a run stopped: an input beyond ``sim.max_abs_u`` (or not finite)."""
+    return f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} at t = {t_s:g} s"
+
+
 def simulate(
     cfg: RunConfig,
     *,
@@ -316,18 +334,11 @@ def simulate(
             if trues is not None:
                 trues[i] = output()
             if not (-max_y <= y <= max_y):
-                diverged = (
-                    f"|y| = {abs(y):.3g} exceeds sim.max_abs_y = {max_y:g} "
-                    f"at t = {i * period_s:g} s"
-                )
+                diverged = y_beyond(abs(y), max_y, i * period_s)
                 periods = i
                 break
             if not abs(y - ref[i]) <= max_e:  # the real-time loop's divergence limit
-                diverged = (
-                    f"tracking error {y - ref[i]:.3g} rad exceeds the divergence limit "
-                    f"{max_e:.3g} rad at t = {i * period_s:g} s (the real-time loop stops "
-                    "there with torque off)"
-                )
+                diverged = tracking_beyond(y - ref[i], max_e, i * period_s)
                 periods = i
                 break
             ys[i] = y
@@ -346,10 +357,7 @@ def simulate(
             if not big <= max_u:
                 big = max(abs(v) if v == v else math.inf for v in u_list)
                 if not big <= max_u:
-                    diverged = (
-                        f"|u| = {big:.3g} exceeds sim.max_abs_u = {max_u:g} "
-                        f"at t = {i * period_s:g} s"
-                    )
+                    diverged = u_beyond(big, max_u, i * period_s)
                     periods = i + 1
                     break
             # ---- plant over [iT, (i+1)T) (its scheduled disturbances included)
